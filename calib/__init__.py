@@ -1,0 +1,1 @@
+"""Camera-rig calibration and cloud fusion (not built yet)."""

@@ -1,0 +1,1 @@
+"""Shared foundations: geometry, frames, the episode format and atomic file I/O."""

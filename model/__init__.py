@@ -1,0 +1,1 @@
+"""The MoRE world model, its baselines, training and metrics (not built yet)."""

@@ -1,0 +1,1 @@
+"""The Driver protocol and the probe-then-MPC executor (not built yet)."""

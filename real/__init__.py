@@ -1,0 +1,1 @@
+"""Real-robot stage: RealSense cameras, segmentation, the arm driver (not built yet)."""

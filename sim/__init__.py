@@ -1,0 +1,1 @@
+"""Simulation stage: scenes (pybullet, SAPIEN), assets, interactions and dataset generation."""

@@ -1,0 +1,1 @@
+"""The ``more`` command-line program: one thin subcommand per stage."""
