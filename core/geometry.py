@@ -1,0 +1,734 @@
+"""The geometry kernel: sampling, distances, rigid fits, rotations and Laplacians.
+
+Conventions (see ``docs``/design.md): SI units (metres, radians); a point cloud is
+``(N, 3)``, a batch ``(B, N, 3)``. Every torch function here accepts any number
+of leading batch dimensions, ``(..., N, 3)``, works on float32 and float64 and
+returns results in the input's dtype and device. There are no Python loops over
+points; the only loops run over farthest-point-sampling or ICP iterations.
+
+Functions ending in ``_np`` are thin numpy wrappers over the torch versions for
+stages that work in numpy (capture fusion, calibration, evaluation scripts).
+
+Rotation conventions:
+
+- A rotation matrix acts on column vectors, ``p' = R @ p``; a batch of clouds is
+  transformed as ``points @ R.mT + t``.
+- The 6D rotation representation (Zhou et al. 2019) is the first two COLUMNS of
+  ``R`` concatenated: ``d6 = [R[:, 0], R[:, 1]]``.
+- Quaternions are scalar-last ``(x, y, z, w)``, as scipy and ROS write them.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, NamedTuple, overload
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = [
+    "IcpResult",
+    "best_rigid_fit",
+    "best_rigid_fit_np",
+    "chamfer_distance",
+    "chamfer_np",
+    "farthest_point_sample",
+    "fps_np",
+    "knn_indices",
+    "laplacian_coordinates",
+    "laplacian_error",
+    "make_transform",
+    "make_transform_np",
+    "matrix_to_quat_xyzw",
+    "matrix_to_quat_xyzw_np",
+    "matrix_to_rotation_6d",
+    "nearest_neighbours",
+    "quat_xyzw_to_matrix",
+    "quat_xyzw_to_matrix_np",
+    "rigidity_error",
+    "rigidity_error_icp",
+    "rotation_6d_to_matrix",
+    "transform_points",
+    "transform_points_np",
+]
+
+ChamferVariant = Literal["squared", "l2"]
+Reduction = Literal["mean", "none"]
+
+# Largest number of pairwise-distance entries held at once by the chunked
+# nearest-neighbour searches (2**24 float32 entries = 64 MiB).
+_PAIRWISE_CHUNK_ELEMS = 1 << 24
+
+
+# ----------------------------------------------------------------------------
+# Internal helpers
+# ----------------------------------------------------------------------------
+
+
+def _check_cloud(x: Tensor, name: str) -> None:
+    """Raise ValueError unless ``x`` is a floating tensor of shape (..., N, 3), N >= 1."""
+    if not isinstance(x, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    if x.ndim < 2 or x.shape[-1] != 3:
+        raise ValueError(f"{name} must have shape (..., N, 3), got {tuple(x.shape)}")
+    if x.shape[-2] == 0:
+        raise ValueError(f"{name} is an empty point cloud (N = 0)")
+    if not x.dtype.is_floating_point:
+        raise ValueError(f"{name} must be a floating tensor, got {x.dtype}")
+
+
+def _common_dtype(*xs: Tensor) -> torch.dtype:
+    dtype = xs[0].dtype
+    for x in xs[1:]:
+        dtype = torch.promote_types(dtype, x.dtype)
+    return dtype
+
+
+def _flatten_pair(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor, torch.Size]:
+    """Broadcast the leading dims of two clouds and flatten them to one batch dim.
+
+    Returns ``a (B, N, 3)``, ``b (B, M, 3)`` in a common dtype, and the broadcast
+    batch shape (``()`` for two unbatched clouds).
+    """
+    dtype = _common_dtype(a, b)
+    batch = torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])
+    a = a.to(dtype).expand(*batch, *a.shape[-2:]).reshape(-1, *a.shape[-2:])
+    b = b.to(dtype).expand(*batch, *b.shape[-2:]).reshape(-1, *b.shape[-2:])
+    return a, b, batch
+
+
+def _gather_points(points: Tensor, idx: Tensor) -> Tensor:
+    """``points (B, N, C)``, ``idx (B, ...)`` long -> ``(B, ..., C)``.
+
+    ``out[b, i] = points[b, idx[b, i]]``.
+    """
+    b, c = points.shape[0], points.shape[-1]
+    flat = idx.reshape(b, -1)
+    out = torch.gather(points, 1, flat.unsqueeze(-1).expand(-1, -1, c))
+    return out.reshape(*idx.shape, c)
+
+
+def _safe_sqrt(x: Tensor) -> Tensor:
+    """sqrt with a finite (zero) gradient at 0 instead of inf/NaN."""
+    positive = x > 0
+    return torch.where(positive, torch.sqrt(torch.where(positive, x, torch.ones_like(x))), 0.0)
+
+
+def _nearest_flat(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+    """For ``x (B, N, 3)``, ``y (B, M, 3)``: index into y of each x's nearest point and the
+    squared distance to it, both ``(B, N)``.
+
+    The search uses ``torch.cdist`` (matrix-multiply form, fast) on clouds shifted
+    by a common offset, in row chunks so no more than ``_PAIRWISE_CHUNK_ELEMS``
+    distances are held. The returned distances are then recomputed exactly as
+    ``|x - y[idx]|^2`` so they carry no cancellation error and have clean gradients.
+    """
+    bsz, n, _ = x.shape
+    m = y.shape[1]
+    with torch.no_grad():
+        offset = x.mean(dim=1, keepdim=True)
+        xs, ys = x - offset, y - offset
+        rows = max(1, _PAIRWISE_CHUNK_ELEMS // max(1, bsz * m))
+        idx = torch.cat(
+            [torch.cdist(xs[:, s : s + rows], ys).argmin(dim=-1) for s in range(0, n, rows)],
+            dim=1,
+        )
+    d2 = (x - _gather_points(y, idx)).square().sum(dim=-1)
+    return idx, d2
+
+
+def _fit_flat(
+    src: Tensor, dst: Tensor, weights: Tensor | None, with_scale: bool
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Weighted Umeyama fit on flat batches ``(B, N, 3)``: returns R (B,3,3), t (B,3), s (B,)."""
+    dtype = src.dtype
+    bsz, n, _ = src.shape
+    if weights is None:
+        w = torch.full((bsz, n), 1.0 / n, dtype=dtype, device=src.device)
+    else:
+        wsum = weights.sum(dim=-1, keepdim=True)
+        uniform = torch.full_like(weights, 1.0 / n)
+        # All-zero weights fall back to uniform weights rather than dividing by zero.
+        w = torch.where(wsum > 0, weights / torch.where(wsum > 0, wsum, 1.0), uniform)
+    mu_s = (w.unsqueeze(-1) * src).sum(dim=1)
+    mu_d = (w.unsqueeze(-1) * dst).sum(dim=1)
+    # The 3x3 algebra runs in float64: cheap, and it keeps float32 fits accurate.
+    xs = (src - mu_s.unsqueeze(1)).double()
+    ys = (dst - mu_d.unsqueeze(1)).double()
+    w64 = w.double()
+    cov = torch.einsum("bn,bni,bnj->bij", w64, ys, xs)  # sum_n w y x^T, (B, 3, 3)
+    u, sv, vh = torch.linalg.svd(cov)
+    d = torch.sign(torch.linalg.det(u) * torch.linalg.det(vh))
+    d = torch.where(d == 0, torch.ones_like(d), d)
+    diag = torch.ones_like(sv)
+    diag = torch.cat([diag[:, :2], d.unsqueeze(-1)], dim=-1)
+    rot = (u * diag.unsqueeze(-2)) @ vh  # U diag(1, 1, d) V^T
+    if with_scale:
+        var_s = (w64 * xs.square().sum(dim=-1)).sum(dim=-1)
+        # src counts as a single point (scale undetermined, set to 1) when its spread
+        # is at rounding level relative to its coordinates.
+        second = (w64 * src.double().square().sum(dim=-1)).sum(dim=-1)
+        eps = torch.finfo(dtype).eps
+        degenerate = var_s <= (64 * eps) ** 2 * second + torch.finfo(torch.float64).tiny
+        scale = torch.where(
+            degenerate, 1.0, (sv * diag).sum(dim=-1) / torch.where(degenerate, 1.0, var_s)
+        )
+    else:
+        scale = torch.ones(bsz, dtype=torch.float64, device=src.device)
+    rot_out = rot.to(dtype)
+    scale_out = scale.to(dtype)
+    t = mu_d - scale_out.unsqueeze(-1) * (rot_out @ mu_s.unsqueeze(-1)).squeeze(-1)
+    return rot_out, t, scale_out
+
+
+def _as_tensor(x: np.ndarray | Tensor) -> Tensor:
+    """numpy array -> torch tensor without copying where possible (ints become float64)."""
+    if isinstance(x, Tensor):
+        return x
+    arr = np.asarray(x)
+    if not np.issubdtype(arr.dtype, np.floating):
+        arr = arr.astype(np.float64)
+    if not arr.flags.writeable:
+        arr = arr.copy()
+    return torch.from_numpy(np.ascontiguousarray(arr))
+
+
+def _to_numpy(x: Tensor) -> np.ndarray:
+    return x.detach().cpu().numpy()
+
+
+# ----------------------------------------------------------------------------
+# Sampling and neighbours
+# ----------------------------------------------------------------------------
+
+
+def farthest_point_sample(points: Tensor, k: int, start_index: int = 0) -> Tensor:
+    """Farthest point sampling (FPS): indices of ``k`` well-spread points.
+
+    The first index is ``start_index``; each next one is the point whose squared
+    distance to the already chosen set is largest, ties going to the lowest index.
+    This is the algorithm of Open3D's ``PointCloud.farthest_point_down_sample(k)``
+    (which starts at index 0) and it picks the same points. Distances are
+    accumulated in float64, as Open3D does, so float32 input selects the same set.
+
+    Args:
+        points: ``(..., N, 3)`` points, metres.
+        k: number of samples, ``1 <= k <= N``.
+        start_index: index of the first sample, the same for every batch element.
+
+    Returns:
+        ``(..., k)`` long indices into the N axis, in selection order. Deterministic.
+    """
+    _check_cloud(points, "points")
+    n = points.shape[-2]
+    if not 1 <= k <= n:
+        raise ValueError(f"k must be in [1, N={n}], got {k}")
+    if not 0 <= start_index < n:
+        raise ValueError(f"start_index must be in [0, N={n}), got {start_index}")
+    batch = points.shape[:-2]
+    work = torch.float64 if points.device.type != "mps" else points.dtype
+    pts = points.detach().reshape(-1, n, 3).to(work)
+    bsz = pts.shape[0]
+    idx = torch.empty(bsz, k, dtype=torch.long, device=points.device)
+    idx[:, 0] = start_index
+    min_d2 = torch.full((bsz, n), float("inf"), dtype=work, device=points.device)
+    rows = torch.arange(bsz, device=points.device)
+    for i in range(1, k):
+        last = pts[rows, idx[:, i - 1]]  # (B, 3)
+        d2 = (pts - last.unsqueeze(1)).square().sum(dim=-1)
+        min_d2 = torch.minimum(min_d2, d2)
+        idx[:, i] = min_d2.argmax(dim=-1)  # first maximum on ties
+    return idx.reshape(*batch, k)
+
+
+def fps_np(points: np.ndarray, k: int, start: int = 0) -> np.ndarray:
+    """numpy wrapper of :func:`farthest_point_sample`: ``(..., N, 3)`` -> ``(..., k)`` int64."""
+    return _to_numpy(farthest_point_sample(_as_tensor(points), k, start_index=start))
+
+
+def nearest_neighbours(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+    """For each point of ``x``, the index of its nearest point in ``y`` and the squared distance.
+
+    Args:
+        x: ``(..., N, 3)`` query points, metres.
+        y: ``(..., M, 3)`` reference points; leading dims broadcast with ``x``.
+
+    Returns:
+        ``idx (..., N)`` long into the M axis and ``d2 (..., N)`` squared distances (m^2),
+        recomputed exactly from the chosen pairs (differentiable in x and y).
+        Memory is bounded by chunking the pairwise distances.
+    """
+    _check_cloud(x, "x")
+    _check_cloud(y, "y")
+    xf, yf, batch = _flatten_pair(x, y)
+    idx, d2 = _nearest_flat(xf, yf)
+    n = x.shape[-2]
+    return idx.reshape(*batch, n), d2.reshape(*batch, n)
+
+
+def knn_indices(points: Tensor, k: int) -> Tensor:
+    """Indices of the ``k`` nearest neighbours of every point, excluding the point itself.
+
+    Args:
+        points: ``(..., N, 3)`` metres.
+        k: neighbours per point, ``1 <= k <= N - 1``.
+
+    Returns:
+        ``(..., N, k)`` long, sorted by increasing distance. A point's own index never
+        appears in its row (duplicate points can still be each other's neighbours).
+    """
+    _check_cloud(points, "points")
+    n = points.shape[-2]
+    if not 1 <= k <= n - 1:
+        raise ValueError(f"k must be in [1, N-1={n - 1}], got {k}")
+    batch = points.shape[:-2]
+    with torch.no_grad():
+        pts = points.reshape(-1, n, 3)
+        pts = pts - pts.mean(dim=1, keepdim=True)
+        bsz = pts.shape[0]
+        rows = max(1, _PAIRWISE_CHUNK_ELEMS // max(1, bsz * n))
+        chunks = []
+        for s in range(0, n, rows):
+            d = torch.cdist(pts[:, s : s + rows], pts)  # (B, r, N)
+            r = d.shape[1]
+            ar = torch.arange(r, device=points.device)
+            d[:, ar, s + ar] = float("inf")  # exclude self
+            chunks.append(d.topk(k, dim=-1, largest=False, sorted=True).indices)
+        idx = torch.cat(chunks, dim=1)
+    return idx.reshape(*batch, n, k)
+
+
+# ----------------------------------------------------------------------------
+# Distances and metrics
+# ----------------------------------------------------------------------------
+
+
+def chamfer_distance(
+    a: Tensor,
+    b: Tensor,
+    variant: ChamferVariant = "squared",
+    reduction: Reduction = "mean",
+) -> Tensor:
+    """Bidirectional Chamfer distance between two clouds (no correspondence needed).
+
+    ``"squared"`` (the default, and the value the metrics and the MPC cost report):
+    mean over a of the squared distance to the nearest point of b, plus mean over
+    b of the squared distance to the nearest point of a; unit m^2.
+    ``"l2"``: the same with unsquared Euclidean distances; unit m.
+
+    Args:
+        a: ``(..., N, 3)`` metres.
+        b: ``(..., M, 3)`` metres; leading dims broadcast with ``a`` (e.g. many
+            candidate clouds ``(C, N, 3)`` against one goal ``(M, 3)``).
+        variant: ``"squared"`` or ``"l2"``.
+        reduction: ``"none"`` gives one value per batch element ``(...)``;
+            ``"mean"`` averages them to a scalar.
+
+    Memory is bounded: pairwise distances are computed in chunks. Differentiable
+    in both clouds.
+    """
+    _check_cloud(a, "a")
+    _check_cloud(b, "b")
+    if variant not in ("squared", "l2"):
+        raise ValueError(f"variant must be 'squared' or 'l2', got {variant!r}")
+    if reduction not in ("mean", "none"):
+        raise ValueError(f"reduction must be 'mean' or 'none', got {reduction!r}")
+    af, bf, batch = _flatten_pair(a, b)
+    _, d2_ab = _nearest_flat(af, bf)
+    _, d2_ba = _nearest_flat(bf, af)
+    if variant == "l2":
+        d2_ab, d2_ba = _safe_sqrt(d2_ab), _safe_sqrt(d2_ba)
+    per = (d2_ab.mean(dim=-1) + d2_ba.mean(dim=-1)).reshape(batch)
+    return per.mean() if reduction == "mean" else per
+
+
+def chamfer_np(a: np.ndarray, b: np.ndarray, variant: ChamferVariant = "squared") -> float:
+    """numpy wrapper of :func:`chamfer_distance` (``"squared"`` by default, m^2).
+
+    ``a (..., N, 3)``, ``b (..., M, 3)``; a batch is averaged to one float.
+    """
+    return float(chamfer_distance(_as_tensor(a), _as_tensor(b), variant=variant, reduction="mean"))
+
+
+@overload
+def best_rigid_fit(
+    src: Tensor,
+    dst: Tensor,
+    weights: Tensor | None = ...,
+    with_scale: Literal[False] = ...,
+) -> tuple[Tensor, Tensor]: ...
+@overload
+def best_rigid_fit(
+    src: Tensor, dst: Tensor, weights: Tensor | None = ..., *, with_scale: Literal[True]
+) -> tuple[Tensor, Tensor, Tensor]: ...
+@overload
+def best_rigid_fit(
+    src: Tensor, dst: Tensor, weights: Tensor | None, with_scale: Literal[True]
+) -> tuple[Tensor, Tensor, Tensor]: ...
+def best_rigid_fit(
+    src: Tensor,
+    dst: Tensor,
+    weights: Tensor | None = None,
+    with_scale: bool = False,
+) -> tuple[Tensor, Tensor] | tuple[Tensor, Tensor, Tensor]:
+    """Least-squares rigid (or similarity) transform with known correspondences.
+
+    Kabsch / Umeyama: minimises ``sum_i w_i |s R src_i + t - dst_i|^2`` over proper
+    rotations (det R = +1; the reflection a plain SVD could return is corrected),
+    so ``dst ≈ s * src @ R.mT + t``.
+
+    Degenerate inputs give finite results: collinear or coincident points yield
+    one of the optimal rotations; all-zero weights count as uniform weights; a
+    zero-spread ``src`` gets scale 1. Gradients through the SVD are unreliable
+    for such degenerate configurations.
+
+    Args:
+        src: ``(..., N, 3)`` metres.
+        dst: ``(..., N, 3)`` metres, point i corresponding to ``src`` point i;
+            leading dims broadcast.
+        weights: optional non-negative ``(..., N)`` per-point weights.
+        with_scale: also estimate a uniform scale ``s`` (Umeyama).
+
+    Returns:
+        ``R (..., 3, 3)``, ``t (..., 3)`` metres, and with ``with_scale`` also ``s (...)``.
+    """
+    _check_cloud(src, "src")
+    _check_cloud(dst, "dst")
+    if src.shape[-2] != dst.shape[-2]:
+        raise ValueError(
+            f"src and dst must have the same number of points, got {src.shape[-2]} "
+            f"and {dst.shape[-2]}"
+        )
+    n = src.shape[-2]
+    dtype = _common_dtype(src, dst)
+    batch = torch.broadcast_shapes(src.shape[:-2], dst.shape[:-2])
+    w_flat: Tensor | None = None
+    if weights is not None:
+        if weights.shape[-1:] != (n,):
+            raise ValueError(f"weights must have shape (..., {n}), got {tuple(weights.shape)}")
+        if bool((weights < 0).any()):
+            raise ValueError("weights must be non-negative")
+        batch = torch.broadcast_shapes(batch, weights.shape[:-1])
+        w_flat = weights.to(dtype).expand(*batch, n).reshape(-1, n)
+    s_flat = src.to(dtype).expand(*batch, n, 3).reshape(-1, n, 3)
+    d_flat = dst.to(dtype).expand(*batch, n, 3).reshape(-1, n, 3)
+    rot, t, s = _fit_flat(s_flat, d_flat, w_flat, with_scale)
+    rot, t, s = rot.reshape(*batch, 3, 3), t.reshape(*batch, 3), s.reshape(batch)
+    if with_scale:
+        return rot, t, s
+    return rot, t
+
+
+@overload
+def best_rigid_fit_np(
+    src: np.ndarray,
+    dst: np.ndarray,
+    weights: np.ndarray | None = ...,
+    with_scale: Literal[False] = ...,
+) -> tuple[np.ndarray, np.ndarray]: ...
+@overload
+def best_rigid_fit_np(
+    src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = ..., *, with_scale: Literal[True]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+@overload
+def best_rigid_fit_np(
+    src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None, with_scale: Literal[True]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+def best_rigid_fit_np(
+    src: np.ndarray,
+    dst: np.ndarray,
+    weights: np.ndarray | None = None,
+    with_scale: bool = False,
+) -> tuple[np.ndarray, np.ndarray] | tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """numpy wrapper of :func:`best_rigid_fit`: ``(R, t)`` or ``(R, t, s)`` as arrays."""
+    w = None if weights is None else _as_tensor(weights)
+    src_t, dst_t = _as_tensor(src), _as_tensor(dst)
+    if with_scale:
+        rot, t, s = best_rigid_fit(src_t, dst_t, w, with_scale=True)
+        return _to_numpy(rot), _to_numpy(t), _to_numpy(s)
+    rot, t = best_rigid_fit(src_t, dst_t, w)
+    return _to_numpy(rot), _to_numpy(t)
+
+
+def rigidity_error(a: Tensor, b: Tensor) -> Tensor:
+    """RMS residual (metres) of ``a`` after its best rigid fit onto ``b``, with correspondence.
+
+    ``sqrt(mean_i |R a_i + t - b_i|^2)`` for the (R, t) of :func:`best_rigid_fit`;
+    zero when b is a rigid motion of a.
+
+    Args:
+        a: ``(..., N, 3)`` metres.
+        b: ``(..., N, 3)`` metres, point i corresponding to point i of ``a``.
+
+    Returns:
+        ``(...)`` one RMS per batch element, metres.
+    """
+    rot, t = best_rigid_fit(a, b)
+    moved = a.to(rot.dtype) @ rot.mT + t.unsqueeze(-2)
+    return _safe_sqrt((moved - b.to(rot.dtype)).square().sum(dim=-1).mean(dim=-1))
+
+
+class IcpResult(NamedTuple):
+    """Output of :func:`rigidity_error_icp`."""
+
+    rms: Tensor
+    """``(...)`` RMS nearest-neighbour residual after convergence, metres."""
+    transform: Tensor
+    """``(..., 4, 4)`` the fitted ``T_b_a``: ``transform_points(transform, a)`` lies on b."""
+
+
+def rigidity_error_icp(a: Tensor, b: Tensor, iters: int = 30) -> IcpResult:
+    """Rigidity error without correspondence: point-to-point ICP of ``a`` onto ``b``.
+
+    Initialised by aligning the centroids (R = I, t = mean(b) - mean(a)); each
+    iteration matches every moved point of a to its nearest point of b and refits
+    (R, t) with :func:`best_rigid_fit`. It stops after ``iters`` fits or when the
+    matches no longer change (an exact fixed point). All pairs are used: there is
+    no correspondence-distance cut-off.
+
+    Args:
+        a: ``(..., N, 3)`` metres, the cloud that is moved.
+        b: ``(..., M, 3)`` metres, the target; leading dims broadcast.
+        iters: maximum number of ICP iterations.
+
+    Returns:
+        :class:`IcpResult` ``(rms (...), transform (..., 4, 4))``: the RMS of the
+        one-directional nearest-neighbour distances from the moved a to b
+        (metres), and the fitted transform.
+    """
+    _check_cloud(a, "a")
+    _check_cloud(b, "b")
+    if iters < 0:
+        raise ValueError(f"iters must be >= 0, got {iters}")
+    af, bf, batch = _flatten_pair(a, b)
+    bsz = af.shape[0]
+    rot = torch.eye(3, dtype=af.dtype, device=af.device).expand(bsz, 3, 3)
+    t = bf.mean(dim=1) - af.mean(dim=1)
+    prev: Tensor | None = None
+    idx, d2 = _nearest_flat(af @ rot.mT + t.unsqueeze(1), bf)
+    for _ in range(iters):
+        if prev is not None and torch.equal(idx, prev):
+            break
+        rot, t, _ = _fit_flat(af, _gather_points(bf, idx), None, False)
+        prev = idx
+        idx, d2 = _nearest_flat(af @ rot.mT + t.unsqueeze(1), bf)
+    rms = _safe_sqrt(d2.mean(dim=-1)).reshape(batch)
+    return IcpResult(rms, make_transform(rot, t).reshape(*batch, 4, 4))
+
+
+def laplacian_coordinates(points: Tensor, k: int = 8, neighbours: Tensor | None = None) -> Tensor:
+    """Uniform-weight Laplacian (differential) coordinates.
+
+    ``L_i = p_i - mean_{j in kNN(i)} p_j``. Translation-invariant and rotation-
+    equivariant: ``L(R p + t) = R L(p)``.
+
+    Args:
+        points: ``(..., N, 3)`` metres.
+        k: neighbours per point when ``neighbours`` is not given.
+        neighbours: optional ``(..., N, k)`` long neighbour indices (e.g. from
+            :func:`knn_indices` on another cloud with the same point order).
+
+    Returns:
+        ``(..., N, 3)`` metres.
+    """
+    _check_cloud(points, "points")
+    if neighbours is None:
+        neighbours = knn_indices(points, k)
+    n = points.shape[-2]
+    if neighbours.ndim < 2 or neighbours.shape[-2] != n:
+        raise ValueError(f"neighbours must have shape (..., {n}, k), got {tuple(neighbours.shape)}")
+    batch = torch.broadcast_shapes(points.shape[:-2], neighbours.shape[:-2])
+    kk = neighbours.shape[-1]
+    pts = points.expand(*batch, n, 3).reshape(-1, n, 3)
+    nb = neighbours.expand(*batch, n, kk).reshape(-1, n, kk)
+    lap = pts - _gather_points(pts, nb).mean(dim=-2)
+    return lap.reshape(*batch, n, 3)
+
+
+def laplacian_error(pred: Tensor, target: Tensor, k: int = 8) -> Tensor:
+    """Laplacian-coordinate error: how well ``pred`` keeps the local shape of ``target``.
+
+    ``mean_i |L_i(pred) - L_i(target)|`` where the kNN graph (k neighbours, self
+    excluded) is computed ON THE TARGET and used for both clouds, so the two
+    Laplacians compare the same neighbourhoods; pred and target must share point
+    order (point i is the same material point). It is invariant to translating
+    pred, and to moving both clouds by the same rigid transform; it is not
+    invariant to rotating pred alone, since a rotated prediction is wrong in the
+    shared frame.
+
+    Args:
+        pred: ``(..., N, 3)`` metres.
+        target: ``(..., N, 3)`` metres.
+        k: neighbours per point.
+
+    Returns:
+        ``(...)`` one mean error per batch element, metres.
+    """
+    _check_cloud(pred, "pred")
+    _check_cloud(target, "target")
+    if pred.shape[-2] != target.shape[-2]:
+        raise ValueError(
+            f"pred and target must have the same number of points, got {pred.shape[-2]} "
+            f"and {target.shape[-2]}"
+        )
+    dtype = _common_dtype(pred, target)
+    pred, target = pred.to(dtype), target.to(dtype)
+    nb = knn_indices(target, k)
+    diff = laplacian_coordinates(pred, neighbours=nb) - laplacian_coordinates(target, neighbours=nb)
+    return _safe_sqrt(diff.square().sum(dim=-1)).mean(dim=-1)
+
+
+# ----------------------------------------------------------------------------
+# Rotations and transforms
+# ----------------------------------------------------------------------------
+
+
+def rotation_6d_to_matrix(d6: Tensor) -> Tensor:
+    """6D rotation representation (Zhou et al. 2019) -> rotation matrix, by Gram–Schmidt.
+
+    Convention: ``d6 = [a1, a2]`` holds the first two COLUMNS of R (not rows).
+    ``b1 = a1 / |a1|``, ``b2 = normalise(a2 - (b1 . a2) b1)``, ``b3 = b1 x b2``,
+    ``R = [b1 b2 b3]`` (columns). Any d6 with a1, a2 linearly independent gives a
+    proper rotation (det +1); a degenerate d6 gives a finite, non-rotation matrix.
+
+    Args:
+        d6: ``(..., 6)``.
+
+    Returns:
+        ``(..., 3, 3)``.
+    """
+    if d6.shape[-1:] != (6,):
+        raise ValueError(f"d6 must have shape (..., 6), got {tuple(d6.shape)}")
+    a1, a2 = d6[..., :3], d6[..., 3:]
+    b1 = torch.nn.functional.normalize(a1, dim=-1)
+    b2 = torch.nn.functional.normalize(a2 - (b1 * a2).sum(dim=-1, keepdim=True) * b1, dim=-1)
+    b3 = torch.linalg.cross(b1, b2, dim=-1)
+    return torch.stack([b1, b2, b3], dim=-1)
+
+
+def matrix_to_rotation_6d(rot: Tensor) -> Tensor:
+    """Rotation matrix ``(..., 3, 3)`` -> 6D ``(..., 6)``: its first two columns, concatenated.
+
+    Inverse of :func:`rotation_6d_to_matrix` for proper rotations.
+    """
+    if rot.shape[-2:] != (3, 3):
+        raise ValueError(f"rot must have shape (..., 3, 3), got {tuple(rot.shape)}")
+    return torch.cat([rot[..., :, 0], rot[..., :, 1]], dim=-1)
+
+
+def quat_xyzw_to_matrix(q: Tensor) -> Tensor:
+    """Quaternion ``(..., 4)`` scalar-last ``(x, y, z, w)`` -> rotation matrix ``(..., 3, 3)``.
+
+    The quaternion is normalised first, so any non-zero quaternion is accepted.
+    """
+    if q.shape[-1:] != (4,):
+        raise ValueError(f"q must have shape (..., 4), got {tuple(q.shape)}")
+    qn = torch.nn.functional.normalize(q, dim=-1)
+    x, y, z, w = qn.unbind(dim=-1)
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    rows = [
+        torch.stack([1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy)], dim=-1),
+        torch.stack([2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx)], dim=-1),
+        torch.stack([2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy)], dim=-1),
+    ]
+    return torch.stack(rows, dim=-2)
+
+
+def matrix_to_quat_xyzw(rot: Tensor) -> Tensor:
+    """Rotation matrix ``(..., 3, 3)`` -> unit quaternion ``(..., 4)`` as ``(x, y, z, w)``, w >= 0.
+
+    Shepperd's method, branch-free: of the four ways to recover the quaternion,
+    the one dividing by the largest component is used, which is stable everywhere
+    (including 180-degree rotations).
+    """
+    if rot.shape[-2:] != (3, 3):
+        raise ValueError(f"rot must have shape (..., 3, 3), got {tuple(rot.shape)}")
+    r = rot
+    r00, r01, r02 = r[..., 0, 0], r[..., 0, 1], r[..., 0, 2]
+    r10, r11, r12 = r[..., 1, 0], r[..., 1, 1], r[..., 1, 2]
+    r20, r21, r22 = r[..., 2, 0], r[..., 2, 1], r[..., 2, 2]
+    # 4 * (component)^2 for w, x, y, z.
+    s = torch.stack(
+        [
+            1 + r00 + r11 + r22,
+            1 + r00 - r11 - r22,
+            1 - r00 + r11 - r22,
+            1 - r00 - r11 + r22,
+        ],
+        dim=-1,
+    )
+    big = 0.5 * torch.sqrt(s.clamp(min=0.0))  # |w|, |x|, |y|, |z| candidates
+    den = 4 * big.clamp(min=torch.finfo(rot.dtype).tiny)
+    # Each candidate row is (x, y, z, w) computed from one large component.
+    cand = torch.stack(
+        [
+            torch.stack([r21 - r12, r02 - r20, r10 - r01, 4 * big[..., 0] ** 2], dim=-1)
+            / den[..., 0:1],
+            torch.stack([4 * big[..., 1] ** 2, r01 + r10, r02 + r20, r21 - r12], dim=-1)
+            / den[..., 1:2],
+            torch.stack([r01 + r10, 4 * big[..., 2] ** 2, r12 + r21, r02 - r20], dim=-1)
+            / den[..., 2:3],
+            torch.stack([r02 + r20, r12 + r21, 4 * big[..., 3] ** 2, r10 - r01], dim=-1)
+            / den[..., 3:4],
+        ],
+        dim=-2,
+    )  # (..., 4, 4)
+    pick = s.argmax(dim=-1)
+    q = torch.gather(cand, -2, pick[..., None, None].expand(*pick.shape, 1, 4)).squeeze(-2)
+    q = torch.nn.functional.normalize(q, dim=-1)
+    return torch.where(q[..., 3:4] < 0, -q, q)
+
+
+def make_transform(rot: Tensor, t: Tensor) -> Tensor:
+    """Homogeneous transform ``(..., 4, 4)`` from ``R (..., 3, 3)`` and ``t (..., 3)`` metres.
+
+    Leading dims broadcast. ``T @ [p; 1] = [R p + t; 1]``.
+    """
+    if rot.shape[-2:] != (3, 3):
+        raise ValueError(f"rot must have shape (..., 3, 3), got {tuple(rot.shape)}")
+    if t.shape[-1:] != (3,):
+        raise ValueError(f"t must have shape (..., 3), got {tuple(t.shape)}")
+    dtype = _common_dtype(rot, t)
+    batch = torch.broadcast_shapes(rot.shape[:-2], t.shape[:-1])
+    top = torch.cat(
+        [rot.to(dtype).expand(*batch, 3, 3), t.to(dtype).expand(*batch, 3).unsqueeze(-1)], dim=-1
+    )
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype, device=rot.device)
+    return torch.cat([top, bottom.expand(*batch, 1, 4)], dim=-2)
+
+
+def transform_points(T: Tensor, p: Tensor) -> Tensor:
+    """Apply homogeneous rigid/affine transforms ``T (..., 4, 4)`` to points ``p (..., N, 3)``.
+
+    Returns ``p @ R.mT + t`` ``(..., N, 3)``; leading dims broadcast (one T for a
+    batch of clouds, or a batch of T for one cloud). The last row of T is ignored.
+    With the ``T_a_b`` naming, ``transform_points(T_a_b, p_b)`` gives ``p_a``.
+    """
+    if T.shape[-2:] != (4, 4):
+        raise ValueError(f"T must have shape (..., 4, 4), got {tuple(T.shape)}")
+    _check_cloud(p, "p")
+    dtype = _common_dtype(T, p)
+    T, p = T.to(dtype), p.to(dtype)
+    return p @ T[..., :3, :3].mT + T[..., None, :3, 3]
+
+
+def transform_points_np(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """numpy wrapper of :func:`transform_points`."""
+    return _to_numpy(transform_points(_as_tensor(T), _as_tensor(p)))
+
+
+def make_transform_np(rot: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """numpy wrapper of :func:`make_transform`."""
+    return _to_numpy(make_transform(_as_tensor(rot), _as_tensor(t)))
+
+
+def quat_xyzw_to_matrix_np(q: np.ndarray) -> np.ndarray:
+    """numpy wrapper of :func:`quat_xyzw_to_matrix`: ``(..., 4)`` -> ``(..., 3, 3)``."""
+    return _to_numpy(quat_xyzw_to_matrix(_as_tensor(q)))
+
+
+def matrix_to_quat_xyzw_np(rot: np.ndarray) -> np.ndarray:
+    """numpy wrapper of :func:`matrix_to_quat_xyzw`: ``(..., 3, 3)`` -> ``(..., 4)``, w >= 0."""
+    return _to_numpy(matrix_to_quat_xyzw(_as_tensor(rot)))

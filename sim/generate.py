@@ -1,0 +1,535 @@
+"""Episodes -> shards: the simulation data stage behind ``more sim generate``.
+
+Data flow of one episode (:func:`simulate_episode`):
+
+    seed -> object, tool, action, physics   (domain randomisation)
+         -> build scene, drop the object, let it settle
+         -> plan the tool path from the settled state  (push | reach | grasp)
+         -> for each frame: drive the tool over the physics substeps, step,
+            read the object's pose / FEM nodes, carry the material points
+         -> stability checks -> Episode, or a Discard with its reason
+
+Data flow of a dataset (:func:`generate`): the episodes are cut into shards of
+``shard_size``; a run makes only the shards whose files are missing (resume)
+and, with ``--shard I/N``, only shards ``k`` with ``k % N == I`` (cluster slices).
+Each shard file is written atomically and the manifest is rebuilt from the
+shard files after each one, so a crash at any point loses at most the shards in
+flight, and the next run completes the rest without duplicating any.
+
+Determinism: episode ``j`` (attempt ``a``) draws everything from
+``SeedSequence([seed, regime, j, a])``, and each episode runs in a fresh scene,
+so the arrays do not depend on workers, slices or resumes.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from more.core.episode import (
+    FORMAT_VERSION,
+    REGIMES,
+    Episode,
+    list_shards,
+    read_manifest,
+    rebuild_manifest,
+    shard_name,
+    write_manifest,
+    write_shard,
+)
+from more.core.errors import MoreError
+from more.core.io import remove_stale_temporaries
+from more.sim import assets as A
+from more.sim import interactions as I
+from more.sim.scene import BACKENDS, Scene, SoftParams, make_scene, pose_to_pos_quat
+
+GENERATOR_VERSION = 1
+"""Bump when the generated data changes for the same config and seed."""
+RIGID_PHYSICS_DT = 1.0 / 240.0
+SOFT_PHYSICS_DT = 1.0 / 240.0
+"""FEM step. 1/120 s let flat-bottomed meshes sink through the table under a push."""
+SETTLE_S = 0.4
+MAX_SETTLE_S = 1.2
+SETTLED_SPEED_MPS = 0.02
+PARK_HEIGHT_M = 1.0
+"""Tools wait this high above the table while the object settles."""
+MAX_ATTEMPTS = 3
+"""Seeds tried per episode index before it is left out (each failure is recorded)."""
+
+# Stability limits: an episode beyond any of them is discarded with its reason.
+MAX_POINT_SPEED_MPS = 2.0
+MAX_BBOX_GROWTH = 1.6
+MIN_Z_M = -0.02
+MAX_DRIFT_M = 0.5
+PINCH_DISTANCE_M = 0.004
+"""FEM nodes this close to a closed finger are anchored to it."""
+MIN_GRASP_FOLLOW = 0.5
+"""A grasp is kept only when the object's centroid rises by at least this share of the lift."""
+
+REGIME_CODE = {name: k for k, name in enumerate(REGIMES)}
+
+
+@dataclass
+class GenerateConfig:
+    """``more sim generate``: simulate interaction episodes into HDF5 shards."""
+
+    # Plain strings checked in __post_init__ (not Literal choices), so that a bad
+    # value gets the toolkit's one-line error rather than tyro's boxed message.
+    regime: str
+    """Physical regime: rigid_np (rigid push/pull), deform_np (deformable push/pull) or
+    deform_p (deformable grasp)."""
+    episodes: int
+    """Number of episodes in the whole dataset (all slices together)."""
+    out: Path
+    """Dataset folder; created if missing, resumed if it holds this same dataset."""
+    seed: int = 0
+    """Dataset seed; the same seed gives identical arrays on the same backend."""
+    backend: str = "pybullet"
+    """Physics backend. SAPIEN (PhysX CPU) simulates rigid bodies only."""
+    workers: int = 1
+    """Parallel worker processes (about one per core)."""
+    shard: str = "0/1"
+    """Slice I/N: make only shards k with k % N == I (a Slurm array index, say)."""
+    shard_size: int = 16
+    """Episodes per shard file."""
+    frames: int = 24
+    """Recorded frames per episode (>= 20: 8 history + 3 predicted + rollout)."""
+    object_points: int = 512
+    tool_points: int = 100
+    control_hz: float = 20.0
+    """Frames per second of the recording (the control rate)."""
+    split: str = "all"
+    """Draw objects from this split of the asset library (``all`` keeps the held-out ones too)."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def __post_init__(self) -> None:
+        self.out = Path(self.out)
+        if self.regime not in REGIMES:
+            raise MoreError(f"unknown regime {self.regime!r}; choose one of {', '.join(REGIMES)}")
+        if self.backend not in BACKENDS:
+            raise MoreError(f"unknown backend {self.backend!r}; choose one of {', '.join(BACKENDS)}")
+        if self.regime != "rigid_np" and self.backend == "sapien":
+            raise MoreError(f"regime {self.regime} needs deformable bodies: use --backend pybullet")
+        for name in ("episodes", "workers", "shard_size", "object_points", "tool_points"):
+            if getattr(self, name) < 1:
+                raise MoreError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
+        if self.frames < 20:
+            raise MoreError(f"--frames must be >= 20 (8 history + 3 predicted + rollout), got {self.frames}")
+        if not self.control_hz > 0:
+            raise MoreError(f"--control-hz must be positive, got {self.control_hz}")
+        if self.split not in ("all", "train", "val", "test"):
+            raise MoreError(f"unknown split {self.split!r}; choose all, train, val or test")
+        self.slice_index, self.slice_count = parse_slice(self.shard)
+
+    @property
+    def dataset_config(self) -> dict[str, object]:
+        """What identifies the dataset: two runs into one folder must agree on all of it."""
+        keep = ("regime", "episodes", "seed", "backend", "shard_size", "frames",
+                "object_points", "tool_points", "control_hz", "split")
+        d = {k: v for k, v in asdict(self).items() if k in keep}
+        d["generator_version"] = GENERATOR_VERSION
+        d["format_version"] = FORMAT_VERSION
+        return d
+
+    @property
+    def num_shards(self) -> int:
+        return -(-self.episodes // self.shard_size)
+
+    def shard_episodes(self, k: int) -> range:
+        return range(k * self.shard_size, min((k + 1) * self.shard_size, self.episodes))
+
+
+def parse_slice(text: str) -> tuple[int, int]:
+    try:
+        i_text, n_text = text.split("/")
+        i, n = int(i_text), int(n_text)
+    except ValueError:
+        raise MoreError(f"--shard must look like I/N (e.g. 3/16), got {text!r}") from None
+    if n < 1 or not 0 <= i < n:
+        raise MoreError(f"--shard {text}: need 0 <= I < N")
+    return i, n
+
+
+# --------------------------------------------------------------------------- one episode
+
+
+@dataclass
+class Discard:
+    """An episode left out, and why (recorded in the shard and the manifest)."""
+
+    episode: int
+    attempt: int
+    reason: str
+    object_id: str = ""
+
+
+@dataclass
+class StepTimer:
+    """Wall time spent inside ``Scene.step`` (the bare physics) and in total."""
+
+    physics_s: float = 0.0
+    steps: int = 0
+    episodes: int = 0
+
+
+@dataclass
+class EpisodeSpec:
+    regime: str
+    backend: str
+    seed: int
+    frames: int
+    object_points: int
+    tool_points: int
+    control_hz: float
+    split: str
+
+    @classmethod
+    def from_config(cls, cfg: GenerateConfig) -> EpisodeSpec:
+        return cls(cfg.regime, cfg.backend, cfg.seed, cfg.frames, cfg.object_points,
+                   cfg.tool_points, cfg.control_hz, cfg.split)
+
+
+@dataclass
+class _Body:
+    """The object in the scene and how to read its material points."""
+
+    handle: int
+    rigid: bool
+    local_points: np.ndarray  # rigid: (N, 3) body frame; deformable: unused
+    faces: np.ndarray  # deformable: (N, 3) node indices of each point's triangle
+    bary: np.ndarray  # deformable: (N, 3) barycentric weights
+    surface_faces: np.ndarray  # triangles of the surface (rigid: body-frame mesh faces)
+    surface_vertices: np.ndarray  # rigid: body-frame vertices
+    info: dict[str, object] = field(default_factory=dict)
+
+
+def episode_rng(seed: int, regime: str, index: int, attempt: int) -> tuple[np.random.Generator, int]:
+    ss = np.random.SeedSequence([seed, REGIME_CODE[regime], index, attempt])
+    return np.random.default_rng(ss), int(ss.generate_state(1, dtype=np.uint32)[0])
+
+
+def simulate_episode(spec: EpisodeSpec, index: int, attempt: int = 0,
+                     timer: StepTimer | None = None) -> Episode | Discard:
+    """Simulate episode ``index`` of a dataset (see the module docstring)."""
+    rng, episode_seed = episode_rng(spec.seed, spec.regime, index, attempt)
+    family = "rigid" if spec.regime == "rigid_np" else "deform"
+    object_id = str(rng.choice(A.object_ids(family, spec.split)))
+    action = str(rng.choice(I.ACTIONS_BY_REGIME[spec.regime]))
+    tool = A.load_tool(str(rng.choice(I.TOOLS_BY_ACTION[(spec.regime, action)])))
+    params = I.sample_physics(spec.regime, rng)
+    x, y, yaw = I.sample_placement(rng)
+    perm = rng.permutation(spec.object_points)  # per-episode order of the shared point set
+
+    dt_phys = RIGID_PHYSICS_DT if family == "rigid" else SOFT_PHYSICS_DT
+    dt_ctrl = 1.0 / spec.control_hz
+    substeps = max(1, round(dt_ctrl / dt_phys))
+    timer = timer if timer is not None else StepTimer()
+
+    def step(scene: Scene) -> None:
+        t0 = time.perf_counter()
+        scene.step()
+        timer.physics_s += time.perf_counter() - t0
+        timer.steps += 1
+
+    scene = make_scene(spec.backend, dt_phys)
+    try:
+        scene.add_table(params["table_friction"])
+        body = _add_object(scene, object_id, params, x, y, yaw, perm, spec.object_points)
+        parked = np.eye(4)
+        parked[:3, 3] = [x, y, PARK_HEIGHT_M]
+        parts = [scene.add_kinematic(p, T, 0.8) for p, T in
+                 zip(tool.parts, tool.part_poses(parked, 0.05), strict=True)]
+
+        settle_steps = 0
+        while True:  # let the object come to rest before anything touches it
+            for _ in range(round(SETTLE_S / dt_phys)):
+                step(scene)
+            settle_steps += round(SETTLE_S / dt_phys)
+            pts = _points(scene, body)
+            if not np.isfinite(pts).all():
+                return Discard(index, attempt, "non_finite", object_id)
+            moving = body.rigid and np.linalg.norm(scene.rigid_velocity(body.handle)) > SETTLED_SPEED_MPS
+            if not moving or settle_steps * dt_phys >= MAX_SETTLE_S:
+                break
+
+        points0 = _points(scene, body)
+        if action == "grasp":
+            plan = I.plan_grasp(tool, points0, spec.frames, rng)
+        else:
+            plan = I.plan_push(tool, points0, _surface(scene, body), spec.frames, rng,
+                               reach=(action == "reach"))
+
+        tool_local, owner = A.tool_samples(tool.id, spec.tool_points)
+        obj = np.empty((spec.frames, spec.object_points, 3))
+        tl = np.empty((spec.frames, spec.tool_points, 3))
+        # Tool paths keep their orientation, so each part's quaternion is fixed and
+        # only positions change: precomputing them keeps the per-step Python cost
+        # below the physics cost.
+        part_T0 = tool.part_poses(plan.tool_poses[0], float(plan.widths[0]))
+        quats = [pose_to_pos_quat(T)[1] for T in part_T0]
+        sub_pos = _substep_positions(tool, plan, substeps)  # (frames-1, substeps, parts, 3)
+        sub_vel = np.diff(np.concatenate([sub_pos[:1, :1] * 0 + np.stack(
+            [T[:3, 3] for T in part_T0])[None, None], sub_pos.reshape(1, -1, len(parts), 3)],
+            axis=1), axis=1).reshape(sub_pos.shape) / dt_phys
+        zero = [0.0, 0.0, 0.0]
+        for h, T, q in zip(parts, part_T0, quats, strict=True):
+            scene.drive_kinematic(h, T[:3, 3].tolist(), q, zero, zero, teleport=True)
+        obj[0], tl[0] = points0, _tool_points(part_T0, tool_local, owner)
+        extent0 = float(np.ptp(points0, axis=0).max())
+        pos_list, vel_list = sub_pos.tolist(), sub_vel.tolist()
+        for k in range(1, spec.frames):
+            for s in range(substeps):
+                for i, h in enumerate(parts):
+                    scene.drive_kinematic(h, pos_list[k - 1][s][i], quats[i],
+                                          vel_list[k - 1][s][i], zero)
+                step(scene)
+            obj[k] = _points(scene, body)
+            part_T = tool.part_poses(plan.tool_poses[k], float(plan.widths[k]))
+            tl[k] = _tool_points(part_T, tool_local, owner)
+            if action == "grasp" and k == plan.info["close_frames"]:
+                _anchor_pinched_nodes(scene, body, tool, parts, part_T)
+            reason = _instability(obj[k], obj[k - 1], points0, extent0, dt_ctrl)
+            if reason:
+                return Discard(index, attempt, reason, object_id)
+        if action == "grasp":
+            rise = obj[-1, :, 2].mean() - obj[0, :, 2].mean()
+            lift = plan.tool_poses[-1, 2, 3] - plan.tool_poses[0, 2, 3]
+            if rise < MIN_GRASP_FOLLOW * lift:
+                return Discard(index, attempt, "grasp_slip", object_id)
+        version = scene.version
+    finally:
+        scene.close()
+    timer.episodes += 1
+
+    info: dict[str, object] = {
+        "episode_index": index, "attempt": attempt, "dataset_seed": spec.seed,
+        "object_split": A.split_of(object_id), "placement": [x, y, yaw],
+        "control_hz": spec.control_hz, "physics_dt": dt_phys, "settle_steps": settle_steps,
+        "gripper_width": plan.widths.tolist(), **body.info, **plan.info,
+    }
+    return Episode(
+        object_points=obj.astype(np.float32), tool_points=tl.astype(np.float32),
+        regime=spec.regime, action_kind=action, object_id=object_id, tool_id=tool.id,
+        params=params, seed=episode_seed, simulator=spec.backend, simulator_version=version,
+        dt=dt_ctrl, tool_poses=plan.tool_poses.astype(np.float32), info=info,
+    )
+
+
+def _add_object(scene: Scene, object_id: str, params: dict[str, float], x: float, y: float,
+                yaw: float, perm: np.ndarray, n: int) -> _Body:
+    samples = A.canonical_samples(object_id, n)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("z", yaw).as_matrix()
+    if object_id.startswith("rigid/"):
+        asset = A.load_rigid(object_id)
+        T[:3, 3] = [x, y, asset.half_height + 0.002]
+        handle = scene.add_rigid(asset, T, params["mass"], params["friction"])
+        return _Body(handle, True, samples.points[perm], np.empty((0, 3), np.int64),
+                     np.empty((0, 3)), np.asarray(asset.surface.faces),
+                     np.asarray(asset.surface.vertices), {"object_size": asset.size})
+    deform = A.load_deform(object_id)
+    T[:3, 3] = [x, y, -deform.nodes[:, 2].min() + 0.002]
+    soft = SoftParams(params["youngs_modulus"], params["poisson_ratio"], params["damping"],
+                      params["mass"], params["friction"])
+    handle = scene.add_soft(deform, T, soft)
+    faces = deform.surface_faces[samples.face_index[perm]]
+    return _Body(handle, False, np.empty((0, 3)), faces, samples.bary[perm],
+                 deform.surface_faces, deform.nodes,
+                 {"object_size": deform.size, "fem_nodes": len(deform.nodes)})
+
+
+def _points(scene: Scene, body: _Body) -> np.ndarray:
+    """The object's material points now, world frame, (N, 3) float64."""
+    if body.rigid:
+        T = scene.rigid_pose(body.handle)
+        return body.local_points @ T[:3, :3].T + T[:3, 3]
+    nodes = scene.soft_nodes(body.handle)
+    return np.einsum("nk,nkd->nd", body.bary, nodes[body.faces])
+
+
+def _surface(scene: Scene, body: _Body) -> tuple[np.ndarray, np.ndarray]:
+    """The object's current surface mesh (vertices, faces) in the world frame."""
+    if body.rigid:
+        T = scene.rigid_pose(body.handle)
+        return body.surface_vertices @ T[:3, :3].T + T[:3, 3], body.surface_faces
+    return scene.soft_nodes(body.handle), body.surface_faces
+
+
+def _anchor_pinched_nodes(scene: Scene, body: _Body, tool: A.ToolAsset, parts: list[int],
+                          part_T: list[np.ndarray]) -> None:
+    """Once the fingers have closed, attach the nodes they pinch to them.
+
+    pybullet's FEM contact alone lets a squeezed body squirt out between two
+    kinematic fingers when they lift (every grasp of a first trial slipped or blew
+    up); anchoring the nodes within :data:`PINCH_DISTANCE_M` of a finger's inner
+    face is the usual way to model a firm grip in pybullet.
+    """
+    nodes = scene.soft_nodes(body.handle)
+    for h, part, T in zip(parts, tool.parts, part_T, strict=True):
+        local = (nodes - T[:3, 3]) @ T[:3, :3]
+        half = np.asarray(part.size)
+        near = np.all(np.abs(local) <= half + PINCH_DISTANCE_M, axis=1)
+        scene.anchor_soft(body.handle, np.flatnonzero(near), h)
+
+
+def _tool_points(part_T: list[np.ndarray], local: np.ndarray, owner: np.ndarray) -> np.ndarray:
+    R = np.stack([T[:3, :3] for T in part_T])[owner]
+    t = np.stack([T[:3, 3] for T in part_T])[owner]
+    return np.einsum("nij,nj->ni", R, local) + t
+
+
+def _substep_positions(tool: A.ToolAsset, plan: I.Plan, substeps: int) -> np.ndarray:
+    """Part positions at every physics substep, (frames-1, substeps, parts, 3).
+
+    Tool position and gripper width are interpolated linearly between frames; the
+    last substep of frame k lands exactly on the plan's frame k.
+    """
+    a = np.arange(1, substeps + 1) / substeps  # (S,)
+    pos = plan.tool_poses[:, :3, 3]
+    tool_pos = pos[:-1, None] + a[None, :, None] * (pos[1:] - pos[:-1])[:, None]  # (F-1,S,3)
+    width = plan.widths[:-1, None] + a[None] * (plan.widths[1:] - plan.widths[:-1])[:, None]
+    R = plan.tool_poses[0, :3, :3]
+    out = []
+    for part in tool.parts:
+        offset = np.asarray(part.T_tool_part)[:3, 3]
+        local = offset[None, None] + part.finger * (width[..., None] / 2.0) * np.array([0, 1, 0])
+        out.append(tool_pos + local @ R.T)
+    return np.stack(out, axis=2)
+
+
+def _instability(now: np.ndarray, before: np.ndarray, first: np.ndarray, extent0: float,
+                 dt: float) -> str:
+    if not np.isfinite(now).all():
+        return "non_finite"
+    if np.linalg.norm(now - before, axis=1).max() / dt > MAX_POINT_SPEED_MPS:
+        return "velocity"
+    if float(np.ptp(now, axis=0).max()) > MAX_BBOX_GROWTH * extent0:
+        return "bbox_growth"
+    if now[:, 2].min() < MIN_Z_M:
+        return "fell_through"
+    if np.linalg.norm(now.mean(0) - first.mean(0)) > MAX_DRIFT_M:
+        return "escaped"
+    return ""
+
+
+def simulate_with_retries(spec: EpisodeSpec, index: int,
+                          timer: StepTimer | None = None) -> tuple[Episode | None, list[Discard]]:
+    """Try up to :data:`MAX_ATTEMPTS` seeds for episode ``index``."""
+    discards: list[Discard] = []
+    for attempt in range(MAX_ATTEMPTS):
+        result = simulate_episode(spec, index, attempt, timer)
+        if isinstance(result, Episode):
+            return result, discards
+        discards.append(result)
+    return None, discards
+
+
+# --------------------------------------------------------------------------- the dataset
+
+
+@dataclass
+class GenerateResult:
+    out: Path
+    shards_written: list[str]
+    shards_skipped: int
+    episodes_written: int
+    discarded: dict[str, int]
+    seconds: float
+
+
+def _check_folder(cfg: GenerateConfig) -> None:
+    """Refuse a folder that holds something other than this dataset."""
+    if not cfg.out.exists():
+        return
+    if not cfg.out.is_dir():
+        raise MoreError(f"{cfg.out}: exists and is not a folder")
+    manifest = cfg.out / "manifest.json"
+    if manifest.exists():
+        old = read_manifest(cfg.out).get("config", {})
+        want = cfg.dataset_config
+        diff = [f"{k}={old.get(k)!r} (asked {v!r})" for k, v in want.items() if old.get(k) != v]
+        if diff:
+            raise MoreError(f"{cfg.out} holds a different dataset ({', '.join(diff)}); "
+                            "choose another --out, or repeat its settings to resume")
+    elif any(p for p in cfg.out.iterdir() if not p.name.startswith(".")):
+        raise MoreError(f"{cfg.out} is not empty and holds no manifest.json; "
+                        "refusing to write a dataset into it")
+
+
+def _shard_task(args: tuple[EpisodeSpec, int]) -> tuple[int, Episode | None, list[Discard]]:
+    spec, index = args
+    ep, discards = simulate_with_retries(spec, index)
+    return index, ep, discards
+
+
+def generate(cfg: GenerateConfig) -> GenerateResult:
+    """Make the missing shards of ``cfg``'s slice; see the module docstring."""
+    t_start = time.perf_counter()
+    _check_folder(cfg)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(cfg.out)
+    config = cfg.dataset_config
+    if not (cfg.out / "manifest.json").exists():
+        write_manifest(cfg.out, config, [])  # claims the folder for this dataset at once
+    existing = {p.name for p in list_shards(cfg.out)}
+    mine = [k for k in range(cfg.num_shards) if k % cfg.slice_count == cfg.slice_index]
+    todo = [k for k in mine if shard_name(k) not in existing]
+    spec = EpisodeSpec.from_config(cfg)
+    tasks = [(spec, j) for k in todo for j in cfg.shard_episodes(k)]
+
+    written: list[str] = []
+    discarded: dict[str, int] = {}
+    n_eps = 0
+    pending: dict[int, dict[int, tuple[Episode | None, list[Discard]]]] = {k: {} for k in todo}
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(tasks), desc=f"generate {cfg.regime}", unit="ep", disable=not cfg.progress)
+    try:
+        for index, ep, discards in _run_tasks(tasks, cfg.workers):
+            bar.update(1)
+            k = index // cfg.shard_size
+            pending[k][index] = (ep, discards)
+            for d in discards:
+                discarded[d.reason] = discarded.get(d.reason, 0) + 1
+            if len(pending[k]) == len(cfg.shard_episodes(k)):
+                done = pending.pop(k)
+                eps = [done[j][0] for j in sorted(done) if done[j][0] is not None]
+                records = [asdict(d) for j in sorted(done) for d in done[j][1]]
+                write_shard(cfg.out / shard_name(k), [e for e in eps if e is not None],
+                            shard_info={"shard": k, "discarded": records, "config": config})
+                rebuild_manifest(cfg.out, config)
+                written.append(shard_name(k))
+                n_eps += len(eps)
+                bar.set_postfix(shards=len(written), discarded=sum(discarded.values()))
+    finally:
+        bar.close()
+    rebuild_manifest(cfg.out, config)
+    return GenerateResult(cfg.out, written, len(mine) - len(todo), n_eps, discarded,
+                          time.perf_counter() - t_start)
+
+
+def _run_tasks(tasks: list[tuple[EpisodeSpec, int]],
+               workers: int) -> Iterator[tuple[int, Episode | None, list[Discard]]]:
+    if workers == 1 or len(tasks) <= 1:
+        for t in tasks:
+            yield _shard_task(t)
+        return
+    # spawn, not fork: each worker gets its own fresh physics clients and thread pools.
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(min(workers, len(tasks)), initializer=_worker_init) as pool:
+        yield from pool.imap(_shard_task, tasks, chunksize=1)
+
+
+def _worker_init() -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(1)

@@ -1,0 +1,574 @@
+"""Tests of more.core.geometry, each against an independent reference.
+
+References: brute-force numpy loops (Chamfer, kNN, Laplacian), scipy's Rotation
+(quaternions, matrices, Wahba/Kabsch via ``align_vectors``), numpy QR
+(Gram–Schmidt), Open3D (FPS, point-to-point ICP) and synthetic clouds moved by
+known transforms.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from more.core import geometry as g
+
+DTYPES = [torch.float32, torch.float64]
+
+
+def _rng(seed: int = 0) -> np.random.Generator:
+    return np.random.default_rng(seed)
+
+
+def _cloud(rng: np.random.Generator, n: int, extent=(0.12, 0.08, 0.05)) -> np.ndarray:
+    """Random points in an anisotropic box, metres (no symmetries, no ties)."""
+    return rng.uniform(-0.5, 0.5, size=(n, 3)) * np.asarray(extent)
+
+
+def _random_rt(rng: np.random.Generator, angle: float | None = None, t_scale: float = 0.05):
+    """A random rotation (optionally of a fixed angle, radians) and translation, metres."""
+    if angle is None:
+        rot = Rotation.random(random_state=rng)
+    else:
+        axis = rng.normal(size=3)
+        rot = Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle)
+    return rot.as_matrix(), rng.normal(size=3) * t_scale
+
+
+def _t(x: np.ndarray, dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(x)).to(dtype)
+
+
+# ----------------------------------------------------------------------------
+# Brute-force references
+# ----------------------------------------------------------------------------
+
+
+def _chamfer_brute(a: np.ndarray, b: np.ndarray, variant: str) -> float:
+    def one_way(x: np.ndarray, y: np.ndarray) -> float:
+        total = 0.0
+        for p in x:
+            best = np.inf
+            for q in y:
+                d2 = float(((p - q) ** 2).sum())
+                best = min(best, d2)
+            total += best if variant == "squared" else np.sqrt(best)
+        return total / len(x)
+
+    return one_way(a, b) + one_way(b, a)
+
+
+def _knn_brute(p: np.ndarray, k: int) -> np.ndarray:
+    d = ((p[:, None, :] - p[None, :, :]) ** 2).sum(-1)
+    np.fill_diagonal(d, np.inf)
+    return np.argsort(d, axis=1, kind="stable")[:, :k]
+
+
+def _laplacian_brute(p: np.ndarray, nbrs: np.ndarray) -> np.ndarray:
+    return p - p[nbrs].mean(axis=1)
+
+
+def _strip(rng: np.random.Generator, nx: int = 24, ny: int = 6, h: float = 0.005) -> np.ndarray:
+    """A flat jittered grid strip in the xy plane (jitter breaks kNN ties)."""
+    xs, ys = np.meshgrid(np.arange(nx) * h, np.arange(ny) * h, indexing="ij")
+    pts = np.stack([xs.ravel(), ys.ravel(), np.zeros(nx * ny)], axis=1)
+    pts[:, :2] += rng.uniform(-0.1, 0.1, size=(nx * ny, 2)) * h
+    pts[:, 0] -= pts[:, 0].mean()
+    return pts
+
+
+def _bend(p: np.ndarray, radius: float) -> np.ndarray:
+    """Wrap the strip onto a cylinder of the given radius (an isometric bend)."""
+    x, y = p[:, 0], p[:, 1]
+    return np.stack([radius * np.sin(x / radius), y, radius * (1 - np.cos(x / radius))], axis=1)
+
+
+# ----------------------------------------------------------------------------
+# Farthest point sampling
+# ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("np_dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("start", [0, 17])
+def test_fps_selects_same_set_as_open3d(np_dtype, start):
+    import open3d as o3d
+
+    pts = _cloud(_rng(1), 3000).astype(np_dtype)
+    k = 96
+    ours = g.fps_np(pts, k, start=start)
+    assert ours.shape == (k,) and ours.dtype == np.int64
+    assert ours[0] == start and len(set(ours.tolist())) == k
+
+    pcd = o3d.geometry.PointCloud()
+    pcd.points = o3d.utility.Vector3dVector(pts.astype(np.float64))
+    down = np.asarray(pcd.farthest_point_down_sample(k, start_index=start).points)
+    lookup = {tuple(p): i for i, p in enumerate(pts.astype(np.float64))}
+    theirs = {lookup[tuple(p)] for p in down}
+    assert set(ours.tolist()) == theirs
+
+
+def test_fps_batched_equals_per_element_and_is_deterministic():
+    pts = _t(_cloud(_rng(2), 2 * 3 * 500).reshape(2, 3, 500, 3), torch.float32)
+    idx = g.farthest_point_sample(pts, 20, start_index=5)
+    assert idx.shape == (2, 3, 20) and idx.dtype == torch.long
+    for i in range(2):
+        for j in range(3):
+            assert torch.equal(idx[i, j], g.farthest_point_sample(pts[i, j], 20, start_index=5))
+    assert torch.equal(idx, g.farthest_point_sample(pts, 20, start_index=5))
+
+
+def test_fps_spreads_points_farther_than_any_other_greedy_choice():
+    # Independent property: each chosen point maximises the distance to the points
+    # chosen before it (checked by brute force in numpy).
+    pts = _cloud(_rng(3), 400)
+    idx = g.fps_np(pts, 12)
+    for i in range(1, len(idx)):
+        chosen = pts[idx[:i]]
+        d = ((pts[:, None, :] - chosen[None]) ** 2).sum(-1).min(axis=1)
+        assert d[idx[i]] == pytest.approx(d.max(), rel=0, abs=1e-15)
+
+
+def test_fps_rejects_bad_input():
+    pts = torch.zeros(10, 3)
+    with pytest.raises(ValueError):
+        g.farthest_point_sample(pts, 11)
+    with pytest.raises(ValueError):
+        g.farthest_point_sample(pts, 3, start_index=10)
+    with pytest.raises(ValueError):
+        g.farthest_point_sample(torch.zeros(10, 2), 3)
+
+
+# ----------------------------------------------------------------------------
+# Chamfer distance
+# ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("variant", ["squared", "l2"])
+def test_chamfer_matches_brute_force(dtype, variant):
+    rng = _rng(4)
+    a, b = _cloud(rng, 13), _cloud(rng, 9)
+    ref = _chamfer_brute(a, b, variant)
+    got = g.chamfer_distance(_t(a, dtype), _t(b, dtype), variant=variant)
+    assert got.dtype == dtype and got.ndim == 0
+    tol = 1e-6 if dtype == torch.float32 else 1e-12
+    assert float(got) == pytest.approx(ref, rel=tol)
+    assert g.chamfer_np(a, b, variant) == pytest.approx(ref, rel=1e-12)
+
+
+def test_chamfer_default_is_squared():
+    rng = _rng(5)
+    a, b = _cloud(rng, 10), _cloud(rng, 11)
+    assert float(g.chamfer_distance(_t(a), _t(b))) == pytest.approx(
+        _chamfer_brute(a, b, "squared"), rel=1e-12
+    )
+
+
+@pytest.mark.parametrize("variant", ["squared", "l2"])
+def test_chamfer_batched_broadcast_and_chunked(monkeypatch, variant):
+    rng = _rng(6)
+    cands = np.stack([_cloud(rng, 12) for _ in range(4)])
+    goal = _cloud(rng, 7)
+    ref = np.array([_chamfer_brute(c, goal, variant) for c in cands])
+    per = g.chamfer_distance(_t(cands), _t(goal), variant=variant, reduction="none")
+    assert per.shape == (4,)
+    np.testing.assert_allclose(per.numpy(), ref, rtol=1e-12)
+    mean = g.chamfer_distance(_t(cands), _t(goal), variant=variant)
+    assert float(mean) == pytest.approx(ref.mean(), rel=1e-12)
+    # Force one-row chunks: the result must not change.
+    monkeypatch.setattr(g, "_PAIRWISE_CHUNK_ELEMS", 5)
+    per_chunked = g.chamfer_distance(_t(cands), _t(goal), variant=variant, reduction="none")
+    np.testing.assert_allclose(per_chunked.numpy(), ref, rtol=1e-12)
+
+
+def test_chamfer_gradients_finite_on_identical_clouds():
+    a = _t(_cloud(_rng(7), 30)).requires_grad_(True)
+    for variant in ("squared", "l2"):
+        cd = g.chamfer_distance(a, a.detach().clone(), variant=variant)
+        (grad,) = torch.autograd.grad(cd, a)
+        assert cd.item() == 0.0 and torch.isfinite(grad).all()
+
+
+def test_nearest_neighbours_matches_brute_force():
+    rng = _rng(8)
+    x, y = _cloud(rng, 40), _cloud(rng, 25)
+    d = ((x[:, None] - y[None]) ** 2).sum(-1)
+    idx, d2 = g.nearest_neighbours(_t(x), _t(y))
+    np.testing.assert_array_equal(idx.numpy(), d.argmin(axis=1))
+    np.testing.assert_allclose(d2.numpy(), d.min(axis=1), rtol=1e-12)
+
+
+# ----------------------------------------------------------------------------
+# Best rigid fit and rigidity errors
+# ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_best_rigid_fit_recovers_known_transform(dtype):
+    rng = _rng(9)
+    src = _cloud(rng, 200)
+    rot, t = _random_rt(rng)
+    dst = src @ rot.T + t
+    r_hat, t_hat = g.best_rigid_fit(_t(src, dtype), _t(dst, dtype))
+    assert r_hat.dtype == dtype and r_hat.shape == (3, 3) and t_hat.shape == (3,)
+    tol = 1e-5 if dtype == torch.float32 else 1e-10
+    np.testing.assert_allclose(r_hat.double().numpy(), rot, atol=tol)
+    np.testing.assert_allclose(t_hat.double().numpy(), t, atol=tol)
+    assert float(g.rigidity_error(_t(src, dtype), _t(dst, dtype))) < tol
+
+
+def test_best_rigid_fit_with_scale_recovers_similarity():
+    rng = _rng(10)
+    src = _cloud(rng, 100)
+    rot, t = _random_rt(rng)
+    s = 1.7
+    dst = s * src @ rot.T + t
+    r_hat, t_hat, s_hat = g.best_rigid_fit(_t(src), _t(dst), with_scale=True)
+    np.testing.assert_allclose(r_hat.numpy(), rot, atol=1e-10)
+    np.testing.assert_allclose(t_hat.numpy(), t, atol=1e-10)
+    assert float(s_hat) == pytest.approx(s, rel=1e-10)
+    r_np, t_np, s_np = g.best_rigid_fit_np(src, dst, with_scale=True)
+    np.testing.assert_allclose(r_np, rot, atol=1e-10)
+    np.testing.assert_allclose(t_np, t, atol=1e-10)
+    assert float(s_np) == pytest.approx(s, rel=1e-10)
+
+
+def _scipy_fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray | None = None):
+    """Independent reference: weighted Wahba problem solved by scipy's align_vectors."""
+    w = np.ones(len(src)) if w is None else w
+    mu_s = (w[:, None] * src).sum(0) / w.sum()
+    mu_d = (w[:, None] * dst).sum(0) / w.sum()
+    rot, _ = Rotation.align_vectors(dst - mu_d, src - mu_s, weights=w)
+    r = rot.as_matrix()
+    return r, mu_d - r @ mu_s
+
+
+def test_best_rigid_fit_weighted_noisy_matches_scipy():
+    rng = _rng(11)
+    src = _cloud(rng, 150)
+    rot, t = _random_rt(rng)
+    dst = src @ rot.T + t + rng.normal(scale=0.004, size=src.shape)
+    w = rng.uniform(0.0, 2.0, size=len(src))
+    r_ref, t_ref = _scipy_fit(src, dst, w)
+    r_hat, t_hat = g.best_rigid_fit(_t(src), _t(dst), weights=_t(w))
+    np.testing.assert_allclose(r_hat.numpy(), r_ref, atol=1e-9)
+    np.testing.assert_allclose(t_hat.numpy(), t_ref, atol=1e-9)
+    r_np, t_np = g.best_rigid_fit_np(src, dst, w)
+    np.testing.assert_allclose(r_np, r_ref, atol=1e-9)
+    np.testing.assert_allclose(t_np, t_ref, atol=1e-9)
+
+
+def test_best_rigid_fit_corrects_reflection():
+    rng = _rng(12)
+    src = _cloud(rng, 80)
+    dst = src * np.array([-1.0, 1.0, 1.0])  # a mirror image: no rotation maps it exactly
+    r_hat, t_hat = g.best_rigid_fit(_t(src), _t(dst))
+    assert float(torch.linalg.det(r_hat)) == pytest.approx(1.0, abs=1e-12)
+    r_ref, t_ref = _scipy_fit(src, dst)
+    np.testing.assert_allclose(r_hat.numpy(), r_ref, atol=1e-8)
+    np.testing.assert_allclose(t_hat.numpy(), t_ref, atol=1e-8)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_best_rigid_fit_degenerate_inputs_stay_finite(dtype):
+    rng = _rng(13)
+    rot, t = _random_rt(rng)
+    # Coincident points.
+    src = np.tile([[0.01, 0.02, 0.03]], (10, 1))
+    dst = src @ rot.T + t
+    r_hat, t_hat, s_hat = g.best_rigid_fit(_t(src, dtype), _t(dst, dtype), with_scale=True)
+    assert torch.isfinite(r_hat).all() and torch.isfinite(t_hat).all() and float(s_hat) == 1.0
+    assert float(torch.linalg.det(r_hat)) == pytest.approx(1.0, abs=1e-5)
+    moved = g.transform_points(g.make_transform(r_hat, t_hat), _t(src, dtype))
+    np.testing.assert_allclose(moved.double().numpy(), dst, atol=1e-6)
+    # Collinear points: the line must still land on its image.
+    line = np.linspace(0, 1, 12)[:, None] * np.array([0.1, 0.05, -0.02])
+    dst = line @ rot.T + t
+    r_hat, t_hat = g.best_rigid_fit(_t(line, dtype), _t(dst, dtype))
+    assert torch.isfinite(r_hat).all()
+    assert float(torch.linalg.det(r_hat)) == pytest.approx(1.0, abs=1e-5)
+    assert float(g.rigidity_error(_t(line, dtype), _t(dst, dtype))) < 1e-6
+    # All-zero weights count as uniform weights.
+    src = _cloud(rng, 20)
+    dst = src @ rot.T + t
+    r0, t0 = g.best_rigid_fit(_t(src), _t(dst), weights=torch.zeros(20, dtype=torch.float64))
+    np.testing.assert_allclose(r0.numpy(), rot, atol=1e-10)
+    np.testing.assert_allclose(t0.numpy(), t, atol=1e-10)
+    with pytest.raises(ValueError):
+        g.best_rigid_fit(_t(src), _t(dst), weights=-torch.ones(20, dtype=torch.float64))
+
+
+def test_rigidity_error_equals_nonrigid_noise_rms():
+    rng = _rng(14)
+    src = _cloud(rng, 3000)
+    rot, t = _random_rt(rng)
+    noise = rng.normal(scale=0.001, size=src.shape)
+    dst = src @ rot.T + t + noise
+    noise_rms = np.sqrt((noise**2).sum(1).mean())
+    err = float(g.rigidity_error(_t(src), _t(dst)))
+    assert err == pytest.approx(noise_rms, rel=0.01)
+    # Exactly the residual of scipy's optimal fit.
+    r_ref, t_ref = _scipy_fit(src, dst)
+    ref = np.sqrt((((src @ r_ref.T + t_ref) - dst) ** 2).sum(1).mean())
+    assert err == pytest.approx(ref, rel=1e-9)
+    err32 = g.rigidity_error(_t(src, torch.float32), _t(dst, torch.float32))
+    assert err32.dtype == torch.float32 and float(err32) == pytest.approx(ref, rel=1e-4)
+
+
+def test_icp_recovers_small_transform_and_matches_open3d():
+    import open3d as o3d
+
+    rng = _rng(15)
+    a = _cloud(rng, 400)
+    rot, t = _random_rt(rng, angle=np.deg2rad(5.0), t_scale=0.01)
+    b = (a @ rot.T + t)[rng.permutation(len(a))]  # no correspondence
+    res = g.rigidity_error_icp(_t(a), _t(b), iters=50)
+    assert res.rms.shape == () and res.transform.shape == (4, 4)
+    truth = np.eye(4)
+    truth[:3, :3], truth[:3, 3] = rot, t
+    np.testing.assert_allclose(res.transform.numpy(), truth, atol=1e-8)
+    assert float(res.rms) < 1e-9
+
+    src, dst = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
+    src.points, dst.points = o3d.utility.Vector3dVector(a), o3d.utility.Vector3dVector(b)
+    reg = o3d.pipelines.registration.registration_icp(
+        src,
+        dst,
+        1.0,  # every pair is a correspondence, as in ours
+        np.eye(4),
+        o3d.pipelines.registration.TransformationEstimationPointToPoint(),
+        o3d.pipelines.registration.ICPConvergenceCriteria(1e-12, 1e-12, 100),
+    )
+    np.testing.assert_allclose(res.transform.numpy(), reg.transformation, atol=1e-5)
+
+    # float32: same transform within float32 tolerance, rms near zero.
+    res32 = g.rigidity_error_icp(_t(a, torch.float32), _t(b, torch.float32))
+    assert res32.transform.dtype == torch.float32
+    np.testing.assert_allclose(res32.transform.double().numpy(), truth, atol=1e-5)
+    assert float(res32.rms) < 1e-6
+
+
+def test_icp_rms_of_noisy_cloud_close_to_open3d():
+    import open3d as o3d
+
+    rng = _rng(16)
+    a = _cloud(rng, 500)
+    rot, t = _random_rt(rng, angle=np.deg2rad(3.0), t_scale=0.005)
+    b = a @ rot.T + t + rng.normal(scale=0.0005, size=a.shape)
+    res = g.rigidity_error_icp(_t(a), _t(b))
+    src, dst = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
+    src.points, dst.points = o3d.utility.Vector3dVector(a), o3d.utility.Vector3dVector(b)
+    reg = o3d.pipelines.registration.registration_icp(
+        src,
+        dst,
+        1.0,
+        np.eye(4),
+        o3d.pipelines.registration.TransformationEstimationPointToPoint(),
+        o3d.pipelines.registration.ICPConvergenceCriteria(1e-12, 1e-12, 100),
+    )
+    np.testing.assert_allclose(res.transform.numpy(), reg.transformation, atol=1e-4)
+    assert float(res.rms) == pytest.approx(reg.inlier_rmse, rel=0.02)
+
+
+# ----------------------------------------------------------------------------
+# kNN and Laplacian coordinates
+# ----------------------------------------------------------------------------
+
+
+def test_knn_matches_brute_force(monkeypatch):
+    p = _cloud(_rng(17), 120)
+    ref = _knn_brute(p, 8)
+    got = g.knn_indices(_t(p), 8)
+    assert got.shape == (120, 8) and got.dtype == torch.long
+    np.testing.assert_array_equal(got.numpy(), ref)
+    assert not (got.numpy() == np.arange(120)[:, None]).any()
+    monkeypatch.setattr(g, "_PAIRWISE_CHUNK_ELEMS", 300)  # several row chunks
+    np.testing.assert_array_equal(g.knn_indices(_t(p), 8).numpy(), ref)
+    # float32: neighbour distances agree with the brute-force sorted distances.
+    got32 = g.knn_indices(_t(p, torch.float32), 8).numpy()
+    d = np.sqrt(((p[:, None] - p[None]) ** 2).sum(-1))
+    np.testing.assert_allclose(
+        np.take_along_axis(d, got32, 1), np.take_along_axis(d, ref, 1), atol=1e-6
+    )
+    with pytest.raises(ValueError):
+        g.knn_indices(_t(p), 120)
+
+
+def test_laplacian_coordinates_match_brute_force_and_are_rigidly_equivariant():
+    rng = _rng(18)
+    p = _cloud(rng, 150)
+    lap = g.laplacian_coordinates(_t(p), k=8)
+    np.testing.assert_allclose(lap.numpy(), _laplacian_brute(p, _knn_brute(p, 8)), atol=1e-15)
+    rot, t = _random_rt(rng)
+    moved = p @ rot.T + t
+    lap_moved = g.laplacian_coordinates(_t(moved), k=8)
+    # L(R p + t) = R L(p): same local shape, expressed in the moved frame.
+    np.testing.assert_allclose(lap_moved.numpy(), lap.numpy() @ rot.T, atol=1e-12)
+
+
+def test_laplacian_error_rigid_invariance_and_bending():
+    rng = _rng(19)
+    flat = _strip(rng)
+    rot, t = _random_rt(rng)
+    # Same rigid motion applied to both clouds, or a translated prediction: error 0.
+    assert float(g.laplacian_error(_t(flat @ rot.T + t), _t(flat @ rot.T + t))) < 1e-12
+    assert float(g.laplacian_error(_t(flat + t), _t(flat))) < 1e-12
+    bent_err = float(g.laplacian_error(_t(_bend(flat, 0.02)), _t(flat)))
+    assert bent_err > 1e-5
+    moved_err = float(g.laplacian_error(_t(_bend(flat, 0.02) @ rot.T + t), _t(flat @ rot.T + t)))
+    assert moved_err == pytest.approx(bent_err, rel=1e-9)
+    # Brute-force reference, the kNN graph taken on the target.
+    nb = _knn_brute(flat, 8)
+    diff = _laplacian_brute(_bend(flat, 0.02), nb) - _laplacian_brute(flat, nb)
+    assert bent_err == pytest.approx(np.linalg.norm(diff, axis=1).mean(), rel=1e-9)
+    # Stronger bending, larger error.
+    assert float(g.laplacian_error(_t(_bend(flat, 0.01)), _t(flat))) > bent_err
+
+
+def test_laplacian_error_uses_target_graph():
+    rng = _rng(20)
+    target = _cloud(rng, 60)
+    pred = target + rng.normal(scale=0.01, size=target.shape)
+    nb_t = _knn_brute(target, 6)
+    ref = np.linalg.norm(
+        _laplacian_brute(pred, nb_t) - _laplacian_brute(target, nb_t), axis=1
+    ).mean()
+    assert float(g.laplacian_error(_t(pred), _t(target), k=6)) == pytest.approx(ref, rel=1e-9)
+
+
+# ----------------------------------------------------------------------------
+# Rotations and transforms
+# ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_rotation_6d_round_trip_with_scipy_matrices(dtype):
+    mats = Rotation.random(200, random_state=21).as_matrix()
+    d6 = g.matrix_to_rotation_6d(_t(mats, dtype))
+    np.testing.assert_array_equal(
+        d6.double().numpy(),
+        np.concatenate([mats[:, :, 0], mats[:, :, 1]], axis=1).astype(
+            np.float32 if dtype == torch.float32 else np.float64
+        ),
+    )
+    back = g.rotation_6d_to_matrix(d6)
+    tol = 1e-6 if dtype == torch.float32 else 1e-14
+    np.testing.assert_allclose(back.double().numpy(), mats, atol=tol)
+
+
+def test_rotation_6d_of_random_vectors_is_gram_schmidt_rotation():
+    d6 = _rng(22).normal(size=(100, 6))
+    rot = g.rotation_6d_to_matrix(_t(d6)).numpy()
+    np.testing.assert_allclose(np.linalg.det(rot), 1.0, atol=1e-12)
+    np.testing.assert_allclose(
+        rot.transpose(0, 2, 1) @ rot, np.tile(np.eye(3), (100, 1, 1)), atol=1e-12
+    )
+    for i in range(100):
+        a = np.stack([d6[i, :3], d6[i, 3:]], axis=1)  # (3, 2): the two given columns
+        q, r = np.linalg.qr(a)
+        q = q * np.sign(np.diag(r))  # QR with a positive diagonal = Gram–Schmidt
+        np.testing.assert_allclose(rot[i, :, :2], q, atol=1e-12)
+        np.testing.assert_allclose(rot[i, :, 2], np.cross(q[:, 0], q[:, 1]), atol=1e-12)
+    # Leading batch dims and float32.
+    r32 = g.rotation_6d_to_matrix(_t(d6.reshape(10, 10, 6), torch.float32))
+    assert r32.shape == (10, 10, 3, 3) and r32.dtype == torch.float32
+
+
+def test_quaternions_match_scipy():
+    rots = Rotation.random(300, random_state=23)
+    q = rots.as_quat()  # (x, y, z, w)
+    np.testing.assert_allclose(g.quat_xyzw_to_matrix_np(q), rots.as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(g.quat_xyzw_to_matrix_np(3.7 * q), rots.as_matrix(), atol=1e-12)
+    got = g.matrix_to_quat_xyzw_np(rots.as_matrix())
+    np.testing.assert_allclose(got, rots.as_quat(canonical=True), atol=1e-12)
+    got32 = g.matrix_to_quat_xyzw(_t(rots.as_matrix(), torch.float32))
+    assert got32.dtype == torch.float32
+    np.testing.assert_allclose(got32.numpy(), rots.as_quat(canonical=True), atol=1e-6)
+
+
+def test_matrix_to_quat_special_rotations():
+    axes = [[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -2, 3]]
+    rotvecs = [[0, 0, 0]]
+    for ax in axes:
+        u = np.asarray(ax, float) / np.linalg.norm(ax)
+        rotvecs += [u * np.pi, u * (np.pi - 1e-7), u * 1e-9]
+    rots = Rotation.from_rotvec(rotvecs)
+    mats = rots.as_matrix()
+    q = g.matrix_to_quat_xyzw_np(mats)
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-14)
+    assert (q[:, 3] >= 0).all()
+    # Same rotation as scipy's quaternion (q and -q are the same rotation).
+    ref = rots.as_quat()
+    sign = np.sign((q * ref).sum(1))[:, None]
+    np.testing.assert_allclose(q, sign * ref, atol=1e-12)
+    np.testing.assert_allclose(Rotation.from_quat(q).as_matrix(), mats, atol=1e-12)
+
+
+def test_transform_points_and_make_transform_match_scipy():
+    rng = _rng(24)
+    rots = Rotation.random(5, random_state=24)
+    t = rng.normal(size=(5, 3))
+    p = _cloud(rng, 30)
+    T = g.make_transform(_t(rots.as_matrix()), _t(t))
+    assert T.shape == (5, 4, 4)
+    np.testing.assert_array_equal(T[:, 3].numpy(), np.tile([0.0, 0.0, 0.0, 1.0], (5, 1)))
+    out = g.transform_points(T, _t(p))  # a batch of transforms on one cloud
+    assert out.shape == (5, 30, 3)
+    for i in range(5):
+        np.testing.assert_allclose(out[i].numpy(), rots[i].apply(p) + t[i], atol=1e-14)
+    # One transform on a batch of clouds, and the numpy wrappers.
+    clouds = np.stack([p, 2 * p])
+    T0 = g.make_transform_np(rots[0].as_matrix(), t[0])
+    out_np = g.transform_points_np(T0, clouds)
+    np.testing.assert_allclose(out_np[1], rots[0].apply(2 * p) + t[0], atol=1e-14)
+    out32 = g.transform_points(_t(T0, torch.float32), _t(p, torch.float32))
+    assert out32.dtype == torch.float32
+
+
+# ----------------------------------------------------------------------------
+# Batched = per element
+# ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_batched_results_equal_per_element(dtype):
+    rng = _rng(25)
+    bsz, n = 3, 120
+    a = np.stack([_cloud(rng, n) for _ in range(bsz)])
+    moves = [_random_rt(rng, np.deg2rad(4), 0.01) for _ in range(bsz)]
+    b = np.stack(
+        [
+            (a[i] @ r.T + t + rng.normal(scale=0.001, size=(n, 3)))[rng.permutation(n)]
+            for i, (r, t) in enumerate(moves)
+        ]
+    )
+    at, bt = _t(a, dtype), _t(b, dtype)
+    tol = 1e-5 if dtype == torch.float32 else 1e-10
+
+    def close(x: torch.Tensor, y: torch.Tensor) -> None:
+        torch.testing.assert_close(x, y, atol=tol, rtol=tol)
+
+    cd = g.chamfer_distance(at, bt, reduction="none")
+    rig = g.rigidity_error(at, at + 0.01 * bt)
+    icp = g.rigidity_error_icp(at, bt)
+    knn = g.knn_indices(at, 8)
+    lap = g.laplacian_error(bt, at)
+    r_b, t_b = g.best_rigid_fit(at, bt)
+    assert cd.shape == rig.shape == icp.rms.shape == lap.shape == (bsz,)
+    for i in range(bsz):
+        close(cd[i], g.chamfer_distance(at[i], bt[i]))
+        close(rig[i], g.rigidity_error(at[i], at[i] + 0.01 * bt[i]))
+        one = g.rigidity_error_icp(at[i], bt[i])
+        close(icp.rms[i], one.rms)
+        close(icp.transform[i], one.transform)
+        assert torch.equal(knn[i], g.knn_indices(at[i], 8))
+        close(lap[i], g.laplacian_error(bt[i], at[i]))
+        r_i, t_i = g.best_rigid_fit(at[i], bt[i])
+        close(r_b[i], r_i)
+        close(t_b[i], t_i)
+    # Two leading dims behave like one.
+    a4 = at.reshape(1, bsz, n, 3)
+    close(g.chamfer_distance(a4, bt.reshape(1, bsz, n, 3), reduction="none")[0], cd)
+    close(g.rigidity_error_icp(a4, bt.reshape(1, bsz, n, 3)).rms[0], icp.rms)

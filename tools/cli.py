@@ -1,0 +1,66 @@
+"""The ``more`` command: one thin subcommand per stage.
+
+    more sim generate --regime rigid_np --episodes 64 --out data/rigid --seed 0
+    more data info data/rigid
+    more data check data/rigid
+    more data show data/rigid --episode 0 --out ep0.png
+
+Each leaf parses its own dataclass config (tyro) and calls one library
+function. A :class:`~more.core.errors.MoreError` becomes one ``more: error:``
+line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from collections.abc import Callable, Sequence
+
+from more.core.errors import MoreError
+
+# (group, command) -> "module:function"; the function takes argv and returns an exit code.
+# Modules are imported only when their command runs, so `more --help` stays fast
+# and a missing optional SDK only breaks the commands that need it.
+COMMANDS: dict[tuple[str, str], tuple[str, str]] = {
+    ("sim", "generate"): ("more.tools.sim_cmds:generate_cmd", "generate an episode dataset"),
+    ("data", "info"): ("more.tools.data_cmds:info", "summarise a dataset"),
+    ("data", "check"): ("more.tools.data_cmds:check", "validate every shard of a dataset"),
+    ("data", "show"): ("more.tools.data_cmds:show", "plot one episode (PNG) or record it (.rrd)"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: more GROUP COMMAND [options]   (more GROUP COMMAND --help)", ""]
+    for (group, cmd), (_, helptext) in COMMANDS.items():
+        lines.append(f"  more {group} {cmd:<10} {helptext}")
+    return "\n".join(lines)
+
+
+def _resolve(target: str) -> Callable[[list[str]], int]:
+    module, func = target.split(":")
+    return getattr(importlib.import_module(module), func)  # type: ignore[no-any-return]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if len(args) < 2 or args[0] in ("-h", "--help"):
+        print(_usage())
+        return 0 if args[:1] in (["-h"], ["--help"]) else 2
+    key = (args[0], args[1])
+    if key not in COMMANDS:
+        print(f"more: error: unknown command 'more {args[0]} {args[1]}'\n\n{_usage()}",
+              file=sys.stderr)
+        return 2
+    func = _resolve(COMMANDS[key][0])
+    try:
+        return func(args[2:])
+    except MoreError as exc:
+        print(f"more: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("more: interrupted; completed outputs are kept, rerun to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

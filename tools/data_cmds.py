@@ -1,0 +1,132 @@
+"""``more data info | check | show``: thin wrappers over core.episode and core.show."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any
+
+import tyro
+
+from more.core.episode import check_dataset, episode_at, summarise
+from more.core.errors import MoreError
+
+TOP_OBJECTS = 20
+
+# The dataset folder argument: a dataset (holds manifest.json) or a parent of several.
+DatasetDir = Annotated[
+    Path,
+    tyro.conf.Positional,
+    tyro.conf.arg(metavar="DIR", help="dataset folder, or a parent folder of several"),
+]
+
+
+@dataclass
+class InfoConfig:
+    """Summarise a dataset folder, or a parent folder holding several datasets."""
+
+    dir: DatasetDir
+
+
+@dataclass
+class CheckConfig:
+    """Validate every shard (every array read and checked) and the manifest counts."""
+
+    dir: DatasetDir
+
+
+@dataclass
+class ShowConfig:
+    """Plot one episode as a PNG strip, or record it for the rerun viewer (.rrd)."""
+
+    dir: DatasetDir
+    out: Path
+    """output file: .png (frame strip) or .rrd (rerun recording)"""
+    episode: int = 0
+    """episode index, counted across the dataset's shards in order"""
+    frames: int = 6
+    """panels in a PNG strip"""
+
+
+def _counts(title: str, counts: dict[str, int], top: int | None = None) -> list[str]:
+    lines = [f"{title}:"]
+    items = list(counts.items())
+    shown = items if top is None else items[:top]
+    width = max((len(k) for k, _ in shown), default=0)
+    lines += [f"  {k:<{width}}  {v:>7}" for k, v in shown]
+    rest = items[len(shown) :]
+    if rest:
+        lines.append(f"  ... {len(rest)} more, {sum(v for _, v in rest)} episodes")
+    if not items:
+        lines.append("  (none)")
+    return lines
+
+
+def _range(r: dict[str, Any] | None) -> str:
+    return (
+        "-" if r is None else (f"{r['min']}" if r["min"] == r["max"] else f"{r['min']}–{r['max']}")
+    )
+
+
+def format_summary(s: dict[str, Any]) -> str:
+    lines = [
+        f"{s['root']}: {len(s['datasets'])} dataset(s), {s['shards']} shards, "
+        f"{s['episodes']} episodes",
+    ]
+    if len(s["datasets"]) > 1:
+        lines += [f"  {d}" for d in s["datasets"]]
+    lines += _counts("regimes", s["regimes"])
+    lines += _counts("action kinds", s["action_kinds"])
+    lines += _counts(f"objects (top {TOP_OBJECTS})", s["objects"], TOP_OBJECTS)
+    lines += _counts("tools", s["tools"])
+    lines += _counts("simulators", s["simulators"])
+    lines.append(f"frames per episode:  {_range(s['frames'])}")
+    lines.append(f"object points:       {_range(s['object_points'])}")
+    lines.append(f"tool points:         {_range(s['tool_points'])}")
+    lines.append("params:")
+    width = max((len(k) for k in s["params"]), default=0)
+    for name, r in s["params"].items():
+        lines.append(
+            f"  {name:<{width}}  {r['min']:.4g} – {r['max']:.4g}  ({r['episodes']} episodes)"
+        )
+    if not s["params"]:
+        lines.append("  (none)")
+    total = sum(s["discarded"].values())
+    lines += _counts(f"discarded ({total})", s["discarded"])
+    return "\n".join(lines)
+
+
+def info(argv: list[str]) -> int:
+    cfg = tyro.cli(InfoConfig, args=argv, prog="more data info")
+    print(format_summary(summarise(cfg.dir)))
+    return 0
+
+
+def check(argv: list[str]) -> int:
+    cfg = tyro.cli(CheckConfig, args=argv, prog="more data check")
+    report = check_dataset(cfg.dir)
+    for line in report.warnings:
+        print(f"warning: {line}")
+    for line in report.faults:
+        print(f"fault: {line}")
+    summary = f"{report.shards} shards, {report.episodes} episodes ok"
+    if report.faults:
+        summary += f"; {len(report.faults)} fault(s)"
+    print(summary)
+    return 0 if report.ok else 1
+
+
+def show(argv: list[str]) -> int:
+    cfg = tyro.cli(ShowConfig, args=argv, prog="more data show")
+    suffix = cfg.out.suffix.lower()
+    if suffix not in (".png", ".rrd"):
+        raise MoreError(f"{cfg.out}: unknown output type {suffix or '(none)'!r}; use .png or .rrd")
+    ep = episode_at(cfg.dir, cfg.episode)
+    from more.core.show import plot_episode_strip, record_episode_rrd
+
+    if suffix == ".png":
+        plot_episode_strip(ep, cfg.out, frames=cfg.frames)
+    else:
+        record_episode_rrd(ep, cfg.out)
+    print(f"wrote {cfg.out}")
+    return 0

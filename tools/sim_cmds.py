@@ -1,0 +1,23 @@
+"""``more sim generate``: a thin wrapper over :func:`more.sim.generate.generate`.
+
+    more sim generate --regime rigid_np --episodes 256 --out data/rigid --seed 0 --workers 2
+    more sim generate --regime deform_p --episodes 64 --out data/grasp --shard 3/8   # one slice
+"""
+
+from __future__ import annotations
+
+import tyro
+
+from more.sim.generate import GenerateConfig, generate
+
+
+def generate_cmd(argv: list[str]) -> int:
+    cfg = tyro.cli(GenerateConfig, args=argv, prog="more sim generate")
+    result = generate(cfg)
+    discarded = ", ".join(f"{k} {v}" for k, v in sorted(result.discarded.items())) or "none"
+    print(
+        f"{result.out}: wrote {len(result.shards_written)} shard(s) with "
+        f"{result.episodes_written} episodes in {result.seconds:.1f} s; "
+        f"{result.shards_skipped} shard(s) already complete; discarded attempts: {discarded}"
+    )
+    return 0
