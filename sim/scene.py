@@ -34,6 +34,9 @@ from more.sim.assets import DeformAsset, RigidAsset, ToolPart
 TABLE_HALF_EXTENT_M = 1.0
 """The table is a 2 m x 2 m slab whose top face is z = 0."""
 TABLE_HALF_THICKNESS_M = 0.05
+KINEMATIC_MASS_KG = 1.0
+KINEMATIC_MAX_FORCE_N = 2000.0
+"""pybullet tool parts are pinned to their targets by constraints this strong."""
 
 
 @dataclass(frozen=True)
@@ -195,6 +198,7 @@ class PybulletScene(Scene):
         self._c.setGravity(0.0, 0.0, -9.81)
         self._c.setTimeStep(dt)
         self._c.setPhysicsEngineParameter(deterministicOverlappingPairs=1)
+        self._constraints: dict[int, int] = {}
 
     @property
     def version(self) -> str:
@@ -247,15 +251,26 @@ class PybulletScene(Scene):
             shape = c.createCollisionShape(p.GEOM_CYLINDER, radius=part.size[0],
                                            height=2.0 * part.size[1])
         pos, quat = pose_to_pos_quat(T_world_part)
-        # Mass 0: the part is moved by us, never by contacts or gravity.
-        body = c.createMultiBody(0.0, shape, basePosition=pos, baseOrientation=quat)
-        c.changeDynamics(body, -1, lateralFriction=friction)
+        # A dynamic body pinned to its target by a stiff constraint. A mass-0 body
+        # teleported every step over-pushes: measured, a 10 cm push moved a box
+        # 11.6 cm in pybullet against 9.1 cm in SAPIEN and by geometry.
+        body = c.createMultiBody(KINEMATIC_MASS_KG, shape, basePosition=pos,
+                                 baseOrientation=quat)
+        c.changeDynamics(body, -1, lateralFriction=friction, linearDamping=0.0,
+                         angularDamping=0.0)
+        cid = c.createConstraint(body, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], pos,
+                                 childFrameOrientation=quat)
+        c.changeConstraint(cid, pos, quat, maxForce=KINEMATIC_MAX_FORCE_N)
+        self._constraints[int(body)] = cid
         return int(body)
 
     def drive_kinematic(self, handle: int, pos: list[float], quat_xyzw: list[float],
                         lin: list[float], ang: list[float], teleport: bool = False) -> None:
-        self._c.resetBasePositionAndOrientation(handle, pos, quat_xyzw)
-        self._c.resetBaseVelocity(handle, lin, ang)
+        if teleport:
+            self._c.resetBasePositionAndOrientation(handle, pos, quat_xyzw)
+            self._c.resetBaseVelocity(handle, lin, ang)
+        self._c.changeConstraint(self._constraints[handle], pos, quat_xyzw,
+                                 maxForce=KINEMATIC_MAX_FORCE_N)
 
     def step(self) -> None:
         self._c.stepSimulation()

@@ -1,0 +1,96 @@
+"""The asset library: counts, stable ids, normalisation, the held-out split, tet meshes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from more.core.errors import MoreError
+from more.sim import assets as A
+
+
+def test_library_has_the_promised_variety() -> None:
+    assert len(set(A.RIGID_IDS)) == len(A.RIGID_IDS) >= 50
+    assert len(set(A.DEFORM_IDS)) == len(A.DEFORM_IDS) >= 10
+    assert len(A.TOOL_IDS) >= 6
+    kinds = {A.load_tool(t).kind for t in A.TOOL_IDS}
+    assert kinds == {"pushing", "holding", "lifting", "flattening"}
+
+
+def test_ids_are_stable_strings() -> None:
+    # Ids are part of every dataset: renaming one would orphan recorded episodes.
+    assert A.RIGID_IDS[0] == "rigid/rand_000" and A.RIGID_IDS[999] == "rigid/rand_999"
+    assert "deform/sphere" in A.DEFORM_IDS and "tool/two_finger_gripper" in A.TOOL_IDS
+
+
+def test_split_is_stable_disjoint_and_covers_each_family() -> None:
+    for family in ("rigid", "deform"):
+        parts = {s: set(A.object_ids(family, s)) for s in ("train", "val", "test")}
+        assert all(parts.values()), parts
+        assert not (parts["train"] & parts["val"] or parts["train"] & parts["test"]
+                    or parts["val"] & parts["test"])
+        assert set.union(*parts.values()) == set(A.object_ids(family))
+    # The split depends on the id alone, not on the order ids are listed in.
+    assert A.split_of("rigid/rand_123") == A._splits(tuple(reversed(A.RIGID_IDS)))["rigid/rand_123"]
+
+
+@pytest.mark.parametrize("asset_id", [*A.RIGID_IDS[1000:], *A.RIGID_IDS[:1000:97]])
+def test_rigid_objects_are_normalised_and_centred(asset_id: str) -> None:
+    asset = A.load_rigid(asset_id)
+    extent = asset.surface.bounds[1] - asset.surface.bounds[0]
+    assert 0.05 <= extent.max() <= 0.20
+    assert np.isclose(extent.max(), asset.size, rtol=1e-6)
+    hull = trimesh.Trimesh(asset.hull_vertices).convex_hull
+    if hull.is_volume:  # the body frame is the hull's centre of mass (what physics uses)
+        assert np.allclose(hull.center_mass, 0.0, atol=1e-6)
+    assert asset.hull_path.exists()
+
+
+@pytest.mark.parametrize("asset_id", A.DEFORM_IDS)
+def test_deformables_have_small_closed_tet_meshes(asset_id: str) -> None:
+    d = A.load_deform(asset_id)
+    assert 40 <= len(d.nodes) <= A.DEFORM_MAX_NODES
+    assert d.tets.min() == 0 and d.tets.max() == len(d.nodes) - 1
+    surface = d.surface
+    assert surface.is_watertight and surface.volume > 0  # outward winding
+    extent = d.nodes.max(axis=0) - d.nodes.min(axis=0)
+    assert 0.05 <= extent.max() <= 0.15
+    # The file pybullet loads holds the same mesh.
+    nodes, tets = A.read_vtk_tets(d.vtk_path)
+    assert np.allclose(nodes, d.nodes) and np.array_equal(tets, d.tets)
+
+
+def test_barycentric_samples_lie_on_the_surface_and_follow_deformation() -> None:
+    d = A.load_deform("deform/sphere")
+    s = A.canonical_samples("deform/sphere", 256)
+    again = np.einsum("nk,nkd->nd", s.bary, d.nodes[d.surface_faces[s.face_index]])
+    assert np.allclose(again, s.points)
+    import open3d as o3d  # an independent point-to-mesh distance
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(d.nodes), o3d.utility.Vector3iVector(d.surface_faces))))
+    dist = scene.compute_distance(o3d.core.Tensor(s.points.astype(np.float32))).numpy()
+    assert dist.max() < 1e-6
+    # Under an affine deformation of the nodes, barycentric points move exactly with it.
+    M = np.array([[1.2, 0.1, 0.0], [0.0, 0.8, 0.0], [0.0, 0.2, 1.1]])
+    moved = np.einsum("nk,nkd->nd", s.bary, (d.nodes @ M.T)[d.surface_faces[s.face_index]])
+    assert np.allclose(moved, s.points @ M.T)
+
+
+def test_tool_samples_cover_every_part() -> None:
+    for tool_id in A.TOOL_IDS:
+        pts, owner = A.tool_samples(tool_id, 100)
+        assert pts.shape == (100, 3)
+        assert set(owner.tolist()) == set(range(len(A.load_tool(tool_id).parts)))
+
+
+def test_unknown_assets_are_refused() -> None:
+    for bad in ("rigid/nope", "deform/nope", "sphere"):
+        with pytest.raises(MoreError, match="unknown"):
+            (A.load_deform if "deform" in bad else A.load_rigid)(bad)
+    with pytest.raises(MoreError, match="unknown tool"):
+        A.load_tool("tool/hammer")
+    with pytest.raises(MoreError, match="unknown split"):
+        A.object_ids("rigid", "holdout")

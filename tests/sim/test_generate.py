@@ -1,0 +1,113 @@
+"""`more sim generate`: determinism, resume, slices, crash safety and bad input."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from more.core.episode import list_shards, read_manifest, read_shard
+from more.core.errors import MoreError
+from more.sim.generate import GenerateConfig, generate
+from more.tools.cli import main
+
+
+def _cfg(out: Path, **kw: object) -> GenerateConfig:
+    base: dict[str, object] = dict(regime="rigid_np", episodes=6, out=out, seed=3, shard_size=2,
+                                   frames=20, object_points=64, tool_points=16, progress=False)
+    base.update(kw)
+    return GenerateConfig(**base)  # type: ignore[arg-type]
+
+
+def _arrays(folder: Path) -> list[np.ndarray]:
+    return [e.object_points for p in list_shards(folder) for e in read_shard(p)]
+
+
+@pytest.mark.parametrize("backend", ["pybullet", "sapien"])
+def test_same_seed_same_arrays(tmp_path: Path, backend: str) -> None:
+    generate(_cfg(tmp_path / "a", backend=backend))
+    generate(_cfg(tmp_path / "b", backend=backend, workers=2))
+    a, b = _arrays(tmp_path / "a"), _arrays(tmp_path / "b")
+    assert len(a) == 6 and all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    c = _arrays(generate(_cfg(tmp_path / "c", backend=backend, seed=4)).out)
+    assert not np.array_equal(a[0], c[0])
+
+
+def test_resume_completes_missing_shards_only(tmp_path: Path) -> None:
+    out = tmp_path / "d"
+    generate(_cfg(out))
+    full = _arrays(out)
+    victim = list_shards(out)[1]
+    kept = {p.name: p.stat().st_mtime_ns for p in list_shards(out) if p != victim}
+    victim.unlink()
+    result = generate(_cfg(out))
+    assert result.shards_written == [victim.name] and result.shards_skipped == 2
+    assert {p.name: p.stat().st_mtime_ns for p in list_shards(out) if p.name != victim.name} == kept
+    assert all(np.array_equal(x, y) for x, y in zip(full, _arrays(out), strict=True))
+    assert read_manifest(out)["episodes"] == 6
+
+
+def test_slices_together_make_the_whole_dataset(tmp_path: Path) -> None:
+    whole = _arrays(generate(_cfg(tmp_path / "whole")).out)
+    for i in range(3):
+        generate(_cfg(tmp_path / "sliced", shard=f"{i}/3"))
+    assert [p.name for p in list_shards(tmp_path / "sliced")] == [
+        "shard-00000.h5", "shard-00001.h5", "shard-00002.h5"]
+    assert all(np.array_equal(x, y) for x, y in
+               zip(whole, _arrays(tmp_path / "sliced"), strict=True))
+    assert read_manifest(tmp_path / "sliced")["episodes"] == 6
+
+
+def test_kill_during_generation_then_resume(tmp_path: Path) -> None:
+    out = tmp_path / "k"
+    cmd = [sys.executable, "-m", "more.tools.cli", "sim", "generate", "--regime", "rigid_np",
+           "--episodes", "40", "--out", str(out), "--seed", "3", "--shard-size", "2",
+           "--frames", "20", "--object-points", "64", "--tool-points", "16", "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list_shards(out) if out.exists() else []) < 2:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = len(list_shards(out))
+    assert 2 <= done < 20, done
+    for p in list_shards(out):  # every shard under a real name is complete
+        assert len(read_shard(p)) == 2
+    assert subprocess.run(cmd, capture_output=True).returncode == 0
+    assert len(list_shards(out)) == 20
+    assert not [p for p in out.iterdir() if ".tmp-" in p.name]
+    assert read_manifest(out)["episodes"] == 40
+
+
+def test_bad_input_is_refused_and_nothing_is_overwritten(tmp_path: Path,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "e"
+    generate(_cfg(out, episodes=2))
+    before = {p.name: p.read_bytes() for p in list_shards(out)}
+    base = ["sim", "generate", "--out", str(out), "--episodes", "2"]
+    cases = [
+        (["--regime", "deform_np"], "different dataset"),
+        (["--regime", "rigid_np", "--seed", "9"], "different dataset"),
+        (["--regime", "soft"], "unknown regime"),
+        (["--regime", "rigid_np", "--episodes", "-1"], "must be positive"),
+        (["--regime", "deform_p", "--backend", "sapien"], "use --backend pybullet"),
+        (["--regime", "rigid_np", "--shard", "3/2"], "--shard"),
+        (["--regime", "rigid_np", "--split", "holdout"], "unknown split"),
+    ]
+    for extra, message in cases:
+        assert main(base + extra) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err
+    assert {p.name: p.read_bytes() for p in list_shards(out)} == before
+    stranger = tmp_path / "f"
+    stranger.mkdir()
+    (stranger / "notes.txt").write_text("mine")
+    with pytest.raises(MoreError, match="not empty"):
+        generate(_cfg(stranger))
+    assert (stranger / "notes.txt").read_text() == "mine"

@@ -1,0 +1,78 @@
+"""The two backends behind one Scene: the same rigid push in pybullet and SAPIEN."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from more.core.errors import MoreError
+from more.sim import assets as A
+from more.sim.scene import BACKENDS, SoftParams, make_scene, pose_to_pos_quat
+
+PUSH_SPEED_MPS = 0.1
+PUSH_S = 1.0
+# Stated tolerance between the engines: PhysX and Bullet solve friction and
+# contact differently, so the same push ends within 1 cm and 5 degrees.
+AGREE_POSITION_M = 0.01
+AGREE_YAW_DEG = 5.0
+
+
+def _push_box(backend: str) -> np.ndarray:
+    """Push prim_cube along +x with the flat pusher for 10 cm; return its final pose."""
+    box = A.load_rigid("rigid/prim_cube")
+    tool = A.load_tool("tool/flat_pusher")
+    dt = 1.0 / 240.0
+    scene = make_scene(backend, dt)
+    try:
+        scene.add_table(0.5)
+        T = np.eye(4)
+        T[:3, 3] = [0.45, 0.0, box.half_height + 0.001]
+        h = scene.add_rigid(box, T, 0.2, 0.5)
+        for _ in range(60):
+            scene.step()
+        x0 = 0.45 - box.size / 2 - tool.contact_offset - 0.01
+        z = tool.parts[0].size[2] + 0.004
+        part = tool.parts[0]
+        Tt = np.eye(4)
+        Tt[:3, 3] = [x0, 0.0, z]
+        k = scene.add_kinematic(part, Tt, 0.5)
+        quat = pose_to_pos_quat(Tt)[1]
+        for i in range(round(PUSH_S / dt)):
+            x = x0 + PUSH_SPEED_MPS * (i + 1) * dt
+            scene.drive_kinematic(k, [x, 0.0, z], quat, [PUSH_SPEED_MPS, 0.0, 0.0], [0.0] * 3)
+            scene.step()
+        for _ in range(60):  # tool stops, box comes to rest
+            scene.step()
+        return scene.rigid_pose(h)
+    finally:
+        scene.close()
+
+
+def test_same_push_in_both_backends_moves_along_push_and_agrees() -> None:
+    assert set(BACKENDS) >= {"pybullet", "sapien"}
+    final = {b: _push_box(b) for b in ("pybullet", "sapien")}
+    for backend, T in final.items():
+        moved = T[:3, 3] - np.array([0.45, 0.0, T[2, 3]])
+        # 10 cm of tool travel, 1 cm of gap: the box moves ~9 cm along +x, not sideways.
+        assert 0.07 < moved[0] < 0.10, (backend, moved)
+        assert abs(moved[1]) < 0.01, (backend, moved)
+    a, b = final["pybullet"], final["sapien"]
+    assert np.linalg.norm(a[:3, 3] - b[:3, 3]) < AGREE_POSITION_M
+    rel = Rotation.from_matrix(a[:3, :3].T @ b[:3, :3]).magnitude()
+    assert np.degrees(rel) < AGREE_YAW_DEG
+
+
+def test_sapien_refuses_deformables() -> None:
+    scene = make_scene("sapien", 1 / 240)
+    try:
+        with pytest.raises(MoreError, match="no deformable"):
+            scene.add_soft(A.load_deform("deform/sphere"), np.eye(4),
+                           SoftParams(5e4, 0.3, 0.01, 0.1, 0.5))
+    finally:
+        scene.close()
+
+
+def test_unknown_backend_is_refused() -> None:
+    with pytest.raises(MoreError, match="unknown backend"):
+        make_scene("mujoco", 0.01)
