@@ -11,8 +11,13 @@ Ids are plain strings that never change between releases:
 
 Geometry is normalised on load: every object is scaled so that its largest
 bounding-box side is a size drawn once per id (stable, from the id's hash) in
-:data:`RIGID_SIZE_RANGE_M` / :data:`DEFORM_SIZE_RANGE_M`, and re-centred so its
-body frame sits at the centre of mass with axes parallel to the mesh's.
+:data:`RIGID_SIZE_RANGE_M` / :data:`DEFORM_SIZE_RANGE_M`. A rigid object's body
+frame sits at its convex hull's centre of mass (what both engines simulate); a
+deformable's rest mesh is centred on its bounding-box centre.
+
+Rigid objects collide as their convex hull while their points are sampled on the
+true surface, so concave ones (mug, concave box, torus) rest and get pushed as
+their hull would.
 
 The held-out split (:func:`split_of`) is a property of the library, not of a
 dataset: the trainer and the evaluation read it to report generalisation to
@@ -25,9 +30,11 @@ by the id and the processing version, so a crash never leaves a bad cache entry.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import os
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -40,7 +47,8 @@ from more.core.geometry import fps_np
 from more.core.io import atomic_path
 
 RIGID_SIZE_RANGE_M = (0.06, 0.15)
-"""Largest bounding-box side of a rigid object, metres (the issue asks for 5–20 cm)."""
+"""Largest bounding-box side of a rigid object, metres (inside the 5–20 cm the library
+promises, and small enough for the tools to push)."""
 DEFORM_SIZE_RANGE_M = (0.06, 0.10)
 """Largest side of a deformable object, metres; small keeps FEM stable and fast."""
 DEFORM_TARGET_FACES = (300, 200, 140, 100)
@@ -338,7 +346,9 @@ def _closed_coarse_surface(
     return mesh
 
 
-def _tetrahedralise(mesh: trimesh.Trimesh, size: float, asset_id: str) -> tuple[np.ndarray, np.ndarray]:
+def _tetrahedralise(
+    mesh: trimesh.Trimesh, size: float, asset_id: str
+) -> tuple[np.ndarray, np.ndarray]:
     """Tetrahedralise with tetgen, coarsening until the node count fits the FEM budget."""
     import tetgen
 
@@ -348,7 +358,11 @@ def _tetrahedralise(mesh: trimesh.Trimesh, size: float, asset_id: str) -> tuple[
             surface = _closed_coarse_surface(mesh, size, target, voxelise)
             try:
                 tg = tetgen.TetGen(np.asarray(surface.vertices), np.asarray(surface.faces))
-                nodes, tets = tg.tetrahedralize(order=1, quality=True, minratio=1.5, mindihedral=12)[:2]
+                # tetgen drops _skipped.* debug files into the working directory.
+                with tempfile.TemporaryDirectory() as scratch, contextlib.chdir(scratch):
+                    nodes, tets = tg.tetrahedralize(
+                        order=1, quality=True, minratio=1.5, mindihedral=12
+                    )[:2]
             except Exception as exc:  # tetgen raises bare RuntimeErrors on bad input
                 last_error = f"tetgen failed ({exc})"
                 continue
@@ -386,8 +400,13 @@ def boundary_faces(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
 
 def write_vtk_tets(path: Path, nodes: np.ndarray, tets: np.ndarray) -> None:
     """Write a legacy ASCII VTK unstructured grid of tetrahedra (cell type 10)."""
-    lines = ["# vtk DataFile Version 2.0", "more-wm tetrahedral mesh", "ASCII",
-             "DATASET UNSTRUCTURED_GRID", f"POINTS {len(nodes)} double"]
+    lines = [
+        "# vtk DataFile Version 2.0",
+        "more-wm tetrahedral mesh",
+        "ASCII",
+        "DATASET UNSTRUCTURED_GRID",
+        f"POINTS {len(nodes)} double",
+    ]
     lines += [f"{x:.9g} {y:.9g} {z:.9g}" for x, y, z in nodes]
     lines.append(f"CELLS {len(tets)} {5 * len(tets)}")
     lines += [f"4 {a} {b} {c} {d}" for a, b, c, d in tets]
@@ -453,8 +472,9 @@ def sample_surface_fps(
     """Dense uniform samples, then farthest point sampling down to ``n`` (even coverage)."""
     dense = sample_surface(vertices, faces, n * DENSE_SAMPLES_PER_POINT, rng)
     idx = fps_np(dense.points.astype(np.float32), n)
-    return SurfaceSamples(dense.points[idx], dense.normals[idx], dense.face_index[idx],
-                          dense.bary[idx])
+    return SurfaceSamples(
+        dense.points[idx], dense.normals[idx], dense.face_index[idx], dense.bary[idx]
+    )
 
 
 @functools.lru_cache(maxsize=512)
@@ -492,7 +512,10 @@ class ToolPart:
     shape: Literal["box", "cylinder"]
     size: tuple[float, float, float]
     T_tool_part: tuple[tuple[float, ...], ...] = (
-        (1.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0), (0.0, 0.0, 0.0, 1.0),
+        (1.0, 0.0, 0.0, 0.0),
+        (0.0, 1.0, 0.0, 0.0),
+        (0.0, 0.0, 1.0, 0.0),
+        (0.0, 0.0, 0.0, 1.0),
     )
     finger: int = 0
 
@@ -500,8 +523,9 @@ class ToolPart:
         if self.shape == "box":
             m = trimesh.creation.box(2.0 * np.asarray(self.size))
         else:
-            m = trimesh.creation.cylinder(radius=self.size[0], height=2.0 * self.size[1],
-                                          sections=24)
+            m = trimesh.creation.cylinder(
+                radius=self.size[0], height=2.0 * self.size[1], sections=24
+            )
         m.apply_transform(np.asarray(self.T_tool_part))
         return m
 
@@ -546,23 +570,54 @@ FINGER_HALF = (0.008, 0.006, 0.025)
 TOOLS: dict[str, ToolAsset] = {
     t.id: t
     for t in (
-        ToolAsset("tool/flat_pusher", "pushing", (ToolPart("box", (0.006, 0.035, 0.02)),),
-                  "flat plate pusher, face along +x", 0.006),
-        ToolAsset("tool/cylinder_pusher", "pushing", (ToolPart("cylinder", (0.01, 0.025, 0.0)),),
-                  "vertical round pusher", 0.01),
-        ToolAsset("tool/two_finger_gripper", "holding",
-                  (ToolPart("box", FINGER_HALF, finger=+1), ToolPart("box", FINGER_HALF, finger=-1)),
-                  "parallel two-finger gripper, fingers close along y"),
-        ToolAsset("tool/spatula", "lifting", (ToolPart("box", (0.04, 0.03, 0.002)),),
-                  "thin horizontal blade, edge along +x", 0.04),
-        ToolAsset("tool/plate", "flattening", (ToolPart("box", (0.05, 0.05, 0.005)),),
-                  "flat square plate, presses down along -z", 0.005),
-        ToolAsset("tool/roller", "flattening",
-                  (ToolPart("cylinder", (0.015, 0.05, 0.0), _rot_x(np.pi / 2)),),
-                  "horizontal roller, axis along y", 0.015),
-        ToolAsset("tool/blade_pusher", "pushing",
-                  (ToolPart("box", (0.003, 0.05, 0.015), _rot_y(0.0)),),
-                  "thin wide blade pusher, face along +x", 0.003),
+        ToolAsset(
+            "tool/flat_pusher",
+            "pushing",
+            (ToolPart("box", (0.006, 0.035, 0.02)),),
+            "flat plate pusher, face along +x",
+            0.006,
+        ),
+        ToolAsset(
+            "tool/cylinder_pusher",
+            "pushing",
+            (ToolPart("cylinder", (0.01, 0.025, 0.0)),),
+            "vertical round pusher",
+            0.01,
+        ),
+        ToolAsset(
+            "tool/two_finger_gripper",
+            "holding",
+            (ToolPart("box", FINGER_HALF, finger=+1), ToolPart("box", FINGER_HALF, finger=-1)),
+            "parallel two-finger gripper, fingers close along y",
+        ),
+        ToolAsset(
+            "tool/spatula",
+            "lifting",
+            (ToolPart("box", (0.04, 0.03, 0.002)),),
+            "thin horizontal blade, edge along +x",
+            0.04,
+        ),
+        ToolAsset(
+            "tool/plate",
+            "flattening",
+            (ToolPart("box", (0.05, 0.05, 0.005)),),
+            "flat square plate, presses down along -z",
+            0.005,
+        ),
+        ToolAsset(
+            "tool/roller",
+            "flattening",
+            (ToolPart("cylinder", (0.015, 0.05, 0.0), _rot_x(np.pi / 2)),),
+            "horizontal roller, axis along y",
+            0.015,
+        ),
+        ToolAsset(
+            "tool/blade_pusher",
+            "pushing",
+            (ToolPart("box", (0.003, 0.05, 0.015), _rot_y(0.0)),),
+            "thin wide blade pusher, face along +x",
+            0.003,
+        ),
     )
 }
 TOOL_IDS: tuple[str, ...] = tuple(TOOLS)

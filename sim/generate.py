@@ -58,6 +58,8 @@ SOFT_PHYSICS_DT = 1.0 / 240.0
 SETTLE_S = 0.4
 MAX_SETTLE_S = 1.2
 SETTLED_SPEED_MPS = 0.02
+TOOL_FRICTION = 0.8
+"""Friction of every tool surface (recorded in each episode's params)."""
 PARK_HEIGHT_M = 1.0
 """Tools wait this high above the table while the object settles."""
 MAX_ATTEMPTS = 3
@@ -115,14 +117,20 @@ class GenerateConfig:
         if self.regime not in REGIMES:
             raise MoreError(f"unknown regime {self.regime!r}; choose one of {', '.join(REGIMES)}")
         if self.backend not in BACKENDS:
-            raise MoreError(f"unknown backend {self.backend!r}; choose one of {', '.join(BACKENDS)}")
+            raise MoreError(
+                f"unknown backend {self.backend!r}; choose one of {', '.join(BACKENDS)}"
+            )
         if self.regime != "rigid_np" and self.backend == "sapien":
             raise MoreError(f"regime {self.regime} needs deformable bodies: use --backend pybullet")
         for name in ("episodes", "workers", "shard_size", "object_points", "tool_points"):
             if getattr(self, name) < 1:
-                raise MoreError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
+                raise MoreError(
+                    f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}"
+                )
         if self.frames < 20:
-            raise MoreError(f"--frames must be >= 20 (8 history + 3 predicted + rollout), got {self.frames}")
+            raise MoreError(
+                f"--frames must be >= 20 (8 history + 3 predicted + rollout), got {self.frames}"
+            )
         if not self.control_hz > 0:
             raise MoreError(f"--control-hz must be positive, got {self.control_hz}")
         if self.split not in ("all", "train", "val", "test"):
@@ -132,8 +140,18 @@ class GenerateConfig:
     @property
     def dataset_config(self) -> dict[str, object]:
         """What identifies the dataset: two runs into one folder must agree on all of it."""
-        keep = ("regime", "episodes", "seed", "backend", "shard_size", "frames",
-                "object_points", "tool_points", "control_hz", "split")
+        keep = (
+            "regime",
+            "episodes",
+            "seed",
+            "backend",
+            "shard_size",
+            "frames",
+            "object_points",
+            "tool_points",
+            "control_hz",
+            "split",
+        )
         d = {k: v for k, v in asdict(self).items() if k in keep}
         d["generator_version"] = GENERATOR_VERSION
         d["format_version"] = FORMAT_VERSION
@@ -193,8 +211,16 @@ class EpisodeSpec:
 
     @classmethod
     def from_config(cls, cfg: GenerateConfig) -> EpisodeSpec:
-        return cls(cfg.regime, cfg.backend, cfg.seed, cfg.frames, cfg.object_points,
-                   cfg.tool_points, cfg.control_hz, cfg.split)
+        return cls(
+            cfg.regime,
+            cfg.backend,
+            cfg.seed,
+            cfg.frames,
+            cfg.object_points,
+            cfg.tool_points,
+            cfg.control_hz,
+            cfg.split,
+        )
 
 
 @dataclass
@@ -211,13 +237,16 @@ class _Body:
     info: dict[str, object] = field(default_factory=dict)
 
 
-def episode_rng(seed: int, regime: str, index: int, attempt: int) -> tuple[np.random.Generator, int]:
+def episode_rng(
+    seed: int, regime: str, index: int, attempt: int
+) -> tuple[np.random.Generator, int]:
     ss = np.random.SeedSequence([seed, REGIME_CODE[regime], index, attempt])
     return np.random.default_rng(ss), int(ss.generate_state(1, dtype=np.uint32)[0])
 
 
-def simulate_episode(spec: EpisodeSpec, index: int, attempt: int = 0,
-                     timer: StepTimer | None = None) -> Episode | Discard:
+def simulate_episode(
+    spec: EpisodeSpec, index: int, attempt: int = 0, timer: StepTimer | None = None
+) -> Episode | Discard:
     """Simulate episode ``index`` of a dataset (see the module docstring)."""
     rng, episode_seed = episode_rng(spec.seed, spec.regime, index, attempt)
     family = "rigid" if spec.regime == "rigid_np" else "deform"
@@ -225,6 +254,7 @@ def simulate_episode(spec: EpisodeSpec, index: int, attempt: int = 0,
     action = str(rng.choice(I.ACTIONS_BY_REGIME[spec.regime]))
     tool = A.load_tool(str(rng.choice(I.TOOLS_BY_ACTION[(spec.regime, action)])))
     params = I.sample_physics(spec.regime, rng)
+    params["tool_friction"] = TOOL_FRICTION
     x, y, yaw = I.sample_placement(rng)
     perm = rng.permutation(spec.object_points)  # per-episode order of the shared point set
 
@@ -245,8 +275,10 @@ def simulate_episode(spec: EpisodeSpec, index: int, attempt: int = 0,
         body = _add_object(scene, object_id, params, x, y, yaw, perm, spec.object_points)
         parked = np.eye(4)
         parked[:3, 3] = [x, y, PARK_HEIGHT_M]
-        parts = [scene.add_kinematic(p, T, 0.8) for p, T in
-                 zip(tool.parts, tool.part_poses(parked, 0.05), strict=True)]
+        parts = [
+            scene.add_kinematic(p, T, TOOL_FRICTION)
+            for p, T in zip(tool.parts, tool.part_poses(parked, 0.05), strict=True)
+        ]
 
         settle_steps = 0
         while True:  # let the object come to rest before anything touches it
@@ -256,7 +288,9 @@ def simulate_episode(spec: EpisodeSpec, index: int, attempt: int = 0,
             pts = _points(scene, body)
             if not np.isfinite(pts).all():
                 return Discard(index, attempt, "non_finite", object_id)
-            moving = body.rigid and np.linalg.norm(scene.rigid_velocity(body.handle)) > SETTLED_SPEED_MPS
+            moving = (
+                body.rigid and np.linalg.norm(scene.rigid_velocity(body.handle)) > SETTLED_SPEED_MPS
+            )
             if not moving or settle_steps * dt_phys >= MAX_SETTLE_S:
                 break
 
@@ -264,8 +298,9 @@ def simulate_episode(spec: EpisodeSpec, index: int, attempt: int = 0,
         if action == "grasp":
             plan = I.plan_grasp(tool, points0, spec.frames, rng)
         else:
-            plan = I.plan_push(tool, points0, _surface(scene, body), spec.frames, rng,
-                               reach=(action == "reach"))
+            plan = I.plan_push(
+                tool, points0, _surface(scene, body), spec.frames, rng, reach=(action == "reach")
+            )
 
         tool_local, owner = A.tool_samples(tool.id, spec.tool_points)
         obj = np.empty((spec.frames, spec.object_points, 3))
@@ -276,9 +311,19 @@ def simulate_episode(spec: EpisodeSpec, index: int, attempt: int = 0,
         part_T0 = tool.part_poses(plan.tool_poses[0], float(plan.widths[0]))
         quats = [pose_to_pos_quat(T)[1] for T in part_T0]
         sub_pos = _substep_positions(tool, plan, substeps)  # (frames-1, substeps, parts, 3)
-        sub_vel = np.diff(np.concatenate([sub_pos[:1, :1] * 0 + np.stack(
-            [T[:3, 3] for T in part_T0])[None, None], sub_pos.reshape(1, -1, len(parts), 3)],
-            axis=1), axis=1).reshape(sub_pos.shape) / dt_phys
+        sub_vel = (
+            np.diff(
+                np.concatenate(
+                    [
+                        sub_pos[:1, :1] * 0 + np.stack([T[:3, 3] for T in part_T0])[None, None],
+                        sub_pos.reshape(1, -1, len(parts), 3),
+                    ],
+                    axis=1,
+                ),
+                axis=1,
+            ).reshape(sub_pos.shape)
+            / dt_phys
+        )
         zero = [0.0, 0.0, 0.0]
         for h, T, q in zip(parts, part_T0, quats, strict=True):
             scene.drive_kinematic(h, T[:3, 3].tolist(), q, zero, zero, teleport=True)
@@ -288,8 +333,9 @@ def simulate_episode(spec: EpisodeSpec, index: int, attempt: int = 0,
         for k in range(1, spec.frames):
             for s in range(substeps):
                 for i, h in enumerate(parts):
-                    scene.drive_kinematic(h, pos_list[k - 1][s][i], quats[i],
-                                          vel_list[k - 1][s][i], zero)
+                    scene.drive_kinematic(
+                        h, pos_list[k - 1][s][i], quats[i], vel_list[k - 1][s][i], zero
+                    )
                 step(scene)
             obj[k] = _points(scene, body)
             part_T = tool.part_poses(plan.tool_poses[k], float(plan.widths[k]))
@@ -310,21 +356,45 @@ def simulate_episode(spec: EpisodeSpec, index: int, attempt: int = 0,
     timer.episodes += 1
 
     info: dict[str, object] = {
-        "episode_index": index, "attempt": attempt, "dataset_seed": spec.seed,
-        "object_split": A.split_of(object_id), "placement": [x, y, yaw],
-        "control_hz": spec.control_hz, "physics_dt": dt_phys, "settle_steps": settle_steps,
-        "gripper_width": plan.widths.tolist(), **body.info, **plan.info,
+        "episode_index": index,
+        "attempt": attempt,
+        "dataset_seed": spec.seed,
+        "object_split": A.split_of(object_id),
+        "placement": [x, y, yaw],
+        "control_hz": spec.control_hz,
+        "physics_dt": dt_phys,
+        "settle_steps": settle_steps,
+        "gripper_width": plan.widths.tolist(),
+        **body.info,
+        **plan.info,
     }
     return Episode(
-        object_points=obj.astype(np.float32), tool_points=tl.astype(np.float32),
-        regime=spec.regime, action_kind=action, object_id=object_id, tool_id=tool.id,
-        params=params, seed=episode_seed, simulator=spec.backend, simulator_version=version,
-        dt=dt_ctrl, tool_poses=plan.tool_poses.astype(np.float32), info=info,
+        object_points=obj.astype(np.float32),
+        tool_points=tl.astype(np.float32),
+        regime=spec.regime,
+        action_kind=action,
+        object_id=object_id,
+        tool_id=tool.id,
+        params=params,
+        seed=episode_seed,
+        simulator=spec.backend,
+        simulator_version=version,
+        dt=dt_ctrl,
+        tool_poses=plan.tool_poses.astype(np.float32),
+        info=info,
     )
 
 
-def _add_object(scene: Scene, object_id: str, params: dict[str, float], x: float, y: float,
-                yaw: float, perm: np.ndarray, n: int) -> _Body:
+def _add_object(
+    scene: Scene,
+    object_id: str,
+    params: dict[str, float],
+    x: float,
+    y: float,
+    yaw: float,
+    perm: np.ndarray,
+    n: int,
+) -> _Body:
     samples = A.canonical_samples(object_id, n)
     T = np.eye(4)
     T[:3, :3] = Rotation.from_euler("z", yaw).as_matrix()
@@ -332,18 +402,37 @@ def _add_object(scene: Scene, object_id: str, params: dict[str, float], x: float
         asset = A.load_rigid(object_id)
         T[:3, 3] = [x, y, asset.half_height + 0.002]
         handle = scene.add_rigid(asset, T, params["mass"], params["friction"])
-        return _Body(handle, True, samples.points[perm], np.empty((0, 3), np.int64),
-                     np.empty((0, 3)), np.asarray(asset.surface.faces),
-                     np.asarray(asset.surface.vertices), {"object_size": asset.size})
+        return _Body(
+            handle,
+            True,
+            samples.points[perm],
+            np.empty((0, 3), np.int64),
+            np.empty((0, 3)),
+            np.asarray(asset.surface.faces),
+            np.asarray(asset.surface.vertices),
+            {"object_size": asset.size},
+        )
     deform = A.load_deform(object_id)
     T[:3, 3] = [x, y, -deform.nodes[:, 2].min() + 0.002]
-    soft = SoftParams(params["youngs_modulus"], params["poisson_ratio"], params["damping"],
-                      params["mass"], params["friction"])
+    soft = SoftParams(
+        params["youngs_modulus"],
+        params["poisson_ratio"],
+        params["damping"],
+        params["mass"],
+        params["friction"],
+    )
     handle = scene.add_soft(deform, T, soft)
     faces = deform.surface_faces[samples.face_index[perm]]
-    return _Body(handle, False, np.empty((0, 3)), faces, samples.bary[perm],
-                 deform.surface_faces, deform.nodes,
-                 {"object_size": deform.size, "fem_nodes": len(deform.nodes)})
+    return _Body(
+        handle,
+        False,
+        np.empty((0, 3)),
+        faces,
+        samples.bary[perm],
+        deform.surface_faces,
+        deform.nodes,
+        {"object_size": deform.size, "fem_nodes": len(deform.nodes)},
+    )
 
 
 def _points(scene: Scene, body: _Body) -> np.ndarray:
@@ -363,8 +452,9 @@ def _surface(scene: Scene, body: _Body) -> tuple[np.ndarray, np.ndarray]:
     return scene.soft_nodes(body.handle), body.surface_faces
 
 
-def _anchor_pinched_nodes(scene: Scene, body: _Body, tool: A.ToolAsset, parts: list[int],
-                          part_T: list[np.ndarray]) -> None:
+def _anchor_pinched_nodes(
+    scene: Scene, body: _Body, tool: A.ToolAsset, parts: list[int], part_T: list[np.ndarray]
+) -> None:
     """Once the fingers have closed, attach the nodes they pinch to them.
 
     pybullet's FEM contact alone lets a squeezed body squirt out between two
@@ -405,8 +495,9 @@ def _substep_positions(tool: A.ToolAsset, plan: I.Plan, substeps: int) -> np.nda
     return np.stack(out, axis=2)
 
 
-def _instability(now: np.ndarray, before: np.ndarray, first: np.ndarray, extent0: float,
-                 dt: float) -> str:
+def _instability(
+    now: np.ndarray, before: np.ndarray, first: np.ndarray, extent0: float, dt: float
+) -> str:
     if not np.isfinite(now).all():
         return "non_finite"
     if np.linalg.norm(now - before, axis=1).max() / dt > MAX_POINT_SPEED_MPS:
@@ -420,8 +511,9 @@ def _instability(now: np.ndarray, before: np.ndarray, first: np.ndarray, extent0
     return ""
 
 
-def simulate_with_retries(spec: EpisodeSpec, index: int,
-                          timer: StepTimer | None = None) -> tuple[Episode | None, list[Discard]]:
+def simulate_with_retries(
+    spec: EpisodeSpec, index: int, timer: StepTimer | None = None
+) -> tuple[Episode | None, list[Discard]]:
     """Try up to :data:`MAX_ATTEMPTS` seeds for episode ``index``."""
     discards: list[Discard] = []
     for attempt in range(MAX_ATTEMPTS):
@@ -457,11 +549,15 @@ def _check_folder(cfg: GenerateConfig) -> None:
         want = cfg.dataset_config
         diff = [f"{k}={old.get(k)!r} (asked {v!r})" for k, v in want.items() if old.get(k) != v]
         if diff:
-            raise MoreError(f"{cfg.out} holds a different dataset ({', '.join(diff)}); "
-                            "choose another --out, or repeat its settings to resume")
+            raise MoreError(
+                f"{cfg.out} holds a different dataset ({', '.join(diff)}); "
+                "choose another --out, or repeat its settings to resume"
+            )
     elif any(p for p in cfg.out.iterdir() if not p.name.startswith(".")):
-        raise MoreError(f"{cfg.out} is not empty and holds no manifest.json; "
-                        "refusing to write a dataset into it")
+        raise MoreError(
+            f"{cfg.out} is not empty and holds no manifest.json; "
+            "refusing to write a dataset into it"
+        )
 
 
 def _shard_task(args: tuple[EpisodeSpec, int]) -> tuple[int, Episode | None, list[Discard]]:
@@ -503,8 +599,11 @@ def generate(cfg: GenerateConfig) -> GenerateResult:
                 done = pending.pop(k)
                 eps = [done[j][0] for j in sorted(done) if done[j][0] is not None]
                 records = [asdict(d) for j in sorted(done) for d in done[j][1]]
-                write_shard(cfg.out / shard_name(k), [e for e in eps if e is not None],
-                            shard_info={"shard": k, "discarded": records, "config": config})
+                write_shard(
+                    cfg.out / shard_name(k),
+                    [e for e in eps if e is not None],
+                    shard_info={"shard": k, "discarded": records, "config": config},
+                )
                 rebuild_manifest(cfg.out, config)
                 written.append(shard_name(k))
                 n_eps += len(eps)
@@ -512,12 +611,14 @@ def generate(cfg: GenerateConfig) -> GenerateResult:
     finally:
         bar.close()
     rebuild_manifest(cfg.out, config)
-    return GenerateResult(cfg.out, written, len(mine) - len(todo), n_eps, discarded,
-                          time.perf_counter() - t_start)
+    return GenerateResult(
+        cfg.out, written, len(mine) - len(todo), n_eps, discarded, time.perf_counter() - t_start
+    )
 
 
-def _run_tasks(tasks: list[tuple[EpisodeSpec, int]],
-               workers: int) -> Iterator[tuple[int, Episode | None, list[Discard]]]:
+def _run_tasks(
+    tasks: list[tuple[EpisodeSpec, int]], workers: int
+) -> Iterator[tuple[int, Episode | None, list[Discard]]]:
     if workers == 1 or len(tasks) <= 1:
         for t in tasks:
             yield _shard_task(t)

@@ -61,11 +61,21 @@ ACTIONS_BY_REGIME: dict[str, tuple[str, ...]] = {
     "deform_p": ("grasp",),
 }
 TOOLS_BY_ACTION: dict[tuple[str, str], tuple[str, ...]] = {
-    ("rigid_np", "push"): ("tool/flat_pusher", "tool/cylinder_pusher", "tool/blade_pusher",
-                           "tool/spatula", "tool/roller"),
+    ("rigid_np", "push"): (
+        "tool/flat_pusher",
+        "tool/cylinder_pusher",
+        "tool/blade_pusher",
+        "tool/spatula",
+        "tool/roller",
+    ),
     ("rigid_np", "reach"): ("tool/flat_pusher", "tool/cylinder_pusher", "tool/blade_pusher"),
-    ("deform_np", "push"): ("tool/flat_pusher", "tool/cylinder_pusher", "tool/blade_pusher",
-                            "tool/plate", "tool/roller"),
+    ("deform_np", "push"): (
+        "tool/flat_pusher",
+        "tool/cylinder_pusher",
+        "tool/blade_pusher",
+        "tool/plate",
+        "tool/roller",
+    ),
     ("deform_np", "reach"): ("tool/flat_pusher", "tool/cylinder_pusher"),
     ("deform_p", "grasp"): ("tool/two_finger_gripper",),
 }
@@ -102,8 +112,11 @@ def sample_physics(regime: str, rng: np.random.Generator) -> dict[str, float]:
 
 def sample_placement(rng: np.random.Generator) -> tuple[float, float, float]:
     """(x, y, yaw) of the object on the table, in front of the robot base."""
-    return (float(rng.uniform(*OBJECT_RANGE_X)), float(rng.uniform(*OBJECT_RANGE_Y)),
-            float(rng.uniform(-np.pi, np.pi)))
+    return (
+        float(rng.uniform(*OBJECT_RANGE_X)),
+        float(rng.uniform(*OBJECT_RANGE_Y)),
+        float(rng.uniform(-np.pi, np.pi)),
+    )
 
 
 def _yaw_pose(yaw: float, pos: np.ndarray) -> np.ndarray:
@@ -122,8 +135,13 @@ def _part_half_height(tool: ToolAsset) -> float:
     return float(max(-lo, hi))
 
 
-def _penetrates(tool: ToolAsset, T_world_tool: np.ndarray, width: float,
-                points: np.ndarray, margin: float = 0.002) -> bool:
+def _penetrates(
+    tool: ToolAsset,
+    T_world_tool: np.ndarray,
+    width: float,
+    points: np.ndarray,
+    margin: float = 0.002,
+) -> bool:
     """True when any object point lies inside a tool part (inflated by ``margin``)."""
     for part, T in zip(tool.parts, tool.part_poses(T_world_tool, width), strict=True):
         local = (points - T[:3, 3]) @ T[:3, :3]
@@ -140,7 +158,9 @@ def _inside(part: ToolPart, local: np.ndarray, margin: float) -> np.ndarray:
 
 
 def _pick_contact(
-    surface: SurfaceSamples, rng: np.random.Generator, want: np.ndarray | None,
+    surface: SurfaceSamples,
+    rng: np.random.Generator,
+    want: np.ndarray | None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A contact point with a mostly horizontal outward normal (pushes act sideways).
 
@@ -191,8 +211,14 @@ def _segments(frames: int, fractions: list[float]) -> list[int]:
     return [int(c) for c in counts]
 
 
-def plan_push(tool: ToolAsset, points: np.ndarray, surface_mesh: tuple[np.ndarray, np.ndarray],
-              frames: int, rng: np.random.Generator, reach: bool = False) -> Plan:
+def plan_push(
+    tool: ToolAsset,
+    points: np.ndarray,
+    surface_mesh: tuple[np.ndarray, np.ndarray],
+    frames: int,
+    rng: np.random.Generator,
+    reach: bool = False,
+) -> Plan:
     """A push (or, with ``reach``, a pull from the object's far side).
 
     Args:
@@ -234,23 +260,33 @@ def plan_push(tool: ToolAsset, points: np.ndarray, surface_mesh: tuple[np.ndarra
         above = start.copy()
         above[2] = top + half_h + 0.02
         n_down, n_pull = _segments(moving, [0.25, 0.75])
-        path = np.concatenate([
-            above[None],
-            _linear_path(above, start, n_down + 1)[1:],
-            _linear_path(start, end, n_pull + 1)[1:],
-        ])
+        path = np.concatenate(
+            [
+                above[None],
+                _linear_path(above, start, n_down + 1)[1:],
+                _linear_path(start, end, n_pull + 1)[1:],
+            ]
+        )
     else:
         path = _linear_path(start, end, moving + 1)
     path = np.concatenate([path, np.repeat(path[-1:], hold, axis=0)])
     path = _with_noise(path, rng)
     path[:, 2] = np.maximum(path[:, 2], half_h + TOOL_CLEARANCE_M)
-    return Plan(_poses(R, path), np.zeros(frames),
-                {"direction": direction.tolist(), "contact": contact.tolist(),
-                 "distance": distance, "hold_frames": hold})
+    return Plan(
+        _poses(R, path),
+        np.zeros(frames),
+        {
+            "direction": direction.tolist(),
+            "contact": contact.tolist(),
+            "distance": distance,
+            "hold_frames": hold,
+        },
+    )
 
 
-def _plan_press(tool: ToolAsset, points: np.ndarray, frames: int, hold: int,
-                rng: np.random.Generator) -> Plan:
+def _plan_press(
+    tool: ToolAsset, points: np.ndarray, frames: int, hold: int, rng: np.random.Generator
+) -> Plan:
     """A flattening press straight down on the object's top."""
     centre = points.mean(axis=0)
     top = float(points[:, 2].max())
@@ -264,16 +300,22 @@ def _plan_press(tool: ToolAsset, points: np.ndarray, frames: int, hold: int,
     path = _linear_path(start, end, frames - hold)
     path = np.concatenate([path, np.repeat(path[-1:], hold, axis=0)])
     path = _with_noise(path, rng)
-    return Plan(_poses(Rotation.from_euler("z", yaw).as_matrix(), path), np.zeros(frames),
-                {"direction": [0.0, 0.0, -1.0], "contact": [xy[0], xy[1], top],
-                 "distance": depth, "hold_frames": hold})
+    return Plan(
+        _poses(Rotation.from_euler("z", yaw).as_matrix(), path),
+        np.zeros(frames),
+        {
+            "direction": [0.0, 0.0, -1.0],
+            "contact": [xy[0], xy[1], top],
+            "distance": depth,
+            "hold_frames": hold,
+        },
+    )
 
 
 GRASP_MOTIONS = ("lift", "lift_translate", "lift_squeeze")
 
 
-def plan_grasp(tool: ToolAsset, points: np.ndarray, frames: int,
-               rng: np.random.Generator) -> Plan:
+def plan_grasp(tool: ToolAsset, points: np.ndarray, frames: int, rng: np.random.Generator) -> Plan:
     """Close two fingers across the object, then lift (and translate or squeeze) it."""
     centre = points.mean(axis=0)
     yaw = float(rng.uniform(-np.pi, np.pi))
@@ -301,20 +343,35 @@ def plan_grasp(tool: ToolAsset, points: np.ndarray, frames: int,
     elif motion == "lift_translate":
         n_lift, n_side = _segments(n_move, [0.5, 0.5])
         theta = rng.uniform(-np.pi, np.pi)
-        side = lifted + float(rng.uniform(*TRANSLATE_M)) * np.array([np.cos(theta), np.sin(theta), 0])
-        path += [_linear_path(start, lifted, n_lift + 1)[1:], _linear_path(lifted, side, n_side + 1)[1:]]
+        side = lifted + float(rng.uniform(*TRANSLATE_M)) * np.array(
+            [np.cos(theta), np.sin(theta), 0]
+        )
+        path += [
+            _linear_path(start, lifted, n_lift + 1)[1:],
+            _linear_path(lifted, side, n_side + 1)[1:],
+        ]
         widths.append(np.full(n_move, closed_w))
     else:  # squeeze further while lifting
         path.append(_linear_path(start, lifted, n_move + 1)[1:])
         extra = float(rng.uniform(0.05, 0.15)) * half_w * 2.0
-        widths.append(np.linspace(closed_w, max(closed_w - extra, 2 * finger_y + 0.004),
-                                  n_move + 1)[1:])
+        widths.append(
+            np.linspace(closed_w, max(closed_w - extra, 2 * finger_y + 0.004), n_move + 1)[1:]
+        )
     pos = np.concatenate(path)
     w = np.concatenate(widths)
     pos = np.concatenate([pos, np.repeat(pos[-1:], hold, axis=0)])
     w = np.concatenate([w, np.repeat(w[-1:], hold)])
     pos = _with_noise(pos, rng)
     pos[:, 2] = np.maximum(pos[:, 2], FINGER_HALF[2] + TOOL_CLEARANCE_M)
-    return Plan(_poses(R, pos), w,
-                {"motion": motion, "lift": lift, "squeeze": squeeze, "hold_frames": hold,
-                 "close_frames": n_close, "direction": [0.0, 0.0, 1.0]})
+    return Plan(
+        _poses(R, pos),
+        w,
+        {
+            "motion": motion,
+            "lift": lift,
+            "squeeze": squeeze,
+            "hold_frames": hold,
+            "close_frames": n_close,
+            "direction": [0.0, 0.0, 1.0],
+        },
+    )

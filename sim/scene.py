@@ -7,9 +7,10 @@
 Frames and units: the world frame is the robot base, z up, the table top is the
 plane z = 0. Poses are 4x4 ``T_world_body`` float64 matrices in metres.
 
-Tools are *kinematic*: each tool part is a body whose pose the caller sets every
-physics step (with the matching velocity, so contacts see a moving body). Objects
-are dynamic. Backends register themselves in :data:`BACKENDS`, so generation code
+Tools are position-controlled: the caller sets each tool part's target pose every
+physics step. SAPIEN moves a kinematic actor to it; pybullet pins a 1 kg body to
+it with a stiff fixed constraint (the velocity arguments matter to pybullet only
+when teleporting). Objects are dynamic. Backends register themselves in :data:`BACKENDS`, so generation code
 selects one by name without an if/elif factory.
 """
 
@@ -17,13 +18,17 @@ from __future__ import annotations
 
 import abc
 import atexit
+import contextlib
 import functools
+import os
 import shutil
+import sys
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -94,8 +99,9 @@ class Scene(abc.ABC):
         """Add the static table slab with its top face at z = 0."""
 
     @abc.abstractmethod
-    def add_rigid(self, asset: RigidAsset, T_world_obj: np.ndarray, mass: float,
-                  friction: float) -> int:
+    def add_rigid(
+        self, asset: RigidAsset, T_world_obj: np.ndarray, mass: float, friction: float
+    ) -> int:
         """Add a dynamic rigid object (collision = its convex hull); returns a handle."""
 
     def add_soft(self, asset: DeformAsset, T_world_obj: np.ndarray, params: SoftParams) -> int:
@@ -107,8 +113,15 @@ class Scene(abc.ABC):
         """Add one kinematic tool part; returns a handle."""
 
     @abc.abstractmethod
-    def drive_kinematic(self, handle: int, pos: list[float], quat_xyzw: list[float],
-                        lin: list[float], ang: list[float], teleport: bool = False) -> None:
+    def drive_kinematic(
+        self,
+        handle: int,
+        pos: list[float],
+        quat_xyzw: list[float],
+        lin: list[float],
+        ang: list[float],
+        teleport: bool = False,
+    ) -> None:
         """Move a kinematic part to a pose with the velocity it moves at (world frame).
 
         Takes position and quaternion lists rather than a 4x4 matrix: this runs every
@@ -169,6 +182,21 @@ def make_scene(backend: str, dt: float) -> Scene:
 # --------------------------------------------------------------------------- pybullet
 
 
+@contextlib.contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    """Silence what pybullet's C code prints to fd 1 (mesh statistics, argv echo)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
 @functools.cache
 def _scratch_dir() -> Path:
     """A private folder for per-episode files, removed when the process exits."""
@@ -180,7 +208,7 @@ def _scratch_dir() -> Path:
 @register_backend("pybullet")
 class PybulletScene(Scene):
     supports_deformables = True
-    _idle_client: object | None = None
+    _idle_client: Any = None
 
     def __init__(self, dt: float) -> None:
         super().__init__(dt)
@@ -191,8 +219,10 @@ class PybulletScene(Scene):
         # One physics server per process, reset between scenes: connecting costs more
         # than a whole rigid episode's physics. A reset world is deterministic.
         if PybulletScene._idle_client is None:
-            PybulletScene._idle_client = bc.BulletClient(connection_mode=p.DIRECT)
-        self._c, PybulletScene._idle_client = PybulletScene._idle_client, None
+            with _quiet_stdout():
+                PybulletScene._idle_client = bc.BulletClient(connection_mode=p.DIRECT)
+        self._c: Any = PybulletScene._idle_client
+        PybulletScene._idle_client = None
         # A deformable world is needed for FEM bodies; it also simulates rigid bodies.
         self._c.resetSimulation(p.RESET_USE_DEFORMABLE_WORLD)
         self._c.setGravity(0.0, 0.0, -9.81)
@@ -207,19 +237,24 @@ class PybulletScene(Scene):
     def add_table(self, friction: float) -> None:
         c = self._c
         half = [TABLE_HALF_EXTENT_M, TABLE_HALF_EXTENT_M, TABLE_HALF_THICKNESS_M]
-        body = c.createMultiBody(0.0, c.createCollisionShape(self._p.GEOM_BOX, halfExtents=half),
-                                 basePosition=[0.0, 0.0, -TABLE_HALF_THICKNESS_M])
+        body = c.createMultiBody(
+            0.0,
+            c.createCollisionShape(self._p.GEOM_BOX, halfExtents=half),
+            basePosition=[0.0, 0.0, -TABLE_HALF_THICKNESS_M],
+        )
         c.changeDynamics(body, -1, lateralFriction=friction)
 
-    def add_rigid(self, asset: RigidAsset, T_world_obj: np.ndarray, mass: float,
-                  friction: float) -> int:
+    def add_rigid(
+        self, asset: RigidAsset, T_world_obj: np.ndarray, mass: float, friction: float
+    ) -> int:
         c = self._c
         # Vertices without indices: pybullet builds the convex hull, like SAPIEN does.
         shape = c.createCollisionShape(self._p.GEOM_MESH, vertices=asset.hull_vertices.tolist())
         pos, quat = pose_to_pos_quat(T_world_obj)
         body = c.createMultiBody(mass, shape, basePosition=pos, baseOrientation=quat)
-        c.changeDynamics(body, -1, lateralFriction=friction, spinningFriction=0.0,
-                         rollingFriction=0.0)
+        c.changeDynamics(
+            body, -1, lateralFriction=friction, spinningFriction=0.0, rollingFriction=0.0
+        )
         return int(body)
 
     def add_soft(self, asset: DeformAsset, T_world_obj: np.ndarray, params: SoftParams) -> int:
@@ -233,12 +268,21 @@ class PybulletScene(Scene):
         nodes = asset.nodes @ T_world_obj[:3, :3].T
         scratch = _scratch_dir() / f"{asset.id.replace('/', '__')}.vtk"
         write_vtk_tets(scratch, nodes, asset.tets)
-        body = self._c.loadSoftBody(
-            str(scratch), basePosition=T_world_obj[:3, 3].tolist(), scale=1.0,
-            mass=params.mass, useNeoHookean=1, NeoHookeanMu=mu, NeoHookeanLambda=lam,
-            NeoHookeanDamping=params.damping, collisionMargin=0.002, useSelfCollision=0,
-            frictionCoeff=params.friction, useFaceContact=1,
-        )
+        with _quiet_stdout():
+            body = self._c.loadSoftBody(
+                str(scratch),
+                basePosition=T_world_obj[:3, 3].tolist(),
+                scale=1.0,
+                mass=params.mass,
+                useNeoHookean=1,
+                NeoHookeanMu=mu,
+                NeoHookeanLambda=lam,
+                NeoHookeanDamping=params.damping,
+                collisionMargin=0.002,
+                useSelfCollision=0,
+                frictionCoeff=params.friction,
+                useFaceContact=1,
+            )
         if body < 0:
             raise MoreError(f"pybullet could not load the soft body {asset.vtk_path}")
         return int(body)
@@ -248,29 +292,37 @@ class PybulletScene(Scene):
         if part.shape == "box":
             shape = c.createCollisionShape(p.GEOM_BOX, halfExtents=list(part.size))
         else:
-            shape = c.createCollisionShape(p.GEOM_CYLINDER, radius=part.size[0],
-                                           height=2.0 * part.size[1])
+            shape = c.createCollisionShape(
+                p.GEOM_CYLINDER, radius=part.size[0], height=2.0 * part.size[1]
+            )
         pos, quat = pose_to_pos_quat(T_world_part)
         # A dynamic body pinned to its target by a stiff constraint. A mass-0 body
         # teleported every step over-pushes: measured, a 10 cm push moved a box
         # 11.6 cm in pybullet against 9.1 cm in SAPIEN and by geometry.
-        body = c.createMultiBody(KINEMATIC_MASS_KG, shape, basePosition=pos,
-                                 baseOrientation=quat)
-        c.changeDynamics(body, -1, lateralFriction=friction, linearDamping=0.0,
-                         angularDamping=0.0)
-        cid = c.createConstraint(body, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], pos,
-                                 childFrameOrientation=quat)
+        body = c.createMultiBody(KINEMATIC_MASS_KG, shape, basePosition=pos, baseOrientation=quat)
+        c.changeDynamics(body, -1, lateralFriction=friction, linearDamping=0.0, angularDamping=0.0)
+        cid = c.createConstraint(
+            body, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], pos, childFrameOrientation=quat
+        )
         c.changeConstraint(cid, pos, quat, maxForce=KINEMATIC_MAX_FORCE_N)
         self._constraints[int(body)] = cid
         return int(body)
 
-    def drive_kinematic(self, handle: int, pos: list[float], quat_xyzw: list[float],
-                        lin: list[float], ang: list[float], teleport: bool = False) -> None:
+    def drive_kinematic(
+        self,
+        handle: int,
+        pos: list[float],
+        quat_xyzw: list[float],
+        lin: list[float],
+        ang: list[float],
+        teleport: bool = False,
+    ) -> None:
         if teleport:
             self._c.resetBasePositionAndOrientation(handle, pos, quat_xyzw)
             self._c.resetBaseVelocity(handle, lin, ang)
-        self._c.changeConstraint(self._constraints[handle], pos, quat_xyzw,
-                                 maxForce=KINEMATIC_MAX_FORCE_N)
+        self._c.changeConstraint(
+            self._constraints[handle], pos, quat_xyzw, maxForce=KINEMATIC_MAX_FORCE_N
+        )
 
     def step(self) -> None:
         self._c.stepSimulation()
@@ -297,7 +349,7 @@ class PybulletScene(Scene):
                 PybulletScene._idle_client = self._c
             else:
                 self._c.disconnect()
-            self._c = None  # type: ignore[assignment]
+            self._c = None
 
 
 # --------------------------------------------------------------------------- SAPIEN
@@ -335,8 +387,9 @@ class SapienScene(Scene):
         x, y, z, w = quat
         return self._sapien.Pose(pos, [w, x, y, z])  # SAPIEN quaternions are wxyz
 
-    def add_rigid(self, asset: RigidAsset, T_world_obj: np.ndarray, mass: float,
-                  friction: float) -> int:
+    def add_rigid(
+        self, asset: RigidAsset, T_world_obj: np.ndarray, mass: float, friction: float
+    ) -> int:
         b = self._scene.create_actor_builder()
         b.add_convex_collision_from_file(str(asset.hull_path), material=self._material(friction))
         actor = b.build(name=asset.id)
@@ -356,7 +409,9 @@ class SapienScene(Scene):
             # SAPIEN cylinders lie along local x; ours stand along local z.
             b.add_cylinder_collision(
                 pose=self._sapien.Pose(q=[0.70710678, 0.0, 0.70710678, 0.0]),
-                radius=part.size[0], half_length=part.size[1], material=mat,
+                radius=part.size[0],
+                half_length=part.size[1],
+                material=mat,
             )
         actor = b.build_kinematic(name="tool")
         actor.set_pose(self._pose(T_world_part))
@@ -364,8 +419,15 @@ class SapienScene(Scene):
         self._bodies.append(body)
         return len(self._bodies) - 1
 
-    def drive_kinematic(self, handle: int, pos: list[float], quat_xyzw: list[float],
-                        lin: list[float], ang: list[float], teleport: bool = False) -> None:
+    def drive_kinematic(
+        self,
+        handle: int,
+        pos: list[float],
+        quat_xyzw: list[float],
+        lin: list[float],
+        ang: list[float],
+        teleport: bool = False,
+    ) -> None:
         body = self._bodies[handle]
         x, y, z, w = quat_xyzw
         pose = self._sapien.Pose(pos, [w, x, y, z])

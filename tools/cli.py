@@ -38,7 +38,8 @@ def _usage() -> str:
 
 def _resolve(target: str) -> Callable[[list[str]], int]:
     module, func = target.split(":")
-    return getattr(importlib.import_module(module), func)  # type: ignore[no-any-return]
+    command: Callable[[list[str]], int] = getattr(importlib.import_module(module), func)
+    return command
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -48,8 +49,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0 if args[:1] in (["-h"], ["--help"]) else 2
     key = (args[0], args[1])
     if key not in COMMANDS:
-        print(f"more: error: unknown command 'more {args[0]} {args[1]}'\n\n{_usage()}",
-              file=sys.stderr)
+        print(
+            f"more: error: unknown command 'more {args[0]} {args[1]}'\n\n{_usage()}",
+            file=sys.stderr,
+        )
         return 2
     func = _resolve(COMMANDS[key][0])
     try:

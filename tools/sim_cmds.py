@@ -1,7 +1,7 @@
 """``more sim generate``: a thin wrapper over :func:`more.sim.generate.generate`.
 
-    more sim generate --regime rigid_np --episodes 256 --out data/rigid --seed 0 --workers 2
-    more sim generate --regime deform_p --episodes 64 --out data/grasp --shard 3/8   # one slice
+more sim generate --regime rigid_np --episodes 256 --out data/rigid --seed 0 --workers 2
+more sim generate --regime deform_p --episodes 64 --out data/grasp --shard 3/8   # one slice
 """
 
 from __future__ import annotations

@@ -28,8 +28,11 @@ def test_split_is_stable_disjoint_and_covers_each_family() -> None:
     for family in ("rigid", "deform"):
         parts = {s: set(A.object_ids(family, s)) for s in ("train", "val", "test")}
         assert all(parts.values()), parts
-        assert not (parts["train"] & parts["val"] or parts["train"] & parts["test"]
-                    or parts["val"] & parts["test"])
+        assert not (
+            parts["train"] & parts["val"]
+            or parts["train"] & parts["test"]
+            or parts["val"] & parts["test"]
+        )
         assert set.union(*parts.values()) == set(A.object_ids(family))
     # The split depends on the id alone, not on the order ids are listed in.
     assert A.split_of("rigid/rand_123") == A._splits(tuple(reversed(A.RIGID_IDS)))["rigid/rand_123"]
@@ -69,9 +72,15 @@ def test_barycentric_samples_lie_on_the_surface_and_follow_deformation() -> None
     import open3d as o3d  # an independent point-to-mesh distance
 
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.geometry.TriangleMesh(
-        o3d.utility.Vector3dVector(d.nodes), o3d.utility.Vector3iVector(d.surface_faces))))
-    dist = scene.compute_distance(o3d.core.Tensor(s.points.astype(np.float32))).numpy()
+    scene.add_triangles(
+        o3d.t.geometry.TriangleMesh.from_legacy(
+            o3d.geometry.TriangleMesh(
+                o3d.utility.Vector3dVector(d.nodes), o3d.utility.Vector3iVector(d.surface_faces)
+            )
+        )
+    )
+    query = o3d.core.Tensor(s.points.astype(np.float32))  # type: ignore[call-overload]
+    dist = scene.compute_distance(query).numpy()
     assert dist.max() < 1e-6
     # Under an affine deformation of the nodes, barycentric points move exactly with it.
     M = np.array([[1.2, 0.1, 0.0], [0.0, 0.8, 0.0], [0.0, 0.2, 1.1]])

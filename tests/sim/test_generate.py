@@ -19,10 +19,19 @@ from more.tools.cli import main
 
 
 def _cfg(out: Path, **kw: object) -> GenerateConfig:
-    base: dict[str, object] = dict(regime="rigid_np", episodes=6, out=out, seed=3, shard_size=2,
-                                   frames=20, object_points=64, tool_points=16, progress=False)
+    base: dict[str, object] = dict(
+        regime="rigid_np",
+        episodes=6,
+        out=out,
+        seed=3,
+        shard_size=2,
+        frames=20,
+        object_points=64,
+        tool_points=16,
+        progress=False,
+    )
     base.update(kw)
-    return GenerateConfig(**base)  # type: ignore[arg-type]
+    return GenerateConfig(**base)
 
 
 def _arrays(folder: Path) -> list[np.ndarray]:
@@ -58,17 +67,42 @@ def test_slices_together_make_the_whole_dataset(tmp_path: Path) -> None:
     for i in range(3):
         generate(_cfg(tmp_path / "sliced", shard=f"{i}/3"))
     assert [p.name for p in list_shards(tmp_path / "sliced")] == [
-        "shard-00000.h5", "shard-00001.h5", "shard-00002.h5"]
-    assert all(np.array_equal(x, y) for x, y in
-               zip(whole, _arrays(tmp_path / "sliced"), strict=True))
+        "shard-00000.h5",
+        "shard-00001.h5",
+        "shard-00002.h5",
+    ]
+    assert all(
+        np.array_equal(x, y) for x, y in zip(whole, _arrays(tmp_path / "sliced"), strict=True)
+    )
     assert read_manifest(tmp_path / "sliced")["episodes"] == 6
 
 
 def test_kill_during_generation_then_resume(tmp_path: Path) -> None:
     out = tmp_path / "k"
-    cmd = [sys.executable, "-m", "more.tools.cli", "sim", "generate", "--regime", "rigid_np",
-           "--episodes", "40", "--out", str(out), "--seed", "3", "--shard-size", "2",
-           "--frames", "20", "--object-points", "64", "--tool-points", "16", "--no-progress"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "more.tools.cli",
+        "sim",
+        "generate",
+        "--regime",
+        "rigid_np",
+        "--episodes",
+        "40",
+        "--out",
+        str(out),
+        "--seed",
+        "3",
+        "--shard-size",
+        "2",
+        "--frames",
+        "20",
+        "--object-points",
+        "64",
+        "--tool-points",
+        "16",
+        "--no-progress",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline and len(list_shards(out) if out.exists() else []) < 2:
@@ -85,8 +119,9 @@ def test_kill_during_generation_then_resume(tmp_path: Path) -> None:
     assert read_manifest(out)["episodes"] == 40
 
 
-def test_bad_input_is_refused_and_nothing_is_overwritten(tmp_path: Path,
-                                                        capsys: pytest.CaptureFixture[str]) -> None:
+def test_bad_input_is_refused_and_nothing_is_overwritten(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / "e"
     generate(_cfg(out, episodes=2))
     before = {p.name: p.read_bytes() for p in list_shards(out)}

@@ -8,8 +8,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -26,16 +24,29 @@ PUSH_FORWARD_SHARE = 0.9
 LIFT_FOLLOW = 0.5
 
 
-def _episodes(tmp_path_factory: pytest.TempPathFactory, regime: str, n: int,
-              backend: str = "pybullet") -> list[Episode]:
+def _episodes(
+    tmp_path_factory: pytest.TempPathFactory, regime: str, n: int, backend: str = "pybullet"
+) -> list[Episode]:
     out = tmp_path_factory.mktemp(f"{regime}-{backend}")
-    generate(GenerateConfig(regime=regime, episodes=n, out=out, seed=11, backend=backend,
-                            workers=2, shard_size=8, progress=False))
+    generate(
+        GenerateConfig(
+            regime=regime,
+            episodes=n,
+            out=out,
+            seed=11,
+            backend=backend,
+            workers=2,
+            shard_size=8,
+            progress=False,
+        )
+    )
     return [e for p in list_shards(out) for e in read_shard(p)]
 
 
 @pytest.fixture(scope="module", params=["pybullet", "sapien"])
-def rigid(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> list[Episode]:
+def rigid(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> list[Episode]:
     return _episodes(tmp_path_factory, "rigid_np", 24, request.param)
 
 
@@ -64,7 +75,9 @@ def test_rigid_episodes_keep_pairwise_distances(rigid: list[Episode]) -> None:
         err = rigidity_error(pts[:1].expand_as(pts), pts)
         assert float(err.max()) < RIGIDITY_MAX_M, e.object_id
         # ... and they really moved: the check above is not passed by standing still.
-    moved = [np.linalg.norm(e.object_points[-1].mean(0) - e.object_points[0].mean(0)) for e in rigid]
+    moved = [
+        np.linalg.norm(e.object_points[-1].mean(0) - e.object_points[0].mean(0)) for e in rigid
+    ]
     assert np.median(moved) > 0.01
 
 
@@ -79,8 +92,11 @@ def test_episode_shapes_and_correspondence(rigid: list[Episode]) -> None:
     # Tool points ride on the recorded tool poses (the flat tools are single parts).
     for ep in rigid:
         if ep.tool_id in ("tool/flat_pusher", "tool/cylinder_pusher") and ep.tool_poses is not None:
-            rel = np.einsum("tij,tnj->tni", np.linalg.inv(ep.tool_poses[:, :3, :3]),
-                            ep.tool_points - ep.tool_poses[:, None, :3, 3])
+            rel = np.einsum(
+                "tij,tnj->tni",
+                np.linalg.inv(ep.tool_poses[:, :3, :3]),
+                ep.tool_points - ep.tool_poses[:, None, :3, 3],
+            )
             assert np.allclose(rel, rel[:1], atol=1e-5)
 
 

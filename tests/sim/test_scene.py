@@ -67,8 +67,9 @@ def test_sapien_refuses_deformables() -> None:
     scene = make_scene("sapien", 1 / 240)
     try:
         with pytest.raises(MoreError, match="no deformable"):
-            scene.add_soft(A.load_deform("deform/sphere"), np.eye(4),
-                           SoftParams(5e4, 0.3, 0.01, 0.1, 0.5))
+            scene.add_soft(
+                A.load_deform("deform/sphere"), np.eye(4), SoftParams(5e4, 0.3, 0.01, 0.1, 0.5)
+            )
     finally:
         scene.close()
 

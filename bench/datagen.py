@@ -1,0 +1,122 @@
+"""Data-generation throughput: episodes per minute per core, and pipeline overhead.
+
+    python bench/datagen.py                 # all regimes and backends, 8 episodes each
+    python bench/datagen.py --episodes 16 --regimes rigid_np
+
+For each regime and backend it simulates episodes in one process (one core) with
+the asset cache warm, and prints:
+
+- episodes/min/core: whole pipeline (scene build, settle, planning, stepping,
+  point tracking, checks), one process;
+- physics s/ep: wall time inside ``Scene.step`` alone, measured in the same run;
+- pipeline/physics: the ratio of the two (the issue's goal: <= 1.25);
+- write ms/ep: the HDF5 shard write of those episodes, also the same run.
+
+A cold asset cache (first use of an object: hull, tetgen, FPS of its surface
+samples) is reported separately, since it is paid once per object and machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+from more.core.episode import Episode, write_shard
+from more.sim import assets as A
+from more.sim.generate import EpisodeSpec, StepTimer, simulate_episode
+
+CASES = (
+    ("rigid_np", "pybullet"),
+    ("rigid_np", "sapien"),
+    ("deform_np", "pybullet"),
+    ("deform_p", "pybullet"),
+)
+
+
+def bench_case(regime: str, backend: str, episodes: int) -> dict[str, float]:
+    spec = EpisodeSpec(regime, backend, 0, 24, 512, 100, 20.0, "all")
+    for j in range(episodes):  # warm the asset cache for exactly these episodes
+        simulate_episode(spec, j)
+    timer = StepTimer()
+    kept: list[Episode] = []
+    t0 = time.perf_counter()
+    for j in range(episodes):
+        r = simulate_episode(spec, j, 0, timer)
+        if isinstance(r, Episode):
+            kept.append(r)
+    total = time.perf_counter() - t0
+    with tempfile.TemporaryDirectory() as tmp:
+        t1 = time.perf_counter()
+        write_shard(Path(tmp) / "shard-00000.h5", kept)
+        write_s = time.perf_counter() - t1
+    pipeline = total + write_s
+    return {
+        "episodes": episodes,
+        "kept": len(kept),
+        "ep_per_min_core": 60.0 * episodes / pipeline,
+        "physics_s_per_ep": timer.physics_s / episodes,
+        "pipeline_s_per_ep": pipeline / episodes,
+        "ratio": pipeline / timer.physics_s,
+        "write_ms_per_ep": 1000.0 * write_s / max(len(kept), 1),
+        "steps_per_ep": timer.steps / episodes,
+    }
+
+
+def cold_asset_cost() -> dict[str, float]:
+    import os
+
+    saved = os.environ.get("MORE_CACHE_DIR")
+    with tempfile.TemporaryDirectory() as tmp:
+        os.environ["MORE_CACHE_DIR"] = tmp
+        A.load_rigid.cache_clear()
+        A.load_deform.cache_clear()
+        A.canonical_samples.cache_clear()
+        t0 = time.perf_counter()
+        for i in A.RIGID_IDS[:20]:
+            A.canonical_samples(i, 512)
+        rigid = (time.perf_counter() - t0) / 20
+        t0 = time.perf_counter()
+        for i in A.DEFORM_IDS:
+            A.canonical_samples(i, 512)
+        deform = (time.perf_counter() - t0) / len(A.DEFORM_IDS)
+    if saved is None:
+        os.environ.pop("MORE_CACHE_DIR", None)
+    else:
+        os.environ["MORE_CACHE_DIR"] = saved
+    return {"rigid_s": rigid, "deform_s": deform}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=8)
+    ap.add_argument("--regimes", nargs="*", default=None)
+    args = ap.parse_args()
+    rows = [
+        (r, b, bench_case(r, b, args.episodes))
+        for r, b in CASES
+        if args.regimes is None or r in args.regimes
+    ]
+    head = (
+        f"{'regime':<10} {'backend':<9} {'eps':>4} {'kept':>4} {'ep/min/core':>11} "
+        f"{'physics s/ep':>12} {'pipeline s/ep':>13} {'pipe/phys':>9} {'write ms/ep':>11} "
+        f"{'steps/ep':>8}"
+    )
+    print(head)
+    print("-" * len(head))
+    for r, b, m in rows:
+        print(
+            f"{r:<10} {b:<9} {m['episodes']:>4} {m['kept']:>4} {m['ep_per_min_core']:>11.1f} "
+            f"{m['physics_s_per_ep']:>12.4f} {m['pipeline_s_per_ep']:>13.4f} "
+            f"{m['ratio']:>9.2f} {m['write_ms_per_ep']:>11.2f} {m['steps_per_ep']:>8.0f}"
+        )
+    cold = cold_asset_cost()
+    print(
+        f"\ncold asset cache, paid once per object: rigid {cold['rigid_s']:.3f} s, "
+        f"deformable {cold['deform_s']:.3f} s (tetgen + FPS)"
+    )
+
+
+if __name__ == "__main__":
+    main()

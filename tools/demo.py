@@ -1,0 +1,90 @@
+"""The main job on a small embedded default: what ``make demo`` runs.
+
+    python -m more.tools.demo --out runs/demo
+
+Today the toolkit's stages are the simulation data stage and its dataset tools,
+so the demo runs, in order (each step prints progress; a rerun resumes):
+
+1. ``more sim generate`` a small dataset per regime into OUT/data/<regime>;
+2. ``more data info`` and ``more data check`` on OUT/data;
+3. ``more data show`` one episode per regime as OUT/<regime>.png and .rrd.
+
+Training and planning join the chain when their stages land.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from more.tools.cli import main as more
+
+# (regime, episodes): small enough for a couple of minutes on 2 cores.
+DEMO_DATASETS = (("rigid_np", 32), ("deform_np", 8), ("deform_p", 8))
+DEMO_SEED = 0
+DEMO_WORKERS = 2
+
+
+def run(out: Path) -> int:
+    t0 = time.perf_counter()
+    steps: list[tuple[str, list[str]]] = []
+    for regime, n in DEMO_DATASETS:
+        steps.append(
+            (
+                f"generate {n} {regime} episodes",
+                [
+                    "sim",
+                    "generate",
+                    "--regime",
+                    regime,
+                    "--episodes",
+                    str(n),
+                    "--out",
+                    str(out / "data" / regime),
+                    "--seed",
+                    str(DEMO_SEED),
+                    "--workers",
+                    str(DEMO_WORKERS),
+                    "--shard-size",
+                    "8",
+                ],
+            )
+        )
+    steps.append(("summarise the dataset", ["data", "info", str(out / "data")]))
+    steps.append(("validate every shard", ["data", "check", str(out / "data")]))
+    for regime, _ in DEMO_DATASETS:
+        for ext in ("png", "rrd"):
+            steps.append(
+                (
+                    f"show a {regime} episode ({ext})",
+                    [
+                        "data",
+                        "show",
+                        str(out / "data" / regime),
+                        "--episode",
+                        "0",
+                        "--out",
+                        str(out / f"{regime}.{ext}"),
+                    ],
+                )
+            )
+    for k, (title, argv) in enumerate(steps, 1):
+        print(f"\n[{k}/{len(steps)}] {title}: more {' '.join(argv)}", flush=True)
+        rc = more(argv)
+        if rc != 0:
+            print(f"demo: step {k} failed with exit status {rc}", file=sys.stderr)
+            return rc
+    print(f"\ndemo finished in {time.perf_counter() - t0:.0f} s; outputs in {out}/")
+    return 0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description="run the MoRE toolkit demo chain")
+    ap.add_argument("--out", type=Path, default=Path("runs/demo"))
+    return run(ap.parse_args().out)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
