@@ -10,8 +10,8 @@ plane z = 0. Poses are 4x4 ``T_world_body`` float64 matrices in metres.
 Tools are position-controlled: the caller sets each tool part's target pose every
 physics step. SAPIEN moves a kinematic actor to it; pybullet pins a 1 kg body to
 it with a stiff fixed constraint (the velocity arguments matter to pybullet only
-when teleporting). Objects are dynamic. Backends register themselves in :data:`BACKENDS`, so generation code
-selects one by name without an if/elif factory.
+when teleporting). Objects are dynamic. Backends register themselves in
+:data:`BACKENDS`, so generation code selects one by name without an if/elif factory.
 """
 
 from __future__ import annotations
