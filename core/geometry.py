@@ -77,6 +77,17 @@ def _check_cloud(x: Tensor, name: str) -> None:
         raise ValueError(f"{name} must be a floating tensor, got {x.dtype}")
 
 
+def _check_corresponding(a: Tensor, b: Tensor, name_a: str, name_b: str) -> None:
+    """Both clouds valid, with point i of ``a`` corresponding to point i of ``b``."""
+    _check_cloud(a, name_a)
+    _check_cloud(b, name_b)
+    if a.shape[-2] != b.shape[-2]:
+        raise ValueError(
+            f"{name_a} and {name_b} must have the same number of points, got {a.shape[-2]} "
+            f"and {b.shape[-2]}"
+        )
+
+
 def _common_dtype(*xs: Tensor) -> torch.dtype:
     dtype = xs[0].dtype
     for x in xs[1:]:
@@ -392,13 +403,7 @@ def best_rigid_fit(
     Returns:
         ``R (..., 3, 3)``, ``t (..., 3)`` metres, and with ``with_scale`` also ``s (...)``.
     """
-    _check_cloud(src, "src")
-    _check_cloud(dst, "dst")
-    if src.shape[-2] != dst.shape[-2]:
-        raise ValueError(
-            f"src and dst must have the same number of points, got {src.shape[-2]} "
-            f"and {dst.shape[-2]}"
-        )
+    _check_corresponding(src, dst, "src", "dst")
     n = src.shape[-2]
     dtype = _common_dtype(src, dst)
     batch = torch.broadcast_shapes(src.shape[:-2], dst.shape[:-2])
@@ -564,13 +569,7 @@ def laplacian_error(pred: Tensor, target: Tensor, k: int = 8) -> Tensor:
     Returns:
         ``(...)`` one mean error per batch element, metres.
     """
-    _check_cloud(pred, "pred")
-    _check_cloud(target, "target")
-    if pred.shape[-2] != target.shape[-2]:
-        raise ValueError(
-            f"pred and target must have the same number of points, got {pred.shape[-2]} "
-            f"and {target.shape[-2]}"
-        )
+    _check_corresponding(pred, target, "pred", "target")
     dtype = _common_dtype(pred, target)
     pred, target = pred.to(dtype), target.to(dtype)
     nb = knn_indices(target, k)
