@@ -285,8 +285,8 @@ def simulate_episode(
             for _ in range(round(SETTLE_S / dt_phys)):
                 step(scene)
             settle_steps += round(SETTLE_S / dt_phys)
-            pts = _points(scene, body)
-            if not np.isfinite(pts).all():
+            points0 = _points(scene, body)
+            if not np.isfinite(points0).all():
                 return Discard(index, attempt, "non_finite", object_id)
             moving = (
                 body.rigid and np.linalg.norm(scene.rigid_velocity(body.handle)) > SETTLED_SPEED_MPS
@@ -294,7 +294,6 @@ def simulate_episode(
             if not moving or settle_steps * dt_phys >= MAX_SETTLE_S:
                 break
 
-        points0 = _points(scene, body)
         if action == "grasp":
             plan = I.plan_grasp(tool, points0, spec.frames, rng)
         else:
@@ -311,31 +310,15 @@ def simulate_episode(
         part_T0 = tool.part_poses(plan.tool_poses[0], float(plan.widths[0]))
         quats = [pose_to_pos_quat(T)[1] for T in part_T0]
         sub_pos = _substep_positions(tool, plan, substeps)  # (frames-1, substeps, parts, 3)
-        sub_vel = (
-            np.diff(
-                np.concatenate(
-                    [
-                        sub_pos[:1, :1] * 0 + np.stack([T[:3, 3] for T in part_T0])[None, None],
-                        sub_pos.reshape(1, -1, len(parts), 3),
-                    ],
-                    axis=1,
-                ),
-                axis=1,
-            ).reshape(sub_pos.shape)
-            / dt_phys
-        )
-        zero = [0.0, 0.0, 0.0]
         for h, T, q in zip(parts, part_T0, quats, strict=True):
-            scene.drive_kinematic(h, T[:3, 3].tolist(), q, zero, zero, teleport=True)
+            scene.drive_kinematic(h, T[:3, 3].tolist(), q, teleport=True)
         obj[0], tl[0] = points0, _tool_points(part_T0, tool_local, owner)
         extent0 = float(np.ptp(points0, axis=0).max())
-        pos_list, vel_list = sub_pos.tolist(), sub_vel.tolist()
+        pos_list = sub_pos.tolist()
         for k in range(1, spec.frames):
             for s in range(substeps):
                 for i, h in enumerate(parts):
-                    scene.drive_kinematic(
-                        h, pos_list[k - 1][s][i], quats[i], vel_list[k - 1][s][i], zero
-                    )
+                    scene.drive_kinematic(h, pos_list[k - 1][s][i], quats[i])
                 step(scene)
             obj[k] = _points(scene, body)
             part_T = tool.part_poses(plan.tool_poses[k], float(plan.widths[k]))

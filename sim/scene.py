@@ -9,8 +9,7 @@ plane z = 0. Poses are 4x4 ``T_world_body`` float64 matrices in metres.
 
 Tools are position-controlled: the caller sets each tool part's target pose every
 physics step. SAPIEN moves a kinematic actor to it; pybullet pins a 1 kg body to
-it with a stiff fixed constraint (the velocity arguments matter to pybullet only
-when teleporting). Objects are dynamic. Backends register themselves in
+it with a stiff fixed constraint. Objects are dynamic. Backends register themselves in
 :data:`BACKENDS`, so generation code selects one by name without an if/elif factory.
 """
 
@@ -73,13 +72,6 @@ def pos_quat_to_pose(pos: object, quat_xyzw: object) -> np.ndarray:
     return T
 
 
-def twist_between(T0: np.ndarray, T1: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Linear and angular velocity (world frame) that carries pose T0 to T1 in dt seconds."""
-    lin = (T1[:3, 3] - T0[:3, 3]) / dt
-    rotvec = Rotation.from_matrix(T1[:3, :3] @ T0[:3, :3].T).as_rotvec()
-    return lin, rotvec / dt
-
-
 class Scene(abc.ABC):
     """A physics scene with a table, one object and kinematic tool parts."""
 
@@ -114,20 +106,15 @@ class Scene(abc.ABC):
 
     @abc.abstractmethod
     def drive_kinematic(
-        self,
-        handle: int,
-        pos: list[float],
-        quat_xyzw: list[float],
-        lin: list[float],
-        ang: list[float],
-        teleport: bool = False,
+        self, handle: int, pos: list[float], quat_xyzw: list[float], teleport: bool = False
     ) -> None:
-        """Move a kinematic part to a pose with the velocity it moves at (world frame).
+        """Move a kinematic part towards a target pose (world frame) over the next step.
 
         Takes position and quaternion lists rather than a 4x4 matrix: this runs every
         physics step, and the conversion would cost more than the physics of a rigid
-        scene. ``teleport`` places the part at once, without sweeping through the
-        space between.
+        scene. Both engines derive the part's velocity from the target. ``teleport``
+        places the part there at once, at rest, without sweeping through the space
+        between.
         """
 
     @abc.abstractmethod
@@ -309,17 +296,11 @@ class PybulletScene(Scene):
         return int(body)
 
     def drive_kinematic(
-        self,
-        handle: int,
-        pos: list[float],
-        quat_xyzw: list[float],
-        lin: list[float],
-        ang: list[float],
-        teleport: bool = False,
+        self, handle: int, pos: list[float], quat_xyzw: list[float], teleport: bool = False
     ) -> None:
         if teleport:
             self._c.resetBasePositionAndOrientation(handle, pos, quat_xyzw)
-            self._c.resetBaseVelocity(handle, lin, ang)
+            self._c.resetBaseVelocity(handle, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
         self._c.changeConstraint(
             self._constraints[handle], pos, quat_xyzw, maxForce=KINEMATIC_MAX_FORCE_N
         )
@@ -383,8 +364,10 @@ class SapienScene(Scene):
         table.set_pose(self._sapien.Pose([0.0, 0.0, -TABLE_HALF_THICKNESS_M]))
 
     def _pose(self, T: np.ndarray) -> object:
-        pos, quat = pose_to_pos_quat(T)
-        x, y, z, w = quat
+        return self._pos_quat(*pose_to_pos_quat(T))
+
+    def _pos_quat(self, pos: list[float], quat_xyzw: list[float]) -> object:
+        x, y, z, w = quat_xyzw
         return self._sapien.Pose(pos, [w, x, y, z])  # SAPIEN quaternions are wxyz
 
     def add_rigid(
@@ -420,17 +403,10 @@ class SapienScene(Scene):
         return len(self._bodies) - 1
 
     def drive_kinematic(
-        self,
-        handle: int,
-        pos: list[float],
-        quat_xyzw: list[float],
-        lin: list[float],
-        ang: list[float],
-        teleport: bool = False,
+        self, handle: int, pos: list[float], quat_xyzw: list[float], teleport: bool = False
     ) -> None:
         body = self._bodies[handle]
-        x, y, z, w = quat_xyzw
-        pose = self._sapien.Pose(pos, [w, x, y, z])
+        pose = self._pos_quat(pos, quat_xyzw)
         if teleport:
             body.entity.set_pose(pose)  # type: ignore[attr-defined]
         # PhysX derives the kinematic velocity from the target itself.

@@ -40,7 +40,7 @@ def _push_box(backend: str) -> np.ndarray:
         quat = pose_to_pos_quat(Tt)[1]
         for i in range(round(PUSH_S / dt)):
             x = x0 + PUSH_SPEED_MPS * (i + 1) * dt
-            scene.drive_kinematic(k, [x, 0.0, z], quat, [PUSH_SPEED_MPS, 0.0, 0.0], [0.0] * 3)
+            scene.drive_kinematic(k, [x, 0.0, z], quat)
             scene.step()
         for _ in range(60):  # tool stops, box comes to rest
             scene.step()
