@@ -554,11 +554,6 @@ class ToolAsset:
         return poses
 
 
-def _rot_y(angle: float) -> tuple[tuple[float, ...], ...]:
-    c, s = np.cos(angle), np.sin(angle)
-    return ((c, 0.0, s, 0.0), (0.0, 1.0, 0.0, 0.0), (-s, 0.0, c, 0.0), (0.0, 0.0, 0.0, 1.0))
-
-
 def _rot_x(angle: float) -> tuple[tuple[float, ...], ...]:
     c, s = np.cos(angle), np.sin(angle)
     return ((1.0, 0.0, 0.0, 0.0), (0.0, c, -s, 0.0), (0.0, s, c, 0.0), (0.0, 0.0, 0.0, 1.0))
@@ -614,7 +609,7 @@ TOOLS: dict[str, ToolAsset] = {
         ToolAsset(
             "tool/blade_pusher",
             "pushing",
-            (ToolPart("box", (0.003, 0.05, 0.015), _rot_y(0.0)),),
+            (ToolPart("box", (0.003, 0.05, 0.015)),),
             "thin wide blade pusher, face along +x",
             0.003,
         ),

@@ -35,6 +35,7 @@ from scipy.spatial.transform import Rotation
 
 from more.core.episode import (
     FORMAT_VERSION,
+    MANIFEST_NAME,
     REGIMES,
     Episode,
     list_shards,
@@ -526,7 +527,7 @@ def _check_folder(cfg: GenerateConfig) -> None:
         return
     if not cfg.out.is_dir():
         raise MoreError(f"{cfg.out}: exists and is not a folder")
-    manifest = cfg.out / "manifest.json"
+    manifest = cfg.out / MANIFEST_NAME
     if manifest.exists():
         old = read_manifest(cfg.out).get("config", {})
         want = cfg.dataset_config
@@ -556,7 +557,7 @@ def generate(cfg: GenerateConfig) -> GenerateResult:
     cfg.out.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(cfg.out)
     config = cfg.dataset_config
-    if not (cfg.out / "manifest.json").exists():
+    if not (cfg.out / MANIFEST_NAME).exists():
         write_manifest(cfg.out, config, [])  # claims the folder for this dataset at once
     existing = {p.name for p in list_shards(cfg.out)}
     mine = [k for k in range(cfg.num_shards) if k % cfg.slice_count == cfg.slice_index]
