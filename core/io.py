@@ -3,8 +3,10 @@
 Every stage writes through :func:`atomic_path`: the data goes to a temporary
 sibling (same folder, so the rename stays on one filesystem), is flushed and
 fsynced, and only then renamed onto the final name with :func:`os.replace`.
-A crash (even ``kill -9``) leaves at most a ``*.tmp-*`` file, which readers ignore
-and the next run removes.
+A crash (even ``kill -9``) leaves at most a ``*.tmp-<host>-<pid>`` file, which
+readers ignore and the next run on the same host removes. Temporaries of other
+hosts are left alone: on a shared filesystem (cluster slices writing into one
+dataset) their writer may still be alive, and a local PID check cannot tell.
 """
 
 from __future__ import annotations
@@ -12,11 +14,15 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
+import socket
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 TMP_MARK = ".tmp-"
+_HOST = re.sub(r"[^A-Za-z0-9_.]", "_", socket.gethostname()) or "localhost"
+"""This machine's name as it appears in temporary file names ('-' separates the pid)."""
 
 
 def is_temporary(path: Path) -> bool:
@@ -29,7 +35,7 @@ def atomic_path(final: Path) -> Iterator[Path]:
     """Yield a temporary path to write; rename it onto ``final`` if the block succeeds."""
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.with_name(f"{final.name}{TMP_MARK}{os.getpid()}")
+    tmp = final.with_name(f"{final.name}{TMP_MARK}{_HOST}-{os.getpid()}")
     try:
         yield tmp
         with open(tmp, "rb+") as fh:
@@ -48,12 +54,18 @@ def write_json_atomic(path: Path, obj: Any) -> None:
 
 
 def remove_stale_temporaries(folder: Path) -> list[Path]:
-    """Delete ``*.tmp-<pid>`` leftovers of crashed writers whose process is gone."""
+    """Delete this host's ``*.tmp-<host>-<pid>`` leftovers whose writer process is gone.
+
+    A suffix without a host (``*.tmp-<pid>``) counts as this host's.
+    """
     removed = []
     for p in Path(folder).glob(f"*{TMP_MARK}*"):
-        pid_text = p.name.rsplit(TMP_MARK, 1)[-1]
+        owner = p.name.rsplit(TMP_MARK, 1)[-1]
+        host, _, pid_text = owner.rpartition("-")
+        if host and host != _HOST:
+            continue  # another machine's writer: it may still be at work
         if pid_text.isdigit() and _pid_alive(int(pid_text)) and int(pid_text) != os.getpid():
-            continue  # another writer is still at work on it
+            continue  # another writer on this machine is still at work on it
         p.unlink(missing_ok=True)
         removed.append(p)
     return removed
