@@ -30,12 +30,18 @@ def is_temporary(path: Path) -> bool:
     return TMP_MARK in path.name
 
 
+def temporary_sibling(final: Path) -> Path:
+    """The ``<name>.tmp-<host>-<pid>`` sibling that this process writes ``final`` through."""
+    final = Path(final)
+    return final.with_name(f"{final.name}{TMP_MARK}{_HOST}-{os.getpid()}")
+
+
 @contextlib.contextmanager
 def atomic_path(final: Path) -> Iterator[Path]:
     """Yield a temporary path to write; rename it onto ``final`` if the block succeeds."""
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.with_name(f"{final.name}{TMP_MARK}{_HOST}-{os.getpid()}")
+    tmp = temporary_sibling(final)
     try:
         yield tmp
         with open(tmp, "rb+") as fh:

@@ -18,21 +18,25 @@ from collections.abc import Callable, Sequence
 
 from more.core.errors import MoreError
 
-# (group, command) -> "module:function"; the function takes argv and returns an exit code.
+# command words -> ("module:function", help); the function takes the remaining argv and
+# returns an exit code. A command is one word (``more train``) or a group and a word
+# (``more sim generate``).
 # Modules are imported only when their command runs, so `more --help` stays fast
 # and a missing optional SDK only breaks the commands that need it.
-COMMANDS: dict[tuple[str, str], tuple[str, str]] = {
+COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("sim", "generate"): ("more.tools.sim_cmds:generate_cmd", "generate an episode dataset"),
     ("data", "info"): ("more.tools.data_cmds:info", "summarise a dataset"),
     ("data", "check"): ("more.tools.data_cmds:check", "validate every shard of a dataset"),
     ("data", "show"): ("more.tools.data_cmds:show", "plot one episode (PNG) or record it (.rrd)"),
+    ("train",): ("more.tools.model_cmds:train_cmd", "train a world model or a baseline"),
+    ("eval",): ("more.tools.model_cmds:eval_cmd", "compare trained runs on a split"),
 }
 
 
 def _usage() -> str:
-    lines = ["usage: more GROUP COMMAND [options]   (more GROUP COMMAND --help)", ""]
-    for (group, cmd), (_, helptext) in COMMANDS.items():
-        lines.append(f"  more {group} {cmd:<10} {helptext}")
+    lines = ["usage: more [GROUP] COMMAND [options]   (more [GROUP] COMMAND --help)", ""]
+    for words, (_, helptext) in COMMANDS.items():
+        lines.append(f"  more {' '.join(words):<16} {helptext}")
     return "\n".join(lines)
 
 
@@ -44,19 +48,17 @@ def _resolve(target: str) -> Callable[[list[str]], int]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
-    if len(args) < 2 or args[0] in ("-h", "--help"):
+    if not args or args[0] in ("-h", "--help"):
         print(_usage())
         return 0 if args[:1] in (["-h"], ["--help"]) else 2
-    key = (args[0], args[1])
-    if key not in COMMANDS:
-        print(
-            f"more: error: unknown command 'more {args[0]} {args[1]}'\n\n{_usage()}",
-            file=sys.stderr,
-        )
+    key = next((k for k in COMMANDS if tuple(args[: len(k)]) == k), None)
+    if key is None:
+        shown = " ".join(args[:2]) if len(args) > 1 and not args[1].startswith("-") else args[0]
+        print(f"more: error: unknown command 'more {shown}'\n\n{_usage()}", file=sys.stderr)
         return 2
     func = _resolve(COMMANDS[key][0])
     try:
-        return func(args[2:])
+        return func(args[len(key) :])
     except MoreError as exc:
         print(f"more: error: {exc}", file=sys.stderr)
         return 2

@@ -1,0 +1,179 @@
+"""Run folders and checkpoints: safetensors weights, JSON config and step, written atomically.
+
+A run folder::
+
+    RUN/
+      config.json             model + training config (resolved), written at the start
+      checkpoints/
+        step-00000400/        model.safetensors, optim.safetensors, state.json
+        latest.json           {"step": 400, "dir": "step-00000400"}  (renamed into place last)
+      metrics.csv             one row per logged step
+      tb/                     TensorBoard event files
+      ranks/rank-N.json       per-rank weight digests (distributed runs)
+
+A checkpoint folder is written under a temporary name and renamed, then
+``latest.json`` is replaced, so a crash at any point leaves the previous
+checkpoint intact and named. Nothing is ever unpickled.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from more.core.errors import MoreError
+from more.core.io import TMP_MARK, temporary_sibling, write_json_atomic
+from more.model.config import ModelConfig
+from more.model.world_model import Model, build_model
+
+CONFIG_NAME = "config.json"
+KEEP = 2
+
+
+def ckpt_root(run: Path) -> Path:
+    return Path(run) / "checkpoints"
+
+
+def read_run_config(run: Path) -> dict[str, Any]:
+    path = Path(run) / CONFIG_NAME
+    if not path.is_file():
+        raise MoreError(f"{run}: not a run folder (no {CONFIG_NAME})")
+    try:
+        cfg = json.loads(path.read_text())
+        ModelConfig.from_json(cfg["model"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise MoreError(f"{path}: unreadable run config ({exc})") from None
+    return dict(cfg)
+
+
+def latest(run: Path) -> tuple[int, Path] | None:
+    """``(step, folder)`` of the newest complete checkpoint, or None."""
+    pointer = ckpt_root(run) / "latest.json"
+    if not pointer.is_file():
+        return None
+    info = json.loads(pointer.read_text())
+    folder = ckpt_root(run) / info["dir"]
+    if not (folder / "model.safetensors").is_file():
+        raise MoreError(f"{pointer} names {folder}, which holds no model.safetensors")
+    return int(info["step"]), folder
+
+
+def _flatten_optim(state: dict[str, Any]) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, Any] = {}
+    for pid, st in state["state"].items():
+        for key, value in st.items():
+            if isinstance(value, torch.Tensor):
+                tensors[f"{pid}.{key}"] = value.detach().cpu().contiguous()
+            else:
+                scalars[f"{pid}.{key}"] = value
+    return tensors, {"param_groups": state["param_groups"], "scalars": scalars}
+
+
+def _unflatten_optim(tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> dict[str, Any]:
+    state: dict[int, dict[str, Any]] = {}
+    for name, value in [*tensors.items(), *meta["scalars"].items()]:
+        pid, key = name.split(".", 1)
+        state.setdefault(int(pid), {})[key] = value
+    return {"state": state, "param_groups": meta["param_groups"]}
+
+
+def save_checkpoint(
+    run: Path,
+    step: int,
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer | None,
+    extra: dict[str, Any],
+) -> Path:
+    root = ckpt_root(run)
+    root.mkdir(parents=True, exist_ok=True)
+    name = f"step-{step:08d}"
+    final = root / name
+    tmp = temporary_sibling(final)
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    save_file(weights, str(tmp / "model.safetensors"))
+    meta: dict[str, Any] = {}
+    if optimizer is not None:
+        tensors, meta = _flatten_optim(optimizer.state_dict())
+        save_file(tensors, str(tmp / "optim.safetensors"))
+    (tmp / "state.json").write_text(json.dumps({"step": step, **extra, "optim": meta}, indent=1))
+    for f in tmp.iterdir():
+        with open(f, "rb") as fh:
+            os.fsync(fh.fileno())
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    write_json_atomic(root / "latest.json", {"step": step, "dir": name})
+    done = sorted(p for p in root.glob("step-*") if TMP_MARK not in p.name)
+    for old in done[:-KEEP]:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def load_weights(model: nn.Module, path: Path, cfg_name: str) -> None:
+    """Load ``model.safetensors`` into ``model``; a mismatch names the keys."""
+    try:
+        state = load_file(str(path))
+    except Exception as exc:  # safetensors raises its own error types
+        raise MoreError(f"{path}: not a safetensors file ({exc})") from None
+    mine = model.state_dict()
+    missing = sorted(set(mine) - set(state))
+    unexpected = sorted(set(state) - set(mine))
+    shapes = [k for k in mine if k in state and state[k].shape != mine[k].shape]
+    if missing or unexpected or shapes:
+        detail = []
+        if missing:
+            detail.append(f"{len(missing)} missing (e.g. {missing[0]})")
+        if unexpected:
+            detail.append(f"{len(unexpected)} unexpected (e.g. {unexpected[0]})")
+        if shapes:
+            k = shapes[0]
+            detail.append(
+                f"{len(shapes)} mis-shaped (e.g. {k}: {tuple(state[k].shape)} vs "
+                f"{tuple(mine[k].shape)})"
+            )
+        raise MoreError(
+            f"{path}: weights do not fit config {cfg_name} ({'; '.join(detail)}); "
+            "the checkpoint comes from another config"
+        )
+    model.load_state_dict(state)
+
+
+def load_optimizer(optimizer: torch.optim.Optimizer, folder: Path) -> dict[str, Any]:
+    state = json.loads((folder / "state.json").read_text())
+    path = folder / "optim.safetensors"
+    if path.is_file():
+        optimizer.load_state_dict(_unflatten_optim(load_file(str(path)), state["optim"]))
+    return dict(state)
+
+
+def load_model(run: Path | str, device: str = "cpu") -> tuple[Model, ModelConfig, int]:
+    """Rebuild a run's model from its config and newest checkpoint: ``(model, cfg, step)``."""
+    run = Path(run)
+    cfg = ModelConfig.from_json(read_run_config(run)["model"])
+    model = build_model(cfg)
+    found = latest(run)
+    if cfg.method != "heuristic":
+        if found is None:
+            raise MoreError(f"{run}: no checkpoint yet (train it first, or --resume it)")
+        load_weights(model, found[1] / "model.safetensors", cfg.name)
+    model.to(device).eval()
+    return model, cfg, 0 if found is None else found[0]
+
+
+def weights_digest(model: nn.Module) -> str:
+    h = hashlib.sha256()
+    for k, v in sorted(model.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()

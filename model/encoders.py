@@ -1,0 +1,250 @@
+"""Point-cloud encoders: grouped point tokens, the static geometry encoder and the motion encoder.
+
+Shapes: B batch, N object points, M tool points, G patches, k points per patch,
+d the width. All clouds arrive centred on the current object centroid and
+multiplied by ``ModelConfig.coord_scale`` (see :mod:`more.model.world_model`).
+
+The static encoder has the Point-BERT / Uni3D shape: FPS centres, kNN groups, a
+two-stage mini-PointNet per patch, transformer blocks over the patch tokens, and
+per-point features propagated back from the patches (inverse-distance
+interpolation over the three nearest centres, as PointNet++ does).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file
+from torch import Tensor, nn
+
+from more.core.errors import MoreError
+from more.core.geometry import farthest_point_sample
+from more.model.config import ModelConfig
+
+
+def fourier_features(x: Tensor, frequencies: int) -> Tensor:
+    """``(..., 3)`` -> ``(..., 3 + 6 * frequencies)``: x, sin and cos of x at octave frequencies."""
+    freqs = (2.0 ** torch.arange(frequencies, device=x.device, dtype=x.dtype)) * math.pi
+    ang = (x.unsqueeze(-1) * freqs).flatten(-2)
+    return torch.cat([x, ang.sin(), ang.cos()], dim=-1)
+
+
+def mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(d_in, d_hidden), nn.GELU(), nn.Linear(d_hidden, d_out))
+
+
+def gather(x: Tensor, idx: Tensor) -> Tensor:
+    """``x (B, N, C)`` at ``idx (B, ...)`` -> ``(B, ..., C)``."""
+    b = x.shape[0]
+    flat = idx.reshape(b, -1)
+    out = torch.gather(x, 1, flat.unsqueeze(-1).expand(-1, -1, x.shape[-1]))
+    return out.reshape(*idx.shape, x.shape[-1])
+
+
+def group_points(points: Tensor, num_patches: int, group: int) -> tuple[Tensor, Tensor]:
+    """FPS centres and their kNN groups: ``(B, G)`` centre indices and ``(B, G, k)`` members."""
+    with torch.no_grad():
+        centres_idx = farthest_point_sample(points.detach().float(), num_patches)
+        centres = gather(points.detach(), centres_idx)
+        members = torch.cdist(centres, points.detach()).topk(group, largest=False).indices
+    return centres_idx, members
+
+
+class MoEFeedForward(nn.Module):
+    """A mixture-of-experts feed-forward layer (Switch style: top-1 token routing).
+
+    Used only by the ``implicit-moe`` baseline. Every expert runs densely on
+    every token and the top-1 mask selects, which is simple and, at K = 3 small
+    experts, cheaper on a CPU than gathering tokens per expert. The kept output
+    is scaled by its router probability so the router gets a gradient.
+    """
+
+    def __init__(self, width: int, hidden: int, experts: int) -> None:
+        super().__init__()
+        self.router = nn.Linear(width, experts)
+        self.experts = nn.ModuleList(mlp(width, hidden, width) for _ in range(experts))
+
+    def forward(self, x: Tensor) -> Tensor:
+        probs = self.router(x).softmax(dim=-1)  # (..., K)
+        top = probs.argmax(dim=-1, keepdim=True)
+        weight = torch.zeros_like(probs).scatter(-1, top, probs.gather(-1, top))
+        outs = torch.stack([e(x) for e in self.experts], dim=-1)  # (..., d, K)
+        return (outs * weight.unsqueeze(-2)).sum(dim=-1)
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block; self-attention, or cross-attention when ``context`` is given."""
+
+    def __init__(self, cfg: ModelConfig, moe: bool = False, cross: bool = False) -> None:
+        super().__init__()
+        d = cfg.width
+        self.norm_q = nn.LayerNorm(d)
+        self.norm_kv = nn.LayerNorm(d) if cross else None
+        self.attn = nn.MultiheadAttention(d, cfg.heads, batch_first=True)
+        self.norm_ff = nn.LayerNorm(d)
+        hidden = d * cfg.ffn_ratio
+        self.ff: nn.Module = (
+            MoEFeedForward(d, hidden, len(cfg.experts)) if moe else mlp(d, hidden, d)
+        )
+
+    def forward(self, x: Tensor, context: Tensor | None = None) -> Tensor:
+        q = self.norm_q(x)
+        if (context is None) != (self.norm_kv is None):
+            raise ValueError("a cross-attention block needs a context, a self-attention one none")
+        kv = q if context is None or self.norm_kv is None else self.norm_kv(context)
+        x = x + self.attn(q, kv, kv, need_weights=False)[0]
+        return x + self.ff(self.norm_ff(x))
+
+
+class PatchEmbed(nn.Module):
+    """Mini-PointNet over each kNN group (Point-BERT's two-stage shape), plus a centre encoding."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        d = cfg.width
+        self.first = mlp(3, d // 2, d // 2)
+        self.second = mlp(d, d, d)
+        self.pos = mlp(3 + 6 * cfg.pe_frequencies, d, d)
+        self.frequencies = cfg.pe_frequencies
+
+    def forward(self, points: Tensor, centres_idx: Tensor, members: Tensor) -> Tensor:
+        centres = gather(points, centres_idx)  # (B, G, 3)
+        local = gather(points, members) - centres.unsqueeze(2)  # (B, G, k, 3)
+        f = self.first(local)
+        f = torch.cat([f, f.amax(dim=2, keepdim=True).expand_as(f)], dim=-1)
+        tokens = self.second(f).amax(dim=2)
+        return tokens + self.pos(fourier_features(centres, self.frequencies))
+
+
+class StaticEncoder(nn.Module):
+    """Geometry of the current object cloud -> per-point features and patch tokens."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.width
+        self.embed = PatchEmbed(cfg)
+        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.static_blocks))
+        self.norm = nn.LayerNorm(d)
+        self.point_pos = mlp(3 + 6 * cfg.pe_frequencies, d, d)
+        self.point_out = mlp(2 * d, d, d)
+
+    def forward(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``points (B, N, 3)`` -> ``(point_features (B, N, d), tokens (B, G, d),
+        centres_idx (B, G), members (B, G, k))``."""
+        cfg = self.cfg
+        centres_idx, members = group_points(points, cfg.object_patches, cfg.object_group)
+        tokens = self.embed(points, centres_idx, members)
+        for blk in self.blocks:
+            tokens = blk(tokens)
+        tokens = self.norm(tokens)
+        # Propagate patch tokens back to points: inverse-distance weights over the 3 nearest
+        # centres (PointNet++ feature propagation), then mix with each point's own position.
+        centres = gather(points, centres_idx)
+        near = min(3, cfg.object_patches)
+        dist, idx = torch.cdist(points, centres).topk(near, largest=False)
+        w = 1.0 / (dist + 1e-4)
+        w = w / w.sum(dim=-1, keepdim=True)
+        interp = (gather(tokens, idx) * w.unsqueeze(-1)).sum(dim=2)
+        own = self.point_pos(fourier_features(points, cfg.pe_frequencies))
+        return self.point_out(torch.cat([interp, own], dim=-1)), tokens, centres_idx, members
+
+    def freeze(self) -> None:
+        """Stop training this encoder (the paper keeps its Uni3D encoder frozen)."""
+        for p in self.parameters():
+            p.requires_grad_(False)
+
+    def load_pretrained(self, path: Path | str) -> None:
+        """Load encoder weights from a local safetensors file (keys as in ``state_dict()``).
+
+        A file whose keys or shapes do not match gets one error naming the
+        missing, unexpected and mis-shaped keys. Nothing is unpickled.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise MoreError(f"{path}: no such pretrained encoder file")
+        try:
+            state = load_file(str(path))
+        except Exception as exc:  # safetensors raises its own error types
+            raise MoreError(f"{path}: not a safetensors file ({exc})") from None
+        mine = self.state_dict()
+        missing = sorted(set(mine) - set(state))
+        unexpected = sorted(set(state) - set(mine))
+        shapes = sorted(
+            f"{k} {tuple(state[k].shape)} != {tuple(v.shape)}"
+            for k, v in mine.items()
+            if k in state and state[k].shape != v.shape
+        )
+        if missing or unexpected or shapes:
+            parts = []
+            if missing:
+                parts.append(f"missing keys: {', '.join(_short(missing))}")
+            if unexpected:
+                parts.append(f"unexpected keys: {', '.join(_short(unexpected))}")
+            if shapes:
+                parts.append(f"shape mismatches: {', '.join(_short(shapes))}")
+            raise MoreError(
+                f"{path}: not a static-encoder checkpoint for this config; " + "; ".join(parts)
+            )
+        self.load_state_dict(state)
+
+
+def _short(items: list[str], n: int = 6) -> list[str]:
+    return items if len(items) <= n else [*items[:n], f"... {len(items) - n} more"]
+
+
+class MotionEncoder(nn.Module):
+    """Dynamic tokens from the object history and the tool history, mixed by self-attention.
+
+    Object: each point's displacements to its current position over the history,
+    with a Fourier encoding of the current position, projected point-wise and
+    max-pooled into the static encoder's patches (points keep their identity over
+    time, so the same groups apply to every frame). Tool: the same over the past,
+    current and next (commanded) tool clouds, pooled into FPS patches of the
+    current tool cloud.
+    """
+
+    def __init__(self, cfg: ModelConfig, moe: bool = False) -> None:
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.width
+        pe = 3 + 6 * cfg.pe_frequencies
+        self.obj_point = mlp(3 * (cfg.history - 1) + pe, d, d)
+        self.tool_point = mlp(3 * (cfg.history + 1) + pe, d, d)
+        self.obj_pos = mlp(pe, d, d)
+        self.tool_pos = mlp(pe, d, d)
+        self.kind = nn.Parameter(torch.zeros(2, d))
+        self.blocks = nn.ModuleList(Block(cfg, moe=moe) for _ in range(cfg.motion_blocks))
+        self.norm = nn.LayerNorm(d)
+
+    def forward(
+        self, obj_hist: Tensor, tool_hist: Tensor, centres_idx: Tensor, members: Tensor
+    ) -> Tensor:
+        """``obj_hist (B, H', N, 3)``, ``tool_hist (B, H'+1, M, 3)`` -> ``(B, G + G_tool, d)``."""
+        cfg = self.cfg
+        f = cfg.pe_frequencies
+        cur = obj_hist[:, -1]
+        rel = (obj_hist[:, :-1] - cur.unsqueeze(1)) * MOTION_GAIN
+        obj_in = torch.cat([rel.permute(0, 2, 1, 3).flatten(2), fourier_features(cur, f)], dim=-1)
+        obj_tok = gather(self.obj_point(obj_in), members).amax(dim=2)
+        obj_tok = obj_tok + self.obj_pos(fourier_features(gather(cur, centres_idx), f))
+
+        tool_cur = tool_hist[:, -2]
+        trel = (tool_hist - tool_cur.unsqueeze(1)) * MOTION_GAIN
+        tool_in = torch.cat(
+            [trel.permute(0, 2, 1, 3).flatten(2), fourier_features(tool_cur, f)], -1
+        )
+        t_idx, t_members = group_points(tool_cur, cfg.tool_patches, cfg.tool_group)
+        tool_tok = gather(self.tool_point(tool_in), t_members).amax(dim=2)
+        tool_tok = tool_tok + self.tool_pos(fourier_features(gather(tool_cur, t_idx), f))
+
+        tokens = torch.cat([obj_tok + self.kind[0], tool_tok + self.kind[1]], dim=1)
+        for blk in self.blocks:
+            tokens = blk(tokens)
+        return self.norm(tokens)
+
+
+MOTION_GAIN = 10.0
+"""Extra gain on displacements: a 5 mm step is 0.05 after ``coord_scale``, 0.5 after this."""

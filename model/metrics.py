@@ -1,0 +1,307 @@
+"""``more eval``: the paper's metrics for any set of trained runs and the heuristic.
+
+For every episode of the chosen split and every method:
+
+- **n-step prediction** (S = the config's horizon, 3): from every window of the
+  episode, roll the model out S steps from the true history; RMSE, Chamfer
+  distance, rigidity error and Laplacian error are averaged over the S
+  predicted frames and over the windows;
+- **long rollout**: from the first frame with a full history to the episode's
+  end, feeding predictions back; the same metrics averaged over all the steps,
+  plus the per-step curves that the PNG shows;
+- **gate accuracy**: the share of windows whose hard gate choice at the first
+  step is the episode's regime (gated methods only).
+
+Units in the JSON: metres (RMSE, rigidity, Laplacian) and m^2 (Chamfer,
+the squared bidirectional variant). The markdown shows mm and mm^2.
+Definitions: RMSE = sqrt(mean_i |p_i - y_i|^2) with correspondence; rigidity
+= :func:`~more.core.geometry.rigidity_error` of the prediction against the
+current cloud (the residual after the best rigid fit, 0 for a rigid motion),
+reported on the rigid regime; Laplacian = :func:`~more.core.geometry.laplacian_error`
+against the true cloud, reported on the deformable regimes.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from more.core.episode import REGIMES, read_episode
+from more.core.errors import MoreError
+from more.core.geometry import chamfer_distance, laplacian_error, rigidity_error
+from more.core.io import atomic_path, write_json_atomic
+from more.model.checkpoint import load_model
+from more.model.config import ModelConfig, model_config
+from more.model.data import check_finite, episode_windows, scan
+from more.model.world_model import Model, build_model, rollout
+
+METRICS = ("rmse", "cd", "rigidity", "laplacian")
+HEURISTIC = "heuristic"
+
+
+@dataclass
+class EvalConfig:
+    """``more eval``: compare runs (and ``heuristic``) on a dataset split."""
+
+    ckpt: list[str]
+    """Run folders from ``more train``; the word ``heuristic`` adds that baseline."""
+    data: Path
+    split: str = "test"
+    json: Path | None = None
+    """Write the results here; the markdown (.md) and the error-per-step PNG go beside it."""
+    max_episodes: int = 0
+    """Evaluate at most this many episodes per regime (0: all), taken in dataset order."""
+    device: str = "cpu"
+    threads: int = 0
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        self.data = Path(self.data)
+        if not self.ckpt:
+            raise MoreError("--ckpt needs at least one run folder (or 'heuristic')")
+        if self.max_episodes < 0:
+            raise MoreError("--max-episodes must be >= 0")
+
+
+@dataclass
+class _Acc:
+    """Running sums for one (method, regime)."""
+
+    sums: dict[str, float] = field(default_factory=lambda: defaultdict(float))
+    counts: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    long_sums: dict[str, float] = field(default_factory=lambda: defaultdict(float))
+    long_counts: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    per_step: dict[str, list[list[float]]] = field(default_factory=lambda: defaultdict(list))
+    gate_hits: int = 0
+    gate_total: int = 0
+
+    def add(self, name: str, values: torch.Tensor, long: bool = False) -> None:
+        s, c = (self.long_sums, self.long_counts) if long else (self.sums, self.counts)
+        s[name] += float(values.sum())
+        c[name] += values.numel()
+
+    def mean(self, name: str, long: bool = False) -> float | None:
+        s, c = (self.long_sums, self.long_counts) if long else (self.sums, self.counts)
+        return s[name] / c[name] if c[name] else None
+
+
+def step_metrics(
+    pred: torch.Tensor, target: torch.Tensor, current: torch.Tensor, regime: str
+) -> dict[str, torch.Tensor]:
+    """Per-frame metrics of ``pred (..., N, 3)`` against ``target``; float64."""
+    pred, target, current = pred.double(), target.double(), current.double()
+    out = {
+        "rmse": (pred - target).square().sum(-1).mean(-1).sqrt(),
+        "cd": chamfer_distance(pred, target, reduction="none"),
+    }
+    if regime == "rigid_np":
+        out["rigidity"] = rigidity_error(current.expand_as(pred), pred)
+    else:
+        out["laplacian"] = laplacian_error(pred, target)
+    return out
+
+
+def _load(spec: str, data_cfg: ModelConfig | None) -> tuple[str, Model, ModelConfig, str]:
+    if spec == HEURISTIC:
+        cfg = (
+            model_config("tiny", HEURISTIC)
+            if data_cfg is None
+            else replace(data_cfg, method=HEURISTIC)
+        )
+        return HEURISTIC, build_model(cfg), cfg, HEURISTIC
+    model, cfg, _ = load_model(spec)
+    return cfg.method, model, cfg, spec
+
+
+def evaluate(cfg: EvalConfig) -> dict[str, Any]:
+    """Run every method over the split; returns the ``out.json`` dictionary."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    # Learned runs first: the heuristic takes their point counts and horizon.
+    learned = {s: _load(s, None) for s in cfg.ckpt if s != HEURISTIC}
+    base_cfg = next(iter(learned.values()))[2] if learned else None
+    methods = [learned[s] if s in learned else _load(s, base_cfg) for s in cfg.ckpt]
+    names: list[str] = []
+    for method, _, _, spec in methods:
+        key = method if method not in names else f"{method}@{Path(spec).name}"
+        names.append(key)
+    shapes = {(m[2].object_points, m[2].tool_points, m[2].history, m[2].horizon) for m in methods}
+    if len(shapes) > 1:
+        raise MoreError("the runs were trained for different point counts or horizons")
+    ref_cfg = methods[0][2]
+    refs = scan(cfg.data, cfg.split, ref_cfg)
+    if cfg.max_episodes:
+        per: dict[str, int] = defaultdict(int)
+        kept = []
+        for r in refs:
+            if per[r.regime] < cfg.max_episodes:
+                per[r.regime] += 1
+                kept.append(r)
+        refs = kept
+    acc: dict[str, dict[str, _Acc]] = {n: defaultdict(_Acc) for n in names}
+    device = torch.device(cfg.device)
+    for _, model, _, _ in methods:
+        model.to(device).eval()
+    bar = tqdm(refs, desc=f"eval {cfg.split}", unit="episode", disable=not cfg.progress)
+    with torch.no_grad():
+        for ref in bar:
+            ep = read_episode(ref.shard, ref.index)
+            check_finite(ep, ref)
+            label = ref_cfg.experts.index(ref.regime)
+            windows = episode_windows(ep, ref_cfg, ref_cfg.horizon)
+            w = {k: torch.from_numpy(v).to(device) for k, v in windows.items()}
+            h = ref_cfg.history
+            long_steps = ep.num_frames - h
+            obj = torch.from_numpy(ep.object_points).to(device)
+            tool = torch.from_numpy(ep.tool_points).to(device)
+            for (_, model, mcfg, _), name in zip(methods, names, strict=True):
+                a = acc[name][ref.regime]
+                r = rollout(model, w["obj_hist"], w["tool_seq"], mcfg.horizon)
+                cur = w["obj_hist"][:, -1:].expand_as(r.preds)
+                for k, v in step_metrics(r.preds, w["target"], cur, ref.regime).items():
+                    a.add(k, v)
+                if mcfg.gated and r.routes[0] is not None:
+                    a.gate_hits += int((r.routes[0] == label).sum())
+                    a.gate_total += r.routes[0].numel()
+                lr = rollout(model, obj[None, :h], tool[None, :], long_steps)
+                target = obj[None, h:]
+                start = obj[None, h - 1 : h].expand_as(lr.preds)
+                m = step_metrics(lr.preds, target, start, ref.regime)
+                for k, v in m.items():
+                    a.add(k, v, long=True)
+                a.per_step["rmse"].append(m["rmse"][0].tolist())
+                a.per_step["cd"].append(m["cd"][0].tolist())
+    return _results(cfg, names, methods, acc, len(refs))
+
+
+def _results(
+    cfg: EvalConfig,
+    names: list[str],
+    methods: list[tuple[str, Model, ModelConfig, str]],
+    acc: dict[str, dict[str, _Acc]],
+    episodes: int,
+) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "methods": {},
+        "gate_accuracy": {},
+        "split": cfg.split,
+        "episodes": episodes,
+        "horizon": methods[0][2].horizon,
+        "long": {},
+        "per_step": {},
+        "gate_accuracy_by_method": {},
+        "runs": {n: m[3] for n, m in zip(names, methods, strict=True)},
+        "units": {"rmse": "m", "cd": "m^2", "rigidity": "m", "laplacian": "m"},
+    }
+    for name, (_, _, mcfg, _) in zip(names, methods, strict=True):
+        out["methods"][name] = {}
+        out["long"][name] = {}
+        out["per_step"][name] = {}
+        for regime in REGIMES:
+            if regime not in acc[name]:
+                continue
+            a = acc[name][regime]
+            out["methods"][name][regime] = {k: a.mean(k) for k in METRICS}
+            out["long"][name][regime] = {k: a.mean(k, long=True) for k in METRICS}
+            out["per_step"][name][regime] = {k: _mean_curve(v) for k, v in a.per_step.items()}
+            if mcfg.gated and a.gate_total:
+                out["gate_accuracy_by_method"].setdefault(name, {})[regime] = (
+                    a.gate_hits / a.gate_total
+                )
+    gated = [n for n in names if n in out["gate_accuracy_by_method"]]
+    if gated:
+        first = "more" if "more" in gated else gated[0]
+        out["gate_accuracy"] = out["gate_accuracy_by_method"][first]
+    return out
+
+
+def _mean_curve(curves: list[list[float]]) -> list[float]:
+    longest = max(len(c) for c in curves)
+    out = []
+    for i in range(longest):
+        vals = [c[i] for c in curves if len(c) > i]
+        out.append(float(np.mean(vals)))
+    return out
+
+
+def _fmt(x: float | None, scale: float, digits: int = 3) -> str:
+    return "—" if x is None else f"{x * scale:.{digits}g}"
+
+
+def markdown(res: dict[str, Any]) -> str:
+    lines = [
+        f"# Evaluation on the {res['split']} split ({res['episodes']} episodes)",
+        "",
+        f"n-step = mean over the first {res['horizon']} predicted steps from every window; "
+        "long = rollout from the first full history to the episode's end. "
+        "RMSE, rigidity and Laplacian in mm, Chamfer (squared) in mm².",
+    ]
+    regimes = [r for r in REGIMES if any(r in v for v in res["methods"].values())]
+    for regime in regimes:
+        lines += [
+            "",
+            f"## {regime}",
+            "",
+            "| method | RMSE | CD | rigidity | Laplacian | long RMSE | long CD | gate acc. |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for name, per in res["methods"].items():
+            if regime not in per:
+                continue
+            m, lg = per[regime], res["long"][name][regime]
+            gate = res["gate_accuracy_by_method"].get(name, {}).get(regime)
+            lines.append(
+                f"| {name} | {_fmt(m['rmse'], 1e3)} | {_fmt(m['cd'], 1e6)} | "
+                f"{_fmt(m['rigidity'], 1e3)} | {_fmt(m['laplacian'], 1e3)} | "
+                f"{_fmt(lg['rmse'], 1e3)} | {_fmt(lg['cd'], 1e6)} | "
+                f"{'—' if gate is None else f'{100 * gate:.1f}%'} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def plot(res: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    regimes = [r for r in REGIMES if any(r in v for v in res["per_step"].values())]
+    fig, axes = plt.subplots(1, len(regimes), figsize=(4.5 * len(regimes), 3.6), squeeze=False)
+    for ax, regime in zip(axes[0], regimes, strict=True):
+        for name, per in res["per_step"].items():
+            if regime in per:
+                curve = np.asarray(per[regime]["rmse"]) * 1e3
+                ax.plot(np.arange(1, len(curve) + 1), curve, label=name, marker=".")
+        ax.set_title(regime)
+        ax.set_xlabel("rollout step")
+        ax.set_ylabel("RMSE (mm)")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle(f"error against rollout step ({res['split']} split)")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+
+
+def run_eval(cfg: EvalConfig) -> tuple[dict[str, Any], str]:
+    res = evaluate(cfg)
+    md = markdown(res)
+    if cfg.json is not None:
+        path = Path(cfg.json)
+        write_json_atomic(path, res)
+        with atomic_path(path.with_suffix(".md")) as tmp:
+            tmp.write_text(md)
+        plot(res, path.with_name(path.stem + "_steps.png"))
+    return res, md
+
+
+def load_results(path: Path) -> dict[str, Any]:
+    return dict(json.loads(Path(path).read_text()))

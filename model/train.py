@@ -1,0 +1,475 @@
+"""``more train``: fit a world model to an episode dataset, on one CPU or under torchrun.
+
+Loss per step: the sum over the S rollout steps of the MSE (in cm^2) between the
+predicted and true clouds, plus ``gate_weight`` times the cross-entropy of the
+gate against the regime label (gated methods only). The rollout is the paper's
+self-rollout: each prediction is fed back into the history with its gradient
+cut; ``no-self-rollout`` feeds the true clouds instead (teacher forcing).
+
+Schedule: the first ``warmup_fraction`` of the steps route every sample to the
+expert of its regime label (each expert warms up on its own regime while the
+gate learns from the cross-entropy); the rest route by the gate's own hard
+choice, fine-tuning everything jointly. The learning rate warms up linearly for
+``lr_warmup`` steps, then follows a cosine to ``lr_final_ratio`` of its peak.
+
+Distributed: under ``torchrun`` (WORLD_SIZE > 1) the model is wrapped in
+DistributedDataParallel (gloo on CPU, NCCL on GPU); ``batch_size`` is the
+global batch, split evenly over the ranks, and each rank streams its own
+shards (:mod:`more.model.data`). Rank 0 writes the logs and checkpoints.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from torch import Tensor, nn
+from tqdm import tqdm
+
+from more.core.errors import MoreError
+from more.core.io import write_json_atomic
+from more.model import checkpoint as C
+from more.model.config import METHODS, ModelConfig, model_config
+from more.model.data import Batch, ShardStream, batches, scan
+from more.model.world_model import WorldModel, build_model, count_parameters, rollout
+
+LOSS_UNIT = 0.01
+"""Metres per loss unit: the MSE is reported in cm^2."""
+
+
+@dataclass
+class TrainConfig:
+    """``more train``: train a world model (or a baseline) on a dataset folder."""
+
+    data: Path
+    """Dataset folder, or a parent of several (one per regime, say)."""
+    out: Path
+    """Run folder: config, checkpoints, metrics.csv, TensorBoard events."""
+    config: str = "tiny"
+    """Model size: tiny, small, base or paper-1b."""
+    method: str = "more"
+    """more, single-expert, implicit-router, implicit-moe, no-self-rollout or heuristic."""
+    resume: bool = False
+    """Continue the run in --out from its newest checkpoint."""
+    steps: int = 2000
+    batch_size: int = 16
+    """Global batch (windows per optimiser step, over all ranks)."""
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    lr_warmup: int = 100
+    lr_final_ratio: float = 0.05
+    clip: float = 1.0
+    gate_weight: float = 0.1
+    """lambda of the gate cross-entropy."""
+    warmup_fraction: float = 0.4
+    """Share of the steps in the label-routed warm-up stage (gated methods)."""
+    workers: int = 1
+    """Data-loader worker processes per rank (0 reads in the training process)."""
+    seed: int = 0
+    log_every: int = 10
+    val_every: int = 250
+    val_batches: int = 8
+    checkpoint_every: int = 250
+    freeze_static: bool = False
+    """Keep the static geometry encoder fixed (the paper freezes its pretrained Uni3D)."""
+    pretrained_static: Path | None = None
+    """Local safetensors file with static-encoder weights to start from."""
+    object_points: int | None = None
+    """Override the config's object point count (must match the dataset)."""
+    tool_points: int | None = None
+    device: str = "auto"
+    """auto (CUDA when present), cpu or cuda."""
+    amp: str = "auto"
+    """bf16 autocast: auto (on where the device supports it), on or off."""
+    threads: int = 0
+    """torch intra-op threads per process (0: leave torch's default)."""
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        self.data, self.out = Path(self.data), Path(self.out)
+        if self.method not in METHODS:
+            raise MoreError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
+        for name in ("steps", "batch_size", "log_every", "val_every", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise MoreError(f"--{name.replace('_', '-')} must be >= 1")
+        if self.workers < 0:
+            raise MoreError("--workers must be >= 0")
+        if not 0.0 <= self.warmup_fraction <= 1.0:
+            raise MoreError("--warmup-fraction must be in [0, 1]")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise MoreError("--device must be auto, cpu or cuda")
+        if self.amp not in ("auto", "on", "off"):
+            raise MoreError("--amp must be auto, on or off")
+
+    def model_config(self) -> ModelConfig:
+        over = {
+            k: v
+            for k, v in (("object_points", self.object_points), ("tool_points", self.tool_points))
+            if v is not None
+        }
+        return model_config(self.config, self.method, **over)
+
+    def to_json(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        for k, v in d.items():
+            if isinstance(v, Path):
+                d[k] = str(v)
+        return d
+
+
+# Fields that may differ between the original run and its --resume (they do not
+# change what is computed).
+_RESUMABLE = {"resume", "progress", "steps", "log_every", "val_every", "checkpoint_every", "data"}
+
+
+class Objective(nn.Module):
+    """The whole training forward (rollout + loss) as one module, so DDP sees one forward."""
+
+    def __init__(self, model: WorldModel, cfg: TrainConfig) -> None:
+        super().__init__()
+        self.model = model
+        self.gate_weight = cfg.gate_weight
+        self.teacher = model.cfg.method == "no-self-rollout"
+
+    def forward(self, b: Batch, label_routing: bool) -> tuple[Tensor, Tensor, Tensor]:
+        m = self.model.cfg
+        routing = "label" if label_routing else "gate"
+        r = rollout(
+            self.model,
+            b.obj_hist,
+            b.tool_seq,
+            m.horizon,
+            routing=routing,
+            labels=b.regime,
+            truth=b.target if self.teacher else None,
+        )
+        mse = ((r.preds.float() - b.target) / LOSS_UNIT).square().sum(-1).mean(dim=(0, 2)).sum()
+        ce = torch.zeros((), device=mse.device)
+        if m.gated:
+            ce = torch.stack(
+                [F.cross_entropy(lg.float(), b.regime) for lg in r.logits if lg is not None]
+            ).mean()
+        return mse + self.gate_weight * ce, mse.detach(), ce.detach()
+
+
+def train_step(
+    objective: nn.Module,
+    optim: torch.optim.Optimizer,
+    params: list[nn.Parameter],
+    batch: Batch,
+    lr: float,
+    label_routing: bool,
+    clip: float,
+) -> Tensor:
+    """One optimiser step; returns ``[loss, mse_cm2, gate_ce]`` of this process's batch."""
+    for group in optim.param_groups:
+        group["lr"] = lr
+    loss, mse, ce = objective(batch, label_routing)
+    # Backward even for a non-finite loss, so DDP ranks stay in step; the caller stops
+    # the run before any checkpoint holds the spoilt weights.
+    optim.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(params, clip)
+    optim.step()
+    return torch.stack([loss.detach(), mse, ce])
+
+
+def lr_at(step: int, cfg: TrainConfig) -> float:
+    """Linear warm-up, then cosine decay to ``lr_final_ratio * lr`` at ``steps``."""
+    if step < cfg.lr_warmup:
+        return cfg.lr * (step + 1) / cfg.lr_warmup
+    span = max(1, cfg.steps - cfg.lr_warmup)
+    frac = min(1.0, (step - cfg.lr_warmup) / span)
+    floor = cfg.lr * cfg.lr_final_ratio
+    return floor + (cfg.lr - floor) * 0.5 * (1.0 + math.cos(math.pi * frac))
+
+
+@dataclass
+class TrainResult:
+    run: Path
+    steps: int
+    seconds: float
+    final_loss: float
+    parameters: int
+
+
+def _distributed() -> tuple[int, int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    return rank, world, local
+
+
+def _device(cfg: TrainConfig, local_rank: int) -> torch.device:
+    if cfg.device == "cpu" or (cfg.device == "auto" and not torch.cuda.is_available()):
+        return torch.device("cpu")
+    if not torch.cuda.is_available():
+        raise MoreError("--device cuda but no CUDA device is visible")
+    torch.cuda.set_device(local_rank)
+    return torch.device("cuda", local_rank)
+
+
+def _autocast(cfg: TrainConfig, device: torch.device) -> contextlib.AbstractContextManager[Any]:
+    bf16_ok = device.type == "cuda" and torch.cuda.is_bf16_supported()
+    if cfg.amp == "on" and not bf16_ok:
+        raise MoreError("--amp on needs a GPU with bfloat16 support")
+    if cfg.amp == "off" or not bf16_ok:
+        return contextlib.nullcontext()
+    return torch.autocast("cuda", dtype=torch.bfloat16)
+
+
+def _prepare_run(cfg: TrainConfig, mcfg: ModelConfig) -> None:
+    """Write config.json for a new run, or check that --resume matches the stored one."""
+    path = cfg.out / C.CONFIG_NAME
+    mine = {"model": mcfg.to_json(), "train": cfg.to_json()}
+    if path.is_file():
+        if not cfg.resume:
+            raise MoreError(
+                f"{cfg.out} already holds a run; pass --resume to continue it, "
+                "or choose another --out"
+            )
+        stored = C.read_run_config(cfg.out)
+        if stored["model"] != mine["model"]:
+            s = ModelConfig.from_json(stored["model"])
+            raise MoreError(
+                f"{cfg.out} was trained with config {s.name}/{s.method}; you asked for "
+                f"{mcfg.name}/{mcfg.method} (the checkpoint comes from another config)"
+            )
+        changed = sorted(
+            k
+            for k, v in mine["train"].items()
+            if k not in _RESUMABLE and stored["train"].get(k) != v
+        )
+        if changed:
+            raise MoreError(
+                f"{cfg.out}: --resume with different training option(s) {', '.join(changed)}; "
+                "rerun with the original values"
+            )
+        return
+    if cfg.resume:
+        raise MoreError(f"{cfg.out}: nothing to resume (no {C.CONFIG_NAME})")
+    write_json_atomic(path, mine)
+
+
+def _trim_csv(path: Path, step: int) -> None:
+    """Drop rows logged after ``step`` (written before a crash past the last checkpoint)."""
+    if not path.is_file():
+        return
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    if not rows:
+        return
+    kept = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= step]
+    tmp = path.with_suffix(".csv.tmp")
+    with open(tmp, "w", newline="") as fh:
+        csv.writer(fh).writerows(kept)
+    os.replace(tmp, path)
+
+
+CSV_FIELDS = ["step", "stage", "lr", "loss", "mse_cm2", "gate_ce", "val_mse_cm2", "seconds"]
+
+
+def train(cfg: TrainConfig) -> TrainResult:
+    """Train (or resume) the run ``cfg.out``; see the module docstring."""
+    t0 = time.perf_counter()
+    mcfg = cfg.model_config()
+    rank, world, local = _distributed()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    if cfg.method == "heuristic":
+        if rank == 0:
+            _prepare_run(cfg, mcfg)
+            scan(cfg.data, "train", mcfg)  # the same data checks as a learned run
+            C.save_checkpoint(cfg.out, 0, build_model(mcfg), None, {"stage": "none"})
+        return TrainResult(cfg.out, 0, time.perf_counter() - t0, float("nan"), 0)
+    if cfg.batch_size % world:
+        raise MoreError(f"--batch-size {cfg.batch_size} does not split over {world} ranks")
+    device = _device(cfg, local)
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    try:
+        return _train(cfg, mcfg, rank, world, device, t0)
+    finally:
+        if world > 1 and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _train(
+    cfg: TrainConfig,
+    mcfg: ModelConfig,
+    rank: int,
+    world: int,
+    device: torch.device,
+    t0: float,
+) -> TrainResult:
+    train_refs = scan(cfg.data, "train", mcfg)
+    try:
+        val_refs = scan(cfg.data, "val", mcfg)
+    except MoreError:
+        val_refs = []  # a small dataset may have no validation object; training still runs
+    if rank == 0:
+        _prepare_run(cfg, mcfg)
+    if world > 1:
+        dist.barrier()
+
+    torch.manual_seed(cfg.seed)
+    model = build_model(mcfg)
+    assert isinstance(model, WorldModel)
+    if cfg.pretrained_static is not None:
+        model.static.load_pretrained(cfg.pretrained_static)
+    if cfg.freeze_static:
+        model.static.freeze()
+    model.to(device)
+    params = [p for p in model.parameters() if p.requires_grad]
+    optim = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    start = 0
+    found = C.latest(cfg.out) if cfg.resume else None
+    if found is not None:
+        start, folder = found
+        C.load_weights(model, folder / "model.safetensors", mcfg.name)
+        C.load_optimizer(optim, folder)
+    objective: nn.Module = Objective(model, cfg)
+    if world > 1:
+        objective = nn.parallel.DistributedDataParallel(
+            objective, device_ids=[device.index] if device.type == "cuda" else None
+        )
+
+    stream = ShardStream(train_refs, mcfg, cfg.batch_size // world, cfg.seed, rank, world)
+    val = _val_batches(val_refs, mcfg, cfg) if rank == 0 and val_refs else []
+    csv_path = cfg.out / "metrics.csv"
+    writer = None
+    if rank == 0:
+        _trim_csv(csv_path, start)
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(cfg.out / "tb"), purge_step=start if start else None)
+        if not csv_path.is_file():
+            with open(csv_path, "w", newline="") as fh:
+                csv.writer(fh).writerow(CSV_FIELDS)
+    bar = tqdm(
+        total=cfg.steps,
+        initial=start,
+        disable=not cfg.progress or rank != 0,
+        desc=f"train {mcfg.name}/{mcfg.method}",
+        unit="step",
+        dynamic_ncols=True,
+    )
+    warm_steps = round(cfg.warmup_fraction * cfg.steps) if mcfg.gated else 0
+    loss_value = float("nan")
+    step = start
+    model.train()
+    data = batches(stream, cfg.workers, skip=start) if start < cfg.steps else iter(())
+    for step in range(start, cfg.steps):
+        b = Batch(*(x.to(device) for x in next(data)))
+        lr = lr_at(step, cfg)
+        label_routing = step < warm_steps
+        with _autocast(cfg, device):
+            stats = train_step(objective, optim, params, b, lr, label_routing, cfg.clip)
+        if not torch.isfinite(stats[0]):
+            raise MoreError(f"loss became {float(stats[0])} at step {step}; lower --lr")
+        if world > 1:
+            dist.all_reduce(stats)
+            stats /= world
+        loss_value = float(stats[0])
+        done = step + 1
+        bar.update(1)
+        if rank == 0 and (done % cfg.log_every == 0 or done == cfg.steps):
+            bar.set_postfix(loss=f"{loss_value:.4f}", stage="warm" if label_routing else "joint")
+            val_mse = (
+                _validate(model, val, device)
+                if val and (done % cfg.val_every == 0 or done == cfg.steps)
+                else None
+            )
+            row = [
+                done,
+                "warm" if label_routing else "joint",
+                f"{lr:.6g}",
+                f"{loss_value:.6g}",
+                f"{float(stats[1]):.6g}",
+                f"{float(stats[2]):.6g}",
+                "" if val_mse is None else f"{val_mse:.6g}",
+                f"{time.perf_counter() - t0:.1f}",
+            ]
+            with open(csv_path, "a", newline="") as fh:
+                csv.writer(fh).writerow(row)
+            assert writer is not None
+            writer.add_scalar("train/loss", loss_value, done)
+            writer.add_scalar("train/mse_cm2", float(stats[1]), done)
+            writer.add_scalar("train/gate_ce", float(stats[2]), done)
+            writer.add_scalar("train/lr", lr, done)
+            if val_mse is not None:
+                writer.add_scalar("val/mse_cm2", val_mse, done)
+        if done % cfg.checkpoint_every == 0 or done == cfg.steps:
+            _checkpoint(cfg, done, model, optim, rank, world)
+    bar.close()
+    if writer is not None:
+        writer.close()
+    return TrainResult(
+        cfg.out, cfg.steps, time.perf_counter() - t0, loss_value, count_parameters(model)
+    )
+
+
+def _checkpoint(
+    cfg: TrainConfig,
+    step: int,
+    model: WorldModel,
+    optim: torch.optim.Optimizer,
+    rank: int,
+    world: int,
+) -> None:
+    if rank == 0:
+        C.save_checkpoint(cfg.out, step, model, optim, {"world": world})
+    if world > 1:
+        # Every rank records a digest of its weights: the replicas must agree exactly.
+        write_json_atomic(
+            cfg.out / "ranks" / f"rank-{rank}.json",
+            {"step": step, "rank": rank, "sha256": C.weights_digest(model)},
+        )
+        dist.barrier()
+
+
+def _val_batches(refs: list[Any], mcfg: ModelConfig, cfg: TrainConfig) -> list[Batch]:
+    stream = ShardStream(refs, mcfg, cfg.batch_size, seed=12345)
+    out: list[Batch] = []
+    it = iter(stream)
+    for item in it:
+        if not isinstance(item, Batch) or len(out) >= cfg.val_batches:
+            break
+        out.append(item)
+    return out
+
+
+@torch.no_grad()
+def _validate(model: WorldModel, val: list[Batch], device: torch.device) -> float:
+    was = model.training
+    model.eval()
+    total = 0.0
+    for b in val:
+        b = Batch(*(x.to(device) for x in b))
+        r = rollout(model, b.obj_hist, b.tool_seq, model.cfg.horizon, routing="gate")
+        total += float(((r.preds - b.target) / LOSS_UNIT).square().sum(-1).mean(dim=(0, 2)).sum())
+    model.train(was)
+    return total / len(val)
+
+
+def describe(result: TrainResult) -> str:
+    return json.dumps(
+        {
+            "run": str(result.run),
+            "steps": result.steps,
+            "seconds": round(result.seconds, 1),
+            "final_loss": result.final_loss,
+            "parameters": result.parameters,
+        }
+    )

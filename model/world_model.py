@@ -1,0 +1,186 @@
+"""MoRE, its learned baselines and the heuristic, behind one predict-the-next-cloud interface.
+
+A model maps
+
+- ``obj_hist (B, H', N, 3)``: the last H' object clouds, the current one last;
+- ``tool_hist (B, H'+1, M, 3)``: the tool clouds at the same frames plus the
+  next one, i.e. the commanded tool motion (the action);
+
+to the next object cloud ``(B, N, 3)``, all in metres in the world frame.
+Internally every cloud is centred on the current object centroid and scaled by
+``coord_scale``; predictions are mapped back.
+
+Routing (``routing=``): ``"gate"`` picks one expert per sample by the gate's
+argmax (inference, and MoRE's joint fine-tuning); ``"label"`` picks the
+expert of the sample's regime label (MoRE's warm-up stage); ``"soft"`` mixes
+the experts by the gate's softmax (the implicit-router baseline).
+:func:`rollout` feeds predictions back into the history for multi-step
+prediction.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+from more.core.errors import MoreError
+from more.model.config import ModelConfig
+from more.model.encoders import Block, MotionEncoder, StaticEncoder
+from more.model.experts import DisplacementExpert, Gate, RigidExpert
+
+Routing = Literal["gate", "label", "soft"]
+
+
+class Prediction(NamedTuple):
+    next: Tensor
+    """``(B, N, 3)`` predicted next object cloud, metres, world frame."""
+    logits: Tensor | None
+    """``(B, K)`` gate logits, or None for methods without a gate."""
+    route: Tensor | None
+    """``(B,)`` index of the expert that produced ``next`` (hard routing), else None."""
+
+
+class WorldModel(nn.Module):
+    """The learned models: MoRE and the learned baselines (``cfg.method`` picks)."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        if cfg.method == "heuristic":
+            raise MoreError("the heuristic has no network; build it with build_model()")
+        self.cfg = cfg
+        moe = cfg.method == "implicit-moe"
+        self.static = StaticEncoder(cfg)
+        self.motion = MotionEncoder(cfg, moe=moe)
+        self.fusion = nn.ModuleList(
+            Block(cfg, moe=moe, cross=True) for _ in range(cfg.fusion_blocks)
+        )
+        self.fusion_norm = nn.LayerNorm(cfg.width)
+        heads: list[nn.Module]
+        if cfg.method in ("single-expert", "implicit-moe"):
+            heads = [DisplacementExpert(cfg.width)]
+            self.gate: Gate | None = None
+        else:
+            heads = [
+                RigidExpert(cfg.width) if kind == "rigid_np" else DisplacementExpert(cfg.width)
+                for kind in cfg.experts
+            ]
+            self.gate = Gate(cfg.width, len(heads))
+        self.experts = nn.ModuleList(heads)
+
+    def forward(
+        self,
+        obj_hist: Tensor,
+        tool_hist: Tensor,
+        routing: Routing = "gate",
+        labels: Tensor | None = None,
+    ) -> Prediction:
+        cfg = self.cfg
+        if self.gate is not None and cfg.method == "implicit-router":
+            routing = "soft"
+        scale = cfg.coord_scale
+        centre = obj_hist[:, -1].mean(dim=1, keepdim=True)  # (B, 1, 3)
+        oh = (obj_hist - centre.unsqueeze(1)) * scale
+        th = (tool_hist - centre.unsqueeze(1)) * scale
+        cur = oh[:, -1]
+        point_feats, _, centres_idx, members = self.static(cur)
+        tokens = self.motion(oh, th, centres_idx, members)
+        fused = point_feats
+        for blk in self.fusion:
+            fused = blk(fused, tokens)
+        fused = self.fusion_norm(fused)
+        outs = torch.stack([e(fused, cur) for e in self.experts], dim=1)  # (B, K, N, 3)
+        logits = None if self.gate is None else self.gate(fused, tokens)
+        route: Tensor | None = None
+        if logits is None:
+            pred = outs[:, 0]
+        elif routing == "soft":
+            pred = (outs * logits.softmax(dim=-1)[:, :, None, None]).sum(dim=1)
+        else:
+            if routing == "label":
+                if labels is None:
+                    raise ValueError("routing='label' needs labels")
+                route = labels
+            else:
+                route = logits.argmax(dim=-1)
+            # Select with a gather rather than a one-hot product so that the rigid
+            # expert's output comes through bit-exact (exactly rigid).
+            pred = outs[torch.arange(outs.shape[0], device=outs.device), route]
+            if self.training:
+                # Touch every expert so DDP sees all parameters used in every step.
+                pred = pred + 0.0 * outs.sum(dim=1)
+        return Prediction(pred / scale + centre, logits, route)
+
+
+class HeuristicModel(nn.Module):
+    """The heuristic baseline: every object point moves with the tool's mean translation."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+
+    def forward(
+        self,
+        obj_hist: Tensor,
+        tool_hist: Tensor,
+        routing: Routing = "gate",
+        labels: Tensor | None = None,
+    ) -> Prediction:
+        step = tool_hist[:, -1].mean(dim=1) - tool_hist[:, -2].mean(dim=1)  # (B, 3)
+        return Prediction(obj_hist[:, -1] + step.unsqueeze(1), None, None)
+
+
+Model = WorldModel | HeuristicModel
+
+
+def build_model(cfg: ModelConfig) -> Model:
+    return HeuristicModel(cfg) if cfg.method == "heuristic" else WorldModel(cfg)
+
+
+class Rollout(NamedTuple):
+    preds: Tensor
+    """``(B, S, N, 3)`` predicted clouds for the S steps."""
+    logits: list[Tensor | None]
+    """gate logits per step."""
+    routes: list[Tensor | None]
+
+
+def rollout(
+    model: nn.Module,
+    obj_hist: Tensor,
+    tool_seq: Tensor,
+    steps: int,
+    routing: Routing = "gate",
+    labels: Tensor | None = None,
+    truth: Tensor | None = None,
+    detach: bool = True,
+) -> Rollout:
+    """Predict ``steps`` clouds autoregressively.
+
+    Args:
+        obj_hist: ``(B, H', N, 3)`` the history up to the current frame t.
+        tool_seq: ``(B, H' + steps, M, 3)`` tool clouds of frames t-H'+1 .. t+steps.
+        truth: ``(B, steps, N, 3)``; when given, the history is filled with the true
+            clouds instead of the predictions (teacher forcing).
+        detach: cut the gradient through the predictions fed back into the history
+            (the paper's self-rollout).
+    """
+    h = obj_hist.shape[1]
+    if tool_seq.shape[1] != h + steps:
+        raise ValueError(f"tool_seq has {tool_seq.shape[1]} frames, need {h + steps}")
+    hist = obj_hist
+    preds, logits, routes = [], [], []
+    for s in range(steps):
+        p = model(hist, tool_seq[:, s : s + h + 1], routing, labels)
+        preds.append(p.next)
+        logits.append(p.logits)
+        routes.append(p.route)
+        if s + 1 < steps:
+            fed = truth[:, s] if truth is not None else p.next.detach() if detach else p.next
+            hist = torch.cat([hist[:, 1:], fed.unsqueeze(1)], dim=1)
+    return Rollout(torch.stack(preds, dim=1), logits, routes)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

@@ -1,0 +1,202 @@
+"""Training: it learns, resumes bit for bit, refuses bad input, and DDP matches one process."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from more.core.episode import list_shards
+from more.core.errors import MoreError
+from more.model import checkpoint as C
+from more.model.data import Batch, ShardStream, scan
+from more.model.train import Objective, TrainConfig, lr_at, train, train_step
+from more.model.world_model import WorldModel, build_model
+from tests.model.conftest import M, N, small_config, write_dataset
+
+pytestmark = pytest.mark.timeout(600)
+
+
+def _cfg(data: Path, out: Path, **over: object) -> TrainConfig:
+    base: dict[str, object] = dict(
+        data=data,
+        out=out,
+        config="tiny",
+        object_points=N,
+        tool_points=M,
+        steps=6,
+        batch_size=4,
+        workers=0,
+        log_every=1,
+        val_every=3,
+        checkpoint_every=3,
+        lr_warmup=2,
+        progress=False,
+    )
+    base.update(over)
+    return TrainConfig(**base)  # type: ignore[arg-type]
+
+
+def test_a_fixed_batch_is_learned(synth_data: Path) -> None:
+    cfg = _cfg(synth_data, Path("unused"), lr=3e-3)
+    mcfg = cfg.model_config()
+    refs = scan(synth_data, "train", mcfg)
+    batch = next(iter(ShardStream(refs, mcfg, 12, seed=0)))
+    assert isinstance(batch, Batch)
+    torch.manual_seed(0)
+    model = build_model(mcfg)
+    assert isinstance(model, WorldModel)
+    objective = Objective(model, cfg)
+    optim = torch.optim.AdamW(model.parameters(), lr=cfg.lr)
+    params = list(model.parameters())
+    first = train_step(objective, optim, params, batch, cfg.lr, True, cfg.clip)
+    for _ in range(60):
+        last = train_step(objective, optim, params, batch, cfg.lr, True, cfg.clip)
+    assert float(last[1]) < 0.3 * float(first[1]), (first, last)  # MSE falls by > 3x
+    assert float(last[2]) < 0.5 * float(first[2])  # the gate learns the labels
+
+
+def test_resume_is_bit_for_bit(synth_data: Path, tmp_path: Path) -> None:
+    straight = train(_cfg(synth_data, tmp_path / "straight"))
+    assert straight.steps == 6
+    # A crash after the step-3 checkpoint: the same run, its later checkpoint gone.
+    train(_cfg(synth_data, tmp_path / "cut"))
+    ckpts = tmp_path / "cut/checkpoints"
+    shutil.rmtree(ckpts / "step-00000006")
+    (ckpts / "latest.json").write_text(json.dumps({"step": 3, "dir": "step-00000003"}))
+    resumed = train(_cfg(synth_data, tmp_path / "cut", steps=6, resume=True))
+    a = load_file(str(tmp_path / "straight/checkpoints/step-00000006/model.safetensors"))
+    b = load_file(str(tmp_path / "cut/checkpoints/step-00000006/model.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    oa = load_file(str(tmp_path / "straight/checkpoints/step-00000006/optim.safetensors"))
+    ob = load_file(str(tmp_path / "cut/checkpoints/step-00000006/optim.safetensors"))
+    assert all(torch.equal(oa[k], ob[k]) for k in oa)
+    assert resumed.final_loss == straight.final_loss
+    rows = list(csv.DictReader(open(tmp_path / "cut/metrics.csv")))
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4, 5, 6]
+    assert list((tmp_path / "cut/tb").glob("events.out.tfevents.*"))
+    assert json.loads((tmp_path / "cut/config.json").read_text())["model"]["object_points"] == N
+
+
+def test_two_stage_schedule_and_lr(synth_data: Path, tmp_path: Path) -> None:
+    train(_cfg(synth_data, tmp_path / "r", steps=10, warmup_fraction=0.3, checkpoint_every=10))
+    stages = [r["stage"] for r in csv.DictReader(open(tmp_path / "r/metrics.csv"))]
+    assert stages == ["warm"] * 3 + ["joint"] * 7
+    cfg = _cfg(synth_data, tmp_path, steps=100, lr=1e-3, lr_warmup=10, lr_final_ratio=0.1)
+    assert lr_at(0, cfg) == pytest.approx(1e-4)
+    assert lr_at(9, cfg) == pytest.approx(1e-3)
+    assert lr_at(100, cfg) == pytest.approx(1e-4)
+    assert lr_at(10, cfg) > lr_at(50, cfg) > lr_at(99, cfg)
+
+
+def test_crash_mid_checkpoint_keeps_the_previous_one(synth_data: Path, tmp_path: Path) -> None:
+    train(_cfg(synth_data, tmp_path / "r", steps=3))
+    # A checkpoint folder left half-written under its temporary name is ignored.
+    junk = tmp_path / "r/checkpoints/step-00000006.tmp-host-1"
+    junk.mkdir()
+    (junk / "model.safetensors").write_bytes(b"half")
+    step, folder = C.latest(tmp_path / "r") or (None, None)
+    assert step == 3 and folder is not None and folder.name == "step-00000003"
+    _, cfg, s = C.load_model(tmp_path / "r")
+    assert s == 3 and cfg.object_points == N
+
+
+def test_refuses_overwrite_and_foreign_configs(synth_data: Path, tmp_path: Path) -> None:
+    train(_cfg(synth_data, tmp_path / "r", steps=3))
+    with pytest.raises(MoreError, match="already holds a run"):
+        train(_cfg(synth_data, tmp_path / "r", steps=3))
+    with pytest.raises(MoreError, match="another config"):
+        train(_cfg(synth_data, tmp_path / "r", steps=6, method="single-expert", resume=True))
+    with pytest.raises(MoreError, match="nothing to resume"):
+        train(_cfg(synth_data, tmp_path / "new", resume=True))
+    # Weights from one config do not load into another, and the error names keys.
+    other = build_model(small_config("single-expert"))
+    latest = C.latest(tmp_path / "r")
+    assert latest is not None
+    with pytest.raises(MoreError, match=r"do not fit config tiny .*unexpected .*another config"):
+        C.load_weights(other, latest[1] / "model.safetensors", "tiny")
+
+
+def test_bad_datasets_get_one_line(synth_data: Path, tmp_path: Path) -> None:
+    with pytest.raises(MoreError, match=r"object / .* tool points, but config tiny expects 512"):
+        train(_cfg(synth_data, tmp_path / "a", object_points=None, tool_points=None))
+    only_train = write_dataset(tmp_path / "only_train", per_regime=4, splits=("train",))
+    with pytest.raises(MoreError, match="the test split is empty"):
+        scan(only_train, "test", small_config())
+    # NaN inside one episode: the run stops and names that episode.
+    bad = write_dataset(tmp_path / "nan", per_regime=4, splits=("train",))
+    shard = list_shards(bad / "deform_np")[0]
+    with h5py.File(shard, "r+") as f:
+        ds = f["episodes/000002/object_points"]
+        arr = ds[()]
+        arr[5, 7, 1] = np.nan
+        ds[...] = arr
+    with pytest.raises(MoreError, match=r"episode 2 .* NaN/inf value\(s\) in object_points"):
+        train(_cfg(bad, tmp_path / "b", steps=20, batch_size=2))
+
+
+def test_heuristic_run_needs_no_training(synth_data: Path, tmp_path: Path) -> None:
+    result = train(_cfg(synth_data, tmp_path / "h", method="heuristic"))
+    assert result.steps == 0
+    model, cfg, _ = C.load_model(tmp_path / "h")
+    assert cfg.method == "heuristic" and not list(model.parameters())
+
+
+@pytest.mark.slow
+def test_torchrun_two_cpu_ranks_match_one_process(tmp_path: Path) -> None:
+    data = write_dataset(tmp_path / "data", per_regime=8, shard_size=2)
+    out = tmp_path / "ddp"
+    steps, batch = 3, 8
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [
+        sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+        "-m", "more.tools.cli", "train", "--data", str(data), "--out", str(out),
+        "--object-points", str(N), "--tool-points", str(M), "--steps", str(steps),
+        "--batch-size", str(batch), "--workers", "0", "--log-every", "1",
+        "--checkpoint-every", str(steps), "--lr-warmup", "1", "--threads", "1",
+        "--no-progress",
+    ]  # fmt: skip
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    digests = [json.loads((out / f"ranks/rank-{r}.json").read_text()) for r in (0, 1)]
+    assert digests[0]["sha256"] == digests[1]["sha256"], "the replicas diverged"
+    ddp_losses = [float(r["loss"]) for r in csv.DictReader(open(out / "metrics.csv"))]
+
+    # One process, same seed, same global batches: rank 0's and rank 1's halves together.
+    cfg = _cfg(data, tmp_path / "unused", steps=steps, batch_size=batch, lr_warmup=1)
+    mcfg = cfg.model_config()
+    refs = scan(data, "train", mcfg)
+    halves = [iter(ShardStream(refs, mcfg, batch // 2, cfg.seed, r, 2)) for r in (0, 1)]
+    torch.manual_seed(cfg.seed)
+    model = build_model(mcfg)
+    assert isinstance(model, WorldModel)
+    objective = Objective(model, cfg)
+    params = list(model.parameters())
+    optim = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    warm = round(cfg.warmup_fraction * steps)
+    single = []
+    for step in range(steps):
+        parts = [next(h) for h in halves]
+        assert all(isinstance(p, Batch) for p in parts)
+        b = Batch(*(torch.cat(xs) for xs in zip(*parts, strict=True)))
+        stats = train_step(objective, optim, params, b, lr_at(step, cfg), step < warm, cfg.clip)
+        single.append(float(stats[0]))
+    # Stated tolerance: 1e-4 relative (float32 reductions in a different order).
+    assert np.allclose(ddp_losses, single, rtol=1e-4), (ddp_losses, single)
+    # Weights: Adam divides by sqrt(v), so an entry whose gradient is ~0 can step by up to
+    # lr either way on a rounding difference. Bound: no entry off by more than 2 lr per step,
+    # and 99% of entries agree to 1e-5 (most entries have real gradients).
+    final = load_file(str(out / f"checkpoints/step-{steps:08d}/model.safetensors"))
+    diffs = torch.cat([(final[k] - v).abs().flatten() for k, v in model.state_dict().items()])
+    assert float(diffs.max()) <= 2 * cfg.lr * steps, float(diffs.max())
+    assert float((diffs > 1e-5).float().mean()) < 0.01, float((diffs > 1e-5).float().mean())

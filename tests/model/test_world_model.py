@@ -1,0 +1,188 @@
+"""The architecture against invariants it must hold by construction."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from more.core.errors import MoreError
+from more.core.geometry import rigidity_error
+from more.model.config import METHODS, model_config
+from more.model.encoders import MoEFeedForward
+from more.model.world_model import (
+    HeuristicModel,
+    WorldModel,
+    build_model,
+    count_parameters,
+    rollout,
+)
+from tests.model.conftest import M, N, small_config
+
+
+def _inputs(b: int = 3, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    obj = torch.randn(b, 1, N, 3, generator=g) * 0.03 + torch.tensor([0.5, 0.0, 0.05])
+    drift = torch.linspace(0, 0.02, 8).view(1, 8, 1, 1) * torch.tensor([1.0, 0.3, 0.0])
+    obj_hist = obj + drift
+    tool = torch.randn(b, 1, M, 3, generator=g) * 0.005 + torch.tensor([0.45, 0.0, 0.05])
+    tool_hist = tool + torch.linspace(0, 0.03, 9).view(1, 9, 1, 1) * torch.tensor([1.0, 0, 0])
+    return obj_hist, tool_hist
+
+
+def _perturbed(model: torch.nn.Module, scale: float = 0.3, seed: int = 1) -> torch.nn.Module:
+    """Random non-trivial weights (the heads start at 'nothing moves')."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn(p.shape, generator=g) * scale)
+    return model.eval()
+
+
+def test_rigid_expert_is_exactly_rigid() -> None:
+    model = _perturbed(build_model(small_config()))
+    obj_hist, tool_hist = _inputs()
+    labels = torch.zeros(3, dtype=torch.long)  # rigid_np is expert 0
+    pred = model(obj_hist, tool_hist, routing="label", labels=labels).next
+    cur = obj_hist[:, -1]
+    moved = (pred - cur).norm(dim=-1).mean()
+    assert moved > 1e-3, "the perturbed rigid head should move the cloud"
+    # Pairwise distances are preserved and the best rigid fit leaves no residual.
+    assert torch.allclose(
+        torch.cdist(pred.double(), pred.double()),
+        torch.cdist(cur.double(), cur.double()),
+        atol=2e-6,
+    )
+    assert float(rigidity_error(cur.double(), pred.detach().double()).max()) < 1e-6
+
+
+def test_displacement_experts_start_at_rest_and_translation_equivariance() -> None:
+    model = build_model(small_config()).eval()
+    obj_hist, tool_hist = _inputs()
+    for label in (1, 2):
+        pred = model(obj_hist, tool_hist, "label", torch.full((3,), label)).next
+        assert torch.allclose(pred, obj_hist[:, -1], atol=1e-6)
+    model = _perturbed(model, scale=0.05)  # displacements of a few cm, as in the data
+    shift = torch.tensor([0.2, -0.1, 0.05])
+    a = model(obj_hist, tool_hist).next
+    b = model(obj_hist + shift, tool_hist + shift).next
+    assert torch.allclose(a + shift, b, atol=2e-5)
+
+
+def test_hard_gate_routes_to_one_expert() -> None:
+    model = _perturbed(build_model(small_config()), scale=0.5)
+    obj_hist, tool_hist = _inputs(b=6)
+    out = model(obj_hist, tool_hist, routing="gate")
+    assert out.logits is not None and out.route is not None
+    assert torch.equal(out.route, out.logits.argmax(dim=-1))
+    for k in range(3):
+        by_label = model(obj_hist, tool_hist, "label", torch.full((6,), k)).next
+        rows = out.route == k
+        assert torch.equal(out.next[rows], by_label[rows])
+
+
+@pytest.mark.parametrize("method", [m for m in METHODS if m != "heuristic"])
+def test_every_method_trains_on_one_code_path(method: str) -> None:
+    model = build_model(small_config(method))
+    assert isinstance(model, WorldModel)
+    obj_hist, tool_hist = _inputs()
+    seq = torch.cat([tool_hist, tool_hist[:, -1:] + 0.003, tool_hist[:, -1:] + 0.006], dim=1)
+    r = rollout(model.train(), obj_hist, seq, 3, routing="label", labels=torch.tensor([0, 1, 2]))
+    assert r.preds.shape == (3, 3, N, 3)
+    gate_term = sum(lg.square().mean() for lg in r.logits if lg is not None)
+    (r.preds.square().mean() + gate_term).backward()
+    grads = [p.grad for p in model.parameters() if p.requires_grad]
+    assert all(g is not None for g in grads), "every parameter takes part in the loss"
+    has_gate = model.gate is not None
+    assert has_gate == (method in ("more", "implicit-router", "no-self-rollout"))
+    has_moe = any(isinstance(m, MoEFeedForward) for m in model.modules())
+    assert has_moe == (method == "implicit-moe")
+
+
+def test_implicit_router_mixes_softly() -> None:
+    model = _perturbed(build_model(small_config("implicit-router")), scale=0.05)
+    obj_hist, tool_hist = _inputs()
+    out = model(obj_hist, tool_hist, routing="label", labels=torch.zeros(3, dtype=torch.long))
+    assert out.route is None and out.logits is not None  # label routing is ignored: soft
+    w = out.logits.softmax(-1)
+    # The same weights in a MoRE model give each expert's output on its own.
+    twin = build_model(small_config("more")).eval()
+    twin.load_state_dict(model.state_dict())
+    each = torch.stack(
+        [twin(obj_hist, tool_hist, "label", torch.full((3,), k)).next for k in range(3)], dim=1
+    )
+    assert torch.allclose(out.next, (w[:, :, None, None] * each).sum(1), atol=1e-6)
+
+
+def test_rollout_feeds_predictions_back() -> None:
+    model = _perturbed(build_model(small_config()))
+    obj_hist, tool_hist = _inputs()
+    seq = torch.cat([tool_hist, tool_hist[:, -1:] + 0.004], dim=1)
+    r = rollout(model, obj_hist, seq, 2)
+    first = model(obj_hist, seq[:, :9]).next
+    hist2 = torch.cat([obj_hist[:, 1:], first[:, None]], dim=1)
+    second = model(hist2, seq[:, 1:10]).next
+    assert torch.allclose(r.preds[:, 0], first) and torch.allclose(r.preds[:, 1], second)
+    truth = torch.zeros(3, 2, N, 3) + obj_hist[:, -1:]
+    forced = rollout(model, obj_hist, seq, 2, truth=truth)
+    hist_true = torch.cat([obj_hist[:, 1:], truth[:, :1]], dim=1)
+    assert torch.allclose(forced.preds[:, 1], model(hist_true, seq[:, 1:10]).next)
+
+
+def test_heuristic_moves_every_point_with_the_tool() -> None:
+    model = build_model(small_config("heuristic"))
+    assert isinstance(model, HeuristicModel)
+    obj_hist, tool_hist = _inputs()
+    step = tool_hist[:, -1].mean(1) - tool_hist[:, -2].mean(1)
+    pred = model(obj_hist, tool_hist).next
+    assert torch.allclose(pred - obj_hist[:, -1], step[:, None].expand(-1, N, -1), atol=1e-6)
+
+
+def test_paper_1b_has_about_a_billion_parameters_on_meta() -> None:
+    with torch.device("meta"):
+        model = build_model(model_config("paper-1b"))
+    n = count_parameters(model)
+    assert abs(n - 1e9) / 1e9 < 0.10, n
+    assert next(model.parameters()).device.type == "meta"
+
+
+def test_sizes_grow() -> None:
+    counts = [count_parameters(build_model(model_config(s))) for s in ("tiny", "small", "base")]
+    assert counts[0] < counts[1] < counts[2]
+
+
+def test_static_encoder_pretrained_load_and_freeze(tmp_path: Path) -> None:
+    src = _perturbed(build_model(small_config()))
+    dst = build_model(small_config())
+    assert isinstance(src, WorldModel) and isinstance(dst, WorldModel)
+    path = tmp_path / "enc.safetensors"
+    save_file({k: v.contiguous() for k, v in src.static.state_dict().items()}, str(path))
+    dst.static.load_pretrained(path)
+    for k, v in src.static.state_dict().items():
+        assert torch.equal(v, dst.static.state_dict()[k])
+    dst.static.freeze()
+    assert not any(p.requires_grad for p in dst.static.parameters())
+    assert any(p.requires_grad for p in dst.motion.parameters())
+
+    partial = dict(src.static.state_dict())
+    dropped = sorted(partial)[0]
+    del partial[dropped]
+    partial["extra.weight"] = torch.zeros(2)
+    save_file({k: v.contiguous() for k, v in partial.items()}, str(tmp_path / "bad.safetensors"))
+    with pytest.raises(MoreError) as err:
+        dst.static.load_pretrained(tmp_path / "bad.safetensors")
+    assert dropped in str(err.value) and "extra.weight" in str(err.value)
+    (tmp_path / "junk.safetensors").write_bytes(b"not a tensor file")
+    with pytest.raises(MoreError, match="not a safetensors file"):
+        dst.static.load_pretrained(tmp_path / "junk.safetensors")
+
+
+def test_config_rejects_bad_values() -> None:
+    with pytest.raises(MoreError, match="unknown method"):
+        model_config("tiny", "magic")
+    with pytest.raises(MoreError, match="unknown config"):
+        model_config("huge")
+    with pytest.raises(MoreError, match="patches"):
+        model_config("tiny", object_points=16)

@@ -1,0 +1,29 @@
+"""``more train`` and ``more eval``: thin wrappers over more.model.train and more.model.metrics.
+
+more train --data data/ --config small --out runs/small
+torchrun --nproc-per-node 2 -m more.tools.cli train --data data/ --config small --out runs/ddp
+more eval --ckpt runs/small runs/single heuristic --data data/ --split test --json eval.json
+"""
+
+from __future__ import annotations
+
+import tyro
+
+from more.model.metrics import EvalConfig, run_eval
+from more.model.train import TrainConfig, describe, train
+
+
+def train_cmd(argv: list[str]) -> int:
+    cfg = tyro.cli(TrainConfig, args=argv, prog="more train")
+    result = train(cfg)
+    print(describe(result))
+    return 0
+
+
+def eval_cmd(argv: list[str]) -> int:
+    cfg = tyro.cli(EvalConfig, args=argv, prog="more eval")
+    _, md = run_eval(cfg)
+    print(md)
+    if cfg.json is not None:
+        print(f"wrote {cfg.json}, {cfg.json.with_suffix('.md')} and the per-step plot")
+    return 0
