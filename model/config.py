@@ -5,10 +5,10 @@ rebuilt without the command line that made it. The named sizes:
 
 | config | width | static / motion / fusion blocks | patches (object / tool) | params |
 |---|---|---|---|---|
-| tiny | 64 | 1 / 1 / 1 | 32 / 8 | ~0.2 M |
-| small | 128 | 2 / 2 / 1 | 64 / 16 | ~1.3 M |
-| base | 256 | 4 / 4 / 2 | 64 / 16 | ~8 M |
-| paper-1b | 2048 | 8 / 8 / 4 | 128 / 32 | ~1.0 B |
+| tiny | 64 | 1 / 1 / 1 | 32 / 8 | 0.22 M |
+| small | 128 | 2 / 2 / 1 | 64 / 16 | 1.23 M |
+| base | 256 | 4 / 4 / 2 | 64 / 16 | 8.4 M |
+| paper-1b | 2048 | 8 / 8 / 4 | 128 / 32 | 1.08 B |
 
 (``bench/model.py`` and ``tests/model`` print and check the exact counts.)
 """
@@ -48,6 +48,9 @@ class ModelConfig:
     motion_blocks: int = 1
     fusion_blocks: int = 1
     ffn_ratio: int = 4
+    fusion_ffn_ratio: int = 1
+    """Feed-forward ratio of the fusion blocks, which run on all N points (not on patches):
+    at ratio 4 they would cost more than the rest of the network together."""
     object_patches: int = 32
     object_group: int = 16
     """kNN points per object patch."""
@@ -131,6 +134,7 @@ SIZES: dict[str, dict[str, Any]] = {
         "static_blocks": 8,
         "motion_blocks": 8,
         "fusion_blocks": 4,
+        "fusion_ffn_ratio": 4,
         "object_patches": 128,
         "object_group": 32,
         "tool_patches": 32,

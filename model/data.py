@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from more.core.episode import Episode, dataset_shards, read_shard
+from more.core.episode import Episode, dataset_shards, read_episode, read_shard
 from more.core.errors import MoreError
 from more.model.config import ModelConfig
 
@@ -91,6 +91,13 @@ def scan(root: Path | str, split: str, cfg: ModelConfig) -> list[EpisodeRef]:
     if not refs:
         raise MoreError(f"{root}: the {split} split is empty (no episode of a {split} object)")
     return refs
+
+
+def point_counts(root: Path | str) -> tuple[int, int]:
+    """``(object_points, tool_points)`` of the first episode under ``root``."""
+    shards = dataset_shards(Path(root))
+    ep = read_episode(shards[0], 0, lazy=True)
+    return ep.num_object_points, ep.num_tool_points
 
 
 def check_finite(ep: Episode, ref: EpisodeRef) -> None:

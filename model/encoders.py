@@ -80,11 +80,12 @@ class Block(nn.Module):
     def __init__(self, cfg: ModelConfig, moe: bool = False, cross: bool = False) -> None:
         super().__init__()
         d = cfg.width
+        ratio = cfg.fusion_ffn_ratio if cross else cfg.ffn_ratio
         self.norm_q = nn.LayerNorm(d)
         self.norm_kv = nn.LayerNorm(d) if cross else None
         self.attn = nn.MultiheadAttention(d, cfg.heads, batch_first=True)
         self.norm_ff = nn.LayerNorm(d)
-        hidden = d * cfg.ffn_ratio
+        hidden = d * ratio
         self.ff: nn.Module = (
             MoEFeedForward(d, hidden, len(cfg.experts)) if moe else mlp(d, hidden, d)
         )

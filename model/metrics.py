@@ -39,7 +39,7 @@ from more.core.geometry import chamfer_distance, laplacian_error, rigidity_error
 from more.core.io import atomic_path, write_json_atomic
 from more.model.checkpoint import load_model
 from more.model.config import ModelConfig, model_config
-from more.model.data import check_finite, episode_windows, scan
+from more.model.data import check_finite, episode_windows, point_counts, scan
 from more.model.world_model import Model, build_model, rollout
 
 METRICS = ("rmse", "cd", "rigidity", "laplacian")
@@ -108,13 +108,13 @@ def step_metrics(
     return out
 
 
-def _load(spec: str, data_cfg: ModelConfig | None) -> tuple[str, Model, ModelConfig, str]:
+def _load(spec: str, like: ModelConfig | None, data: Path) -> tuple[str, Model, ModelConfig, str]:
     if spec == HEURISTIC:
-        cfg = (
-            model_config("tiny", HEURISTIC)
-            if data_cfg is None
-            else replace(data_cfg, method=HEURISTIC)
-        )
+        if like is None:  # no learned run to copy: take the dataset's point counts
+            n, m = point_counts(data)
+            cfg = model_config("tiny", HEURISTIC, object_points=n, tool_points=m)
+        else:
+            cfg = replace(like, method=HEURISTIC)
         return HEURISTIC, build_model(cfg), cfg, HEURISTIC
     model, cfg, _ = load_model(spec)
     return cfg.method, model, cfg, spec
@@ -125,9 +125,9 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     # Learned runs first: the heuristic takes their point counts and horizon.
-    learned = {s: _load(s, None) for s in cfg.ckpt if s != HEURISTIC}
-    base_cfg = next(iter(learned.values()))[2] if learned else None
-    methods = [learned[s] if s in learned else _load(s, base_cfg) for s in cfg.ckpt]
+    learned = {s: _load(s, None, cfg.data) for s in cfg.ckpt if s != HEURISTIC}
+    like = next(iter(learned.values()))[2] if learned else None
+    methods = [learned[s] if s in learned else _load(s, like, cfg.data) for s in cfg.ckpt]
     names: list[str] = []
     for method, _, _, spec in methods:
         key = method if method not in names else f"{method}@{Path(spec).name}"

@@ -2,14 +2,16 @@
 
     python -m more.tools.demo --out runs/demo
 
-Today the toolkit's stages are the simulation data stage and its dataset tools,
-so the demo runs, in order (each step prints progress; a rerun resumes):
+It runs, in order (each step prints progress; a rerun resumes or skips what is done):
 
 1. ``more sim generate`` a small dataset per regime into OUT/data/<regime>;
 2. ``more data info`` and ``more data check`` on OUT/data;
-3. ``more data show`` one episode per regime as OUT/<regime>.png and .rrd.
+3. ``more data show`` one episode per regime as OUT/<regime>.png and .rrd;
+4. ``more train`` the ``tiny`` MoRE model on OUT/data into OUT/model;
+5. ``more eval`` it beside the ``heuristic`` baseline on the test split (objects unseen
+   in training) into OUT/eval.json, OUT/eval.md and OUT/eval_steps.png.
 
-Training and planning join the chain when their stages land.
+Planning (probe-then-MPC) joins the chain when its stage lands.
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ from more.tools.cli import main as more
 DEMO_DATASETS = (("rigid_np", 32), ("deform_np", 8), ("deform_p", 8))
 DEMO_SEED = 0
 DEMO_WORKERS = 2
+DEMO_TRAIN_STEPS = 150
+DEMO_BATCH = 8
 
 
 def run(out: Path) -> int:
@@ -70,6 +74,16 @@ def run(out: Path) -> int:
                     ],
                 )
             )
+    model = out / "model"
+    train = ["train", "--data", str(out / "data"), "--out", str(model), "--config", "tiny"]
+    train += ["--steps", str(DEMO_TRAIN_STEPS), "--batch-size", str(DEMO_BATCH)]
+    train += ["--workers", "1", "--checkpoint-every", "50", "--val-every", "50"]
+    if (model / "config.json").is_file():
+        train.append("--resume")  # a rerun continues (or, when finished, skips) training
+    steps.append((f"train the tiny MoRE model ({DEMO_TRAIN_STEPS} steps)", train))
+    evaluate = ["eval", "--ckpt", str(model), "heuristic", "--data", str(out / "data")]
+    evaluate += ["--split", "test", "--json", str(out / "eval.json")]
+    steps.append(("evaluate MoRE beside the heuristic on unseen objects", evaluate))
     for k, (title, argv) in enumerate(steps, 1):
         print(f"\n[{k}/{len(steps)}] {title}: more {' '.join(argv)}", flush=True)
         rc = more(argv)

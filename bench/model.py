@@ -1,0 +1,104 @@
+"""World-model inference speed on this machine: predictions/s, FLOPs and matmul efficiency.
+
+    python bench/model.py                 # tiny and small on the CPU
+    python bench/model.py --sizes base    # any sizes; paper-1b runs only on a GPU
+
+For each size: one "prediction" is one next-cloud forward pass of MoRE (512
+object points, 100 tool points, history 8). It prints predictions/s at batch 1
+and at batch 48, the FLOPs of one prediction (``torch.utils.flop_counter``,
+which counts matmuls and convolutions, so FPS and pointwise ops are left out),
+the achieved FLOP rate, and that rate as a fraction of a dense float32 matmul's
+rate measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from more.model.config import model_config
+from more.model.world_model import build_model, count_parameters
+
+
+def _inputs(b: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    obj = torch.randn(b, 8, 512, 3, generator=g) * 0.04
+    tool = torch.randn(b, 9, 100, 3, generator=g) * 0.01 + 0.08
+    return obj.to(device), tool.to(device)
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def _rate(fn: object, device: torch.device, min_seconds: float = 1.5) -> float:
+    """Calls per second of ``fn()``, after one warm-up call."""
+    assert callable(fn)
+    fn()
+    _sync(device)
+    n, t0 = 0, time.perf_counter()
+    while True:
+        fn()
+        n += 1
+        _sync(device)
+        dt = time.perf_counter() - t0
+        if dt >= min_seconds and n >= 2:
+            return n / dt
+
+
+def matmul_rate(device: torch.device, n: int = 1024) -> float:
+    a = torch.randn(n, n, device=device)
+    b = torch.randn(n, n, device=device)
+    return _rate(lambda: a @ b, device) * 2 * n**3
+
+
+def bench(size: str, device: torch.device, peak: float) -> list[str]:
+    model = build_model(model_config(size)).to(device).eval()
+    rows = []
+    with torch.no_grad():
+        obj, tool = _inputs(1, device)
+        with FlopCounterMode(display=False) as counter:
+            model(obj, tool)
+        flops = counter.get_total_flops()
+        for b in (1, 48):
+            obj, tool = _inputs(b, device)
+            calls = _rate(lambda o=obj, t=tool: model(o, t), device)
+            pred_s = calls * b
+            achieved = pred_s * flops
+            rows.append(
+                f"| {size} | {count_parameters(model) / 1e6:.2f} M | {b} | {pred_s:.1f} | "
+                f"{flops / 1e6:.1f} | {achieved / 1e9:.2f} | {achieved / peak:.1%} |"
+            )
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--sizes", nargs="+", default=["tiny", "small"])
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    sizes = list(args.sizes)
+    if device.type == "cuda" and "paper-1b" not in sizes:
+        sizes.append("paper-1b")
+    if device.type == "cpu" and "paper-1b" in sizes:
+        sizes.remove("paper-1b")
+        print("paper-1b: skipped (its forward pass needs a GPU)")
+    peak = matmul_rate(device)
+    print(f"device: {device.type}, torch threads {torch.get_num_threads()}")
+    print(f"dense float32 matmul (1024^3): {peak / 1e9:.1f} GFLOP/s\n")
+    print("| config | params | batch | predictions/s | MFLOP/prediction | GFLOP/s | of matmul |")
+    print("|---|---|---|---|---|---|---|")
+    for size in sizes:
+        for row in bench(size, device, peak):
+            print(row, flush=True)
+
+
+if __name__ == "__main__":
+    main()

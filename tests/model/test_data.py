@@ -1,0 +1,75 @@
+"""Windows and the shard stream: content, splits, determinism and the distributed deal."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from more.model.data import Batch, ShardStream, batches, episode_windows, scan
+from tests.model.conftest import T, small_config, synth_episode
+
+
+def test_windows_cut_the_right_frames() -> None:
+    cfg = small_config()
+    ep = synth_episode("deform_np", 3)
+    w = episode_windows(ep, cfg, cfg.horizon)
+    h, s = cfg.history, cfg.horizon
+    assert len(w["target"]) == T - h - s + 1
+    for i, t in enumerate(range(h - 1, T - s)):
+        assert np.array_equal(w["obj_hist"][i, -1], ep.object_points[t])
+        assert np.array_equal(w["obj_hist"][i, 0], ep.object_points[t - h + 1])
+        assert np.array_equal(w["target"][i], ep.object_points[t + 1 : t + s + 1])
+        # the tool sequence ends with the S commanded next positions
+        assert np.array_equal(w["tool_seq"][i, h - 1], ep.tool_points[t])
+        assert np.array_equal(w["tool_seq"][i, -1], ep.tool_points[t + s])
+
+
+def test_splits_follow_the_recorded_object_split(synth_data: Path) -> None:
+    cfg = small_config()
+    per = {s: scan(synth_data, s, cfg) for s in ("train", "val", "test")}
+    ids = {s: {r.object_id for r in refs} for s, refs in per.items()}
+    assert not (ids["train"] & ids["test"]) and not (ids["train"] & ids["val"])
+    assert sum(len(v) for v in per.values()) == len(scan(synth_data, "all", cfg))
+    assert {r.regime for r in per["test"]} == {"rigid_np", "deform_np", "deform_p"}
+
+
+def _collect(stream: ShardStream, n: int) -> list[Batch]:
+    out = []
+    for item in stream:
+        assert isinstance(item, Batch)
+        out.append(item)
+        if len(out) == n:
+            break
+    return out
+
+
+def test_stream_is_deterministic_and_ranks_get_disjoint_shards(synth_data: Path) -> None:
+    cfg = small_config()
+    refs = scan(synth_data, "train", cfg)
+    a = _collect(ShardStream(refs, cfg, 4, seed=7), 6)
+    b = _collect(ShardStream(refs, cfg, 4, seed=7), 6)
+    assert all(torch.equal(x.obj_hist, y.obj_hist) for x, y in zip(a, b, strict=True))
+    c = _collect(ShardStream(refs, cfg, 4, seed=8), 6)
+    assert not all(torch.equal(x.obj_hist, y.obj_hist) for x, y in zip(a, c, strict=True))
+    # Each epoch deals every shard to exactly one rank.
+    s0, s1 = ShardStream(refs, cfg, 4, 7, 0, 2), ShardStream(refs, cfg, 4, 7, 1, 2)
+    order = np.random.default_rng([7, 0]).permutation(len(s0.shards))
+    assert set(order[0::2]).isdisjoint(order[1::2])
+    assert len(s0.shards) == len(s1.shards)
+    # Labels are the regime's expert index.
+    regimes = torch.cat([x.regime for x in a])
+    assert set(regimes.tolist()) <= {0, 1, 2}
+
+
+def test_loader_workers_and_skip(synth_data: Path) -> None:
+    cfg = small_config()
+    refs = scan(synth_data, "train", cfg)
+    stream = ShardStream(refs, cfg, 4, seed=1)
+    it = batches(stream, workers=2)
+    first = [next(it) for _ in range(5)]
+    it2 = batches(stream, workers=2, skip=3)
+    resumed = [next(it2) for _ in range(2)]
+    for x, y in zip(first[3:], resumed, strict=True):
+        assert torch.equal(x.target, y.target)
