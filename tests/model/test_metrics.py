@@ -57,7 +57,7 @@ def test_eval_schema_and_heuristic_exact_on_analytic_motion(tmp_path: Path) -> N
     data = _analytic_dataset(tmp_path / "data")
     run = tmp_path / "run"
     common = dict(object_points=N, tool_points=M, workers=0, progress=False, batch_size=4)
-    train(TrainConfig(data=data, out=run, steps=4, checkpoint_every=4, **common))  # type: ignore[arg-type]
+    train(TrainConfig(data=data, out=run, steps=4, checkpoint_every=4, **common))
     out = tmp_path / "eval" / "out.json"
     cfg = EvalConfig(ckpt=[str(run), "heuristic"], data=data, json=out, progress=False)
     res, md = run_eval(cfg)

@@ -44,7 +44,7 @@ def _cfg(data: Path, out: Path, **over: object) -> TrainConfig:
         progress=False,
     )
     base.update(over)
-    return TrainConfig(**base)  # type: ignore[arg-type]
+    return TrainConfig(**base)
 
 
 def test_a_fixed_batch_is_learned(synth_data: Path) -> None:

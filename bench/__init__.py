@@ -1,0 +1,1 @@
+"""Benchmarks: scripts that print tables (python bench/NAME.py)."""
