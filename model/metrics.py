@@ -39,7 +39,7 @@ from more.core.geometry import chamfer_distance, laplacian_error, rigidity_error
 from more.core.io import atomic_path, write_json_atomic
 from more.model.checkpoint import load_model
 from more.model.config import ModelConfig, model_config
-from more.model.data import check_finite, episode_windows, point_counts, scan
+from more.model.data import EpisodeRef, check_finite, episode_windows, point_counts, scan
 from more.model.world_model import Model, build_model, rollout
 
 METRICS = ("rmse", "cd", "rigidity", "laplacian")
@@ -58,6 +58,8 @@ class EvalConfig:
     """Write the results here; the markdown (.md) and the error-per-step PNG go beside it."""
     max_episodes: int = 0
     """Evaluate at most this many episodes per regime (0: all), taken in dataset order."""
+    batch_episodes: int = 8
+    """Episodes evaluated together in one batch (their windows and long rollouts)."""
     device: str = "cpu"
     threads: int = 0
     progress: bool = True
@@ -66,6 +68,8 @@ class EvalConfig:
         self.data = Path(self.data)
         if not self.ckpt:
             raise MoreError("--ckpt needs at least one run folder (or 'heuristic')")
+        if self.batch_episodes < 1:
+            raise MoreError("--batch-episodes must be >= 1")
         if self.max_episodes < 0:
             raise MoreError("--max-episodes must be >= 0")
 
@@ -149,36 +153,55 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     device = torch.device(cfg.device)
     for _, model, _, _ in methods:
         model.to(device).eval()
-    bar = tqdm(refs, desc=f"eval {cfg.split}", unit="episode", disable=not cfg.progress)
+    h = ref_cfg.history
+    bar = tqdm(total=len(refs), desc=f"eval {cfg.split}", unit="episode", disable=not cfg.progress)
     with torch.no_grad():
-        for ref in bar:
-            ep = read_episode(ref.shard, ref.index)
-            check_finite(ep, ref)
-            label = ref_cfg.experts.index(ref.regime)
-            windows = episode_windows(ep, ref_cfg, ref_cfg.horizon)
-            w = {k: torch.from_numpy(v).to(device) for k, v in windows.items()}
-            h = ref_cfg.history
-            long_steps = ep.num_frames - h
-            obj = torch.from_numpy(ep.object_points).to(device)
-            tool = torch.from_numpy(ep.tool_points).to(device)
+        for chunk in _chunks(refs, cfg.batch_episodes):
+            regime = chunk[0].regime
+            eps = [read_episode(r.shard, r.index) for r in chunk]
+            for ep, ref in zip(eps, chunk, strict=True):
+                check_finite(ep, ref)
+            label = ref_cfg.experts.index(regime)
+            parts = [episode_windows(ep, ref_cfg, ref_cfg.horizon) for ep in eps]
+            w = {
+                k: torch.from_numpy(np.concatenate([p[k] for p in parts])).to(device)
+                for k in parts[0]
+            }
+            obj = torch.from_numpy(np.stack([ep.object_points for ep in eps])).to(device)
+            tool = torch.from_numpy(np.stack([ep.tool_points for ep in eps])).to(device)
+            long_steps = obj.shape[1] - h
             for (_, model, mcfg, _), name in zip(methods, names, strict=True):
-                a = acc[name][ref.regime]
+                a = acc[name][regime]
                 r = rollout(model, w["obj_hist"], w["tool_seq"], mcfg.horizon)
                 cur = w["obj_hist"][:, -1:].expand_as(r.preds)
-                for k, v in step_metrics(r.preds, w["target"], cur, ref.regime).items():
+                for k, v in step_metrics(r.preds, w["target"], cur, regime).items():
                     a.add(k, v)
                 if mcfg.gated and r.routes[0] is not None:
                     a.gate_hits += int((r.routes[0] == label).sum())
                     a.gate_total += r.routes[0].numel()
-                lr = rollout(model, obj[None, :h], tool[None, :], long_steps)
-                target = obj[None, h:]
-                start = obj[None, h - 1 : h].expand_as(lr.preds)
-                m = step_metrics(lr.preds, target, start, ref.regime)
+                lr = rollout(model, obj[:, :h], tool, long_steps)
+                start = obj[:, h - 1 : h].expand_as(lr.preds)
+                m = step_metrics(lr.preds, obj[:, h:], start, regime)
                 for k, v in m.items():
                     a.add(k, v, long=True)
-                a.per_step["rmse"].append(m["rmse"][0].tolist())
-                a.per_step["cd"].append(m["cd"][0].tolist())
+                for i in range(len(eps)):
+                    a.per_step["rmse"].append(m["rmse"][i].tolist())
+                    a.per_step["cd"].append(m["cd"][i].tolist())
+            bar.update(len(chunk))
+    bar.close()
     return _results(cfg, names, methods, acc, len(refs))
+
+
+def _chunks(refs: list[EpisodeRef], size: int) -> list[list[EpisodeRef]]:
+    """Consecutive groups of up to ``size`` episodes sharing a regime and a frame count."""
+    out: list[list[EpisodeRef]] = []
+    for r in refs:
+        last = out[-1] if out else None
+        if last and len(last) < size and (last[0].regime, last[0].frames) == (r.regime, r.frames):
+            last.append(r)
+        else:
+            out.append([r])
+    return out
 
 
 def _results(
