@@ -237,7 +237,7 @@ def read_frames(root: Path | str) -> list[FrameRecord]:
     path = Path(root) / FRAMES_NAME
     if not path.is_file():
         return []
-    frames = []
+    frames: list[FrameRecord] = []
     for n, line in enumerate(path.read_text().splitlines(), 1):
         if not line.strip():
             continue
