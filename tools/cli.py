@@ -28,6 +28,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("data", "info"): ("more.tools.data_cmds:info", "summarise a dataset"),
     ("data", "check"): ("more.tools.data_cmds:check", "validate every shard of a dataset"),
     ("data", "show"): ("more.tools.data_cmds:show", "plot one episode (PNG) or record it (.rrd)"),
+    ("calib", "board"): ("more.tools.calib_cmds:board_cmd", "print a ChArUco board (PDF)"),
     ("train",): ("more.tools.model_cmds:train_cmd", "train a world model or a baseline"),
     ("eval",): ("more.tools.model_cmds:eval_cmd", "compare trained runs on a split"),
 }

@@ -1,0 +1,102 @@
+"""ChArUco boards: spec validation, true-scale PDF, and subpixel detection against a known warp."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from more.calib.board import (
+    BoardSpec,
+    Detector,
+    board_image,
+    load_spec,
+    pdf_page_size_m,
+    save_spec,
+    write_pdf,
+)
+from more.core.errors import MoreError
+from more.tools.cli import main
+
+PX_PER_M = 4000.0  # 4 px per mm
+
+
+def _view(spec: BoardSpec, H: np.ndarray, size: tuple[int, int] = (800, 600)) -> np.ndarray:
+    """The board seen through ``H``, rendered 4x supersampled then area-averaged (a camera's
+    pixels integrate light; point-sampling a hard-edged board would alias)."""
+    img = board_image(spec, PX_PER_M)
+    ss = 4
+    # Pixel centres: x_fine = ss * x + (ss - 1) / 2 maps view pixels to fine pixels.
+    S = np.array([[ss, 0, (ss - 1) / 2], [0, ss, (ss - 1) / 2], [0, 0, 1.0]])
+    fine = cv2.warpPerspective(
+        img, S @ H, (size[0] * ss, size[1] * ss), flags=cv2.INTER_LINEAR, borderValue=255
+    )
+    return cv2.resize(fine, size, interpolation=cv2.INTER_AREA)
+
+
+def _truth(spec: BoardSpec, H: np.ndarray) -> np.ndarray:
+    # Board metres -> board-image pixel centres (square edges lie on pixel edges) -> view.
+    src = spec.corner_points()[:, :2] * PX_PER_M - 0.5
+    return cv2.perspectiveTransform(src.reshape(-1, 1, 2), H).reshape(-1, 2)
+
+
+def test_detection_is_subpixel_under_a_known_homography() -> None:
+    spec = BoardSpec()
+    H = np.array([[0.55, 0.08, 90.0], [-0.05, 0.6, 70.0], [1e-4, 6e-5, 1.0]])
+    det = Detector(spec).detect(_view(spec, H))
+    assert det is not None and len(det.ids) == spec.num_corners
+    err = np.linalg.norm(det.corners - _truth(spec, H)[det.ids], axis=1)
+    assert err.mean() < 0.1 and err.max() < 0.3, err
+
+
+def test_too_few_corners_or_no_board_is_rejected() -> None:
+    spec = BoardSpec()
+    H = np.array([[0.55, 0.0, 90.0], [0.0, 0.55, 70.0], [0.0, 0.0, 1.0]])
+    view = _view(spec, H)
+    assert Detector(spec).detect(np.full_like(view, 255)) is None
+    corner = view.copy()
+    corner[:, 250:] = 255  # only the first column of squares stays visible
+    corner[260:, :] = 255
+    assert Detector(spec, min_corners=6).detect(corner) is None
+    # A board of another dictionary is not this board.
+    other = BoardSpec(dictionary="DICT_4X4_50")
+    assert Detector(other).detect(view) is None
+
+
+def test_spec_yaml_round_trip_and_errors(tmp_path: Path) -> None:
+    spec = BoardSpec(squares_x=9, squares_y=6, square_length=0.03, marker_length=0.022)
+    save_spec(spec, tmp_path / "b.yaml")
+    assert load_spec(tmp_path / "b.yaml") == spec
+    (tmp_path / "bad.yaml").write_text("squares_x: 7\nsquare_length: 35\nmarker_length: 26\n")
+    with pytest.raises(MoreError, match="lengths are metres"):
+        load_spec(tmp_path / "bad.yaml")
+    (tmp_path / "typo.yaml").write_text("squares: 7\n")
+    with pytest.raises(MoreError, match="unknown board field"):
+        load_spec(tmp_path / "typo.yaml")
+    with pytest.raises(MoreError, match="marker_length"):
+        BoardSpec(marker_length=0.04)
+    with pytest.raises(MoreError, match="needs"):
+        BoardSpec(squares_x=12, squares_y=12, dictionary="DICT_4X4_50")
+
+
+def test_pdf_is_true_scale(tmp_path: Path) -> None:
+    spec = BoardSpec()
+    out = write_pdf(spec, tmp_path / "board.pdf", margin=0.015)
+    w, h = pdf_page_size_m(out)
+    bw, bh = spec.size_m
+    assert w == pytest.approx(bw + 0.03, abs=2e-4)
+    assert h == pytest.approx(bh + 0.03 + 0.012, abs=2e-4)
+
+
+def test_calib_board_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["calib", "board", "--out", str(tmp_path / "b.pdf")]) == 0
+    assert load_spec(tmp_path / "b.yaml") == BoardSpec()
+    assert (tmp_path / "b.pdf").read_bytes()[:5] == b"%PDF-"
+    (tmp_path / "s.yaml").write_text("squares_x: 1\n")
+    capsys.readouterr()
+    argv = ["calib", "board", "--spec", str(tmp_path / "s.yaml"), "--out", str(tmp_path / "c.pdf")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("more: error:") and "squares_x" in err and "\n" not in err
