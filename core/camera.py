@@ -85,7 +85,7 @@ def undistort_normalised(cam: CameraInfo, xy: np.ndarray) -> np.ndarray:
 
 
 def project(cam: CameraInfo, points_cam: np.ndarray) -> np.ndarray:
-    """``(..., 3)`` points in the OpenCV camera frame -> ``(..., 2)`` pixels (distortion applied)."""
+    """``(..., 3)`` points in the OpenCV camera frame -> ``(..., 2)`` distorted pixels."""
     p = np.asarray(points_cam, dtype=np.float64)
     xy = p[..., :2] / p[..., 2:3]
     d = distort_normalised(cam, xy)
