@@ -28,10 +28,10 @@ DICTIONARIES = {n for n in dir(cv2.aruco) if n.startswith("DICT_")}
 class BoardSpec:
     """A ChArUco board. Lengths in metres."""
 
-    squares_x: int = 7
-    squares_y: int = 5
-    square_length: float = 0.035
-    marker_length: float = 0.026
+    squares_x: int = 8
+    squares_y: int = 6
+    square_length: float = 0.045
+    marker_length: float = 0.034
     dictionary: str = "DICT_5X5_100"
     legacy_pattern: bool = False
     """True for boards made by OpenCV < 4.6 (and some generators), whose first square

@@ -87,8 +87,8 @@ def sample_camera_poses(
     n: int,
     rng: np.random.Generator,
     centre: tuple[float, float, float] = (0.5, 0.0, 0.0),
-    radius: tuple[float, float] = (0.65, 0.85),
-    height: tuple[float, float] = (0.45, 0.7),
+    radius: tuple[float, float] = (0.5, 0.65),
+    height: tuple[float, float] = (0.4, 0.55),
 ) -> list[np.ndarray]:
     """``n`` cameras spread around a table workspace, all looking near its centre."""
     poses = []
@@ -162,6 +162,21 @@ def _pixel_grid(cam: CameraInfo, ss: int) -> np.ndarray:
     return np.stack([uu, vv], axis=-1)
 
 
+@dataclass(frozen=True)
+class CameraRays:
+    """Ray directions (z = 1, camera frame, distortion removed) of a camera's pixels."""
+
+    supersample: int
+    fine: np.ndarray  # (H*ss, W*ss, 3) float32, subpixel sample rays
+    centre: np.ndarray  # (H, W, 3) float32, pixel-centre rays
+
+
+def camera_rays(cam: CameraInfo, supersample: int) -> CameraRays:
+    centre = pixel_rays(cam, _pixel_grid(cam, 1)).astype(np.float32)
+    fine = centre if supersample == 1 else pixel_rays(cam, _pixel_grid(cam, supersample))
+    return CameraRays(supersample, fine.astype(np.float32), centre)
+
+
 def _table_texture(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """A faint procedural wood-grey so the table is not a flat colour."""
     return 140.0 + 12.0 * np.sin(u * 37.0) * np.cos(v * 23.0)
@@ -175,16 +190,19 @@ def render_board_view(
     opts: RenderOptions,
     rng: np.random.Generator,
     texture: np.ndarray | None = None,
+    rays: CameraRays | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ray-cast the table and (optionally) the board: ``(rgb uint8, depth uint16 mm, mask)``.
 
-    The mask is 1 on the board, 0 elsewhere.
+    The mask is 1 on the board, 0 elsewhere. ``texture`` and ``rays`` may be passed
+    in to reuse them over many views.
     """
     tex = board_image(spec, TEXTURE_PX_PER_M) if texture is None else texture
     ss = max(1, opts.supersample)
+    if rays is None or rays.supersample != ss:
+        rays = camera_rays(cam, ss)
 
-    def cast(uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        rays = pixel_rays(cam, uv)  # (..., 3), z = 1 in the camera frame
+    def cast(rays: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         R, o = T_world_cam[:3, :3], T_world_cam[:3, 3]
         d = rays @ R.T
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -223,9 +241,9 @@ def render_board_view(
             label = np.where(on, np.uint16(1), label)
         return value, depth, label
 
-    fine, _, _ = cast(_pixel_grid(cam, ss))
+    fine, _, _ = cast(rays.fine)
     grey = fine.reshape(cam.height, ss, cam.width, ss).mean(axis=(1, 3))
-    _, depth, label = cast(_pixel_grid(cam, 1))
+    _, depth, label = cast(rays.centre)
     rgb = np.repeat(grey[..., None], 3, axis=-1) * np.array([1.0, 0.98, 0.95])
     if opts.colour_noise > 0:
         rgb = rgb + rng.normal(0.0, opts.colour_noise, rgb.shape)

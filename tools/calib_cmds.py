@@ -1,6 +1,6 @@
 """``more calib board``: a thin wrapper over more.calib.board.
 
-more calib board --out board.pdf                    # the default 7x5 board; board.yaml beside it
+more calib board --out board.pdf                    # the default 8x6 board; board.yaml beside it
 more calib board --spec board.yaml --out board.pdf  # your own spec
 """
 
@@ -44,4 +44,41 @@ def board_cmd(argv: list[str]) -> int:
             print(f"wrote the board spec {yaml_path}")
     write_pdf(spec, cfg.out)
     print(f"wrote {cfg.out}: {spec.describe()}; print at 100 % scale")
+    return 0
+
+
+def rig_cmd(argv: list[str]) -> int:
+    from more.calib.rig import RigConfig, run_rig
+
+    cfg = tyro.cli(RigConfig, args=argv, prog="more calib rig")
+    rig = run_rig(cfg)
+    res = rig["residuals"]
+    print(f"wrote {cfg.out}: {len(rig['cameras'])} cameras, reprojection RMS "
+          f"{res['rms_px']:.3f} px over {res['observations']} corners "
+          f"({res['outliers']} rejected), solved in {rig['solve_seconds']:.1f} s")  # fmt: skip
+    for s, c in res["per_camera"].items():
+        print(f"  {s}: {c['rms_px']:.3f} px over {c['observations']} corners")
+    return 0
+
+
+def check_cmd(argv: list[str]) -> int:
+    from more.calib.rig import CheckConfig, check_rig
+
+    cfg = tyro.cli(CheckConfig, args=argv, prog="more calib check")
+    out = check_rig(cfg)
+    if "held_out_rms_px" in out:
+        print(f"held-out reprojection RMS: {out['held_out_rms_px']:.3f} px over "
+              f"{out['held_out_frames']} frame(s), {out['held_out_corners']} corners "
+              f"({out['held_out_outliers']} beyond the outlier limit left out)")  # fmt: skip
+        for s, v in out["held_out_per_camera_rms_px"].items():
+            print(f"  {s}: {'-' if v is None else f'{v:.3f} px'}")
+    else:
+        print("no held-out frames with board detections (the rig used every frame)")
+    gt = out.get("ground_truth")
+    if gt:
+        print(f"against ground truth (poses relative to {gt['reference_camera']}): mean "
+              f"position error {gt['mean_position_error_m'] * 1e3:.3f} mm, mean rotation "
+              f"error {gt['mean_rotation_error_deg']:.4f} deg")  # fmt: skip
+        for s, e in gt["per_camera"].items():
+            print(f"  {s}: {e['position_m'] * 1e3:.3f} mm, {e['rotation_deg']:.4f} deg")
     return 0

@@ -25,10 +25,13 @@ from more.core.errors import MoreError
 # and a missing optional SDK only breaks the commands that need it.
 COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("sim", "generate"): ("more.tools.sim_cmds:generate_cmd", "generate an episode dataset"),
+    ("sim", "render-rig"): ("more.tools.sim_cmds:render_rig_cmd", "render a camera-rig capture"),
     ("data", "info"): ("more.tools.data_cmds:info", "summarise a dataset"),
     ("data", "check"): ("more.tools.data_cmds:check", "validate every shard of a dataset"),
     ("data", "show"): ("more.tools.data_cmds:show", "plot one episode (PNG) or record it (.rrd)"),
     ("calib", "board"): ("more.tools.calib_cmds:board_cmd", "print a ChArUco board (PDF)"),
+    ("calib", "rig"): ("more.tools.calib_cmds:rig_cmd", "calibrate a camera rig's poses"),
+    ("calib", "check"): ("more.tools.calib_cmds:check_cmd", "check a rig on held-out views"),
     ("train",): ("more.tools.model_cmds:train_cmd", "train a world model or a baseline"),
     ("eval",): ("more.tools.model_cmds:eval_cmd", "compare trained runs on a split"),
 }

@@ -11,6 +11,16 @@ import tyro
 from more.sim.generate import GenerateConfig, generate
 
 
+def render_rig_cmd(argv: list[str]) -> int:
+    from more.sim.render_rig import RenderRigConfig, render_rig
+
+    cfg = tyro.cli(RenderRigConfig, args=argv, prog="more sim render-rig")
+    out = render_rig(cfg)
+    print(f"{out}: {cfg.poses} frame(s) of {cfg.cameras} camera(s); ground truth in "
+          f"{out / 'ground_truth.json'}")  # fmt: skip
+    return 0
+
+
 def generate_cmd(argv: list[str]) -> int:
     cfg = tyro.cli(GenerateConfig, args=argv, prog="more sim generate")
     result = generate(cfg)

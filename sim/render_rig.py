@@ -1,0 +1,185 @@
+"""``more sim render-rig``: render a camera rig's capture folder with its ground truth.
+
+Scenes:
+
+- ``board``: a ChArUco board at random poses on and above the table; frame i is
+  board pose i, seen by every camera (a camera may not see the board in a frame);
+- ``object``: one to three rigid objects from the sim library on the table,
+  a new random arrangement per frame, with per-object masks (label k = object k).
+
+Outputs (see docs/calibration.md): the capture folder of :mod:`more.core.capture`,
+``ground_truth.json`` (``{"world": "sim", "cameras": {SERIAL: {"T_world_cam"}},
+"board_poses": [...], "objects": {...}}``) and, for board scenes, the
+``board.yaml`` used. Frame i depends only on (seed, i), so a crashed run resumes
+where it stopped and gives the same images.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from more.calib.board import BoardSpec, board_image, load_spec, save_spec
+from more.core.capture import CameraInfo, CaptureWriter, read_cameras
+from more.core.errors import MoreError
+from more.sim import render as R
+
+SCENES = ("board", "object")
+
+
+@dataclass
+class RenderRigConfig:
+    """``more sim render-rig``: render a multi-camera RGB-D capture with ground truth."""
+
+    scene: str
+    """board (ChArUco board poses) or object (rigid objects on the table)."""
+    out: Path
+    """Capture folder; created, or resumed if it holds the same rig."""
+    cameras: int = 4
+    poses: int = 20
+    """Frames: board poses, or object arrangements."""
+    resolution: str = "1280x720"
+    """1280x720 or 848x480 (D455 colour modes)."""
+    distortion: str = "inverse_brown_conrady"
+    """none, brown_conrady or inverse_brown_conrady (a D455's colour stream)."""
+    seed: int = 0
+    board: Path | None = None
+    """Board spec (YAML) for board scenes; the default 8x6 board (A3) without it."""
+    supersample: int = 2
+    """Rays per pixel per axis for the colour image (anti-aliasing)."""
+    depth_noise: bool = True
+    holes: bool = True
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        self.out = Path(self.out)
+        if self.scene not in SCENES:
+            raise MoreError(f"unknown scene {self.scene!r}; choose one of {', '.join(SCENES)}")
+        if self.cameras < 1 or self.poses < 1:
+            raise MoreError("--cameras and --poses must be >= 1")
+        if self.resolution not in R.D455_INTRINSICS:
+            raise MoreError(f"unknown resolution {self.resolution!r}; choose 1280x720 or 848x480")
+        if self.distortion not in ("none", "brown_conrady", "inverse_brown_conrady"):
+            raise MoreError(f"unknown distortion model {self.distortion!r}")
+        if self.supersample < 1:
+            raise MoreError("--supersample must be >= 1")
+
+
+def _rig(cfg: RenderRigConfig) -> tuple[dict[str, CameraInfo], dict[str, np.ndarray]]:
+    rng = np.random.default_rng([cfg.seed, 0])
+    serials = [f"sim{k:03d}" for k in range(cfg.cameras)]
+    cams = {s: R.d455_camera(cfg.resolution, cfg.distortion, rng) for s in serials}
+    poses = dict(zip(serials, R.sample_camera_poses(cfg.cameras, rng), strict=True))
+    return cams, poses
+
+
+def render_rig(cfg: RenderRigConfig) -> Path:
+    cams, T_world_cam = _rig(cfg)
+    if (cfg.out / "cameras.json").is_file() and read_cameras(cfg.out).keys() != cams.keys():
+        raise MoreError(f"{cfg.out} holds a capture of other cameras; choose another --out")
+    writer = CaptureWriter(cfg.out, cams)
+    opts = R.RenderOptions(cfg.supersample, cfg.depth_noise, cfg.holes)
+    truth: dict[str, Any] = {
+        "world": "sim",
+        "scene": cfg.scene,
+        "cameras": {s: {"T_world_cam": T.tolist()} for s, T in T_world_cam.items()},
+    }
+    todo = range(writer.next_index, cfg.poses)
+    bar = tqdm(total=cfg.poses, initial=writer.next_index, desc=f"render {cfg.scene}",
+               unit="frame", disable=not cfg.progress)  # fmt: skip
+    if cfg.scene == "board":
+        spec = load_spec(cfg.board) if cfg.board is not None else BoardSpec()
+        save_spec(spec, cfg.out / "board.yaml")
+        boards = R.sample_board_poses(cfg.poses, spec, np.random.default_rng([cfg.seed, 1]))
+        truth["board_poses"] = [T.tolist() for T in boards]
+        truth["board"] = spec.to_json()
+        writer.write_ground_truth(truth)
+        tex = board_image(spec, R.TEXTURE_PX_PER_M)
+        rays = {s: R.camera_rays(c, cfg.supersample) for s, c in cams.items()}
+        for i in todo:
+            rng = np.random.default_rng([cfg.seed, 2, i])
+            color, depth, masks = {}, {}, {}
+            for s, cam in cams.items():
+                color[s], depth[s], masks[s] = R.render_board_view(
+                    cam, T_world_cam[s], spec, boards[i], opts, rng, tex, rays[s]
+                )
+            writer.write_frame(i, color, depth, masks, stamps=_stamps(cams, i))
+            bar.update(1)
+    else:
+        truth["objects"] = _render_objects(cfg, cams, T_world_cam, writer, opts, todo, bar)
+        writer.write_ground_truth(truth)
+    bar.close()
+    return cfg.out
+
+
+def _stamps(cams: dict[str, CameraInfo], i: int) -> dict[str, tuple[float, float]]:
+    return {s: (i / 30.0, i / 30.0) for s in cams}
+
+
+def _render_objects(
+    cfg: RenderRigConfig,
+    cams: dict[str, CameraInfo],
+    T_world_cam: dict[str, np.ndarray],
+    writer: CaptureWriter,
+    opts: R.RenderOptions,
+    todo: range,
+    bar: tqdm,
+) -> dict[str, Any]:
+    import pybullet as p
+    import pybullet_utils.bullet_client as bc
+
+    from more.sim import assets as A
+    from more.sim.scene import pose_to_pos_quat
+
+    frames: dict[str, Any] = {}
+    ids = A.object_ids("rigid", "all")
+    client = bc.BulletClient(connection_mode=p.DIRECT)
+    try:
+        for i in range(cfg.poses):  # every frame's truth, rendered or not (resume)
+            rng = np.random.default_rng([cfg.seed, 3, i])
+            client.resetSimulation()
+            table = client.createVisualShape(
+                p.GEOM_BOX, halfExtents=[1.0, 1.0, 0.025], rgbaColor=[0.55, 0.5, 0.45, 1]
+            )
+            client.createMultiBody(0, -1, table, basePosition=[0.0, 0.0, -0.025])
+            labels, objs = {}, {}
+            n = int(rng.integers(1, 4))
+            spots = [np.array([0.5, 0.0])] + [
+                np.array([0.5, 0.0]) + rng.uniform(-0.15, 0.15, 2) for _ in range(n - 1)
+            ]
+            for k in range(n):
+                asset = A.load_rigid(str(rng.choice(ids)))
+                yaw = rng.uniform(-np.pi, np.pi)
+                T = np.eye(4)
+                c, s = np.cos(yaw), np.sin(yaw)
+                T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+                T[:3, 3] = [*spots[k], asset.half_height]
+                mesh = asset.surface
+                colour = [*rng.uniform(0.2, 0.9, 3).tolist(), 1.0]
+                vis = client.createVisualShape(
+                    p.GEOM_MESH,
+                    vertices=mesh.vertices.tolist(),
+                    indices=mesh.faces.reshape(-1).tolist(),
+                    rgbaColor=colour,
+                )
+                pos, quat = pose_to_pos_quat(T)
+                body = client.createMultiBody(0, -1, vis, basePosition=pos, baseOrientation=quat)
+                labels[body] = k + 1
+                objs[f"obj{k + 1}"] = {"id": asset.id, "label": k + 1, "T_world_obj": T.tolist()}
+            frames[str(i)] = objs
+            if i not in todo:
+                continue
+            color, depth, masks = {}, {}, {}
+            for s, cam in cams.items():
+                color[s], depth[s], masks[s] = R.render_pybullet_view(
+                    client, cam, T_world_cam[s], labels, opts, rng
+                )
+            writer.write_frame(i, color, depth, masks, stamps=_stamps(cams, i))
+            bar.update(1)
+    finally:
+        client.disconnect()
+    return {"frames": frames}

@@ -1,0 +1,120 @@
+"""Joint rig calibration on rendered rigs with known poses, and its bad-input errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from more.calib.board import BoardSpec, board_image, save_spec
+from more.calib.rig import CheckConfig, RigConfig, check_rig, pose_errors, run_rig
+from more.core.capture import CaptureWriter
+from more.sim import render as R
+from more.tools.cli import main
+
+pytestmark = pytest.mark.timeout(600)
+
+
+def _render(
+    root: Path,
+    frames: int,
+    cameras: int = 3,
+    seen: dict[str, list[int]] | None = None,
+    seed: int = 0,
+) -> dict[str, np.ndarray]:
+    """A small rendered board rig (848x480, D455 distortion); ``seen`` limits frames per camera."""
+    rng = np.random.default_rng(seed)
+    spec = BoardSpec()
+    serials = [f"c{k}" for k in range(cameras)]
+    cams = {s: R.d455_camera("848x480", "inverse_brown_conrady", rng) for s in serials}
+    poses = dict(zip(serials, R.sample_camera_poses(cameras, rng), strict=True))
+    boards = R.sample_board_poses(frames, spec, rng)
+    opts = R.RenderOptions(supersample=2, depth_noise=False, holes=False, colour_noise=1.0)
+    tex = board_image(spec, R.TEXTURE_PX_PER_M)
+    w = CaptureWriter(root, cams)
+    for i in range(frames):
+        who = [s for s in serials if seen is None or i in seen.get(s, range(frames))]
+        color, depth = {}, {}
+        for s in who:
+            color[s], depth[s], _ = R.render_board_view(
+                cams[s], poses[s], spec, boards[i], opts, rng, tex
+            )
+        w.write_frame(i, color, depth)
+    w.write_ground_truth(
+        {"world": "sim", "cameras": {s: {"T_world_cam": T.tolist()} for s, T in poses.items()},
+         "board_poses": [T.tolist() for T in boards]}
+    )  # fmt: skip
+    save_spec(spec, root / "board.yaml")
+    return poses
+
+
+def test_rig_recovers_rendered_poses(tmp_path: Path) -> None:
+    truth = _render(tmp_path / "cap", frames=10)
+    rig = run_rig(RigConfig(tmp_path / "cap", tmp_path / "cap/board.yaml", tmp_path / "rig.json"))
+    assert rig["world"] == "board" and set(rig["cameras"]) == {"c0", "c1", "c2"}
+    assert rig["residuals"]["rms_px"] < 0.5
+    est = {s: np.asarray(c["T_world_cam"]) for s, c in rig["cameras"].items()}
+    errs = pose_errors(est, truth, "c0")
+    assert all(e["position_m"] < 1.5e-3 and e["rotation_deg"] < 0.1 for e in errs.values()), errs
+    # The world is the board of the first fitted frame: its pose maps truth to estimate.
+    gt = json.loads((tmp_path / "cap/ground_truth.json").read_text())
+    T_sim_board = np.asarray(gt["board_poses"][rig["residuals"]["world_frame"]])
+    for s in est:
+        pos = (T_sim_board @ est[s])[:3, 3]
+        assert np.linalg.norm(pos - truth[s][:3, 3]) < 5e-3
+    check = check_rig(CheckConfig(tmp_path / "cap", tmp_path / "rig.json"))
+    assert check["held_out_frames"] == 2  # frames 4 and 9
+    assert check["held_out_rms_px"] < 0.6  # 848x480: corners are detected to ~0.24 px here
+    assert check["ground_truth"]["mean_position_error_m"] < 1.5e-3
+
+
+def _one_line(capsys: pytest.CaptureFixture[str]) -> str:
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("more: error:") and "\n" not in err, err
+    return err
+
+
+def test_bad_inputs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # A camera that never shares a view with the others.
+    _render(tmp_path / "apart", frames=9, seen={"c2": [5, 6, 7, 8], "c0": [0, 1, 2, 3, 4],
+            "c1": [0, 1, 2, 3, 4]})  # fmt: skip
+    argv = ["calib", "rig", str(tmp_path / "apart"), "--board", str(tmp_path / "apart/board.yaml"),
+            "--out", str(tmp_path / "r.json"), "--holdout-every", "0"]  # fmt: skip
+    assert main(argv) == 2
+    assert "camera c2 shares no board view" in _one_line(capsys)
+    # A camera with too few detections.
+    _render(tmp_path / "few", frames=6, seen={"c1": [0, 1]})
+    argv = ["calib", "rig", str(tmp_path / "few"), "--board", str(tmp_path / "few/board.yaml"),
+            "--out", str(tmp_path / "r.json")]  # fmt: skip
+    assert main(argv) == 2
+    assert "camera c1 sees the board in 2 fitted frame(s)" in _one_line(capsys)
+    # A board never detected (the capture shows another board).
+    other = tmp_path / "other.yaml"
+    save_spec(BoardSpec(squares_x=5, squares_y=4, dictionary="DICT_4X4_50"), other)
+    argv = [
+        "calib",
+        "rig",
+        str(tmp_path / "few"),
+        "--board",
+        str(other),
+        "--out",
+        str(tmp_path / "r.json"),
+    ]
+    assert main(argv) == 2
+    assert "never detected" in _one_line(capsys)
+    # A rig file from another capture's cameras.
+    _render(tmp_path / "good", frames=6)
+    argv = ["calib", "rig", str(tmp_path / "good"), "--board", str(tmp_path / "good/board.yaml"),
+            "--out", str(tmp_path / "good.json")]  # fmt: skip
+    assert main(argv) == 0
+    capsys.readouterr()
+    rig = json.loads((tmp_path / "good.json").read_text())
+    rig["cameras"]["zz"] = rig["cameras"].pop("c1")
+    (tmp_path / "foreign.json").write_text(json.dumps(rig))
+    assert (
+        main(["calib", "check", str(tmp_path / "good"), "--rig", str(tmp_path / "foreign.json")])
+        == 2
+    )
+    assert "a rig file from another capture" in _one_line(capsys)
