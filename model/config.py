@@ -69,6 +69,10 @@ class ModelConfig:
     this before entering the network, so typical inputs are O(1)."""
     pe_frequencies: int = 6
     """Fourier frequencies of the coordinate positional encoding."""
+    gate_motion_stats: bool = False
+    """Give the gate per-step motion and rigid-fit residuals of the history (see
+    ``experts.motion_statistics``). On in every named size; False is the layout of runs
+    made before the option existed."""
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -110,8 +114,9 @@ class ModelConfig:
 
 
 SIZES: dict[str, dict[str, Any]] = {
-    "tiny": {},
+    "tiny": {"gate_motion_stats": True},
     "small": {
+        "gate_motion_stats": True,
         "width": 128,
         "static_blocks": 2,
         "motion_blocks": 2,
@@ -119,6 +124,7 @@ SIZES: dict[str, dict[str, Any]] = {
         "tool_patches": 16,
     },
     "base": {
+        "gate_motion_stats": True,
         "width": 256,
         "heads": 8,
         "static_blocks": 4,
@@ -129,6 +135,7 @@ SIZES: dict[str, dict[str, Any]] = {
         "tool_patches": 16,
     },
     "paper-1b": {
+        "gate_motion_stats": True,
         "width": 2048,
         "heads": 16,
         "static_blocks": 8,

@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from more.core.geometry import rotation_6d_to_matrix
+from more.core.geometry import rigidity_error, rotation_6d_to_matrix
 from more.model.encoders import mlp
 
 
@@ -24,14 +24,35 @@ def pool(features: Tensor) -> Tensor:
 
 
 class Gate(nn.Module):
-    """Two-layer MLP over pooled fused features and pooled motion tokens -> K logits."""
+    """Two-layer MLP over pooled fused features and pooled motion tokens -> K logits.
 
-    def __init__(self, width: int, experts: int) -> None:
+    With ``stats > 0`` it also reads :func:`motion_statistics` of the object history.
+    """
+
+    def __init__(self, width: int, experts: int, stats: int = 0) -> None:
         super().__init__()
-        self.net = mlp(3 * width, width, experts)
+        self.net = mlp(3 * width + stats, width, experts)
 
-    def forward(self, fused: Tensor, motion_tokens: Tensor) -> Tensor:
-        return self.net(torch.cat([pool(fused), motion_tokens.mean(dim=1)], dim=-1))
+    def forward(self, fused: Tensor, motion_tokens: Tensor, stats: Tensor | None = None) -> Tensor:
+        parts = [pool(fused), motion_tokens.mean(dim=1)]
+        if stats is not None:
+            parts.append(stats)
+        return self.net(torch.cat(parts, dim=-1))
+
+
+def motion_statistics(obj_hist: Tensor) -> Tensor:
+    """``(B, H', N, 3)`` -> ``(B, 2 (H'-1))``: per history step, how far the cloud moved and
+    how far that move is from the best rigid motion (log-scaled).
+
+    The second number is what tells a rigid object from a deformable one; the model
+    could learn it from the motion tokens, but handing it to the gate directly is
+    cheap (one 3x3 SVD per step) and makes routing reliable on unseen shapes.
+    """
+    prev, cur = obj_hist[:, :-1].detach(), obj_hist[:, 1:].detach()
+    with torch.no_grad():
+        moved = (cur - prev).norm(dim=-1).mean(dim=-1)  # (B, H'-1)
+        nonrigid = rigidity_error(prev.double(), cur.double()).to(obj_hist.dtype)
+    return torch.cat([torch.log(moved + 1e-4), torch.log(nonrigid + 1e-5)], dim=-1)
 
 
 class RigidExpert(nn.Module):

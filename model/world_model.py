@@ -28,7 +28,7 @@ from torch import Tensor, nn
 from more.core.errors import MoreError
 from more.model.config import ModelConfig
 from more.model.encoders import Block, MotionEncoder, StaticEncoder
-from more.model.experts import DisplacementExpert, Gate, RigidExpert
+from more.model.experts import DisplacementExpert, Gate, RigidExpert, motion_statistics
 
 Routing = Literal["gate", "label", "soft"]
 
@@ -66,7 +66,8 @@ class WorldModel(nn.Module):
                 RigidExpert(cfg.width) if kind == "rigid_np" else DisplacementExpert(cfg.width)
                 for kind in cfg.experts
             ]
-            self.gate = Gate(cfg.width, len(heads))
+            stats = 2 * (cfg.history - 1) if cfg.gate_motion_stats else 0
+            self.gate = Gate(cfg.width, len(heads), stats)
         self.experts = nn.ModuleList(heads)
 
     def forward(
@@ -91,7 +92,10 @@ class WorldModel(nn.Module):
             fused = blk(fused, tokens)
         fused = self.fusion_norm(fused)
         outs = torch.stack([e(fused, cur) for e in self.experts], dim=1)  # (B, K, N, 3)
-        logits = None if self.gate is None else self.gate(fused, tokens)
+        logits = None
+        if self.gate is not None:
+            stats = motion_statistics(oh) if cfg.gate_motion_stats else None
+            logits = self.gate(fused, tokens, stats)
         route: Tensor | None = None
         if logits is None:
             pred = outs[:, 0]

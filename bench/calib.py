@@ -1,0 +1,133 @@
+"""Rig calibration accuracy and speed on a rendered rig with known poses.
+
+    python bench/calib.py                                  # render 4 cams x 24 poses, then solve
+    python bench/calib.py --capture CAPTURE                # an existing rendered board capture
+
+Prints, for the same capture and the same detections:
+
+- single-snapshot PnP per camera (each camera's pose from the one frame that all
+  cameras see best, world = that board), with the factory distortion and with
+  the distortion zeroed (today's common practice);
+- the joint calibration of ``more calib rig`` (factory intrinsics);
+
+each as the mean error of the cameras' poses relative to the first camera
+(position, mm; rotation, degrees), plus the held-out reprojection RMS of the
+joint solve and its time (detection and solve separately).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from more.calib.board import load_spec
+from more.calib.rig import (
+    CheckConfig,
+    RigConfig,
+    RigResult,
+    _bundle_adjust,
+    _chain,
+    check_rig,
+    detect_all,
+    drop_grazing_views,
+    invert,
+    is_held_out,
+    pnp,
+    pose_errors,
+    rig_json,
+)
+from more.core.capture import CameraInfo, open_capture
+from more.core.io import write_json_atomic
+from more.sim.render_rig import RenderRigConfig, render_rig
+
+
+def _mean(errs: dict[str, dict[str, float]]) -> tuple[float, float]:
+    return (
+        1e3 * float(np.mean([e["position_m"] for e in errs.values()])),
+        float(np.mean([e["rotation_deg"] for e in errs.values()])),
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--capture", type=Path, default=None)
+    ap.add_argument("--cameras", type=int, default=4)
+    ap.add_argument("--poses", type=int, default=24)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="more-bench-calib-"))
+    capture = args.capture
+    if capture is None:
+        capture = tmp / "capture"
+        t0 = time.perf_counter()
+        render_rig(RenderRigConfig("board", capture, args.cameras, args.poses, seed=args.seed))
+        took = time.perf_counter() - t0
+        print(f"rendered {args.cameras} cameras x {args.poses} poses in {took:.0f} s")
+    cap = open_capture(capture)
+    spec = load_spec(capture / "board.yaml")
+    truth_json = cap.ground_truth()
+    assert truth_json is not None, "a rendered capture with ground_truth.json is needed"
+    truth = {s: np.asarray(truth_json["cameras"][s]["T_world_cam"]) for s in cap.serials}
+    ref = sorted(cap.serials)[0]
+
+    t0 = time.perf_counter()
+    obs = drop_grazing_views(cap.cameras, spec, detect_all(cap, spec), 70.0)
+    t_detect = time.perf_counter() - t0
+
+    # Single snapshot: every frame that all cameras see, and the best-covered one of them.
+    frames = sorted({f for f, _ in obs.detections})
+    shared = [f for f in frames if all((f, s) in obs.detections for s in cap.serials)]
+    rows = []
+    if shared:
+        best = max(shared, key=lambda f: min(len(obs.detections[(f, s)].ids) for s in cap.serials))
+        for label, zero in (("factory distortion", False), ("distortion zeroed", True)):
+            per_frame = []
+            for f in shared:
+                est = {}
+                for s, cam in cap.cameras.items():
+                    c = CameraInfo(cam.width, cam.height, cam.K, "none") if zero else cam
+                    est[s] = invert(pnp(c, spec, obs.detections[(f, s)]))
+                per_frame.append(_mean(pose_errors(est, truth, ref)))
+                if f == best:
+                    rows.append((f"single-snapshot PnP, {label}, best frame ({f})", *per_frame[-1]))
+            pos, rot = np.mean(per_frame, axis=0)
+            rows.append((f"single-snapshot PnP, {label}, mean of {len(shared)} frames", pos, rot))
+
+    cfg = RigConfig(capture, capture / "board.yaml", tmp / "rig.json")
+    fit = [f for f in frames if not is_held_out(f, cfg.holdout_every)]
+    t0 = time.perf_counter()
+    T_cam, T_board = _chain(cap.cameras, spec, obs, fit)
+    world = min(T_board)
+    to_world = invert(T_board[world])
+    T_cam = {s: to_world @ T for s, T in T_cam.items()}
+    T_board = {f: to_world @ T for f, T in T_board.items()}
+    T_world_cam, _, _, _ = _bundle_adjust(cap.cameras, spec, obs, T_cam, T_board, world)
+    t_solve = time.perf_counter() - t0
+    joint = _mean(pose_errors(T_world_cam, truth, ref))
+    rows.append(("joint bundle adjustment (more calib rig)", *joint))
+    result = RigResult(dict(cap.cameras), T_world_cam, {}, {"world_frame": world}, fit, t_solve)
+    write_json_atomic(cfg.out, rig_json(cfg, result, spec))
+    held = check_rig(CheckConfig(capture, cfg.out))
+
+    n_cams, n_frames = len(cap.serials), len(frames)
+    print(f"\n{n_cams} cameras, {n_frames} frames with detections; poses relative to {ref}\n")
+    print("| method | position error (mm) | rotation error (deg) | joint is lower by |")
+    print("|---|---|---|---|")
+    for name, pos, rot in rows:
+        print(f"| {name} | {pos:.3f} | {rot:.4f} | {pos / joint[0]:.1f}x, {rot / joint[1]:.1f}x |")
+    rms = held.get("held_out_rms_px", float("nan"))
+    outliers = held.get("held_out_outliers", 0)
+    print(
+        f"\nheld-out reprojection RMS (joint): {rms:.3f} px over {held['held_out_frames']} frames"
+    )
+    print(f"  ({outliers} outlier corners left out)")
+    print(f"time: detection {t_detect:.1f} s ({len(obs.detections)} views)")
+    print(f"time: chain + bundle adjustment {t_solve:.2f} s")
+
+
+if __name__ == "__main__":
+    main()
