@@ -82,3 +82,14 @@ def check_cmd(argv: list[str]) -> int:
         for s, e in gt["per_camera"].items():
             print(f"  {s}: {e['position_m'] * 1e3:.3f} mm, {e['rotation_deg']:.4f} deg")
     return 0
+
+
+def fuse_cmd(argv: list[str]) -> int:
+    from more.calib.fusion import FuseConfig, fuse_capture
+
+    cfg = tyro.cli(FuseConfig, args=argv, prog="more fuse")
+    fused = fuse_capture(cfg)
+    c = fused.centroid
+    print(f"wrote {cfg.out}: {len(fused.points)} points from {fused.raw_points} back-projected; "
+          f"centroid ({c[0]:.4f}, {c[1]:.4f}, {c[2]:.4f}) m")  # fmt: skip
+    return 0

@@ -1,0 +1,191 @@
+"""Fuse masked RGB-D views into one object cloud: ``more fuse``.
+
+Per camera: back-project the depth pixels inside the object's mask through the
+camera's model (vectorised numpy; the rays of a camera are computed once and
+cached), move them into the world by ``T_world_cam``, merge; crop to an optional
+workspace box; remove statistical outliers (Open3D); optionally refine each
+view onto the others by point-to-point ICP (Open3D); farthest-point-sample to
+N points (Open3D); optionally centre. :func:`fuse` is what the real driver calls
+on live frames.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, NamedTuple
+
+import numpy as np
+import open3d as o3d
+import tyro
+
+from more.core.camera import pixel_rays
+from more.core.capture import CameraInfo, open_capture
+from more.core.errors import MoreError
+from more.core.io import atomic_path
+
+
+@dataclass(frozen=True)
+class FuseOptions:
+    points: int = 512
+    workspace: tuple[float, float, float, float, float, float] | None = None
+    """Crop box (xmin, xmax, ymin, ymax, zmin, zmax) in the world frame, metres."""
+    outlier_neighbours: int = 20
+    outlier_std: float = 2.0
+    icp: bool = False
+    """Refine each camera's points onto the others' (point-to-point ICP, 5 mm gate)."""
+    centre: bool = False
+    max_depth: float = 3.0
+    erode: int = 1
+    """Pixels eroded off each mask edge, where depth mixes object and background."""
+
+
+class Fused(NamedTuple):
+    points: np.ndarray  # (N, 3) float32, world frame (centred if asked)
+    centroid: np.ndarray  # (3,) float64, world frame
+    raw_points: int  # back-projected points before filtering
+
+
+@functools.lru_cache(maxsize=16)
+def _rays(cam_key: tuple[int, int, bytes, str, bytes]) -> np.ndarray:
+    w, h, k_bytes, model, d_bytes = cam_key
+    cam = CameraInfo(w, h, np.frombuffer(k_bytes).reshape(3, 3), model, np.frombuffer(d_bytes))
+    v, u = np.mgrid[0:h, 0:w]
+    return pixel_rays(cam, np.stack([u, v], axis=-1).astype(np.float64)).astype(np.float32)
+
+
+def camera_rays(cam: CameraInfo) -> np.ndarray:
+    """(H, W, 3) float32 pixel rays with z = 1, cached per camera model."""
+    key = (cam.width, cam.height, cam.K.tobytes(), cam.dist_model, cam.dist.tobytes())
+    return _rays(key)
+
+
+def _erode(mask: np.ndarray, px: int) -> np.ndarray:
+    if px <= 0:
+        return mask
+    import cv2
+
+    kernel = np.ones((2 * px + 1, 2 * px + 1), np.uint8)
+    return cv2.erode(mask.astype(np.uint8), kernel).astype(bool)
+
+
+def back_project(
+    cam: CameraInfo, T_world_cam: np.ndarray, depth: np.ndarray, mask: np.ndarray, opts: FuseOptions
+) -> np.ndarray:
+    """World points ``(P, 3)`` float64 of the valid depth pixels inside ``mask``."""
+    if depth.shape != (cam.height, cam.width) or mask.shape != depth.shape:
+        raise MoreError(
+            f"depth {depth.shape[::-1]} / mask {mask.shape[::-1]} do not match the camera's "
+            f"{cam.width}x{cam.height}"
+        )
+    z = depth.astype(np.float32) * np.float32(cam.depth_scale)
+    sel = _erode(mask, opts.erode) & (z > 0) & (z < opts.max_depth)
+    pts = camera_rays(cam)[sel] * z[sel, None]
+    return pts.astype(np.float64) @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+
+
+def fuse(
+    views: list[tuple[CameraInfo, np.ndarray, np.ndarray, np.ndarray]], opts: FuseOptions
+) -> Fused:
+    """``views``: (camera, T_world_cam, depth uint16, boolean mask) per camera."""
+    parts = [back_project(cam, T, d, m, opts) for cam, T, d, m in views]
+    raw = sum(len(p) for p in parts)
+    if opts.workspace is not None:
+        x0, x1, y0, y1, z0, z1 = opts.workspace
+        lo, hi = np.array([x0, y0, z0]), np.array([x1, y1, z1])
+        parts = [p[np.all((p >= lo) & (p <= hi), axis=1)] for p in parts]
+    if opts.icp and len(parts) > 1:
+        parts = _icp_refine(parts)
+    pts = np.concatenate(parts) if parts else np.zeros((0, 3))
+    if len(pts) < opts.points:
+        raise MoreError(
+            f"only {len(pts)} object points from {len(views)} view(s); need {opts.points} "
+            "(is the object masked and in range?)"
+        )
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pc, _ = pc.remove_statistical_outlier(opts.outlier_neighbours, opts.outlier_std)
+    if len(pc.points) < opts.points:
+        raise MoreError(f"only {len(pc.points)} points left after outlier removal")
+    pc = pc.farthest_point_down_sample(opts.points)
+    out = np.asarray(pc.points)
+    centroid = out.mean(axis=0)
+    if opts.centre:
+        out = out - centroid
+    return Fused(out.astype(np.float32), centroid, raw)
+
+
+def _icp_refine(parts: list[np.ndarray]) -> list[np.ndarray]:
+    out = list(parts)
+    for i in range(len(out)):
+        rest = np.concatenate([p for j, p in enumerate(out) if j != i])
+        if len(out[i]) < 10 or len(rest) < 10:
+            continue
+        src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(out[i]))
+        dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rest))
+        reg = o3d.pipelines.registration.registration_icp(
+            src, dst, 0.005, np.eye(4),
+            o3d.pipelines.registration.TransformationEstimationPointToPoint(),
+        )  # fmt: skip
+        T = np.asarray(reg.transformation)
+        out[i] = out[i] @ T[:3, :3].T + T[:3, 3]
+    return out
+
+
+def write_ply(path: Path, points: np.ndarray) -> None:
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    with atomic_path(path) as tmp:
+        # Open3D picks the format from the extension, so the temporary keeps ".ply".
+        tmp_ply = tmp.with_name(tmp.name + ".ply")
+        if not o3d.io.write_point_cloud(tmp_ply, pc, write_ascii=False):
+            raise MoreError(f"{path}: could not write the point cloud")
+        tmp_ply.replace(tmp)
+
+
+@dataclass
+class FuseConfig:
+    """``more fuse``: one object's masked views of one frame -> an N-point cloud (.ply)."""
+
+    capture: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="CAPTURE")]
+    rig: Path
+    frame: int
+    object: str
+    """The object's mask label: a number, or a name from ground_truth.json (obj1, ...)."""
+    out: Path
+    points: int = 512
+    workspace: tuple[float, float, float, float, float, float] | None = None
+    icp: bool = False
+    centre: bool = False
+
+
+def object_label(capture_truth: dict[str, Any] | None, frame: int, name: str) -> int:
+    if name.isdigit():
+        return int(name)
+    objs = ((capture_truth or {}).get("objects") or {}).get("frames", {}).get(str(frame), {})
+    if name not in objs:
+        known = ", ".join(sorted(objs)) or "none"
+        raise MoreError(f"no object {name!r} in frame {frame} (objects: {known})")
+    return int(objs[name]["label"])
+
+
+def fuse_capture(cfg: FuseConfig) -> Fused:
+    from more.calib.rig import check_rig_matches, read_rig, rig_cameras
+
+    cap = open_capture(cfg.capture)
+    rig = read_rig(cfg.rig)
+    check_rig_matches(cap, rig, str(cfg.rig))
+    cams, poses = rig_cameras(rig, str(cfg.rig))
+    rec = next((f for f in cap.frames if f.index == cfg.frame), None)
+    if rec is None:
+        raise MoreError(f"{cfg.capture}: no frame {cfg.frame}")
+    label = object_label(cap.ground_truth(), cfg.frame, cfg.object)
+    views = []
+    for s in rec.cameras:
+        mask = cap.mask(s, cfg.frame)
+        if mask is None:
+            raise MoreError(f"{cfg.capture}: frame {cfg.frame}, camera {s} has no mask image")
+        views.append((cams[s], poses[s], cap.depth(s, cfg.frame), mask == label))
+    opts = FuseOptions(points=cfg.points, workspace=cfg.workspace, icp=cfg.icp, centre=cfg.centre)
+    fused = fuse(views, opts)
+    write_ply(cfg.out, fused.points)
+    return fused
