@@ -191,6 +191,8 @@ class RigResult:
     residuals: dict[str, Any]
     fit_frames: list[int]
     seconds: float
+    corners: dict[str, np.ndarray] = field(default_factory=dict)
+    """Per camera, the corner pixels that the fit used (for the coverage plot)."""
 
 
 def _chain(
@@ -364,7 +366,14 @@ def calibrate_rig(cfg: RigConfig) -> RigResult:
     )
     residuals = _summarise(res, rows, list(cams))
     residuals["world_frame"] = world_frame
-    return RigResult(cams, T_world_cam, T_world_board, residuals, frames, time.perf_counter() - t0)
+    corners: dict[str, list[np.ndarray]] = {s: [] for s in cams}
+    for (f, s), d in obs.detections.items():
+        if f in T_world_board:
+            corners[s].append(d.corners)
+    return RigResult(
+        cams, T_world_cam, T_world_board, residuals, frames, time.perf_counter() - t0,
+        {s: np.concatenate(v) if v else np.zeros((0, 2)) for s, v in corners.items()},
+    )  # fmt: skip
 
 
 def _summarise(
@@ -416,7 +425,16 @@ def run_rig(cfg: RigConfig) -> dict[str, Any]:
     result = calibrate_rig(cfg)
     out = rig_json(cfg, result, spec)
     write_json_atomic(cfg.out, out)
+    if cfg.report:
+        from more.calib.report import write_report
+
+        folder = report_folder(cfg.out)
+        write_report(folder, out, spec, result.corners, result.T_world_board)
     return out
+
+
+def report_folder(rig_path: Path) -> Path:
+    return rig_path.with_name(rig_path.stem + "_report")
 
 
 # ----------------------------------------------------------------------------- checking

@@ -53,6 +53,15 @@ def _render(
 def test_rig_recovers_rendered_poses(tmp_path: Path) -> None:
     truth = _render(tmp_path / "cap", frames=10)
     rig = run_rig(RigConfig(tmp_path / "cap", tmp_path / "cap/board.yaml", tmp_path / "rig.json"))
+    report = tmp_path / "rig_report"
+    for name in (
+        "report.md",
+        "reprojection_per_camera.png",
+        "residuals_per_view.png",
+        "coverage.png",
+        "rig_3d.png",
+    ):
+        assert (report / name).is_file(), name
     assert rig["world"] == "board" and set(rig["cameras"]) == {"c0", "c1", "c2"}
     assert rig["residuals"]["rms_px"] < 0.5
     est = {s: np.asarray(c["T_world_cam"]) for s, c in rig["cameras"].items()}
