@@ -4,6 +4,9 @@
 
 It runs, in order (each step prints progress; a rerun resumes or skips what is done):
 
+0. ``more sim render-rig`` a 4-camera ChArUco capture (848x480, 12 board poses) into
+   OUT/rig_capture, ``more calib rig`` it into OUT/rig.json (+ OUT/rig_report/) and
+   ``more calib check`` it on held-out frames against the rendered ground truth;
 1. ``more sim generate`` a small dataset per regime into OUT/data/<regime>;
 2. ``more data info`` and ``more data check`` on OUT/data;
 3. ``more data show`` one episode per regime as OUT/<regime>.png and .rrd;
@@ -34,6 +37,15 @@ DEMO_BATCH = 8
 def run(out: Path) -> int:
     t0 = time.perf_counter()
     steps: list[tuple[str, list[str]]] = []
+    cap = out / "rig_capture"
+    render = ["sim", "render-rig", "--scene", "board", "--cameras", "4", "--poses", "12"]
+    render += ["--resolution", "848x480", "--out", str(cap), "--seed", str(DEMO_SEED)]
+    steps.append(("render a 4-camera board rig", render))
+    rig = ["calib", "rig", str(cap), "--board", str(cap / "board.yaml")]
+    rig += ["--out", str(out / "rig.json")]
+    steps.append(("calibrate the rig (joint bundle adjustment)", rig))
+    check = ["calib", "check", str(cap), "--rig", str(out / "rig.json")]
+    steps.append(("check it on held-out views and against ground truth", check))
     for regime, n in DEMO_DATASETS:
         steps.append(
             (

@@ -35,6 +35,7 @@ def _gt_rig(capture: Path, out: Path) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_fused_cloud_lies_on_the_true_surface(tmp_path: Path) -> None:
     cap = tmp_path / "objects"
     render_rig(RenderRigConfig("object", cap, cameras=4, poses=2, resolution="848x480",

@@ -14,7 +14,8 @@ from more.core.capture import CaptureWriter
 from more.sim import render as R
 from more.tools.cli import main
 
-pytestmark = pytest.mark.timeout(600)
+# Each test renders and solves a small rig (about a minute on 2 cores): CI runs them.
+pytestmark = [pytest.mark.timeout(600), pytest.mark.slow]
 
 
 def _render(
