@@ -102,8 +102,9 @@ def write_report(
         "# Rig calibration report",
         "",
         f"- capture: `{rig['capture']}`; board: {spec.describe()}",
-        f"- world frame: {rig['world']} (frame {res['world_frame']}); "
-        f"intrinsics: {rig['intrinsics']}",
+        f"- world frame: {rig['world']}"
+        + (f" (the board in frame {res['world_frame']})" if rig["world"] == "board" else " (base)")
+        + f"; intrinsics: {rig['intrinsics']}",
         f"- reprojection RMS: **{res['rms_px']:.3f} px** over {res['observations']} corners, "
         f"{res['outliers']} rejected as outliers; solved in {rig['solve_seconds']:.1f} s",
         f"- fitted frames: {len(rig['fit_frames'])}; every {rig['holdout_every']}th frame held "

@@ -156,7 +156,8 @@ class RigConfig:
     intrinsics: str = "factory"
     """factory (cameras.json, distortion kept) or calibrate (from the board views)."""
     world: str = "board"
-    """board (the board frame in the first fitted frame that sees it). robot: not yet."""
+    """board (the board frame in the first fitted frame that sees it) or robot (the robot's
+    base; the board is on the flange and frames.jsonl holds T_base_flange per frame)."""
     holdout_every: int = 5
     """Leave every N-th frame out of the fit for held-out validation (0: use all)."""
     min_corners: int = 6
@@ -170,11 +171,6 @@ class RigConfig:
             raise MoreError("--intrinsics must be factory or calibrate")
         if self.world not in ("board", "robot"):
             raise MoreError("--world must be board or robot")
-        if self.world == "robot":
-            raise MoreError(
-                "--world robot (hand-eye with frames.jsonl T_base_flange) is not implemented yet; "
-                "use --world board"
-            )
         if self.holdout_every < 0 or self.holdout_every == 1:
             raise MoreError("--holdout-every must be 0 or >= 2")
 
@@ -355,6 +351,8 @@ def calibrate_rig(cfg: RigConfig) -> RigResult:
                 f"camera {s} sees the board in {n} fitted frame(s) (views within "
                 f"{cfg.max_view_angle:.0f} deg of face-on); it needs at least {MIN_VIEWS}"
             )
+    if cfg.world == "robot":
+        return _calibrate_robot(cfg, cap, cams, spec, obs, frames, t0)
     T_cam, T_board = _chain(cams, spec, obs, frames)
     world_frame = min(T_board)
     # Re-express the initial guess in the world frame (the board of world_frame).
@@ -373,6 +371,125 @@ def calibrate_rig(cfg: RigConfig) -> RigResult:
     return RigResult(
         cams, T_world_cam, T_world_board, residuals, frames, time.perf_counter() - t0,
         {s: np.concatenate(v) if v else np.zeros((0, 2)) for s, v in corners.items()},
+    )  # fmt: skip
+
+
+def _calibrate_robot(
+    cfg: RigConfig,
+    cap: Capture,
+    cams: dict[str, CameraInfo],
+    spec: BoardSpec,
+    obs: Observations,
+    frames: list[int],
+    t0: float,
+) -> RigResult:
+    """Robot-world/hand-eye: every camera's ``T_base_cam`` and the board's ``T_flange_board``.
+
+    Initialised per camera by ``cv2.calibrateRobotWorldHandEye`` (the board plays the
+    gripper-mounted "camera" and the static camera plays the "world" target of
+    OpenCV's eye-in-hand formulation), then refined jointly over every camera and view
+    with the same robust, outlier-rejecting least squares as the board-world solve.
+    """
+    flange = {f.index: f.T_base_flange for f in cap.frames if f.T_base_flange is not None}
+    frames = [f for f in frames if f in flange]
+    if len(frames) < MIN_VIEWS:
+        raise MoreError(
+            f"{cfg.capture}: --world robot needs T_base_flange in frames.jsonl; "
+            f"{len(frames)} fitted frame(s) have it"
+        )
+    views = {k: d for k, d in obs.detections.items() if k[0] in frames}
+    T_cam_board = {k: pnp(cams[k[1]], spec, d) for k, d in views.items()}
+    T_cam_base: dict[str, np.ndarray] = {}
+    T_board_flange: dict[str, np.ndarray] = {}
+    for s in cams:
+        mine = sorted(f for f, ss in views if ss == s)
+        if len(mine) < MIN_VIEWS:
+            raise MoreError(f"camera {s} sees the robot's board in {len(mine)} fitted frame(s)")
+        A = [invert(T_cam_board[(f, s)]) for f in mine]  # board <- camera
+        B = [invert(flange[f]) for f in mine]  # flange <- base
+        r_cb, t_cb, r_bf, t_bf = cv2.calibrateRobotWorldHandEye(
+            [a[:3, :3] for a in A],
+            [a[:3, 3].reshape(3, 1) for a in A],
+            [b[:3, :3] for b in B],
+            [b[:3, 3].reshape(3, 1) for b in B],
+        )
+        T_cam_base[s] = np.eye(4)
+        T_cam_base[s][:3, :3], T_cam_base[s][:3, 3] = r_cb, np.ravel(t_cb)
+        T_board_flange[s] = np.eye(4)
+        T_board_flange[s][:3, :3], T_board_flange[s][:3, 3] = r_bf, np.ravel(t_bf)
+    best = max(cams, key=lambda s: sum(1 for (_, ss) in views if ss == s))
+    T_fb0 = invert(T_board_flange[best])
+
+    serials = list(cams)
+    corners = spec.corner_points()
+    rows = [(f, s, int(j)) for (f, s), d in sorted(views.items()) for j in d.ids]
+    uv = np.concatenate([d.corners for _, d in sorted(views.items())])
+    cam_idx = np.array([serials.index(s) for _, s, _ in rows])
+    X = corners[[j for _, _, j in rows]]
+    base_flange = np.stack([flange[f] for f, _, _ in rows])
+    focal = np.stack([np.array([cams[s].K[0, 0], cams[s].K[1, 1]]) for s in serials])[cam_idx]
+    ideal = np.empty_like(uv)
+    for i, s in enumerate(serials):
+        ideal[cam_idx == i] = pixel_rays(cams[s], uv[cam_idx == i])[:, :2]
+    nc = len(serials)
+    x0 = np.concatenate([*(T_to_rt(T_cam_base[s]) for s in serials), T_to_rt(T_fb0)])
+
+    def camera_points(x: np.ndarray) -> np.ndarray:
+        T_fb = rt_to_T(x[6 * nc : 6 * nc + 3], x[6 * nc + 3 :])
+        pf = X @ T_fb[:3, :3].T + T_fb[:3, 3]
+        pb = np.einsum("nij,nj->ni", base_flange[:, :3, :3], pf) + base_flange[:, :3, 3]
+        pc = np.empty_like(pb)
+        for i in range(nc):
+            T = rt_to_T(x[6 * i : 6 * i + 3], x[6 * i + 3 : 6 * i + 6])
+            sel = cam_idx == i
+            pc[sel] = pb[sel] @ T[:3, :3].T + T[:3, 3]
+        return pc
+
+    def residuals(x: np.ndarray, keep: np.ndarray) -> np.ndarray:
+        pc = camera_points(x)
+        return ((pc[:, :2] / pc[:, 2:3] - ideal) * focal)[keep].reshape(-1)
+
+    def sparsity(keep: np.ndarray) -> lil_matrix:
+        idx = np.nonzero(keep)[0]
+        A = lil_matrix((2 * len(idx), len(x0)), dtype=int)
+        for r, k in enumerate(idx):
+            A[2 * r : 2 * r + 2, 6 * cam_idx[k] : 6 * cam_idx[k] + 6] = 1
+            A[2 * r : 2 * r + 2, 6 * nc :] = 1
+        return A
+
+    keep = np.ones(len(X), bool)
+    x = x0
+    for _ in range(3):
+        sol = least_squares(
+            residuals, x, jac_sparsity=sparsity(keep), loss="soft_l1", f_scale=1.0,
+            x_scale="jac", args=(keep,), xtol=1e-10, ftol=1e-10, gtol=1e-10,
+        )  # fmt: skip
+        x = sol.x
+        err = np.linalg.norm(residuals(x, np.ones(len(X), bool)).reshape(-1, 2), axis=1)
+        rms = float(np.sqrt((err[keep] ** 2).mean()))
+        new_keep = err < max(3.0 * rms, 1.5)
+        if np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+    pc = camera_points(x)
+    res = np.empty_like(uv)
+    for i, s in enumerate(serials):
+        sel = cam_idx == i
+        res[sel] = project(cams[s], pc[sel]) - uv[sel]
+    res = np.where(keep[:, None], res, np.nan)
+    T_world_cam = {s: invert(rt_to_T(x[6 * i : 6 * i + 3], x[6 * i + 3 : 6 * i + 6]))
+                   for i, s in enumerate(serials)}  # fmt: skip
+    T_fb = rt_to_T(x[6 * nc : 6 * nc + 3], x[6 * nc + 3 :])
+    residuals_out = _summarise(res, rows, serials)
+    residuals_out["world_frame"] = None
+    residuals_out["T_flange_board"] = T_fb.tolist()
+    boards = {f: flange[f] @ T_fb for f in frames}
+    corners_used: dict[str, list[np.ndarray]] = {s: [] for s in cams}
+    for (_, s), d in views.items():
+        corners_used[s].append(d.corners)
+    return RigResult(
+        cams, T_world_cam, boards, residuals_out, frames, time.perf_counter() - t0,
+        {s: np.concatenate(v) if v else np.zeros((0, 2)) for s, v in corners_used.items()},
     )  # fmt: skip
 
 
@@ -592,12 +709,32 @@ def check_rig(cfg: CheckConfig) -> dict[str, Any]:
         T_true = {s: np.asarray(truth["cameras"][s]["T_world_cam"], float) for s in cams}
         ref = sorted(cams)[0]
         errs = pose_errors(T_world_cam, T_true, ref)
-        out["ground_truth"] = {
+        gt: dict[str, Any] = {
             "reference_camera": ref,
             "per_camera": errs,
             "mean_position_error_m": float(np.mean([e["position_m"] for e in errs.values()])),
             "mean_rotation_error_deg": float(np.mean([e["rotation_deg"] for e in errs.values()])),
         }
+        if rig.get("world") == "robot" and truth.get("world") == "sim":
+            # The simulated robot's base is the simulator's origin: absolute T_base_cam errors.
+            absolute = {
+                s: {
+                    "position_m": float(np.linalg.norm(T_world_cam[s][:3, 3] - T_true[s][:3, 3])),
+                    "rotation_deg": rotation_angle_deg(
+                        T_world_cam[s][:3, :3].T @ T_true[s][:3, :3]
+                    ),
+                }
+                for s in cams
+            }
+            gt["T_base_cam"] = absolute
+            if "T_flange_board" in truth and "T_flange_board" in rig["residuals"]:
+                e = np.asarray(rig["residuals"]["T_flange_board"])
+                t = np.asarray(truth["T_flange_board"])
+                gt["T_flange_board"] = {
+                    "position_m": float(np.linalg.norm(e[:3, 3] - t[:3, 3])),
+                    "rotation_deg": rotation_angle_deg(e[:3, :3].T @ t[:3, :3]),
+                }
+        out["ground_truth"] = gt
     if cfg.json is not None:
         write_json_atomic(cfg.json, out)
     return out

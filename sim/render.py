@@ -89,11 +89,19 @@ def sample_camera_poses(
     centre: tuple[float, float, float] = (0.5, 0.0, 0.0),
     radius: tuple[float, float] = (0.5, 0.65),
     height: tuple[float, float] = (0.4, 0.55),
+    arc: float = 2 * np.pi,
 ) -> list[np.ndarray]:
-    """``n`` cameras spread around a table workspace, all looking near its centre."""
+    """``n`` cameras spread around a table workspace, all looking near its centre.
+
+    ``arc`` < 2 pi keeps them on an arc facing the robot's side of the table (azimuths
+    within +-arc/2 of +x, seen from the centre), out of the arm's way.
+    """
     poses = []
     for k in range(n):
-        az = 2 * np.pi * k / n + rng.uniform(-0.3, 0.3)
+        if arc >= 2 * np.pi:
+            az = 2 * np.pi * k / n + rng.uniform(-0.3, 0.3)
+        else:
+            az = -arc / 2 + arc * (k + 0.5) / n + rng.uniform(-0.15, 0.15)
         r, z = rng.uniform(*radius), rng.uniform(*height)
         eye = np.array(centre) + np.array([r * np.cos(az), r * np.sin(az), z])
         target = np.array(centre) + rng.uniform([-0.05, -0.05, 0.0], [0.05, 0.05, 0.05])
@@ -182,23 +190,18 @@ def _table_texture(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return 140.0 + 12.0 * np.sin(u * 37.0) * np.cos(v * 23.0)
 
 
-def render_board_view(
+def board_raw(
     cam: CameraInfo,
     T_world_cam: np.ndarray,
     spec: BoardSpec,
     T_world_board: np.ndarray | None,
-    opts: RenderOptions,
-    rng: np.random.Generator,
+    supersample: int,
     texture: np.ndarray | None = None,
     rays: CameraRays | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Ray-cast the table and (optionally) the board: ``(rgb uint8, depth uint16 mm, mask)``.
-
-    The mask is 1 on the board, 0 elsewhere. ``texture`` and ``rays`` may be passed
-    in to reuse them over many views.
-    """
+    """``(grey float (H, W), depth metres, label)`` of the ray-cast table and board."""
     tex = board_image(spec, TEXTURE_PX_PER_M) if texture is None else texture
-    ss = max(1, opts.supersample)
+    ss = max(1, supersample)
     if rays is None or rays.supersample != ss:
         rays = camera_rays(cam, ss)
 
@@ -244,13 +247,38 @@ def render_board_view(
     fine, _, _ = cast(rays.fine)
     grey = fine.reshape(cam.height, ss, cam.width, ss).mean(axis=(1, 3))
     _, depth, label = cast(rays.centre)
-    rgb = np.repeat(grey[..., None], 3, axis=-1) * np.array([1.0, 0.98, 0.95])
+    return grey, depth, label
+
+
+def grey_to_rgb(grey: np.ndarray) -> np.ndarray:
+    return np.repeat(grey[..., None], 3, axis=-1) * np.array([1.0, 0.98, 0.95])
+
+
+def render_board_view(
+    cam: CameraInfo,
+    T_world_cam: np.ndarray,
+    spec: BoardSpec,
+    T_world_board: np.ndarray | None,
+    opts: RenderOptions,
+    rng: np.random.Generator,
+    texture: np.ndarray | None = None,
+    rays: CameraRays | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Ray-cast the table and (optionally) the board: ``(rgb uint8, depth uint16 mm, mask)``.
+
+    The mask is 1 on the board, 0 elsewhere. ``texture`` and ``rays`` may be passed
+    in to reuse them over many views.
+    """
+    grey, depth, label = board_raw(
+        cam, T_world_cam, spec, T_world_board, opts.supersample, texture, rays
+    )
+    rgb = grey_to_rgb(grey)
     if opts.colour_noise > 0:
         rgb = rgb + rng.normal(0.0, opts.colour_noise, rgb.shape)
-    return _finish(rgb, depth, label, opts, rng)
+    return finish(rgb, depth, label, opts, rng)
 
 
-def _finish(
+def finish(
     rgb: np.ndarray,
     depth_m: np.ndarray,
     label: np.ndarray,
@@ -302,23 +330,19 @@ pinhole. Measured against an analytically ray-cast, tilted box (640x480, one sam
 pixel): 184 silhouette pixels differ at -1, 204 at 0 and 382 at +1 (of 11631)."""
 
 
-def render_pybullet_view(
+def pybullet_raw(
     client: Any,
     cam: CameraInfo,
     T_world_cam: np.ndarray,
-    labels: dict[int, int],
-    opts: RenderOptions,
-    rng: np.random.Generator,
+    supersample: int,
     near: float = 0.05,
     far: float = 4.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Render a pybullet world through a distorted camera: ``(rgb, depth mm, label)``.
-
-    ``labels`` maps pybullet body ids to mask values (others are 0).
-    """
+    """``(colour float (H, W, 3), depth metres (inf where empty), body id)`` of a pybullet
+    world seen through a distorted camera."""
     import pybullet as p
 
-    ss = max(1, opts.supersample)
+    ss = max(1, supersample)
     rays = pixel_rays(cam, _pixel_grid(cam, 1))  # ideal normalised coordinates of each pixel
     x, y = rays[..., 0], rays[..., 1]
     pad = 2.0 / cam.K[0, 0]
@@ -346,9 +370,25 @@ def render_pybullet_view(
     body = cv2.remap((seg & ((1 << 24) - 1)).astype(np.float32), mx, my, cv2.INTER_NEAREST).astype(
         np.int64
     )
+    return colour, depth, body
+
+
+def render_pybullet_view(
+    client: Any,
+    cam: CameraInfo,
+    T_world_cam: np.ndarray,
+    labels: dict[int, int],
+    opts: RenderOptions,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Render a pybullet world through a distorted camera: ``(rgb, depth mm, label)``.
+
+    ``labels`` maps pybullet body ids to mask values (others are 0).
+    """
+    colour, depth, body = pybullet_raw(client, cam, T_world_cam, opts.supersample)
     label = np.zeros(body.shape, np.uint16)
     for uid, value in labels.items():
         label[body == uid] = value
     if opts.colour_noise > 0:
         colour = colour + rng.normal(0.0, opts.colour_noise, colour.shape)
-    return _finish(colour, depth, label, opts, rng)
+    return finish(colour, depth, label, opts, rng)

@@ -4,6 +4,10 @@ Scenes:
 
 - ``board``: a ChArUco board at random poses on and above the table; frame i is
   board pose i, seen by every camera (a camera may not see the board in a frame);
+- ``board-on-robot``: the board mounted on the flange of pybullet_data's Franka
+  Panda (base at the world origin), at random reachable arm configurations; the
+  flange pose of each frame is written to ``frames.jsonl`` (``T_base_flange``)
+  and the true ``T_flange_board`` to the ground truth;
 - ``object``: one to three rigid objects from the sim library on the table,
   a new random arrangement per frame, with per-object masks (label k = object k).
 
@@ -28,7 +32,12 @@ from more.core.capture import CameraInfo, CaptureWriter, read_cameras
 from more.core.errors import MoreError
 from more.sim import render as R
 
-SCENES = ("board", "object")
+SCENES = ("board", "board-on-robot", "object")
+ROBOT_URDF = "franka_panda/panda.urdf"
+FLANGE_LINK = 7
+"""panda_link8, the Franka's flange."""
+BOARD_STANDOFF_M = 0.13
+"""The board's plane sits this far out along the flange's z axis (past the hand)."""
 
 
 @dataclass
@@ -36,7 +45,8 @@ class RenderRigConfig:
     """``more sim render-rig``: render a multi-camera RGB-D capture with ground truth."""
 
     scene: str
-    """board (ChArUco board poses) or object (rigid objects on the table)."""
+    """board (ChArUco board poses), board-on-robot (the board on a Franka's flange) or
+    object (rigid objects on the table)."""
     out: Path
     """Capture folder; created, or resumed if it holds the same rig."""
     cameras: int = 4
@@ -70,10 +80,18 @@ class RenderRigConfig:
 
 
 def _rig(cfg: RenderRigConfig) -> tuple[dict[str, CameraInfo], dict[str, np.ndarray]]:
+    """The cameras: the same for board and object scenes of one seed; a robot-held board
+    is watched from an arc in front of the arm, looking at where the arm holds it."""
     rng = np.random.default_rng([cfg.seed, 0])
     serials = [f"sim{k:03d}" for k in range(cfg.cameras)]
     cams = {s: R.d455_camera(cfg.resolution, cfg.distortion, rng) for s in serials}
-    poses = dict(zip(serials, R.sample_camera_poses(cfg.cameras, rng), strict=True))
+    if cfg.scene == "board-on-robot":
+        layout = R.sample_camera_poses(
+            cfg.cameras, rng, (0.5, 0.0, 0.2), (0.6, 0.75), (0.35, 0.5), np.radians(200)
+        )
+    else:
+        layout = R.sample_camera_poses(cfg.cameras, rng)
+    poses = dict(zip(serials, layout, strict=True))
     return cams, poses
 
 
@@ -109,6 +127,12 @@ def render_rig(cfg: RenderRigConfig) -> Path:
                 )
             writer.write_frame(i, color, depth, masks, stamps=_stamps(cams, i))
             bar.update(1)
+    elif cfg.scene == "board-on-robot":
+        spec = load_spec(cfg.board) if cfg.board is not None else BoardSpec()
+        save_spec(spec, cfg.out / "board.yaml")
+        truth["board"] = spec.to_json()
+        truth.update(_render_robot(cfg, cams, T_world_cam, writer, opts, todo, bar, spec))
+        writer.write_ground_truth(truth)
     else:
         truth["objects"] = _render_objects(cfg, cams, T_world_cam, writer, opts, todo, bar)
         writer.write_ground_truth(truth)
@@ -183,3 +207,90 @@ def _render_objects(
     finally:
         client.disconnect()
     return {"frames": frames}
+
+
+def flange_to_board(spec: BoardSpec) -> np.ndarray:
+    """The true ``T_flange_board``: the printed face looks out along the flange's +z."""
+    w, h = spec.size_m
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = np.array([0.0, 0.0, BOARD_STANDOFF_M]) - T[:3, :3] @ np.array([w / 2, h / 2, 0.0])
+    return T
+
+
+def _render_robot(
+    cfg: RenderRigConfig,
+    cams: dict[str, CameraInfo],
+    T_world_cam: dict[str, np.ndarray],
+    writer: CaptureWriter,
+    opts: R.RenderOptions,
+    todo: range,
+    bar: tqdm,
+    spec: BoardSpec,
+) -> dict[str, Any]:
+    import pybullet as p
+    import pybullet_data
+    import pybullet_utils.bullet_client as bc
+
+    T_fb = flange_to_board(spec)
+    tex = board_image(spec, R.TEXTURE_PX_PER_M)
+    rays = {s: R.camera_rays(c, cfg.supersample) for s, c in cams.items()}
+    client = bc.BulletClient(connection_mode=p.DIRECT)
+    boards, flanges = [], []
+    try:
+        robot = client.loadURDF(
+            str(Path(pybullet_data.getDataPath()) / ROBOT_URDF), useFixedBase=True
+        )
+        joints = [j for j in range(client.getNumJoints(robot))
+                  if client.getJointInfo(robot, j)[2] == p.JOINT_REVOLUTE]  # fmt: skip
+        for i in range(cfg.poses):
+            rng = np.random.default_rng([cfg.seed, 4, i])
+            lo, hi = np.array([-0.08, -0.12, -0.05]), np.array([0.08, 0.12, 0.08])
+            target = np.array([0.5, 0.0, 0.4]) + rng.uniform(lo, hi)
+            # The board faces one of the cameras, give or take 25 degrees: the flange's z
+            # (the printed side's normal) points from the board towards that camera.
+            eye = T_world_cam[str(rng.choice(list(cams)))][:3, 3]
+            towards = R.look_at(target, eye)[:3, :3]
+            quat = _quat_xyzw(towards @ R.random_rotation(rng, np.radians(25.0)))
+            q = client.calculateInverseKinematics(
+                robot, FLANGE_LINK, target.tolist(), quat, maxNumIterations=200
+            )
+            for j, angle in zip(joints, q, strict=False):
+                client.resetJointState(robot, j, angle)
+            st = client.getLinkState(robot, FLANGE_LINK, computeForwardKinematics=True)
+            T_bf = np.eye(4)
+            T_bf[:3, :3] = np.asarray(client.getMatrixFromQuaternion(st[5])).reshape(3, 3)
+            T_bf[:3, 3] = st[4]
+            flanges.append(T_bf)
+            boards.append(T_bf @ T_fb)
+            if i not in todo:
+                continue
+            color, depth, masks = {}, {}, {}
+            for s, cam in cams.items():
+                grey, d_board, lab = R.board_raw(
+                    cam, T_world_cam[s], spec, boards[-1], cfg.supersample, tex, rays[s]
+                )
+                arm_rgb, d_arm, _ = R.pybullet_raw(client, cam, T_world_cam[s], cfg.supersample)
+                arm = d_arm < d_board
+                rgb = np.where(arm[..., None], arm_rgb, R.grey_to_rgb(grey))
+                if opts.colour_noise > 0:
+                    rgb = rgb + rng.normal(0.0, opts.colour_noise, rgb.shape)
+                color[s], depth[s], masks[s] = R.finish(
+                    rgb, np.where(arm, d_arm, d_board), np.where(arm, 0, lab), opts, rng
+                )
+            writer.write_frame(i, color, depth, masks, _stamps(cams, i), T_base_flange=T_bf)
+            bar.update(1)
+    finally:
+        client.disconnect()
+    return {
+        "robot": ROBOT_URDF,
+        "T_flange_board": T_fb.tolist(),
+        "board_poses": [T.tolist() for T in boards],
+        "T_base_flange": [T.tolist() for T in flanges],
+    }
+
+
+def _quat_xyzw(rot: np.ndarray) -> list[float]:
+    from scipy.spatial.transform import Rotation
+
+    return [float(v) for v in Rotation.from_matrix(rot).as_quat()]

@@ -81,6 +81,11 @@ def check_cmd(argv: list[str]) -> int:
               f"error {gt['mean_rotation_error_deg']:.4f} deg")  # fmt: skip
         for s, e in gt["per_camera"].items():
             print(f"  {s}: {e['position_m'] * 1e3:.3f} mm, {e['rotation_deg']:.4f} deg")
+        for s, e in gt.get("T_base_cam", {}).items():
+            print(f"  T_base_cam {s}: {e['position_m'] * 1e3:.3f} mm, {e['rotation_deg']:.4f} deg")
+        if "T_flange_board" in gt:
+            e = gt["T_flange_board"]
+            print(f"  T_flange_board: {e['position_m'] * 1e3:.3f} mm, {e['rotation_deg']:.4f} deg")
     return 0
 
 

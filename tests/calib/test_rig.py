@@ -128,3 +128,35 @@ def test_bad_inputs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
         == 2
     )
     assert "a rig file from another capture" in _one_line(capsys)
+
+
+def test_calibrated_intrinsics_also_recover_the_poses(tmp_path: Path) -> None:
+    truth = _render(tmp_path / "cap", frames=12, seed=1)
+    out = tmp_path / "rig.json"
+    rig = run_rig(RigConfig(tmp_path / "cap", tmp_path / "cap/board.yaml", out,
+                            intrinsics="calibrate", report=False))  # fmt: skip
+    assert all(c["dist_model"] == "brown_conrady" for c in rig["cameras"].values())
+    est = {s: np.asarray(c["T_world_cam"]) for s, c in rig["cameras"].items()}
+    errs = pose_errors(est, truth, "c0")
+    # Intrinsics from ~10 views of one board are looser than factory ones: a few mm.
+    assert all(e["position_m"] < 5e-3 and e["rotation_deg"] < 0.3 for e in errs.values()), errs
+
+
+def test_robot_world_hand_eye(tmp_path: Path) -> None:
+    from more.sim.render_rig import RenderRigConfig, render_rig
+
+    cap = tmp_path / "robot"
+    render_rig(RenderRigConfig("board-on-robot", cap, cameras=3, poses=16, resolution="848x480",
+                               seed=2, progress=False))  # fmt: skip
+    frames = [json.loads(line) for line in (cap / "frames.jsonl").read_text().splitlines()]
+    assert all(len(f["T_base_flange"]) == 4 for f in frames)
+    out = tmp_path / "rig.json"
+    rig = run_rig(RigConfig(cap, cap / "board.yaml", out, world="robot", report=False))
+    assert rig["world"] == "robot" and "T_flange_board" in rig["residuals"]
+    check = check_rig(CheckConfig(cap, out))
+    absolute = check["ground_truth"]["T_base_cam"]
+    assert all(e["position_m"] < 1e-3 and e["rotation_deg"] < 0.1 for e in absolute.values()), (
+        absolute
+    )
+    fb = check["ground_truth"]["T_flange_board"]
+    assert fb["position_m"] < 1e-3 and fb["rotation_deg"] < 0.1
