@@ -273,8 +273,6 @@ def render_board_view(
         cam, T_world_cam, spec, T_world_board, opts.supersample, texture, rays
     )
     rgb = grey_to_rgb(grey)
-    if opts.colour_noise > 0:
-        rgb = rgb + rng.normal(0.0, opts.colour_noise, rgb.shape)
     return finish(rgb, depth, label, opts, rng)
 
 
@@ -285,6 +283,9 @@ def finish(
     opts: RenderOptions,
     rng: np.random.Generator,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sensor effects: noise on colour; noise, holes and mm units on depth."""
+    if opts.colour_noise > 0:
+        rgb = rgb + rng.normal(0.0, opts.colour_noise, rgb.shape)
     depth = np.where(np.isfinite(depth_m), depth_m, 0.0)
     if opts.depth_noise:
         depth = depth + rng.normal(0.0, 1.0, depth.shape) * DEPTH_NOISE_PER_M2 * depth**2
@@ -389,6 +390,4 @@ def render_pybullet_view(
     label = np.zeros(body.shape, np.uint16)
     for uid, value in labels.items():
         label[body == uid] = value
-    if opts.colour_noise > 0:
-        colour = colour + rng.normal(0.0, opts.colour_noise, colour.shape)
     return finish(colour, depth, label, opts, rng)

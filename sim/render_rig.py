@@ -273,8 +273,6 @@ def _render_robot(
                 arm_rgb, d_arm, _ = R.pybullet_raw(client, cam, T_world_cam[s], cfg.supersample)
                 arm = d_arm < d_board
                 rgb = np.where(arm[..., None], arm_rgb, R.grey_to_rgb(grey))
-                if opts.colour_noise > 0:
-                    rgb = rgb + rng.normal(0.0, opts.colour_noise, rgb.shape)
                 color[s], depth[s], masks[s] = R.finish(
                     rgb, np.where(arm, d_arm, d_board), np.where(arm, 0, lab), opts, rng
                 )
