@@ -44,7 +44,7 @@ def _truth(spec: BoardSpec, H: np.ndarray) -> np.ndarray:
 
 def test_detection_is_subpixel_under_a_known_homography() -> None:
     spec = BoardSpec()
-    H = np.array([[0.55, 0.08, 90.0], [-0.05, 0.6, 70.0], [1e-4, 6e-5, 1.0]])
+    H = np.array([[0.4, 0.06, 90.0], [-0.04, 0.45, 70.0], [1e-4, 6e-5, 1.0]])
     det = Detector(spec).detect(_view(spec, H))
     assert det is not None and len(det.ids) == spec.num_corners
     err = np.linalg.norm(det.corners - _truth(spec, H)[det.ids], axis=1)
