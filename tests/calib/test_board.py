@@ -76,7 +76,7 @@ def test_spec_yaml_round_trip_and_errors(tmp_path: Path) -> None:
     with pytest.raises(MoreError, match="unknown board field"):
         load_spec(tmp_path / "typo.yaml")
     with pytest.raises(MoreError, match="marker_length"):
-        BoardSpec(marker_length=0.04)
+        BoardSpec(marker_length=0.05)
     with pytest.raises(MoreError, match="needs"):
         BoardSpec(squares_x=12, squares_y=12, dictionary="DICT_4X4_50")
 
