@@ -139,7 +139,7 @@ def calibrate_intrinsics(
     imgs = [obs.detections[(f, serial)].corners.astype(np.float32) for f in frames]
     _, K, dist, _, _ = cv2.calibrateCamera(
         objs, imgs, (cam.width, cam.height), cam.K.copy(), np.zeros(5),
-        flags=cv2.CALIB_USE_INTRINSIC_GUESS,
+        flags=cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_K3,
     )  # fmt: skip
     return CameraInfo(cam.width, cam.height, K, "brown_conrady", dist.reshape(-1)[:5])
 
