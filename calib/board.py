@@ -188,7 +188,8 @@ class Detector:
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
         charuco = cv2.aruco.CharucoParameters()
         charuco.tryRefineMarkers = True
-        self._det = cv2.aruco.CharucoDetector(spec.cv_board(), charuco, params)
+        self._board = spec.cv_board()
+        self._det = cv2.aruco.CharucoDetector(self._board, charuco, params)
 
     def detect(self, image: np.ndarray) -> Detection | None:
         """Corners of one view, or None when fewer than ``min_corners`` are found."""
@@ -196,6 +197,8 @@ class Detector:
         corners, ids, _, _ = self._det.detectBoard(grey)
         if ids is None or len(ids) < self.min_corners:
             return None
+        if self._board.checkCharucoCornersCollinear(ids):
+            return None  # corners on one line fix no pose
         ids = ids.reshape(-1).astype(np.int64)
         pts = corners.reshape(-1, 2).astype(np.float64)
         order = np.argsort(ids)

@@ -94,17 +94,25 @@ def detect_all(cap: Capture, spec: BoardSpec, min_corners: int = 6) -> Observati
     return obs
 
 
-def pnp(cam: CameraInfo, spec: BoardSpec, d: Detection) -> np.ndarray:
-    """``T_cam_board`` from one view: PnP on the corners with distortion removed."""
+def try_pnp(cam: CameraInfo, spec: BoardSpec, d: Detection) -> np.ndarray | None:
+    """``T_cam_board`` from one view (PnP on the undistorted corners), or None if it fails."""
     obj = np.ascontiguousarray(spec.corner_points()[d.ids])
-    norm = np.ascontiguousarray(pixel_rays(cam, d.corners)[:, :2])
-    ok, rvec, tvec = cv2.solvePnP(
-        obj, norm.reshape(-1, 1, 2), np.eye(3), None, flags=cv2.SOLVEPNP_IPPE
-    )
-    if not ok:
+    norm = np.ascontiguousarray(pixel_rays(cam, d.corners)[:, :2]).reshape(-1, 1, 2)
+    for flag in (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP):
+        ok, rvec, tvec = cv2.solvePnP(obj, norm, np.eye(3), None, flags=flag)
+        if ok:
+            rvec, tvec = cv2.solvePnPRefineLM(obj, norm, np.eye(3), None, rvec, tvec)
+            T = rt_to_T(rvec, tvec)
+            if np.isfinite(T).all() and T[2, 3] > 0:
+                return T
+    return None
+
+
+def pnp(cam: CameraInfo, spec: BoardSpec, d: Detection) -> np.ndarray:
+    T = try_pnp(cam, spec, d)
+    if T is None:
         raise MoreError("PnP failed on a view")
-    rvec, tvec = cv2.solvePnPRefineLM(obj, norm.reshape(-1, 1, 2), np.eye(3), None, rvec, tvec)
-    return rt_to_T(rvec, tvec)
+    return T
 
 
 def view_angle_deg(T_cam_board: np.ndarray, spec: BoardSpec) -> float:
@@ -118,13 +126,13 @@ def view_angle_deg(T_cam_board: np.ndarray, spec: BoardSpec) -> float:
 def drop_grazing_views(
     cams: dict[str, CameraInfo], spec: BoardSpec, obs: Observations, max_angle: float
 ) -> Observations:
-    """Keep views whose board faces the camera within ``max_angle`` degrees: corners of a
-    board seen nearly edge-on are detected with biases of pixels."""
-    kept = {
-        k: d
-        for k, d in obs.detections.items()
-        if view_angle_deg(pnp(cams[k[1]], spec, d), spec) <= max_angle
-    }
+    """Keep views whose board faces the camera within ``max_angle`` degrees (corners of a
+    board seen nearly edge-on are detected with biases of pixels) and whose PnP solves."""
+    kept = {}
+    for k, d in obs.detections.items():
+        T = try_pnp(cams[k[1]], spec, d)
+        if T is not None and view_angle_deg(T, spec) <= max_angle:
+            kept[k] = d
     return Observations(kept)
 
 
