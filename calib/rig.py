@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -319,25 +320,43 @@ def _bundle_adjust(
                 A[2 * r : 2 * r + 2, b : b + 6] = 1
         return A
 
-    keep = np.ones(len(X), bool)
-    x = x0
-    for _ in range(2):
-        sol = least_squares(
-            residuals, x, jac_sparsity=sparsity(keep), loss="soft_l1", f_scale=1.0,
-            x_scale="jac", args=(keep,), method="trf", xtol=1e-10, ftol=1e-10, gtol=1e-10,
-        )  # fmt: skip
-        x = sol.x
-        err = np.linalg.norm(residuals(x, np.ones(len(X), bool)).reshape(-1, 2), axis=1)
-        rms = float(np.sqrt((err[keep] ** 2).mean()))
-        new_keep = err < max(3.0 * rms, 1.5)
-        if np.array_equal(new_keep, keep):
-            break
-        keep = new_keep
+    x, keep = _robust_solve(residuals, sparsity, x0, len(X), rounds=2)
     cw, wb = unpack(x)
     T_world_cam = {s: invert(cw[i]) for i, s in enumerate(serials)}
     T_world_board = {fixed_board: T_fixed, **{f: wb[i] for i, f in enumerate(boards)}}
     full = pixel_residuals(x)
     return T_world_cam, T_world_board, np.where(keep[:, None], full, np.nan), rows
+
+
+def outlier_limit(rms: float) -> float:
+    """Corners whose residual (px) reaches this are outliers: max(3 RMS, 1.5 px)."""
+    return max(3.0 * rms, 1.5)
+
+
+def _robust_solve(
+    residuals: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    sparsity: Callable[[np.ndarray], lil_matrix],
+    x0: np.ndarray,
+    n: int,
+    rounds: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Soft-L1 least squares over the kept corners, then outlier rejection, up to ``rounds``
+    solves or until the kept set stops changing. ``residuals(x, keep)`` gives the kept
+    corners' (u, v) residuals; returns the solution and the boolean kept mask of n corners."""
+    keep = np.ones(n, bool)
+    x = x0
+    for _ in range(rounds):
+        sol = least_squares(
+            residuals, x, jac_sparsity=sparsity(keep), loss="soft_l1", f_scale=1.0,
+            x_scale="jac", args=(keep,), method="trf", xtol=1e-10, ftol=1e-10, gtol=1e-10,
+        )  # fmt: skip
+        x = sol.x
+        err = np.linalg.norm(residuals(x, np.ones(n, bool)).reshape(-1, 2), axis=1)
+        new_keep = err < outlier_limit(float(np.sqrt((err[keep] ** 2).mean())))
+        if np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+    return x, keep
 
 
 def calibrate_rig(cfg: RigConfig) -> RigResult:
@@ -465,20 +484,7 @@ def _calibrate_robot(
             A[2 * r : 2 * r + 2, 6 * nc :] = 1
         return A
 
-    keep = np.ones(len(X), bool)
-    x = x0
-    for _ in range(3):
-        sol = least_squares(
-            residuals, x, jac_sparsity=sparsity(keep), loss="soft_l1", f_scale=1.0,
-            x_scale="jac", args=(keep,), xtol=1e-10, ftol=1e-10, gtol=1e-10,
-        )  # fmt: skip
-        x = sol.x
-        err = np.linalg.norm(residuals(x, np.ones(len(X), bool)).reshape(-1, 2), axis=1)
-        rms = float(np.sqrt((err[keep] ** 2).mean()))
-        new_keep = err < max(3.0 * rms, 1.5)
-        if np.array_equal(new_keep, keep):
-            break
-        keep = new_keep
+    x, keep = _robust_solve(residuals, sparsity, x0, len(X), rounds=3)
     pc = camera_points(x)
     res = np.empty_like(uv)
     for i, s in enumerate(serials):
@@ -703,7 +709,7 @@ def check_rig(cfg: CheckConfig) -> dict[str, Any]:
         # The fit's outlier rule, applied once to the held-out corners; the count is reported.
         err = {s: np.linalg.norm(np.concatenate(v), axis=1) for s, v in per_cam.items() if v}
         every = np.concatenate(list(err.values()))
-        limit = max(3.0 * float(np.sqrt((every**2).mean())), 1.5)
+        limit = outlier_limit(float(np.sqrt((every**2).mean())))
         out["held_out_rms_px"] = float(np.sqrt((every[every < limit] ** 2).mean()))
         out["held_out_outliers"] = int((every >= limit).sum())
         out["held_out_corners"] = int(every.size)
