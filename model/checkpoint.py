@@ -32,6 +32,7 @@ from torch import nn
 from more.core.errors import MoreError
 from more.core.io import TMP_MARK, temporary_sibling, write_json_atomic
 from more.model.config import ModelConfig
+from more.model.weights import read_safetensors, state_mismatch
 from more.model.world_model import Model, build_model
 
 CONFIG_NAME = "config.json"
@@ -122,14 +123,9 @@ def save_checkpoint(
 
 def load_weights(model: nn.Module, path: Path, cfg_name: str) -> None:
     """Load ``model.safetensors`` into ``model``; a mismatch names the keys."""
-    try:
-        state = load_file(str(path))
-    except Exception as exc:  # safetensors raises its own error types
-        raise MoreError(f"{path}: not a safetensors file ({exc})") from None
+    state = read_safetensors(path)
     mine = model.state_dict()
-    missing = sorted(set(mine) - set(state))
-    unexpected = sorted(set(state) - set(mine))
-    shapes = [k for k in mine if k in state and state[k].shape != mine[k].shape]
+    missing, unexpected, shapes = state_mismatch(mine, state)
     if missing or unexpected or shapes:
         detail = []
         if missing:

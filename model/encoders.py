@@ -16,12 +16,12 @@ import math
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file
 from torch import Tensor, nn
 
 from more.core.errors import MoreError
 from more.core.geometry import farthest_point_sample
 from more.model.config import ModelConfig
+from more.model.weights import read_safetensors, state_mismatch
 
 
 def fourier_features(x: Tensor, frequencies: int) -> Tensor:
@@ -166,18 +166,10 @@ class StaticEncoder(nn.Module):
         path = Path(path)
         if not path.is_file():
             raise MoreError(f"{path}: no such pretrained encoder file")
-        try:
-            state = load_file(str(path))
-        except Exception as exc:  # safetensors raises its own error types
-            raise MoreError(f"{path}: not a safetensors file ({exc})") from None
+        state = read_safetensors(path)
         mine = self.state_dict()
-        missing = sorted(set(mine) - set(state))
-        unexpected = sorted(set(state) - set(mine))
-        shapes = sorted(
-            f"{k} {tuple(state[k].shape)} != {tuple(v.shape)}"
-            for k, v in mine.items()
-            if k in state and state[k].shape != v.shape
-        )
+        missing, unexpected, bad = state_mismatch(mine, state)
+        shapes = [f"{k} {tuple(state[k].shape)} != {tuple(mine[k].shape)}" for k in bad]
         if missing or unexpected or shapes:
             parts = []
             if missing:
