@@ -189,3 +189,43 @@ def fuse_capture(cfg: FuseConfig) -> Fused:
     fused = fuse(views, opts)
     write_ply(cfg.out, fused.points)
     return fused
+
+
+TRACK_GATE_M = 0.02
+"""ICP correspondences farther apart than this are ignored when tracking."""
+TRACK_SMOOTH_K = 16
+
+
+def track(previous: np.ndarray, cloud: np.ndarray) -> np.ndarray:
+    """Carry the tracked points ``previous (N, 3)`` onto a new fused ``cloud``, keeping N.
+
+    Fused clouds are re-sampled every frame (FPS), so point i of one frame is not
+    point i of the next; the world model needs it to be. This registers the previous
+    tracked points to the new cloud by point-to-point ICP (Open3D), then adds the
+    non-rigid remainder: each point's offset to its nearest new point, averaged over
+    its ``TRACK_SMOOTH_K`` neighbours (so sampling noise averages out and a deforming
+    object is followed). Returns float32 ``(N, 3)``.
+    """
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(previous.astype(np.float64)))
+    dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.astype(np.float64)))
+    init = np.eye(4)
+    init[:3, 3] = cloud.mean(axis=0) - previous.mean(axis=0)
+    reg = o3d.pipelines.registration.registration_icp(
+        src, dst, TRACK_GATE_M, init,
+        o3d.pipelines.registration.TransformationEstimationPointToPoint(),
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=50),
+    )  # fmt: skip
+    T = np.asarray(reg.transformation)
+    moved = previous.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    tree = o3d.geometry.KDTreeFlann(dst)
+    new = np.asarray(cloud, dtype=np.float64)
+    offset = np.empty_like(moved)
+    for i, p in enumerate(moved):
+        _, idx, _ = tree.search_knn_vector_3d(p, 1)
+        offset[i] = new[idx[0]] - p
+    own = o3d.geometry.KDTreeFlann(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(moved)))
+    smooth = np.empty_like(offset)
+    for i, p in enumerate(moved):
+        _, idx, _ = own.search_knn_vector_3d(p, TRACK_SMOOTH_K)
+        smooth[i] = offset[np.asarray(idx)].mean(axis=0)
+    return (moved + smooth).astype(np.float32)

@@ -438,7 +438,7 @@ def _surface(scene: Scene, body: _Body) -> tuple[np.ndarray, np.ndarray]:
 
 def _anchor_pinched_nodes(
     scene: Scene, body: _Body, tool: A.ToolAsset, parts: list[int], part_T: list[np.ndarray]
-) -> None:
+) -> list[int]:
     """Once the fingers have closed, attach the nodes they pinch to them.
 
     pybullet's FEM contact alone lets a squeezed body squirt out between two
@@ -447,11 +447,13 @@ def _anchor_pinched_nodes(
     face is the usual way to model a firm grip in pybullet.
     """
     nodes = scene.soft_nodes(body.handle)
+    anchors: list[int] = []
     for h, part, T in zip(parts, tool.parts, part_T, strict=True):
         local = (nodes - T[:3, 3]) @ T[:3, :3]
         half = np.asarray(part.size)
         near = np.all(np.abs(local) <= half + PINCH_DISTANCE_M, axis=1)
-        scene.anchor_soft(body.handle, np.flatnonzero(near), h)
+        anchors += scene.anchor_soft(body.handle, np.flatnonzero(near), h)
+    return anchors
 
 
 def _tool_points(part_T: list[np.ndarray], local: np.ndarray, owner: np.ndarray) -> np.ndarray:

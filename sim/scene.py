@@ -133,8 +133,14 @@ class Scene(abc.ABC):
         """World positions (V, 3) of a deformable's FEM nodes, in its ``.vtk`` order."""
         raise MoreError(f"backend {self.name} has no deformable bodies")
 
-    def anchor_soft(self, handle: int, nodes: np.ndarray, part: int) -> None:
-        """Attach FEM nodes to a kinematic part, so they move with it from now on."""
+    def anchor_soft(self, handle: int, nodes: np.ndarray, part: int) -> list[int]:
+        """Attach FEM nodes to a kinematic part, so they move with it from now on.
+
+        Returns the anchors' ids, for :meth:`remove_anchors`."""
+        raise MoreError(f"backend {self.name} has no deformable bodies")
+
+    def remove_anchors(self, anchors: list[int]) -> None:
+        """Let go of anchors made by :meth:`anchor_soft`."""
         raise MoreError(f"backend {self.name} has no deformable bodies")
 
     def close(self) -> None:  # noqa: B027 - optional hook
@@ -319,9 +325,17 @@ class PybulletScene(Scene):
         _, nodes = self._c.getMeshData(handle, -1, flags=self._p.MESH_DATA_SIMULATION_MESH)
         return np.asarray(nodes, dtype=np.float64)
 
-    def anchor_soft(self, handle: int, nodes: np.ndarray, part: int) -> None:
-        for n in nodes:
-            self._c.createSoftBodyAnchor(handle, int(n), part, -1)
+    def anchor_soft(self, handle: int, nodes: np.ndarray, part: int) -> list[int]:
+        return [int(self._c.createSoftBodyAnchor(handle, int(n), part, -1)) for n in nodes]
+
+    def remove_anchors(self, anchors: list[int]) -> None:
+        for a in anchors:
+            self._c.removeConstraint(a)
+
+    @property
+    def client(self) -> Any:
+        """The pybullet client (for state save/restore and rendering of this world)."""
+        return self._c
 
     def close(self) -> None:
         if self._c is not None:

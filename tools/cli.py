@@ -35,6 +35,8 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("fuse",): ("more.tools.calib_cmds:fuse_cmd", "fuse masked RGB-D views into one cloud"),
     ("train",): ("more.tools.model_cmds:train_cmd", "train a world model or a baseline"),
     ("eval",): ("more.tools.model_cmds:eval_cmd", "compare trained runs on a split"),
+    ("run",): ("more.tools.plan_cmds:run_cmd", "run probe-then-MPC trials on a robot"),
+    ("report",): ("more.tools.plan_cmds:report_cmd", "plot and tabulate MPC trials"),
 }
 
 

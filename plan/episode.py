@@ -1,0 +1,370 @@
+"""The probe -> gate -> plan -> execute -> observe -> replan loop, on any :class:`Driver`.
+
+:func:`run_episode` drives one trial:
+
+1. **probe**: a few short random pokes (or, after a grasp, small random moves) so
+   that the history holds the object's response; the gate reads it and its choice
+   is recorded (and kept for the planning rollouts, see ``ModelPredictor.route``);
+2. **plan**: sample candidates on the latest observation, roll them out, choose the
+   best candidate and stop step (:mod:`more.plan.mpc`);
+3. **execute** the chosen waypoints one control period at a time, observing after
+   each one; push candidates are reached by a transit above the object first;
+4. repeat until the Chamfer distance to the goal is under the threshold, the step
+   budget is spent, or the driver faults.
+
+Everything observed, predicted and chosen goes to an :class:`EpisodeLog`, which is
+written (HDF5 + rerun ``.rrd``, both atomic) whether the episode succeeds, runs out
+of steps or faults. A fault stops the robot (``driver.close()`` by the caller) and
+is re-raised after the log is on disk, so the command exits non-zero.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from more.core.errors import MoreError
+from more.core.geometry import chamfer_np
+from more.core.io import atomic_path
+from more.plan import mpc as M
+from more.plan.driver import Driver, DriverFault, Executed, Observation, Trajectory
+
+PHASES = ("probe", "transit", "plan")
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    probes: int = 2
+    """Random pokes (or grasped moves) before planning."""
+    probe_m: float = 0.015
+    """How far a probe poke drives past contact (a grasped probe moves up to this far)."""
+    max_steps: int = 6
+    """Planning steps (replans) at most."""
+    threshold: float = 0.01
+    """Success: bidirectional L2 Chamfer distance to the goal below this, metres."""
+    clearance_m: float = 0.03
+    """Height of a transit above the object's top."""
+    mpc: M.MPCConfig = field(default_factory=M.MPCConfig)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.threshold <= 0 or self.max_steps < 1 or self.probes < 0:
+            raise MoreError("episode: threshold > 0, max_steps >= 1 and probes >= 0 are required")
+
+
+def check_goal(goal: np.ndarray, points: int, where: str) -> np.ndarray:
+    goal = np.asarray(goal)
+    if goal.ndim != 2 or goal.shape[1] != 3 or len(goal) < 1:
+        raise MoreError(f"{where}: a goal cloud is (N, 3), got {goal.shape}")
+    if not np.isfinite(goal).all():
+        bad = int((~np.isfinite(goal)).any(axis=1).sum())
+        raise MoreError(f"{where}: the goal cloud has {bad} non-finite point(s)")
+    del points  # any count works for Chamfer; the argument documents the driver's N
+    return goal.astype(np.float32)
+
+
+class History:
+    """The last ``H' + 1`` observations (the model reads H' of them plus the next tool)."""
+
+    def __init__(self, length: int) -> None:
+        self.obs: deque[Observation] = deque(maxlen=length)
+
+    def push(self, obs: Observation) -> None:
+        self.obs.append(obs)
+
+    @property
+    def latest(self) -> Observation:
+        return self.obs[-1]
+
+    def clouds(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(n, N, 3)`` objects and ``(n, M, 3)`` tools, padded at the front by repeating
+        the oldest frame when fewer were observed (the object at rest)."""
+        frames = list(self.obs)[-n:]
+        frames = [frames[0]] * (n - len(frames)) + frames
+        return (
+            np.stack([o.object_points for o in frames]),
+            np.stack([o.tool_points for o in frames]),
+        )
+
+
+class EpisodeLog:
+    """Everything one trial saw and chose, written as HDF5 and a rerun recording."""
+
+    def __init__(self, meta: dict[str, Any], goal: np.ndarray) -> None:
+        self.meta = dict(meta)
+        self.goal = goal
+        self.frames: list[tuple[Observation, int]] = []
+        self.steps: list[dict[str, Any]] = []
+        self.clips: list[str] = []
+        self.status = "running"
+        self.message = ""
+
+    def frame(self, obs: Observation, phase: str) -> None:
+        self.frames.append((obs, PHASES.index(phase)))
+
+    def clip(self, executed: Executed) -> None:
+        self.clips.extend(f"frame {len(self.frames)}: {c}" for c in executed.clipped)
+
+    def summary(self) -> dict[str, Any]:
+        """``cd_per_step``: the distance to the goal after probing, then after each step."""
+        cds = [self.meta["cd_probed"]] if "cd_probed" in self.meta else []
+        cds += [s["cd_after"] for s in self.steps]
+        return {
+            **self.meta,
+            "status": self.status,
+            "message": self.message,
+            "cd_per_step": cds,
+            "final_cd": cds[-1] if cds else None,
+            "steps": len(self.steps),
+            "clipped": len(self.clips),
+        }
+
+    def write(self, stem: Path) -> None:
+        import h5py
+
+        stem.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(stem.with_suffix(".h5")) as tmp, h5py.File(tmp, "w") as f:
+            f.attrs["summary"] = json.dumps(self.summary())
+            f.attrs["clips"] = json.dumps(self.clips)
+            f.create_dataset("goal", data=self.goal)
+            if self.frames:
+                g = f.create_group("frames")
+                obs = [o for o, _ in self.frames]
+                g.create_dataset("object_points", data=np.stack([o.object_points for o in obs]))
+                g.create_dataset("tool_points", data=np.stack([o.tool_points for o in obs]))
+                g.create_dataset("tool_pose", data=np.stack([o.tool_pose for o in obs]))
+                g.create_dataset("width", data=np.array([o.width for o in obs]))
+                g.create_dataset("stamp", data=np.array([o.stamp for o in obs]))
+                g.create_dataset("phase", data=np.array([p for _, p in self.frames], np.int8))
+                g.attrs["phases"] = json.dumps(PHASES)
+            if self.steps:
+                g = f.create_group("steps")
+                for key in ("cd_before", "cd_after", "cost", "stop", "frame", "candidates"):
+                    g.create_dataset(key, data=np.array([s[key] for s in self.steps]))
+                for key in ("prediction", "poses"):
+                    g.create_dataset(key, data=np.stack([s[key] for s in self.steps]))
+                gates = [s["gate"] for s in self.steps]
+                if all(x is not None for x in gates):
+                    g.create_dataset("gate", data=np.stack(gates))
+        self._write_rrd(stem.with_suffix(".rrd"))
+
+    def _write_rrd(self, path: Path) -> None:
+        import uuid
+
+        import rerun as rr
+
+        rec = rr.RecordingStream("more-mpc", recording_id=uuid.uuid4())
+        with atomic_path(path) as tmp:
+            rec.save(tmp)
+            rec.log("summary", rr.TextDocument(json.dumps(self.summary(), indent=1)), static=True)
+            rec.log("world/goal", rr.Points3D(self.goal, colors=[40, 200, 80]), static=True)
+            planned = {s["frame"]: s for s in self.steps}
+            for k, (obs, phase) in enumerate(self.frames):
+                rec.set_time("frame", sequence=k)
+                rec.set_time("time", duration=obs.stamp)
+                rec.log("world/object", rr.Points3D(obs.object_points, colors=[230, 120, 40]))
+                rec.log("world/tool", rr.Points3D(obs.tool_points, colors=[90, 90, 230]))
+                rec.log("phase", rr.TextLog(PHASES[phase]))
+                if k in planned:
+                    s = planned[k]
+                    rec.log("world/prediction", rr.Points3D(s["prediction"], colors=[200, 60, 200]))
+                    rec.log("cost/chamfer", rr.Scalars(s["cd_before"]))
+            rec.flush()
+            rec.disconnect()
+            if not tmp.is_file():
+                raise MoreError(f"{path}: rerun wrote no recording (is RERUN=off set?)")
+
+
+# ----------------------------------------------------------------------------- motions
+
+
+def _steps_between(a: np.ndarray, b: np.ndarray, step: float) -> np.ndarray:
+    n = max(1, int(np.ceil(np.linalg.norm(b - a) / step)))
+    return a + (np.arange(1, n + 1) / n)[:, None] * (b - a)
+
+
+def transit_path(driver: Driver, start: np.ndarray, target: np.ndarray, top: float) -> Trajectory:
+    """Up to ``top``, across, and down to ``target``, inside the speed limit (orientation
+    of ``target``)."""
+    step = 0.9 * driver.limits.max_speed * driver.control_dt
+    a = start[:3, 3]
+    b = target[:3, 3]
+    z = max(top, a[2], b[2])
+    up = np.array([a[0], a[1], z])
+    over = np.array([b[0], b[1], z])
+    pts = [
+        _steps_between(a, up, step),
+        _steps_between(up, over, step),
+        _steps_between(over, b, step),
+    ]
+    pos = np.concatenate(pts)
+    poses = np.repeat(target[None], len(pos), axis=0).copy()
+    poses[:, :3, 3] = pos
+    return Trajectory(poses, None)
+
+
+def _tool_bottom(driver: Driver, pose: np.ndarray) -> float:
+    pts = driver.tool_points_at(pose, 0.0)
+    return float(pose[2, 3] - pts[:, 2].min())
+
+
+class Runner:
+    """One trial's state: the driver, the history and the log."""
+
+    def __init__(self, driver: Driver, cfg: EpisodeConfig, log: EpisodeLog, history: int) -> None:
+        self.driver = driver
+        self.cfg = cfg
+        self.log = log
+        self.h = history
+        self.hist = History(history + 1)
+        self.rng = np.random.default_rng([cfg.seed, 7])
+
+    def observe(self, phase: str) -> Observation:
+        obs = self.driver.observe()
+        self.hist.push(obs)
+        self.log.frame(obs, phase)
+        return obs
+
+    def move(self, traj: Trajectory, phase: str, observe_each: bool) -> None:
+        if observe_each:
+            for k in range(len(traj.poses)):
+                w = None if traj.widths is None else traj.widths[k : k + 1]
+                self.log.clip(self.driver.execute(Trajectory(traj.poses[k : k + 1], w)))
+                self.observe(phase)
+        else:
+            self.log.clip(self.driver.execute(traj))
+            self.observe(phase)
+
+    def transit_to(self, target: np.ndarray) -> None:
+        obs = self.hist.latest
+        top = float(obs.object_points[:, 2].max()) + _tool_bottom(self.driver, target)
+        self.move(transit_path(self.driver, obs.tool_pose, target, top + self.cfg.clearance_m),
+                  "transit", observe_each=False)  # fmt: skip
+
+    def run_candidate(self, cands: M.Candidates, b: int, stop: int, phase: str) -> None:
+        if cands.kind == "push":
+            self.transit_to(cands.start[b])
+        traj = Trajectory(cands.poses[b, : stop + 1], cands.widths[b, : stop + 1])
+        self.move(traj, phase, observe_each=True)
+
+    def candidates(self, mpc: M.MPCConfig) -> M.Candidates:
+        obs = self.hist.latest
+        clamp = self.driver.limits.clamp
+        if self.driver.prehensile:
+            _, tools = self.hist.clouds(self.h)
+            return M.move_candidates(obs.tool_pose, obs.width, tools, self.driver.tool_points_at,
+                                     mpc, self.h, self.rng, clamp)  # fmt: skip
+        return M.push_candidates(obs.object_points, obs.tool_pose, self.driver.tool_points_at,
+                                 mpc, self.h, self.rng, clamp)  # fmt: skip
+
+    def grasp(self) -> None:
+        """Open, come down around the object's centre, close."""
+        obs = self.hist.latest
+        centre = obs.object_points.mean(axis=0)
+        target = obs.tool_pose.copy()
+        bottom = _tool_bottom(self.driver, target)
+        target[:3, 3] = [centre[0], centre[1], max(centre[2], bottom + self.cfg.mpc.clearance_m)]
+        across = obs.tool_pose[:3, 1]  # fingers close along the tool's y axis
+        half = float(np.abs((obs.object_points - centre) @ across).max())
+        opening = min(self.driver.limits.max_width, 2.0 * half + 0.04)
+        self.move(Trajectory(obs.tool_pose[None], np.array([opening])), "transit", False)
+        self.transit_to(target)
+        self.driver.grasp()
+        self.observe("transit")
+
+    def obj_history(self, cands: M.Candidates) -> np.ndarray:
+        if cands.kind == "push":  # the object at rest while the tool transits
+            return np.repeat(self.hist.latest.object_points[None], self.h, axis=0)
+        return self.hist.clouds(self.h)[0]
+
+    def gate(self, predictor: M.Predictor) -> np.ndarray | None:
+        objs, tools = self.hist.clouds(self.h + 1)
+        return predictor.gate(objs[:-1], tools)
+
+
+def random_action(runner: Runner, distance: float, phase: str) -> None:
+    """One random poke (push past contact by ``distance``) or grasped move."""
+    mpc = runner.cfg.mpc
+    if runner.driver.prehensile:
+        cube = dataclass_replace(mpc, cube_m=2.0 * distance)
+        cands = runner.candidates(cube)
+    else:
+        cands = runner.candidates(dataclass_replace(mpc, push_m=distance))
+    b = int(runner.rng.integers(len(cands.start)))
+    runner.run_candidate(cands, b, cands.poses.shape[1] - 1, phase)
+
+
+def dataclass_replace(cfg: M.MPCConfig, **changes: Any) -> M.MPCConfig:
+    import dataclasses
+
+    return dataclasses.replace(cfg, **changes)
+
+
+def run_episode(
+    driver: Driver,
+    predictor: M.Predictor,
+    goal: np.ndarray,
+    cfg: EpisodeConfig,
+    log: EpisodeLog,
+    history: int,
+    progress: Any = None,
+) -> dict[str, Any]:
+    """Probe, then plan and execute until success, the step budget, or a fault.
+
+    The log is filled as it goes; the caller writes it (also after a fault).
+    """
+    t0 = time.perf_counter()
+    runner = Runner(driver, cfg, log, history)
+    try:
+        runner.observe("probe")
+        log.meta["cd_start"] = chamfer_np(runner.hist.latest.object_points, goal, "l2")
+        if driver.prehensile:
+            runner.grasp()
+        for _ in range(cfg.probes):
+            random_action(runner, cfg.probe_m, "probe")
+        probs = runner.gate(predictor)
+        log.meta["gate_probe"] = None if probs is None else probs.tolist()
+        route = None if probs is None else int(np.argmax(probs))
+        log.meta["route"] = route
+        if hasattr(predictor, "route"):
+            predictor.route = route
+        log.meta["cd_probed"] = chamfer_np(runner.hist.latest.object_points, goal, "l2")
+        for _ in range(cfg.max_steps):
+            obs = runner.hist.latest
+            cd = chamfer_np(obs.object_points, goal, "l2")
+            if cd < cfg.threshold:
+                break
+            cands = runner.candidates(cfg.mpc)
+            t1 = time.perf_counter()
+            choice = M.plan(predictor, runner.obj_history(cands), goal, cands, cfg.mpc, runner.rng,
+                            driver.tool_points_at, history, driver.limits.clamp)  # fmt: skip
+            plan_s = time.perf_counter() - t1
+            gate_now = runner.gate(predictor)
+            frame = len(log.frames)
+            pool = choice.candidates
+            runner.run_candidate(pool, choice.index, choice.stop, "plan")
+            after = chamfer_np(runner.hist.latest.object_points, goal, "l2")
+            poses = np.full_like(pool.poses[choice.index], np.nan)
+            poses[: choice.stop + 1] = pool.poses[choice.index, : choice.stop + 1]
+            log.steps.append({
+                "cd_before": cd, "cd_after": after, "cost": choice.cost, "stop": choice.stop,
+                "frame": frame, "candidates": len(pool.start), "prediction": choice.prediction,
+                "poses": poses, "gate": gate_now, "plan_s": plan_s,
+            })  # fmt: skip
+            if progress is not None:
+                progress(len(log.steps), after)
+        final = chamfer_np(runner.hist.latest.object_points, goal, "l2")
+        log.status = "success" if final < cfg.threshold else "max_steps"
+    except DriverFault as exc:
+        log.status = "fault"
+        log.message = str(exc)
+        raise
+    finally:
+        log.meta["wall_s"] = time.perf_counter() - t0
+    return log.summary()

@@ -1,0 +1,244 @@
+"""``more run``: probe-then-MPC trials of one method on one task, resumable.
+
+Layout of ``--out DIR`` (one folder per task and method, so several runs and
+methods can share a DIR and ``more report`` reads them all):
+
+    DIR/<task>/goals/goal_<seed>.npy           the goal cloud of each trial (made once)
+    DIR/<task>/<method>/trial_<seed>.json      the trial's summary (written last: "done")
+    DIR/<task>/<method>/trial_<seed>.h5        everything observed, predicted and chosen
+    DIR/<task>/<method>/trial_<seed>.rrd       the same as a rerun recording
+    DIR/<task>/<method>/config.json            the resolved run config
+
+A rerun skips trials whose summary exists, so a crash loses at most the trial in
+flight. A driver fault writes that trial's log and summary (status ``fault``),
+stops the robot and ends the run with a non-zero exit.
+
+:mod:`more.plan` knows only the :class:`Driver` protocol; the command wires in the
+driver, the goals and the oracle through :class:`Factories`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+from tqdm import tqdm
+
+from more.core.errors import MoreError
+from more.core.io import atomic_path, write_json_atomic
+from more.plan import mpc as M
+from more.plan.driver import Driver, DriverFault
+from more.plan.episode import EpisodeConfig, EpisodeLog, check_goal, run_episode
+
+BASELINES = ("heuristic", "single-expert", "oracle")
+NO_GOAL = "no_goal"
+"""Status of a trial whose goal could not be made (the scene went unstable): not counted."""
+
+
+@dataclass
+class RunConfig:
+    """``more run``: probe-then-plan MPC trials on a (simulated) robot."""
+
+    task: str
+    """push-box | push-toy | manipulate-toy"""
+    out: Path
+    ckpt: Path | None = None
+    """A training run folder (its newest checkpoint). Needed unless --baseline is
+    heuristic or oracle."""
+    baseline: str | None = None
+    """heuristic | single-expert (then --ckpt is a single-expert run) | oracle (the
+    simulator itself as the model)."""
+    driver: str = "sim"
+    trials: int = 10
+    seed: int = 0
+    """Trial k runs scene seed ``seed + k``."""
+    perception: str = "ground-truth"
+    """ground-truth | rendered (render the rig, fuse through the calibrated --rig)"""
+    rig: Path | None = None
+    rig_capture: Path | None = None
+    goal: Path | None = None
+    """A goal cloud (.npy, (N, 3), world frame) for every trial, instead of the hidden
+    random actions."""
+    object: str | None = None
+    """Another object for the task (an asset id)."""
+    object_points: int = 512
+    tool_points: int = 100
+    probes: int = 2
+    max_steps: int = 6
+    threshold: float = 0.01
+    """Success when the bidirectional L2 Chamfer distance to the goal is below this (m)."""
+    refine: str = "none"
+    """none | mppi | cem"""
+    contacts: int = 16
+    directions: int = 3
+    grasp_samples: int = 128
+    threads: int = 0
+    """torch CPU threads (0: torch's default)."""
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        self.out = Path(self.out)
+        if self.baseline is not None and self.baseline not in BASELINES:
+            raise MoreError(
+                f"unknown baseline {self.baseline!r}; choose one of {', '.join(BASELINES)}"
+            )
+        if self.ckpt is None and self.baseline not in ("heuristic", "oracle"):
+            raise MoreError("--ckpt RUN is needed (or --baseline heuristic|oracle)")
+        if self.trials < 1:
+            raise MoreError("--trials must be at least 1")
+
+    def episode(self, seed: int) -> EpisodeConfig:
+        mpc = M.MPCConfig(refine=self.refine, contacts=self.contacts, directions=self.directions,
+                          grasp_samples=self.grasp_samples)  # fmt: skip
+        return EpisodeConfig(self.probes, max_steps=self.max_steps, threshold=self.threshold,
+                             mpc=mpc, seed=seed)  # fmt: skip
+
+
+class Factories(NamedTuple):
+    """What a driver backend provides to the trial loop."""
+
+    driver: Callable[[int], Driver]
+    """scene seed -> a ready driver"""
+    goal: Callable[[int], np.ndarray]
+    """scene seed -> the goal cloud"""
+    oracle: Callable[[Driver], M.Predictor] | None
+    regime: str
+
+
+@dataclass
+class Loaded:
+    method: str
+    predictor: Callable[[Driver], M.Predictor]
+    history: int
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def load_method(cfg: RunConfig, fac: Factories) -> Loaded:
+    """The predictor the trials plan with, checked against the driver's point counts."""
+    from more.model.checkpoint import load_model
+    from more.model.config import ModelConfig
+    from more.model.world_model import build_model
+
+    if cfg.baseline == "oracle":
+        if fac.oracle is None:
+            raise MoreError(f"driver {cfg.driver} has no oracle")
+        oracle = fac.oracle
+        return Loaded("oracle", lambda d: oracle(d), 8)
+    if cfg.baseline == "heuristic":
+        mc = ModelConfig(method="heuristic", object_points=cfg.object_points,
+                         tool_points=cfg.tool_points)  # fmt: skip
+        if cfg.ckpt is not None:  # take the history length of the model it is compared to
+            _, like, _ = load_model(cfg.ckpt)
+            mc = dataclasses.replace(like, method="heuristic")
+        model, step = build_model(mc), 0
+    else:
+        assert cfg.ckpt is not None
+        model, mc, step = load_model(cfg.ckpt)
+        if cfg.baseline == "single-expert" and mc.method != "single-expert":
+            raise MoreError(f"--baseline single-expert: {cfg.ckpt} is a {mc.method!r} run")
+    if (mc.object_points, mc.tool_points) != (cfg.object_points, cfg.tool_points):
+        raise MoreError(
+            f"{cfg.ckpt}: the model takes {mc.object_points} object / {mc.tool_points} tool "
+            f"points, the driver gives {cfg.object_points} / {cfg.tool_points} "
+            "(set --object-points/--tool-points, or use a matching checkpoint)"
+        )
+    info = {"ckpt": str(cfg.ckpt) if cfg.ckpt else None, "step": step, "size": mc.name}
+    return Loaded(mc.method, lambda d: M.ModelPredictor(model, mc.history), mc.history, info)
+
+
+def _goal(cfg: RunConfig, fac: Factories, seed: int, folder: Path) -> np.ndarray:
+    if cfg.goal is not None:
+        return check_goal(_read_goal(cfg.goal), cfg.object_points, str(cfg.goal))
+    path = folder / f"goal_{seed:04d}.npy"
+    if path.is_file():
+        return check_goal(np.load(path), cfg.object_points, str(path))
+    goal = check_goal(fac.goal(seed), cfg.object_points, f"goal of seed {seed}")
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.save(fh, goal)
+    return goal
+
+
+def _read_goal(path: Path) -> np.ndarray:
+    if not path.is_file():
+        raise MoreError(f"{path}: no such goal file")
+    try:
+        return np.asarray(np.load(path, allow_pickle=False), dtype=np.float64)
+    except ValueError as exc:
+        raise MoreError(f"{path}: not a .npy point cloud ({exc})") from None
+
+
+def run_trials(cfg: RunConfig, fac: Factories) -> dict[str, Any]:
+    """Run (or resume) the trials; returns the per-method summary."""
+    import torch
+
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    loaded = load_method(cfg, fac)
+    task_dir = cfg.out / cfg.task
+    folder = task_dir / loaded.method
+    folder.mkdir(parents=True, exist_ok=True)
+    resolved = {**dataclasses.asdict(cfg), "method": loaded.method, **loaded.info}
+    write_json_atomic(folder / "config.json", json.loads(json.dumps(resolved, default=str)))
+    summaries: list[dict[str, Any]] = []
+    bar = tqdm(total=cfg.trials, desc=f"{cfg.task} {loaded.method}", unit="trial",
+               disable=not cfg.progress)  # fmt: skip
+    for k in range(cfg.trials):
+        seed = cfg.seed + k
+        stem = folder / f"trial_{seed:04d}"
+        done = stem.with_suffix(".json")
+        if done.is_file():
+            summaries.append(json.loads(done.read_text()))
+            bar.update(1)
+            continue
+        meta = {"task": cfg.task, "method": loaded.method, "seed": seed,
+                "threshold": cfg.threshold, "perception": cfg.perception}  # fmt: skip
+        try:
+            goal = _goal(cfg, fac, seed, task_dir / "goals")
+        except DriverFault as exc:
+            # The hidden actions blew this scene up: it has no goal, and no trial.
+            write_json_atomic(done, {**meta, "status": NO_GOAL, "message": str(exc)})
+            bar.update(1)
+            continue
+        log = EpisodeLog(meta, goal)
+        driver = fac.driver(seed)
+        fault: DriverFault | None = None
+        try:
+            predictor = loaded.predictor(driver)
+
+            def progress(step: int, cd: float) -> None:
+                bar.set_postfix_str(f"trial {seed} step {step}: CD {cd * 1e3:.1f} mm")
+
+            run_episode(driver, predictor, goal, cfg.episode(seed), log, loaded.history, progress)
+        except DriverFault as exc:
+            fault = exc
+        finally:
+            driver.close()  # stops the robot, whatever happened
+            if log.frames:
+                log.write(stem)
+        summary = log.summary()
+        write_json_atomic(done, summary)
+        summaries.append(summary)
+        bar.update(1)
+        if fault is not None:
+            bar.close()
+            raise DriverFault(f"trial {seed}: {fault}; its log is {stem}.h5")
+    bar.close()
+    return summarise(summaries, cfg.threshold)
+
+
+def summarise(trials: list[dict[str, Any]], threshold: float) -> dict[str, Any]:
+    """Success rate and final-distance statistics; trials without a goal are left out,
+    and a faulted trial counts with the distance it had reached."""
+    trials = [t for t in trials if t.get("status") != NO_GOAL]
+    final = np.array([t["final_cd"] for t in trials if t.get("final_cd") is not None])
+    return {
+        "success_rate": float(np.mean(final < threshold)) if len(final) else 0.0,
+        "final_cd_mean": float(final.mean()) if len(final) else float("nan"),
+        "final_cd_median": float(np.median(final)) if len(final) else float("nan"),
+        "trials": len(trials),
+    }

@@ -1,0 +1,89 @@
+"""The sim MPC tasks and their goals.
+
+| task | regime | object | tool | goal |
+|---|---|---|---|---|
+| push-box | rigid_np | a flat box (held out of training) | round pusher | 2 hidden random pushes |
+| push-toy | deform_np | a soft teddy (held out) | round pusher | 2 hidden random pushes |
+| manipulate-toy | deform_p | a soft ellipsoid | two-finger gripper | grasp, then 2 hidden random moves |
+
+A goal is made by :func:`make_goal`: a fresh scene of the trial's seed (the very
+scene the trial starts from), a hidden random action sequence drawn from the same
+families the planner samples (pokes at random contacts; moves in the 14 cm cube),
+and the object's true points at the end. So every goal is reachable by construction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from more.core.errors import MoreError
+
+
+@dataclass(frozen=True)
+class Task:
+    name: str
+    code: int
+    """Seeds the scene: ``default_rng([seed, code])``."""
+    regime: str
+    object_id: str
+    tool_id: str
+    prehensile: bool
+    hidden_actions: int = 2
+    hidden_m: float = 0.03
+    """How far each hidden push drives past contact (a hidden move reaches up to this far
+    along each axis)."""
+    youngs_modulus: tuple[float, float] | None = None
+    """Narrower Young's modulus range than the dataset's, where the task needs it."""
+
+
+TASKS: dict[str, Task] = {
+    t.name: t
+    for t in (
+        Task("push-box", 1, "rigid_np", "rigid/prim_flat_box", "tool/cylinder_pusher", False),
+        Task("push-toy", 2, "deform_np", "deform/teddy", "tool/cylinder_pusher", False),
+        # pybullet's FEM squeezed between two stiff kinematic fingers often sinks through
+        # the table or blows up (3 of 6 seeds failed for the cylinder at the dataset's
+        # range, 0 of 6 for this ellipsoid at 1.5e4-4e4 Pa): a soft toy, then.
+        Task(
+            "manipulate-toy",
+            3,
+            "deform_p",
+            "deform/ellipsoid",
+            "tool/two_finger_gripper",
+            True,
+            youngs_modulus=(1.5e4, 4e4),
+        ),  # fmt: skip
+    )
+}
+
+
+def get_task(name: str, object_id: str | None = None) -> Task:
+    if name not in TASKS:
+        raise MoreError(f"unknown task {name!r}; choose one of {', '.join(TASKS)}")
+    task = TASKS[name]
+    if object_id is not None:
+        from more.sim import assets as A
+
+        family = "rigid" if task.regime == "rigid_np" else "deform"
+        if object_id not in A.object_ids(family):
+            raise MoreError(f"task {name} needs a {family} object; {object_id!r} is not one")
+        task = Task(**{**task.__dict__, "object_id": object_id})
+    return task
+
+
+def make_goal(task: Task, seed: int, object_points: int = 512) -> np.ndarray:
+    """The goal cloud ``(N, 3)`` of trial ``seed``: see the module docstring."""
+    from more.plan.episode import EpisodeConfig, EpisodeLog, Runner, random_action
+    from more.sim.driver import SimDriver, SimDriverConfig
+
+    cfg = EpisodeConfig(seed=10_000 + seed)  # hidden actions: not the trial's own draws
+    with SimDriver(SimDriverConfig(task, seed, object_points=object_points)) as driver:
+        runner = Runner(driver, cfg, EpisodeLog({}, np.zeros((1, 3))), 8)
+        runner.observe("probe")
+        if task.prehensile:
+            runner.grasp()
+        for _ in range(task.hidden_actions):
+            random_action(runner, task.hidden_m, "plan")
+        return runner.hist.latest.object_points.copy()

@@ -1,0 +1,82 @@
+"""A fake robot with analytic physics for the planner's tests.
+
+The object is a rigid cloud that moves with the tool's translation while the tool is
+below the object's top and within ``REACH_M`` of its centroid horizontally (a push),
+and stays put otherwise (a transit above it). The heuristic model predicts exactly
+this for a push, which gives the planner a known-perfect model.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from more.plan.driver import (
+    Executed,
+    Limits,
+    Observation,
+    PerceptionLost,
+    Trajectory,
+    clip_waypoints,
+)
+
+REACH_M = 0.2
+
+
+def box_cloud(n: int = 256, size: float = 0.06, seed: int = 0) -> np.ndarray:
+    """Points on the surface of a cube of edge ``size`` resting on z = 0 at (0.45, 0)."""
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(-0.5, 0.5, (n, 3))
+    axis = rng.integers(0, 3, n)
+    p[np.arange(n), axis] = np.sign(p[np.arange(n), axis]) * 0.5
+    return (p * size + np.array([0.45, 0.0, size / 2])).astype(np.float32)
+
+
+class FakeDriver:
+    control_dt = 0.05
+    object_points = 256
+    tool_points = 20
+    prehensile = False
+
+    def __init__(self, lose_after: int | None = None) -> None:
+        self.limits = Limits(workspace_min=(0.2, -0.3, 0.01))
+        self.cloud = box_cloud(self.object_points).astype(np.float64)
+        self.pose = np.eye(4)
+        self.pose[:3, 3] = [0.3, 0.0, 0.15]
+        self.width = 0.0
+        self.observed = 0
+        self.lose_after = lose_after
+        self.closed = False
+        ring = np.linspace(0, 2 * np.pi, self.tool_points, endpoint=False)
+        self.local = np.stack([0.01 * np.cos(ring), 0.01 * np.sin(ring), np.zeros_like(ring)], 1)
+
+    def observe(self) -> Observation:
+        self.observed += 1
+        if self.lose_after is not None and self.observed > self.lose_after:
+            raise PerceptionLost("perception lost: the object left every camera's view")
+        return Observation(self.cloud.astype(np.float32),
+                           self.tool_points_at(self.pose).astype(np.float32),
+                           self.pose.copy(), self.width, self.observed * self.control_dt)  # fmt: skip
+
+    def tool_points_at(self, pose: np.ndarray, width: float | None = None) -> np.ndarray:
+        return self.local @ pose[:3, :3].T + pose[:3, 3]
+
+    def grasp(self) -> None:
+        raise AssertionError("not prehensile")
+
+    def release(self) -> None:
+        pass
+
+    def execute(self, trajectory: Trajectory) -> Executed:
+        ex = clip_waypoints(self.pose, trajectory, self.limits, self.control_dt, self.width)
+        for T in ex.poses:
+            step = T[:3, 3] - self.pose[:3, 3]
+            c = self.cloud.mean(axis=0)
+            low = T[2, 3] < self.cloud[:, 2].max()
+            near = np.linalg.norm(T[:2, 3] - c[:2]) < REACH_M
+            if low and near:
+                self.cloud = self.cloud + np.array([step[0], step[1], 0.0])
+            self.pose = T.copy()
+        return ex
+
+    def close(self) -> None:
+        self.closed = True

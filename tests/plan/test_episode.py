@@ -1,0 +1,94 @@
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from more.core.errors import MoreError
+from more.core.geometry import chamfer_np
+from more.plan.driver import DriverFault
+from more.plan.report import ReportConfig, report
+from more.plan.trials import Factories, RunConfig, run_trials
+from tests.plan.conftest import FakeDriver, box_cloud
+
+GOAL = box_cloud(256) + np.array([0.03, 0.012, 0.0], np.float32)
+
+
+def _cfg(out: Path, **kw: object) -> RunConfig:
+    base: dict[str, object] = dict(task="push-fake", out=out, baseline="heuristic",
+                                   object_points=256, tool_points=20, trials=2, progress=False)  # fmt: skip
+    return RunConfig(**{**base, **kw})  # type: ignore[arg-type]
+
+
+def _factories(drivers: list[FakeDriver], lose_after: int | None = None) -> Factories:
+    def make(seed: int) -> FakeDriver:
+        drivers.append(FakeDriver(lose_after))
+        return drivers[-1]
+
+    return Factories(make, lambda seed: GOAL, None, "rigid_np")
+
+
+def test_an_exact_model_reaches_the_goal_and_everything_is_logged(tmp_path: Path) -> None:
+    drivers: list[FakeDriver] = []
+    res = run_trials(_cfg(tmp_path), _factories(drivers))
+    assert res["trials"] == 2 and res["success_rate"] == 1.0
+    assert all(d.closed for d in drivers)
+    folder = tmp_path / "push-fake" / "heuristic"
+    s = json.loads((folder / "trial_0000.json").read_text())
+    assert s["status"] == "success" and s["final_cd"] < 0.01
+    with h5py.File(folder / "trial_0000.h5") as f:
+        frames = f["frames/object_points"][:]
+        assert len(frames) == drivers[0].observed  # every observation is in the log
+        np.testing.assert_allclose(f["goal"][:], GOAL)
+        steps = f["steps"]
+        assert len(steps["cd_before"]) == s["steps"] >= 1
+        # The logged distance after the last step is the last frame's true distance.
+        assert steps["cd_after"][-1] == pytest.approx(chamfer_np(frames[-1], GOAL, "l2"), rel=1e-5)
+        # With an exact model, the predicted cloud of the chosen step is what happened.
+        k = int(steps["frame"][0]) + int(steps["stop"][0])  # transit frame + executed waypoints
+        np.testing.assert_allclose(steps["prediction"][0], frames[k + 1], atol=1e-5)
+    assert (folder / "trial_0000.rrd").stat().st_size > 1000
+
+
+def test_a_rerun_skips_finished_trials(tmp_path: Path) -> None:
+    drivers: list[FakeDriver] = []
+    run_trials(_cfg(tmp_path), _factories(drivers))
+    run_trials(_cfg(tmp_path, trials=3), _factories(drivers))
+    assert len(drivers) == 3  # 2, then only the new third one
+
+
+def test_lost_perception_stops_safely_and_keeps_the_log(tmp_path: Path) -> None:
+    drivers: list[FakeDriver] = []
+    with pytest.raises(DriverFault, match="perception lost"):
+        run_trials(_cfg(tmp_path), _factories(drivers, lose_after=9))
+    assert len(drivers) == 1 and drivers[0].closed  # stopped; no second trial
+    folder = tmp_path / "push-fake" / "heuristic"
+    s = json.loads((folder / "trial_0000.json").read_text())
+    assert s["status"] == "fault" and "perception lost" in s["message"]
+    with h5py.File(folder / "trial_0000.h5") as f:
+        assert len(f["frames/object_points"]) == 9
+        assert json.loads(f.attrs["summary"])["status"] == "fault"
+
+
+def test_report_writes_the_summary_and_the_plots(tmp_path: Path) -> None:
+    run_trials(_cfg(tmp_path), _factories([]))
+    res = report(ReportConfig([tmp_path]))
+    got = json.loads((tmp_path / "mpc.json").read_text())
+    assert got == json.loads(json.dumps(res))
+    r = got["tasks"]["push-fake"]["heuristic"]
+    assert set(r) == {"success_rate", "final_cd_mean", "final_cd_median", "trials"}
+    assert r["trials"] == 2 and got["threshold"] == 0.01
+    for name in ("push-fake_cd_steps.png", "push-fake_success.png", "mpc.md"):
+        assert (tmp_path / name).stat().st_size > 0
+    with pytest.raises(MoreError, match="no trials"):
+        report(ReportConfig([tmp_path / "push-fake" / "goals"]))
+
+
+def test_a_goal_with_nan_is_refused(tmp_path: Path) -> None:
+    bad = GOAL.copy()
+    bad[3, 1] = np.nan
+    path = tmp_path / "goal.npy"
+    np.save(path, bad)
+    with pytest.raises(MoreError, match="1 non-finite point"):
+        run_trials(_cfg(tmp_path, goal=path), _factories([]))

@@ -1,0 +1,144 @@
+import numpy as np
+import pytest
+import torch
+
+from more.core.geometry import chamfer_np
+from more.model.config import ModelConfig
+from more.model.world_model import build_model
+from more.plan import mpc as M
+from tests.plan.conftest import FakeDriver, box_cloud
+
+H = 8
+
+
+def _sphere(n: int = 400, r: float = 0.05) -> np.ndarray:
+    rng = np.random.default_rng(1)
+    v = rng.normal(size=(n, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True) * r + np.array([0.45, 0.0, 0.06])
+
+
+def test_outward_normals_of_a_sphere_are_radial() -> None:
+    pts = _sphere()
+    n = M.outward_normals(pts)
+    radial = (pts - pts.mean(0)) / np.linalg.norm(pts - pts.mean(0), axis=1, keepdims=True)
+    cos = np.einsum("ij,ij->i", n, radial)
+    assert cos.min() > 0.95 and cos.mean() > 0.99  # PCA over 16 neighbours: a few degrees
+
+
+def test_push_candidates_start_clear_of_the_object_and_drive_through_the_contact() -> None:
+    d = FakeDriver()
+    cloud = box_cloud(256)
+    cfg = M.MPCConfig(contacts=16, directions=3)
+    c = M.push_candidates(cloud, d.pose, d.tool_points_at, cfg, H, np.random.default_rng(0))
+    assert c.poses.shape == (48, cfg.push_frames, 4, 4)
+    assert c.tool_seq.shape == (48, H + cfg.push_frames, d.tool_points, 3)
+    move = c.poses[:, -1, :3, 3] - c.start[:, :3, 3]
+    np.testing.assert_allclose(move[:, 2], 0.0, atol=1e-12)  # horizontal pushes
+    length = np.linalg.norm(move, axis=1)
+    # The fake tool is a ring of 20 points, radius 1 cm: it reaches r cos(pi/20) .. r.
+    reach = length - cfg.standoff_m - cfg.push_m
+    assert reach.min() >= 0.01 * np.cos(np.pi / 20) - 1e-9 and reach.max() <= 0.01 + 1e-9
+    # The tool at every start is clear of the object.
+    for k in range(48):
+        tool = c.tool_seq[k, H - 1]
+        gap = np.linalg.norm(tool[:, None, :2] - cloud[None, :, :2], axis=-1).min()
+        assert gap > 0.002  # oblique pushes near an edge come closer than the standoff
+    # The tool history is the tool waiting at the start; the waypoints are a straight line.
+    np.testing.assert_allclose(c.tool_seq[:, 0], c.tool_seq[:, H - 1])
+    np.testing.assert_allclose(c.poses[:, -1, :3, 3], c.start[:, :3, 3] + move, atol=1e-12)
+
+
+def test_move_candidates_are_uniform_in_the_cube() -> None:
+    d = FakeDriver()
+    cfg = M.MPCConfig()
+    hist = np.repeat(d.tool_points_at(d.pose)[None], H, axis=0)
+    c = M.move_candidates(d.pose, 0.05, hist, d.tool_points_at, cfg, H, np.random.default_rng(0),
+                          samples=4000)  # fmt: skip
+    delta = c.poses[:, -1, :3, 3] - d.pose[:3, 3]
+    assert np.abs(delta).max() <= cfg.cube_m / 2
+    # Uniform on [-a, a]: mean 0, variance a^2 / 3.
+    a = cfg.cube_m / 2
+    np.testing.assert_allclose(delta.mean(0), 0.0, atol=0.004)
+    np.testing.assert_allclose(delta.var(0), a**2 / 3, rtol=0.08)
+    np.testing.assert_allclose(c.tool_seq[0, :H], hist)  # the real history is kept
+
+
+def test_choose_takes_the_best_candidate_and_stop_step() -> None:
+    costs = np.array([[3.0, 2.0, 2.5], [1.9, 0.4, 0.7], [0.5, 0.6, 0.9]])
+    assert M.choose(costs) == (1, 1)
+
+
+def test_batched_rollout_equals_one_candidate_at_a_time() -> None:
+    torch.manual_seed(0)
+    cfg = ModelConfig(object_points=256, tool_points=20, object_patches=16, tool_patches=4)
+    pred = M.ModelPredictor(build_model(cfg), H, chunk=16)
+    d = FakeDriver()
+    cloud = box_cloud(256)
+    c = M.push_candidates(cloud, d.pose, d.tool_points_at, M.MPCConfig(contacts=6, push_frames=3),
+                          H, np.random.default_rng(0))  # fmt: skip
+    hist = np.repeat(cloud[None], H, axis=0)
+    for route in (None, 1):
+        pred.route = route
+        batched = pred.predict(hist, c)
+        one_by_one = pred.predict(hist, c, sequential=True)
+        assert batched.shape == (18, 3, 256, 3)
+        np.testing.assert_allclose(batched, one_by_one, atol=2e-6)
+
+
+def _heuristic() -> M.ModelPredictor:
+    return M.ModelPredictor(build_model(ModelConfig(method="heuristic")), H)
+
+
+def test_with_an_exact_model_the_plan_reaches_a_reachable_goal() -> None:
+    d = FakeDriver()
+    cloud = box_cloud(256)
+    goal = cloud + np.array([0.02, 0.01, 0.0], np.float32)  # pushed along (2, 1)
+    cfg = M.MPCConfig(contacts=16, directions=3, push_m=0.03)
+    rng = np.random.default_rng(0)
+    c = M.push_candidates(cloud, d.pose, d.tool_points_at, cfg, H, rng)
+    choice = M.plan(_heuristic(), np.repeat(cloud[None], H, 0), goal, c, cfg, rng,
+                    d.tool_points_at, H)  # fmt: skip
+    start = chamfer_np(cloud, goal, "l2")
+    assert choice.cost < 0.35 * start
+    # The chosen push (to its stop step) moves the tool roughly along the goal's offset.
+    p = choice.candidates.poses[choice.index]
+    move = p[choice.stop, :3, 3] - choice.candidates.start[choice.index, :3, 3]
+    assert move[:2] @ np.array([2, 1]) / np.sqrt(5) / np.linalg.norm(move[:2]) > 0.8
+
+
+@pytest.mark.parametrize("refine", ["mppi", "cem"])
+def test_refinement_finds_pushes_between_the_sampled_directions(refine: str) -> None:
+    d = FakeDriver()
+    cloud = box_cloud(256)
+    goal = cloud + np.array([0.025 * np.cos(0.6), 0.025 * np.sin(0.6), 0.0], np.float32)
+    base = M.MPCConfig(contacts=4, directions=1, push_m=0.03)
+    plain = M.plan(_heuristic(), np.repeat(cloud[None], H, 0), goal,
+                   M.push_candidates(cloud, d.pose, d.tool_points_at, base, H,
+                                     np.random.default_rng(0)),
+                   base, np.random.default_rng(0), d.tool_points_at, H)  # fmt: skip
+    cfg = M.MPCConfig(contacts=4, directions=1, push_m=0.03, refine=refine, refine_iters=3)
+    refined = M.plan(_heuristic(), np.repeat(cloud[None], H, 0), goal,
+                     M.push_candidates(cloud, d.pose, d.tool_points_at, cfg, H,
+                                       np.random.default_rng(0)),
+                     cfg, np.random.default_rng(0), d.tool_points_at, H)  # fmt: skip
+    assert refined.cost < 0.7 * plain.cost
+
+
+def test_the_obstacle_term_steers_the_tool_around_a_box() -> None:
+    d = FakeDriver()
+    cloud = box_cloud(256)
+    goal = cloud + np.array([0.03, 0.0, 0.0], np.float32)
+    # A wall right behind the object's -x face: pushes from there go through it.
+    wall = (0.39, 0.41, -0.2, 0.2, 0.0, 0.3)
+    cfg = M.MPCConfig(obstacle_weight=1.0, obstacles=(wall,))
+    rng = np.random.default_rng(0)
+    c = M.push_candidates(cloud, d.pose, d.tool_points_at, cfg, H, rng)
+    choice = M.plan(_heuristic(), np.repeat(cloud[None], H, 0), goal, c, cfg, rng,
+                    d.tool_points_at, H)  # fmt: skip
+    path = choice.candidates.poses[choice.index, : choice.stop + 1, :3, 3]
+    inside = (path[:, 0] > 0.39) & (path[:, 0] < 0.41)
+    assert not inside.any()
+    free = M.plan(_heuristic(), np.repeat(cloud[None], H, 0), goal, c,
+                  M.MPCConfig(), rng, d.tool_points_at, H)  # fmt: skip
+    fpath = free.candidates.poses[free.index, : free.stop + 1, :3, 3]
+    assert ((fpath[:, 0] > 0.39) & (fpath[:, 0] < 0.41)).any()  # the wall mattered

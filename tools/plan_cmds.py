@@ -1,0 +1,62 @@
+"""``more run`` and ``more report``: thin wrappers over more.plan.trials and more.plan.report.
+
+more run --driver sim --task push-box --ckpt runs/small --trials 10 --out runs/mpc
+more run --driver sim --task push-box --baseline oracle --trials 10 --out runs/mpc
+more report runs/mpc
+"""
+
+from __future__ import annotations
+
+import tyro
+
+from more.core.errors import MoreError
+from more.plan.report import ReportConfig, markdown, report
+from more.plan.trials import Factories, RunConfig, run_trials
+
+
+def sim_factories(cfg: RunConfig) -> Factories:
+    from more.sim.driver import SimDriver, SimDriverConfig, SimOracle
+    from more.sim.tasks import get_task, make_goal
+
+    task = get_task(cfg.task, cfg.object)
+
+    def driver(seed: int) -> SimDriver:
+        return SimDriver(SimDriverConfig(task, seed, cfg.perception, cfg.rig, cfg.rig_capture,
+                                         cfg.object_points, cfg.tool_points))  # fmt: skip
+
+    def oracle(d: object) -> SimOracle:
+        assert isinstance(d, SimDriver)
+        return SimOracle(d)
+
+    # Check the perception inputs (rig against capture) before any trial starts.
+    SimDriverConfig(task, cfg.seed, cfg.perception, cfg.rig, cfg.rig_capture)
+    if cfg.perception == "rendered":
+        from more.sim.driver import RigPerception
+
+        RigPerception(SimDriverConfig(task, cfg.seed, cfg.perception, cfg.rig,
+                                      cfg.rig_capture)).close()  # fmt: skip
+    return Factories(driver, lambda s: make_goal(task, s, cfg.object_points), oracle, task.regime)
+
+
+def run_cmd(argv: list[str]) -> int:
+    cfg = tyro.cli(RunConfig, args=argv, prog="more run")
+    if cfg.driver == "sim":
+        fac = sim_factories(cfg)
+    elif cfg.driver == "real":
+        raise MoreError("the real driver (real/) is not built yet; use --driver sim")
+    else:
+        raise MoreError(f"unknown driver {cfg.driver!r}; choose sim or real")
+    res = run_trials(cfg, fac)
+    print(f"{cfg.task}: {res['trials']} trials, success {res['success_rate'] * 100:.0f} %, "
+          f"final CD mean {res['final_cd_mean'] * 1e3:.1f} mm, "
+          f"median {res['final_cd_median'] * 1e3:.1f} mm; logs in {cfg.out / cfg.task}")  # fmt: skip
+    return 0
+
+
+def report_cmd(argv: list[str]) -> int:
+    cfg = tyro.cli(ReportConfig, args=argv, prog="more report")
+    res = report(cfg)
+    print(markdown(res))
+    out = cfg.out or cfg.dirs[0]
+    print(f"wrote {out}/mpc.json, mpc.md and the per-task PNGs")
+    return 0
