@@ -348,10 +348,10 @@ def run_episode(
             gate_now = runner.gate(predictor)
             frame = len(log.frames)
             pool = choice.candidates
-            runner.run_candidate(pool, choice.index, choice.stop, "plan")
+            runner.run_candidate(pool, choice.candidate, choice.stop, "plan")
             after = chamfer_np(runner.hist.latest.object_points, goal, "l2")
-            poses = np.full_like(pool.poses[choice.index], np.nan)
-            poses[: choice.stop + 1] = pool.poses[choice.index, : choice.stop + 1]
+            poses = np.full_like(pool.poses[choice.candidate], np.nan)
+            poses[: choice.stop + 1] = pool.poses[choice.candidate, : choice.stop + 1]
             log.steps.append({
                 "cd_before": cd, "cd_after": after, "cost": choice.cost, "stop": choice.stop,
                 "frame": frame, "candidates": len(pool.start), "prediction": choice.prediction,

@@ -333,7 +333,7 @@ def _obstacle_share(
 
 
 class Choice(NamedTuple):
-    index: int
+    candidate: int
     """Which candidate."""
     stop: int
     """Execute waypoints ``0 .. stop`` (inclusive)."""

@@ -210,7 +210,7 @@ def run_trials(cfg: RunConfig, fac: Factories) -> dict[str, Any]:
         try:
             predictor = loaded.predictor(driver)
 
-            def progress(step: int, cd: float) -> None:
+            def progress(step: int, cd: float, seed: int = seed) -> None:
                 bar.set_postfix_str(f"trial {seed} step {step}: CD {cd * 1e3:.1f} mm")
 
             run_episode(driver, predictor, goal, cfg.episode(seed), log, loaded.history, progress)

@@ -23,7 +23,7 @@ interface: it saves the physics state, plays each candidate, and restores it.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -31,12 +31,12 @@ import numpy as np
 
 from more.core.errors import MoreError
 from more.plan.driver import (
+    DriverFault,
     Executed,
     Limits,
     Observation,
     PerceptionLost,
     Trajectory,
-    DriverFault,
     clip_waypoints,
 )
 from more.plan.mpc import Candidates
@@ -70,7 +70,7 @@ class SimDriverConfig:
     object_points: int = 512
     tool_points: int = 100
     control_hz: float = 20.0
-    limits: Limits = Limits()
+    limits: Limits = field(default_factory=Limits)
 
     def __post_init__(self) -> None:
         if self.perception not in PERCEPTION:

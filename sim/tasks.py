@@ -4,7 +4,7 @@
 |---|---|---|---|---|
 | push-box | rigid_np | a flat box (held out of training) | round pusher | 2 hidden random pushes |
 | push-toy | deform_np | a soft teddy (held out) | round pusher | 2 hidden random pushes |
-| manipulate-toy | deform_p | a soft ellipsoid | two-finger gripper | grasp, then 2 hidden random moves |
+| manipulate-toy | deform_p | a soft ellipsoid | two-finger gripper | grasp, 2 hidden moves |
 
 A goal is made by :func:`make_goal`: a fresh scene of the trial's seed (the very
 scene the trial starts from), a hidden random action sequence drawn from the same
@@ -54,7 +54,7 @@ TASKS: dict[str, Task] = {
             "tool/two_finger_gripper",
             True,
             youngs_modulus=(1.5e4, 4e4),
-        ),  # fmt: skip
+        ),
     )
 }
 

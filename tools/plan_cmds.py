@@ -47,9 +47,11 @@ def run_cmd(argv: list[str]) -> int:
     else:
         raise MoreError(f"unknown driver {cfg.driver!r}; choose sim or real")
     res = run_trials(cfg, fac)
-    print(f"{cfg.task}: {res['trials']} trials, success {res['success_rate'] * 100:.0f} %, "
-          f"final CD mean {res['final_cd_mean'] * 1e3:.1f} mm, "
-          f"median {res['final_cd_median'] * 1e3:.1f} mm; logs in {cfg.out / cfg.task}")  # fmt: skip
+    print(
+        f"{cfg.task}: {res['trials']} trials, success {res['success_rate'] * 100:.0f} %, "
+        f"final CD mean {res['final_cd_mean'] * 1e3:.1f} mm, "
+        f"median {res['final_cd_median'] * 1e3:.1f} mm; logs in {cfg.out / cfg.task}"
+    )
     return 0
 
 

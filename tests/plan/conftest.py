@@ -53,9 +53,9 @@ class FakeDriver:
         self.observed += 1
         if self.lose_after is not None and self.observed > self.lose_after:
             raise PerceptionLost("perception lost: the object left every camera's view")
-        return Observation(self.cloud.astype(np.float32),
-                           self.tool_points_at(self.pose).astype(np.float32),
-                           self.pose.copy(), self.width, self.observed * self.control_dt)  # fmt: skip
+        tool = self.tool_points_at(self.pose).astype(np.float32)
+        stamp = self.observed * self.control_dt
+        return Observation(self.cloud.astype(np.float32), tool, self.pose.copy(), self.width, stamp)
 
     def tool_points_at(self, pose: np.ndarray, width: float | None = None) -> np.ndarray:
         return self.local @ pose[:3, :3].T + pose[:3, 3]

@@ -16,9 +16,10 @@ GOAL = box_cloud(256) + np.array([0.03, 0.012, 0.0], np.float32)
 
 
 def _cfg(out: Path, **kw: object) -> RunConfig:
-    base: dict[str, object] = dict(task="push-fake", out=out, baseline="heuristic",
-                                   object_points=256, tool_points=20, trials=2, progress=False)  # fmt: skip
-    return RunConfig(**{**base, **kw})  # type: ignore[arg-type]
+    base: dict[str, object] = {"task": "push-fake", "out": out, "baseline": "heuristic",
+                               "object_points": 256, "tool_points": 20, "trials": 2,
+                               "progress": False}  # fmt: skip
+    return RunConfig(**{**base, **kw})
 
 
 def _factories(drivers: list[FakeDriver], lose_after: int | None = None) -> Factories:

@@ -101,8 +101,8 @@ def test_with_an_exact_model_the_plan_reaches_a_reachable_goal() -> None:
     start = chamfer_np(cloud, goal, "l2")
     assert choice.cost < 0.35 * start
     # The chosen push (to its stop step) moves the tool roughly along the goal's offset.
-    p = choice.candidates.poses[choice.index]
-    move = p[choice.stop, :3, 3] - choice.candidates.start[choice.index, :3, 3]
+    p = choice.candidates.poses[choice.candidate]
+    move = p[choice.stop, :3, 3] - choice.candidates.start[choice.candidate, :3, 3]
     assert move[:2] @ np.array([2, 1]) / np.sqrt(5) / np.linalg.norm(move[:2]) > 0.8
 
 
@@ -135,7 +135,7 @@ def test_the_obstacle_term_steers_the_tool_around_a_box() -> None:
     c = M.push_candidates(cloud, d.pose, d.tool_points_at, cfg, H, rng)
     choice = M.plan(_heuristic(), np.repeat(cloud[None], H, 0), goal, c, cfg, rng,
                     d.tool_points_at, H)  # fmt: skip
-    path = choice.candidates.poses[choice.index, : choice.stop + 1, :3, 3]
+    path = choice.candidates.poses[choice.candidate, : choice.stop + 1, :3, 3]
     inside = (path[:, 0] > 0.39) & (path[:, 0] < 0.41)
     assert not inside.any()
     free = M.plan(_heuristic(), np.repeat(cloud[None], H, 0), goal, c,
