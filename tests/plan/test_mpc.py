@@ -140,5 +140,5 @@ def test_the_obstacle_term_steers_the_tool_around_a_box() -> None:
     assert not inside.any()
     free = M.plan(_heuristic(), np.repeat(cloud[None], H, 0), goal, c,
                   M.MPCConfig(), rng, d.tool_points_at, H)  # fmt: skip
-    fpath = free.candidates.poses[free.index, : free.stop + 1, :3, 3]
+    fpath = free.candidates.poses[free.candidate, : free.stop + 1, :3, 3]
     assert ((fpath[:, 0] > 0.39) & (fpath[:, 0] < 0.41)).any()  # the wall mattered
