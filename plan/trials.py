@@ -151,6 +151,26 @@ def load_method(cfg: RunConfig, fac: Factories) -> Loaded:
     return Loaded(mc.method, lambda d: M.ModelPredictor(model, mc.history), mc.history, info)
 
 
+SETTINGS = ("perception", "rig", "goal", "object", "object_points", "tool_points", "probes",
+            "max_steps", "threshold", "refine", "contacts", "directions", "grasp_samples",
+            "ckpt", "step")  # fmt: skip
+"""What the trials of one folder share: a rerun with other values would mix them."""
+
+
+def _check_same_settings(folder: Path, resolved: dict[str, Any]) -> None:
+    path = folder / "config.json"
+    if not path.is_file():
+        return
+    old = json.loads(path.read_text())
+    diff = [k for k in SETTINGS if old.get(k) != resolved.get(k)]
+    if diff:
+        k = diff[0]
+        raise MoreError(
+            f"{folder} holds trials run with {k}={old.get(k)!r} (now {resolved.get(k)!r}); "
+            "choose another --out, or rerun with the same settings to resume"
+        )
+
+
 def _goal(cfg: RunConfig, fac: Factories, seed: int, folder: Path) -> np.ndarray:
     if cfg.goal is not None:
         return check_goal(_read_goal(cfg.goal), cfg.object_points, str(cfg.goal))
@@ -183,7 +203,9 @@ def run_trials(cfg: RunConfig, fac: Factories) -> dict[str, Any]:
     folder = task_dir / loaded.method
     folder.mkdir(parents=True, exist_ok=True)
     resolved = {**dataclasses.asdict(cfg), "method": loaded.method, **loaded.info}
-    write_json_atomic(folder / "config.json", json.loads(json.dumps(resolved, default=str)))
+    resolved = json.loads(json.dumps(resolved, default=str))
+    _check_same_settings(folder, resolved)
+    write_json_atomic(folder / "config.json", resolved)
     summaries: list[dict[str, Any]] = []
     bar = tqdm(total=cfg.trials, desc=f"{cfg.task} {loaded.method}", unit="trial",
                disable=not cfg.progress)  # fmt: skip
@@ -198,7 +220,7 @@ def run_trials(cfg: RunConfig, fac: Factories) -> dict[str, Any]:
         meta = {"task": cfg.task, "method": loaded.method, "seed": seed,
                 "threshold": cfg.threshold, "perception": cfg.perception}  # fmt: skip
         try:
-            goal = _goal(cfg, fac, seed, task_dir / "goals")
+            goal = _goal(cfg, fac, seed, task_dir / "goals" / cfg.perception)
         except DriverFault as exc:
             # The hidden actions blew this scene up: it has no goal, and no trial.
             write_json_atomic(done, {**meta, "status": NO_GOAL, "message": str(exc)})

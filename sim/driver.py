@@ -142,14 +142,15 @@ class SimDriver:
 
     def observe(self) -> Observation:
         tool = self.tool_points_at(self.pose, self.width)
-        if self.perception is None:
-            pts = self._points()
-        else:
-            verts, faces = G._surface(self.scene, self.body)
-            part_T = self.tool.part_poses(self.pose, self.width)
-            pts = self.perception.observe(verts, faces, self.tool, part_T, self.steps)
+        pts = self._points() if self.perception is None else self.seen_by(self.perception)
         return Observation(pts.astype(np.float32), tool.astype(np.float32), self.pose.copy(),
                            float(self.width), self.steps * self.dt_phys)  # fmt: skip
+
+    def seen_by(self, perception: RigPerception) -> np.ndarray:
+        """The object cloud a rendered rig sees in this state."""
+        verts, faces = G._surface(self.scene, self.body)
+        part_T = self.tool.part_poses(self.pose, self.width)
+        return perception.observe(verts, faces, self.tool, part_T, self.steps)
 
     def tool_points_at(self, pose: np.ndarray, width: float | None = None) -> np.ndarray:
         w = self.width if width is None else width

@@ -15,10 +15,14 @@ and the object's true points at the end. So every goal is reachable by construct
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from more.core.errors import MoreError
+
+if TYPE_CHECKING:
+    from more.sim.driver import SimDriverConfig
 
 
 @dataclass(frozen=True)
@@ -73,17 +77,32 @@ def get_task(name: str, object_id: str | None = None) -> Task:
     return task
 
 
-def make_goal(task: Task, seed: int, object_points: int = 512) -> np.ndarray:
-    """The goal cloud ``(N, 3)`` of trial ``seed``: see the module docstring."""
-    from more.plan.episode import EpisodeConfig, EpisodeLog, Runner, random_action
-    from more.sim.driver import SimDriver, SimDriverConfig
+def make_goal(cfg: SimDriverConfig) -> np.ndarray:
+    """The goal cloud ``(N, 3)`` of the trial ``cfg`` sets up: see the module docstring.
 
-    cfg = EpisodeConfig(seed=10_000 + seed)  # hidden actions: not the trial's own draws
-    with SimDriver(SimDriverConfig(task, seed, object_points=object_points)) as driver:
-        runner = Runner(driver, cfg, EpisodeLog({}, np.zeros((1, 3))), 8)
+    The hidden actions run on true points; with rendered perception the goal is then
+    what the rig sees of the end state (fused like every observation), so goal and
+    observations are the same kind of cloud (both miss the face the object rests on).
+    """
+    import dataclasses
+
+    from more.plan.episode import EpisodeConfig, EpisodeLog, Runner, random_action
+    from more.sim.driver import RigPerception, SimDriver
+
+    task = cfg.task
+    episode = EpisodeConfig(seed=10_000 + cfg.seed)  # hidden actions: not the trial's draws
+    truth = dataclasses.replace(cfg, perception="ground-truth", rig=None, rig_capture=None)
+    with SimDriver(truth) as driver:
+        runner = Runner(driver, episode, EpisodeLog({}, np.zeros((1, 3))), 8)
         runner.observe("probe")
         if task.prehensile:
             runner.grasp()
         for _ in range(task.hidden_actions):
             random_action(runner, task.hidden_m, "plan")
-        return runner.hist.latest.object_points.copy()
+        if cfg.perception == "ground-truth":
+            return runner.hist.latest.object_points.copy()
+        perception = RigPerception(cfg)
+        try:
+            return driver.seen_by(perception).copy()
+        finally:
+            perception.close()

@@ -20,9 +20,12 @@ def sim_factories(cfg: RunConfig) -> Factories:
 
     task = get_task(cfg.task, cfg.object)
 
+    def setup(seed: int) -> SimDriverConfig:
+        return SimDriverConfig(task, seed, cfg.perception, cfg.rig, cfg.rig_capture,
+                               cfg.object_points, cfg.tool_points)  # fmt: skip
+
     def driver(seed: int) -> SimDriver:
-        return SimDriver(SimDriverConfig(task, seed, cfg.perception, cfg.rig, cfg.rig_capture,
-                                         cfg.object_points, cfg.tool_points))  # fmt: skip
+        return SimDriver(setup(seed))
 
     def oracle(d: object) -> SimOracle:
         assert isinstance(d, SimDriver)
@@ -35,7 +38,7 @@ def sim_factories(cfg: RunConfig) -> Factories:
 
         RigPerception(SimDriverConfig(task, cfg.seed, cfg.perception, cfg.rig,
                                       cfg.rig_capture)).close()  # fmt: skip
-    return Factories(driver, lambda s: make_goal(task, s, cfg.object_points), oracle, task.regime)
+    return Factories(driver, lambda s: make_goal(setup(s)), oracle, task.regime)
 
 
 def run_cmd(argv: list[str]) -> int:

@@ -1,0 +1,166 @@
+"""SimDriver and the oracle against the simulator itself, and the rendered perception path."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from more.core.capture import CaptureWriter
+from more.core.errors import MoreError
+from more.core.geometry import chamfer_np
+from more.plan import mpc as M
+from more.plan.driver import Trajectory
+from more.plan.episode import EpisodeConfig, EpisodeLog, Runner, run_episode, transit_path
+from more.sim import render as R
+from more.sim.driver import SimDriver, SimDriverConfig, SimOracle
+from more.sim.tasks import get_task, make_goal
+
+BOX = get_task("push-box")
+
+
+def test_a_scene_is_a_function_of_its_seed() -> None:
+    with SimDriver(SimDriverConfig(BOX, 3)) as a, SimDriver(SimDriverConfig(BOX, 3)) as b:
+        oa, ob = a.observe(), b.observe()
+        np.testing.assert_array_equal(oa.object_points, ob.object_points)
+        np.testing.assert_allclose(oa.tool_points, a.tool_points_at(a.pose), atol=1e-7)  # float32
+    with SimDriver(SimDriverConfig(BOX, 4)) as c:
+        assert not np.allclose(c.observe().object_points, oa.object_points)
+
+
+def test_a_too_fast_command_is_clipped_and_reported() -> None:
+    with SimDriver(SimDriverConfig(BOX, 0)) as d:
+        start = d.pose.copy()
+        target = start.copy()
+        target[1, 3] += 0.05  # 5 cm in one 50 ms period: 1 m/s against 0.25 m/s
+        ex = d.execute(Trajectory(target[None]))
+        assert len(ex.clipped) == 1 and "step 50.0 mm" in ex.clipped[0]
+        moved = d.observe().tool_pose[:3, 3] - start[:3, 3]
+        np.testing.assert_allclose(moved, [0.0, d.limits.max_speed * d.control_dt, 0.0], atol=1e-9)
+
+
+def test_the_oracle_predicts_what_executing_the_candidate_then_does() -> None:
+    with SimDriver(SimDriverConfig(BOX, 1)) as d:
+        obs = d.observe()
+        cfg = M.MPCConfig(contacts=3, directions=1)
+        c = M.push_candidates(obs.object_points, obs.tool_pose, d.tool_points_at, cfg, 8,
+                              np.random.default_rng(0), d.limits.clamp)  # fmt: skip
+        b = 1
+        top = float(obs.object_points[:, 2].max()) + 0.06
+        d.execute(transit_path(d, d.pose, c.start[b], top))
+        here = d.observe().object_points
+        one = M.Candidates(c.start[b : b + 1], c.poses[b : b + 1], c.widths[b : b + 1],
+                           c.tool_seq[b : b + 1], c.kind)  # fmt: skip
+        pred = SimOracle(d).predict(np.repeat(here[None], 8, 0), one)[0]
+        np.testing.assert_array_equal(d.observe().object_points, here)  # state restored
+        actual = []
+        for k in range(c.poses.shape[1]):
+            d.execute(Trajectory(c.poses[b, k : k + 1]))
+            actual.append(d.observe().object_points)
+        actual_a = np.stack(actual)
+        assert np.linalg.norm(actual_a[-1].mean(0) - here.mean(0)) > 0.01  # the push moved it
+        np.testing.assert_allclose(pred, actual_a, atol=2e-4)
+
+
+def test_the_oracle_refuses_deformable_scenes() -> None:
+    with SimDriver(SimDriverConfig(get_task("push-toy"), 0)) as d, pytest.raises(MoreError):
+        SimOracle(d)
+
+
+def test_unknown_tasks_and_objects_are_refused() -> None:
+    with pytest.raises(MoreError, match="unknown task 'push-cat'"):
+        get_task("push-cat")
+    with pytest.raises(MoreError, match="needs a rigid object"):
+        get_task("push-box", "deform/teddy")
+
+
+@pytest.mark.slow
+def test_the_goal_is_reproducible_and_the_oracle_planner_reaches_it() -> None:
+    goal = make_goal(SimDriverConfig(BOX, 0))
+    np.testing.assert_array_equal(goal, make_goal(SimDriverConfig(BOX, 0)))
+    with SimDriver(SimDriverConfig(BOX, 0)) as d:
+        start = d.observe().object_points
+        assert chamfer_np(start, goal, "l2") > 0.01  # the hidden pushes moved it
+        log = EpisodeLog({}, goal)
+        s = run_episode(d, SimOracle(d), goal, EpisodeConfig(max_steps=6), log, 8)
+    assert s["status"] == "success" and s["final_cd"] < 0.01
+
+
+@pytest.mark.slow
+def test_a_grasped_toy_follows_the_gripper() -> None:
+    with SimDriver(SimDriverConfig(get_task("manipulate-toy"), 1)) as d:
+        runner = Runner(d, EpisodeConfig(), EpisodeLog({}, np.zeros((1, 3))), 8)
+        runner.observe("probe")
+        runner.grasp()
+        before = runner.hist.latest.object_points.mean(0)
+        up = d.pose.copy()
+        up[2, 3] += 0.03
+        ends = up[None, :3, 3]
+        c = M.moves_to(d.pose, d.width, ends, runner.hist.clouds(8)[1], d.tool_points_at,
+                       M.MPCConfig(), 8)  # fmt: skip
+        runner.run_candidate(c, 0, c.poses.shape[1] - 1, "plan")
+        rise = runner.hist.latest.object_points.mean(0) - before
+    assert rise[2] > 0.02, rise
+
+
+# ----------------------------------------------------------------------------- rendered
+
+
+def _rig(tmp: Path, world: str = "robot", drop: str | None = None) -> tuple[Path, Path]:
+    """A 4-camera capture (one blank frame, true poses in ground_truth.json) and an exact
+    rig file for it."""
+    rng = np.random.default_rng(5)
+    cams = {f"cam{k}": R.d455_camera("848x480", "inverse_brown_conrady", rng) for k in range(4)}
+    poses = R.sample_camera_poses(4, rng, (0.45, 0.0, 0.0), (0.45, 0.55), (0.35, 0.45))
+    cap = tmp / "cap"
+    w = CaptureWriter(cap, cams)
+    blank = {s: np.zeros((c.height, c.width, 3), np.uint8) for s, c in cams.items()}
+    w.write_frame(0, blank, {s: np.zeros((c.height, c.width), np.uint16) for s, c in cams.items()})
+    T = dict(zip(cams, poses, strict=True))
+    w.write_ground_truth({"world": "sim", "cameras": {s: {"T_world_cam": T[s].tolist()}
+                                                      for s in cams}})  # fmt: skip
+    rig = {"world": world, "cameras": {s: {**c.to_json(), "T_world_cam": T[s].tolist()}
+                                       for s, c in cams.items() if s != drop}}  # fmt: skip
+    path = tmp / "rig.json"
+    path.write_text(json.dumps(rig))
+    return cap, path
+
+
+def test_rendered_perception_sees_the_true_cloud_and_follows_its_motion(tmp_path: Path) -> None:
+    cap, rig = _rig(tmp_path)
+    cfg = SimDriverConfig(BOX, 2, "rendered", rig, cap)
+    with SimDriver(cfg) as d, SimDriver(SimDriverConfig(BOX, 2)) as truth:
+        first = d.observe().object_points
+        true0 = truth.observe().object_points
+        assert first.shape == (512, 3)
+        assert _on_surface(first, true0) < 0.003
+        c = M.push_candidates(true0, d.pose, d.tool_points_at, M.MPCConfig(contacts=1,
+                              directions=1), 8, np.random.default_rng(0))  # fmt: skip
+        for drv in (d, truth):
+            drv.execute(transit_path(drv, drv.pose, c.start[0], float(true0[:, 2].max()) + 0.06))
+            drv.execute(Trajectory(c.poses[0]))
+        seen, true1 = d.observe().object_points, truth.observe().object_points
+    moved = true1.mean(0) - true0.mean(0)
+    assert np.linalg.norm(moved) > 0.01
+    # Tracking is frame to frame; here it jumps the whole push at once.
+    np.testing.assert_allclose(seen.mean(0) - first.mean(0), moved, atol=0.004)
+    assert _on_surface(seen, true1) < 0.003
+
+
+def _on_surface(seen: np.ndarray, true: np.ndarray) -> float:
+    """Mean distance from each seen point to the nearest true surface point (one way: the
+    cameras never see the face the object rests on)."""
+    from scipy.spatial import cKDTree
+
+    return float(cKDTree(true).query(seen)[0].mean())
+
+
+def test_a_rig_file_of_another_capture_or_world_is_refused(tmp_path: Path) -> None:
+    cap, rig = _rig(tmp_path, drop="cam3")
+    with pytest.raises(MoreError, match="another capture"):
+        SimDriver(SimDriverConfig(BOX, 0, "rendered", rig, cap))
+    cap, rig = _rig(tmp_path / "b", world="board")
+    with pytest.raises(MoreError, match="world is 'board'"):
+        SimDriver(SimDriverConfig(BOX, 0, "rendered", rig, cap))
