@@ -2,19 +2,22 @@
 
     python -m more.tools.demo --out runs/demo
 
-It runs, in order (each step prints progress; a rerun resumes or skips what is done):
+It runs every stage in order (each prints progress; a rerun resumes or skips what is done):
 
-0. ``more sim render-rig`` a 4-camera ChArUco capture (848x480, 12 board poses) into
-   OUT/rig_capture, ``more calib rig`` it into OUT/rig.json (+ OUT/rig_report/) and
+1. ``more sim render-rig`` a 4-camera capture of a ChArUco board held by the simulated
+   Franka arm (848x480, distorted, 12 arm poses) into OUT/rig_capture;
+2. ``more calib rig --world robot`` it into OUT/rig.json (+ OUT/rig_report/), and
    ``more calib check`` it on held-out frames against the rendered ground truth;
-1. ``more sim generate`` a small dataset per regime into OUT/data/<regime>;
-2. ``more data info`` and ``more data check`` on OUT/data;
-3. ``more data show`` one episode per regime as OUT/<regime>.png and .rrd;
-4. ``more train`` the ``tiny`` MoRE model on OUT/data into OUT/model;
+3. ``more sim generate`` a small dataset per regime into OUT/data/<regime>, then
+   ``more data info`` / ``check`` / ``show`` (OUT/<regime>.png and .rrd);
+4. ``more train`` the ``tiny`` MoRE model into OUT/model;
 5. ``more eval`` it beside the ``heuristic`` baseline on the test split (objects unseen
-   in training) into OUT/eval.json, OUT/eval.md and OUT/eval_steps.png.
+   in training) into OUT/eval.json, OUT/eval.md and OUT/eval_steps.png;
+6. ``more run`` probe-then-MPC push-box trials in sim, perceiving through the rendered
+   rig and the *calibrated* rig file, for MoRE and for the heuristic (OUT/mpc/), and
+   ``more report`` them into OUT/mpc.json, OUT/mpc.md and OUT/push-box_*.png.
 
-Planning (probe-then-MPC) joins the chain when its stage lands.
+It ends by printing where each output is and the headline numbers.
 """
 
 from __future__ import annotations
@@ -32,18 +35,23 @@ DEMO_SEED = 0
 DEMO_WORKERS = 2
 DEMO_TRAIN_STEPS = 150
 DEMO_BATCH = 8
+DEMO_RIG_POSES = 12
+DEMO_MPC_TASK = "push-box"
+DEMO_MPC_TRIALS = 2
+DEMO_MPC = ["--probes", "1", "--max-steps", "4"]
 
 
 def run(out: Path) -> int:
     t0 = time.perf_counter()
     steps: list[tuple[str, list[str]]] = []
     cap = out / "rig_capture"
-    render = ["sim", "render-rig", "--scene", "board", "--cameras", "4", "--poses", "12"]
-    render += ["--resolution", "848x480", "--out", str(cap), "--seed", str(DEMO_SEED)]
-    steps.append(("render a 4-camera board rig", render))
-    rig = ["calib", "rig", str(cap), "--board", str(cap / "board.yaml")]
+    render = ["sim", "render-rig", "--scene", "board-on-robot", "--cameras", "4"]
+    render += ["--poses", str(DEMO_RIG_POSES), "--resolution", "848x480", "--out", str(cap)]
+    render += ["--seed", str(DEMO_SEED)]
+    steps.append(("render a 4-camera rig watching a board on the robot's flange", render))
+    rig = ["calib", "rig", str(cap), "--board", str(cap / "board.yaml"), "--world", "robot"]
     rig += ["--out", str(out / "rig.json")]
-    steps.append(("calibrate the rig (joint bundle adjustment)", rig))
+    steps.append(("calibrate the rig in the robot's frame (joint bundle adjustment)", rig))
     check = ["calib", "check", str(cap), "--rig", str(out / "rig.json")]
     steps.append(("check it on held-out views and against ground truth", check))
     for regime, n in DEMO_DATASETS:
@@ -96,14 +104,59 @@ def run(out: Path) -> int:
     evaluate = ["eval", "--ckpt", str(model), "heuristic", "--data", str(out / "data")]
     evaluate += ["--split", "test", "--json", str(out / "eval.json")]
     steps.append(("evaluate MoRE beside the heuristic on unseen objects", evaluate))
+    mpc = out / "mpc"
+    for title, method in (
+        ("MoRE", ["--ckpt", str(model)]),
+        ("the heuristic", ["--baseline", "heuristic", "--ckpt", str(model)]),
+    ):
+        run = ["run", "--driver", "sim", "--task", DEMO_MPC_TASK, *method, "--out", str(mpc)]
+        run += ["--trials", str(DEMO_MPC_TRIALS), "--perception", "rendered"]
+        run += ["--rig", str(out / "rig.json"), "--rig-capture", str(cap), *DEMO_MPC]
+        steps.append((f"probe-then-MPC {DEMO_MPC_TASK} with {title}, seen through the rig", run))
+    steps.append(("plot and tabulate the MPC trials", ["report", str(mpc), "--out", str(out)]))
     for k, (title, argv) in enumerate(steps, 1):
         print(f"\n[{k}/{len(steps)}] {title}: more {' '.join(argv)}", flush=True)
         rc = more(argv)
         if rc != 0:
             print(f"demo: step {k} failed with exit status {rc}", file=sys.stderr)
             return rc
-    print(f"\ndemo finished in {time.perf_counter() - t0:.0f} s; outputs in {out}/")
+    print(f"\ndemo finished in {time.perf_counter() - t0:.0f} s")
+    print(headline(out))
     return 0
+
+
+def headline(out: Path) -> str:
+    """Where each output is, and the numbers that say how it went."""
+    import json
+
+    rig = json.loads((out / "rig.json").read_text())
+    ev = json.loads((out / "eval.json").read_text())
+    mpc = json.loads((out / "mpc.json").read_text())
+    lines = ["", "outputs:"]
+    for path, what in (
+        ("rig.json, rig_report/", "calibrated rig (robot frame) and its report"),
+        ("data/", "the generated dataset, one folder per regime"),
+        ("<regime>.png, <regime>.rrd", "one episode per regime (plot, rerun recording)"),
+        ("model/", "the tiny MoRE checkpoint, metrics.csv, TensorBoard events"),
+        ("eval.json, eval.md, eval_steps.png", "MoRE against the heuristic, unseen objects"),
+        ("mpc/", "MPC trial logs (.h5, .rrd) per task and method"),
+        ("mpc.json, mpc.md, *_cd_steps.png, *_success.png", "MPC summary and Fig. 4 plots"),
+    ):
+        lines.append(f"  {out}/{path:<48} {what}")
+    res = rig["residuals"]
+    lines += ["", "headline numbers:"]
+    lines.append(
+        f"  rig: reprojection RMS {res['rms_px']:.3f} px over {res['observations']} corners"
+    )
+    for method, per in ev["methods"].items():
+        rmse = ", ".join(f"{r} {v['rmse'] * 1e3:.2f}" for r, v in per.items())
+        lines.append(f"  eval {method:<10} 3-step RMSE (mm): {rmse}")
+    for task, methods in mpc["tasks"].items():
+        for method, r in methods.items():
+            lines.append(f"  mpc {task} {method:<10} success {r['success_rate'] * 100:.0f} %, "
+                         f"final CD mean {r['final_cd_mean'] * 1e3:.1f} mm over {r['trials']} "
+                         "trials")  # fmt: skip
+    return "\n".join(lines)
 
 
 def main() -> int:

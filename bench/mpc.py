@@ -1,0 +1,80 @@
+"""MPC replan latency on this machine, and batched against sequential candidate rollout.
+
+    python bench/mpc.py                  # tiny and small, 2 threads
+    python bench/mpc.py --sizes tiny --threads 1
+
+One replan is what the executor does before each executed push: 48 push
+candidates (16 contacts x 3 directions) on a push-box observation, each rolled out
+over the push's 10 waypoints (480 next-cloud predictions), the Chamfer cost of
+every step, and the choice. "batched" rolls all candidates out together (chunks
+of 64); "sequential" rolls them out one candidate at a time, as a planner without
+batching would. Weights are freshly initialised: speed does not depend on them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from more.model.config import model_config
+from more.model.world_model import build_model, count_parameters
+from more.plan import mpc as M
+from more.sim.driver import SimDriver, SimDriverConfig
+from more.sim.tasks import get_task
+
+H = 8
+
+
+def _time(fn: object, repeats: int) -> float:
+    """Median seconds of ``fn()`` over ``repeats`` calls, after one warm-up."""
+    assert callable(fn)
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", nargs="+", default=["tiny", "small"])
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+
+    with SimDriver(SimDriverConfig(get_task("push-box"), 0)) as d:
+        obs = d.observe()
+        cfg = M.MPCConfig()
+        rng = np.random.default_rng(0)
+        cands = M.push_candidates(obs.object_points, obs.tool_pose, d.tool_points_at, cfg, H, rng)
+    goal = obs.object_points + np.array([0.03, 0.0, 0.0], np.float32)
+    hist = np.repeat(obs.object_points[None], H, axis=0)
+    b, steps = cands.poses.shape[:2]
+    print(f"{b} candidates x {steps} steps = {b * steps} predictions per replan; "
+          f"{args.threads} thread(s)\n")  # fmt: skip
+    print("| size | params | replan, batched (s) | replan, sequential (s) | batched / sequential |")
+    print("|---|---|---|---|---|")
+    for size in args.sizes:
+        torch.manual_seed(0)
+        model = build_model(model_config(size, "more"))
+        pred = M.ModelPredictor(model, H, chunk=cfg.chunk)
+        pred.route = 0
+
+        def replan(sequential: bool, pred: M.ModelPredictor = pred) -> None:
+            preds = pred.predict(hist, cands, sequential=sequential)
+            M.choose(M.cost(preds, goal, cands, cfg))
+
+        fast = _time(lambda: replan(False), args.repeats)
+        slow = _time(lambda: replan(True), max(1, args.repeats - 1))
+        print(f"| {size} | {count_parameters(model) / 1e6:.2f} M | {fast:.2f} | {slow:.2f} | "
+              f"{fast / slow:.2f} |")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
