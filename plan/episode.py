@@ -43,7 +43,9 @@ class EpisodeConfig:
     probes: int = 2
     """Random pokes (or grasped moves) before planning."""
     probe_m: float = 0.015
-    """How far a probe poke drives past contact (a grasped probe moves up to this far)."""
+    """How far a probe poke drives past contact."""
+    grasp_probe_m: float = 0.03
+    """How far a grasped probe moves along each axis at most (upwards only)."""
     max_steps: int = 6
     """Planning steps (replans) at most."""
     threshold: float = 0.01
@@ -253,13 +255,13 @@ class Runner:
         traj = Trajectory(cands.poses[b, : stop + 1], cands.widths[b, : stop + 1])
         self.move(traj, phase, observe_each=True)
 
-    def candidates(self, mpc: M.MPCConfig) -> M.Candidates:
+    def candidates(self, mpc: M.MPCConfig, upward: bool = False) -> M.Candidates:
         obs = self.hist.latest
         clamp = self.driver.limits.clamp
         if self.driver.prehensile:
             _, tools = self.hist.clouds(self.h)
             return M.move_candidates(obs.tool_pose, obs.width, tools, self.driver.tool_points_at,
-                                     mpc, self.h, self.rng, clamp)  # fmt: skip
+                                     mpc, self.h, self.rng, clamp, upward=upward)  # fmt: skip
         return M.push_candidates(obs.object_points, obs.tool_pose, self.driver.tool_points_at,
                                  mpc, self.h, self.rng, clamp)  # fmt: skip
 
@@ -289,11 +291,14 @@ class Runner:
 
 
 def random_action(runner: Runner, distance: float, phase: str) -> None:
-    """One random poke (push past contact by ``distance``) or grasped move."""
+    """One random poke (push past contact by ``distance``) or grasped move.
+
+    A grasped probe moves up, never down: it lifts the object off the table the way a
+    grasp-and-manipulate motion starts, and does not press it into the table."""
     mpc = runner.cfg.mpc
     if runner.driver.prehensile:
         cube = dataclass_replace(mpc, cube_m=2.0 * distance)
-        cands = runner.candidates(cube)
+        cands = runner.candidates(cube, upward=phase == "probe")
     else:
         cands = runner.candidates(dataclass_replace(mpc, push_m=distance))
     b = int(runner.rng.integers(len(cands.start)))
@@ -326,9 +331,15 @@ def run_episode(
         log.meta["cd_start"] = chamfer_np(runner.hist.latest.object_points, goal, "l2")
         if driver.prehensile:
             runner.grasp()
+        reads = []
         for _ in range(cfg.probes):
-            random_action(runner, cfg.probe_m, "probe")
-        probs = runner.gate(predictor)
+            random_action(runner, cfg.grasp_probe_m if driver.prehensile else cfg.probe_m, "probe")
+            reads.append(runner.gate(predictor))
+        if not reads:
+            reads.append(runner.gate(predictor))
+        # The gate's reading of each probe's response, averaged: one probe that looks
+        # unlike anything in training does not decide alone.
+        probs = None if reads[0] is None else np.mean(np.stack(reads), axis=0)
         log.meta["gate_probe"] = None if probs is None else probs.tolist()
         route = None if probs is None else int(np.argmax(probs))
         log.meta["route"] = route
