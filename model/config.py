@@ -73,6 +73,10 @@ class ModelConfig:
     """Give the gate per-step motion and rigid-fit residuals of the history (see
     ``experts.motion_statistics``). On in every named size; False is the layout of runs
     made before the option existed."""
+    grasp_follows_tool: bool = False
+    """The deform_p expert predicts displacements on top of the tool's translation this
+    step (a grasped object is carried by the gripper) rather than from rest. On in every
+    named size; False is the layout of runs made before the option existed."""
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -114,9 +118,10 @@ class ModelConfig:
 
 
 SIZES: dict[str, dict[str, Any]] = {
-    "tiny": {"gate_motion_stats": True},
+    "tiny": {"gate_motion_stats": True, "grasp_follows_tool": True},
     "small": {
         "gate_motion_stats": True,
+        "grasp_follows_tool": True,
         "width": 128,
         "static_blocks": 2,
         "motion_blocks": 2,
@@ -125,6 +130,7 @@ SIZES: dict[str, dict[str, Any]] = {
     },
     "base": {
         "gate_motion_stats": True,
+        "grasp_follows_tool": True,
         "width": 256,
         "heads": 8,
         "static_blocks": 4,
@@ -136,6 +142,7 @@ SIZES: dict[str, dict[str, Any]] = {
     },
     "paper-1b": {
         "gate_motion_stats": True,
+        "grasp_follows_tool": True,
         "width": 2048,
         "heads": 16,
         "static_blocks": 8,

@@ -3,7 +3,9 @@
 - :class:`RigidExpert` predicts one 6D rotation and a translation about the
   current centroid and warps the current cloud: its output is a rigid motion of
   the input by construction (up to float rounding).
-- :class:`DisplacementExpert` predicts one displacement per point.
+- :class:`DisplacementExpert` predicts one displacement per point; with
+  ``follows_tool`` the displacement is a residual on the tool's translation this step
+  (the prehensile expert: a grasped object is carried by the gripper).
 
 Both start at "nothing moves" (zero displacement, identity rotation), which is
 also what most frames of an episode show before the tool touches the object.
@@ -67,7 +69,7 @@ class RigidExpert(nn.Module):
         with torch.no_grad():
             last.bias.copy_(torch.tensor([1.0, 0, 0, 0, 1.0, 0, 0, 0, 0]))
 
-    def forward(self, fused: Tensor, current: Tensor) -> Tensor:
+    def forward(self, fused: Tensor, current: Tensor, tool_step: Tensor) -> Tensor:
         out = self.net(pool(fused))
         rot = rotation_6d_to_matrix(out[:, :6])  # (B, 3, 3)
         centre = current.mean(dim=1, keepdim=True)
@@ -77,13 +79,16 @@ class RigidExpert(nn.Module):
 class DisplacementExpert(nn.Module):
     """Per-point head: one displacement per point, added to the current cloud."""
 
-    def __init__(self, width: int) -> None:
+    def __init__(self, width: int, follows_tool: bool = False) -> None:
         super().__init__()
+        self.follows_tool = follows_tool
         self.net = mlp(width, width, 3)
         last = self.net[-1]
         assert isinstance(last, nn.Linear)
         nn.init.zeros_(last.weight)
         nn.init.zeros_(last.bias)
 
-    def forward(self, fused: Tensor, current: Tensor) -> Tensor:
-        return current + self.net(fused)
+    def forward(self, fused: Tensor, current: Tensor, tool_step: Tensor) -> Tensor:
+        """``tool_step (B, 3)``: the tool's mean translation from now to the next frame."""
+        base = current + tool_step[:, None] if self.follows_tool else current
+        return base + self.net(fused)

@@ -63,7 +63,9 @@ class WorldModel(nn.Module):
             self.gate: Gate | None = None
         else:
             heads = [
-                RigidExpert(cfg.width) if kind == "rigid_np" else DisplacementExpert(cfg.width)
+                RigidExpert(cfg.width)
+                if kind == "rigid_np"
+                else DisplacementExpert(cfg.width, cfg.grasp_follows_tool and kind == "deform_p")
                 for kind in cfg.experts
             ]
             stats = 2 * (cfg.history - 1) if cfg.gate_motion_stats else 0
@@ -91,7 +93,8 @@ class WorldModel(nn.Module):
         for blk in self.fusion:
             fused = blk(fused, tokens)
         fused = self.fusion_norm(fused)
-        outs = torch.stack([e(fused, cur) for e in self.experts], dim=1)  # (B, K, N, 3)
+        tool_step = th[:, -1].mean(dim=1) - th[:, -2].mean(dim=1)  # (B, 3), scaled units
+        outs = torch.stack([e(fused, cur, tool_step) for e in self.experts], dim=1)  # (B,K,N,3)
         logits = None
         if self.gate is not None:
             stats = motion_statistics(oh) if cfg.gate_motion_stats else None

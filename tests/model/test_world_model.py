@@ -58,12 +58,15 @@ def test_rigid_expert_is_exactly_rigid() -> None:
     assert float(rigidity_error(cur.double(), pred.detach().double()).max()) < 1e-6
 
 
-def test_displacement_experts_start_at_rest_and_translation_equivariance() -> None:
+def test_displacement_experts_start_at_rest_or_carried_and_translation_equivariance() -> None:
     model = build_model(small_config()).eval()
     obj_hist, tool_hist = _inputs()
-    for label in (1, 2):
-        pred = model(obj_hist, tool_hist, "label", torch.full((3,), label)).next
-        assert torch.allclose(pred, obj_hist[:, -1], atol=1e-6)
+    pred = model(obj_hist, tool_hist, "label", torch.full((3,), 1)).next
+    assert torch.allclose(pred, obj_hist[:, -1], atol=1e-6)  # deform_np: at rest
+    # deform_p (grasp_follows_tool): carried along with the tool's mean translation.
+    step = tool_hist[:, -1].mean(dim=1) - tool_hist[:, -2].mean(dim=1)
+    pred = model(obj_hist, tool_hist, "label", torch.full((3,), 2)).next
+    assert torch.allclose(pred, obj_hist[:, -1] + step[:, None], atol=1e-6)
     model = _perturbed(model, scale=0.05)  # displacements of a few cm, as in the data
     shift = torch.tensor([0.2, -0.1, 0.05])
     a = model(obj_hist, tool_hist).next
