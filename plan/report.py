@@ -98,6 +98,7 @@ def _plots(
     task: str, methods: dict[str, list[dict[str, Any]]], threshold: float, out: Path
 ) -> None:
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -106,6 +107,7 @@ def _plots(
     for m, ts in sorted(methods.items()):
         c = curve(ts) * 1e3
         ax.plot(np.arange(len(c)), c, marker="o", label=f"{m} ({len(ts)})")
+    ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
     ax.set_xlabel("planning step (0: after probing)")
     ax.set_ylabel("Chamfer distance to goal (mm)")
     ax.set_title(task)

@@ -43,7 +43,7 @@ from more.plan.mpc import Candidates
 from more.sim import assets as A
 from more.sim import generate as G
 from more.sim import interactions as I
-from more.sim.scene import PybulletScene, pose_to_pos_quat
+from more.sim.scene import PybulletScene, _quiet_stdout, pose_to_pos_quat
 from more.sim.tasks import Task
 
 PERCEPTION = ("ground-truth", "rendered")
@@ -300,7 +300,8 @@ class RigPerception:
         self.cams, self.poses = rig_cameras(rig, str(cfg.rig))
         self.points = cfg.object_points
         self.seed = cfg.seed
-        self.client: Any = bc.BulletClient(connection_mode=p.DIRECT)
+        with _quiet_stdout():  # pybullet prints its argv on connecting
+            self.client: Any = bc.BulletClient(connection_mode=p.DIRECT)
         self.tracked: np.ndarray | None = None
 
     def observe(
