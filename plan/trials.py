@@ -47,6 +47,7 @@ class RunConfig:
     task: str
     """push-box | push-toy | manipulate-toy"""
     out: Path
+    """Run folder: DIR/<task>/<method>/trial_<seed>.{json,h5,rrd}; a rerun resumes."""
     ckpt: Path | None = None
     """A training run folder (its newest checkpoint). Needed unless --baseline is
     heuristic or oracle."""
@@ -54,13 +55,16 @@ class RunConfig:
     """heuristic | single-expert (then --ckpt is a single-expert run) | oracle (the
     simulator itself as the model)."""
     driver: str = "sim"
+    """sim (the simulated robot) | real (not built yet)"""
     trials: int = 10
     seed: int = 0
     """Trial k runs scene seed ``seed + k``."""
     perception: str = "ground-truth"
     """ground-truth | rendered (render the rig, fuse through the calibrated --rig)"""
     rig: Path | None = None
+    """The calibrated rig file (more calib rig --world robot), for rendered perception."""
     rig_capture: Path | None = None
+    """The rendered capture that rig was calibrated from (its true camera poses render)."""
     goal: Path | None = None
     """A goal cloud (.npy, (N, 3), world frame) for every trial, instead of the hidden
     random actions."""
@@ -69,7 +73,9 @@ class RunConfig:
     object_points: int = 512
     tool_points: int = 100
     probes: int = 2
+    """Random pokes (or grasped lifts) before planning."""
     max_steps: int = 6
+    """Replans at most."""
     threshold: float = 0.01
     """Success when the bidirectional L2 Chamfer distance to the goal is below this (m)."""
     refine: str = "none"
