@@ -20,6 +20,7 @@ is re-raised after the log is on disk, so the command exits non-zero.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections import deque
@@ -297,18 +298,12 @@ def random_action(runner: Runner, distance: float, phase: str) -> None:
     grasp-and-manipulate motion starts, and does not press it into the table."""
     mpc = runner.cfg.mpc
     if runner.driver.prehensile:
-        cube = dataclass_replace(mpc, cube_m=2.0 * distance)
+        cube = dataclasses.replace(mpc, cube_m=2.0 * distance)
         cands = runner.candidates(cube, upward=phase == "probe")
     else:
-        cands = runner.candidates(dataclass_replace(mpc, push_m=distance))
+        cands = runner.candidates(dataclasses.replace(mpc, push_m=distance))
     b = int(runner.rng.integers(len(cands.start)))
     runner.run_candidate(cands, b, cands.poses.shape[1] - 1, phase)
-
-
-def dataclass_replace(cfg: M.MPCConfig, **changes: Any) -> M.MPCConfig:
-    import dataclasses
-
-    return dataclasses.replace(cfg, **changes)
 
 
 def run_episode(
