@@ -334,7 +334,8 @@ def run_episode(
             reads.append(runner.gate(predictor))
         # The gate's reading of each probe's response, averaged: one probe that looks
         # unlike anything in training does not decide alone.
-        probs = None if reads[0] is None else np.mean(np.stack(reads), axis=0)
+        got = [r for r in reads if r is not None]
+        probs = np.mean(np.stack(got), axis=0) if got else None
         log.meta["gate_probe"] = None if probs is None else probs.tolist()
         route = None if probs is None else int(np.argmax(probs))
         log.meta["route"] = route
