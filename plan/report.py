@@ -4,7 +4,8 @@ It reads every ``<task>/<method>/trial_*.json`` under the given folders and writ
 into ``--out``:
 
 - ``mpc.json``: ``{"tasks": {TASK: {METHOD: {"success_rate", "final_cd_mean",
-  "final_cd_median", "trials"}}}, "threshold": f}`` (distances in metres);
+  "final_cd_median", "trials", "faults"}}}, "threshold": f}`` (distances in metres;
+  ``faults``: trials stopped by a driver fault, counted as failures);
 - ``mpc.md``: the same as a table (distances in mm);
 - ``<task>_cd_steps.png``: mean Chamfer distance to the goal against planning step,
   one line per method (a trial that stopped early keeps its last value);
@@ -83,13 +84,14 @@ def report(cfg: ReportConfig) -> dict[str, Any]:
 def markdown(res: dict[str, Any]) -> str:
     lines = [f"Success: final Chamfer distance (L2, bidirectional) under "
              f"{res['threshold'] * 1e3:g} mm.", "",
-             "| task | method | trials | success | final CD mean (mm) | final CD median (mm) |",
-             "|---|---|---|---|---|---|"]  # fmt: skip
+             "| task | method | trials | faults | success | final CD mean (mm) | median (mm) |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
     for task, methods in res["tasks"].items():
         for m, r in methods.items():
             lines.append(
-                f"| {task} | {m} | {r['trials']} | {r['success_rate'] * 100:.0f} % | "
-                f"{r['final_cd_mean'] * 1e3:.1f} | {r['final_cd_median'] * 1e3:.1f} |"
+                f"| {task} | {m} | {r['trials']} | {r['faults']} | "
+                f"{r['success_rate'] * 100:.0f} % | {r['final_cd_mean'] * 1e3:.1f} | "
+                f"{r['final_cd_median'] * 1e3:.1f} |"
             )
     return "\n".join(lines) + "\n"
 

@@ -260,13 +260,20 @@ def run_trials(cfg: RunConfig, fac: Factories) -> dict[str, Any]:
 
 
 def summarise(trials: list[dict[str, Any]], threshold: float) -> dict[str, Any]:
-    """Success rate and final-distance statistics; trials without a goal are left out,
-    and a faulted trial counts with the distance it had reached."""
+    """Success rate and final-distance statistics over the trials that reached an end.
+
+    Trials without a goal are left out. A trial that faulted after observing counts
+    with the distance it had reached; one that faulted before any distance (during
+    the approach or grasp) has no final distance: it is counted under ``faults`` and
+    as a failure, not in the distances.
+    """
     trials = [t for t in trials if t.get("status") != NO_GOAL]
     final = np.array([t["final_cd"] for t in trials if t.get("final_cd") is not None])
+    wins = int((final < threshold).sum())
     return {
-        "success_rate": float(np.mean(final < threshold)) if len(final) else 0.0,
+        "success_rate": wins / len(trials) if trials else 0.0,
         "final_cd_mean": float(final.mean()) if len(final) else float("nan"),
         "final_cd_median": float(np.median(final)) if len(final) else float("nan"),
         "trials": len(trials),
+        "faults": sum(t.get("status") == "fault" for t in trials),
     }

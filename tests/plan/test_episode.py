@@ -78,7 +78,7 @@ def test_report_writes_the_summary_and_the_plots(tmp_path: Path) -> None:
     got = json.loads((tmp_path / "mpc.json").read_text())
     assert got == json.loads(json.dumps(res))
     r = got["tasks"]["push-fake"]["heuristic"]
-    assert set(r) == {"success_rate", "final_cd_mean", "final_cd_median", "trials"}
+    assert set(r) == {"success_rate", "final_cd_mean", "final_cd_median", "trials", "faults"}
     assert r["trials"] == 2 and got["threshold"] == 0.01
     for name in ("push-fake_cd_steps.png", "push-fake_success.png", "mpc.md"):
         assert (tmp_path / name).stat().st_size > 0
