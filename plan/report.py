@@ -107,8 +107,11 @@ def _plots(
 
     fig, ax = plt.subplots(figsize=(5, 3.5))
     for m, ts in sorted(methods.items()):
-        c = curve(ts) * 1e3
-        ax.plot(np.arange(len(c)), c, marker="o", label=f"{m} ({len(ts)})")
+        done = [t for t in ts if t.get("cd_per_step")]
+        if not done:
+            continue
+        c = curve(done) * 1e3
+        ax.plot(np.arange(len(c)), c, marker="o", label=f"{m} ({len(done)} trials)")
     ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
     ax.set_xlabel("planning step (0: after probing)")
     ax.set_ylabel("Chamfer distance to goal (mm)")
