@@ -113,7 +113,7 @@ class SimDriver:
         self._anchors: list[int] = []
         try:
             self.scene.add_table(self.params["table_friction"])
-            self.body = G._add_object(
+            self.body = G.add_object(
                 self.scene, task.object_id, self.params, x, y, yaw,
                 np.arange(cfg.object_points), cfg.object_points,
             )  # fmt: skip
@@ -148,13 +148,13 @@ class SimDriver:
 
     def seen_by(self, perception: RigPerception) -> np.ndarray:
         """The object cloud a rendered rig sees in this state."""
-        verts, faces = G._surface(self.scene, self.body)
+        verts, faces = G.surface_mesh(self.scene, self.body)
         part_T = self.tool.part_poses(self.pose, self.width)
         return perception.observe(verts, faces, self.tool, part_T, self.steps)
 
     def tool_points_at(self, pose: np.ndarray, width: float | None = None) -> np.ndarray:
         w = self.width if width is None else width
-        return G._tool_points(self.tool.part_poses(pose, w), self._local, self._owner)
+        return G.tool_points_world(self.tool.part_poses(pose, w), self._local, self._owner)
 
     def execute(self, trajectory: Trajectory) -> Executed:
         ex = clip_waypoints(self.pose, trajectory, self.limits, self.control_dt, self.width)
@@ -172,9 +172,7 @@ class SimDriver:
         for w in np.linspace(self.width, closed, GRASP_FRAMES + 1)[1:]:
             self._drive_to(self.pose, float(w))
         part_T = self.tool.part_poses(self.pose, self.width)
-        self._anchors = G._anchor_pinched_nodes(
-            self.scene, self.body, self.tool, self.parts, part_T
-        )
+        self._anchors = G.anchor_pinched_nodes(self.scene, self.body, self.tool, self.parts, part_T)
 
     def release(self) -> None:
         self.scene.remove_anchors(self._anchors)
@@ -200,7 +198,7 @@ class SimDriver:
         self.steps += 1
 
     def _points(self) -> np.ndarray:
-        return G._points(self.scene, self.body)
+        return G.material_points(self.scene, self.body)
 
     def _drive_to(self, T: np.ndarray, width: float) -> None:
         """One control period: interpolate position and opening over the substeps."""
@@ -218,7 +216,7 @@ class SimDriver:
         self.pose = T.copy()
         self.width = width
         now = self._points()
-        reason = G._instability(now, before, self._first, self._extent0, self.control_dt)
+        reason = G.instability(now, before, self._first, self._extent0, self.control_dt)
         if reason:
             raise DriverFault(f"simulation unstable ({reason}) at step {self.steps}")
 

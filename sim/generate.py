@@ -225,7 +225,7 @@ class EpisodeSpec:
 
 
 @dataclass
-class _Body:
+class Body:
     """The object in the scene and how to read its material points."""
 
     handle: int
@@ -273,7 +273,7 @@ def simulate_episode(
     scene = make_scene(spec.backend, dt_phys)
     try:
         scene.add_table(params["table_friction"])
-        body = _add_object(scene, object_id, params, x, y, yaw, perm, spec.object_points)
+        body = add_object(scene, object_id, params, x, y, yaw, perm, spec.object_points)
         parked = np.eye(4)
         parked[:3, 3] = [x, y, PARK_HEIGHT_M]
         parts = [
@@ -286,7 +286,7 @@ def simulate_episode(
             for _ in range(round(SETTLE_S / dt_phys)):
                 step(scene)
             settle_steps += round(SETTLE_S / dt_phys)
-            points0 = _points(scene, body)
+            points0 = material_points(scene, body)
             if not np.isfinite(points0).all():
                 return Discard(index, attempt, "non_finite", object_id)
             moving = (
@@ -299,7 +299,12 @@ def simulate_episode(
             plan = I.plan_grasp(tool, points0, spec.frames, rng)
         else:
             plan = I.plan_push(
-                tool, points0, _surface(scene, body), spec.frames, rng, reach=(action == "reach")
+                tool,
+                points0,
+                surface_mesh(scene, body),
+                spec.frames,
+                rng,
+                reach=(action == "reach"),
             )
 
         tool_local, owner = A.tool_samples(tool.id, spec.tool_points)
@@ -313,7 +318,7 @@ def simulate_episode(
         sub_pos = _substep_positions(tool, plan, substeps)  # (frames-1, substeps, parts, 3)
         for h, T, q in zip(parts, part_T0, quats, strict=True):
             scene.drive_kinematic(h, T[:3, 3].tolist(), q, teleport=True)
-        obj[0], tl[0] = points0, _tool_points(part_T0, tool_local, owner)
+        obj[0], tl[0] = points0, tool_points_world(part_T0, tool_local, owner)
         extent0 = float(np.ptp(points0, axis=0).max())
         pos_list = sub_pos.tolist()
         for k in range(1, spec.frames):
@@ -321,12 +326,12 @@ def simulate_episode(
                 for i, h in enumerate(parts):
                     scene.drive_kinematic(h, pos_list[k - 1][s][i], quats[i])
                 step(scene)
-            obj[k] = _points(scene, body)
+            obj[k] = material_points(scene, body)
             part_T = tool.part_poses(plan.tool_poses[k], float(plan.widths[k]))
-            tl[k] = _tool_points(part_T, tool_local, owner)
+            tl[k] = tool_points_world(part_T, tool_local, owner)
             if action == "grasp" and k == plan.info["close_frames"]:
-                _anchor_pinched_nodes(scene, body, tool, parts, part_T)
-            reason = _instability(obj[k], obj[k - 1], points0, extent0, dt_ctrl)
+                anchor_pinched_nodes(scene, body, tool, parts, part_T)
+            reason = instability(obj[k], obj[k - 1], points0, extent0, dt_ctrl)
             if reason:
                 return Discard(index, attempt, reason, object_id)
         if action == "grasp":
@@ -369,7 +374,7 @@ def simulate_episode(
     )
 
 
-def _add_object(
+def add_object(
     scene: Scene,
     object_id: str,
     params: dict[str, float],
@@ -378,7 +383,7 @@ def _add_object(
     yaw: float,
     perm: np.ndarray,
     n: int,
-) -> _Body:
+) -> Body:
     samples = A.canonical_samples(object_id, n)
     T = np.eye(4)
     T[:3, :3] = Rotation.from_euler("z", yaw).as_matrix()
@@ -386,7 +391,7 @@ def _add_object(
         asset = A.load_rigid(object_id)
         T[:3, 3] = [x, y, asset.half_height + 0.002]
         handle = scene.add_rigid(asset, T, params["mass"], params["friction"])
-        return _Body(
+        return Body(
             handle,
             True,
             samples.points[perm],
@@ -407,7 +412,7 @@ def _add_object(
     )
     handle = scene.add_soft(deform, T, soft)
     faces = deform.surface_faces[samples.face_index[perm]]
-    return _Body(
+    return Body(
         handle,
         False,
         np.empty((0, 3)),
@@ -419,7 +424,7 @@ def _add_object(
     )
 
 
-def _points(scene: Scene, body: _Body) -> np.ndarray:
+def material_points(scene: Scene, body: Body) -> np.ndarray:
     """The object's material points now, world frame, (N, 3) float64."""
     if body.rigid:
         T = scene.rigid_pose(body.handle)
@@ -428,7 +433,7 @@ def _points(scene: Scene, body: _Body) -> np.ndarray:
     return np.einsum("nk,nkd->nd", body.bary, nodes[body.faces])
 
 
-def _surface(scene: Scene, body: _Body) -> tuple[np.ndarray, np.ndarray]:
+def surface_mesh(scene: Scene, body: Body) -> tuple[np.ndarray, np.ndarray]:
     """The object's current surface mesh (vertices, faces) in the world frame."""
     if body.rigid:
         T = scene.rigid_pose(body.handle)
@@ -436,8 +441,8 @@ def _surface(scene: Scene, body: _Body) -> tuple[np.ndarray, np.ndarray]:
     return scene.soft_nodes(body.handle), body.surface_faces
 
 
-def _anchor_pinched_nodes(
-    scene: Scene, body: _Body, tool: A.ToolAsset, parts: list[int], part_T: list[np.ndarray]
+def anchor_pinched_nodes(
+    scene: Scene, body: Body, tool: A.ToolAsset, parts: list[int], part_T: list[np.ndarray]
 ) -> list[int]:
     """Once the fingers have closed, attach the nodes they pinch to them.
 
@@ -456,7 +461,7 @@ def _anchor_pinched_nodes(
     return anchors
 
 
-def _tool_points(part_T: list[np.ndarray], local: np.ndarray, owner: np.ndarray) -> np.ndarray:
+def tool_points_world(part_T: list[np.ndarray], local: np.ndarray, owner: np.ndarray) -> np.ndarray:
     R = np.stack([T[:3, :3] for T in part_T])[owner]
     t = np.stack([T[:3, 3] for T in part_T])[owner]
     return np.einsum("nij,nj->ni", R, local) + t
@@ -481,7 +486,7 @@ def _substep_positions(tool: A.ToolAsset, plan: I.Plan, substeps: int) -> np.nda
     return np.stack(out, axis=2)
 
 
-def _instability(
+def instability(
     now: np.ndarray, before: np.ndarray, first: np.ndarray, extent0: float, dt: float
 ) -> str:
     if not np.isfinite(now).all():
