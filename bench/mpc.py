@@ -63,7 +63,7 @@ def main() -> None:
     for size in args.sizes:
         torch.manual_seed(0)
         model = build_model(model_config(size, "more"))
-        pred = M.ModelPredictor(model, H, chunk=cfg.chunk)
+        pred = M.ModelPredictor(model, H)
         pred.route = 0
 
         def replan(sequential: bool, pred: M.ModelPredictor = pred) -> None:

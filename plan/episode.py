@@ -61,14 +61,14 @@ class EpisodeConfig:
             raise MoreError("episode: threshold > 0, max_steps >= 1 and probes >= 0 are required")
 
 
-def check_goal(goal: np.ndarray, points: int, where: str) -> np.ndarray:
+def check_goal(goal: np.ndarray, where: str) -> np.ndarray:
+    """A finite ``(N, 3)`` goal cloud as float32 (any N: Chamfer needs no correspondence)."""
     goal = np.asarray(goal)
     if goal.ndim != 2 or goal.shape[1] != 3 or len(goal) < 1:
         raise MoreError(f"{where}: a goal cloud is (N, 3), got {goal.shape}")
     if not np.isfinite(goal).all():
         bad = int((~np.isfinite(goal)).any(axis=1).sum())
         raise MoreError(f"{where}: the goal cloud has {bad} non-finite point(s)")
-    del points  # any count works for Chamfer; the argument documents the driver's N
     return goal.astype(np.float32)
 
 
@@ -341,10 +341,9 @@ def run_episode(
         log.meta["route"] = route
         if hasattr(predictor, "route"):
             predictor.route = route
-        log.meta["cd_probed"] = chamfer_np(runner.hist.latest.object_points, goal, "l2")
+        # The distance to the goal of the latest observation, carried from step to step.
+        cd = log.meta["cd_probed"] = chamfer_np(runner.hist.latest.object_points, goal, "l2")
         for _ in range(cfg.max_steps):
-            obs = runner.hist.latest
-            cd = chamfer_np(obs.object_points, goal, "l2")
             if cd < cfg.threshold:
                 break
             cands = runner.candidates(cfg.mpc)
@@ -366,8 +365,8 @@ def run_episode(
             })  # fmt: skip
             if progress is not None:
                 progress(len(log.steps), after)
-        final = chamfer_np(runner.hist.latest.object_points, goal, "l2")
-        log.status = "success" if final < cfg.threshold else "max_steps"
+            cd = after
+        log.status = "success" if cd < cfg.threshold else "max_steps"
     except DriverFault as exc:
         log.status = "fault"
         log.message = str(exc)

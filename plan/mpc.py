@@ -71,8 +71,6 @@ class MPCConfig:
     waypoints inside any obstacle box (0 disables it)."""
     obstacles: tuple[tuple[float, float, float, float, float, float], ...] = ()
     """Axis-aligned boxes (xmin, xmax, ymin, ymax, zmin, zmax), world frame."""
-    chunk: int = 64
-    """Candidates rolled out per model call (bounds memory)."""
 
     def __post_init__(self) -> None:
         if self.refine not in REFINERS:
@@ -117,6 +115,7 @@ class ModelPredictor:
     """
 
     def __init__(self, model: Model, history: int, chunk: int = 64) -> None:
+        """``chunk``: candidates rolled out per model call (bounds memory)."""
         self.model = model.eval()
         self.history = history
         self.chunk = chunk

@@ -113,7 +113,6 @@ class Factories(NamedTuple):
     goal: Callable[[int], np.ndarray]
     """scene seed -> the goal cloud"""
     oracle: Callable[[Driver], M.Predictor] | None
-    regime: str
 
 
 @dataclass
@@ -179,11 +178,11 @@ def _check_same_settings(folder: Path, resolved: dict[str, Any]) -> None:
 
 def _goal(cfg: RunConfig, fac: Factories, seed: int, folder: Path) -> np.ndarray:
     if cfg.goal is not None:
-        return check_goal(_read_goal(cfg.goal), cfg.object_points, str(cfg.goal))
+        return check_goal(_read_goal(cfg.goal), str(cfg.goal))
     path = folder / f"goal_{seed:04d}.npy"
     if path.is_file():
-        return check_goal(np.load(path), cfg.object_points, str(path))
-    goal = check_goal(fac.goal(seed), cfg.object_points, f"goal of seed {seed}")
+        return check_goal(np.load(path), str(path))
+    goal = check_goal(fac.goal(seed), f"goal of seed {seed}")
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         np.save(fh, goal)
     return goal

@@ -200,6 +200,12 @@ class SimDriver:
     def _points(self) -> np.ndarray:
         return G.material_points(self.scene, self.body)
 
+    def _set_parts(self, pose: np.ndarray, width: float, teleport: bool = False) -> None:
+        """Drive (or, with ``teleport``, place) every tool part at the tool ``pose``."""
+        for h, PT in zip(self.parts, self.tool.part_poses(pose, width), strict=True):
+            pos, quat = pose_to_pos_quat(PT)
+            self.scene.drive_kinematic(h, pos, quat, teleport=teleport)
+
     def _drive_to(self, T: np.ndarray, width: float) -> None:
         """One control period: interpolate position and opening over the substeps."""
         a = np.arange(1, self.substeps + 1) / self.substeps
@@ -208,10 +214,7 @@ class SimDriver:
         for s in a:
             pose = T.copy()
             pose[:3, 3] = p0 + s * (p1 - p0)
-            w = self.width + s * (width - self.width)
-            for h, PT in zip(self.parts, self.tool.part_poses(pose, w), strict=True):
-                pos, quat = pose_to_pos_quat(PT)
-                self.scene.drive_kinematic(h, pos, quat)
+            self._set_parts(pose, self.width + s * (width - self.width))
             self._step()
         self.pose = T.copy()
         self.width = width
@@ -248,9 +251,7 @@ class SimOracle:
             for b in range(len(cands.start)):
                 c.restoreState(stateId=state)
                 d.pose, d.width = cands.start[b].copy(), float(cands.widths[b, 0])
-                for h, PT in zip(d.parts, d.tool.part_poses(d.pose, d.width), strict=True):
-                    pos, quat = pose_to_pos_quat(PT)
-                    d.scene.drive_kinematic(h, pos, quat, teleport=True)
+                d._set_parts(d.pose, d.width, teleport=True)
                 for k in range(cands.poses.shape[1]):
                     try:
                         d._drive_to(cands.poses[b, k], float(cands.widths[b, k]))
@@ -262,9 +263,7 @@ class SimOracle:
             c.restoreState(stateId=state)
             c.removeState(state)
             d.pose, d.width, d.steps = saved_pose, saved_width, saved_steps
-            for h, PT in zip(d.parts, d.tool.part_poses(d.pose, d.width), strict=True):
-                pos, quat = pose_to_pos_quat(PT)
-                d.scene.drive_kinematic(h, pos, quat, teleport=True)
+            d._set_parts(d.pose, d.width, teleport=True)
         return np.nan_to_num(out, nan=1e3)
 
 

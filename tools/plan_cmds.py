@@ -32,13 +32,12 @@ def sim_factories(cfg: RunConfig) -> Factories:
         return SimOracle(d)
 
     # Check the perception inputs (rig against capture) before any trial starts.
-    SimDriverConfig(task, cfg.seed, cfg.perception, cfg.rig, cfg.rig_capture)
+    first = setup(cfg.seed)
     if cfg.perception == "rendered":
         from more.sim.driver import RigPerception
 
-        RigPerception(SimDriverConfig(task, cfg.seed, cfg.perception, cfg.rig,
-                                      cfg.rig_capture)).close()  # fmt: skip
-    return Factories(driver, lambda s: make_goal(setup(s)), oracle, task.regime)
+        RigPerception(first).close()
+    return Factories(driver, lambda s: make_goal(setup(s)), oracle)
 
 
 def run_cmd(argv: list[str]) -> int:

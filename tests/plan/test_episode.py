@@ -27,7 +27,7 @@ def _factories(drivers: list[FakeDriver], lose_after: int | None = None) -> Fact
         drivers.append(FakeDriver(lose_after))
         return drivers[-1]
 
-    return Factories(make, lambda seed: GOAL, None, "rigid_np")
+    return Factories(make, lambda seed: GOAL, None)
 
 
 def test_an_exact_model_reaches_the_goal_and_everything_is_logged(tmp_path: Path) -> None:
