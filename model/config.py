@@ -73,6 +73,10 @@ class ModelConfig:
     """Give the gate per-step motion and rigid-fit residuals of the history (see
     ``experts.motion_statistics``). On in every named size; False is the layout of runs
     made before the option existed."""
+    gate_tool_stats: bool = False
+    """Also give the gate per-step lift and object-to-tool slip of the history (see
+    ``experts.tool_statistics``): what tells a carried object from a pushed one. On in
+    every named size; False is the layout of runs made before the option existed."""
     grasp_follows_tool: bool = False
     """The deform_p expert predicts displacements on top of the tool's translation this
     step (a grasped object is carried by the gripper) rather than from rest. On in every
@@ -118,9 +122,10 @@ class ModelConfig:
 
 
 SIZES: dict[str, dict[str, Any]] = {
-    "tiny": {"gate_motion_stats": True, "grasp_follows_tool": True},
+    "tiny": {"gate_motion_stats": True, "gate_tool_stats": True, "grasp_follows_tool": True},
     "small": {
         "gate_motion_stats": True,
+        "gate_tool_stats": True,
         "grasp_follows_tool": True,
         "width": 128,
         "static_blocks": 2,
@@ -130,6 +135,7 @@ SIZES: dict[str, dict[str, Any]] = {
     },
     "base": {
         "gate_motion_stats": True,
+        "gate_tool_stats": True,
         "grasp_follows_tool": True,
         "width": 256,
         "heads": 8,
@@ -142,6 +148,7 @@ SIZES: dict[str, dict[str, Any]] = {
     },
     "paper-1b": {
         "gate_motion_stats": True,
+        "gate_tool_stats": True,
         "grasp_follows_tool": True,
         "width": 2048,
         "heads": 16,

@@ -57,6 +57,26 @@ def motion_statistics(obj_hist: Tensor) -> Tensor:
     return torch.cat([torch.log(moved + 1e-4), torch.log(nonrigid + 1e-5)], dim=-1)
 
 
+def tool_statistics(obj_hist: Tensor, tool_hist: Tensor, scale: float) -> Tensor:
+    """``(B, H', N, 3)``, ``(B, >=H', M, 3)`` -> ``(B, 2 (H'-1))``: per history step, the
+    object centroid's vertical step (in units of 4 mm, clamped to +-5) and how far the
+    object's centroid step is from the tool's (log-scaled).
+
+    ``motion_statistics`` tells rigid from deformable but not carried from pushed: a
+    pushed object also follows the tool along the push. A carried one follows it in
+    every direction, off the table too, so the lift and the slip separate the two.
+    Inputs are in the model's scaled coordinates (metres times ``scale``).
+    """
+    h = obj_hist.shape[1]
+    with torch.no_grad():
+        obj_c = obj_hist.detach().mean(dim=2)  # (B, H', 3)
+        tool_c = tool_hist[:, :h].detach().mean(dim=2)
+        d_obj, d_tool = obj_c[:, 1:] - obj_c[:, :-1], tool_c[:, 1:] - tool_c[:, :-1]
+        lift = (d_obj[..., 2] / (0.004 * scale)).clamp(-5.0, 5.0)
+        slip = torch.log((d_obj - d_tool).norm(dim=-1) + 1e-4)
+    return torch.cat([lift, slip], dim=-1)
+
+
 class RigidExpert(nn.Module):
     """SE(3) head: 6D rotation + translation, applied about the centroid of the current cloud."""
 

@@ -28,7 +28,13 @@ from torch import Tensor, nn
 from more.core.errors import MoreError
 from more.model.config import ModelConfig
 from more.model.encoders import Block, MotionEncoder, StaticEncoder
-from more.model.experts import DisplacementExpert, Gate, RigidExpert, motion_statistics
+from more.model.experts import (
+    DisplacementExpert,
+    Gate,
+    RigidExpert,
+    motion_statistics,
+    tool_statistics,
+)
 
 Routing = Literal["gate", "label", "soft"]
 
@@ -68,7 +74,7 @@ class WorldModel(nn.Module):
                 else DisplacementExpert(cfg.width, cfg.grasp_follows_tool and kind == "deform_p")
                 for kind in cfg.experts
             ]
-            stats = 2 * (cfg.history - 1) if cfg.gate_motion_stats else 0
+            stats = 2 * (cfg.history - 1) * (int(cfg.gate_motion_stats) + int(cfg.gate_tool_stats))
             self.gate = Gate(cfg.width, len(heads), stats)
         self.experts = nn.ModuleList(heads)
 
@@ -97,7 +103,10 @@ class WorldModel(nn.Module):
         outs = torch.stack([e(fused, cur, tool_step) for e in self.experts], dim=1)  # (B,K,N,3)
         logits = None
         if self.gate is not None:
-            stats = motion_statistics(oh) if cfg.gate_motion_stats else None
+            parts = [motion_statistics(oh)] if cfg.gate_motion_stats else []
+            if cfg.gate_tool_stats:
+                parts.append(tool_statistics(oh, th, scale))
+            stats = torch.cat(parts, dim=-1) if parts else None
             logits = self.gate(fused, tokens, stats)
         route: Tensor | None = None
         if logits is None:

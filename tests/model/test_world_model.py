@@ -12,6 +12,7 @@ from more.core.errors import MoreError
 from more.core.geometry import rigidity_error
 from more.model.config import METHODS, model_config
 from more.model.encoders import MoEFeedForward
+from more.model.experts import tool_statistics
 from more.model.world_model import (
     HeuristicModel,
     WorldModel,
@@ -189,3 +190,23 @@ def test_config_rejects_bad_values() -> None:
         model_config("huge")
     with pytest.raises(MoreError, match="patches"):
         model_config("tiny", object_points=16)
+
+
+def test_tool_statistics_tell_carried_from_pushed() -> None:
+    # Analytic histories, in the model's scaled units: 4 mm steps times the scale.
+    scale = 10.0
+    step = 0.004 * scale
+    frames = torch.arange(8, dtype=torch.float32).view(1, 8, 1, 1)
+    obj = torch.randn(1, 1, N, 3) * 0.3
+    tool = torch.randn(1, 1, M, 3) * 0.05 + torch.tensor([-0.5, 0.0, 0.0])
+    up, along = torch.tensor([0.0, 0.0, step]), torch.tensor([step, 0.0, 0.0])
+    carried = tool_statistics(obj + frames * up, tool + frames * up, scale)
+    pushed = tool_statistics(obj + frames * along, tool + frames * along, scale)
+    approach = tool_statistics(obj + 0 * frames, tool + frames * along, scale)
+    lift, slip = slice(0, 7), slice(7, 14)
+    assert torch.allclose(carried[0, lift], torch.ones(7), atol=1e-4)
+    assert torch.allclose(pushed[0, lift], torch.zeros(7), atol=1e-4)
+    assert float(carried[0, slip].max()) < -8.0 and float(pushed[0, slip].max()) < -8.0
+    # The tool moving past a still object slips by the whole step.
+    expected = torch.log(torch.tensor(step + 1e-4))
+    assert torch.allclose(approach[0, slip], expected.expand(7), atol=1e-4)
