@@ -5,9 +5,11 @@
 
 Prints, for the same capture and the same detections:
 
-- single-snapshot PnP per camera (each camera's pose from the one frame that all
-  cameras see best, world = that board), with the factory distortion and with
-  the distortion zeroed (today's common practice);
+- single-snapshot PnP per camera (each camera's pose from one frame that all
+  cameras see, world = that board): on the best-covered frame and averaged over
+  every such frame; fitted to the ChArUco chessboard corners, and to the marker
+  corners the old ``estimatePoseBoard`` used (today's common practice); each with
+  the factory distortion and with the distortion zeroed;
 - the joint calibration of ``more calib rig`` (factory intrinsics);
 
 each as the mean error of the cameras' poses relative to the first camera
@@ -24,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from more.calib.board import load_spec
+from more.calib.board import Detector, load_spec
 from more.calib.rig import (
     CheckConfig,
     RigConfig,
@@ -36,7 +38,7 @@ from more.calib.rig import (
     drop_grazing_views,
     invert,
     is_held_out,
-    pnp,
+    pnp_points,
     pose_errors,
     rig_json,
 )
@@ -84,18 +86,39 @@ def main() -> None:
     rows = []
     if shared:
         best = max(shared, key=lambda f: min(len(obs.detections[(f, s)].ids) for s in cap.serials))
-        for label, zero in (("factory distortion", False), ("distortion zeroed", True)):
-            per_frame = []
-            for f in shared:
-                est = {}
-                for s, cam in cap.cameras.items():
-                    c = CameraInfo(cam.width, cam.height, cam.K, "none") if zero else cam
-                    est[s] = invert(pnp(c, spec, obs.detections[(f, s)]))
-                per_frame.append(_mean(pose_errors(est, truth, ref)))
-                if f == best:
-                    rows.append((f"single-snapshot PnP, {label}, best frame ({f})", *per_frame[-1]))
-            pos, rot = np.mean(per_frame, axis=0)
-            rows.append((f"single-snapshot PnP, {label}, mean of {len(shared)} frames", pos, rot))
+        # What each camera's one snapshot is fitted to: the chessboard corners of
+        # `more calib rig`, or the marker corners the old estimatePoseBoard used.
+        det = Detector(spec)
+        markers = {(f, s): det.detect_markers(cap.color(s, f)) for f in shared for s in cap.serials}
+        points = {
+            "ChArUco corners": {
+                k: (spec.corner_points()[d.ids], d.corners)
+                for k, d in obs.detections.items()
+                if k[0] in shared
+            },
+            "marker corners (estimatePoseBoard)": {
+                k: m for k, m in markers.items() if m is not None
+            },
+        }
+        for kind, pts in points.items():
+            frames_ok = [f for f in shared if all((f, s) in pts for s in cap.serials)]
+            for label, zero in (("factory distortion", False), ("distortion zeroed", True)):
+                per_frame = []
+                for f in frames_ok:
+                    est = {}
+                    for s, cam in cap.cameras.items():
+                        c = CameraInfo(cam.width, cam.height, cam.K, "none") if zero else cam
+                        T = pnp_points(c, *pts[(f, s)])
+                        if T is None:
+                            raise SystemExit(f"PnP failed on frame {f}, camera {s}")
+                        est[s] = invert(T)
+                    per_frame.append(_mean(pose_errors(est, truth, ref)))
+                    if f == best:
+                        name = f"single-snapshot PnP on {kind}, {label}, best frame ({f})"
+                        rows.append((name, *per_frame[-1]))
+                pos, rot = np.mean(per_frame, axis=0)
+                name = f"single-snapshot PnP on {kind}, {label}, mean of {len(frames_ok)} frames"
+                rows.append((name, pos, rot))
 
     cfg = RigConfig(capture, capture / "board.yaml", tmp / "rig.json")
     fit = [f for f in frames if not is_held_out(f, cfg.holdout_every)]

@@ -203,3 +203,21 @@ class Detector:
         pts = corners.reshape(-1, 2).astype(np.float64)
         order = np.argsort(ids)
         return Detection(ids[order], pts[order])
+
+    def detect_markers(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The ArUco markers' own corners of one view: ``(object (n, 3), image (n, 2))``.
+
+        These are the points the old ``estimatePoseBoard`` fitted a pose to (what most
+        single-snapshot rigs still do); the bench compares against them. The chessboard
+        corners of :meth:`detect` are the more precise ones.
+        """
+        grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        _, _, marker_corners, marker_ids = self._det.detectBoard(grey)
+        if marker_ids is None or 4 * len(marker_ids) < self.min_corners:
+            return None
+        # A plain aruco Board over the same markers: CharucoBoard.matchImagePoints
+        # expects chessboard corners.
+        b = self._board
+        markers = cv2.aruco.Board(b.getObjPoints(), b.getDictionary(), b.getIds())
+        obj, img = markers.matchImagePoints(marker_corners, marker_ids)
+        return obj.reshape(-1, 3).astype(np.float64), img.reshape(-1, 2).astype(np.float64)

@@ -97,8 +97,17 @@ def detect_all(cap: Capture, spec: BoardSpec, min_corners: int = 6) -> Observati
 
 def try_pnp(cam: CameraInfo, spec: BoardSpec, d: Detection) -> np.ndarray | None:
     """``T_cam_board`` from one view (PnP on the undistorted corners), or None if it fails."""
-    obj = np.ascontiguousarray(spec.corner_points()[d.ids])
-    norm = np.ascontiguousarray(pixel_rays(cam, d.corners)[:, :2]).reshape(-1, 1, 2)
+    return pnp_points(cam, spec.corner_points()[d.ids], d.corners)
+
+
+def pnp_points(cam: CameraInfo, obj: np.ndarray, uv: np.ndarray) -> np.ndarray | None:
+    """``T_cam_board`` from board points ``obj (n, 3)`` seen at pixels ``uv (n, 2)``.
+
+    The pixels are undistorted through the camera model first, so every distortion
+    model of ``core.camera`` works with OpenCV's pinhole PnP.
+    """
+    obj = np.ascontiguousarray(obj, dtype=np.float64)
+    norm = np.ascontiguousarray(pixel_rays(cam, uv)[:, :2]).reshape(-1, 1, 2)
     for flag in (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP):
         ok, rvec, tvec = cv2.solvePnP(obj, norm, np.eye(3), None, flags=flag)
         if ok:

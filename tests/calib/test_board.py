@@ -51,6 +51,20 @@ def test_detection_is_subpixel_under_a_known_homography() -> None:
     assert err.mean() < 0.1 and err.max() < 0.3, err
 
 
+def test_marker_corners_match_the_known_homography() -> None:
+    spec = BoardSpec()
+    H = np.array([[0.4, 0.06, 90.0], [-0.04, 0.45, 70.0], [1e-4, 6e-5, 1.0]])
+    found = Detector(spec).detect_markers(_view(spec, H))
+    assert found is not None
+    obj, img = found
+    assert len(obj) == 4 * len(spec.cv_board().getIds())
+    assert np.allclose(obj[:, 2], 0.0)
+    src = obj[:, :2] * PX_PER_M - 0.5
+    truth = cv2.perspectiveTransform(src.reshape(-1, 1, 2), H).reshape(-1, 2)
+    err = np.linalg.norm(img - truth, axis=1)
+    assert err.mean() < 0.4 and err.max() < 0.8, err
+
+
 def test_too_few_corners_or_no_board_is_rejected() -> None:
     spec = BoardSpec()
     H = np.array([[0.55, 0.0, 90.0], [0.0, 0.55, 70.0], [0.0, 0.0, 1.0]])
