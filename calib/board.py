@@ -218,6 +218,8 @@ class Detector:
         # A plain aruco Board over the same markers: CharucoBoard.matchImagePoints
         # expects chessboard corners.
         b = self._board
-        markers = cv2.aruco.Board(b.getObjPoints(), b.getDictionary(), b.getIds())
+        obj_pts = [np.asarray(p, dtype=np.float32) for p in b.getObjPoints()]
+        ids = np.asarray(b.getIds(), dtype=np.int32)
+        markers = cv2.aruco.Board(obj_pts, b.getDictionary(), ids)
         obj, img = markers.matchImagePoints(marker_corners, marker_ids)
         return obj.reshape(-1, 3).astype(np.float64), img.reshape(-1, 2).astype(np.float64)
