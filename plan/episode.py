@@ -46,7 +46,8 @@ class EpisodeConfig:
     probe_m: float = 0.015
     """How far a probe poke drives past contact."""
     grasp_probe_m: float = 0.03
-    """How far a grasped probe moves along each axis at most (upwards only)."""
+    """How far a grasped probe moves: exactly this far, in a random direction at least
+    ``LIFT_MIN_DEG`` above the horizontal."""
     max_steps: int = 6
     """Planning steps (replans) at most."""
     threshold: float = 0.01
@@ -256,15 +257,28 @@ class Runner:
         traj = Trajectory(cands.poses[b, : stop + 1], cands.widths[b, : stop + 1])
         self.move(traj, phase, observe_each=True)
 
-    def candidates(self, mpc: M.MPCConfig, upward: bool = False) -> M.Candidates:
+    def candidates(self, mpc: M.MPCConfig) -> M.Candidates:
         obs = self.hist.latest
         clamp = self.driver.limits.clamp
         if self.driver.prehensile:
             _, tools = self.hist.clouds(self.h)
             return M.move_candidates(obs.tool_pose, obs.width, tools, self.driver.tool_points_at,
-                                     mpc, self.h, self.rng, clamp, upward=upward)  # fmt: skip
+                                     mpc, self.h, self.rng, clamp)  # fmt: skip
         return M.push_candidates(obs.object_points, obs.tool_pose, self.driver.tool_points_at,
                                  mpc, self.h, self.rng, clamp)  # fmt: skip
+
+    def lift(self, distance: float) -> M.Candidates:
+        """One grasped move of ``distance`` in a random direction (azimuth uniform,
+        elevation uniform in ``LIFT_MIN_DEG``..90 degrees), clamped to the workspace."""
+        obs = self.hist.latest
+        azimuth = self.rng.uniform(0.0, 2.0 * np.pi)
+        elevation = np.radians(self.rng.uniform(LIFT_MIN_DEG, 90.0))
+        direction = np.array([np.cos(azimuth) * np.cos(elevation),
+                              np.sin(azimuth) * np.cos(elevation), np.sin(elevation)])  # fmt: skip
+        end = obs.tool_pose[:3, 3] + distance * direction
+        _, tools = self.hist.clouds(self.h)
+        return M.moves_to(obs.tool_pose, obs.width, end[None], tools, self.driver.tool_points_at,
+                          self.cfg.mpc, self.h, self.driver.limits.clamp)  # fmt: skip
 
     def grasp(self) -> None:
         """Open, come down around the object's centre, close."""
@@ -291,15 +305,24 @@ class Runner:
         return predictor.gate(objs[:-1], tools)
 
 
+LIFT_MIN_DEG = 30.0
+"""A grasped probe's least elevation: enough lift to show the object is carried."""
+
+
 def random_action(runner: Runner, distance: float, phase: str) -> None:
     """One random poke (push past contact by ``distance``) or grasped move.
 
-    A grasped probe moves up, never down: it lifts the object off the table the way a
-    grasp-and-manipulate motion starts, and does not press it into the table."""
+    A grasped probe moves ``distance`` up and sideways, never down: it lifts the
+    object off the table the way a grasp-and-manipulate motion starts, and does not
+    press it into the table. Its length is fixed, as a poke's is, so every probe
+    moves the object enough for the gate to read (a point drawn in a cube can land
+    next to the start and show nothing). Other grasped moves (the hidden goal
+    actions) are drawn in the planner's cube."""
     mpc = runner.cfg.mpc
-    if runner.driver.prehensile:
-        cube = dataclasses.replace(mpc, cube_m=2.0 * distance)
-        cands = runner.candidates(cube, upward=phase == "probe")
+    if runner.driver.prehensile and phase == "probe":
+        cands = runner.lift(distance)
+    elif runner.driver.prehensile:
+        cands = runner.candidates(dataclasses.replace(mpc, cube_m=2.0 * distance))
     else:
         cands = runner.candidates(dataclasses.replace(mpc, push_m=distance))
     b = int(runner.rng.integers(len(cands.start)))

@@ -276,14 +276,10 @@ def move_candidates(
     rng: np.random.Generator,
     clamp: ToolClamp | None = None,
     samples: int | None = None,
-    upward: bool = False,
 ) -> Candidates:
-    """Grasped-object moves: displacements uniform in a ``cube_m`` cube from the tool pose
-    (its upper half with ``upward``)."""
+    """Grasped-object moves: displacements uniform in a ``cube_m`` cube from the tool pose."""
     n = cfg.grasp_samples if samples is None else samples
     delta = rng.uniform(-cfg.cube_m / 2, cfg.cube_m / 2, (n, 3))
-    if upward:
-        delta[:, 2] = np.abs(delta[:, 2])
     return moves_to(
         tool_pose, width, tool_pose[:3, 3] + delta, tool_hist, tool_at, cfg, history, clamp
     )

@@ -8,6 +8,7 @@ import pytest
 from more.core.errors import MoreError
 from more.core.geometry import chamfer_np
 from more.plan.driver import DriverFault
+from more.plan.episode import LIFT_MIN_DEG, EpisodeConfig, EpisodeLog, Runner
 from more.plan.report import ReportConfig, report
 from more.plan.trials import Factories, RunConfig, run_trials
 from tests.plan.conftest import FakeDriver, box_cloud
@@ -93,3 +94,21 @@ def test_a_goal_with_nan_is_refused(tmp_path: Path) -> None:
     np.save(path, bad)
     with pytest.raises(MoreError, match="1 non-finite point"):
         run_trials(_cfg(tmp_path, goal=path), _factories([]))
+
+
+def test_a_grasped_probe_lifts_by_its_whole_length() -> None:
+    # A point drawn in a cube can land next to the start; a probe must always move
+    # the object far enough for the gate to read, and always upwards.
+    runner = Runner(FakeDriver(), EpisodeConfig(), EpisodeLog({}, GOAL), 8)
+    start = runner.observe("probe").tool_pose[:3, 3]
+    elevations = []
+    for _ in range(50):
+        cands = runner.lift(0.03)
+        step = cands.poses[0, -1, :3, 3] - start
+        assert np.linalg.norm(step) == pytest.approx(0.03, abs=1e-9)
+        elevations.append(np.degrees(np.arcsin(step[2] / np.linalg.norm(step))))
+        # The waypoints go straight there.
+        path = cands.poses[0, :, :3, 3] - start
+        assert np.allclose(np.cross(path, step), 0.0, atol=1e-12)
+    assert min(elevations) >= LIFT_MIN_DEG - 1e-9
+    assert max(elevations) - min(elevations) > 30.0  # directions vary
