@@ -9,6 +9,7 @@ chessboard corner with id j sits at ``corner_points()[j]``, metres.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -215,11 +216,14 @@ class Detector:
         _, _, marker_corners, marker_ids = self._det.detectBoard(grey)
         if marker_ids is None or 4 * len(marker_ids) < self.min_corners:
             return None
-        # A plain aruco Board over the same markers: CharucoBoard.matchImagePoints
-        # expects chessboard corners.
+        obj, img = self._marker_board.matchImagePoints(marker_corners, marker_ids)
+        return obj.reshape(-1, 3).astype(np.float64), img.reshape(-1, 2).astype(np.float64)
+
+    @functools.cached_property
+    def _marker_board(self) -> cv2.aruco.Board:
+        """A plain aruco Board over the same markers (CharucoBoard.matchImagePoints
+        expects chessboard corners); built once, on the first :meth:`detect_markers`."""
         b = self._board
         obj_pts = [np.asarray(p, dtype=np.float32) for p in b.getObjPoints()]
         ids = np.asarray(b.getIds(), dtype=np.int32)
-        markers = cv2.aruco.Board(obj_pts, b.getDictionary(), ids)
-        obj, img = markers.matchImagePoints(marker_corners, marker_ids)
-        return obj.reshape(-1, 3).astype(np.float64), img.reshape(-1, 2).astype(np.float64)
+        return cv2.aruco.Board(obj_pts, b.getDictionary(), ids)
