@@ -81,6 +81,11 @@ class ModelConfig:
     """The deform_p expert predicts displacements on top of the tool's translation this
     step (a grasped object is carried by the gripper) rather than from rest. On in every
     named size; False is the layout of runs made before the option existed."""
+    tool_contact: bool = False
+    """Give every object point where the tool is relative to it (the vector to the nearest
+    tool point now and at the next frame, see ``experts.contact_features``), added to the
+    fusion queries, and let every expert scale the tool's step (a point in contact moves
+    with the tool). On in every named size; off is the layout of runs made before the option existed."""
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -122,11 +127,17 @@ class ModelConfig:
 
 
 SIZES: dict[str, dict[str, Any]] = {
-    "tiny": {"gate_motion_stats": True, "gate_tool_stats": True, "grasp_follows_tool": True},
+    "tiny": {
+        "gate_motion_stats": True,
+        "gate_tool_stats": True,
+        "grasp_follows_tool": True,
+        "tool_contact": True,
+    },
     "small": {
         "gate_motion_stats": True,
         "gate_tool_stats": True,
         "grasp_follows_tool": True,
+        "tool_contact": True,
         "width": 128,
         "static_blocks": 2,
         "motion_blocks": 2,
@@ -137,6 +148,7 @@ SIZES: dict[str, dict[str, Any]] = {
         "gate_motion_stats": True,
         "gate_tool_stats": True,
         "grasp_follows_tool": True,
+        "tool_contact": True,
         "width": 256,
         "heads": 8,
         "static_blocks": 4,
@@ -150,6 +162,7 @@ SIZES: dict[str, dict[str, Any]] = {
         "gate_motion_stats": True,
         "gate_tool_stats": True,
         "grasp_follows_tool": True,
+        "tool_contact": True,
         "width": 2048,
         "heads": 16,
         "static_blocks": 8,

@@ -77,38 +77,89 @@ def tool_statistics(obj_hist: Tensor, tool_hist: Tensor, scale: float) -> Tensor
     return torch.cat([lift, slip], dim=-1)
 
 
-class RigidExpert(nn.Module):
-    """SE(3) head: 6D rotation + translation, applied about the centroid of the current cloud."""
+CONTACT_FEATURES = 11
+"""Width of :func:`contact_features`."""
 
-    def __init__(self, width: int) -> None:
+CONTACT_RANGE = 0.005
+"""Metres: the length scale of the contact indicators in :func:`contact_features`."""
+
+
+def contact_features(current: Tensor, tool_now: Tensor, tool_next: Tensor, scale: float) -> Tensor:
+    """``(B, N, 3)``, ``(B, M, 3)``, ``(B, M, 3)`` -> ``(B, N, 11)``: where the tool is from
+    each object point.
+
+    Per point: the vector to the nearest tool point at the next (commanded) frame and
+    at the current one, each squashed to unit length as it grows (``v / (1 + |v|)``
+    at 1 mm per unit), two contact indicators ``exp(-d / 5 mm)``, and the tool's mean
+    step. The motion tokens carry the same information in patches, but a pushed point
+    moves only where the tool reaches it, and handing the network that distance per
+    point is what particle-dynamics models do with their tool-object edges.
+    Inputs are in the model's scaled coordinates (metres times ``scale``).
+    """
+    mm = 0.001 * scale
+    parts = []
+    with torch.no_grad():
+        for tool in (tool_next, tool_now):
+            d, j = torch.cdist(current.detach(), tool.detach()).min(dim=-1)  # (B, N)
+            near = torch.gather(tool.detach(), 1, j.unsqueeze(-1).expand(-1, -1, 3))
+            v = (near - current.detach()) / mm
+            parts.append(v / (1.0 + v.norm(dim=-1, keepdim=True)))
+            parts.append(torch.exp(-d / (CONTACT_RANGE * scale)).unsqueeze(-1))
+        step = (tool_next.mean(dim=1) - tool_now.mean(dim=1)) / (0.005 * scale)
+        parts.append(step.unsqueeze(1).expand(-1, current.shape[1], -1))
+    return torch.cat(parts, dim=-1)
+
+
+class RigidExpert(nn.Module):
+    """SE(3) head: 6D rotation + translation, applied about the centroid of the current cloud.
+
+    With ``tool_scaled`` the translation also gets a learned multiple of the tool's step.
+    """
+
+    def __init__(self, width: int, tool_scaled: bool = False) -> None:
         super().__init__()
-        self.net = mlp(2 * width, width, 9)
+        self.tool_scaled = tool_scaled
+        self.net = mlp(2 * width, width, 10 if tool_scaled else 9)
         last = self.net[-1]
         assert isinstance(last, nn.Linear)
         nn.init.zeros_(last.weight)
         with torch.no_grad():
-            last.bias.copy_(torch.tensor([1.0, 0, 0, 0, 1.0, 0, 0, 0, 0]))
+            last.bias.zero_()
+            last.bias[0] = last.bias[4] = 1.0
 
     def forward(self, fused: Tensor, current: Tensor, tool_step: Tensor) -> Tensor:
+        """``tool_step (B, 3)``: the tool's mean translation from now to the next frame."""
         out = self.net(pool(fused))
         rot = rotation_6d_to_matrix(out[:, :6])  # (B, 3, 3)
         centre = current.mean(dim=1, keepdim=True)
-        return (current - centre) @ rot.mT + centre + out[:, None, 6:]
+        shift = out[:, 6:9]
+        if self.tool_scaled:
+            shift = shift + out[:, 9:10] * tool_step
+        return (current - centre) @ rot.mT + centre + shift[:, None]
 
 
 class DisplacementExpert(nn.Module):
-    """Per-point head: one displacement per point, added to the current cloud."""
+    """Per-point head: one displacement per point, added to the current cloud.
 
-    def __init__(self, width: int, follows_tool: bool = False) -> None:
+    With ``tool_scaled`` each point also moves by a learned multiple of the tool's step
+    (a point in contact moves with the tool).
+    """
+
+    def __init__(self, width: int, follows_tool: bool = False, tool_scaled: bool = False) -> None:
         super().__init__()
         self.follows_tool = follows_tool
-        self.net = mlp(width, width, 3)
+        self.tool_scaled = tool_scaled
+        self.net = mlp(width, width, 4 if tool_scaled else 3)
         last = self.net[-1]
         assert isinstance(last, nn.Linear)
         nn.init.zeros_(last.weight)
         nn.init.zeros_(last.bias)
 
     def forward(self, fused: Tensor, current: Tensor, tool_step: Tensor) -> Tensor:
-        """``tool_step (B, 3)``: the tool's mean translation from now to the next frame."""
+        """As :meth:`RigidExpert.forward`."""
         base = current + tool_step[:, None] if self.follows_tool else current
-        return base + self.net(fused)
+        out = self.net(fused)
+        disp = out[..., :3]
+        if self.tool_scaled:
+            disp = disp + out[..., 3:4] * tool_step[:, None]
+        return base + disp

@@ -27,11 +27,13 @@ from torch import Tensor, nn
 
 from more.core.errors import MoreError
 from more.model.config import ModelConfig
-from more.model.encoders import Block, MotionEncoder, StaticEncoder
+from more.model.encoders import Block, MotionEncoder, StaticEncoder, mlp
 from more.model.experts import (
+    CONTACT_FEATURES,
     DisplacementExpert,
     Gate,
     RigidExpert,
+    contact_features,
     motion_statistics,
     tool_statistics,
 )
@@ -63,15 +65,19 @@ class WorldModel(nn.Module):
             Block(cfg, moe=moe, cross=True) for _ in range(cfg.fusion_blocks)
         )
         self.fusion_norm = nn.LayerNorm(cfg.width)
+        self.contact = mlp(CONTACT_FEATURES, cfg.width, cfg.width) if cfg.tool_contact else None
+        scaled = cfg.tool_contact
         heads: list[nn.Module]
         if cfg.method in ("single-expert", "implicit-moe"):
-            heads = [DisplacementExpert(cfg.width)]
+            heads = [DisplacementExpert(cfg.width, tool_scaled=scaled)]
             self.gate: Gate | None = None
         else:
             heads = [
-                RigidExpert(cfg.width)
+                RigidExpert(cfg.width, scaled)
                 if kind == "rigid_np"
-                else DisplacementExpert(cfg.width, cfg.grasp_follows_tool and kind == "deform_p")
+                else DisplacementExpert(
+                    cfg.width, cfg.grasp_follows_tool and kind == "deform_p", scaled
+                )
                 for kind in cfg.experts
             ]
             stats = 2 * (cfg.history - 1) * (int(cfg.gate_motion_stats) + int(cfg.gate_tool_stats))
@@ -96,6 +102,8 @@ class WorldModel(nn.Module):
         point_feats, _, centres_idx, members = self.static(cur)
         tokens = self.motion(oh, th, centres_idx, members)
         fused = point_feats
+        if self.contact is not None:
+            fused = fused + self.contact(contact_features(cur, th[:, -2], th[:, -1], scale))
         for blk in self.fusion:
             fused = blk(fused, tokens)
         fused = self.fusion_norm(fused)

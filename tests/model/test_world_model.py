@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import pytest
@@ -12,7 +13,7 @@ from more.core.errors import MoreError
 from more.core.geometry import rigidity_error
 from more.model.config import METHODS, model_config
 from more.model.encoders import MoEFeedForward
-from more.model.experts import tool_statistics
+from more.model.experts import CONTACT_FEATURES, contact_features, tool_statistics
 from more.model.world_model import (
     HeuristicModel,
     WorldModel,
@@ -210,3 +211,42 @@ def test_tool_statistics_tell_carried_from_pushed() -> None:
     # The tool moving past a still object slips by the whole step.
     expected = torch.log(torch.tensor(step + 1e-4))
     assert torch.allclose(approach[0, slip], expected.expand(7), atol=1e-4)
+
+
+def test_contact_features_locate_the_tool_from_each_point() -> None:
+    scale = 10.0
+    mm = 0.001 * scale
+    # Two object points on the x axis, 0 and 40 mm; a two-point tool 3 mm left of the
+    # first one now, touching it at the next frame (a 3 mm step along +x).
+    cur = torch.tensor([[[0.0, 0, 0], [40.0, 0, 0]]]) * mm
+    now = torch.tensor([[[-3.0, 0, 0], [-3.0, 0, 5.0]]]) * mm
+    nxt = now + torch.tensor([3.0, 0, 0]) * mm
+    f = contact_features(cur, now, nxt, scale)
+    assert f.shape == (1, 2, CONTACT_FEATURES)
+    # Next frame: point 0 is touched (vector 0, indicator 1); point 1 sees the tool
+    # 40 mm back, squashed to 40 / 41 of a unit vector along -x.
+    assert torch.allclose(f[0, 0, :4], torch.tensor([0.0, 0, 0, 1]), atol=1e-6)
+    assert torch.allclose(f[0, 1, :3], torch.tensor([-40 / 41, 0, 0]), atol=1e-5)
+    assert f[0, 1, 3] == pytest.approx(math.exp(-40 / 5), rel=1e-4)
+    # Now: 3 mm away, indicator exp(-3/5); the step is 3 mm = 0.6 of the 5 mm unit.
+    assert torch.allclose(f[0, 0, 4:7], torch.tensor([-3 / 4, 0, 0]), atol=1e-5)
+    assert f[0, 0, 7] == pytest.approx(math.exp(-3 / 5), rel=1e-4)
+    assert torch.allclose(f[0, :, 8:], torch.tensor([0.6, 0, 0]).expand(2, 3), atol=1e-5)
+
+
+def test_tool_scaled_experts_start_still_and_rigid_stays_rigid() -> None:
+    cfg = small_config(tool_contact=True)
+    model = build_model(cfg).eval()
+    obj_hist, tool_hist = _inputs()
+    cur = obj_hist[:, -1]
+    rest = model(obj_hist, tool_hist, "label", torch.full((3,), 1)).next
+    assert torch.allclose(rest, cur, atol=1e-6)  # a new model predicts "nothing moves"
+    model = _perturbed(model)
+    pred = model(obj_hist, tool_hist, "label", torch.zeros(3, dtype=torch.long)).next
+    assert float((pred - cur).norm(dim=-1).mean()) > 1e-3
+    assert float(rigidity_error(cur.double(), pred.detach().double()).max()) < 1e-6
+    model = _perturbed(build_model(cfg), scale=0.05)  # displacements of a few cm
+    shift = torch.tensor([0.2, -0.1, 0.05])
+    a = model(obj_hist, tool_hist).next
+    b = model(obj_hist + shift, tool_hist + shift).next
+    assert torch.allclose(a + shift, b, atol=2e-5)
