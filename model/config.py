@@ -5,10 +5,10 @@ rebuilt without the command line that made it. The named sizes:
 
 | config | width | static / motion / fusion blocks | patches (object / tool) | params |
 |---|---|---|---|---|
-| tiny | 64 | 1 / 1 / 1 | 32 / 8 | 0.22 M |
-| small | 128 | 2 / 2 / 1 | 64 / 16 | 1.23 M |
-| base | 256 | 4 / 4 / 2 | 64 / 16 | 8.4 M |
-| paper-1b | 2048 | 8 / 8 / 4 | 128 / 32 | 1.08 B |
+| tiny | 64 | 1 / 1 / 1 | 32 / 8 | 0.23 M |
+| small | 128 | 2 / 2 / 1 | 64 / 16 | 1.26 M |
+| base | 256 | 4 / 4 / 2 | 64 / 16 | 8.5 M |
+| paper-1b | 2048 | 8 / 8 / 4 | 128 / 32 | 1.09 B |
 
 (``bench/model.py`` and ``tests/model`` print and check the exact counts.)
 """
