@@ -85,7 +85,8 @@ class ModelConfig:
     """Give every object point where the tool is relative to it (the vector to the nearest
     tool point now and at the next frame, see ``experts.contact_features``), added to the
     fusion queries, and let every expert scale the tool's step (a point in contact moves
-    with the tool). On in every named size; off is the layout of runs made before the option existed."""
+    with the tool). On in every named size; off is the layout of runs made before the
+    option existed."""
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
