@@ -17,7 +17,7 @@ import torch
 from torch import Tensor, nn
 
 from more.core.geometry import rigidity_error, rotation_6d_to_matrix
-from more.model.encoders import mlp
+from more.model.encoders import gather, mlp
 
 
 def pool(features: Tensor) -> Tensor:
@@ -84,28 +84,30 @@ CONTACT_RANGE = 0.005
 """Metres: the length scale of the contact indicators in :func:`contact_features`."""
 
 
-def contact_features(current: Tensor, tool_now: Tensor, tool_next: Tensor, scale: float) -> Tensor:
-    """``(B, N, 3)``, ``(B, M, 3)``, ``(B, M, 3)`` -> ``(B, N, 11)``: where the tool is from
-    each object point.
+def contact_features(
+    current: Tensor, tool_now: Tensor, tool_next: Tensor, tool_step: Tensor, scale: float
+) -> Tensor:
+    """``(B, N, 3)``, ``(B, M, 3)``, ``(B, M, 3)``, ``(B, 3)`` -> ``(B, N, 11)``: where the
+    tool is from each object point.
 
     Per point: the vector to the nearest tool point at the next (commanded) frame and
     at the current one, each squashed to unit length as it grows (``v / (1 + |v|)``
     at 1 mm per unit), two contact indicators ``exp(-d / 5 mm)``, and the tool's mean
-    step. The motion tokens carry the same information in patches, but a pushed point
-    moves only where the tool reaches it, and handing the network that distance per
-    point is what particle-dynamics models do with their tool-object edges.
+    step (``tool_step``, in units of 5 mm). The motion tokens carry the same
+    information in patches, but a pushed point moves only where the tool reaches it,
+    and handing the network that distance per point is what particle-dynamics models
+    do with their tool-object edges.
     Inputs are in the model's scaled coordinates (metres times ``scale``).
     """
     mm = 0.001 * scale
     parts = []
     with torch.no_grad():
         for tool in (tool_next, tool_now):
-            d, j = torch.cdist(current.detach(), tool.detach()).min(dim=-1)  # (B, N)
-            near = torch.gather(tool.detach(), 1, j.unsqueeze(-1).expand(-1, -1, 3))
-            v = (near - current.detach()) / mm
+            d, j = torch.cdist(current, tool).min(dim=-1)  # (B, N)
+            v = (gather(tool, j) - current) / mm
             parts.append(v / (1.0 + v.norm(dim=-1, keepdim=True)))
             parts.append(torch.exp(-d / (CONTACT_RANGE * scale)).unsqueeze(-1))
-        step = (tool_next.mean(dim=1) - tool_now.mean(dim=1)) / (0.005 * scale)
+        step = tool_step / (0.005 * scale)
         parts.append(step.unsqueeze(1).expand(-1, current.shape[1], -1))
     return torch.cat(parts, dim=-1)
 

@@ -101,13 +101,14 @@ class WorldModel(nn.Module):
         cur = oh[:, -1]
         point_feats, _, centres_idx, members = self.static(cur)
         tokens = self.motion(oh, th, centres_idx, members)
+        tool_step = th[:, -1].mean(dim=1) - th[:, -2].mean(dim=1)  # (B, 3), scaled units
         fused = point_feats
         if self.contact is not None:
-            fused = fused + self.contact(contact_features(cur, th[:, -2], th[:, -1], scale))
+            feats = contact_features(cur, th[:, -2], th[:, -1], tool_step, scale)
+            fused = fused + self.contact(feats)
         for blk in self.fusion:
             fused = blk(fused, tokens)
         fused = self.fusion_norm(fused)
-        tool_step = th[:, -1].mean(dim=1) - th[:, -2].mean(dim=1)  # (B, 3), scaled units
         outs = torch.stack([e(fused, cur, tool_step) for e in self.experts], dim=1)  # (B,K,N,3)
         logits = None
         if self.gate is not None:

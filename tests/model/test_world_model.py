@@ -221,7 +221,8 @@ def test_contact_features_locate_the_tool_from_each_point() -> None:
     cur = torch.tensor([[[0.0, 0, 0], [40.0, 0, 0]]]) * mm
     now = torch.tensor([[[-3.0, 0, 0], [-3.0, 0, 5.0]]]) * mm
     nxt = now + torch.tensor([3.0, 0, 0]) * mm
-    f = contact_features(cur, now, nxt, scale)
+    step = nxt.mean(dim=1) - now.mean(dim=1)
+    f = contact_features(cur, now, nxt, step, scale)
     assert f.shape == (1, 2, CONTACT_FEATURES)
     # Next frame: point 0 is touched (vector 0, indicator 1); point 1 sees the tool
     # 40 mm back, squashed to 40 / 41 of a unit vector along -x.
