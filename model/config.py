@@ -77,6 +77,11 @@ class ModelConfig:
     """Also give the gate per-step lift and object-to-tool slip of the history (see
     ``experts.tool_statistics``): what tells a carried object from a pushed one. On in
     every named size; False is the layout of runs made before the option existed."""
+    gate_grip_stats: bool = False
+    """Also give the gate where the tool's centroid sits on the object and the lift as a
+    signed log (see ``experts.grip_statistics``): what tells a grasp from a push while
+    the fingers close and late in a slow lift. On in every named size; False is the
+    layout of runs made before the option existed."""
     grasp_follows_tool: bool = False
     """The deform_p expert predicts displacements on top of the tool's translation this
     step (a grasped object is carried by the gripper) rather than from rest. On in every
@@ -131,12 +136,14 @@ SIZES: dict[str, dict[str, Any]] = {
     "tiny": {
         "gate_motion_stats": True,
         "gate_tool_stats": True,
+        "gate_grip_stats": True,
         "grasp_follows_tool": True,
         "tool_contact": True,
     },
     "small": {
         "gate_motion_stats": True,
         "gate_tool_stats": True,
+        "gate_grip_stats": True,
         "grasp_follows_tool": True,
         "tool_contact": True,
         "width": 128,
@@ -148,6 +155,7 @@ SIZES: dict[str, dict[str, Any]] = {
     "base": {
         "gate_motion_stats": True,
         "gate_tool_stats": True,
+        "gate_grip_stats": True,
         "grasp_follows_tool": True,
         "tool_contact": True,
         "width": 256,
@@ -162,6 +170,7 @@ SIZES: dict[str, dict[str, Any]] = {
     "paper-1b": {
         "gate_motion_stats": True,
         "gate_tool_stats": True,
+        "gate_grip_stats": True,
         "grasp_follows_tool": True,
         "tool_contact": True,
         "width": 2048,

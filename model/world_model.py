@@ -34,6 +34,7 @@ from more.model.experts import (
     Gate,
     RigidExpert,
     contact_features,
+    grip_statistics,
     motion_statistics,
     tool_statistics,
 )
@@ -81,6 +82,7 @@ class WorldModel(nn.Module):
                 for kind in cfg.experts
             ]
             stats = 2 * (cfg.history - 1) * (int(cfg.gate_motion_stats) + int(cfg.gate_tool_stats))
+            stats += (cfg.history + 4) * int(cfg.gate_grip_stats)
             self.gate = Gate(cfg.width, len(heads), stats)
         self.experts = nn.ModuleList(heads)
 
@@ -115,6 +117,8 @@ class WorldModel(nn.Module):
             parts = [motion_statistics(oh)] if cfg.gate_motion_stats else []
             if cfg.gate_tool_stats:
                 parts.append(tool_statistics(oh, th, scale))
+            if cfg.gate_grip_stats:
+                parts.append(grip_statistics(oh, th, scale))
             stats = torch.cat(parts, dim=-1) if parts else None
             logits = self.gate(fused, tokens, stats)
         route: Tensor | None = None

@@ -13,7 +13,12 @@ from more.core.errors import MoreError
 from more.core.geometry import rigidity_error
 from more.model.config import METHODS, model_config
 from more.model.encoders import MoEFeedForward
-from more.model.experts import CONTACT_FEATURES, contact_features, tool_statistics
+from more.model.experts import (
+    CONTACT_FEATURES,
+    contact_features,
+    grip_statistics,
+    tool_statistics,
+)
 from more.model.world_model import (
     HeuristicModel,
     WorldModel,
@@ -191,6 +196,50 @@ def test_config_rejects_bad_values() -> None:
         model_config("huge")
     with pytest.raises(MoreError, match="patches"):
         model_config("tiny", object_points=16)
+
+
+def test_grip_statistics_place_the_tool_on_the_object() -> None:
+    # Analytic scenes in scaled units: a box-shaped cloud with known RMS spread, and a
+    # tool that is two fingers either side of it, a pusher beside it or a plate above it.
+    scale = 10.0
+    g = torch.Generator().manual_seed(0)
+    half = torch.tensor([0.2, 0.1, 0.05])
+    cloud = (torch.rand(N, 3, generator=g) * 2 - 1) * half
+    # RMS spreads, plus the 0.1 mm that keeps a flat cloud from dividing by zero.
+    radius = float(cloud[:, :2].std(dim=0).norm()) + 1e-4 * scale
+    depth = float(cloud[:, 2].std()) + 1e-4 * scale
+    finger = torch.randn(M // 2, 3, generator=g) * 0.01
+    fingers = torch.cat(
+        [finger + torch.tensor([0.0, 0.15, 0.0]), finger - torch.tensor([0.0, 0.15, 0.0])]
+    )
+    fingers = fingers - fingers.mean(dim=0)  # centroid exactly on the object's
+    beside = torch.tensor([0.3, 0.4, 0.0])
+    above = torch.tensor([0.0, 0.0, 0.12])
+
+    def stats(step: torch.Tensor, tool_shape: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
+        # The object moves by `step` a frame and the tool moves with it, `offset` from
+        # the object's centroid; everything is centred on the current centroid, as the
+        # model does.
+        frames = torch.arange(9, dtype=torch.float32).view(9, 1, 1)
+        obj = cloud + frames[:8] * step
+        tool = tool_shape + cloud.mean(dim=0) + offset + frames * step
+        centre = obj[-1].mean(dim=0)
+        return grip_statistics((obj - centre)[None], (tool - centre)[None], scale)[0]
+
+    rise = torch.tensor([0.0, 0.0, 0.0005 * scale])  # 0.5 mm a step: one unit
+    lifted = stats(rise, fingers, torch.zeros(3))
+    assert torch.allclose(lifted[:7], torch.full((7,), math.log(2.0)), atol=1e-4)
+    assert math.isclose(float(lifted[7]), math.log(8.0), abs_tol=1e-4)
+    # The finger centroid is on the object's: no distance, level now, one step up next.
+    expected = torch.tensor([0.0, 0.0, 0.0, float(rise[2]) / depth])
+    assert torch.allclose(lifted[8:], expected, atol=1e-4)
+    push = torch.tensor([0.04, 0.0, 0.0])
+    pushed = stats(push, fingers * 0.2, beside)
+    assert torch.allclose(pushed[:8], torch.zeros(8), atol=1e-4)
+    expected = torch.tensor([0.5 / radius, float((beside + push)[:2].norm()) / radius, 0, 0])
+    assert torch.allclose(pushed[8:], expected, atol=1e-3)
+    pressed = stats(torch.zeros(3), fingers * 0.2, above)
+    assert torch.allclose(pressed[8:], torch.tensor([0, 0, 0.12 / depth, 0.12 / depth]), atol=1e-3)
 
 
 def test_tool_statistics_tell_carried_from_pushed() -> None:
