@@ -50,8 +50,8 @@ def motion_statistics(obj_hist: Tensor) -> Tensor:
     could learn it from the motion tokens, but handing it to the gate directly is
     cheap (one 3x3 SVD per step) and makes routing reliable on unseen shapes.
     """
-    prev, cur = obj_hist[:, :-1].detach(), obj_hist[:, 1:].detach()
-    with torch.no_grad():
+    with torch.no_grad():  # statistics of the input: no gradient flows through them
+        prev, cur = obj_hist[:, :-1], obj_hist[:, 1:]
         moved = (cur - prev).norm(dim=-1).mean(dim=-1)  # (B, H'-1)
         nonrigid = rigidity_error(prev.double(), cur.double()).to(obj_hist.dtype)
     return torch.cat([torch.log(moved + 1e-4), torch.log(nonrigid + 1e-5)], dim=-1)
@@ -69,8 +69,8 @@ def tool_statistics(obj_hist: Tensor, tool_hist: Tensor, scale: float) -> Tensor
     """
     h = obj_hist.shape[1]
     with torch.no_grad():
-        obj_c = obj_hist.detach().mean(dim=2)  # (B, H', 3)
-        tool_c = tool_hist[:, :h].detach().mean(dim=2)
+        obj_c = obj_hist.mean(dim=2)  # (B, H', 3)
+        tool_c = tool_hist[:, :h].mean(dim=2)
         d_obj, d_tool = obj_c[:, 1:] - obj_c[:, :-1], tool_c[:, 1:] - tool_c[:, :-1]
         lift = (d_obj[..., 2] / (0.004 * scale)).clamp(-5.0, 5.0)
         slip = torch.log((d_obj - d_tool).norm(dim=-1) + 1e-4)
@@ -99,7 +99,7 @@ def grip_statistics(obj_hist: Tensor, tool_hist: Tensor, scale: float) -> Tensor
     """
     h = obj_hist.shape[1]
     with torch.no_grad():
-        obj, tool = obj_hist.detach(), tool_hist[:, : h + 1].detach()
+        obj, tool = obj_hist, tool_hist[:, : h + 1]
         obj_c, tool_c = obj.mean(dim=2), tool.mean(dim=2)  # (B, H', 3), (B, H'+1, 3)
         unit = 0.0005 * scale
 

@@ -81,10 +81,23 @@ class WorldModel(nn.Module):
                 )
                 for kind in cfg.experts
             ]
-            stats = 2 * (cfg.history - 1) * (int(cfg.gate_motion_stats) + int(cfg.gate_tool_stats))
-            stats += (cfg.history + 4) * int(cfg.gate_grip_stats)
-            self.gate = Gate(cfg.width, len(heads), stats)
+            # The statistics' width, read off a tiny dummy history (no RNG draw, so the
+            # weights' initialisation does not depend on which statistics are on).
+            h = cfg.history
+            dummy = torch.linspace(0.0, 1.0, (h + 1) * 4 * 3).reshape(1, h + 1, 4, 3)
+            probe = self._gate_statistics(dummy[:, :h], dummy, cfg.coord_scale)
+            self.gate = Gate(cfg.width, len(heads), 0 if probe is None else probe.shape[-1])
         self.experts = nn.ModuleList(heads)
+
+    def _gate_statistics(self, oh: Tensor, th: Tensor, scale: float) -> Tensor | None:
+        """The hand-made statistics the config hands the gate, side by side, or None."""
+        cfg = self.cfg
+        parts = [motion_statistics(oh)] if cfg.gate_motion_stats else []
+        if cfg.gate_tool_stats:
+            parts.append(tool_statistics(oh, th, scale))
+        if cfg.gate_grip_stats:
+            parts.append(grip_statistics(oh, th, scale))
+        return torch.cat(parts, dim=-1) if parts else None
 
     def forward(
         self,
@@ -114,13 +127,7 @@ class WorldModel(nn.Module):
         outs = torch.stack([e(fused, cur, tool_step) for e in self.experts], dim=1)  # (B,K,N,3)
         logits = None
         if self.gate is not None:
-            parts = [motion_statistics(oh)] if cfg.gate_motion_stats else []
-            if cfg.gate_tool_stats:
-                parts.append(tool_statistics(oh, th, scale))
-            if cfg.gate_grip_stats:
-                parts.append(grip_statistics(oh, th, scale))
-            stats = torch.cat(parts, dim=-1) if parts else None
-            logits = self.gate(fused, tokens, stats)
+            logits = self.gate(fused, tokens, self._gate_statistics(oh, th, scale))
         route: Tensor | None = None
         if logits is None:
             pred = outs[:, 0]

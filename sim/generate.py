@@ -51,7 +51,7 @@ from more.sim import assets as A
 from more.sim import interactions as I
 from more.sim.scene import BACKENDS, Scene, SoftParams, make_scene, pose_to_pos_quat
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 """Bump when the generated data changes for the same config and seed."""
 RIGID_PHYSICS_DT = 1.0 / 240.0
 SOFT_PHYSICS_DT = 1.0 / 240.0
@@ -71,6 +71,10 @@ MAX_POINT_SPEED_MPS = 2.0
 MAX_BBOX_GROWTH = 1.6
 MIN_Z_M = -0.02
 MAX_DRIFT_M = 0.5
+MAX_RADIUS_STEP = 0.1
+"""Largest change of the points' RMS radius between two frames, as a share of frame 0's."""
+MIN_RADIUS_RATIO = 0.6
+"""Smallest RMS radius allowed, as a share of frame 0's."""
 PINCH_DISTANCE_M = 0.004
 """FEM nodes this close to a closed finger are anchored to it."""
 MIN_GRASP_FOLLOW = 0.5
@@ -499,7 +503,19 @@ def instability(
         return "fell_through"
     if np.linalg.norm(now.mean(0) - first.mean(0)) > MAX_DRIFT_M:
         return "escaped"
+    # Pybullet's NeoHookean bodies sometimes fold in on themselves under a push: the
+    # RMS radius about the centroid drops by a third or more within one frame, and
+    # the body then rebounds. Rigid motion leaves the radius unchanged, and honest
+    # pushes and squeezes change it by a few percent per frame.
+    r0, r_now, r_before = (rms_radius(p) for p in (first, now, before))
+    if abs(r_now - r_before) > MAX_RADIUS_STEP * r0 or r_now < MIN_RADIUS_RATIO * r0:
+        return "collapsed"
     return ""
+
+
+def rms_radius(points: np.ndarray) -> float:
+    """Root-mean-square distance of ``points`` (N, 3) from their centroid."""
+    return float(np.sqrt(((points - points.mean(0)) ** 2).sum(-1).mean()))
 
 
 def simulate_with_retries(

@@ -146,3 +146,37 @@ def test_bad_input_is_refused_and_nothing_is_overwritten(
     with pytest.raises(MoreError, match="not empty"):
         generate(_cfg(stranger))
     assert (stranger / "notes.txt").read_text() == "mine"
+
+
+def test_instability_flags_a_folding_body_but_not_rigid_motion_or_a_squeeze() -> None:
+    from scipy.spatial.transform import Rotation
+
+    from more.sim.generate import MIN_RADIUS_RATIO, instability
+
+    rng = np.random.default_rng(0)
+    first = rng.normal(scale=0.01, size=(256, 3)) + np.array([0.5, 0.0, 0.06])
+    extent0 = float(np.ptp(first, axis=0).max())
+    dt = 0.05
+    centre = first.mean(0)
+
+    # A rigid tumble of 20 degrees plus a 2 cm slide in one frame keeps the radius.
+    R = Rotation.from_rotvec([0.2, 0.3, 0.1]).as_matrix()
+    tumbled = (first - centre) @ R.T + centre + np.array([0.02, 0.0, 0.0])
+    assert instability(tumbled, first, first, extent0, dt) == ""
+
+    # An honest squeeze of 4 % per frame passes frame by frame ...
+    before = first
+    for k in range(1, 12):
+        now = centre + (first - centre) * (1 - 0.04 * k)
+        reason = instability(now, before, first, extent0, dt)
+        if 1 - 0.04 * k >= MIN_RADIUS_RATIO:
+            assert reason == "", k
+        else:  # ... until the body is squeezed to under 0.6 of its radius.
+            assert reason == "collapsed", k
+        before = now
+
+    # Folding in by a third within one frame, as pybullet's FEM sometimes does.
+    folded = centre + (first - centre) * 0.66
+    assert instability(folded, first, first, extent0, dt) == "collapsed"
+    # A rebound out of a fold is caught too.
+    assert instability(first, folded, first, extent0, dt) == "collapsed"
