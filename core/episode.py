@@ -485,11 +485,25 @@ def list_shards(folder: Path | str) -> list[Path]:
 
 
 def find_datasets(root: Path | str) -> list[Path]:
-    """Every folder under ``root`` (``root`` included) that holds a manifest.json, sorted."""
+    """Every folder under ``root`` (``root`` included) that holds a manifest.json, sorted.
+
+    Symbolic links to folders are followed (``Path.rglob`` skips them before Python
+    3.13), so a dataset assembled from links to other datasets' folders reads whole;
+    each real folder is visited once, which also stops a link loop.
+    """
     root = Path(root)
     if not root.is_dir():
         raise MoreError(f"{root}: not a folder")
-    return sorted({p.parent for p in root.rglob(MANIFEST_NAME) if p.is_file()})
+    found, seen = set(), set()
+    for folder, subdirs, files in os.walk(root, followlinks=True):
+        real = os.path.realpath(folder)
+        if real in seen:
+            subdirs.clear()
+            continue
+        seen.add(real)
+        if MANIFEST_NAME in files and (Path(folder) / MANIFEST_NAME).is_file():
+            found.add(Path(folder))
+    return sorted(found)
 
 
 def _dataset_folders(root: Path) -> list[Path]:

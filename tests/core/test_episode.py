@@ -335,6 +335,18 @@ def test_find_datasets_summary_and_episode_at(tmp_path: Path) -> None:
         summarise(tmp_path / "empty")
 
 
+def test_find_datasets_follows_folder_links_once(tmp_path: Path) -> None:
+    make_dataset(tmp_path / "store" / "rigid")
+    make_dataset(tmp_path / "store" / "soft", sizes=(1,))
+    mix = tmp_path / "mix"
+    mix.mkdir()
+    (mix / "rigid").symlink_to(tmp_path / "store" / "rigid", target_is_directory=True)
+    (mix / "soft").symlink_to(tmp_path / "store" / "soft", target_is_directory=True)
+    (mix / "loop").symlink_to(mix, target_is_directory=True)  # must not recurse forever
+    assert find_datasets(mix) == [mix / "rigid", mix / "soft"]
+    assert summarise(mix)["episodes"] == 6
+
+
 def test_check_dataset(tmp_path: Path) -> None:
     folder = tmp_path / "ds"
     make_dataset(folder)
