@@ -104,11 +104,12 @@ def test_kill_during_generation_then_resume(tmp_path: Path) -> None:
         "--no-progress",
     ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
+    deadline = time.time() + 300  # generous: a loaded machine starts pybullet slowly
     while time.time() < deadline and len(list_shards(out) if out.exists() else []) < 2:
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
+    assert out.exists(), "the generator wrote nothing within 300 s"
     done = len(list_shards(out))
     assert 2 <= done < 20, done
     for p in list_shards(out):  # every shard under a real name is complete
