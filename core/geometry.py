@@ -48,6 +48,7 @@ __all__ = [
     "rigidity_error",
     "rigidity_error_icp",
     "rotation_6d_to_matrix",
+    "scale_rotation",
     "transform_points",
     "transform_points_np",
 ]
@@ -678,6 +679,24 @@ def matrix_to_quat_xyzw(rot: Tensor) -> Tensor:
     q = torch.gather(cand, -2, pick[..., None, None].expand(*pick.shape, 1, 4)).squeeze(-2)
     q = torch.nn.functional.normalize(q, dim=-1)
     return torch.where(q[..., 3:4] < 0, -q, q)
+
+
+def scale_rotation(rot: Tensor, a: Tensor | float) -> Tensor:
+    """``R^a``: the rotation about the same axis as ``rot (..., 3, 3)`` by ``a`` times its angle.
+
+    ``a (...)`` broadcasts against the batch; 0 gives the identity, 1 gives ``rot``, 0.5 its
+    square root. The angle is taken in [0, pi] (the shorter way round). Computed through
+    the unit quaternion, whose half-angle is ``atan2(|v|, w)``; near the identity
+    ``sin(a theta / 2) / sin(theta / 2)`` tends to ``a``, which is used below 1e-7.
+    """
+    q = matrix_to_quat_xyzw(rot)  # w >= 0, so the half angle lies in [0, pi / 2]
+    v, w = q[..., :3], q[..., 3:]
+    s = v.norm(dim=-1, keepdim=True)  # sin(theta / 2)
+    a_t = torch.as_tensor(a, dtype=rot.dtype, device=rot.device)
+    a_t = a_t.expand(rot.shape[:-2]).unsqueeze(-1)
+    half = a_t * torch.atan2(s, w)
+    k = torch.where(s > 1e-7, torch.sin(half) / s.clamp(min=1e-12), a_t)
+    return quat_xyzw_to_matrix(torch.cat([v * k, torch.cos(half)], dim=-1))
 
 
 def make_transform(rot: Tensor, t: Tensor) -> Tensor:

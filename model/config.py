@@ -92,6 +92,12 @@ class ModelConfig:
     fusion queries, and let every expert scale the tool's step (a point in contact moves
     with the tool). On in every named size; off is the layout of runs made before the
     option existed."""
+    motion_prior: bool = False
+    """Every expert starts from the constant-velocity guess (the last step's rigid motion,
+    or each point's last step, scaled by the tool's speed ratio; see
+    ``experts.motion_prior``) and learns how much of it to keep, instead of starting at
+    "nothing moves". The grasp expert keeps following the tool. On in every named size;
+    off is the layout of runs made before the option existed."""
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -139,6 +145,7 @@ SIZES: dict[str, dict[str, Any]] = {
         "gate_grip_stats": True,
         "grasp_follows_tool": True,
         "tool_contact": True,
+        "motion_prior": True,
     },
     "small": {
         "gate_motion_stats": True,
@@ -146,6 +153,7 @@ SIZES: dict[str, dict[str, Any]] = {
         "gate_grip_stats": True,
         "grasp_follows_tool": True,
         "tool_contact": True,
+        "motion_prior": True,
         "width": 128,
         "static_blocks": 2,
         "motion_blocks": 2,
@@ -158,6 +166,7 @@ SIZES: dict[str, dict[str, Any]] = {
         "gate_grip_stats": True,
         "grasp_follows_tool": True,
         "tool_contact": True,
+        "motion_prior": True,
         "width": 256,
         "heads": 8,
         "static_blocks": 4,
@@ -173,6 +182,7 @@ SIZES: dict[str, dict[str, Any]] = {
         "gate_grip_stats": True,
         "grasp_follows_tool": True,
         "tool_contact": True,
+        "motion_prior": True,
         "width": 2048,
         "heads": 16,
         "static_blocks": 8,

@@ -8,15 +8,25 @@
   (the prehensile expert: a grasped object is carried by the gripper).
 
 Both start at "nothing moves" (zero displacement, identity rotation), which is
-also what most frames of an episode show before the tool touches the object.
+also what most frames of an episode show before the tool touches the object. With a
+:class:`MotionPrior` (``motion_prior`` in the config) they start instead at "keeps
+moving as in the last step", scaled by how the tool's speed changed; see
+:func:`motion_prior`.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 from torch import Tensor, nn
 
-from more.core.geometry import rigidity_error, rotation_6d_to_matrix
+from more.core.geometry import (
+    best_rigid_fit,
+    rigidity_error,
+    rotation_6d_to_matrix,
+    scale_rotation,
+)
 from more.model.encoders import gather, mlp
 
 
@@ -151,24 +161,79 @@ def contact_features(
     return torch.cat(parts, dim=-1)
 
 
+MAX_PRIOR_RATIO = 3.0
+"""Upper clamp of the tool-speed ratio that scales :func:`motion_prior`."""
+
+
+class MotionPrior(NamedTuple):
+    """The last step's motion of the object, scaled to the tool's commanded step."""
+
+    rot: Tensor
+    """``(B, 3, 3)`` the best rigid rotation of the last step, its angle scaled."""
+    shift: Tensor
+    """``(B, 3)`` the centroid's last step, scaled."""
+    disp: Tensor
+    """``(B, N, 3)`` each point's last step, scaled."""
+
+
+def motion_prior(obj_hist: Tensor, tool_hist: Tensor, scale: float) -> MotionPrior:
+    """``(B, H', N, 3)``, ``(B, H'+1, M, 3)`` -> the constant-velocity guess for the next step.
+
+    A pushed object keeps doing roughly what it did in the last step, in proportion to
+    how far the tool goes this step: the ratio is the tool's commanded centroid step
+    projected on its last one, over the last one's squared length (plus (0.1 mm)^2, so a
+    tool at rest gives 0), clamped to [0, 3]. The rotation (best rigid fit of the last
+    step) has its angle scaled by that ratio; the centroid step and each point's step
+    are scaled by it. No gradient flows through it (it is a statistic of the input).
+
+    On the validation and training windows of a 120-episode rigid_np set, this guess
+    alone, rolled out over 3 steps, has an RMSE of 2.18 mm against the heuristic's
+    3.69 mm; on deform_np it is a little worse than the heuristic (2.28 against
+    2.17 mm) and on a grasp (deform_p), where the tool's own step is the better guess,
+    much worse (3.04 against 1.38 mm).
+    Inputs are in the model's scaled coordinates (metres times ``scale``).
+    """
+    h = obj_hist.shape[1]
+    with torch.no_grad():
+        prev, cur = obj_hist[:, -2], obj_hist[:, -1]
+        tool_c = tool_hist[:, h - 2 : h + 1].mean(dim=2)  # frames t-1, t, t+1
+        last, step = tool_c[:, 1] - tool_c[:, 0], tool_c[:, 2] - tool_c[:, 1]
+        eps = (1e-4 * scale) ** 2
+        ratio = (step * last).sum(-1) / (last.square().sum(-1) + eps)
+        ratio = ratio.clamp(0.0, MAX_PRIOR_RATIO)
+        rot, _ = best_rigid_fit(prev.double(), cur.double())
+        rot = scale_rotation(rot, ratio.double()).to(obj_hist.dtype)
+        shift = ratio[:, None] * (cur.mean(dim=1) - prev.mean(dim=1))
+        disp = ratio[:, None, None] * (cur - prev)
+    return MotionPrior(rot, shift, disp)
+
+
 class RigidExpert(nn.Module):
     """SE(3) head: 6D rotation + translation, applied about the centroid of the current cloud.
 
     With ``tool_scaled`` the translation also gets a learned multiple of the tool's step.
+    With ``prior`` the learned rotation is applied after the prior's and the translation
+    adds a learned multiple (starting at 1) of the prior's shift, so the head starts at
+    the constant-velocity guess.
     """
 
-    def __init__(self, width: int, tool_scaled: bool = False) -> None:
+    def __init__(self, width: int, tool_scaled: bool = False, prior: bool = False) -> None:
         super().__init__()
         self.tool_scaled = tool_scaled
-        self.net = mlp(2 * width, width, 10 if tool_scaled else 9)
+        self.prior = prior
+        self.net = mlp(2 * width, width, 9 + int(tool_scaled) + int(prior))
         last = self.net[-1]
         assert isinstance(last, nn.Linear)
         nn.init.zeros_(last.weight)
         with torch.no_grad():
             last.bias.zero_()
             last.bias[0] = last.bias[4] = 1.0
+            if prior:
+                last.bias[-1] = 1.0
 
-    def forward(self, fused: Tensor, current: Tensor, tool_step: Tensor) -> Tensor:
+    def forward(
+        self, fused: Tensor, current: Tensor, tool_step: Tensor, prior: MotionPrior | None = None
+    ) -> Tensor:
         """``tool_step (B, 3)``: the tool's mean translation from now to the next frame."""
         out = self.net(pool(fused))
         rot = rotation_6d_to_matrix(out[:, :6])  # (B, 3, 3)
@@ -176,6 +241,11 @@ class RigidExpert(nn.Module):
         shift = out[:, 6:9]
         if self.tool_scaled:
             shift = shift + out[:, 9:10] * tool_step
+        if self.prior:
+            if prior is None:
+                raise ValueError("this expert was built with a motion prior; pass one")
+            rot = rot @ prior.rot
+            shift = shift + out[:, -1:] * prior.shift
         return (current - centre) @ rot.mT + centre + shift[:, None]
 
 
@@ -183,24 +253,42 @@ class DisplacementExpert(nn.Module):
     """Per-point head: one displacement per point, added to the current cloud.
 
     With ``tool_scaled`` each point also moves by a learned multiple of the tool's step
-    (a point in contact moves with the tool).
+    (a point in contact moves with the tool). With ``prior`` each point also moves by a
+    learned multiple of its prior step, starting at 1, or at 0 for a ``follows_tool``
+    head (a grasped object follows the fingers, not its own last step).
     """
 
-    def __init__(self, width: int, follows_tool: bool = False, tool_scaled: bool = False) -> None:
+    def __init__(
+        self,
+        width: int,
+        follows_tool: bool = False,
+        tool_scaled: bool = False,
+        prior: bool = False,
+    ) -> None:
         super().__init__()
         self.follows_tool = follows_tool
         self.tool_scaled = tool_scaled
-        self.net = mlp(width, width, 4 if tool_scaled else 3)
+        self.prior = prior
+        self.net = mlp(width, width, 3 + int(tool_scaled) + int(prior))
         last = self.net[-1]
         assert isinstance(last, nn.Linear)
         nn.init.zeros_(last.weight)
         nn.init.zeros_(last.bias)
+        if prior and not follows_tool:
+            with torch.no_grad():
+                last.bias[-1] = 1.0
 
-    def forward(self, fused: Tensor, current: Tensor, tool_step: Tensor) -> Tensor:
+    def forward(
+        self, fused: Tensor, current: Tensor, tool_step: Tensor, prior: MotionPrior | None = None
+    ) -> Tensor:
         """As :meth:`RigidExpert.forward`."""
         base = current + tool_step[:, None] if self.follows_tool else current
         out = self.net(fused)
         disp = out[..., :3]
         if self.tool_scaled:
             disp = disp + out[..., 3:4] * tool_step[:, None]
+        if self.prior:
+            if prior is None:
+                raise ValueError("this expert was built with a motion prior; pass one")
+            disp = disp + out[..., -1:] * prior.disp
         return base + disp

@@ -35,6 +35,7 @@ from more.model.experts import (
     RigidExpert,
     contact_features,
     grip_statistics,
+    motion_prior,
     motion_statistics,
     tool_statistics,
 )
@@ -67,17 +68,17 @@ class WorldModel(nn.Module):
         )
         self.fusion_norm = nn.LayerNorm(cfg.width)
         self.contact = mlp(CONTACT_FEATURES, cfg.width, cfg.width) if cfg.tool_contact else None
-        scaled = cfg.tool_contact
+        scaled, prior = cfg.tool_contact, cfg.motion_prior
         heads: list[nn.Module]
         if cfg.method in ("single-expert", "implicit-moe"):
-            heads = [DisplacementExpert(cfg.width, tool_scaled=scaled)]
+            heads = [DisplacementExpert(cfg.width, tool_scaled=scaled, prior=prior)]
             self.gate: Gate | None = None
         else:
             heads = [
-                RigidExpert(cfg.width, scaled)
+                RigidExpert(cfg.width, scaled, prior)
                 if kind == "rigid_np"
                 else DisplacementExpert(
-                    cfg.width, cfg.grasp_follows_tool and kind == "deform_p", scaled
+                    cfg.width, cfg.grasp_follows_tool and kind == "deform_p", scaled, prior
                 )
                 for kind in cfg.experts
             ]
@@ -124,7 +125,8 @@ class WorldModel(nn.Module):
         for blk in self.fusion:
             fused = blk(fused, tokens)
         fused = self.fusion_norm(fused)
-        outs = torch.stack([e(fused, cur, tool_step) for e in self.experts], dim=1)  # (B,K,N,3)
+        mp = motion_prior(oh, th, scale) if cfg.motion_prior else None
+        outs = torch.stack([e(fused, cur, tool_step, mp) for e in self.experts], dim=1)  # B,K,N,3
         logits = None
         if self.gate is not None:
             logits = self.gate(fused, tokens, self._gate_statistics(oh, th, scale))

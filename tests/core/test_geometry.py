@@ -506,6 +506,27 @@ def test_matrix_to_quat_special_rotations():
     np.testing.assert_allclose(Rotation.from_quat(q).as_matrix(), mats, atol=1e-12)
 
 
+def test_scale_rotation_matches_scipy_rotation_vectors():
+    # Random rotations, tiny ones and ones just short of a half turn, each with its own
+    # factor; scipy scales the rotation vector (the angle in [0, pi]) independently.
+    rots = Rotation.concatenate(
+        [
+            Rotation.random(20, random_state=5),
+            Rotation.from_rotvec([[1e-9, 0, 0], [0, 2e-8, -1e-8], [0, 0, np.pi - 1e-6]]),
+        ]
+    )
+    a = np.linspace(-0.5, 3.0, len(rots))
+    want = Rotation.from_rotvec(rots.as_rotvec() * a[:, None]).as_matrix()
+    got = g.scale_rotation(_t(rots.as_matrix()), _t(a))
+    np.testing.assert_allclose(got.numpy(), want, atol=1e-9)
+    mats = _t(rots.as_matrix())
+    np.testing.assert_allclose(g.scale_rotation(mats, 1.0).numpy(), rots.as_matrix(), atol=1e-12)
+    eye = np.broadcast_to(np.eye(3), (len(rots), 3, 3))
+    np.testing.assert_allclose(g.scale_rotation(mats, 0.0).numpy(), eye, atol=1e-15)
+    half = g.scale_rotation(mats, 0.5)
+    np.testing.assert_allclose((half @ half).numpy(), rots.as_matrix(), atol=1e-12)
+
+
 def test_transform_points_and_make_transform_match_scipy():
     rng = _rng(24)
     rots = Rotation.random(5, random_state=24)

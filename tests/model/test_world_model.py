@@ -65,20 +65,51 @@ def test_rigid_expert_is_exactly_rigid() -> None:
     assert float(rigidity_error(cur.double(), pred.detach().double()).max()) < 1e-6
 
 
-def test_displacement_experts_start_at_rest_or_carried_and_translation_equivariance() -> None:
+def _spinning_history(
+    b: int, angle: float, step: torch.Tensor, tool_ratio: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Clouds turning by ``angle`` about z and sliding by ``step`` every frame, pushed by a
+    tool that moves at a constant step and then ``tool_ratio`` times it at the next frame."""
+    g = torch.Generator().manual_seed(3)
+    base = torch.randn(b, N, 3, generator=g, dtype=torch.float64) * 0.03
+    frames = []
+    for k in range(8):
+        c, s = math.cos(k * angle), math.sin(k * angle)
+        rz = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+        frames.append(base @ rz.T + k * step + torch.tensor([0.5, 0.0, 0.05]))
+    obj_hist = torch.stack(frames, dim=1)
+    tool = torch.randn(b, 1, M, 3, generator=g, dtype=torch.float64) * 0.005 + 0.4
+    moves = torch.tensor([float(k) for k in range(8)] + [7.0 + tool_ratio], dtype=torch.float64)
+    tool_hist = tool + moves.view(1, 9, 1, 1) * torch.tensor([0.004, 0.0, 0.0], dtype=torch.float64)
+    return obj_hist.float(), tool_hist.float()
+
+
+def test_experts_start_at_the_constant_velocity_guess_or_carried() -> None:
+    """A fresh model's heads are their priors: the last step repeated, scaled by the tool."""
     model = build_model(small_config()).eval()
-    obj_hist, tool_hist = _inputs()
-    pred = model(obj_hist, tool_hist, "label", torch.full((3,), 1)).next
-    assert torch.allclose(pred, obj_hist[:, -1], atol=1e-6)  # deform_np: at rest
-    # deform_p (grasp_follows_tool): carried along with the tool's mean translation.
-    step = tool_hist[:, -1].mean(dim=1) - tool_hist[:, -2].mean(dim=1)
-    pred = model(obj_hist, tool_hist, "label", torch.full((3,), 2)).next
-    assert torch.allclose(pred, obj_hist[:, -1] + step[:, None], atol=1e-6)
-    model = _perturbed(model, scale=0.05)  # displacements of a few cm, as in the data
-    shift = torch.tensor([0.2, -0.1, 0.05])
-    a = model(obj_hist, tool_hist).next
-    b = model(obj_hist + shift, tool_hist + shift).next
-    assert torch.allclose(a + shift, b, atol=2e-5)
+    step = torch.tensor([0.003, 0.001, 0.0], dtype=torch.float64)
+    angle = 0.05  # rad per frame
+    for ratio in (2.0, 0.0):
+        obj_hist, tool_hist = _spinning_history(3, angle, step, ratio)
+        cur, prev = obj_hist[:, -1].double(), obj_hist[:, -2].double()
+        centre = cur.mean(dim=1, keepdim=True)
+        c, s = math.cos(ratio * angle), math.sin(ratio * angle)
+        rz = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+        # rigid_np: the same turn about the centroid and the same centroid slide, by
+        # `ratio` times the last step's. (The ratio's (0.1 mm)^2 regulariser shortens it
+        # by 6e-4 here: a few micrometres.)
+        slide = centre - prev.mean(dim=1, keepdim=True)
+        want = (cur - centre) @ rz.T + centre + ratio * slide
+        pred = model(obj_hist, tool_hist, "label", torch.zeros(3, dtype=torch.long)).next
+        assert torch.allclose(pred.double(), want, atol=1e-5), ratio
+        assert float(rigidity_error(cur, pred.detach().double()).max()) < 1e-6
+        # deform_np: every point repeats its last step, scaled.
+        pred = model(obj_hist, tool_hist, "label", torch.full((3,), 1)).next
+        assert torch.allclose(pred.double(), cur + ratio * (cur - prev), atol=1e-5), ratio
+        # deform_p (grasp_follows_tool): carried along with the tool's mean translation.
+        tool_step = tool_hist[:, -1].mean(dim=1) - tool_hist[:, -2].mean(dim=1)
+        pred = model(obj_hist, tool_hist, "label", torch.full((3,), 2)).next
+        assert torch.allclose(pred, obj_hist[:, -1] + tool_step[:, None], atol=1e-6)
 
 
 def test_hard_gate_routes_to_one_expert() -> None:
@@ -284,13 +315,18 @@ def test_contact_features_locate_the_tool_from_each_point() -> None:
     assert torch.allclose(f[0, :, 8:], torch.tensor([0.6, 0, 0]).expand(2, 3), atol=1e-5)
 
 
-def test_tool_scaled_experts_start_still_and_rigid_stays_rigid() -> None:
-    cfg = small_config(tool_contact=True)
+@pytest.mark.parametrize("prior", [False, True])
+def test_tool_scaled_experts_start_still_and_rigid_stays_rigid(prior: bool) -> None:
+    cfg = small_config(tool_contact=True, motion_prior=prior)
     model = build_model(cfg).eval()
     obj_hist, tool_hist = _inputs()
     cur = obj_hist[:, -1]
-    rest = model(obj_hist, tool_hist, "label", torch.full((3,), 1)).next
-    assert torch.allclose(rest, cur, atol=1e-6)  # a new model predicts "nothing moves"
+    if not prior:  # without the prior a new model predicts "nothing moves", or carried
+        rest = model(obj_hist, tool_hist, "label", torch.full((3,), 1)).next
+        assert torch.allclose(rest, cur, atol=1e-6)
+        step = tool_hist[:, -1].mean(dim=1) - tool_hist[:, -2].mean(dim=1)
+        carried = model(obj_hist, tool_hist, "label", torch.full((3,), 2)).next
+        assert torch.allclose(carried, cur + step[:, None], atol=1e-6)
     model = _perturbed(model)
     pred = model(obj_hist, tool_hist, "label", torch.zeros(3, dtype=torch.long)).next
     assert float((pred - cur).norm(dim=-1).mean()) > 1e-3
