@@ -40,7 +40,7 @@ def _inputs(b: int = 3, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _perturbed(model: torch.nn.Module, scale: float = 0.3, seed: int = 1) -> torch.nn.Module:
-    """Random non-trivial weights (the heads start at 'nothing moves')."""
+    """Random non-trivial weights (a new model's heads are their priors)."""
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for p in model.parameters():
