@@ -65,6 +65,11 @@ def test_rigid_expert_is_exactly_rigid() -> None:
     assert float(rigidity_error(cur.double(), pred.detach().double()).max()) < 1e-6
 
 
+def _rot_z(angle: float) -> torch.Tensor:
+    c, s = math.cos(angle), math.sin(angle)
+    return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
 def _spinning_history(
     b: int, angle: float, step: torch.Tensor, tool_ratio: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -74,9 +79,7 @@ def _spinning_history(
     base = torch.randn(b, N, 3, generator=g, dtype=torch.float64) * 0.03
     frames = []
     for k in range(8):
-        c, s = math.cos(k * angle), math.sin(k * angle)
-        rz = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
-        frames.append(base @ rz.T + k * step + torch.tensor([0.5, 0.0, 0.05]))
+        frames.append(base @ _rot_z(k * angle).T + k * step + torch.tensor([0.5, 0.0, 0.05]))
     obj_hist = torch.stack(frames, dim=1)
     tool = torch.randn(b, 1, M, 3, generator=g, dtype=torch.float64) * 0.005 + 0.4
     moves = torch.tensor([float(k) for k in range(8)] + [7.0 + tool_ratio], dtype=torch.float64)
@@ -93,13 +96,11 @@ def test_experts_start_at_the_constant_velocity_guess_or_carried() -> None:
         obj_hist, tool_hist = _spinning_history(3, angle, step, ratio)
         cur, prev = obj_hist[:, -1].double(), obj_hist[:, -2].double()
         centre = cur.mean(dim=1, keepdim=True)
-        c, s = math.cos(ratio * angle), math.sin(ratio * angle)
-        rz = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
         # rigid_np: the same turn about the centroid and the same centroid slide, by
         # `ratio` times the last step's. (The ratio's (0.1 mm)^2 regulariser shortens it
         # by 6e-4 here: a few micrometres.)
         slide = centre - prev.mean(dim=1, keepdim=True)
-        want = (cur - centre) @ rz.T + centre + ratio * slide
+        want = (cur - centre) @ _rot_z(ratio * angle).T + centre + ratio * slide
         pred = model(obj_hist, tool_hist, "label", torch.zeros(3, dtype=torch.long)).next
         assert torch.allclose(pred.double(), want, atol=1e-5), ratio
         assert float(rigidity_error(cur, pred.detach().double()).max()) < 1e-6
