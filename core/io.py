@@ -20,6 +20,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from more.core.errors import MoreError
+
 TMP_MARK = ".tmp-"
 _HOST = re.sub(r"[^A-Za-z0-9_.]", "_", socket.gethostname()) or "localhost"
 """This machine's name as it appears in temporary file names ('-' separates the pid)."""
@@ -57,6 +59,28 @@ def write_json_atomic(path: Path, obj: Any) -> None:
     """Write ``obj`` as indented JSON to ``path`` atomically."""
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def read_json(path: Path, what: str) -> Any:
+    """Parse the JSON file ``path``; ``what`` names it in the error ("a run config").
+
+    A missing, unreadable or malformed file raises :class:`MoreError` with one line
+    that names the file, instead of a ``JSONDecodeError`` traceback. Checking the
+    parsed value's fields is the caller's job (raise ``MoreError`` there too).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise MoreError(f"{path}: no such file ({what})")
+    try:
+        return json.loads(path.read_text())
+    except UnicodeDecodeError:
+        raise MoreError(f"{path}: not a text file ({what} is JSON)") from None
+    except json.JSONDecodeError as exc:
+        raise MoreError(
+            f"{path}: {what} is not valid JSON ({exc.msg}, line {exc.lineno})"
+        ) from None
+    except OSError as exc:
+        raise MoreError(f"{path}: cannot read {what} ({exc.strerror})") from None
 
 
 def remove_stale_temporaries(folder: Path) -> list[Path]:
