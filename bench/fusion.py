@@ -27,6 +27,7 @@ from scipy.spatial import cKDTree
 from more.calib.fusion import FuseOptions, fuse
 from more.calib.rig import RigConfig, read_rig, rig_cameras, run_rig
 from more.core.capture import open_capture
+from more.core.geometry import transform_points_np
 from more.sim import assets as A
 from more.sim.render_rig import RenderRigConfig, render_rig
 
@@ -79,10 +80,10 @@ def main() -> None:
                 rows.append((f, name, obj["id"], None, str(exc)))
                 continue
             timing_views = timing_views or views
-            pts = fused.points.astype(np.float64) @ T_sim_world[:3, :3].T + T_sim_world[:3, 3]
+            pts = transform_points_np(T_sim_world, fused.points.astype(np.float64))
             T = np.asarray(obj["T_world_obj"])
             surf = np.asarray(A.load_rigid(obj["id"]).surface.sample(30000, seed=0))
-            d, _ = cKDTree(surf @ T[:3, :3].T + T[:3, 3]).query(pts)
+            d, _ = cKDTree(transform_points_np(T, surf)).query(pts)
             rows.append((f, name, obj["id"], float(np.sqrt((d**2).mean())), ""))
 
     print(f"rig: {len(cams)} cameras, reprojection RMS {rig['residuals']['rms_px']:.3f} px\n")

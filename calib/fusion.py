@@ -23,6 +23,7 @@ import tyro
 from more.core.camera import pixel_rays
 from more.core.capture import CameraInfo, open_capture
 from more.core.errors import MoreError
+from more.core.geometry import transform_points_np
 from more.core.io import atomic_path
 
 
@@ -82,7 +83,7 @@ def back_project(
     z = depth.astype(np.float32) * np.float32(cam.depth_scale)
     sel = _erode(mask, opts.erode) & (z > 0) & (z < opts.max_depth)
     pts = camera_rays(cam)[sel] * z[sel, None]
-    return pts.astype(np.float64) @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+    return transform_points_np(T_world_cam, pts.astype(np.float64))
 
 
 def fuse(
@@ -128,7 +129,7 @@ def _icp_refine(parts: list[np.ndarray]) -> list[np.ndarray]:
             o3d.pipelines.registration.TransformationEstimationPointToPoint(),
         )  # fmt: skip
         T = np.asarray(reg.transformation)
-        out[i] = out[i] @ T[:3, :3].T + T[:3, 3]
+        out[i] = transform_points_np(T, out[i])
     return out
 
 
@@ -216,7 +217,7 @@ def track(previous: np.ndarray, cloud: np.ndarray) -> np.ndarray:
         o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=50),
     )  # fmt: skip
     T = np.asarray(reg.transformation)
-    moved = previous.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    moved = transform_points_np(T, previous.astype(np.float64))
     tree = o3d.geometry.KDTreeFlann(dst)
     new = np.asarray(cloud, dtype=np.float64)
     offset = np.empty_like(moved)

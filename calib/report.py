@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from more.calib.board import BoardSpec
+from more.core.geometry import transform_points_np
 from more.core.io import atomic_path
 
 
@@ -79,7 +80,7 @@ def write_report(
     w, h = spec.size_m
     outline = np.array([[0, 0, 0], [w, 0, 0], [w, h, 0], [0, h, 0], [0, 0, 0]])
     for T in board_poses.values():
-        p = outline @ T[:3, :3].T + T[:3, 3]
+        p = transform_points_np(T, outline)
         ax3.plot(p[:, 0], p[:, 1], p[:, 2], color="grey", lw=0.6)
     for s in serials:
         T = np.asarray(rig["cameras"][s]["T_world_cam"])

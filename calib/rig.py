@@ -46,6 +46,7 @@ from more.calib.board import BoardSpec, Detection, Detector, load_spec
 from more.core.camera import pixel_rays, project
 from more.core.capture import CameraInfo, Capture, open_capture
 from more.core.errors import MoreError
+from more.core.geometry import transform_points_np
 from more.core.io import write_json_atomic
 
 CaptureArg = Annotated[
@@ -298,11 +299,11 @@ def _bundle_adjust(
         for i in range(-1, len(boards)):
             sel = board_idx == i
             T = T_fixed if i < 0 else wb[i]
-            pw[sel] = X[sel] @ T[:3, :3].T + T[:3, 3]
+            pw[sel] = transform_points_np(T, X[sel])
         pc = np.empty_like(X)
         for i in range(nc):
             sel = cam_idx == i
-            pc[sel] = pw[sel] @ cw[i][:3, :3].T + cw[i][:3, 3]
+            pc[sel] = transform_points_np(cw[i], pw[sel])
         return pc
 
     def residuals(x: np.ndarray, keep: np.ndarray) -> np.ndarray:
@@ -472,13 +473,13 @@ def _calibrate_robot(
 
     def camera_points(x: np.ndarray) -> np.ndarray:
         T_fb = rt_to_T(x[6 * nc : 6 * nc + 3], x[6 * nc + 3 :])
-        pf = X @ T_fb[:3, :3].T + T_fb[:3, 3]
+        pf = transform_points_np(T_fb, X)
         pb = np.einsum("nij,nj->ni", base_flange[:, :3, :3], pf) + base_flange[:, :3, 3]
         pc = np.empty_like(pb)
         for i in range(nc):
             T = rt_to_T(x[6 * i : 6 * i + 3], x[6 * i + 3 : 6 * i + 6])
             sel = cam_idx == i
-            pc[sel] = pb[sel] @ T[:3, :3].T + T[:3, 3]
+            pc[sel] = transform_points_np(T, pb[sel])
         return pc
 
     def residuals(x: np.ndarray, keep: np.ndarray) -> np.ndarray:
@@ -638,9 +639,9 @@ def board_pose_from_views(
         T = rt_to_T(x[:3], x[3:])
         out = []
         for s, d in views.items():
-            pw = corners[d.ids] @ T[:3, :3].T + T[:3, 3]
+            pw = transform_points_np(T, corners[d.ids])
             Tc = invert(T_world_cam[s])
-            out.append((project(cams[s], pw @ Tc[:3, :3].T + Tc[:3, 3]) - d.corners).reshape(-1))
+            out.append((project(cams[s], transform_points_np(Tc, pw)) - d.corners).reshape(-1))
         return np.concatenate(out)
 
     sol = least_squares(res, T_to_rt(T0), loss="soft_l1", f_scale=1.0, method="trf")

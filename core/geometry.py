@@ -1,13 +1,15 @@
 """The geometry kernel: sampling, distances, rigid fits, rotations and Laplacians.
 
-Conventions (see ``docs``/design.md): SI units (metres, radians); a point cloud is
+Conventions (docs/conventions.md): SI units (metres, radians); a point cloud is
 ``(N, 3)``, a batch ``(B, N, 3)``. Every torch function here accepts any number
 of leading batch dimensions, ``(..., N, 3)``, works on float32 and float64 and
 returns results in the input's dtype and device. There are no Python loops over
-points; the only loops run over farthest-point-sampling or ICP iterations.
+points; the only loop runs over farthest-point-sampling iterations.
 
-Functions ending in ``_np`` are thin numpy wrappers over the torch versions for
-stages that work in numpy (capture fusion, calibration, evaluation scripts).
+Functions ending in ``_np`` work on numpy arrays for the stages that work in numpy
+(simulation, capture fusion, calibration, planning). Rotation algebra outside the
+differentiable model path uses scipy's ``Rotation``, and registration Open3D's ICP;
+this module keeps only what the model, the metrics and the planner need.
 
 Rotation conventions:
 
@@ -20,36 +22,23 @@ Rotation conventions:
 
 from __future__ import annotations
 
-from typing import Literal, NamedTuple, overload
+from typing import Literal, overload
 
 import numpy as np
 import torch
 from torch import Tensor
 
 __all__ = [
-    "IcpResult",
     "best_rigid_fit",
-    "best_rigid_fit_np",
     "chamfer_distance",
     "chamfer_np",
     "farthest_point_sample",
     "fps_np",
-    "knn_indices",
-    "laplacian_coordinates",
     "laplacian_error",
-    "make_transform",
-    "make_transform_np",
-    "matrix_to_quat_xyzw",
-    "matrix_to_quat_xyzw_np",
-    "matrix_to_rotation_6d",
-    "nearest_neighbours",
-    "quat_xyzw_to_matrix",
-    "quat_xyzw_to_matrix_np",
     "rigidity_error",
-    "rigidity_error_icp",
     "rotation_6d_to_matrix",
+    "rotation_z",
     "scale_rotation",
-    "transform_points",
     "transform_points_np",
 ]
 
@@ -258,27 +247,7 @@ def fps_np(points: np.ndarray, k: int, start: int = 0) -> np.ndarray:
     return _to_numpy(farthest_point_sample(_as_tensor(points), k, start_index=start))
 
 
-def nearest_neighbours(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
-    """For each point of ``x``, the index of its nearest point in ``y`` and the squared distance.
-
-    Args:
-        x: ``(..., N, 3)`` query points, metres.
-        y: ``(..., M, 3)`` reference points; leading dims broadcast with ``x``.
-
-    Returns:
-        ``idx (..., N)`` long into the M axis and ``d2 (..., N)`` squared distances (m^2),
-        recomputed exactly from the chosen pairs (differentiable in x and y).
-        Memory is bounded by chunking the pairwise distances.
-    """
-    _check_cloud(x, "x")
-    _check_cloud(y, "y")
-    xf, yf, batch = _flatten_pair(x, y)
-    idx, d2 = _nearest_flat(xf, yf)
-    n = x.shape[-2]
-    return idx.reshape(*batch, n), d2.reshape(*batch, n)
-
-
-def knn_indices(points: Tensor, k: int) -> Tensor:
+def _knn_indices(points: Tensor, k: int) -> Tensor:
     """Indices of the ``k`` nearest neighbours of every point, excluding the point itself.
 
     Args:
@@ -323,10 +292,11 @@ def chamfer_distance(
 ) -> Tensor:
     """Bidirectional Chamfer distance between two clouds (no correspondence needed).
 
-    ``"squared"`` (the default, and the value the metrics and the MPC cost report):
+    ``"squared"`` (the default, and the value the metrics report):
     mean over a of the squared distance to the nearest point of b, plus mean over
     b of the squared distance to the nearest point of a; unit m^2.
-    ``"l2"``: the same with unsquared Euclidean distances; unit m.
+    ``"l2"``: the same with unsquared Euclidean distances; unit m (the MPC cost and the
+    success threshold use it).
 
     Args:
         a: ``(..., N, 3)`` metres.
@@ -425,37 +395,6 @@ def best_rigid_fit(
     return rot, t
 
 
-@overload
-def best_rigid_fit_np(
-    src: np.ndarray,
-    dst: np.ndarray,
-    weights: np.ndarray | None = ...,
-    with_scale: Literal[False] = ...,
-) -> tuple[np.ndarray, np.ndarray]: ...
-@overload
-def best_rigid_fit_np(
-    src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = ..., *, with_scale: Literal[True]
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
-@overload
-def best_rigid_fit_np(
-    src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None, with_scale: Literal[True]
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
-def best_rigid_fit_np(
-    src: np.ndarray,
-    dst: np.ndarray,
-    weights: np.ndarray | None = None,
-    with_scale: bool = False,
-) -> tuple[np.ndarray, np.ndarray] | tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """numpy wrapper of :func:`best_rigid_fit`: ``(R, t)`` or ``(R, t, s)`` as arrays."""
-    w = None if weights is None else _as_tensor(weights)
-    src_t, dst_t = _as_tensor(src), _as_tensor(dst)
-    if with_scale:
-        rot, t, s = best_rigid_fit(src_t, dst_t, w, with_scale=True)
-        return _to_numpy(rot), _to_numpy(t), _to_numpy(s)
-    rot, t = best_rigid_fit(src_t, dst_t, w)
-    return _to_numpy(rot), _to_numpy(t)
-
-
 def rigidity_error(a: Tensor, b: Tensor) -> Tensor:
     """RMS residual (metres) of ``a`` after its best rigid fit onto ``b``, with correspondence.
 
@@ -474,55 +413,7 @@ def rigidity_error(a: Tensor, b: Tensor) -> Tensor:
     return _safe_sqrt((moved - b.to(rot.dtype)).square().sum(dim=-1).mean(dim=-1))
 
 
-class IcpResult(NamedTuple):
-    """Output of :func:`rigidity_error_icp`."""
-
-    rms: Tensor
-    """``(...)`` RMS nearest-neighbour residual after convergence, metres."""
-    transform: Tensor
-    """``(..., 4, 4)`` the fitted ``T_b_a``: ``transform_points(transform, a)`` lies on b."""
-
-
-def rigidity_error_icp(a: Tensor, b: Tensor, iters: int = 30) -> IcpResult:
-    """Rigidity error without correspondence: point-to-point ICP of ``a`` onto ``b``.
-
-    Initialised by aligning the centroids (R = I, t = mean(b) - mean(a)); each
-    iteration matches every moved point of a to its nearest point of b and refits
-    (R, t) with :func:`best_rigid_fit`. It stops after ``iters`` fits or when the
-    matches no longer change (an exact fixed point). All pairs are used: there is
-    no correspondence-distance cut-off.
-
-    Args:
-        a: ``(..., N, 3)`` metres, the cloud that is moved.
-        b: ``(..., M, 3)`` metres, the target; leading dims broadcast.
-        iters: maximum number of ICP iterations.
-
-    Returns:
-        :class:`IcpResult` ``(rms (...), transform (..., 4, 4))``: the RMS of the
-        one-directional nearest-neighbour distances from the moved a to b
-        (metres), and the fitted transform.
-    """
-    _check_cloud(a, "a")
-    _check_cloud(b, "b")
-    if iters < 0:
-        raise ValueError(f"iters must be >= 0, got {iters}")
-    af, bf, batch = _flatten_pair(a, b)
-    bsz = af.shape[0]
-    rot = torch.eye(3, dtype=af.dtype, device=af.device).expand(bsz, 3, 3)
-    t = bf.mean(dim=1) - af.mean(dim=1)
-    prev: Tensor | None = None
-    idx, d2 = _nearest_flat(af @ rot.mT + t.unsqueeze(1), bf)
-    for _ in range(iters):
-        if prev is not None and torch.equal(idx, prev):
-            break
-        rot, t, _ = _fit_flat(af, _gather_points(bf, idx), None, False)
-        prev = idx
-        idx, d2 = _nearest_flat(af @ rot.mT + t.unsqueeze(1), bf)
-    rms = _safe_sqrt(d2.mean(dim=-1)).reshape(batch)
-    return IcpResult(rms, make_transform(rot, t).reshape(*batch, 4, 4))
-
-
-def laplacian_coordinates(points: Tensor, k: int = 8, neighbours: Tensor | None = None) -> Tensor:
+def _laplacian_coordinates(points: Tensor, k: int = 8, neighbours: Tensor | None = None) -> Tensor:
     """Uniform-weight Laplacian (differential) coordinates.
 
     ``L_i = p_i - mean_{j in kNN(i)} p_j``. Translation-invariant and rotation-
@@ -532,14 +423,14 @@ def laplacian_coordinates(points: Tensor, k: int = 8, neighbours: Tensor | None 
         points: ``(..., N, 3)`` metres.
         k: neighbours per point when ``neighbours`` is not given.
         neighbours: optional ``(..., N, k)`` long neighbour indices (e.g. from
-            :func:`knn_indices` on another cloud with the same point order).
+            :func:`_knn_indices` on another cloud with the same point order).
 
     Returns:
         ``(..., N, 3)`` metres.
     """
     _check_cloud(points, "points")
     if neighbours is None:
-        neighbours = knn_indices(points, k)
+        neighbours = _knn_indices(points, k)
     n = points.shape[-2]
     if neighbours.ndim < 2 or neighbours.shape[-2] != n:
         raise ValueError(f"neighbours must have shape (..., {n}, k), got {tuple(neighbours.shape)}")
@@ -573,8 +464,9 @@ def laplacian_error(pred: Tensor, target: Tensor, k: int = 8) -> Tensor:
     _check_corresponding(pred, target, "pred", "target")
     dtype = _common_dtype(pred, target)
     pred, target = pred.to(dtype), target.to(dtype)
-    nb = knn_indices(target, k)
-    diff = laplacian_coordinates(pred, neighbours=nb) - laplacian_coordinates(target, neighbours=nb)
+    nb = _knn_indices(target, k)
+    lap = _laplacian_coordinates
+    diff = lap(pred, neighbours=nb) - lap(target, neighbours=nb)
     return _safe_sqrt(diff.square().sum(dim=-1)).mean(dim=-1)
 
 
@@ -606,17 +498,7 @@ def rotation_6d_to_matrix(d6: Tensor) -> Tensor:
     return torch.stack([b1, b2, b3], dim=-1)
 
 
-def matrix_to_rotation_6d(rot: Tensor) -> Tensor:
-    """Rotation matrix ``(..., 3, 3)`` -> 6D ``(..., 6)``: its first two columns, concatenated.
-
-    Inverse of :func:`rotation_6d_to_matrix` for proper rotations.
-    """
-    if rot.shape[-2:] != (3, 3):
-        raise ValueError(f"rot must have shape (..., 3, 3), got {tuple(rot.shape)}")
-    return torch.cat([rot[..., :, 0], rot[..., :, 1]], dim=-1)
-
-
-def quat_xyzw_to_matrix(q: Tensor) -> Tensor:
+def _quat_xyzw_to_matrix(q: Tensor) -> Tensor:
     """Quaternion ``(..., 4)`` scalar-last ``(x, y, z, w)`` -> rotation matrix ``(..., 3, 3)``.
 
     The quaternion is normalised first, so any non-zero quaternion is accepted.
@@ -636,7 +518,7 @@ def quat_xyzw_to_matrix(q: Tensor) -> Tensor:
     return torch.stack(rows, dim=-2)
 
 
-def matrix_to_quat_xyzw(rot: Tensor) -> Tensor:
+def _matrix_to_quat_xyzw(rot: Tensor) -> Tensor:
     """Rotation matrix ``(..., 3, 3)`` -> unit quaternion ``(..., 4)`` as ``(x, y, z, w)``, w >= 0.
 
     Shepperd's method, branch-free: of the four ways to recover the quaternion,
@@ -689,64 +571,30 @@ def scale_rotation(rot: Tensor, a: Tensor | float) -> Tensor:
     the unit quaternion, whose half-angle is ``atan2(|v|, w)``; near the identity
     ``sin(a theta / 2) / sin(theta / 2)`` tends to ``a``, which is used below 1e-7.
     """
-    q = matrix_to_quat_xyzw(rot)  # w >= 0, so the half angle lies in [0, pi / 2]
+    q = _matrix_to_quat_xyzw(rot)  # w >= 0, so the half angle lies in [0, pi / 2]
     v, w = q[..., :3], q[..., 3:]
     s = v.norm(dim=-1, keepdim=True)  # sin(theta / 2)
     a_t = torch.as_tensor(a, dtype=rot.dtype, device=rot.device)
     a_t = a_t.expand(rot.shape[:-2]).unsqueeze(-1)
     half = a_t * torch.atan2(s, w)
     k = torch.where(s > 1e-7, torch.sin(half) / s.clamp(min=1e-12), a_t)
-    return quat_xyzw_to_matrix(torch.cat([v * k, torch.cos(half)], dim=-1))
-
-
-def make_transform(rot: Tensor, t: Tensor) -> Tensor:
-    """Homogeneous transform ``(..., 4, 4)`` from ``R (..., 3, 3)`` and ``t (..., 3)`` metres.
-
-    Leading dims broadcast. ``T @ [p; 1] = [R p + t; 1]``.
-    """
-    if rot.shape[-2:] != (3, 3):
-        raise ValueError(f"rot must have shape (..., 3, 3), got {tuple(rot.shape)}")
-    if t.shape[-1:] != (3,):
-        raise ValueError(f"t must have shape (..., 3), got {tuple(t.shape)}")
-    dtype = _common_dtype(rot, t)
-    batch = torch.broadcast_shapes(rot.shape[:-2], t.shape[:-1])
-    top = torch.cat(
-        [rot.to(dtype).expand(*batch, 3, 3), t.to(dtype).expand(*batch, 3).unsqueeze(-1)], dim=-1
-    )
-    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype, device=rot.device)
-    return torch.cat([top, bottom.expand(*batch, 1, 4)], dim=-2)
-
-
-def transform_points(T: Tensor, p: Tensor) -> Tensor:
-    """Apply homogeneous rigid/affine transforms ``T (..., 4, 4)`` to points ``p (..., N, 3)``.
-
-    Returns ``p @ R.mT + t`` ``(..., N, 3)``; leading dims broadcast (one T for a
-    batch of clouds, or a batch of T for one cloud). The last row of T is ignored.
-    With the ``T_a_b`` naming, ``transform_points(T_a_b, p_b)`` gives ``p_a``.
-    """
-    if T.shape[-2:] != (4, 4):
-        raise ValueError(f"T must have shape (..., 4, 4), got {tuple(T.shape)}")
-    _check_cloud(p, "p")
-    dtype = _common_dtype(T, p)
-    T, p = T.to(dtype), p.to(dtype)
-    return p @ T[..., :3, :3].mT + T[..., None, :3, 3]
+    return _quat_xyzw_to_matrix(torch.cat([v * k, torch.cos(half)], dim=-1))
 
 
 def transform_points_np(T: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """numpy wrapper of :func:`transform_points`."""
-    return _to_numpy(transform_points(_as_tensor(T), _as_tensor(p)))
+    """Apply ``T (..., 4, 4)`` to points ``p (..., N, 3)``: ``p @ R.T + t`` (T's last row unused).
+
+    With the ``T_a_b`` naming (docs/conventions.md), ``transform_points_np(T_a_b, p_b)``
+    gives ``p_a``; leading dims broadcast. Plain numpy (float64 for float64 input), so
+    every stage that works in numpy moves points with the same arithmetic.
+    """
+    T = np.asarray(T)
+    if T.shape[-2:] != (4, 4):
+        raise ValueError(f"T must have shape (..., 4, 4), got {T.shape}")
+    return np.asarray(p) @ np.swapaxes(T[..., :3, :3], -1, -2) + T[..., None, :3, 3]
 
 
-def make_transform_np(rot: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """numpy wrapper of :func:`make_transform`."""
-    return _to_numpy(make_transform(_as_tensor(rot), _as_tensor(t)))
-
-
-def quat_xyzw_to_matrix_np(q: np.ndarray) -> np.ndarray:
-    """numpy wrapper of :func:`quat_xyzw_to_matrix`: ``(..., 4)`` -> ``(..., 3, 3)``."""
-    return _to_numpy(quat_xyzw_to_matrix(_as_tensor(q)))
-
-
-def matrix_to_quat_xyzw_np(rot: np.ndarray) -> np.ndarray:
-    """numpy wrapper of :func:`matrix_to_quat_xyzw`: ``(..., 3, 3)`` -> ``(..., 4)``, w >= 0."""
-    return _to_numpy(matrix_to_quat_xyzw(_as_tensor(rot)))
+def rotation_z(angle: float) -> np.ndarray:
+    """The ``(3, 3)`` float64 rotation by ``angle`` radians about +z (a yaw)."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

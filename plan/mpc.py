@@ -30,7 +30,7 @@ import open3d as o3d
 import torch
 
 from more.core.errors import MoreError
-from more.core.geometry import chamfer_distance, fps_np
+from more.core.geometry import chamfer_distance, fps_np, rotation_z
 from more.model.world_model import Model, rollout
 
 REFINERS = ("none", "mppi", "cem")
@@ -163,11 +163,6 @@ def outward_normals(points: np.ndarray, k: int = 16) -> np.ndarray:
     return n
 
 
-def _rot_z(angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def _linear(start: np.ndarray, end: np.ndarray, frames: int) -> np.ndarray:
     """``(B, S, 3)`` waypoints from (but excluding) ``start (B, 3)`` to ``end (B, 3)``."""
     a = np.arange(1, frames + 1) / frames
@@ -245,7 +240,7 @@ def push_candidates(
             n[2] = 0.0
         n /= max(np.linalg.norm(n), 1e-9)
         for a in angles:
-            d = _rot_z(float(a)) @ -n  # into the object
+            d = rotation_z(float(a)) @ -n  # into the object
             z = max(float(min(cloud[i, 2], centre[2])), bottom + cfg.clearance_m)
             contact = np.array([cloud[i, 0], cloud[i, 1], z])
             s = contact - d * (cfg.standoff_m + tool_extent(local, d))

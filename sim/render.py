@@ -31,6 +31,7 @@ from more.calib.board import BoardSpec, board_image
 from more.core.camera import pixel_rays
 from more.core.capture import CameraInfo
 from more.core.errors import MoreError
+from more.core.geometry import rotation_z, transform_points_np
 
 # D455 colour stream intrinsics (typical factory values; each unit differs slightly).
 D455_INTRINSICS = {
@@ -112,8 +113,7 @@ def sample_camera_poses(
 def random_rotation(rng: np.random.Generator, max_tilt: float) -> np.ndarray:
     """A yaw anywhere and a tilt of at most ``max_tilt`` radians about a random horizontal axis."""
     yaw = rng.uniform(-np.pi, np.pi)
-    c, s = np.cos(yaw), np.sin(yaw)
-    Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    Rz = rotation_z(yaw)
     axis = np.array([np.cos(rng.uniform(0, 2 * np.pi)), np.sin(rng.uniform(0, 2 * np.pi)), 0.0])
     axis /= np.linalg.norm(axis)
     rvec = axis * rng.uniform(0, max_tilt)
@@ -147,7 +147,7 @@ def sample_board_poses(
         T[:3, 3] = np.array([*centre_xy, z]) - R @ np.array([w / 2, h / 2, 0.0])
         b = BOARD_BORDER_SQUARES * spec.square_length
         plate = np.array([[-b, -b, 0], [w + b, -b, 0], [w + b, h + b, 0], [-b, h + b, 0]])
-        if (plate @ R.T + T[:3, 3])[:, 2].min() > 0.002:
+        if transform_points_np(T, plate)[:, 2].min() > 0.002:
             out.append(T)
     return out
 

@@ -30,6 +30,7 @@ from tqdm import tqdm
 from more.calib.board import BoardSpec, board_image, load_spec, save_spec
 from more.core.capture import CameraInfo, CaptureWriter, read_cameras
 from more.core.errors import MoreError
+from more.core.geometry import rotation_z
 from more.sim import render as R
 
 SCENES = ("board", "board-on-robot", "object")
@@ -179,8 +180,7 @@ def _render_objects(
                 asset = A.load_rigid(str(rng.choice(ids)))
                 yaw = rng.uniform(-np.pi, np.pi)
                 T = np.eye(4)
-                c, s = np.cos(yaw), np.sin(yaw)
-                T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+                T[:3, :3] = rotation_z(yaw)
                 T[:3, 3] = [*spots[k], asset.half_height]
                 mesh = asset.surface
                 colour = [*rng.uniform(0.2, 0.9, 3).tolist(), 1.0]

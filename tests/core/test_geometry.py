@@ -191,15 +191,6 @@ def test_chamfer_gradients_finite_on_identical_clouds():
         assert cd.item() == 0.0 and torch.isfinite(grad).all()
 
 
-def test_nearest_neighbours_matches_brute_force():
-    rng = _rng(8)
-    x, y = _cloud(rng, 40), _cloud(rng, 25)
-    d = ((x[:, None] - y[None]) ** 2).sum(-1)
-    idx, d2 = g.nearest_neighbours(_t(x), _t(y))
-    np.testing.assert_array_equal(idx.numpy(), d.argmin(axis=1))
-    np.testing.assert_allclose(d2.numpy(), d.min(axis=1), rtol=1e-12)
-
-
 # ----------------------------------------------------------------------------
 # Best rigid fit and rigidity errors
 # ----------------------------------------------------------------------------
@@ -229,10 +220,6 @@ def test_best_rigid_fit_with_scale_recovers_similarity():
     np.testing.assert_allclose(r_hat.numpy(), rot, atol=1e-10)
     np.testing.assert_allclose(t_hat.numpy(), t, atol=1e-10)
     assert float(s_hat) == pytest.approx(s, rel=1e-10)
-    r_np, t_np, s_np = g.best_rigid_fit_np(src, dst, with_scale=True)
-    np.testing.assert_allclose(r_np, rot, atol=1e-10)
-    np.testing.assert_allclose(t_np, t, atol=1e-10)
-    assert float(s_np) == pytest.approx(s, rel=1e-10)
 
 
 def _scipy_fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray | None = None):
@@ -255,9 +242,6 @@ def test_best_rigid_fit_weighted_noisy_matches_scipy():
     r_hat, t_hat = g.best_rigid_fit(_t(src), _t(dst), weights=_t(w))
     np.testing.assert_allclose(r_hat.numpy(), r_ref, atol=1e-9)
     np.testing.assert_allclose(t_hat.numpy(), t_ref, atol=1e-9)
-    r_np, t_np = g.best_rigid_fit_np(src, dst, w)
-    np.testing.assert_allclose(r_np, r_ref, atol=1e-9)
-    np.testing.assert_allclose(t_np, t_ref, atol=1e-9)
 
 
 def test_best_rigid_fit_corrects_reflection():
@@ -281,8 +265,8 @@ def test_best_rigid_fit_degenerate_inputs_stay_finite(dtype):
     r_hat, t_hat, s_hat = g.best_rigid_fit(_t(src, dtype), _t(dst, dtype), with_scale=True)
     assert torch.isfinite(r_hat).all() and torch.isfinite(t_hat).all() and float(s_hat) == 1.0
     assert float(torch.linalg.det(r_hat)) == pytest.approx(1.0, abs=1e-5)
-    moved = g.transform_points(g.make_transform(r_hat, t_hat), _t(src, dtype))
-    np.testing.assert_allclose(moved.double().numpy(), dst, atol=1e-6)
+    moved = src @ r_hat.double().numpy().T + t_hat.double().numpy()
+    np.testing.assert_allclose(moved, dst, atol=1e-6)
     # Collinear points: the line must still land on its image.
     line = np.linspace(0, 1, 12)[:, None] * np.array([0.1, 0.05, -0.02])
     dst = line @ rot.T + t
@@ -317,61 +301,6 @@ def test_rigidity_error_equals_nonrigid_noise_rms():
     assert err32.dtype == torch.float32 and float(err32) == pytest.approx(ref, rel=1e-4)
 
 
-def test_icp_recovers_small_transform_and_matches_open3d():
-    import open3d as o3d
-
-    rng = _rng(15)
-    a = _cloud(rng, 400)
-    rot, t = _random_rt(rng, angle=np.deg2rad(5.0), t_scale=0.01)
-    b = (a @ rot.T + t)[rng.permutation(len(a))]  # no correspondence
-    res = g.rigidity_error_icp(_t(a), _t(b), iters=50)
-    assert res.rms.shape == () and res.transform.shape == (4, 4)
-    truth = np.eye(4)
-    truth[:3, :3], truth[:3, 3] = rot, t
-    np.testing.assert_allclose(res.transform.numpy(), truth, atol=1e-8)
-    assert float(res.rms) < 1e-9
-
-    src, dst = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
-    src.points, dst.points = o3d.utility.Vector3dVector(a), o3d.utility.Vector3dVector(b)
-    reg = o3d.pipelines.registration.registration_icp(
-        src,
-        dst,
-        1.0,  # every pair is a correspondence, as in ours
-        np.eye(4),
-        o3d.pipelines.registration.TransformationEstimationPointToPoint(),
-        o3d.pipelines.registration.ICPConvergenceCriteria(1e-12, 1e-12, 100),
-    )
-    np.testing.assert_allclose(res.transform.numpy(), reg.transformation, atol=1e-5)
-
-    # float32: same transform within float32 tolerance, rms near zero.
-    res32 = g.rigidity_error_icp(_t(a, torch.float32), _t(b, torch.float32))
-    assert res32.transform.dtype == torch.float32
-    np.testing.assert_allclose(res32.transform.double().numpy(), truth, atol=1e-5)
-    assert float(res32.rms) < 1e-6
-
-
-def test_icp_rms_of_noisy_cloud_close_to_open3d():
-    import open3d as o3d
-
-    rng = _rng(16)
-    a = _cloud(rng, 500)
-    rot, t = _random_rt(rng, angle=np.deg2rad(3.0), t_scale=0.005)
-    b = a @ rot.T + t + rng.normal(scale=0.0005, size=a.shape)
-    res = g.rigidity_error_icp(_t(a), _t(b))
-    src, dst = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
-    src.points, dst.points = o3d.utility.Vector3dVector(a), o3d.utility.Vector3dVector(b)
-    reg = o3d.pipelines.registration.registration_icp(
-        src,
-        dst,
-        1.0,
-        np.eye(4),
-        o3d.pipelines.registration.TransformationEstimationPointToPoint(),
-        o3d.pipelines.registration.ICPConvergenceCriteria(1e-12, 1e-12, 100),
-    )
-    np.testing.assert_allclose(res.transform.numpy(), reg.transformation, atol=1e-4)
-    assert float(res.rms) == pytest.approx(reg.inlier_rmse, rel=0.02)
-
-
 # ----------------------------------------------------------------------------
 # kNN and Laplacian coordinates
 # ----------------------------------------------------------------------------
@@ -380,30 +309,30 @@ def test_icp_rms_of_noisy_cloud_close_to_open3d():
 def test_knn_matches_brute_force(monkeypatch):
     p = _cloud(_rng(17), 120)
     ref = _knn_brute(p, 8)
-    got = g.knn_indices(_t(p), 8)
+    got = g._knn_indices(_t(p), 8)
     assert got.shape == (120, 8) and got.dtype == torch.long
     np.testing.assert_array_equal(got.numpy(), ref)
     assert not (got.numpy() == np.arange(120)[:, None]).any()
     monkeypatch.setattr(g, "_PAIRWISE_CHUNK_ELEMS", 300)  # several row chunks
-    np.testing.assert_array_equal(g.knn_indices(_t(p), 8).numpy(), ref)
+    np.testing.assert_array_equal(g._knn_indices(_t(p), 8).numpy(), ref)
     # float32: neighbour distances agree with the brute-force sorted distances.
-    got32 = g.knn_indices(_t(p, torch.float32), 8).numpy()
+    got32 = g._knn_indices(_t(p, torch.float32), 8).numpy()
     d = np.sqrt(((p[:, None] - p[None]) ** 2).sum(-1))
     np.testing.assert_allclose(
         np.take_along_axis(d, got32, 1), np.take_along_axis(d, ref, 1), atol=1e-6
     )
     with pytest.raises(ValueError):
-        g.knn_indices(_t(p), 120)
+        g._knn_indices(_t(p), 120)
 
 
 def test_laplacian_coordinates_match_brute_force_and_are_rigidly_equivariant():
     rng = _rng(18)
     p = _cloud(rng, 150)
-    lap = g.laplacian_coordinates(_t(p), k=8)
+    lap = g._laplacian_coordinates(_t(p), k=8)
     np.testing.assert_allclose(lap.numpy(), _laplacian_brute(p, _knn_brute(p, 8)), atol=1e-15)
     rot, t = _random_rt(rng)
     moved = p @ rot.T + t
-    lap_moved = g.laplacian_coordinates(_t(moved), k=8)
+    lap_moved = g._laplacian_coordinates(_t(moved), k=8)
     # L(R p + t) = R L(p): same local shape, expressed in the moved frame.
     np.testing.assert_allclose(lap_moved.numpy(), lap.numpy() @ rot.T, atol=1e-12)
 
@@ -446,13 +375,7 @@ def test_laplacian_error_uses_target_graph():
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_rotation_6d_round_trip_with_scipy_matrices(dtype):
     mats = Rotation.random(200, random_state=21).as_matrix()
-    d6 = g.matrix_to_rotation_6d(_t(mats, dtype))
-    np.testing.assert_array_equal(
-        d6.double().numpy(),
-        np.concatenate([mats[:, :, 0], mats[:, :, 1]], axis=1).astype(
-            np.float32 if dtype == torch.float32 else np.float64
-        ),
-    )
+    d6 = _t(np.concatenate([mats[:, :, 0], mats[:, :, 1]], axis=1), dtype)  # first two columns
     back = g.rotation_6d_to_matrix(d6)
     tol = 1e-6 if dtype == torch.float32 else 1e-14
     np.testing.assert_allclose(back.double().numpy(), mats, atol=tol)
@@ -479,11 +402,13 @@ def test_rotation_6d_of_random_vectors_is_gram_schmidt_rotation():
 def test_quaternions_match_scipy():
     rots = Rotation.random(300, random_state=23)
     q = rots.as_quat()  # (x, y, z, w)
-    np.testing.assert_allclose(g.quat_xyzw_to_matrix_np(q), rots.as_matrix(), atol=1e-12)
-    np.testing.assert_allclose(g.quat_xyzw_to_matrix_np(3.7 * q), rots.as_matrix(), atol=1e-12)
-    got = g.matrix_to_quat_xyzw_np(rots.as_matrix())
+    np.testing.assert_allclose(g._quat_xyzw_to_matrix(_t(q)).numpy(), rots.as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(
+        g._quat_xyzw_to_matrix(_t(3.7 * q)).numpy(), rots.as_matrix(), atol=1e-12
+    )
+    got = g._matrix_to_quat_xyzw(_t(rots.as_matrix())).numpy()
     np.testing.assert_allclose(got, rots.as_quat(canonical=True), atol=1e-12)
-    got32 = g.matrix_to_quat_xyzw(_t(rots.as_matrix(), torch.float32))
+    got32 = g._matrix_to_quat_xyzw(_t(rots.as_matrix(), torch.float32))
     assert got32.dtype == torch.float32
     np.testing.assert_allclose(got32.numpy(), rots.as_quat(canonical=True), atol=1e-6)
 
@@ -496,7 +421,7 @@ def test_matrix_to_quat_special_rotations():
         rotvecs += [u * np.pi, u * (np.pi - 1e-7), u * 1e-9]
     rots = Rotation.from_rotvec(rotvecs)
     mats = rots.as_matrix()
-    q = g.matrix_to_quat_xyzw_np(mats)
+    q = g._matrix_to_quat_xyzw(_t(mats)).numpy()
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-14)
     assert (q[:, 3] >= 0).all()
     # Same rotation as scipy's quaternion (q and -q are the same rotation).
@@ -527,25 +452,26 @@ def test_scale_rotation_matches_scipy_rotation_vectors():
     np.testing.assert_allclose((half @ half).numpy(), rots.as_matrix(), atol=1e-12)
 
 
-def test_transform_points_and_make_transform_match_scipy():
+def test_transform_points_np_and_rotation_z_match_scipy():
     rng = _rng(24)
     rots = Rotation.random(5, random_state=24)
     t = rng.normal(size=(5, 3))
     p = _cloud(rng, 30)
-    T = g.make_transform(_t(rots.as_matrix()), _t(t))
-    assert T.shape == (5, 4, 4)
-    np.testing.assert_array_equal(T[:, 3].numpy(), np.tile([0.0, 0.0, 0.0, 1.0], (5, 1)))
-    out = g.transform_points(T, _t(p))  # a batch of transforms on one cloud
+    T = np.tile(np.eye(4), (5, 1, 1))
+    T[:, :3, :3], T[:, :3, 3] = rots.as_matrix(), t
+    out = g.transform_points_np(T, p)  # a batch of transforms on one cloud
     assert out.shape == (5, 30, 3)
     for i in range(5):
-        np.testing.assert_allclose(out[i].numpy(), rots[i].apply(p) + t[i], atol=1e-14)
-    # One transform on a batch of clouds, and the numpy wrappers.
-    clouds = np.stack([p, 2 * p])
-    T0 = g.make_transform_np(rots[0].as_matrix(), t[0])
-    out_np = g.transform_points_np(T0, clouds)
-    np.testing.assert_allclose(out_np[1], rots[0].apply(2 * p) + t[0], atol=1e-14)
-    out32 = g.transform_points(_t(T0, torch.float32), _t(p, torch.float32))
-    assert out32.dtype == torch.float32
+        np.testing.assert_allclose(out[i], rots[i].apply(p) + t[i], atol=1e-14)
+    clouds = np.stack([p, 2 * p])  # one transform on a batch of clouds
+    np.testing.assert_allclose(g.transform_points_np(T[0], clouds)[1], rots[0].apply(2 * p) + t[0],
+                               atol=1e-14)  # fmt: skip
+    with pytest.raises(ValueError, match="4, 4"):
+        g.transform_points_np(T[0, :3], p)
+    for yaw in (-2.5, 0.0, 0.3, np.pi):
+        np.testing.assert_allclose(
+            g.rotation_z(yaw), Rotation.from_euler("z", yaw).as_matrix(), atol=1e-15
+        )
 
 
 # ----------------------------------------------------------------------------
@@ -573,18 +499,14 @@ def test_batched_results_equal_per_element(dtype):
 
     cd = g.chamfer_distance(at, bt, reduction="none")
     rig = g.rigidity_error(at, at + 0.01 * bt)
-    icp = g.rigidity_error_icp(at, bt)
-    knn = g.knn_indices(at, 8)
+    knn = g._knn_indices(at, 8)
     lap = g.laplacian_error(bt, at)
     r_b, t_b = g.best_rigid_fit(at, bt)
-    assert cd.shape == rig.shape == icp.rms.shape == lap.shape == (bsz,)
+    assert cd.shape == rig.shape == lap.shape == (bsz,)
     for i in range(bsz):
         close(cd[i], g.chamfer_distance(at[i], bt[i]))
         close(rig[i], g.rigidity_error(at[i], at[i] + 0.01 * bt[i]))
-        one = g.rigidity_error_icp(at[i], bt[i])
-        close(icp.rms[i], one.rms)
-        close(icp.transform[i], one.transform)
-        assert torch.equal(knn[i], g.knn_indices(at[i], 8))
+        assert torch.equal(knn[i], g._knn_indices(at[i], 8))
         close(lap[i], g.laplacian_error(bt[i], at[i]))
         r_i, t_i = g.best_rigid_fit(at[i], bt[i])
         close(r_b[i], r_i)
@@ -592,4 +514,4 @@ def test_batched_results_equal_per_element(dtype):
     # Two leading dims behave like one.
     a4 = at.reshape(1, bsz, n, 3)
     close(g.chamfer_distance(a4, bt.reshape(1, bsz, n, 3), reduction="none")[0], cd)
-    close(g.rigidity_error_icp(a4, bt.reshape(1, bsz, n, 3)).rms[0], icp.rms)
+    close(g.rigidity_error(a4, a4 + 0.01 * bt.reshape(1, bsz, n, 3))[0], rig)
