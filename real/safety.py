@@ -1,0 +1,268 @@
+"""The safety layer between every plan and the arm's SDK, and the watchdog.
+
+Every Cartesian command the real driver sends passes :meth:`SafetyLayer.filter`
+first, whatever the planner's own :func:`more.plan.driver.clip_waypoints` did
+(that one keeps plans sensible; this one keeps the robot safe, and trusts
+nothing it is given). A trajectory is:
+
+- **refused** whole, before anything reaches the SDK, when it has the wrong shape,
+  a non-finite number, or a rotation that is not one;
+- **clipped**, waypoint by waypoint, to the workspace box, the largest single step,
+  the tool speed, the tool acceleration, the rotation speed and the gripper range.
+  The commanded position follows the requested one like a rate-limited servo:
+  its velocity changes by at most ``max_acc * dt`` per period and it brakes in
+  time (``v <= sqrt(2 a d)``) to stop on the last waypoint, so the stream ends at
+  rest and the next one can start from rest. Settling periods are appended after
+  the last waypoint until the tool is there (at most ``SETTLE_PERIODS_MAX``).
+
+Every clip is summarised in one line per reason, which the episode log keeps.
+Units: metres, seconds, radians; poses are ``T_base_tool`` (4x4).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from more.core.errors import MoreError
+from more.plan.driver import DriverFault
+
+MAX_TOOL_SPEED_MPS = 0.25
+"""ISO 10218-1's reduced speed for work near people (250 mm/s)."""
+MAX_TOOL_ACC_MPS2 = 2.0
+MAX_STEP_M = 0.02
+"""Largest single position step, whatever the control rate."""
+MAX_ROT_SPEED_RADPS = 1.0
+MAX_GRIPPER_WIDTH_M = 0.085
+"""The xArm Gripper's full opening."""
+WORKSPACE_MIN_M = (0.25, -0.35, 0.0)
+WORKSPACE_MAX_M = (0.75, 0.35, 0.45)
+WATCHDOG_PERIODS = 3
+"""The watchdog stops the arm after this many control periods without news."""
+SETTLE_PERIODS_MAX = 40
+SETTLE_TOL_M = 1e-4
+ROTATION_TOL = 1e-5
+"""How far ``R^T R`` may stray from the identity before a 'rotation' is refused."""
+CLIP_REPORT_M = 1e-4
+"""Clips smaller than this (rounding) are not reported."""
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """What the tool may do, base frame. Defaults are the module's named constants."""
+
+    workspace_min: tuple[float, float, float] = WORKSPACE_MIN_M
+    """Workspace box, lower corner of the tool-centre point, metres."""
+    workspace_max: tuple[float, float, float] = WORKSPACE_MAX_M
+    """Workspace box, upper corner, metres."""
+    max_speed: float = MAX_TOOL_SPEED_MPS
+    """Tool speed limit, m/s."""
+    max_acc: float = MAX_TOOL_ACC_MPS2
+    """Tool acceleration limit, m/s^2."""
+    max_step: float = MAX_STEP_M
+    """Largest single step between two commands, metres."""
+    max_rot_speed: float = MAX_ROT_SPEED_RADPS
+    """Tool rotation speed limit, rad/s."""
+    max_width: float = MAX_GRIPPER_WIDTH_M
+    """Widest gripper opening, metres."""
+
+    def __post_init__(self) -> None:
+        lo, hi = np.asarray(self.workspace_min, float), np.asarray(self.workspace_max, float)
+        if lo.shape != (3,) or hi.shape != (3,) or not np.all(lo < hi):
+            raise MoreError(f"safety: workspace min {lo} must be below max {hi} on every axis")
+        for name in ("max_speed", "max_acc", "max_step", "max_rot_speed", "max_width"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise MoreError(f"safety: {name} must be a positive number, got {v}")
+        if self.max_speed > MAX_TOOL_SPEED_MPS or self.max_acc > MAX_TOOL_ACC_MPS2:
+            raise MoreError(
+                f"safety: limits above {MAX_TOOL_SPEED_MPS} m/s and {MAX_TOOL_ACC_MPS2} m/s^2 "
+                "are not allowed near people"
+            )
+
+    def inside(self, p: np.ndarray) -> bool:
+        lo, hi = np.asarray(self.workspace_min), np.asarray(self.workspace_max)
+        return bool(np.all(p >= lo - 1e-9) and np.all(p <= hi + 1e-9))
+
+
+class Filtered(NamedTuple):
+    poses: np.ndarray
+    """``(T', 4, 4)`` the poses to command (``T' >= T``: settling periods appended)."""
+    widths: np.ndarray
+    """``(T',)`` gripper openings, metres."""
+    velocity: np.ndarray
+    """``(3,)`` the tool's commanded velocity after the last pose, m/s."""
+    clipped: list[str]
+
+
+def check_trajectory(poses: object, widths: object) -> tuple[np.ndarray, np.ndarray | None]:
+    """Refuse what is not a trajectory: ``DriverFault`` naming the first fault."""
+    try:
+        P = np.asarray(poses, dtype=np.float64)
+        W = None if widths is None else np.asarray(widths, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise DriverFault(f"safety: refused a trajectory that is not numbers ({exc})") from None
+    if P.ndim != 3 or P.shape[1:] != (4, 4) or len(P) == 0:
+        raise DriverFault(f"safety: refused a trajectory of shape {P.shape}, need (T, 4, 4)")
+    if W is not None and W.shape != (len(P),):
+        raise DriverFault(f"safety: refused widths of shape {W.shape}, need ({len(P)},)")
+    if not np.isfinite(P).all() or (W is not None and not np.isfinite(W).all()):
+        raise DriverFault("safety: refused a trajectory with non-finite numbers")
+    if not np.allclose(P[:, 3], [0.0, 0.0, 0.0, 1.0], atol=ROTATION_TOL):
+        raise DriverFault("safety: refused poses whose last row is not [0, 0, 0, 1]")
+    R = P[:, :3, :3]
+    gram = np.einsum("tji,tjk->tik", R, R)
+    if not np.allclose(gram, np.eye(3), atol=ROTATION_TOL) or np.any(np.linalg.det(R) <= 0):
+        raise DriverFault("safety: refused poses whose rotation is not a rotation")
+    return P, W
+
+
+class SafetyLayer:
+    """See the module docstring. ``dt`` is the control period, seconds."""
+
+    def __init__(self, limits: SafetyLimits, dt: float) -> None:
+        if not dt > 0:
+            raise MoreError(f"safety: the control period must be positive, got {dt}")
+        self.limits = limits
+        self.dt = dt
+        self.step_max = min(limits.max_speed * dt, limits.max_step)
+        self.dv_max = limits.max_acc * dt
+        self.rot_max = limits.max_rot_speed * dt
+
+    def _position(self, prev: np.ndarray, vel: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """The next commanded velocity towards ``target`` (inside the box), m/s."""
+        d = target - prev
+        dist = float(np.linalg.norm(d))
+        # Brake in time: the speed from which max_acc still stops within the distance.
+        speed = min(self.step_max / self.dt, np.sqrt(2.0 * self.limits.max_acc * dist),
+                    dist / self.dt)  # fmt: skip
+        want = d / dist * speed if dist > 0 else np.zeros(3)
+        dv = want - vel
+        n = float(np.linalg.norm(dv))
+        if n > self.dv_max:
+            dv *= self.dv_max / n
+        v = vel + dv
+        s = float(np.linalg.norm(v)) * self.dt
+        if s > self.step_max:
+            v *= self.step_max / s
+        return v
+
+    def filter(
+        self, start: np.ndarray, velocity: np.ndarray, poses: object, widths: object,
+        current_width: float,
+    ) -> Filtered:  # fmt: skip
+        """Refuse or clip a trajectory that starts at tool pose ``start`` moving at
+        ``velocity`` (m/s). See the module docstring."""
+        P, W = check_trajectory(poses, widths)
+        lim = self.limits
+        lo, hi = np.asarray(lim.workspace_min), np.asarray(lim.workspace_max)
+        if W is None:
+            W = np.full(len(P), current_width)
+        counts: dict[str, list[float]] = {}
+
+        def note(reason: str, by: float) -> None:
+            if by > CLIP_REPORT_M:
+                counts.setdefault(reason, []).append(by)
+
+        prev = np.asarray(start, float)[:3, 3].copy()
+        if not lim.inside(prev):
+            raise DriverFault(
+                f"safety: the tool is at {np.round(prev, 4).tolist()}, outside the workspace "
+                f"box {list(lim.workspace_min)}..{list(lim.workspace_max)}; move it in by hand"
+            )
+        rot = Rotation.from_matrix(np.asarray(start, float)[:3, :3])
+        vel = np.asarray(velocity, float).copy()
+        out_p, out_w = [], []
+        targets = [(P[k], float(W[k])) for k in range(len(P))]
+        k = 0
+        while k < len(targets) + SETTLE_PERIODS_MAX:
+            T, w = targets[min(k, len(targets) - 1)]
+            if k >= len(targets) and np.linalg.norm(T[:3, 3].clip(lo, hi) - prev) < SETTLE_TOL_M:
+                break
+            goal = T[:3, 3].clip(lo, hi)
+            if k < len(targets):
+                note("outside the workspace box", float(np.linalg.norm(goal - T[:3, 3])))
+            v = self._position(prev, vel, goal)
+            p = (prev + v * self.dt).clip(lo, hi)
+            if k < len(targets):
+                note("speed, step and acceleration", float(np.linalg.norm(p - goal)))
+            vel = (p - prev) / self.dt
+            prev = p
+            want = Rotation.from_matrix(T[:3, :3])
+            turn = (rot.inv() * want).magnitude()
+            if turn > self.rot_max:
+                rot = Slerp([0.0, 1.0], Rotation.concatenate([rot, want]))(self.rot_max / turn)
+                note("rotation speed", 0.0 if k >= len(targets) else float(turn - self.rot_max))
+            else:
+                rot = want
+            wc = float(np.clip(w, 0.0, lim.max_width))
+            if k < len(targets):
+                note("gripper width", abs(wc - w))
+            Tc = np.eye(4)
+            Tc[:3, :3] = rot.as_matrix()
+            Tc[:3, 3] = p
+            out_p.append(Tc)
+            out_w.append(wc)
+            k += 1
+        clipped = [
+            f"safety: {len(v)} of {len(P)} waypoints clipped for {r} (largest {max(v) * 1e3:.1f} "
+            f"{'mrad' if r == 'rotation speed' else 'mm'})"
+            for r, v in counts.items()
+        ]
+        if k > len(targets):
+            clipped.append(f"safety: {k - len(targets)} settling periods appended")
+        return Filtered(np.stack(out_p), np.asarray(out_w), vel, clipped)
+
+
+class Watchdog:
+    """Calls ``on_trip(reason)`` once when armed and not fed within ``timeout_s``.
+
+    A daemon thread polls a monotonic clock four times per timeout; :meth:`feed` is
+    called on every fresh observation and every command sent.
+    """
+
+    def __init__(self, timeout_s: float, on_trip: Callable[[str], None]) -> None:
+        if not timeout_s > 0:
+            raise MoreError(f"watchdog: the timeout must be positive, got {timeout_s}")
+        self.timeout_s = timeout_s
+        self.on_trip = on_trip
+        self.tripped: str | None = None
+        self._last = time.monotonic()
+        self._armed = False
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._run, name="arm-watchdog", daemon=True)
+        self._thread.start()
+
+    def feed(self) -> None:
+        self._last = time.monotonic()
+
+    def arm(self) -> None:
+        with self._lock:
+            self._last = time.monotonic()
+            self._armed = True
+
+    def disarm(self) -> None:
+        with self._lock:
+            self._armed = False
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.timeout_s / 4.0):
+            with self._lock:
+                late = time.monotonic() - self._last
+                fire = self._armed and self.tripped is None and late > self.timeout_s
+                if fire:
+                    self.tripped = f"watchdog: nothing fresh for {late * 1e3:.0f} ms"
+                    self._armed = False
+            if fire and self.tripped is not None:
+                self.on_trip(self.tripped)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
