@@ -24,13 +24,15 @@ import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Annotated, Any, NamedTuple
 
 import numpy as np
+import tyro
 from tqdm import tqdm
 
 from more.core.errors import MoreError
-from more.core.io import atomic_path, write_json_atomic
+from more.core.folders import check_folder, claim_folder, require_kind
+from more.core.io import atomic_path, read_json, write_json_atomic
 from more.plan import mpc as M
 from more.plan.driver import Driver, DriverFault
 from more.plan.episode import EpisodeConfig, EpisodeLog, check_goal, run_episode
@@ -38,6 +40,10 @@ from more.plan.episode import EpisodeConfig, EpisodeLog, check_goal, run_episode
 BASELINES = ("heuristic", "single-expert", "oracle")
 NO_GOAL = "no_goal"
 """Status of a trial whose goal could not be made (the scene went unstable): not counted."""
+
+
+GOAL_SUFFIXES = (".npy", ".ply")
+PERCEPTIONS = ("ground-truth", "rendered")
 
 
 @dataclass
@@ -57,8 +63,7 @@ class RunConfig:
     driver: str = "sim"
     """sim (the simulated robot) | real (not built yet)"""
     trials: int = 10
-    seed: int = 0
-    """Trial k runs scene seed ``seed + k``."""
+    """How many trials: trial k runs scene seed ``seed + k``."""
     perception: str = "ground-truth"
     """ground-truth | rendered (render the rig, fuse through the calibrated --rig)"""
     rig: Path | None = None
@@ -66,23 +71,17 @@ class RunConfig:
     rig_capture: Path | None = None
     """The rendered capture that rig was calibrated from (its true camera poses render)."""
     goal: Path | None = None
-    """A goal cloud (.npy, (N, 3), world frame) for every trial, instead of the hidden
-    random actions."""
+    """A goal cloud for every trial, world frame, metres, instead of the hidden random
+    actions: a .ply (``more fuse`` writes one) or a .npy float array (N, 3)."""
     object: str | None = None
     """Another object for the task (an asset id)."""
     object_points: int = 512
+    """Object points the driver observes (must match the model's)."""
     tool_points: int = 100
-    probes: int = 2
-    """Random pokes (or grasped lifts) before planning."""
-    max_steps: int = 6
-    """Replans at most."""
-    threshold: float = 0.01
-    """Success when the bidirectional L2 Chamfer distance to the goal is below this (m)."""
-    refine: str = "none"
-    """none | mppi | cem"""
-    contacts: int = 16
-    directions: int = 3
-    grasp_samples: int = 128
+    """Tool points the driver observes (must match the model's)."""
+    episode: Annotated[EpisodeConfig, tyro.conf.arg(name="")] = field(default_factory=EpisodeConfig)
+    """The episode and planner options (--probes, --max-steps, --threshold, --seed,
+    --mpc.*), declared once in :class:`~more.plan.episode.EpisodeConfig`."""
     threads: int = 0
     """torch CPU threads (0: torch's default)."""
     progress: bool = True
@@ -95,14 +94,43 @@ class RunConfig:
             )
         if self.ckpt is None and self.baseline not in ("heuristic", "oracle"):
             raise MoreError("--ckpt RUN is needed (or --baseline heuristic|oracle)")
-        if self.trials < 1:
-            raise MoreError("--trials must be at least 1")
+        if self.perception not in PERCEPTIONS:
+            raise MoreError(
+                f"unknown perception {self.perception!r}; choose one of {', '.join(PERCEPTIONS)}"
+            )
+        for name in ("trials", "object_points", "tool_points"):
+            if getattr(self, name) < 1:
+                raise MoreError(f"--{name.replace('_', '-')} must be at least 1")
+        if self.threads < 0:
+            raise MoreError("--threads must be >= 0")
+        if self.goal is not None and Path(self.goal).suffix.lower() not in GOAL_SUFFIXES:
+            raise MoreError(f"--goal {self.goal}: a goal cloud is a .ply or a .npy file")
 
-    def episode(self, seed: int) -> EpisodeConfig:
-        mpc = M.MPCConfig(refine=self.refine, contacts=self.contacts, directions=self.directions,
-                          grasp_samples=self.grasp_samples)  # fmt: skip
-        return EpisodeConfig(self.probes, max_steps=self.max_steps, threshold=self.threshold,
-                             mpc=mpc, seed=seed)  # fmt: skip
+    @property
+    def seed(self) -> int:
+        """The first trial's scene seed."""
+        return self.episode.seed
+
+    @property
+    def threshold(self) -> float:
+        return self.episode.threshold
+
+    def trial_episode(self, seed: int) -> EpisodeConfig:
+        """The episode options of the trial on scene seed ``seed``."""
+        return dataclasses.replace(self.episode, seed=seed)
+
+    def settings(self) -> dict[str, Any]:
+        """Every option, flat: the run's, the episode's and the planner's (see :data:`SETTINGS`)."""
+        run = dataclasses.asdict(self)
+        episode = run.pop("episode")
+        mpc = {_mpc_key(k): v for k, v in episode.pop("mpc").items()}
+        flat: dict[str, Any] = json.loads(json.dumps({**run, **episode, **mpc}, default=str))
+        return flat
+
+
+def _mpc_key(name: str) -> str:
+    # The planner's clearance is not the episode's transit clearance.
+    return "mpc_clearance_m" if name == "clearance_m" else name
 
 
 class Factories(NamedTuple):
@@ -156,18 +184,29 @@ def load_method(cfg: RunConfig, fac: Factories) -> Loaded:
     return Loaded(mc.method, lambda d: M.ModelPredictor(model, mc.history), mc.history, info)
 
 
-SETTINGS = ("perception", "rig", "goal", "object", "object_points", "tool_points", "probes",
-            "max_steps", "threshold", "refine", "contacts", "directions", "grasp_samples",
-            "ckpt", "step")  # fmt: skip
+SETTINGS = (
+    "perception", "rig", "goal", "object", "object_points", "tool_points",
+    *(f.name for f in dataclasses.fields(EpisodeConfig) if f.name not in ("mpc", "seed")),
+    *(_mpc_key(f.name) for f in dataclasses.fields(M.MPCConfig)),
+    "ckpt", "step",
+)  # fmt: skip
 """What the trials of one folder share: a rerun with other values would mix them."""
 
 
 def _check_same_settings(folder: Path, resolved: dict[str, Any]) -> None:
+    """Refuse to add trials with other settings to a folder that already holds some.
+
+    A folder with a config but no trial (a start that failed before its first trial)
+    holds nothing to mix with, so its config is simply replaced.
+    """
     path = folder / "config.json"
-    if not path.is_file():
+    if not path.is_file() or not any(folder.glob("trial_*.json")):
         return
-    old = json.loads(path.read_text())
-    diff = [k for k in SETTINGS if old.get(k) != resolved.get(k)]
+    old = read_json(path, "a trials config")
+    if not isinstance(old, dict):
+        raise MoreError(f"{path}: a trials config is a JSON object")
+    # A key the old config lacks is an option added since: it had its default then.
+    diff = [k for k in SETTINGS if k in old and old[k] != resolved.get(k)]
     if diff:
         k = diff[0]
         raise MoreError(
@@ -178,38 +217,74 @@ def _check_same_settings(folder: Path, resolved: dict[str, Any]) -> None:
 
 def _goal(cfg: RunConfig, fac: Factories, seed: int, folder: Path) -> np.ndarray:
     if cfg.goal is not None:
-        return check_goal(_read_goal(cfg.goal), str(cfg.goal))
+        return read_goal(cfg.goal)
     path = folder / f"goal_{seed:04d}.npy"
     if path.is_file():
-        return check_goal(np.load(path), str(path))
+        return read_goal(path)
     goal = check_goal(fac.goal(seed), f"goal of seed {seed}")
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         np.save(fh, goal)
     return goal
 
 
-def _read_goal(path: Path) -> np.ndarray:
+def read_goal(path: Path) -> np.ndarray:
+    """A goal cloud ``(N, 3)`` float32, metres, from a .npy array or a .ply point cloud."""
+    path = Path(path)
     if not path.is_file():
         raise MoreError(f"{path}: no such goal file")
+    if path.suffix.lower() == ".ply":
+        # Open3D reads every PLY flavour more fuse (and other tools) write.
+        import open3d as o3d
+
+        points = np.asarray(o3d.io.read_point_cloud(path).points)
+        if len(points) == 0:
+            raise MoreError(f"{path}: no points in this .ply (not a point cloud, or truncated)")
+        return check_goal(points, str(path))
     try:
-        return np.asarray(np.load(path, allow_pickle=False), dtype=np.float64)
-    except ValueError as exc:
-        raise MoreError(f"{path}: not a .npy point cloud ({exc})") from None
+        goal = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError):
+        raise MoreError(
+            f"{path}: not a .npy point cloud (truncated, pickled or another format); "
+            "save an (N, 3) float array with numpy.save, or give the .ply of more fuse"
+        ) from None
+    if not np.issubdtype(goal.dtype, np.number):
+        raise MoreError(f"{path}: a goal cloud holds numbers, got dtype {goal.dtype}")
+    return check_goal(goal.astype(np.float64), str(path))
+
+
+def check_run(cfg: RunConfig) -> None:
+    """Everything ``run_trials`` can check before it writes: input folders and the goal."""
+    if cfg.ckpt is not None:
+        require_kind(cfg.ckpt, "run", "--ckpt")
+    if cfg.goal is not None:
+        read_goal(cfg.goal)
+    check_folder(cfg.out, "trials", allow_unmarked=_unmarked_trials(cfg.out))
+
+
+def _unmarked_trials(out: Path) -> bool:
+    """True for a trials folder written before folders were marked: it resumes as one."""
+    return any(Path(out).glob("*/*/trial_*.json"))
 
 
 def run_trials(cfg: RunConfig, fac: Factories) -> dict[str, Any]:
-    """Run (or resume) the trials; returns the per-method summary."""
+    """Run (or resume) the trials; returns the per-method summary.
+
+    Every input is checked (the method, its checkpoint, the goal, the folder's kind)
+    before anything is written.
+    """
     import torch
 
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
+    check_run(cfg)
     loaded = load_method(cfg, fac)
     task_dir = cfg.out / cfg.task
     folder = task_dir / loaded.method
-    folder.mkdir(parents=True, exist_ok=True)
-    resolved = {**dataclasses.asdict(cfg), "method": loaded.method, **loaded.info}
+    resolved = {**cfg.settings(), "method": loaded.method, **loaded.info}
     resolved = json.loads(json.dumps(resolved, default=str))
     _check_same_settings(folder, resolved)
+    claim_folder(cfg.out, "trials", allow_unmarked=_unmarked_trials(cfg.out))
+    folder.mkdir(parents=True, exist_ok=True)
     write_json_atomic(folder / "config.json", resolved)
     summaries: list[dict[str, Any]] = []
     bar = tqdm(total=cfg.trials, desc=f"{cfg.task} {loaded.method}", unit="trial",
@@ -219,7 +294,7 @@ def run_trials(cfg: RunConfig, fac: Factories) -> dict[str, Any]:
         stem = folder / f"trial_{seed:04d}"
         done = stem.with_suffix(".json")
         if done.is_file():
-            summaries.append(json.loads(done.read_text()))
+            summaries.append(read_json(done, "a trial summary"))
             bar.update(1)
             continue
         meta = {"task": cfg.task, "method": loaded.method, "seed": seed,
@@ -240,7 +315,8 @@ def run_trials(cfg: RunConfig, fac: Factories) -> dict[str, Any]:
             def progress(step: int, cd: float, seed: int = seed) -> None:
                 bar.set_postfix_str(f"trial {seed} step {step}: CD {cd * 1e3:.1f} mm")
 
-            run_episode(driver, predictor, goal, cfg.episode(seed), log, loaded.history, progress)
+            episode = cfg.trial_episode(seed)
+            run_episode(driver, predictor, goal, episode, log, loaded.history, progress)
         except DriverFault as exc:
             fault = exc
         finally:

@@ -9,10 +9,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import tyro
-
 from more.calib.board import BoardSpec, load_spec, save_spec, write_pdf
 from more.core.errors import MoreError
+from more.tools.args import parse
 
 
 @dataclass
@@ -27,7 +26,7 @@ class BoardConfig:
 
 
 def board_cmd(argv: list[str]) -> int:
-    cfg = tyro.cli(BoardConfig, args=argv, prog="more calib board")
+    cfg = parse(BoardConfig, argv, "more calib board")
     if cfg.out.suffix.lower() != ".pdf":
         raise MoreError(f"--out {cfg.out}: the board is written as a .pdf")
     if cfg.spec is not None:
@@ -50,7 +49,7 @@ def board_cmd(argv: list[str]) -> int:
 def rig_cmd(argv: list[str]) -> int:
     from more.calib.rig import RigConfig, run_rig
 
-    cfg = tyro.cli(RigConfig, args=argv, prog="more calib rig")
+    cfg = parse(RigConfig, argv, "more calib rig")
     rig = run_rig(cfg)
     res = rig["residuals"]
     print(f"wrote {cfg.out}: {len(rig['cameras'])} cameras, reprojection RMS "
@@ -64,7 +63,7 @@ def rig_cmd(argv: list[str]) -> int:
 def check_cmd(argv: list[str]) -> int:
     from more.calib.rig import CheckConfig, check_rig
 
-    cfg = tyro.cli(CheckConfig, args=argv, prog="more calib check")
+    cfg = parse(CheckConfig, argv, "more calib check")
     out = check_rig(cfg)
     if "held_out_rms_px" in out:
         print(f"held-out reprojection RMS: {out['held_out_rms_px']:.3f} px over "
@@ -92,7 +91,7 @@ def check_cmd(argv: list[str]) -> int:
 def fuse_cmd(argv: list[str]) -> int:
     from more.calib.fusion import FuseConfig, fuse_capture
 
-    cfg = tyro.cli(FuseConfig, args=argv, prog="more fuse")
+    cfg = parse(FuseConfig, argv, "more fuse")
     fused = fuse_capture(cfg)
     c = fused.centroid
     print(f"wrote {cfg.out}: {len(fused.points)} points from {fused.raw_points} back-projected; "

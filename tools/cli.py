@@ -5,9 +5,11 @@
     more data check data/rigid
     more data show data/rigid --episode 0 --out ep0.png
 
-Each leaf parses its own dataclass config (tyro) and calls one library
-function. A :class:`~more.core.errors.MoreError` becomes one ``more: error:``
-line on stderr and exit status 2.
+Each leaf parses its own dataclass config (through :func:`more.tools.args.parse`,
+which turns tyro's parse errors into one line) and calls one library function.
+A :class:`~more.core.errors.MoreError` becomes one ``more: error:`` line on
+stderr and exit status 2. ``more GROUP --help`` lists a group's commands and
+``more --version`` prints the toolkit's version.
 """
 
 from __future__ import annotations
@@ -40,11 +42,28 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
 }
 
 
-def _usage() -> str:
-    lines = ["usage: more [GROUP] COMMAND [options]   (more [GROUP] COMMAND --help)", ""]
-    for words, (_, helptext) in COMMANDS.items():
-        lines.append(f"  more {' '.join(words):<16} {helptext}")
+def _usage(group: str | None = None) -> str:
+    words = [k for k in COMMANDS if group is None or k[0] == group]
+    head = f"more {group} COMMAND" if group else "more [GROUP] COMMAND"
+    lines = [f"usage: {head} [options]   (more [GROUP] COMMAND --help)", ""]
+    for k in words:
+        lines.append(f"  more {' '.join(k):<16} {COMMANDS[k][1]}")
+    if group is None:
+        lines += ["", "  more --version     print the toolkit's version"]
     return "\n".join(lines)
+
+
+def _groups() -> set[str]:
+    return {k[0] for k in COMMANDS if len(k) > 1}
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("more-wm")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "unknown (not installed)"
 
 
 def _resolve(target: str) -> Callable[[list[str]], int]:
@@ -53,15 +72,30 @@ def _resolve(target: str) -> Callable[[list[str]], int]:
     return command
 
 
+HELP = ("-h", "--help")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
-    if not args or args[0] in ("-h", "--help"):
+    if not args or args[0] in HELP:
         print(_usage())
-        return 0 if args[:1] in (["-h"], ["--help"]) else 2
+        return 0 if args[:1] and args[0] in HELP else 2
+    if args[0] in ("-V", "--version"):
+        print(f"more {_version()}")
+        return 0
+    if args[0] in _groups() and (len(args) == 1 or args[1] in HELP):
+        # `more sim` lists the group's commands (an error without --help: no command given)
+        if len(args) == 1:
+            print(f"more: error: 'more {args[0]}' needs a command\n\n{_usage(args[0])}",
+                  file=sys.stderr)  # fmt: skip
+            return 2
+        print(_usage(args[0]))
+        return 0
     key = next((k for k in COMMANDS if tuple(args[: len(k)]) == k), None)
     if key is None:
         shown = " ".join(args[:2]) if len(args) > 1 and not args[1].startswith("-") else args[0]
-        print(f"more: error: unknown command 'more {shown}'\n\n{_usage()}", file=sys.stderr)
+        group = args[0] if args[0] in _groups() else None
+        print(f"more: error: unknown command 'more {shown}'\n\n{_usage(group)}", file=sys.stderr)
         return 2
     func = _resolve(COMMANDS[key][0])
     try:
@@ -69,6 +103,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except MoreError as exc:
         print(f"more: error: {exc}", file=sys.stderr)
         return 2
+    except SystemExit as exc:  # --help (tyro prints it and exits 0)
+        return exc.code if isinstance(exc.code, int) else 0 if exc.code is None else 2
     except KeyboardInterrupt:
         print("more: interrupted; completed outputs are kept, rerun to resume", file=sys.stderr)
         return 130

@@ -10,6 +10,7 @@ import tyro
 
 from more.core.episode import check_dataset, episode_at, summarise
 from more.core.errors import MoreError
+from more.tools.args import parse
 
 TOP_OBJECTS = 20
 
@@ -97,13 +98,13 @@ def format_summary(s: dict[str, Any]) -> str:
 
 
 def info(argv: list[str]) -> int:
-    cfg = tyro.cli(InfoConfig, args=argv, prog="more data info")
+    cfg = parse(InfoConfig, argv, "more data info")
     print(format_summary(summarise(cfg.dir)))
     return 0
 
 
 def check(argv: list[str]) -> int:
-    cfg = tyro.cli(CheckConfig, args=argv, prog="more data check")
+    cfg = parse(CheckConfig, argv, "more data check")
     report = check_dataset(cfg.dir)
     for line in report.warnings:
         print(f"warning: {line}")
@@ -117,7 +118,7 @@ def check(argv: list[str]) -> int:
 
 
 def show(argv: list[str]) -> int:
-    cfg = tyro.cli(ShowConfig, args=argv, prog="more data show")
+    cfg = parse(ShowConfig, argv, "more data show")
     suffix = cfg.out.suffix.lower()
     if suffix not in (".png", ".rrd"):
         raise MoreError(f"{cfg.out}: unknown output type {suffix or '(none)'!r}; use .png or .rrd")

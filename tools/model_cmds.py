@@ -7,21 +7,20 @@ more eval --ckpt runs/small runs/single heuristic --data data/ --split test --js
 
 from __future__ import annotations
 
-import tyro
-
 from more.model.metrics import EvalConfig, run_eval
 from more.model.train import TrainConfig, describe, train
+from more.tools.args import parse
 
 
 def train_cmd(argv: list[str]) -> int:
-    cfg = tyro.cli(TrainConfig, args=argv, prog="more train")
+    cfg = parse(TrainConfig, argv, "more train")
     result = train(cfg)
     print(describe(result))
     return 0
 
 
 def eval_cmd(argv: list[str]) -> int:
-    cfg = tyro.cli(EvalConfig, args=argv, prog="more eval")
+    cfg = parse(EvalConfig, argv, "more eval")
     _, md = run_eval(cfg)
     print(md)
     if cfg.json is not None:

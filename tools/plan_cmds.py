@@ -2,16 +2,16 @@
 
 more run --driver sim --task push-box --ckpt runs/small --trials 10 --out runs/mpc
 more run --driver sim --task push-box --baseline oracle --trials 10 --out runs/mpc
+more run --driver sim --task push-box --baseline heuristic --goal cloud.ply --out runs/goal
 more report runs/mpc
 """
 
 from __future__ import annotations
 
-import tyro
-
 from more.core.errors import MoreError
 from more.plan.report import ReportConfig, markdown, report
 from more.plan.trials import Factories, RunConfig, run_trials
+from more.tools.args import parse
 
 
 def sim_factories(cfg: RunConfig) -> Factories:
@@ -40,8 +40,18 @@ def sim_factories(cfg: RunConfig) -> Factories:
     return Factories(driver, lambda s: make_goal(setup(s)), oracle)
 
 
+# The planner's flags before they were declared once in MPCConfig (--mpc.*): still read.
+MPC_FLAGS = {f"--{name}": f"--mpc.{name}" for name in
+             ("contacts", "directions", "grasp-samples", "refine")}  # fmt: skip
+
+
+def _current_flag(arg: str) -> str:
+    flag, eq, value = arg.partition("=")
+    return MPC_FLAGS.get(flag, flag) + eq + value
+
+
 def run_cmd(argv: list[str]) -> int:
-    cfg = tyro.cli(RunConfig, args=argv, prog="more run")
+    cfg = parse(RunConfig, [_current_flag(a) for a in argv], "more run")
     if cfg.driver == "sim":
         fac = sim_factories(cfg)
     elif cfg.driver == "real":
@@ -58,7 +68,7 @@ def run_cmd(argv: list[str]) -> int:
 
 
 def report_cmd(argv: list[str]) -> int:
-    cfg = tyro.cli(ReportConfig, args=argv, prog="more report")
+    cfg = parse(ReportConfig, argv, "more report")
     res = report(cfg)
     print(markdown(res))
     out = cfg.out or cfg.dirs[0]

@@ -6,15 +6,14 @@ more sim generate --regime deform_p --episodes 64 --out data/grasp --shard 3/8  
 
 from __future__ import annotations
 
-import tyro
-
 from more.sim.generate import GenerateConfig, generate
+from more.tools.args import parse
 
 
 def render_rig_cmd(argv: list[str]) -> int:
     from more.sim.render_rig import RenderRigConfig, render_rig
 
-    cfg = tyro.cli(RenderRigConfig, args=argv, prog="more sim render-rig")
+    cfg = parse(RenderRigConfig, argv, "more sim render-rig")
     out = render_rig(cfg)
     print(f"{out}: {cfg.poses} frame(s) of {cfg.cameras} camera(s); ground truth in "
           f"{out / 'ground_truth.json'}")  # fmt: skip
@@ -22,7 +21,7 @@ def render_rig_cmd(argv: list[str]) -> int:
 
 
 def generate_cmd(argv: list[str]) -> int:
-    cfg = tyro.cli(GenerateConfig, args=argv, prog="more sim generate")
+    cfg = parse(GenerateConfig, argv, "more sim generate")
     result = generate(cfg)
     discarded = ", ".join(f"{k} {v}" for k, v in sorted(result.discarded.items())) or "none"
     print(
