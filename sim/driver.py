@@ -41,9 +41,9 @@ from more.plan.driver import (
 )
 from more.plan.mpc import Candidates
 from more.sim import assets as A
-from more.sim import generate as G
+from more.sim import bodies as B
 from more.sim import interactions as I
-from more.sim.scene import PybulletScene, _quiet_stdout, pose_to_pos_quat
+from more.sim.scene import PybulletScene, pose_to_pos_quat, quiet_stdout
 from more.sim.tasks import Task
 
 PERCEPTION = ("ground-truth", "rendered")
@@ -95,12 +95,12 @@ class SimDriver:
         self.perception = RigPerception(cfg) if cfg.perception == "rendered" else None
         rng = np.random.default_rng([cfg.seed, task.code])
         self.params = I.sample_physics(task.regime, rng)
-        self.params["tool_friction"] = G.TOOL_FRICTION
+        self.params["tool_friction"] = B.TOOL_FRICTION
         if task.youngs_modulus is not None:
             self.params["youngs_modulus"] = float(rng.uniform(*task.youngs_modulus))
         x, y, yaw = I.sample_placement(rng)
         rigid = task.regime == "rigid_np"
-        self.dt_phys = G.RIGID_PHYSICS_DT if rigid else G.SOFT_PHYSICS_DT
+        self.dt_phys = B.RIGID_PHYSICS_DT if rigid else B.SOFT_PHYSICS_DT
         self.substeps = max(1, round(self.control_dt / self.dt_phys))
         self.tool = A.load_tool(task.tool_id)
         self._local, self._owner = A.tool_samples(self.tool.id, cfg.tool_points)
@@ -113,7 +113,7 @@ class SimDriver:
         self._anchors: list[int] = []
         try:
             self.scene.add_table(self.params["table_friction"])
-            self.body = G.add_object(
+            self.body = B.add_object(
                 self.scene, task.object_id, self.params, x, y, yaw,
                 np.arange(cfg.object_points), cfg.object_points,
             )  # fmt: skip
@@ -125,12 +125,12 @@ class SimDriver:
                 self.width = 0.0
                 self.pose[:3, 3] = [x + HOME_XY_OFFSET[0], y + HOME_XY_OFFSET[1], HOME_HEIGHT_M]
             self.parts = [
-                self.scene.add_kinematic(p, T, G.TOOL_FRICTION)
+                self.scene.add_kinematic(p, T, B.TOOL_FRICTION)
                 for p, T in zip(self.tool.parts, self.tool.part_poses(self.pose, self.width),
                                 strict=True)
             ]  # fmt: skip
             self.steps = 0
-            for _ in range(round(G.SETTLE_S / self.dt_phys)):
+            for _ in range(round(B.SETTLE_S / self.dt_phys)):
                 self._step()
             self._extent0 = float(np.ptp(self._points(), axis=0).max())
             self._first = self._points()
@@ -148,13 +148,13 @@ class SimDriver:
 
     def seen_by(self, perception: RigPerception) -> np.ndarray:
         """The object cloud a rendered rig sees in this state."""
-        verts, faces = G.surface_mesh(self.scene, self.body)
+        verts, faces = B.surface_mesh(self.scene, self.body)
         part_T = self.tool.part_poses(self.pose, self.width)
         return perception.observe(verts, faces, self.tool, part_T, self.steps)
 
     def tool_points_at(self, pose: np.ndarray, width: float | None = None) -> np.ndarray:
         w = self.width if width is None else width
-        return G.tool_points_world(self.tool.part_poses(pose, w), self._local, self._owner)
+        return B.tool_points_world(self.tool.part_poses(pose, w), self._local, self._owner)
 
     def execute(self, trajectory: Trajectory) -> Executed:
         ex = clip_waypoints(self.pose, trajectory, self.limits, self.control_dt, self.width)
@@ -172,7 +172,7 @@ class SimDriver:
         for w in np.linspace(self.width, closed, GRASP_FRAMES + 1)[1:]:
             self._drive_to(self.pose, float(w))
         part_T = self.tool.part_poses(self.pose, self.width)
-        self._anchors = G.anchor_pinched_nodes(self.scene, self.body, self.tool, self.parts, part_T)
+        self._anchors = B.anchor_pinched_nodes(self.scene, self.body, self.tool, self.parts, part_T)
 
     def release(self) -> None:
         self.scene.remove_anchors(self._anchors)
@@ -198,7 +198,7 @@ class SimDriver:
         self.steps += 1
 
     def _points(self) -> np.ndarray:
-        return G.material_points(self.scene, self.body)
+        return B.material_points(self.scene, self.body)
 
     def _set_parts(self, pose: np.ndarray, width: float, teleport: bool = False) -> None:
         """Drive (or, with ``teleport``, place) every tool part at the tool ``pose``."""
@@ -219,7 +219,7 @@ class SimDriver:
         self.pose = T.copy()
         self.width = width
         now = self._points()
-        reason = G.instability(now, before, self._first, self._extent0, self.control_dt)
+        reason = B.instability(now, before, self._first, self._extent0, self.control_dt)
         if reason:
             raise DriverFault(f"simulation unstable ({reason}) at step {self.steps}")
 
@@ -297,7 +297,7 @@ class RigPerception:
         self.cams, self.poses = rig_cameras(rig, str(cfg.rig))
         self.points = cfg.object_points
         self.seed = cfg.seed
-        with _quiet_stdout():  # pybullet prints its argv on connecting
+        with quiet_stdout():  # pybullet prints its argv on connecting
             self.client: Any = bc.BulletClient(connection_mode=p.DIRECT)
         self.tracked: np.ndarray | None = None
 

@@ -26,12 +26,11 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import time
-from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from more.core.episode import (
     FORMAT_VERSION,
@@ -48,35 +47,18 @@ from more.core.episode import (
 from more.core.errors import MoreError
 from more.core.io import remove_stale_temporaries
 from more.sim import assets as A
+from more.sim import bodies as B
 from more.sim import interactions as I
-from more.sim.scene import BACKENDS, Scene, SoftParams, make_scene, pose_to_pos_quat
+from more.sim.scene import BACKENDS, Scene, make_scene, pose_to_pos_quat
 
 GENERATOR_VERSION = 2
 """Bump when the generated data changes for the same config and seed."""
-RIGID_PHYSICS_DT = 1.0 / 240.0
-SOFT_PHYSICS_DT = 1.0 / 240.0
-"""FEM step. 1/120 s let flat-bottomed meshes sink through the table under a push."""
-SETTLE_S = 0.4
 MAX_SETTLE_S = 1.2
 SETTLED_SPEED_MPS = 0.02
-TOOL_FRICTION = 0.8
-"""Friction of every tool surface (recorded in each episode's params)."""
 PARK_HEIGHT_M = 1.0
 """Tools wait this high above the table while the object settles."""
 MAX_ATTEMPTS = 3
 """Seeds tried per episode index before it is left out (each failure is recorded)."""
-
-# Stability limits: an episode beyond any of them is discarded with its reason.
-MAX_POINT_SPEED_MPS = 2.0
-MAX_BBOX_GROWTH = 1.6
-MIN_Z_M = -0.02
-MAX_DRIFT_M = 0.5
-MAX_RADIUS_STEP = 0.1
-"""Largest change of the points' RMS radius between two frames, as a share of frame 0's."""
-MIN_RADIUS_RATIO = 0.6
-"""Smallest RMS radius allowed, as a share of frame 0's."""
-PINCH_DISTANCE_M = 0.004
-"""FEM nodes this close to a closed finger are anchored to it."""
 MIN_GRASP_FOLLOW = 0.5
 """A grasp is kept only when the object's centroid rises by at least this share of the lift."""
 
@@ -228,20 +210,6 @@ class EpisodeSpec:
         )
 
 
-@dataclass
-class Body:
-    """The object in the scene and how to read its material points."""
-
-    handle: int
-    rigid: bool
-    local_points: np.ndarray  # rigid: (N, 3) body frame; deformable: unused
-    faces: np.ndarray  # deformable: (N, 3) node indices of each point's triangle
-    bary: np.ndarray  # deformable: (N, 3) barycentric weights
-    surface_faces: np.ndarray  # triangles of the surface (rigid: body-frame mesh faces)
-    surface_vertices: np.ndarray  # rigid: body-frame vertices
-    info: dict[str, object] = field(default_factory=dict)
-
-
 def episode_rng(
     seed: int, regime: str, index: int, attempt: int
 ) -> tuple[np.random.Generator, int]:
@@ -249,110 +217,145 @@ def episode_rng(
     return np.random.default_rng(ss), int(ss.generate_state(1, dtype=np.uint32)[0])
 
 
-def simulate_episode(
-    spec: EpisodeSpec, index: int, attempt: int = 0, timer: StepTimer | None = None
-) -> Episode | Discard:
-    """Simulate episode ``index`` of a dataset (see the module docstring)."""
-    rng, episode_seed = episode_rng(spec.seed, spec.regime, index, attempt)
+@dataclass
+class _Draw:
+    """Everything an episode draws from its seed, in the order it draws it."""
+
+    object_id: str
+    action: str
+    tool: A.ToolAsset
+    params: dict[str, float]
+    placement: tuple[float, float, float]
+    perm: np.ndarray
+
+
+def _draw(spec: EpisodeSpec, rng: np.random.Generator) -> _Draw:
     family = "rigid" if spec.regime == "rigid_np" else "deform"
     object_id = str(rng.choice(A.object_ids(family, spec.split)))
     action = str(rng.choice(I.ACTIONS_BY_REGIME[spec.regime]))
     tool = A.load_tool(str(rng.choice(I.TOOLS_BY_ACTION[(spec.regime, action)])))
     params = I.sample_physics(spec.regime, rng)
-    params["tool_friction"] = TOOL_FRICTION
+    params["tool_friction"] = B.TOOL_FRICTION
     x, y, yaw = I.sample_placement(rng)
     perm = rng.permutation(spec.object_points)  # per-episode order of the shared point set
+    return _Draw(object_id, action, tool, params, (x, y, yaw), perm)
 
-    dt_phys = RIGID_PHYSICS_DT if family == "rigid" else SOFT_PHYSICS_DT
-    dt_ctrl = 1.0 / spec.control_hz
-    substeps = max(1, round(dt_ctrl / dt_phys))
+
+def _settle(scene: Scene, body: B.Body, dt_phys: float, step: Callable[[], None]) -> int:
+    """Let the object come to rest before anything touches it; returns the steps taken."""
+    settle_steps = 0
+    while True:
+        for _ in range(round(B.SETTLE_S / dt_phys)):
+            step()
+        settle_steps += round(B.SETTLE_S / dt_phys)
+        if not np.isfinite(B.material_points(scene, body)).all():
+            return settle_steps
+        moving = (
+            body.rigid and np.linalg.norm(scene.rigid_velocity(body.handle)) > SETTLED_SPEED_MPS
+        )
+        if not moving or settle_steps * dt_phys >= MAX_SETTLE_S:
+            return settle_steps
+
+
+def _plan_tool(
+    d: _Draw, scene: Scene, body: B.Body, points0: np.ndarray, frames: int,
+    rng: np.random.Generator,
+) -> I.Plan:  # fmt: skip
+    """The tool's path from the settled state: a grasp, or a push (a reach is a push)."""
+    if d.action == "grasp":
+        return I.plan_grasp(d.tool, points0, frames, rng)
+    mesh = B.surface_mesh(scene, body)
+    return I.plan_push(d.tool, points0, mesh, frames, rng, reach=(d.action == "reach"))
+
+
+def _play(
+    spec: EpisodeSpec, d: _Draw, scene: Scene, body: B.Body, parts: list[int], plan: I.Plan,
+    points0: np.ndarray, substeps: int, step: Callable[[], None],
+) -> tuple[np.ndarray, np.ndarray] | str:  # fmt: skip
+    """Drive the tool along ``plan`` and record both clouds, or return a discard reason."""
+    tool, dt_ctrl = d.tool, 1.0 / spec.control_hz
+    tool_local, owner = A.tool_samples(tool.id, spec.tool_points)
+    obj = np.empty((spec.frames, spec.object_points, 3))
+    tl = np.empty((spec.frames, spec.tool_points, 3))
+    # Tool paths keep their orientation, so each part's quaternion is fixed and
+    # only positions change: precomputing them keeps the per-step Python cost
+    # below the physics cost.
+    part_T0 = tool.part_poses(plan.tool_poses[0], float(plan.widths[0]))
+    quats = [pose_to_pos_quat(T)[1] for T in part_T0]
+    sub_pos = _substep_positions(tool, plan, substeps)  # (frames-1, substeps, parts, 3)
+    for h, T, q in zip(parts, part_T0, quats, strict=True):
+        scene.drive_kinematic(h, T[:3, 3].tolist(), q, teleport=True)
+    obj[0], tl[0] = points0, B.tool_points_world(part_T0, tool_local, owner)
+    extent0 = float(np.ptp(points0, axis=0).max())
+    pos_list = sub_pos.tolist()
+    for k in range(1, spec.frames):
+        for s in range(substeps):
+            for i, h in enumerate(parts):
+                scene.drive_kinematic(h, pos_list[k - 1][s][i], quats[i])
+            step()
+        obj[k] = B.material_points(scene, body)
+        part_T = tool.part_poses(plan.tool_poses[k], float(plan.widths[k]))
+        tl[k] = B.tool_points_world(part_T, tool_local, owner)
+        if d.action == "grasp" and k == plan.info["close_frames"]:
+            B.anchor_pinched_nodes(scene, body, tool, parts, part_T)
+        reason = B.instability(obj[k], obj[k - 1], points0, extent0, dt_ctrl)
+        if reason:
+            return reason
+    if d.action == "grasp":
+        rise = obj[-1, :, 2].mean() - obj[0, :, 2].mean()
+        lift = plan.tool_poses[-1, 2, 3] - plan.tool_poses[0, 2, 3]
+        if rise < MIN_GRASP_FOLLOW * lift:
+            return "grasp_slip"
+    return obj, tl
+
+
+def simulate_episode(
+    spec: EpisodeSpec, index: int, attempt: int = 0, timer: StepTimer | None = None
+) -> Episode | Discard:
+    """Simulate episode ``index`` of a dataset (see the module docstring)."""
+    rng, episode_seed = episode_rng(spec.seed, spec.regime, index, attempt)
+    d = _draw(spec, rng)
+    x, y, yaw = d.placement
+    rigid = spec.regime == "rigid_np"
+    dt_phys = B.RIGID_PHYSICS_DT if rigid else B.SOFT_PHYSICS_DT
+    substeps = max(1, round(1.0 / spec.control_hz / dt_phys))
     timer = timer if timer is not None else StepTimer()
 
-    def step(scene: Scene) -> None:
+    scene = make_scene(spec.backend, dt_phys)
+
+    def step() -> None:
         t0 = time.perf_counter()
         scene.step()
         timer.physics_s += time.perf_counter() - t0
         timer.steps += 1
 
-    scene = make_scene(spec.backend, dt_phys)
     try:
-        scene.add_table(params["table_friction"])
-        body = add_object(scene, object_id, params, x, y, yaw, perm, spec.object_points)
+        scene.add_table(d.params["table_friction"])
+        body = B.add_object(scene, d.object_id, d.params, x, y, yaw, d.perm, spec.object_points)
         parked = np.eye(4)
         parked[:3, 3] = [x, y, PARK_HEIGHT_M]
         parts = [
-            scene.add_kinematic(p, T, TOOL_FRICTION)
-            for p, T in zip(tool.parts, tool.part_poses(parked, 0.05), strict=True)
+            scene.add_kinematic(p, T, B.TOOL_FRICTION)
+            for p, T in zip(d.tool.parts, d.tool.part_poses(parked, 0.05), strict=True)
         ]
-
-        settle_steps = 0
-        while True:  # let the object come to rest before anything touches it
-            for _ in range(round(SETTLE_S / dt_phys)):
-                step(scene)
-            settle_steps += round(SETTLE_S / dt_phys)
-            points0 = material_points(scene, body)
-            if not np.isfinite(points0).all():
-                return Discard(index, attempt, "non_finite", object_id)
-            moving = (
-                body.rigid and np.linalg.norm(scene.rigid_velocity(body.handle)) > SETTLED_SPEED_MPS
-            )
-            if not moving or settle_steps * dt_phys >= MAX_SETTLE_S:
-                break
-
-        if action == "grasp":
-            plan = I.plan_grasp(tool, points0, spec.frames, rng)
-        else:
-            plan = I.plan_push(
-                tool,
-                points0,
-                surface_mesh(scene, body),
-                spec.frames,
-                rng,
-                reach=(action == "reach"),
-            )
-
-        tool_local, owner = A.tool_samples(tool.id, spec.tool_points)
-        obj = np.empty((spec.frames, spec.object_points, 3))
-        tl = np.empty((spec.frames, spec.tool_points, 3))
-        # Tool paths keep their orientation, so each part's quaternion is fixed and
-        # only positions change: precomputing them keeps the per-step Python cost
-        # below the physics cost.
-        part_T0 = tool.part_poses(plan.tool_poses[0], float(plan.widths[0]))
-        quats = [pose_to_pos_quat(T)[1] for T in part_T0]
-        sub_pos = _substep_positions(tool, plan, substeps)  # (frames-1, substeps, parts, 3)
-        for h, T, q in zip(parts, part_T0, quats, strict=True):
-            scene.drive_kinematic(h, T[:3, 3].tolist(), q, teleport=True)
-        obj[0], tl[0] = points0, tool_points_world(part_T0, tool_local, owner)
-        extent0 = float(np.ptp(points0, axis=0).max())
-        pos_list = sub_pos.tolist()
-        for k in range(1, spec.frames):
-            for s in range(substeps):
-                for i, h in enumerate(parts):
-                    scene.drive_kinematic(h, pos_list[k - 1][s][i], quats[i])
-                step(scene)
-            obj[k] = material_points(scene, body)
-            part_T = tool.part_poses(plan.tool_poses[k], float(plan.widths[k]))
-            tl[k] = tool_points_world(part_T, tool_local, owner)
-            if action == "grasp" and k == plan.info["close_frames"]:
-                anchor_pinched_nodes(scene, body, tool, parts, part_T)
-            reason = instability(obj[k], obj[k - 1], points0, extent0, dt_ctrl)
-            if reason:
-                return Discard(index, attempt, reason, object_id)
-        if action == "grasp":
-            rise = obj[-1, :, 2].mean() - obj[0, :, 2].mean()
-            lift = plan.tool_poses[-1, 2, 3] - plan.tool_poses[0, 2, 3]
-            if rise < MIN_GRASP_FOLLOW * lift:
-                return Discard(index, attempt, "grasp_slip", object_id)
+        settle_steps = _settle(scene, body, dt_phys, step)
+        points0 = B.material_points(scene, body)
+        if not np.isfinite(points0).all():
+            return Discard(index, attempt, "non_finite", d.object_id)
+        plan = _plan_tool(d, scene, body, points0, spec.frames, rng)
+        played = _play(spec, d, scene, body, parts, plan, points0, substeps, step)
+        if isinstance(played, str):
+            return Discard(index, attempt, played, d.object_id)
         version = scene.version
     finally:
         scene.close()
     timer.episodes += 1
-
+    obj, tl = played
     info: dict[str, object] = {
         "episode_index": index,
         "attempt": attempt,
         "dataset_seed": spec.seed,
-        "object_split": A.split_of(object_id),
+        "object_split": A.split_of(d.object_id),
         "placement": [x, y, yaw],
         "control_hz": spec.control_hz,
         "physics_dt": dt_phys,
@@ -365,110 +368,17 @@ def simulate_episode(
         object_points=obj.astype(np.float32),
         tool_points=tl.astype(np.float32),
         regime=spec.regime,
-        action_kind=action,
-        object_id=object_id,
-        tool_id=tool.id,
-        params=params,
+        action_kind=d.action,
+        object_id=d.object_id,
+        tool_id=d.tool.id,
+        params=d.params,
         seed=episode_seed,
         simulator=spec.backend,
         simulator_version=version,
-        dt=dt_ctrl,
+        dt=1.0 / spec.control_hz,
         tool_poses=plan.tool_poses.astype(np.float32),
         info=info,
     )
-
-
-def add_object(
-    scene: Scene,
-    object_id: str,
-    params: dict[str, float],
-    x: float,
-    y: float,
-    yaw: float,
-    perm: np.ndarray,
-    n: int,
-) -> Body:
-    samples = A.canonical_samples(object_id, n)
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler("z", yaw).as_matrix()
-    if object_id.startswith("rigid/"):
-        asset = A.load_rigid(object_id)
-        T[:3, 3] = [x, y, asset.half_height + 0.002]
-        handle = scene.add_rigid(asset, T, params["mass"], params["friction"])
-        return Body(
-            handle,
-            True,
-            samples.points[perm],
-            np.empty((0, 3), np.int64),
-            np.empty((0, 3)),
-            np.asarray(asset.surface.faces),
-            np.asarray(asset.surface.vertices),
-            {"object_size": asset.size},
-        )
-    deform = A.load_deform(object_id)
-    T[:3, 3] = [x, y, -deform.nodes[:, 2].min() + 0.002]
-    soft = SoftParams(
-        params["youngs_modulus"],
-        params["poisson_ratio"],
-        params["damping"],
-        params["mass"],
-        params["friction"],
-    )
-    handle = scene.add_soft(deform, T, soft)
-    faces = deform.surface_faces[samples.face_index[perm]]
-    return Body(
-        handle,
-        False,
-        np.empty((0, 3)),
-        faces,
-        samples.bary[perm],
-        deform.surface_faces,
-        deform.nodes,
-        {"object_size": deform.size, "fem_nodes": len(deform.nodes)},
-    )
-
-
-def material_points(scene: Scene, body: Body) -> np.ndarray:
-    """The object's material points now, world frame, (N, 3) float64."""
-    if body.rigid:
-        T = scene.rigid_pose(body.handle)
-        return body.local_points @ T[:3, :3].T + T[:3, 3]
-    nodes = scene.soft_nodes(body.handle)
-    return np.einsum("nk,nkd->nd", body.bary, nodes[body.faces])
-
-
-def surface_mesh(scene: Scene, body: Body) -> tuple[np.ndarray, np.ndarray]:
-    """The object's current surface mesh (vertices, faces) in the world frame."""
-    if body.rigid:
-        T = scene.rigid_pose(body.handle)
-        return body.surface_vertices @ T[:3, :3].T + T[:3, 3], body.surface_faces
-    return scene.soft_nodes(body.handle), body.surface_faces
-
-
-def anchor_pinched_nodes(
-    scene: Scene, body: Body, tool: A.ToolAsset, parts: list[int], part_T: list[np.ndarray]
-) -> list[int]:
-    """Once the fingers have closed, attach the nodes they pinch to them.
-
-    pybullet's FEM contact alone lets a squeezed body squirt out between two
-    kinematic fingers when they lift (every grasp of a first trial slipped or blew
-    up); anchoring the nodes within :data:`PINCH_DISTANCE_M` of a finger's inner
-    face is the usual way to model a firm grip in pybullet.
-    """
-    nodes = scene.soft_nodes(body.handle)
-    anchors: list[int] = []
-    for h, part, T in zip(parts, tool.parts, part_T, strict=True):
-        local = (nodes - T[:3, 3]) @ T[:3, :3]
-        half = np.asarray(part.size)
-        near = np.all(np.abs(local) <= half + PINCH_DISTANCE_M, axis=1)
-        anchors += scene.anchor_soft(body.handle, np.flatnonzero(near), h)
-    return anchors
-
-
-def tool_points_world(part_T: list[np.ndarray], local: np.ndarray, owner: np.ndarray) -> np.ndarray:
-    R = np.stack([T[:3, :3] for T in part_T])[owner]
-    t = np.stack([T[:3, 3] for T in part_T])[owner]
-    return np.einsum("nij,nj->ni", R, local) + t
 
 
 def _substep_positions(tool: A.ToolAsset, plan: I.Plan, substeps: int) -> np.ndarray:
@@ -488,34 +398,6 @@ def _substep_positions(tool: A.ToolAsset, plan: I.Plan, substeps: int) -> np.nda
         local = offset[None, None] + part.finger * (width[..., None] / 2.0) * np.array([0, 1, 0])
         out.append(tool_pos + local @ R.T)
     return np.stack(out, axis=2)
-
-
-def instability(
-    now: np.ndarray, before: np.ndarray, first: np.ndarray, extent0: float, dt: float
-) -> str:
-    if not np.isfinite(now).all():
-        return "non_finite"
-    if np.linalg.norm(now - before, axis=1).max() / dt > MAX_POINT_SPEED_MPS:
-        return "velocity"
-    if float(np.ptp(now, axis=0).max()) > MAX_BBOX_GROWTH * extent0:
-        return "bbox_growth"
-    if now[:, 2].min() < MIN_Z_M:
-        return "fell_through"
-    if np.linalg.norm(now.mean(0) - first.mean(0)) > MAX_DRIFT_M:
-        return "escaped"
-    # Pybullet's NeoHookean bodies sometimes fold in on themselves under a push: the
-    # RMS radius about the centroid drops by a third or more within one frame, and
-    # the body then rebounds. Rigid motion leaves the radius unchanged, and honest
-    # pushes and squeezes change it by a few percent per frame.
-    r0, r_now, r_before = (rms_radius(p) for p in (first, now, before))
-    if abs(r_now - r_before) > MAX_RADIUS_STEP * r0 or r_now < MIN_RADIUS_RATIO * r0:
-        return "collapsed"
-    return ""
-
-
-def rms_radius(points: np.ndarray) -> float:
-    """Root-mean-square distance of ``points`` (N, 3) from their centroid."""
-    return float(np.sqrt(((points - points.mean(0)) ** 2).sum(-1).mean()))
 
 
 def simulate_with_retries(

@@ -176,7 +176,7 @@ def make_scene(backend: str, dt: float) -> Scene:
 
 
 @contextlib.contextmanager
-def _quiet_stdout() -> Iterator[None]:
+def quiet_stdout() -> Iterator[None]:
     """Silence what pybullet's C code prints to fd 1 (mesh statistics, argv echo)."""
     sys.stdout.flush()
     saved = os.dup(1)
@@ -212,7 +212,7 @@ class PybulletScene(Scene):
         # One physics server per process, reset between scenes: connecting costs more
         # than a whole rigid episode's physics. A reset world is deterministic.
         if PybulletScene._idle_client is None:
-            with _quiet_stdout():
+            with quiet_stdout():
                 PybulletScene._idle_client = bc.BulletClient(connection_mode=p.DIRECT)
         self._c: Any = PybulletScene._idle_client
         PybulletScene._idle_client = None
@@ -261,7 +261,7 @@ class PybulletScene(Scene):
         nodes = asset.nodes @ T_world_obj[:3, :3].T
         scratch = _scratch_dir() / f"{asset.id.replace('/', '__')}.vtk"
         write_vtk_tets(scratch, nodes, asset.tets)
-        with _quiet_stdout():
+        with quiet_stdout():
             body = self._c.loadSoftBody(
                 str(scratch),
                 basePosition=T_world_obj[:3, 3].tolist(),

@@ -152,7 +152,7 @@ def test_bad_input_is_refused_and_nothing_is_overwritten(
 def test_instability_flags_a_folding_body_but_not_rigid_motion_or_a_squeeze() -> None:
     from scipy.spatial.transform import Rotation
 
-    from more.sim.generate import MIN_RADIUS_RATIO, instability
+    from more.sim.bodies import MIN_RADIUS_RATIO, instability
 
     rng = np.random.default_rng(0)
     first = rng.normal(scale=0.01, size=(256, 3)) + np.array([0.5, 0.0, 0.06])
