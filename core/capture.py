@@ -1,7 +1,7 @@
 """The multi-camera capture folder: writer, reader and validator.
 
-One folder per capture session (the layout of design.md, written the same way
-by the renderer and the real recorder)::
+One folder per capture session (docs/conventions.md, "The capture folder"),
+written the same way by the renderer and the real recorder::
 
     CAPTURE/
       cameras.json              {SERIAL: {"width", "height", "K", "dist_model", "dist",
@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 
 from more.core.errors import MoreError
-from more.core.io import atomic_path, write_json_atomic
+from more.core.io import atomic_path, read_json, write_json_atomic
 
 CAMERAS_NAME = "cameras.json"
 FRAMES_NAME = "frames.jsonl"
@@ -115,6 +115,21 @@ class FrameRecord:
         return d
 
 
+def check_serial(serial: str, where: str) -> str:
+    """``serial``, refused unless it can name one folder (images live in ``CAPTURE/SERIAL``)."""
+    if (
+        not serial
+        or serial in (".", "..")
+        or any(c in serial for c in "/\\\0")
+        or serial != serial.strip()
+    ):
+        raise MoreError(
+            f"{where}: camera serial {serial!r} cannot name a folder (empty, '.', '..', "
+            "a slash or surrounding spaces)"
+        )
+    return serial
+
+
 def image_path(root: Path, serial: str, kind: str, index: int) -> Path:
     return Path(root) / serial / kind / f"{index:06d}.png"
 
@@ -140,6 +155,7 @@ class CaptureWriter:
         if not self.cameras:
             raise MoreError("a capture needs at least one camera")
         for serial, cam in self.cameras.items():
+            check_serial(serial, "a camera")
             fault = cam.fault()
             if fault:
                 raise MoreError(f"camera {serial}: {fault}")
@@ -147,7 +163,7 @@ class CaptureWriter:
         mine = {s: c.to_json() for s, c in self.cameras.items()}
         self.frames: list[FrameRecord] = []
         if path.is_file():
-            stored = json.loads(path.read_text())
+            stored = read_json(path, "a capture's cameras")
             if stored != json.loads(json.dumps(mine)):
                 raise MoreError(
                     f"{self.root} already holds a capture from other cameras; choose another folder"
@@ -224,12 +240,11 @@ def read_cameras(root: Path | str) -> dict[str, CameraInfo]:
         raise MoreError(f"{root}: not a folder")
     if not path.is_file():
         raise MoreError(f"{root}: not a capture folder (no {CAMERAS_NAME})")
-    try:
-        raw = json.loads(path.read_text())
-    except ValueError as exc:
-        raise MoreError(f"{path}: not JSON ({exc})") from None
+    raw = read_json(path, "a capture's cameras")
     if not isinstance(raw, dict) or not raw:
         raise MoreError(f"{path}: expected an object of cameras keyed by serial")
+    for s in raw:
+        check_serial(s, str(path))
     return {str(s): CameraInfo.from_json(d, f"{path}: camera {s}") for s, d in raw.items()}
 
 
@@ -246,7 +261,10 @@ def read_frames(root: Path | str) -> list[FrameRecord]:
             T = d.get("T_base_flange")
             rec = FrameRecord(
                 int(d["index"]),
-                {str(k): dict(v) for k, v in d["cameras"].items()},
+                {
+                    check_serial(str(k), f"{path}: line {n}"): dict(v)
+                    for k, v in d["cameras"].items()
+                },
                 None if T is None else np.asarray(T, dtype=np.float64).reshape(4, 4),
             )
         except (ValueError, KeyError, TypeError, AttributeError) as exc:
@@ -302,7 +320,12 @@ class Capture:
 
     def ground_truth(self) -> dict[str, Any] | None:
         path = self.root / GROUND_TRUTH_NAME
-        return dict(json.loads(path.read_text())) if path.is_file() else None
+        if not path.is_file():
+            return None
+        truth = read_json(path, "a capture's ground truth")
+        if not isinstance(truth, dict):
+            raise MoreError(f"{path}: expected an object")
+        return truth
 
 
 def open_capture(root: Path | str, check_images: bool = True) -> Capture:

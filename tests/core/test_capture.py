@@ -129,3 +129,29 @@ def test_validator_faults(tmp_path: Path) -> None:
     assert "does not increase" in _fault(root)
 
     assert "not a capture folder" in _fault(tmp_path)
+
+
+@pytest.mark.parametrize("serial", ["..", ".", "", "a/b", "../up", "a\\b", " cam"])
+def test_serials_that_cannot_name_a_folder_are_refused(tmp_path: Path, serial: str) -> None:
+    cams = _cams()
+    with pytest.raises(MoreError, match="cannot name a folder"):
+        CaptureWriter(tmp_path / "w", {serial: cams["cam_a"]})
+    assert not (tmp_path / "w").exists()  # refused before anything is written
+    root = tmp_path / "r"
+    _write(root)
+    raw = json.loads((root / CAMERAS_NAME).read_text())
+    raw[serial] = raw.pop("cam_b")
+    (root / CAMERAS_NAME).write_text(json.dumps(raw))
+    assert "cannot name a folder" in _fault(root)
+    assert not (tmp_path / "up").exists()
+
+
+def test_bad_json_is_one_line(tmp_path: Path) -> None:
+    root = tmp_path / "cap"
+    _write(root)
+    (root / CAMERAS_NAME).write_text('{"cam_a": ')
+    assert "cameras.json" in _fault(root)
+    _write(tmp_path / "gt")
+    (tmp_path / "gt" / "ground_truth.json").write_text("[1,")
+    with pytest.raises(MoreError, match=r"ground_truth\.json"):
+        open_capture(tmp_path / "gt").ground_truth()
