@@ -13,7 +13,9 @@ A run folder::
 
 A checkpoint folder is written under a temporary name and renamed, then
 ``latest.json`` is replaced, so a crash at any point leaves the previous
-checkpoint intact and named. Nothing is ever unpickled.
+checkpoint intact and named. A step saved again (a resumed run re-saving its
+last step) goes under the step's second name (``step-00000400-b``) until
+``latest.json`` names it. Nothing is ever unpickled.
 """
 
 from __future__ import annotations
@@ -30,13 +32,15 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from more.core.errors import MoreError
-from more.core.io import TMP_MARK, temporary_sibling, write_json_atomic
+from more.core.io import TMP_MARK, read_json, temporary_sibling, write_json_atomic
 from more.model.config import ModelConfig
 from more.model.weights import read_safetensors, state_mismatch
 from more.model.world_model import Model, build_model
 
 CONFIG_NAME = "config.json"
 KEEP = 2
+RESAVE_SUFFIX = "-b"
+"""Second name of a step's checkpoint saved again while the first is still named."""
 
 
 def ckpt_root(run: Path) -> Path:
@@ -47,11 +51,11 @@ def read_run_config(run: Path) -> dict[str, Any]:
     path = Path(run) / CONFIG_NAME
     if not path.is_file():
         raise MoreError(f"{run}: not a run folder (no {CONFIG_NAME})")
+    cfg = read_json(path, "a run config")
     try:
-        cfg = json.loads(path.read_text())
         ModelConfig.from_json(cfg["model"])
-    except (ValueError, KeyError, TypeError) as exc:
-        raise MoreError(f"{path}: unreadable run config ({exc})") from None
+    except (KeyError, TypeError) as exc:
+        raise MoreError(f"{path}: not a run config (no valid 'model': {exc!r})") from None
     return dict(cfg)
 
 
@@ -60,11 +64,14 @@ def latest(run: Path) -> tuple[int, Path] | None:
     pointer = ckpt_root(run) / "latest.json"
     if not pointer.is_file():
         return None
-    info = json.loads(pointer.read_text())
-    folder = ckpt_root(run) / info["dir"]
+    info = read_json(pointer, "a checkpoint pointer")
+    try:
+        folder, step = ckpt_root(run) / str(info["dir"]), int(info["step"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise MoreError(f"{pointer}: not a checkpoint pointer ({exc!r})") from None
     if not (folder / "model.safetensors").is_file():
         raise MoreError(f"{pointer} names {folder}, which holds no model.safetensors")
-    return int(info["step"]), folder
+    return step, folder
 
 
 def _flatten_optim(state: dict[str, Any]) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
@@ -97,8 +104,7 @@ def save_checkpoint(
     root = ckpt_root(run)
     root.mkdir(parents=True, exist_ok=True)
     name = f"step-{step:08d}"
-    final = root / name
-    tmp = temporary_sibling(final)
+    tmp = temporary_sibling(root / name)
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
@@ -111,14 +117,31 @@ def save_checkpoint(
     for f in tmp.iterdir():
         with open(f, "rb") as fh:
             os.fsync(fh.fileno())
+    # The same step saved again (a resumed run) must not replace the copy latest.json
+    # names: it goes under the step's other name, and the old copy is deleted only
+    # after latest.json names the new one. A crash at any point leaves latest.json
+    # naming a complete checkpoint.
+    names = (name, name + RESAVE_SUFFIX)
+    final = root / (names[1] if _named_by_latest(root) == names[0] else names[0])
     if final.exists():
-        shutil.rmtree(final)
+        shutil.rmtree(final)  # not the one latest.json names
     os.replace(tmp, final)
-    write_json_atomic(root / "latest.json", {"step": step, "dir": name})
+    write_json_atomic(root / "latest.json", {"step": step, "dir": final.name})
+    for other in names:
+        if other != final.name:
+            shutil.rmtree(root / other, ignore_errors=True)
     done = sorted(p for p in root.glob("step-*") if TMP_MARK not in p.name)
     for old in done[:-KEEP]:
         shutil.rmtree(old, ignore_errors=True)
     return final
+
+
+def _named_by_latest(root: Path) -> str | None:
+    pointer = root / "latest.json"
+    if not pointer.is_file():
+        return None
+    info = read_json(pointer, "a checkpoint pointer")
+    return str(info.get("dir")) if isinstance(info, dict) else None
 
 
 def load_weights(model: nn.Module, path: Path, cfg_name: str) -> None:
@@ -146,7 +169,7 @@ def load_weights(model: nn.Module, path: Path, cfg_name: str) -> None:
 
 
 def load_optimizer(optimizer: torch.optim.Optimizer, folder: Path) -> dict[str, Any]:
-    state = json.loads((folder / "state.json").read_text())
+    state = read_json(folder / "state.json", "a checkpoint state")
     path = folder / "optim.safetensors"
     if path.is_file():
         optimizer.load_state_dict(_unflatten_optim(load_file(str(path)), state["optim"]))

@@ -38,7 +38,8 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 from more.core.errors import MoreError
-from more.core.io import write_json_atomic
+from more.core.folders import check_folder, claim_folder, require_kind
+from more.core.io import atomic_path, remove_stale_temporaries, write_json_atomic
 from more.model import checkpoint as C
 from more.model.config import METHODS, ModelConfig, model_config
 from more.model.data import Batch, ShardStream, batches, scan
@@ -63,13 +64,19 @@ class TrainConfig:
     resume: bool = False
     """Continue the run in --out from its newest checkpoint."""
     steps: int = 2000
+    """Optimiser steps in all (a resumed run continues up to this count)."""
     batch_size: int = 16
     """Global batch (windows per optimiser step, over all ranks)."""
     lr: float = 1e-3
+    """Peak learning rate (AdamW), reached after --lr-warmup steps; must be > 0."""
     weight_decay: float = 0.01
+    """AdamW weight decay (>= 0)."""
     lr_warmup: int = 100
+    """Steps of linear learning-rate warm-up."""
     lr_final_ratio: float = 0.05
+    """The cosine decay ends at this share of --lr, in [0, 1]."""
     clip: float = 1.0
+    """Gradient-norm clip (> 0)."""
     gate_weight: float = 0.1
     """lambda of the gate cross-entropy."""
     warmup_fraction: float = 0.4
@@ -77,10 +84,15 @@ class TrainConfig:
     workers: int = 1
     """Data-loader worker processes per rank (0 reads in the training process)."""
     seed: int = 0
+    """Seed of the weights' initialisation and of the data order."""
     log_every: int = 10
+    """Steps between rows of metrics.csv (and TensorBoard points)."""
     val_every: int = 250
+    """Steps between validation passes (on the val split, when the dataset has one)."""
     val_batches: int = 8
+    """Batches in a validation pass."""
     checkpoint_every: int = 250
+    """Steps between checkpoints (the last two are kept)."""
     freeze_static: bool = False
     """Keep the static geometry encoder fixed (the paper freezes its pretrained Uni3D)."""
     pretrained_static: Path | None = None
@@ -88,6 +100,7 @@ class TrainConfig:
     object_points: int | None = None
     """Override the config's object point count (must match the dataset)."""
     tool_points: int | None = None
+    """Override the config's tool point count (must match the dataset)."""
     device: str = "auto"
     """auto (CUDA when present), cpu or cuda."""
     amp: str = "auto"
@@ -95,22 +108,43 @@ class TrainConfig:
     threads: int = 0
     """torch intra-op threads per process (0: leave torch's default)."""
     progress: bool = True
+    """Show a progress bar."""
 
     def __post_init__(self) -> None:
+        # Everything is checked here, before a folder is made: a refused start writes nothing.
         self.data, self.out = Path(self.data), Path(self.out)
         if self.method not in METHODS:
             raise MoreError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
-        for name in ("steps", "batch_size", "log_every", "val_every", "checkpoint_every"):
+        for name in ("steps", "batch_size", "log_every", "val_every", "checkpoint_every",
+                     "val_batches"):  # fmt: skip
             if getattr(self, name) < 1:
                 raise MoreError(f"--{name.replace('_', '-')} must be >= 1")
-        if self.workers < 0:
-            raise MoreError("--workers must be >= 0")
-        if not 0.0 <= self.warmup_fraction <= 1.0:
-            raise MoreError("--warmup-fraction must be in [0, 1]")
+        for name in ("workers", "lr_warmup", "threads"):
+            if getattr(self, name) < 0:
+                raise MoreError(f"--{name.replace('_', '-')} must be >= 0")
+        # Written as "not x > 0" so that NaN is refused too.
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise MoreError(f"--lr must be a positive number, got {self.lr}")
+        if not (self.clip > 0 and math.isfinite(self.clip)):
+            raise MoreError(f"--clip must be a positive number, got {self.clip}")
+        for name in ("weight_decay", "gate_weight"):
+            v = getattr(self, name)
+            if not (v >= 0 and math.isfinite(v)):
+                raise MoreError(f"--{name.replace('_', '-')} must be >= 0, got {v}")
+        for name in ("warmup_fraction", "lr_final_ratio"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise MoreError(f"--{name.replace('_', '-')} must be in [0, 1]")
+        for name in ("object_points", "tool_points"):
+            v = getattr(self, name)
+            if v is not None and v < 1:
+                raise MoreError(f"--{name.replace('_', '-')} must be >= 1")
+        if self.pretrained_static is not None and not Path(self.pretrained_static).is_file():
+            raise MoreError(f"--pretrained-static {self.pretrained_static}: no such file")
         if self.device not in ("auto", "cpu", "cuda"):
             raise MoreError("--device must be auto, cpu or cuda")
         if self.amp not in ("auto", "on", "off"):
             raise MoreError("--amp must be auto, on or off")
+        self.model_config()  # the size and the point counts
 
     def model_config(self) -> ModelConfig:
         over = {
@@ -230,10 +264,15 @@ def _autocast(cfg: TrainConfig, device: torch.device) -> contextlib.AbstractCont
 
 
 def _prepare_run(cfg: TrainConfig, mcfg: ModelConfig) -> None:
-    """Write config.json for a new run, or check that --resume matches the stored one."""
+    """Claim ``--out`` as a run folder and write config.json, or check --resume against it.
+
+    A config.json without any checkpoint is what a start that failed left behind: it
+    holds nothing to continue, so it is replaced by this run's.
+    """
+    claim_folder(cfg.out, "run")
     path = cfg.out / C.CONFIG_NAME
     mine = {"model": mcfg.to_json(), "train": cfg.to_json()}
-    if path.is_file():
+    if path.is_file() and C.latest(cfg.out) is not None:
         if not cfg.resume:
             raise MoreError(
                 f"{cfg.out} already holds a run; pass --resume to continue it, "
@@ -257,9 +296,27 @@ def _prepare_run(cfg: TrainConfig, mcfg: ModelConfig) -> None:
                 "rerun with the original values"
             )
         return
-    if cfg.resume:
+    if cfg.resume and not path.is_file():
         raise MoreError(f"{cfg.out}: nothing to resume (no {C.CONFIG_NAME})")
     write_json_atomic(path, mine)
+
+
+def _check_inputs(
+    cfg: TrainConfig, mcfg: ModelConfig, rank: int = 0
+) -> tuple[list[Any], list[Any]]:
+    """The train and val episodes, after the folders' kinds; nothing is written yet."""
+    if rank == 0:  # the writer's check (another rank may look while rank 0 claims it)
+        check_folder(cfg.out, "run")
+    require_kind(cfg.data, "dataset", "--data")
+    train_refs = scan(cfg.data, "train", mcfg)
+    try:
+        val_refs = scan(cfg.data, "val", mcfg)
+    except MoreError:
+        val_refs = []  # a small dataset may have no validation object; training still runs
+    return train_refs, val_refs
+
+
+CSV_FIELDS = ["step", "stage", "lr", "loss", "mse_cm2", "gate_ce", "val_mse_cm2", "seconds"]
 
 
 def _trim_csv(path: Path, step: int) -> None:
@@ -271,17 +328,48 @@ def _trim_csv(path: Path, step: int) -> None:
     if not rows:
         return
     kept = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= step]
-    tmp = path.with_suffix(".csv.tmp")
-    with open(tmp, "w", newline="") as fh:
+    # atomic_path's temporary is the kind remove_stale_temporaries knows to clear.
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
         csv.writer(fh).writerows(kept)
-    os.replace(tmp, path)
 
 
-CSV_FIELDS = ["step", "stage", "lr", "loss", "mse_cm2", "gate_ce", "val_mse_cm2", "seconds"]
+class MetricsLog:
+    """Rank 0's record of a run: metrics.csv rows and the same scalars for TensorBoard."""
+
+    def __init__(self, run: Path, start: int) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.csv = run / "metrics.csv"
+        _trim_csv(self.csv, start)
+        self.tb = SummaryWriter(str(run / "tb"), purge_step=start if start else None)
+        if not self.csv.is_file():
+            with open(self.csv, "w", newline="") as fh:
+                csv.writer(fh).writerow(CSV_FIELDS)
+
+    def row(self, step: int, stage: str, lr: float, stats: Tensor, val_mse: float | None,
+            seconds: float) -> None:  # fmt: skip
+        loss, mse, ce = (float(x) for x in stats)
+        with open(self.csv, "a", newline="") as fh:
+            csv.writer(fh).writerow([
+                step, stage, f"{lr:.6g}", f"{loss:.6g}", f"{mse:.6g}", f"{ce:.6g}",
+                "" if val_mse is None else f"{val_mse:.6g}", f"{seconds:.1f}",
+            ])  # fmt: skip
+        for name, value in (("train/loss", loss), ("train/mse_cm2", mse),
+                            ("train/gate_ce", ce), ("train/lr", lr)):  # fmt: skip
+            self.tb.add_scalar(name, value, step)
+        if val_mse is not None:
+            self.tb.add_scalar("val/mse_cm2", val_mse, step)
+
+    def close(self) -> None:
+        self.tb.close()
 
 
 def train(cfg: TrainConfig) -> TrainResult:
-    """Train (or resume) the run ``cfg.out``; see the module docstring."""
+    """Train (or resume) the run ``cfg.out``; see the module docstring.
+
+    Order: the config is valid (``__post_init__``), the input and output folders are
+    of the right kind and the data fits the model; only then is ``--out`` written.
+    """
     t0 = time.perf_counter()
     mcfg = cfg.model_config()
     rank, world, local = _distributed()
@@ -289,8 +377,8 @@ def train(cfg: TrainConfig) -> TrainResult:
         torch.set_num_threads(cfg.threads)
     if cfg.method == "heuristic":
         if rank == 0:
+            _check_inputs(cfg, mcfg)  # the same data checks as a learned run
             _prepare_run(cfg, mcfg)
-            scan(cfg.data, "train", mcfg)  # the same data checks as a learned run
             C.save_checkpoint(cfg.out, 0, build_model(mcfg), None, {"stage": "none"})
         return TrainResult(cfg.out, 0, time.perf_counter() - t0, float("nan"), 0)
     if cfg.batch_size % world:
@@ -305,24 +393,10 @@ def train(cfg: TrainConfig) -> TrainResult:
             dist.destroy_process_group()
 
 
-def _train(
-    cfg: TrainConfig,
-    mcfg: ModelConfig,
-    rank: int,
-    world: int,
-    device: torch.device,
-    t0: float,
-) -> TrainResult:
-    train_refs = scan(cfg.data, "train", mcfg)
-    try:
-        val_refs = scan(cfg.data, "val", mcfg)
-    except MoreError:
-        val_refs = []  # a small dataset may have no validation object; training still runs
-    if rank == 0:
-        _prepare_run(cfg, mcfg)
-    if world > 1:
-        dist.barrier()
-
+def _build(
+    cfg: TrainConfig, mcfg: ModelConfig, device: torch.device
+) -> tuple[WorldModel, torch.optim.Optimizer, list[nn.Parameter], int]:
+    """The model and its optimiser, from the newest checkpoint under --resume: and its step."""
     torch.manual_seed(cfg.seed)
     model = build_model(mcfg)
     assert isinstance(model, WorldModel)
@@ -339,6 +413,30 @@ def _train(
         start, folder = found
         C.load_weights(model, folder / "model.safetensors", mcfg.name)
         C.load_optimizer(optim, folder)
+    return model, optim, params, start
+
+
+def _train(
+    cfg: TrainConfig,
+    mcfg: ModelConfig,
+    rank: int,
+    world: int,
+    device: torch.device,
+    t0: float,
+) -> TrainResult:
+    # Data flow: shards -> per-rank batch stream -> rollout + loss -> optimiser step;
+    # rank 0 logs every --log-every steps, validates every --val-every, and every rank
+    # takes part in each checkpoint.
+    train_refs, val_refs = _check_inputs(cfg, mcfg, rank)
+    if rank == 0:
+        _prepare_run(cfg, mcfg)
+        remove_stale_temporaries(cfg.out)
+        if not val_refs:
+            print(f"note: {cfg.data} has no val split; training runs without validation")
+    if world > 1:
+        dist.barrier()
+
+    model, optim, params, start = _build(cfg, mcfg, device)
     objective: nn.Module = Objective(model, cfg)
     if world > 1:
         objective = nn.parallel.DistributedDataParallel(
@@ -347,16 +445,7 @@ def _train(
 
     stream = ShardStream(train_refs, mcfg, cfg.batch_size // world, cfg.seed, rank, world)
     val = _val_batches(val_refs, mcfg, cfg) if rank == 0 and val_refs else []
-    csv_path = cfg.out / "metrics.csv"
-    writer = None
-    if rank == 0:
-        _trim_csv(csv_path, start)
-        from torch.utils.tensorboard import SummaryWriter
-
-        writer = SummaryWriter(str(cfg.out / "tb"), purge_step=start if start else None)
-        if not csv_path.is_file():
-            with open(csv_path, "w", newline="") as fh:
-                csv.writer(fh).writerow(CSV_FIELDS)
+    log = MetricsLog(cfg.out, start) if rank == 0 else None
     bar = tqdm(
         total=cfg.steps,
         initial=start,
@@ -367,7 +456,6 @@ def _train(
     )
     warm_steps = round(cfg.warmup_fraction * cfg.steps) if mcfg.gated else 0
     loss_value = float("nan")
-    step = start
     model.train()
     data = batches(stream, cfg.workers, skip=start) if start < cfg.steps else iter(())
     for step in range(start, cfg.steps):
@@ -384,37 +472,17 @@ def _train(
         loss_value = float(stats[0])
         done = step + 1
         bar.update(1)
-        if rank == 0 and (done % cfg.log_every == 0 or done == cfg.steps):
-            bar.set_postfix(loss=f"{loss_value:.4f}", stage="warm" if label_routing else "joint")
-            val_mse = (
-                _validate(model, val, device)
-                if val and (done % cfg.val_every == 0 or done == cfg.steps)
-                else None
-            )
-            row = [
-                done,
-                "warm" if label_routing else "joint",
-                f"{lr:.6g}",
-                f"{loss_value:.6g}",
-                f"{float(stats[1]):.6g}",
-                f"{float(stats[2]):.6g}",
-                "" if val_mse is None else f"{val_mse:.6g}",
-                f"{time.perf_counter() - t0:.1f}",
-            ]
-            with open(csv_path, "a", newline="") as fh:
-                csv.writer(fh).writerow(row)
-            assert writer is not None
-            writer.add_scalar("train/loss", loss_value, done)
-            writer.add_scalar("train/mse_cm2", float(stats[1]), done)
-            writer.add_scalar("train/gate_ce", float(stats[2]), done)
-            writer.add_scalar("train/lr", lr, done)
-            if val_mse is not None:
-                writer.add_scalar("val/mse_cm2", val_mse, done)
+        if log is not None and (done % cfg.log_every == 0 or done == cfg.steps):
+            stage = "warm" if label_routing else "joint"
+            bar.set_postfix(loss=f"{loss_value:.4f}", stage=stage)
+            validate = val and (done % cfg.val_every == 0 or done == cfg.steps)
+            val_mse = _validate(model, val, device) if validate else None
+            log.row(done, stage, lr, stats, val_mse, time.perf_counter() - t0)
         if done % cfg.checkpoint_every == 0 or done == cfg.steps:
             _checkpoint(cfg, done, model, optim, rank, world)
     bar.close()
-    if writer is not None:
-        writer.close()
+    if log is not None:
+        log.close()
     return TrainResult(
         cfg.out, cfg.steps, time.perf_counter() - t0, loss_value, count_parameters(model)
     )
