@@ -46,6 +46,8 @@ XARM_REPORT_PORT = 30001
 """The controller's report port: it pushes the arm's state as soon as one connects."""
 CONNECT_TIMEOUT_S = 5.0
 """An unreachable address fails within this long."""
+PROBE_SHARE = 0.5
+"""The share of the connect timeout the report-port probe may take."""
 MODE_SERVO = 1
 STATE_READY = 0
 STATE_STOP = 4
@@ -178,17 +180,43 @@ def open_xarm(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> Any:
     """An ``XArmAPI`` connected to ``xarm://IP``, or one ``MoreError`` line within
     ``timeout_s`` when nothing answers there. The SDK's socket default is undone."""
     ip = parse_address(address)
-    deadline = time.monotonic() + timeout_s
+    t0 = time.monotonic()
+    before = socket.getdefaulttimeout()
     with _restore_socket_timeout():
-        _probe(ip, deadline)
-        from xarm.wrapper import XArmAPI
+        _probe(ip, t0 + PROBE_SHARE * timeout_s)
+    from xarm.wrapper import XArmAPI
 
+    got: dict[str, Any] = {}
+
+    def work() -> None:
         try:
             # forbid_uds: never talk to a controller process on this machine instead
             # of the address asked for.
-            return XArmAPI(ip, is_radian=False, do_not_open=False, forbid_uds=True)
+            got["arm"] = XArmAPI(ip, is_radian=False, do_not_open=False, forbid_uds=True)
         except Exception as exc:  # the SDK raises a bare Exception on connect failures
-            raise MoreError(f"xarm://{ip}: the SDK could not connect ({exc})") from None
+            got["error"] = exc
+        finally:
+            socket.setdefaulttimeout(before)
+
+    # The SDK's own connect can take 12 s on a device that accepts but never answers:
+    # it runs in a thread, and is abandoned (and disconnected when it returns) at the
+    # deadline.
+    worker = threading.Thread(target=work, name="xarm-connect", daemon=True)
+    worker.start()
+    worker.join(max(0.0, t0 + timeout_s - 0.1 - time.monotonic()))
+    if worker.is_alive():
+
+        def reap() -> None:
+            worker.join()
+            if "arm" in got:
+                with contextlib.suppress(Exception):
+                    got["arm"].disconnect()
+
+        threading.Thread(target=reap, daemon=True).start()
+        raise MoreError(f"xarm://{ip}: the controller did not finish connecting in {timeout_s:g} s")
+    if "error" in got:
+        raise MoreError(f"xarm://{ip}: the SDK could not connect ({got['error']})")
+    return got["arm"]
 
 
 # ------------------------------------------------------------------ kinematics
@@ -340,7 +368,6 @@ class XArm:
         self.log = log or (lambda line: None)
         self.events: list[str] = []
         self.stopped: str | None = None
-        self.velocity = np.zeros(3)
         self._width_sent: float | None = None
         self._lock = threading.RLock()
         self.watchdog = Watchdog(cfg.watchdog_periods * self.dt, self.stop)
@@ -363,10 +390,13 @@ class XArm:
             raise DriverFault(f"the arm is stopped: {self.stopped}")
         ret = getattr(self.sdk, name)(*args, **kwargs)
         code, value = (ret[0], ret[1]) if isinstance(ret, tuple) else (ret, None)
+        if self.stopped is not None:  # stopped by the watchdog or the callback meanwhile
+            after = (
+                f" ({name} then returned code {code}: {code_meaning(int(code))})" if code else ""
+            )
+            raise DriverFault(f"the arm is stopped: {self.stopped}{after}")
         if code != 0:
             raise self._fault(name, int(code))
-        if self.stopped is not None:  # stopped by the watchdog or the callback meanwhile
-            raise DriverFault(f"the arm is stopped: {self.stopped}")
         return value
 
     def _on_error_warn(self, data: dict[str, Any]) -> None:
@@ -438,7 +468,7 @@ class XArm:
         """See :class:`Arm`. ``on_period`` runs after each command (perception checks)."""
         state = self.read()
         start = state.T_base_flange @ self.T_flange_tool
-        f: Filtered = self.layer.filter(start, self.velocity, poses, widths, state.width)
+        f: Filtered = self.layer.filter(start, poses, widths, state.width)
         for line in f.clipped:
             self._note(line)
         self.watchdog.arm()
@@ -457,7 +487,6 @@ class XArm:
             raise
         finally:
             self.watchdog.disarm()
-        self.velocity = f.velocity
         return Streamed(f.poses, f.widths, f.clipped)
 
     def _send(self, T_base_tool: np.ndarray, width: float) -> None:

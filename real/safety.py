@@ -13,7 +13,8 @@ nothing it is given). A trajectory is:
   its velocity changes by at most ``max_acc * dt`` per period and it brakes in
   time (``v <= sqrt(2 a d)``) to stop on the last waypoint, so the stream ends at
   rest and the next one can start from rest. Settling periods are appended after
-  the last waypoint until the tool is there (at most ``SETTLE_PERIODS_MAX``).
+  the last waypoint until the tool is there (at most ``SETTLE_PERIODS_MAX``), then
+  braking periods bring whatever speed is left to rest.
 
 Every clip is summarised in one line per reason, which the episode log keeps.
 Units: metres, seconds, radians; poses are ``T_base_tool`` (4x4).
@@ -96,8 +97,6 @@ class Filtered(NamedTuple):
     """``(T', 4, 4)`` the poses to command (``T' >= T``: settling periods appended)."""
     widths: np.ndarray
     """``(T',)`` gripper openings, metres."""
-    velocity: np.ndarray
-    """``(3,)`` the tool's commanded velocity after the last pose, m/s."""
     clipped: list[str]
 
 
@@ -134,31 +133,42 @@ class SafetyLayer:
         self.step_max = min(limits.max_speed * dt, limits.max_step)
         self.dv_max = limits.max_acc * dt
         self.rot_max = limits.max_rot_speed * dt
+        self.a_wall = limits.max_acc / (2.0 * np.sqrt(3.0))
 
-    def _position(self, prev: np.ndarray, vel: np.ndarray, target: np.ndarray) -> np.ndarray:
-        """The next commanded velocity towards ``target`` (inside the box), m/s."""
+    def _velocity(self, prev: np.ndarray, vel: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """The next commanded velocity (m/s) from ``prev`` moving at ``vel`` towards
+        ``target`` (inside the box).
+
+        Half the acceleration budget tracks the target (braking in time to stop on
+        it); the other half keeps every axis able to stop before its wall: each
+        component stays under the discrete braking speed for its distance to the wall,
+        at ``a_w = max_acc / (2 sqrt 3)``. By induction a component never needs more
+        than ``a_w dt`` of braking in one period, so the whole change stays within
+        ``max_acc dt`` and the box is never left.
+        """
+        a = 0.5 * self.limits.max_acc
         d = target - prev
         dist = float(np.linalg.norm(d))
-        # Brake in time: the speed from which max_acc still stops within the distance.
-        speed = min(self.step_max / self.dt, np.sqrt(2.0 * self.limits.max_acc * dist),
-                    dist / self.dt)  # fmt: skip
+        speed = min(self.step_max / self.dt, np.sqrt(2.0 * a * dist), dist / self.dt)
         want = d / dist * speed if dist > 0 else np.zeros(3)
         dv = want - vel
         n = float(np.linalg.norm(dv))
-        if n > self.dv_max:
-            dv *= self.dv_max / n
+        if n > 0.5 * self.dv_max:
+            dv *= 0.5 * self.dv_max / n
         v = vel + dv
         s = float(np.linalg.norm(v)) * self.dt
         if s > self.step_max:
             v *= self.step_max / s
-        return v
+        lo, hi = np.asarray(self.limits.workspace_min), np.asarray(self.limits.workspace_max)
+        wall = np.where(v > 0, hi - prev, prev - lo).clip(0.0, None)
+        ad = self.a_wall * self.dt
+        cap = ad * (np.sqrt(0.25 + 2.0 * wall / (ad * self.dt)) - 0.5)
+        return np.sign(v) * np.minimum(np.abs(v), cap)
 
     def filter(
-        self, start: np.ndarray, velocity: np.ndarray, poses: object, widths: object,
-        current_width: float,
-    ) -> Filtered:  # fmt: skip
-        """Refuse or clip a trajectory that starts at tool pose ``start`` moving at
-        ``velocity`` (m/s). See the module docstring."""
+        self, start: np.ndarray, poses: object, widths: object, current_width: float
+    ) -> Filtered:
+        """Refuse or clip a trajectory that starts at rest at tool pose ``start``."""
         P, W = check_trajectory(poses, widths)
         lim = self.limits
         lo, hi = np.asarray(lim.workspace_min), np.asarray(lim.workspace_max)
@@ -177,7 +187,7 @@ class SafetyLayer:
                 f"box {list(lim.workspace_min)}..{list(lim.workspace_max)}; move it in by hand"
             )
         rot = Rotation.from_matrix(np.asarray(start, float)[:3, :3])
-        vel = np.asarray(velocity, float).copy()
+        vel = np.zeros(3)
         out_p, out_w = [], []
         targets = [(P[k], float(W[k])) for k in range(len(P))]
         k = 0
@@ -188,8 +198,8 @@ class SafetyLayer:
             goal = T[:3, 3].clip(lo, hi)
             if k < len(targets):
                 note("outside the workspace box", float(np.linalg.norm(goal - T[:3, 3])))
-            v = self._position(prev, vel, goal)
-            p = (prev + v * self.dt).clip(lo, hi)
+            v = self._velocity(prev, vel, goal)
+            p = (prev + v * self.dt).clip(lo, hi)  # a guard: _velocity keeps it inside
             if k < len(targets):
                 note("speed, step and acceleration", float(np.linalg.norm(p - goal)))
             vel = (p - prev) / self.dt
@@ -210,14 +220,28 @@ class SafetyLayer:
             out_p.append(Tc)
             out_w.append(wc)
             k += 1
+        settled = k - len(targets)
+        # Whatever is left of the velocity is braked away at the acceleration limit, so
+        # every stream ends at rest (the next one starts from rest).
+        while float(np.linalg.norm(vel)) > 1e-9:
+            vel = self._velocity(prev, vel, prev)
+            prev = (prev + vel * self.dt).clip(lo, hi)
+            Tc = out_p[-1].copy()
+            Tc[:3, 3] = prev
+            out_p.append(Tc)
+            out_w.append(out_w[-1])
+            note("braking to rest", 1.0)
         clipped = [
             f"safety: {len(v)} of {len(P)} waypoints clipped for {r} (largest {max(v) * 1e3:.1f} "
             f"{'mrad' if r == 'rotation speed' else 'mm'})"
             for r, v in counts.items()
+            if r != "braking to rest"
         ]
-        if k > len(targets):
-            clipped.append(f"safety: {k - len(targets)} settling periods appended")
-        return Filtered(np.stack(out_p), np.asarray(out_w), vel, clipped)
+        if "braking to rest" in counts:
+            clipped.append(f"safety: {len(counts['braking to rest'])} braking periods appended")
+        if settled:
+            clipped.append(f"safety: {settled} settling periods appended")
+        return Filtered(np.stack(out_p), np.asarray(out_w), clipped)
 
 
 class Watchdog:

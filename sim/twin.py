@@ -45,6 +45,7 @@ ARM_JOINTS = (1, 2, 3, 4, 5, 6)
 IK_ITERATIONS = 100
 IK_TOL_M = 1e-3
 IK_TOL_RAD = 1e-2
+HOLD_FORCE_N = 1e4
 SILENT_REPLY_S = 0.5
 """How long a read blocks before timing out while the twin 'stops reporting'."""
 CODE_NOT_CONNECTED = -1
@@ -77,7 +78,8 @@ class Misbehaviour:
     """After this many servo commands, raise controller error ``error_code``."""
     error_code: int = 31
     silent_after: int | None = None
-    """After this many servo commands, reads block and time out (no more reports)."""
+    """After this many servo commands, every read and servo command blocks for
+    ``SILENT_REPLY_S`` and times out (the controller stopped answering)."""
     unreachable: bool = False
     """Every call returns 'not connected'."""
     dropped: set[str] = field(default_factory=set)
@@ -155,11 +157,20 @@ class TwinArm:
             cb({"error_code": self.error_code, "warn_code": self.warn_code})
 
     def _joints(self) -> np.ndarray:
-        return np.array([self.client.getJointState(self.body, j)[0] for j in ARM_JOINTS])
+        return self._q.copy()
 
     def _set_joints(self, q: np.ndarray) -> None:
+        """Place the arm at joints ``q`` (radians) and hold it there through physics steps
+        (the arm is kinematic: its motors hold the pose against gravity)."""
+        import pybullet as p
+
         for j, v in zip(ARM_JOINTS, q, strict=True):
             self.client.resetJointState(self.body, j, float(v))
+        self.client.setJointMotorControlArray(
+            self.body, list(ARM_JOINTS), p.POSITION_CONTROL, targetPositions=[float(v) for v in q],
+            forces=[HOLD_FORCE_N] * len(ARM_JOINTS),
+        )  # fmt: skip
+        self._q = np.asarray(q, dtype=np.float64).copy()
 
     def flange(self) -> np.ndarray:
         """The true ``T_base_flange`` (4x4, metres)."""
@@ -189,9 +200,9 @@ class TwinArm:
 
     def true_object_points(self) -> np.ndarray:
         """The object's true material points, world frame ``(N, 3)``."""
-        from more.sim import generate as G
+        from more.sim import bodies as B
 
-        return G.material_points(self.driver.scene, self.driver.body)
+        return B.material_points(self.driver.scene, self.driver.body)
 
     # ------------------------------------------------------------------ misbehaving
 
@@ -307,6 +318,9 @@ class TwinArm:
         kw = {"is_radian": is_radian}
         if (c := self._gate("set_servo_cartesian", args, kw)) is not None:
             return c
+        if self._silent():
+            time.sleep(SILENT_REPLY_S)
+            return self._record("set_servo_cartesian", args, kw, CODE_TIMEOUT)
         if self.error_code:
             return self._record("set_servo_cartesian", args, kw, CODE_HAS_ERROR)
         if self.state != 0 or self.mode != 1:
@@ -349,6 +363,7 @@ class TwinArm:
     def _drive(self, width: float) -> None:
         T_tool = self.flange() @ self.T_flange_tool
         self.driver._drive_to(T_tool, width)  # one control period of the world's physics
+        self._set_joints(self._q)  # undo any drift of the held joints over the substeps
 
     def set_gripper_mode(self, mode: int, **kwargs: Any) -> int:
         if (c := self._gate("set_gripper_mode", (mode,), {})) is not None:

@@ -1,0 +1,239 @@
+"""The xArm backend: units, codes, connecting, the safety layer, faults (against the twin)."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from more.core.errors import MoreError
+from more.plan.driver import DriverFault
+from more.real import arm as A
+from more.real.safety import SafetyLayer, SafetyLimits, Watchdog
+from more.sim.twin import TwinArm
+
+
+def _pose(xyz: tuple[float, float, float], rpy_deg: tuple[float, float, float]) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", rpy_deg, degrees=True).as_matrix()
+    T[:3, 3] = xyz
+    return T
+
+
+def test_units_cross_in_one_place() -> None:
+    # The xArm6 manual's zero pose: flange at (207, 0, 112) mm, pointing down (roll 180).
+    flange0 = A.Kinematics().flange(np.zeros(6))
+    assert A.pose_to_sdk(flange0) == pytest.approx([207.0, 0.0, 112.0, 180.0, 0.0, 0.0], abs=1e-3)
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        T = _pose(tuple(rng.uniform(-0.5, 0.5, 3)), tuple(rng.uniform(-80, 80, 3)))
+        assert np.allclose(A.pose_from_sdk(A.pose_to_sdk(T)), T, atol=1e-9)
+    # A yaw of 90 degrees turns x onto y (fixed-axis roll-pitch-yaw, as the SDK reads it).
+    T = A.pose_from_sdk([100.0, 0.0, 0.0, 0.0, 0.0, 90.0])
+    assert np.allclose(T[:3, :3] @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    assert T[0, 3] == pytest.approx(0.1)
+    assert A.width_from_sdk(850) == pytest.approx(0.085)
+
+
+def test_code_meanings_come_from_the_sdk_tables() -> None:
+    from xarm.core.config.x_code import ControllerError
+    from xarm.x3.code import APIState
+
+    assert "not connected" in A.code_meaning(APIState.NOT_CONNECTED)
+    text = A.code_meaning(APIState.HAS_ERROR, 35)
+    assert "has error" in text and ControllerError(35).title["en"] in text
+    assert A.code_meaning(APIState.RES_TIMEOUT) == "res timeout"
+
+
+@pytest.mark.parametrize(
+    "address", ["192.168.1.200", "xarm://", "xarm://robot.lab", "xarm://1.2.3"]
+)
+def test_malformed_addresses_are_one_line(address: str) -> None:
+    with pytest.raises(MoreError, match="robot address") as err:
+        A.open_xarm(address)
+    assert "\n" not in str(err.value)
+
+
+def _serve(host: str, port: int, send: bytes | None, stop: threading.Event) -> socket.socket:
+    srv = socket.socket()
+    srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    srv.bind((host, port))
+    srv.listen(4)
+    srv.settimeout(0.1)
+
+    def run() -> None:
+        held = []
+        while not stop.is_set():
+            try:
+                conn, _ = srv.accept()
+            except OSError:
+                continue
+            if send:
+                conn.sendall(send)
+            held.append(conn)
+        for c in held:
+            c.close()
+        srv.close()
+
+    threading.Thread(target=run, daemon=True).start()
+    return srv
+
+
+@pytest.mark.parametrize("case", ["closed", "silent", "no-control-port"])
+def test_unreachable_fails_fast_and_restores_the_socket_default(case: str) -> None:
+    """Nothing listening; a listener that never reports; reports but no command port
+    (the SDK itself fails, and sets the process default timeout to 1 s)."""
+    host = {"closed": "127.0.0.1", "silent": "127.0.0.7", "no-control-port": "127.0.0.8"}[case]
+    stop = threading.Event()
+    if case != "closed":
+        _serve(host, A.XARM_REPORT_PORT, b"x" if case == "no-control-port" else None, stop)
+    before = socket.getdefaulttimeout()
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(MoreError) as err:
+            A.open_xarm(f"xarm://{host}", timeout_s=A.CONNECT_TIMEOUT_S)
+    finally:
+        stop.set()
+    assert time.monotonic() - t0 < A.CONNECT_TIMEOUT_S
+    assert "\n" not in str(err.value) and host in str(err.value)
+    assert socket.getdefaulttimeout() == before
+
+
+# ------------------------------------------------------------------ the safety layer
+
+
+def test_safety_layer_invariants_on_random_plans() -> None:
+    """Whatever comes in, what goes out stays in the box, under the step, speed,
+    acceleration and rotation limits, and ends at rest."""
+    lim = SafetyLimits()
+    dt = 0.05
+    layer = SafetyLayer(lim, dt)
+    rng = np.random.default_rng(1)
+    start = _pose((0.5, 0.0, 0.2), (0, 0, 0))
+    lo, hi = np.asarray(lim.workspace_min), np.asarray(lim.workspace_max)
+    for trial in range(300):
+        n = int(rng.integers(1, 12))
+        scale = [0.005, 0.05, 1.0][trial % 3]
+        pos = start[:3, 3] + np.cumsum(rng.normal(0, scale, (n, 3)), axis=0)
+        P = np.stack([_pose(tuple(p), tuple(rng.uniform(-40, 40, 3))) for p in pos])
+        widths = rng.uniform(-0.05, 0.2, n)
+        f = layer.filter(start, P, widths, 0.0)
+        x = np.concatenate([start[None, :3, 3], f.poses[:, :3, 3], f.poses[-1:, :3, 3]])
+        v = np.diff(x, axis=0) / dt
+        assert np.all(x >= lo - 1e-9) and np.all(x <= hi + 1e-9)
+        assert np.linalg.norm(v, axis=1).max() <= lim.max_speed + 1e-9
+        assert np.linalg.norm(np.diff(v, axis=0), axis=1).max() <= lim.max_acc * dt * (1 + 1e-9)
+        R = Rotation.from_matrix(np.concatenate([start[None, :3, :3], f.poses[:, :3, :3]]))
+        assert (R[:-1].inv() * R[1:]).magnitude().max() <= lim.max_rot_speed * dt + 1e-9
+        assert np.all((f.widths >= 0) & (f.widths <= lim.max_width))
+        start = f.poses[-1]
+
+
+def test_watchdog_trips_once_when_starved() -> None:
+    trips: list[str] = []
+    dog = Watchdog(0.05, trips.append)
+    dog.arm()
+    for _ in range(10):
+        time.sleep(0.01)
+        dog.feed()
+    assert trips == []
+    time.sleep(0.2)
+    dog.close()
+    assert len(trips) == 1 and "watchdog" in trips[0]
+
+
+# ------------------------------------------------------------------ against the twin
+
+
+def _arm(twin: TwinArm, **kw: object) -> A.XArm:
+    return A.XArm(twin, A.XArmConfig(realtime=False, **kw))
+
+
+def test_connect_sets_reduced_mode_before_servo_mode() -> None:
+    with TwinArm() as twin, _arm(twin):
+        names = [c.name for c in twin.calls]
+        assert twin.reduced and twin.mode == A.MODE_SERVO and twin.state == A.STATE_READY
+        assert names.index("set_reduced_mode") < names.index("set_mode")
+        box = np.asarray(twin._boundary, float).reshape(3, 2)  # (max, min) per axis, mm
+        lim = SafetyLimits()
+        assert np.all(box[:, 0] > np.asarray(lim.workspace_max) * 1e3)
+        assert np.all(box[:, 1] < np.asarray(lim.workspace_min) * 1e3)
+        assert twin._max_speed == pytest.approx(lim.max_speed * A.REDUCED_SPEED_FACTOR * 1e3)
+
+
+def test_home_reaches_home_and_tool_pose_is_measured() -> None:
+    with TwinArm() as twin, _arm(twin) as arm:
+        arm.home()
+        T = twin.flange() @ arm.T_flange_tool  # the twin's true flange, not our FK
+        assert np.allclose(T, np.asarray(A.HOME_T_BASE_TOOL), atol=2e-3)
+        assert np.allclose(arm.tool_pose(), T, atol=1e-6)
+
+
+def test_sdk_error_mid_trajectory_stops_and_names_the_code() -> None:
+    with TwinArm() as twin, _arm(twin) as arm:
+        twin.misbehave(error_after=3, error_code=31)
+        start = arm.tool_pose()
+        P = np.repeat(start[None], 10, axis=0)
+        P[:, 0, 3] += np.linspace(0.005, 0.05, 10)
+        with pytest.raises(DriverFault) as err:
+            arm.stream(P, None)
+        from xarm.core.config.x_code import ControllerError
+
+        msg = str(err.value)
+        assert "code 1" in msg and ControllerError(31).title["en"] in msg
+        servo = [c for c in twin.calls if c.name == "set_servo_cartesian"]
+        assert [c.code for c in servo] == [0, 0, 0, 1]
+        assert [c.name for c in twin.calls].count("emergency_stop") == 1
+        assert any("STOP" in e for e in arm.events)
+        n = len(twin.calls)
+        with pytest.raises(DriverFault, match="stopped"):
+            arm.stream(P, None)
+        assert len(twin.calls) == n  # nothing more reaches the SDK after a stop
+
+
+def test_error_callback_stops_the_arm() -> None:
+    with TwinArm() as twin, _arm(twin) as arm:
+        twin._raise_error(A_ERROR := 24)
+        assert arm.stopped is not None and str(A_ERROR) in arm.stopped
+        assert twin.calls[-1].name == "emergency_stop"
+
+
+def test_arm_that_stops_reporting_is_stopped_by_the_watchdog() -> None:
+    """The controller goes quiet mid-stream: the watchdog stops the arm while the
+    blocked command still waits, within its timeout (3 periods) plus one poll."""
+    from more.sim.twin import SILENT_REPLY_S
+
+    with TwinArm() as twin, _arm(twin) as arm:
+        start = arm.tool_pose()
+        P = np.repeat(start[None], 6, axis=0)
+        P[:, 1, 3] += np.linspace(0.005, 0.03, 6)
+        twin.misbehave(silent_after=twin.servo_count + 2)
+        stopped_at: list[float] = []
+        real_stop = twin.emergency_stop
+
+        def timed_stop() -> None:
+            stopped_at.append(time.monotonic())
+            real_stop()
+
+        twin.emergency_stop = timed_stop
+        sent: list[float] = []
+        with pytest.raises(DriverFault) as err:
+            arm.stream(P, None, on_period=lambda: sent.append(time.monotonic()))
+        assert len(sent) == 2 and len(stopped_at) == 1
+        late = stopped_at[0] - sent[-1]
+        timeout = arm.watchdog.timeout_s
+        assert timeout <= late < timeout * 1.25 + 0.05 < SILENT_REPLY_S
+        names = [c.name for c in twin.calls]
+        assert names.index("emergency_stop") < len(names) - 1  # before the blocked call returned
+        assert twin.calls[-1].code == 3 and "watchdog" in str(err.value)
+
+
+def test_unreachable_twin_fails_connect_with_the_sdk_meaning() -> None:
+    with TwinArm() as twin:
+        twin.misbehave(unreachable=True)
+        with pytest.raises(DriverFault, match="not connected"):
+            _arm(twin).__enter__()

@@ -1,0 +1,108 @@
+"""The twin at the SDK boundary: XArmAPI's signatures and units, physics, misbehaviour."""
+
+from __future__ import annotations
+
+import inspect
+
+import numpy as np
+import pytest
+from xarm.wrapper import XArmAPI
+
+from more.real import arm as A
+from more.sim.tasks import get_task
+from more.sim.twin import TwinArm
+
+SDK_METHODS = [
+    "clean_error", "clean_warn", "motion_enable", "set_mode", "set_state",
+    "set_reduced_tcp_boundary", "set_reduced_max_tcp_speed", "set_reduced_mode",
+    "register_error_warn_changed_callback", "release_error_warn_changed_callback",
+    "emergency_stop", "get_servo_angle", "get_position", "set_servo_cartesian",
+    "set_gripper_mode", "set_gripper_enable", "set_gripper_position", "get_gripper_position",
+    "disconnect",
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("name", SDK_METHODS)
+def test_twin_has_the_sdk_signature(name: str) -> None:
+    sdk = inspect.signature(getattr(XArmAPI, name))
+    twin = inspect.signature(getattr(TwinArm, name))
+    strip = [(p.name, p.kind, p.default) for p in sdk.parameters.values()]
+    assert [(p.name, p.kind, p.default) for p in twin.parameters.values()] == strip
+
+
+def test_backend_calls_only_what_the_twin_has() -> None:
+    """Every SDK method the backend names exists on the real XArmAPI and on the twin."""
+    import re
+
+    src = inspect.getsource(A)
+    called = set(re.findall(r'_call\(\s*"(\w+)"', src)) | set(
+        re.findall(r"self\.sdk\.(\w+)\(", src)
+    )
+    assert called <= set(SDK_METHODS)
+    for name in called:
+        assert hasattr(XArmAPI, name) and hasattr(TwinArm, name)
+
+
+def test_twin_speaks_mm_and_degrees() -> None:
+    with TwinArm() as twin:
+        twin.set_mode(1)
+        twin.set_state(0)
+        target = [400.0, 50.0, 200.0, 180.0, 0.0, 30.0]
+        assert twin.set_servo_cartesian(target, is_radian=False) == 0
+        code, pose = twin.get_position(is_radian=False)
+        assert code == 0
+        got = A.pose_from_sdk(pose)
+        assert np.allclose(got, A.pose_from_sdk(target), atol=1e-3)
+        code, rad = twin.get_position(is_radian=True)
+        assert np.allclose(np.degrees(rad[3:]), pose[3:], atol=1e-9)
+        code, q = twin.get_servo_angle(is_radian=False)
+        assert code == 0 and len(q) == 7
+        # Our FK of the twin's joints is the twin's own flange pose.
+        assert np.allclose(A.Kinematics().flange(A.joints_from_sdk(q)), got, atol=1e-6)
+
+
+def test_twin_refuses_like_a_controller_in_reduced_mode() -> None:
+    with TwinArm() as twin:
+        twin.set_reduced_tcp_boundary([600, 200, 300, -300, 400, 0])
+        twin.set_reduced_max_tcp_speed(300)
+        twin.set_reduced_mode(True)
+        assert twin.set_servo_cartesian([300.0, 0.0, 300.0, 180.0, 0.0, 0.0]) == -2  # not ready
+        twin.set_mode(1)
+        twin.set_state(0)
+        _, pose = twin.get_position()
+        far = [700.0, 0.0, pose[2], 180.0, 0.0, 0.0]
+        assert twin.set_servo_cartesian(far) == 1 and twin.error_code == 35 and twin.state == 4
+        twin.clean_error()
+        twin.set_state(0)
+        fast = [pose[0] + 30.0, pose[1], pose[2], 180.0, 0.0, 0.0]  # 30 mm in 50 ms
+        assert twin.set_servo_cartesian(fast) == 1 and twin.error_code == 24
+
+
+def test_twin_unreachable_and_dropped_camera_flags() -> None:
+    with TwinArm() as twin:
+        twin.misbehave(unreachable=True)
+        assert twin.get_position() == (-1, None) and twin.set_mode(1) == -1
+        with pytest.raises(Exception, match="no misbehaviour"):
+            twin.misbehave(explode=True)
+
+
+def test_tool_welded_to_the_flange_pushes_the_object() -> None:
+    """Through the backend: stream the tool into the box; the box moves with it and the
+    tool stays at the flange by T_flange_tool."""
+    task = get_task("push-box")
+    cfg = A.XArmConfig(realtime=False)
+    with TwinArm(task, seed=0, T_flange_tool=cfg.T_flange_tool) as twin:
+        before = twin.true_object_points().mean(axis=0)
+        with A.XArm(twin, cfg) as arm:
+            start = arm.tool_pose()
+            assert np.allclose(start, twin.driver.pose, atol=1e-3)
+            down = np.repeat(start[None], 10, axis=0)
+            down[:, 2, 3] = np.linspace(start[2, 3], 0.03, 10)  # the pusher's foot near the table
+            arm.stream(down, None)
+            P = np.repeat(down[-1:], 20, axis=0)
+            P[:, 0, 3] += np.linspace(0.01, 0.2, 20)  # 20 cm towards +x, through the box
+            sent = arm.stream(P, None)
+            assert np.allclose(twin.flange() @ cfg.T_flange_tool, twin.driver.pose, atol=1e-6)
+            assert np.allclose(twin.driver.pose[:3, 3], sent.poses[-1, :3, 3], atol=1e-3)
+        after = twin.true_object_points().mean(axis=0)
+    assert after[0] - before[0] > 0.03 and abs(after[2] - before[2]) < 0.01
