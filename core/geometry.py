@@ -598,3 +598,18 @@ def rotation_z(angle: float) -> np.ndarray:
     """The ``(3, 3)`` float64 rotation by ``angle`` radians about +z (a yaw)."""
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@overload
+def object_centre(points: Tensor) -> Tensor: ...
+@overload
+def object_centre(points: np.ndarray) -> np.ndarray: ...
+def object_centre(points: np.ndarray | Tensor) -> np.ndarray | Tensor:
+    """The object's centre as MoRE centres a cloud: the mean of its points, ``(..., 1, 3)``.
+
+    The one place this is defined: the world model centres its input on it, and real
+    perception gates jumps with it, so a cloud is centred once, in the model.
+    """
+    if isinstance(points, Tensor):
+        return points.mean(dim=-2, keepdim=True)
+    return np.asarray(points).mean(axis=-2, keepdims=True)

@@ -26,6 +26,7 @@ import torch
 from torch import Tensor, nn
 
 from more.core.errors import MoreError
+from more.core.geometry import object_centre
 from more.model.config import ModelConfig
 from more.model.encoders import Block, MotionEncoder, StaticEncoder, mlp
 from more.model.experts import (
@@ -111,7 +112,7 @@ class WorldModel(nn.Module):
         if self.gate is not None and cfg.method == "implicit-router":
             routing = "soft"
         scale = cfg.coord_scale
-        centre = obj_hist[:, -1].mean(dim=1, keepdim=True)  # (B, 1, 3)
+        centre = object_centre(obj_hist[:, -1])  # (B, 1, 3)
         oh = (obj_hist - centre.unsqueeze(1)) * scale
         th = (tool_hist - centre.unsqueeze(1)) * scale
         cur = oh[:, -1]

@@ -407,9 +407,15 @@ def list_devices() -> list[DeviceInfo]:
 
 
 class LiveSource(_MatchedSource):
-    """Connected cameras by serial; depth and colour at ``settings``, aligned to colour."""
+    """Connected cameras by serial; depth and colour at ``settings``, aligned to colour.
 
-    def __init__(self, serials: list[str], settings: StreamSettings) -> None:
+    With ``record_to``, each camera's stream is also written by the SDK to
+    ``record_to/<serial>.db3`` (``rs.config.enable_record_to_file``), finalised on close.
+    """
+
+    def __init__(
+        self, serials: list[str], settings: StreamSettings, record_to: Path | None = None
+    ) -> None:
         if not serials or len(set(serials)) != len(serials):
             raise MoreError("give each camera's serial once (--serials S1 S2 ...)")
         found = {d.serial: d for d in list_devices()}
@@ -433,6 +439,8 @@ class LiveSource(_MatchedSource):
                 w, h, f = settings.width, settings.height, settings.fps
                 cfg.enable_stream(rs.stream.depth, w, h, rs.format.z16, f)
                 cfg.enable_stream(rs.stream.color, w, h, rs.format.rgb8, f)
+                if record_to is not None:
+                    cfg.enable_record_to_file(str(Path(record_to) / f"{s}.db3"))
                 streams[s] = _PipelineStream(cfg, WAIT_TIMEOUT_S, False, f"camera {s}")
                 _configure_sensors(streams[s].profile.get_device(), settings, master=k == 0)
         except BaseException:
@@ -569,6 +577,13 @@ class VirtualDevice:
         vs.type, vs.index, vs.uid, vs.fmt, vs.bpp = kind, 0, uid, fmt, bpp
         vs.width, vs.height, vs.fps = self.cam.width, self.cam.height, self.fps
         vs.intrinsics = _intrinsics(self.cam)
+        if kind == rs.stream.depth and self.cam.dist_model == "inverse_brown_conrady":
+            # rs.align projects into an inverse-Brown-Conrady colour image with the forward
+            # polynomial, and deprojects a Brown-Conrady depth image with its inverse: so
+            # the depth stream (already in the colour image's geometry) is declared
+            # brown_conrady with the same coefficients, and align's round trip is the
+            # identity up to the SDK's tangential approximation (~0.02 px).
+            vs.intrinsics.model = rs.distortion.brown_conrady
         return sensor.add_video_stream(vs).as_video_stream_profile()
 
     def feed(

@@ -39,6 +39,10 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("eval",): ("more.tools.model_cmds:eval_cmd", "compare trained runs on a split"),
     ("run",): ("more.tools.plan_cmds:run_cmd", "run probe-then-MPC trials on a robot"),
     ("report",): ("more.tools.plan_cmds:report_cmd", "plot and tabulate MPC trials"),
+    ("real", "list"): ("more.tools.real_cmds:list_cmd", "list connected RealSense cameras"),
+    ("real", "record"): ("more.tools.real_cmds:record_cmd", "record cameras to a capture"),
+    ("real", "segment"): ("more.tools.real_cmds:segment_cmd", "mask the object in every view"),
+    ("real", "fuse"): ("more.tools.real_cmds:fuse_cmd", "fuse and track the object per frame"),
 }
 
 

@@ -1,0 +1,201 @@
+"""Real perception for the driver: a frame set -> the object's tracked cloud.
+
+Data flow per call of :meth:`Perception.observe`::
+
+    FrameSet -> segmenter masks (every view) -> calib.fusion.fuse (back-project, merge,
+    workspace crop, outlier removal, FPS to N points) -> calib.fusion.track (point i
+    stays one material point) -> (N, 3) float32, world frame of rig.json
+
+The cloud is *not* centred here: centring by the object mean happens once, in the
+model's input (:func:`more.core.geometry.object_centre`, which the gate below uses
+too). A lost object raises :class:`~more.plan.driver.PerceptionLost` with the reason:
+no mask in any view, too few points, or a jump of the object's centre beyond
+``jump_gate_m`` between two observations.
+
+``more real fuse CAP --rig rig.json --out clouds.h5`` runs the same per frame of a
+capture folder whose masks ``more real segment`` wrote.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from more.calib.fusion import FuseOptions, fuse, track
+from more.core.errors import MoreError
+from more.core.geometry import object_centre
+from more.plan.driver import PerceptionLost
+from more.real.realsense import FrameSet
+from more.real.segment import DEFAULT_WORKSPACE, NoObject, Segmenter, View, views_for
+
+
+@dataclass(frozen=True)
+class PerceptionOptions:
+    points: int = 512
+    """Points per cloud (FPS), as the model expects."""
+    workspace: tuple[float, float, float, float, float, float] = DEFAULT_WORKSPACE
+    """Fusion crop box, world frame (xmin, xmax, ymin, ymax, zmin, zmax), metres."""
+    jump_gate_m: float = 0.05
+    """The object's centre may move at most this far between two observations (at 20 Hz,
+    1 m/s); farther is a lost track (a wrong object, or a bad mask)."""
+    erode: int = 1
+    """Pixels eroded off each mask edge before back-projection."""
+
+    def __post_init__(self) -> None:
+        if self.points < 16:
+            raise MoreError("points must be >= 16")
+        if self.jump_gate_m <= 0:
+            raise MoreError("jump_gate_m must be positive")
+
+
+@dataclass
+class StageTimes:
+    """Seconds spent in each stage of the last observation."""
+
+    segment: float = 0.0
+    fuse: float = 0.0
+    track: float = 0.0
+
+
+@dataclass
+class Perception:
+    """Masks -> fusion -> tracking against one calibrated rig.
+
+    ``rig`` is a parsed rig.json (:func:`more.calib.rig.read_rig`) or its path.
+    """
+
+    rig: Mapping[str, Any] | Path | str
+    segmenter: Segmenter
+    options: PerceptionOptions = field(default_factory=PerceptionOptions)
+
+    def __post_init__(self) -> None:
+        from more.calib.rig import read_rig
+
+        rig = read_rig(self.rig) if isinstance(self.rig, (str, Path)) else dict(self.rig)
+        self._where = str(self.rig) if isinstance(self.rig, (str, Path)) else "rig"
+        self._cams, self._poses = views_for(rig, list(rig["cameras"]), self._where)
+        self._fuse = FuseOptions(
+            points=self.options.points, workspace=self.options.workspace, erode=self.options.erode
+        )
+        self._previous: np.ndarray | None = None
+        self.times = StageTimes()
+
+    def reset(self) -> None:
+        """Forget the track (a new episode, or after PerceptionLost)."""
+        self._previous = None
+
+    def views(self, frameset: FrameSet) -> dict[str, View]:
+        unknown = [s for s in frameset.frames if s not in self._cams]
+        if unknown:
+            raise MoreError(
+                f"camera {unknown[0]} is not in {self._where} (it has "
+                f"{', '.join(sorted(self._cams))}): a rig file from another rig"
+            )
+        return {
+            s: View(self._cams[s], self._poses[s], f.colour, f.depth)
+            for s, f in frameset.frames.items()
+        }
+
+    def observe(self, frameset: FrameSet) -> np.ndarray:
+        """``(N, 3)`` float32 object points, world frame, point i tracked across calls."""
+        views = self.views(frameset)
+        t0 = time.perf_counter()
+        try:
+            masks = self.segmenter.masks(views)
+        except NoObject as exc:
+            raise PerceptionLost(f"no object mask in any view: {exc}") from None
+        t1 = time.perf_counter()
+        if not any(m.any() for m in masks.values()):
+            raise PerceptionLost(f"no object mask in any of the {len(views)} view(s)")
+        cloud = fuse_masked(views, masks, self._fuse)
+        t2 = time.perf_counter()
+        points = cloud if self._previous is None else track(self._previous, cloud)
+        if self._previous is not None:
+            jump = float(
+                np.linalg.norm(object_centre(points)[0] - object_centre(self._previous)[0])
+            )
+            if jump > self.options.jump_gate_m:
+                raise PerceptionLost(
+                    f"the object's centre jumped {jump * 100:.1f} cm in one observation "
+                    f"(gate {self.options.jump_gate_m * 100:.1f} cm)"
+                )
+        t3 = time.perf_counter()
+        self._previous = points
+        self.times = StageTimes(t1 - t0, t2 - t1, t3 - t2)
+        return points
+
+
+def fuse_masked(
+    views: Mapping[str, View], masks: Mapping[str, np.ndarray], opts: FuseOptions
+) -> np.ndarray:
+    """Fused (N, 3) float32 world points of the masked views; PerceptionLost if too few."""
+    parts = [(v.camera, v.T_world_cam, v.depth, masks[s]) for s, v in views.items()]
+    try:
+        return fuse(parts, opts).points
+    except MoreError as exc:
+        raise PerceptionLost(f"too few object points: {exc}") from None
+
+
+@dataclass
+class FuseCaptureResult:
+    frames: int
+    points: int
+
+
+def fuse_capture_frames(capture: Path, rig_path: Path, out: Path, points: int = 512,
+                        progress: bool = True) -> FuseCaptureResult:  # fmt: skip
+    """Per frame of a segmented capture: fuse its masks, FPS, track; write an HDF5 file.
+
+    ``out`` (HDF5): ``points (T, N, 3)`` float32 world frame, ``frames (T,)`` the capture
+    frame indices, ``ids (N,)`` the tracked point ids (point i of every frame is point
+    ``ids[i]``). Written atomically.
+    """
+    import h5py
+    from tqdm import tqdm
+
+    from more.calib.rig import check_rig_matches, read_rig
+    from more.core.capture import open_capture
+    from more.core.io import atomic_path
+
+    cap = open_capture(capture)
+    rig = read_rig(rig_path)
+    check_rig_matches(cap, rig, str(rig_path))
+    cams, poses = views_for(rig, cap.serials, str(rig_path))
+    opts = PerceptionOptions(points=points)
+    fuse_opts = FuseOptions(points=points, workspace=opts.workspace, erode=opts.erode)
+    clouds: list[np.ndarray] = []
+    indices = []
+    for rec in tqdm(cap.frames, desc="fuse", unit="frame", disable=not progress):
+        views = {
+            s: View(cams[s], poses[s], cap.color(s, rec.index), cap.depth(s, rec.index))
+            for s in rec.cameras
+        }
+        masks = {}
+        for s in rec.cameras:
+            m = cap.mask(s, rec.index)
+            if m is None:
+                raise MoreError(
+                    f"{capture}: frame {rec.index}, camera {s} has no mask; run "
+                    "`more real segment` first"
+                )
+            masks[s] = m > 0
+        try:
+            cloud = fuse_masked(views, masks, fuse_opts)
+        except PerceptionLost as exc:
+            raise MoreError(f"{capture}: frame {rec.index}: {exc}") from None
+        prev = clouds[-1] if clouds else None
+        clouds.append(cloud if prev is None else track(prev, cloud))
+        indices.append(rec.index)
+    with atomic_path(Path(out)) as tmp:
+        with h5py.File(tmp, "w") as f:
+            f["points"] = np.stack(clouds).astype(np.float32)
+            f["frames"] = np.asarray(indices, np.int64)
+            f["ids"] = np.arange(points, dtype=np.int64)
+            f.attrs["frame"] = str(rig.get("world", "world"))
+            f.attrs["units"] = "m"
+    return FuseCaptureResult(len(clouds), points)

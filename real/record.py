@@ -1,0 +1,205 @@
+"""``more real record``: frame sets from a source -> a capture folder (and SDK recordings).
+
+Data flow: source (live serials | --playback REC_DIR) -> FrameSet -> CaptureWriter
+(colour PNG, aligned depth PNG in depth units, cameras.json, frames.jsonl with both
+timestamps). ``--virtual CAPTURE`` instead turns a rendered capture into one SDK
+recording per camera (``REC_DIR/<serial>.db3``) through software devices.
+
+Each frame is complete on disk before its line joins ``frames.jsonl`` (the capture
+writer's rule), so Ctrl-C, a crash or an unplugged camera leaves a valid folder of the
+frames already written. A rerun on the same folder is refused; ``--resume`` appends.
+``T_base_flange`` per frame is left to the arm (``FrameSet`` -> ``write_frame``'s
+``T_base_flange``), which the robot side adds.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from more.core.capture import CAMERAS_NAME, CaptureWriter, read_cameras, read_frames
+from more.core.errors import MoreError
+from more.core.folders import check_folder, claim_folder, require_kind
+from more.real.realsense import (
+    FPS_CHOICES,
+    CameraLost,
+    LiveSource,
+    PlaybackSource,
+    StreamSettings,
+    record_virtual,
+)
+
+
+@dataclass
+class RecordConfig:
+    """``more real record``: record a rig's cameras into a capture folder."""
+
+    out: Path
+    """Capture folder to write (with --virtual: the folder of SDK recordings to write)."""
+    serials: tuple[str, ...] = ()
+    """Live cameras by serial (``more real list`` shows them)."""
+    playback: Path | None = None
+    """Read the SDK's recordings REC_DIR/<serial>.db3 (or .bag) instead of live cameras."""
+    virtual: Path | None = None
+    """Turn this rendered capture into one SDK recording per camera (written to --out)."""
+    seconds: float | None = None
+    """Stop after this long (live); None: until Ctrl-C, or the end of the recordings."""
+    frames: int | None = None
+    """Stop after this many frame sets."""
+    fps: int = 30
+    """15, 30 or 60."""
+    size: str = "848x480"
+    """848x480 or 1280x720, colour and depth alike."""
+    sync: bool = False
+    """Inter-camera hardware sync (first serial master; needs the sync cables)."""
+    exposure: float | None = None
+    """Manual colour exposure, microseconds; default auto."""
+    tolerance: float | None = None
+    """Frame-set matching tolerance across cameras, seconds; default half a frame period."""
+    resume: bool = False
+    """Append to an existing capture folder of the same cameras."""
+    keep_recording: bool = False
+    """Also keep each live camera's SDK recording, OUT/recordings/<serial>.db3."""
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        self.out = Path(self.out)
+        sources = [bool(self.serials), self.playback is not None, self.virtual is not None]
+        if sum(sources) != 1:
+            raise MoreError("give exactly one source: --serials S1 S2 ..., --playback or --virtual")
+        try:
+            w, h = (int(v) for v in self.size.lower().split("x"))
+        except ValueError:
+            raise MoreError(f"--size {self.size!r} is not WIDTHxHEIGHT") from None
+        self.settings = StreamSettings(w, h, self.fps, self.sync, self.exposure, self.tolerance)
+        if self.seconds is not None and self.seconds <= 0:
+            raise MoreError("--seconds must be positive")
+        if self.frames is not None and self.frames < 1:
+            raise MoreError("--frames must be >= 1")
+        if self.keep_recording and not self.serials:
+            raise MoreError("--keep-recording keeps live cameras' recordings; a playback has them")
+        if self.virtual is not None and self.resume:
+            raise MoreError("--resume appends to a capture; --virtual writes recordings")
+
+
+@dataclass
+class RecordResult:
+    out: Path
+    frames: dict[str, int]
+    """Frames written per camera."""
+    sets: int
+    incomplete: int
+    """Frame sets with a camera missing (written without it)."""
+    seconds: float
+    lost_at_start: dict[str, int]
+    stopped: str
+    """Why the recording stopped: "end", "limit" or "interrupted"."""
+
+
+def _check_out(cfg: RecordConfig) -> None:
+    check_folder(cfg.out, "capture")
+    if (cfg.out / CAMERAS_NAME).is_file() and not cfg.resume:
+        n = len(read_frames(cfg.out))
+        raise MoreError(
+            f"{cfg.out} already holds a capture ({n} frame(s)); pass --resume to append to it, "
+            "or choose another --out"
+        )
+
+
+def record(cfg: RecordConfig) -> RecordResult:
+    """Record frame sets into ``cfg.out`` until the source ends, a limit, or Ctrl-C."""
+    _check_out(cfg)
+    if cfg.playback is not None:
+        require_kind(cfg.playback, "recordings", "--playback")
+        source: LiveSource | PlaybackSource = PlaybackSource(cfg.playback, cfg.tolerance)
+    else:
+        keep = cfg.out / "recordings" if cfg.keep_recording else None
+        if keep is not None:
+            taken = [p for p in (keep / f"{s}.db3" for s in cfg.serials) if p.exists()]
+            if taken:
+                raise MoreError(f"{taken[0]} exists; choose another --out")
+            keep.mkdir(parents=True, exist_ok=True)
+        source = LiveSource(list(cfg.serials), cfg.settings, record_to=keep)
+    with source:
+        if cfg.resume and (cfg.out / CAMERAS_NAME).is_file():
+            stored = read_cameras(cfg.out)
+            if set(stored) != set(source.cameras):
+                raise MoreError(
+                    f"{cfg.out} holds cameras {', '.join(sorted(stored))}, the source has "
+                    f"{', '.join(sorted(source.cameras))}; choose another --out"
+                )
+        claim_folder(cfg.out, "capture")
+        writer = CaptureWriter(cfg.out, source.cameras)
+        return _record_loop(cfg, source, writer)
+
+
+def _record_loop(
+    cfg: RecordConfig, source: LiveSource | PlaybackSource, writer: CaptureWriter
+) -> RecordResult:
+    start_index = writer.next_index
+    t0 = time.monotonic()
+    stopped = "end"
+    bar = tqdm(desc=f"record {cfg.out.name}", unit="set", disable=not cfg.progress)
+    written = {s: 0 for s in source.cameras}
+    fault: CameraLost | None = None
+    try:
+        while True:
+            if cfg.frames is not None and bar.n >= cfg.frames:
+                stopped = "limit"
+                break
+            if cfg.seconds is not None and time.monotonic() - t0 >= cfg.seconds:
+                stopped = "limit"
+                break
+            try:
+                fs = source.next()
+            except StopIteration:
+                break
+            except CameraLost as exc:
+                fault = exc
+                break
+            index = start_index + fs.index
+            writer.write_frame(
+                index,
+                {s: f.colour for s, f in fs.frames.items()},
+                {s: f.depth for s, f in fs.frames.items()},
+                stamps={s: (f.device_ts, f.host_ts) for s, f in fs.frames.items()},
+            )
+            for s in fs.frames:
+                written[s] += 1
+            bar.update(1)
+            dt = max(time.monotonic() - t0, 1e-9)
+            bar.set_postfix_str(
+                " ".join(f"{s}:{n}" for s, n in written.items())
+                + f" dropped:{source.stats.incomplete} {bar.n / dt:.1f} fps"
+            )
+    except KeyboardInterrupt:
+        stopped = "interrupted"
+    finally:
+        bar.close()
+    if fault is not None:
+        raise MoreError(f"{fault}; {cfg.out} keeps the {bar.n} frame set(s) written") from None
+    return RecordResult(
+        cfg.out, written, bar.n, source.stats.incomplete, time.monotonic() - t0,
+        dict(source.stats.lost_at_start), stopped,
+    )  # fmt: skip
+
+
+def record_virtual_folder(cfg: RecordConfig) -> dict[str, Any]:
+    """``--virtual CAPTURE --out REC_DIR``: claim REC_DIR as recordings, write them."""
+    assert cfg.virtual is not None
+    require_kind(cfg.virtual, "capture", "--virtual")
+    if cfg.fps not in FPS_CHOICES:
+        raise MoreError(f"--fps {cfg.fps} is not one of {FPS_CHOICES}")
+    check_folder(cfg.out, "recordings")
+    from more.core.capture import open_capture
+
+    cap = open_capture(cfg.virtual, check_images=False)
+    claim_folder(cfg.out, "recordings")
+    bar = tqdm(total=len(cap.frames), desc="virtual rig", unit="frame", disable=not cfg.progress)
+    paths = record_virtual(cfg.virtual, cfg.out, cfg.fps, progress=lambda _i: bar.update(1))
+    bar.close()
+    return {"recordings": paths, "frames": len(cap.frames)}

@@ -1,0 +1,304 @@
+"""The object's mask in every view: ``more real segment``.
+
+One interface, :class:`Segmenter`: ``masks(views) -> {serial: bool (H, W)}``, raising
+:class:`NoObject` or :class:`SeveralObjects`. Segmenters are found by name in
+:data:`SEGMENTERS` (``"module:factory"``, imported on first use), so an extra
+segmenter is one file plus its line there.
+
+The default, :class:`GeometricSegmenter`, needs no weights:
+
+1. back-project every view's depth into the world frame of ``rig.json``
+   (:func:`more.calib.fusion.back_project`), every ``stride``-th pixel;
+2. crop to the workspace box (world frame, metres);
+3. remove the table: the largest plane (Open3D RANSAC) and everything below it;
+4. cluster the rest (Open3D DBSCAN) on a voxel grid;
+5. pick the object: the cluster nearest the seed point (default: the workspace
+   centre on the table). Two clusters about as near (within ``ambiguity``) are
+   several objects, and refused;
+6. project it back into each view: the pixels whose 3D point lies within ``radius``
+   of the cluster, then depth-edge cleanup (pixels on a depth step are dropped) and
+   a small closing that fills sensor holes inside the silhouette.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple, Protocol
+
+import cv2
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from more.calib.fusion import FuseOptions, camera_rays
+from more.core.capture import CameraInfo
+from more.core.errors import MoreError
+from more.plan.driver import Limits
+
+_LIMITS = Limits()
+DEFAULT_WORKSPACE = (
+    _LIMITS.workspace_min[0], _LIMITS.workspace_max[0],
+    _LIMITS.workspace_min[1], _LIMITS.workspace_max[1],
+    -0.02, _LIMITS.workspace_max[2],
+)  # fmt: skip
+"""The executor's tool workspace (plan.driver.Limits), reaching 2 cm below the table top
+so the table is in the crop and RANSAC can find it."""
+
+
+class View(NamedTuple):
+    """One camera's aligned frame and where the camera is."""
+
+    camera: CameraInfo
+    T_world_cam: np.ndarray
+    """(4, 4), camera frame -> world frame of rig.json."""
+    colour: np.ndarray
+    """(H, W, 3) uint8 RGB."""
+    depth: np.ndarray
+    """(H, W) uint16 in depth units, aligned to colour."""
+
+
+class NoObject(MoreError):
+    """No object in the workspace (or in any view)."""
+
+
+class SeveralObjects(MoreError):
+    """More than one object could be the one meant."""
+
+
+class Segmenter(Protocol):
+    name: str
+
+    def masks(self, views: Mapping[str, View]) -> dict[str, np.ndarray]:
+        """``{serial: bool (H, W)}`` of the one object; a view that does not see it gets an
+        all-False mask. Raises NoObject / SeveralObjects."""
+        ...
+
+
+@dataclass(frozen=True)
+class GeometricOptions:
+    workspace: tuple[float, float, float, float, float, float] = DEFAULT_WORKSPACE
+    """Crop box (xmin, xmax, ymin, ymax, zmin, zmax), world frame, metres."""
+    seed: tuple[float, float, float] | None = None
+    """Pick the cluster nearest this world point; None: the workspace centre on the table."""
+    stride: int = 3
+    """Back-project every stride-th pixel (rows and columns) for the 3D steps."""
+    voxel: float = 0.004
+    plane_distance: float = 0.006
+    """RANSAC inlier distance to the table plane, metres (above it: object)."""
+    cluster_eps: float = 0.012
+    min_cluster_points: int = 30
+    ambiguity: float = 0.02
+    """Two clusters whose distances to the seed differ by less than this: several objects."""
+    radius: float = 0.008
+    """A pixel belongs to the object when its 3D point is this close to the cluster."""
+    edge_step: float = 0.01
+    """Depth-edge cleanup: drop pixels next to a depth step larger than this, metres."""
+    max_depth: float = 3.0
+
+    def __post_init__(self) -> None:
+        x0, x1, y0, y1, z0, z1 = self.workspace
+        if not (x0 < x1 and y0 < y1 and z0 < z1):
+            raise MoreError(f"workspace {self.workspace}: each min must be below its max")
+        if self.stride < 1 or self.voxel <= 0 or self.radius <= 0 or self.cluster_eps <= 0:
+            raise MoreError("stride, voxel, radius and cluster eps must be positive")
+
+
+def _world_points(v: View, stride: int, max_depth: float) -> tuple[np.ndarray, np.ndarray]:
+    """World points (P, 3) of the valid depth pixels on the stride grid, and their pixels."""
+    d = v.depth[::stride, ::stride].astype(np.float32) * np.float32(v.camera.depth_scale)
+    rays = camera_rays(v.camera)[::stride, ::stride]
+    sel = (d > 0) & (d < max_depth)
+    pts = rays[sel] * d[sel, None]
+    T = v.T_world_cam
+    world = pts.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    rows, cols = np.nonzero(sel)
+    return world, np.stack([rows * stride, cols * stride], axis=1)
+
+
+class GeometricSegmenter:
+    """Workspace crop, RANSAC table removal, DBSCAN, nearest cluster, back into each view."""
+
+    name = "geometric"
+
+    def __init__(self, options: GeometricOptions | None = None) -> None:
+        self.opts = options or GeometricOptions()
+
+    def object_points(self, views: Mapping[str, View]) -> tuple[np.ndarray, np.ndarray]:
+        """The chosen object's points (K, 3), world frame (voxel centres), and the table
+        plane ``(a, b, c, d)`` (normal up; height = p @ (a, b, c) + d)."""
+        o = self.opts
+        x0, x1, y0, y1, z0, z1 = o.workspace
+        lo, hi = np.array([x0, y0, z0]), np.array([x1, y1, z1])
+        parts = []
+        for v in views.values():
+            p, _ = _world_points(v, o.stride, o.max_depth)
+            parts.append(p[np.all((p >= lo) & (p <= hi), axis=1)])
+        pts = np.concatenate(parts) if parts else np.zeros((0, 3))
+        if len(pts) < o.min_cluster_points:
+            raise NoObject(f"no surface inside the workspace {o.workspace} in any view")
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(o.voxel)
+        above = np.asarray(pc.points)
+        plane = np.array([0.0, 0.0, 1.0, -z0])  # no table found: the crop's floor
+        if len(above) >= 3:
+            found, _ = pc.segment_plane(o.plane_distance, 3, 200)
+            n = np.asarray(found)
+            if n[2] < 0:  # the table's normal points up (+z of the world), towards the object
+                n = -n
+            if n[2] > 0.8:  # a table, not a box's side
+                plane = n
+                above = above[above @ n[:3] + n[3] > o.plane_distance]
+        if len(above) < o.min_cluster_points:
+            raise NoObject("nothing stands on the table inside the workspace")
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(above))
+        labels = np.asarray(cloud.cluster_dbscan(o.cluster_eps, 4))
+        clusters = [above[labels == k] for k in range(labels.max() + 1)]
+        clusters = [c for c in clusters if len(c) >= o.min_cluster_points]
+        if not clusters:
+            raise NoObject("no cluster large enough for an object above the table")
+        seed = (
+            np.array(o.seed) if o.seed is not None else np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0])
+        )
+        dist = np.array([np.linalg.norm(c - seed, axis=1).min() for c in clusters])
+        order = np.argsort(dist)
+        if len(order) > 1 and dist[order[1]] - dist[order[0]] < o.ambiguity:
+            raise SeveralObjects(
+                f"{len(clusters)} objects, two of them about as near the seed "
+                f"{np.round(seed, 3).tolist()} ({dist[order[0]]:.3f} and {dist[order[1]]:.3f} m): "
+                "give a seed point near the one meant"
+            )
+        return clusters[int(order[0])], plane
+
+    def masks(self, views: Mapping[str, View]) -> dict[str, np.ndarray]:
+        obj, plane = self.object_points(views)
+        tree = cKDTree(obj)
+        return {s: self._view_mask(v, obj, tree, plane) for s, v in views.items()}
+
+    def _view_mask(self, v: View, obj: np.ndarray, tree: Any, plane: np.ndarray) -> np.ndarray:
+        o = self.opts
+        mask = np.zeros(v.depth.shape, bool)
+        roi = _roi(v, obj, o.radius)
+        if roi is None:
+            return mask
+        r0, r1, c0, c1 = roi
+        depth = v.depth[r0:r1, c0:c1]
+        z = depth.astype(np.float32) * np.float32(v.camera.depth_scale)
+        sel = (z > 0) & (z < o.max_depth)
+        pts = camera_rays(v.camera)[r0:r1, c0:c1][sel] * z[sel, None]
+        T = v.T_world_cam
+        world = pts.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        near, _ = tree.query(world, distance_upper_bound=o.radius)
+        keep = np.isfinite(near) & (world @ plane[:3] + plane[3] > o.plane_distance / 2)
+        sub = np.zeros(z.shape, bool)
+        sub[sel] = keep
+        # Depth-edge cleanup: a pixel on the far side of a depth step is background or a
+        # mixed (flying) pixel, not the object's silhouette, which is the near side.
+        kernel = np.ones((3, 3), np.uint8)
+        zmin = cv2.erode(np.where(z > 0, z, np.float32(1e3)), kernel)
+        sub &= ~(z - zmin > o.edge_step)
+        sub = cv2.morphologyEx(sub.astype(np.uint8), cv2.MORPH_CLOSE, kernel).astype(bool)
+        mask[r0:r1, c0:c1] = sub
+        return mask
+
+
+def _roi(v: View, obj: np.ndarray, margin: float) -> tuple[int, int, int, int] | None:
+    """Pixel rows and columns (r0, r1, c0, c1) where the object's box shows in a view."""
+    from more.core.camera import project
+
+    lo, hi = obj.min(axis=0) - margin, obj.max(axis=0) + margin
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                        for z in (lo[2], hi[2])])  # fmt: skip
+    T_cam_world = np.linalg.inv(v.T_world_cam)
+    cam_pts = corners @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    if (cam_pts[:, 2] <= 0.01).any():
+        return None
+    uv = project(v.camera, cam_pts)
+    pad = 4
+    c0, r0 = np.floor(uv.min(axis=0)).astype(int) - pad
+    c1, r1 = np.ceil(uv.max(axis=0)).astype(int) + pad
+    c0, r0 = max(c0, 0), max(r0, 0)
+    c1, r1 = min(c1, v.camera.width), min(r1, v.camera.height)
+    return None if c0 >= c1 or r0 >= r1 else (int(r0), int(r1), int(c0), int(c1))
+
+
+SEGMENTERS: dict[str, str] = {
+    "geometric": "more.real.segment:GeometricSegmenter",
+    "sam3": "more.real.segment_sam3:Sam3Segmenter",
+}
+"""Segmenter name -> ``module:factory``; the factory takes keyword options."""
+
+
+def make_segmenter(name: str, **options: Any) -> Segmenter:
+    if name not in SEGMENTERS:
+        raise MoreError(f"unknown segmenter {name!r}; choose one of {', '.join(SEGMENTERS)}")
+    module, attr = SEGMENTERS[name].split(":")
+    factory = getattr(importlib.import_module(module), attr)
+    seg: Segmenter = factory(**options)
+    return seg
+
+
+@dataclass
+class SegmentResult:
+    frames: int
+    masks_written: int
+    pixels: dict[str, int]
+
+
+def views_for(rig: Mapping[str, Any], serials: list[str], where: str) -> tuple[dict, dict]:
+    """Cameras and poses of ``serials`` from a rig file; any serial not in it is refused."""
+    from more.calib.rig import rig_cameras
+
+    cams, poses = rig_cameras(dict(rig), where)
+    absent = [s for s in serials if s not in cams]
+    if absent:
+        raise MoreError(
+            f"{where} has no camera {absent[0]} (it has {', '.join(sorted(cams))}): "
+            "a rig file from another capture"
+        )
+    return cams, poses
+
+
+def segment_capture(
+    capture: Path, rig_path: Path, out: Path, segmenter: Segmenter, progress: bool = True
+) -> SegmentResult:
+    """Write ``OUT/<serial>/mask/NNNNNN.png`` (uint16, 1 = object) for every frame.
+
+    ``out`` is the capture folder itself (masks go beside the images). A frame whose
+    masks are all written is skipped on a rerun (resume).
+    """
+    from tqdm import tqdm
+
+    from more.calib.rig import check_rig_matches, read_rig
+    from more.core.capture import _write_png, image_path, open_capture
+
+    cap = open_capture(capture)
+    if Path(out).resolve() != Path(capture).resolve():
+        raise MoreError(f"--out {out}: masks go into the capture folder itself ({capture})")
+    rig = read_rig(rig_path)
+    check_rig_matches(cap, rig, str(rig_path))
+    cams, poses = views_for(rig, cap.serials, str(rig_path))
+    written, pixels = 0, {s: 0 for s in cap.serials}
+    for rec in tqdm(cap.frames, desc="segment", unit="frame", disable=not progress):
+        paths = {s: image_path(cap.root, s, "mask", rec.index) for s in rec.cameras}
+        if all(p.is_file() for p in paths.values()):
+            continue
+        views = {
+            s: View(cams[s], poses[s], cap.color(s, rec.index), cap.depth(s, rec.index))
+            for s in rec.cameras
+        }
+        try:
+            masks = segmenter.masks(views)
+        except MoreError as exc:
+            raise type(exc)(f"{capture}: frame {rec.index}: {exc}") from None
+        for s, m in masks.items():
+            _write_png(paths[s], m.astype(np.uint16))
+            pixels[s] += int(m.sum())
+            written += 1
+    return SegmentResult(len(cap.frames), written, pixels)
+
+
+def fuse_options(opts: GeometricOptions, points: int = 512) -> FuseOptions:
+    """Fusion options that crop to the same workspace as the segmenter."""
+    return FuseOptions(points=points, workspace=opts.workspace)
