@@ -653,7 +653,8 @@ def rebuild_manifest(folder: Path | str, config: dict[str, Any]) -> dict[str, An
 def summarise(root: Path | str) -> dict[str, Any]:
     """Counts and ranges over every dataset under ``root`` (metadata only, arrays not read).
 
-    Keys: datasets, shards, episodes, regimes, action_kinds, objects, tools,
+    Keys: datasets, shards, episodes, regimes, splits ({regime: {train, val, test}}),
+    action_kinds, objects, tools,
     simulators (name version -> count), frames / object_points / tool_points
     ({"min", "max"}), params ({name: {"min", "max", "episodes"}}), discarded
     ({reason: count}, from the manifests, else from the shards' shard_info).
@@ -667,6 +668,7 @@ def summarise(root: Path | str) -> dict[str, Any]:
     sizes: dict[str, list[int]] = {"frames": [], "object_points": [], "tool_points": []}
     params: dict[str, dict[str, float]] = {}
     discarded: Counter[str] = Counter()
+    splits: dict[str, Counter[str]] = {}
     n_shards = n_episodes = 0
     for folder in folders:
         has_manifest = (folder / MANIFEST_NAME).is_file()
@@ -680,6 +682,7 @@ def summarise(root: Path | str) -> dict[str, Any]:
             for ep in _iter_shard(shard, lazy=True):
                 n_episodes += 1
                 counts["regimes"][ep.regime] += 1
+                splits.setdefault(ep.regime, Counter())[object_split(ep)] += 1
                 counts["action_kinds"][ep.action_kind] += 1
                 counts["objects"][ep.object_id] += 1
                 counts["tools"][ep.tool_id] += 1
@@ -704,7 +707,17 @@ def summarise(root: Path | str) -> dict[str, Any]:
         summary[key] = {"min": min(values), "max": max(values)} if values else None
     summary["params"] = dict(sorted(params.items()))
     summary["discarded"] = dict(discarded.most_common())
+    summary["splits"] = {g: {s: c[s] for s in SPLIT_NAMES} for g, c in sorted(splits.items())}
     return summary
+
+
+SPLIT_NAMES = ("train", "val", "test")
+
+
+def object_split(ep: Episode) -> str:
+    """The held-out split of an episode's object (``info["object_split"]``; train if unset)."""
+    split = ep.info.get("object_split")
+    return split if split in SPLIT_NAMES else "train"
 
 
 # --------------------------------------------------------------------------- checking

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from more.core.episode import Episode, dataset_shards, read_episode, read_shard
+from more.core.episode import Episode, dataset_shards, object_split, read_episode, read_shard
 from more.core.errors import MoreError
 from more.model.config import ModelConfig
 
@@ -55,8 +55,7 @@ class EpisodeRef:
 
 
 def split_of_episode(ep: Episode) -> str:
-    split = ep.info.get("object_split")
-    return split if split in ("train", "val", "test") else "train"
+    return object_split(ep)
 
 
 def scan(root: Path | str, split: str, cfg: ModelConfig) -> list[EpisodeRef]:

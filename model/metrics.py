@@ -23,7 +23,6 @@ against the true cloud, reported on the deformable regimes.
 
 from __future__ import annotations
 
-import json
 from collections import defaultdict
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -35,11 +34,20 @@ from tqdm import tqdm
 
 from more.core.episode import REGIMES, read_episode
 from more.core.errors import MoreError
+from more.core.figures import pyplot, save_figure
+from more.core.folders import require_kind
 from more.core.geometry import chamfer_distance, laplacian_error, rigidity_error
-from more.core.io import atomic_path, write_json_atomic
+from more.core.io import atomic_path, read_json, write_json_atomic
 from more.model.checkpoint import load_model
 from more.model.config import ModelConfig, model_config
-from more.model.data import EpisodeRef, check_finite, episode_windows, point_counts, scan
+from more.model.data import (
+    SPLITS,
+    EpisodeRef,
+    check_finite,
+    episode_windows,
+    point_counts,
+    scan,
+)
 from more.model.world_model import Model, build_model, rollout
 
 METRICS = ("rmse", "cd", "rigidity", "laplacian")
@@ -53,7 +61,9 @@ class EvalConfig:
     ckpt: list[str]
     """Run folders from ``more train``; the word ``heuristic`` adds that baseline."""
     data: Path
+    """Dataset folder, or a parent of several."""
     split: str = "test"
+    """train | val | test | all: the episodes of that held-out object split."""
     json: Path | None = None
     """Write the results here; the markdown (.md) and the error-per-step PNG go beside it."""
     max_episodes: int = 0
@@ -61,8 +71,11 @@ class EvalConfig:
     batch_episodes: int = 8
     """Episodes evaluated together in one batch (their windows and long rollouts)."""
     device: str = "cpu"
+    """cpu or cuda."""
     threads: int = 0
+    """torch CPU threads (0: torch's default)."""
     progress: bool = True
+    """Show a progress bar."""
 
     def __post_init__(self) -> None:
         self.data = Path(self.data)
@@ -72,6 +85,14 @@ class EvalConfig:
             raise MoreError("--batch-episodes must be >= 1")
         if self.max_episodes < 0:
             raise MoreError("--max-episodes must be >= 0")
+        if self.threads < 0:
+            raise MoreError("--threads must be >= 0")
+        if self.split not in SPLITS:
+            raise MoreError(f"unknown split {self.split!r}; choose one of {', '.join(SPLITS)}")
+        if self.device not in ("cpu", "cuda"):
+            raise MoreError("--device must be cpu or cuda")
+        if self.json is not None and Path(self.json).suffix.lower() != ".json":
+            raise MoreError(f"--json {self.json}: the results file ends in .json")
 
 
 @dataclass
@@ -120,6 +141,7 @@ def _load(spec: str, like: ModelConfig | None, data: Path) -> tuple[str, Model, 
         else:
             cfg = replace(like, method=HEURISTIC)
         return HEURISTIC, build_model(cfg), cfg, HEURISTIC
+    require_kind(Path(spec), "run", "--ckpt")
     model, cfg, _ = load_model(spec)
     return cfg.method, model, cfg, spec
 
@@ -129,6 +151,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     # Learned runs first: the heuristic takes their point counts and horizon.
+    require_kind(cfg.data, "dataset", "--data")
     learned = {s: _load(s, None, cfg.data) for s in cfg.ckpt if s != HEURISTIC}
     like = next(iter(learned.values()))[2] if learned else None
     methods = [learned[s] if s in learned else _load(s, like, cfg.data) for s in cfg.ckpt]
@@ -140,7 +163,13 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     if len(shapes) > 1:
         raise MoreError("the runs were trained for different point counts or horizons")
     ref_cfg = methods[0][2]
-    refs = scan(cfg.data, cfg.split, ref_cfg)
+    every = scan(cfg.data, "all", ref_cfg)
+    refs = [r for r in every if cfg.split in ("all", r.split)]
+    if not refs:
+        raise MoreError(f"{cfg.data}: the {cfg.split} split is empty (no episode of a "
+                        f"{cfg.split} object)")  # fmt: skip
+    held = {g: sum(r.regime == g for r in every) for g in REGIMES}
+    gaps = {g: n for g, n in held.items() if not any(r.regime == g for r in refs)}
     if cfg.max_episodes:
         per: dict[str, int] = defaultdict(int)
         kept = []
@@ -189,7 +218,9 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
                     a.per_step["cd"].append(m["cd"][i].tolist())
             bar.update(len(chunk))
     bar.close()
-    return _results(cfg, names, methods, acc, len(refs))
+    out = _results(cfg, names, methods, acc, len(refs))
+    out["gaps"] = gaps
+    return out
 
 
 def _chunks(refs: list[EpisodeRef], size: int) -> list[list[EpisodeRef]]:
@@ -266,8 +297,16 @@ def markdown(res: dict[str, Any]) -> str:
         "long = rollout from the first full history to the episode's end. "
         "RMSE, rigidity and Laplacian in mm, Chamfer (squared) in mm².",
     ]
-    regimes = [r for r in REGIMES if any(r in v for v in res["methods"].values())]
-    for regime in regimes:
+    gaps: dict[str, int] = res.get("gaps", {})
+    for regime in REGIMES:
+        if regime in gaps:
+            held = gaps[regime]
+            lines += ["", f"## {regime}", "", f"No {res['split']} episode of this regime "
+                      f"(the dataset holds {held} of it in other splits): no row."
+                      if held else "No episode of this regime in the dataset: no row."]  # fmt: skip
+            continue
+        if not any(regime in v for v in res["methods"].values()):
+            continue
         lines += [
             "",
             f"## {regime}",
@@ -290,11 +329,7 @@ def markdown(res: dict[str, Any]) -> str:
 
 
 def plot(res: dict[str, Any], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     regimes = [r for r in REGIMES if any(r in v for v in res["per_step"].values())]
     fig, axes = plt.subplots(1, len(regimes), figsize=(4.5 * len(regimes), 3.6), squeeze=False)
     for ax, regime in zip(axes[0], regimes, strict=True):
@@ -309,9 +344,16 @@ def plot(res: dict[str, Any], path: Path) -> None:
     axes[0][0].legend(fontsize=8)
     fig.suptitle(f"error against rollout step ({res['split']} split)")
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
+
+
+def gap_notes(res: dict[str, Any]) -> list[str]:
+    """One line per regime the split has no episode of (the rows eval.md leaves empty)."""
+    return [
+        f"note: no {res['split']} episode of {g} "
+        f"({f'the dataset holds {n} in other splits' if n else 'none in the dataset'}); no row"
+        for g, n in res.get("gaps", {}).items()
+    ]
 
 
 def run_eval(cfg: EvalConfig) -> tuple[dict[str, Any], str]:
@@ -327,4 +369,7 @@ def run_eval(cfg: EvalConfig) -> tuple[dict[str, Any], str]:
 
 
 def load_results(path: Path) -> dict[str, Any]:
-    return dict(json.loads(Path(path).read_text()))
+    res = read_json(path, "an eval result")
+    if not isinstance(res, dict) or "methods" not in res:
+        raise MoreError(f"{path}: not an eval result (no 'methods')")
+    return res

@@ -46,7 +46,18 @@ class ShowConfig:
     episode: int = 0
     """episode index, counted across the dataset's shards in order"""
     frames: int = 6
-    """panels in a PNG strip"""
+    """panels in a PNG strip (at least 1)"""
+
+    def __post_init__(self) -> None:
+        if self.episode < 0:
+            raise MoreError(f"--episode must be >= 0, got {self.episode}")
+        if self.frames < 1:
+            raise MoreError(f"--frames must be at least 1, got {self.frames}")
+        suffix = self.out.suffix.lower()
+        if suffix not in (".png", ".rrd"):
+            raise MoreError(
+                f"{self.out}: unknown output type {suffix or '(none)'!r}; use .png or .rrd"
+            )
 
 
 def _counts(title: str, counts: dict[str, int], top: int | None = None) -> list[str]:
@@ -59,6 +70,17 @@ def _counts(title: str, counts: dict[str, int], top: int | None = None) -> list[
     if rest:
         lines.append(f"  ... {len(rest)} more, {sum(v for _, v in rest)} episodes")
     if not items:
+        lines.append("  (none)")
+    return lines
+
+
+def _splits(splits: dict[str, dict[str, int]]) -> list[str]:
+    """Per regime, the episodes of each held-out object split (what train and eval read)."""
+    lines = ["splits (train / val / test episodes):"]
+    width = max((len(g) for g in splits), default=0)
+    for g, c in splits.items():
+        lines.append(f"  {g:<{width}}  {c['train']:>5} / {c['val']:>5} / {c['test']:>5}")
+    if not splits:
         lines.append("  (none)")
     return lines
 
@@ -77,6 +99,7 @@ def format_summary(s: dict[str, Any]) -> str:
     if len(s["datasets"]) > 1:
         lines += [f"  {d}" for d in s["datasets"]]
     lines += _counts("regimes", s["regimes"])
+    lines += _splits(s["splits"])
     lines += _counts("action kinds", s["action_kinds"])
     lines += _counts(f"objects (top {TOP_OBJECTS})", s["objects"], TOP_OBJECTS)
     lines += _counts("tools", s["tools"])
@@ -120,8 +143,6 @@ def check(argv: list[str]) -> int:
 def show(argv: list[str]) -> int:
     cfg = parse(ShowConfig, argv, "more data show")
     suffix = cfg.out.suffix.lower()
-    if suffix not in (".png", ".rrd"):
-        raise MoreError(f"{cfg.out}: unknown output type {suffix or '(none)'!r}; use .png or .rrd")
     ep = episode_at(cfg.dir, cfg.episode)
     from more.core.show import plot_episode_strip, record_episode_rrd
 

@@ -7,7 +7,7 @@ more eval --ckpt runs/small runs/single heuristic --data data/ --split test --js
 
 from __future__ import annotations
 
-from more.model.metrics import EvalConfig, run_eval
+from more.model.metrics import EvalConfig, gap_notes, run_eval
 from more.model.train import TrainConfig, describe, train
 from more.tools.args import parse
 
@@ -21,8 +21,10 @@ def train_cmd(argv: list[str]) -> int:
 
 def eval_cmd(argv: list[str]) -> int:
     cfg = parse(EvalConfig, argv, "more eval")
-    _, md = run_eval(cfg)
+    res, md = run_eval(cfg)
     print(md)
+    for line in gap_notes(res):
+        print(line)
     if cfg.json is not None:
         print(f"wrote {cfg.json}, {cfg.json.with_suffix('.md')} and the per-step plot")
     return 0
