@@ -20,9 +20,12 @@ import numpy as np
 import yaml
 
 from more.core.errors import MoreError
+from more.core.figures import pyplot, save_figure
 from more.core.io import atomic_path
 
 DICTIONARIES = {n for n in dir(cv2.aruco) if n.startswith("DICT_")}
+BOARD_NAME = "board.yaml"
+"""The board spec a rendered board capture keeps beside its images."""
 
 
 @dataclass(frozen=True)
@@ -94,23 +97,40 @@ class BoardSpec:
 
 
 def load_spec(path: Path | str) -> BoardSpec:
+    """The board spec YAML at ``path``; every field is required (see :func:`spec_from_dict`)."""
     path = Path(path)
     if not path.is_file():
         raise MoreError(f"{path}: no such board spec")
+    data = path.read_bytes()
+    if data.startswith(b"%PDF"):
+        raise MoreError(
+            f"{path} is the printed PDF; pass the board's YAML spec, which `more calib board` "
+            f"writes beside it ({path.with_suffix('.yaml').name})"
+        )
     try:
-        raw = yaml.safe_load(path.read_text())
+        raw = yaml.safe_load(data.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise MoreError(f"{path}: not a text file; a board spec is YAML") from None
     except yaml.YAMLError as exc:
         raise MoreError(f"{path}: not YAML ({' '.join(str(exc).split())})") from None
     return spec_from_dict(raw, str(path))
 
 
 def spec_from_dict(raw: Any, where: str) -> BoardSpec:
+    """A spec from a mapping that names every field: a board filled in with defaults would
+    calibrate silently at the wrong scale (a wrong square_length still reprojects well)."""
     if not isinstance(raw, dict):
         raise MoreError(f"{where}: a board spec is a mapping of fields")
-    known = {f.name for f in dataclasses.fields(BoardSpec)}
-    unknown = sorted(set(raw) - known)
+    names = [f.name for f in dataclasses.fields(BoardSpec)]
+    unknown = sorted(set(raw) - set(names))
     if unknown:
         raise MoreError(f"{where}: unknown board field(s) {', '.join(unknown)}")
+    missing = [n for n in names if n not in raw]
+    if missing:
+        raise MoreError(
+            f"{where}: missing board field(s) {', '.join(missing)}; every field is required "
+            "(the board.yaml that `more calib board` writes has them all)"
+        )
     try:
         return BoardSpec(**raw)
     except MoreError as exc:
@@ -132,37 +152,65 @@ def board_image(spec: BoardSpec, px_per_m: float, margin_px: int = 0) -> np.ndar
     return np.asarray(img, dtype=np.uint8)
 
 
-def write_pdf(spec: BoardSpec, out: Path | str, margin: float = 0.015, dpmm: int = 12) -> Path:
-    """A one-page PDF with the board at true scale (print at 100 %), its size written on it.
+PAPER_MM: dict[str, tuple[float, float]] = {
+    "A4": (210.0, 297.0),
+    "A3": (297.0, 420.0),
+    "A2": (420.0, 594.0),
+    "A1": (594.0, 841.0),
+    "A0": (841.0, 1189.0),
+}
+"""ISO 216 sheets (short x long side, mm), smallest first."""
 
-    The page is the board plus ``margin`` metres on every side and a caption strip;
-    the board is a raster of ``dpmm`` pixels per millimetre placed at its exact
-    physical size, so the printed squares measure ``square_length``.
+
+def paper_for(
+    size_m: tuple[float, float], margin: float, caption: float
+) -> tuple[str, tuple[float, float]]:
+    """The smallest ISO sheet, either way round, that holds a ``size_m`` board with ``margin``
+    on every side and a ``caption`` strip below it: ``(name, (width, height) metres)``.
+
+    A board larger than A0 gets a custom page of its own size (``"custom"``).
     """
-    import matplotlib
+    w, h = size_m
+    need_w, need_h = w + 2 * margin, h + 2 * margin + caption
+    for name, (short, long) in PAPER_MM.items():
+        for pw, ph, turn in ((short, long, "portrait"), (long, short, "landscape")):
+            if need_w <= pw / 1e3 + 1e-9 and need_h <= ph / 1e3 + 1e-9:
+                return f"{name} {turn}", (pw / 1e3, ph / 1e3)
+    return "custom", (need_w, need_h)
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
+def write_pdf(
+    spec: BoardSpec, out: Path | str, margin: float = 0.01, dpmm: int = 12
+) -> tuple[Path, str]:
+    """A one-page PDF with the board at true scale (print at 100 %); returns ``(out, paper)``.
+
+    The page is the smallest ISO sheet (:func:`paper_for`) that holds the board with
+    ``margin`` metres on every side and a caption strip; the board is centred on it, a
+    raster of ``dpmm`` pixels per millimetre placed at its exact physical size, so the
+    printed squares measure ``square_length``. The caption names the paper and the true
+    square length, to check with a ruler.
+    """
     out = Path(out)
     w, h = spec.size_m
-    caption = 0.012
-    page_w, page_h = w + 2 * margin, h + 2 * margin + caption
+    caption = 0.006
+    paper, (page_w, page_h) = paper_for(spec.size_m, margin, caption)
+    left = (page_w - w) / 2
+    bottom = (page_h - h + caption) / 2
     inch = 0.0254
-    fig = plt.figure(figsize=(page_w / inch, page_h / inch))
-    ax = fig.add_axes((margin / page_w, (margin + caption) / page_h, w / page_w, h / page_h))
+    fig = pyplot().figure(figsize=(page_w / inch, page_h / inch))
+    ax = fig.add_axes((left / page_w, bottom / page_h, w / page_w, h / page_h))
     ax.imshow(board_image(spec, dpmm * 1000.0), cmap="gray", vmin=0, vmax=255, interpolation="none")
     ax.set_axis_off()
+    page = f"{paper} paper, {page_w * 1e3:.0f} x {page_h * 1e3:.0f} mm"
     fig.text(
-        margin / page_w,
-        (margin + caption * 0.25) / page_h,
-        f"{spec.describe()}. Print at 100 % (no scaling); check one square with a ruler.",
+        left / page_w,
+        (bottom - caption) / page_h,
+        f"{spec.describe()}. Page: {page}. Print at 100 % (no scaling); one square "
+        f"measures {spec.square_length * 1e3:.1f} mm.",
         fontsize=7,
     )
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, format="pdf")
-    plt.close(fig)
-    return out
+    save_figure(fig, out)
+    return out, paper
 
 
 def pdf_page_size_m(path: Path | str) -> tuple[float, float]:

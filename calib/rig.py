@@ -42,12 +42,13 @@ import tyro
 from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 
-from more.calib.board import BoardSpec, Detection, Detector, load_spec
+from more.calib.board import BOARD_NAME, BoardSpec, Detection, Detector, load_spec
 from more.core.camera import pixel_rays, project
 from more.core.capture import CameraInfo, Capture, open_capture
 from more.core.errors import MoreError
+from more.core.folders import check_folder, claim_folder
 from more.core.geometry import transform_points_np
-from more.core.io import write_json_atomic
+from more.core.io import read_json, write_json_atomic
 
 CaptureArg = Annotated[
     Path, tyro.conf.Positional, tyro.conf.arg(metavar="CAPTURE", help="capture folder")
@@ -561,16 +562,52 @@ def rig_json(cfg: RigConfig, result: RigResult, spec: BoardSpec) -> dict[str, An
     }
 
 
+def board_mismatch(capture: Path, spec: BoardSpec, flag: str = "--board") -> str | None:
+    """A warning when ``capture`` carries its own ``board.yaml`` that differs from ``spec``.
+
+    The fit cannot tell a wrong board from a right one by its reprojection error (a wrong
+    ``square_length`` scales the rig and still reprojects well), so the capture's own
+    record of its board is compared with the one given.
+    """
+    path = Path(capture) / BOARD_NAME
+    if not path.is_file():
+        return None
+    try:
+        own = load_spec(path)
+    except MoreError as exc:
+        return f"the capture's {BOARD_NAME} cannot be compared with {flag}: {exc}"
+    if own == spec:
+        return None
+    mine, theirs = own.to_json(), spec.to_json()
+    diff = [f"{k} {theirs[k]!r} (capture: {mine[k]!r})" for k in mine if mine[k] != theirs[k]]
+    return (
+        f"{flag} differs from the capture's own {path}: {', '.join(diff)}; "
+        "check which board was really in view"
+    )
+
+
 def run_rig(cfg: RigConfig) -> dict[str, Any]:
+    """Calibrate, write ``rig.json`` and, unless ``--no-report``, the report folder beside it.
+
+    Inputs and the report folder are checked before anything is written.
+    """
     spec = load_spec(cfg.board)
+    warning = board_mismatch(cfg.capture, spec)
+    folder = report_folder(cfg.out)
+    if cfg.report:
+        check_folder(folder, "rig-report")
+    if cfg.out.is_dir():
+        raise MoreError(f"--out {cfg.out} is a folder; name the rig file to write (rig.json)")
     result = calibrate_rig(cfg)
     out = rig_json(cfg, result, spec)
+    if warning:
+        out["warnings"] = [warning]
     write_json_atomic(cfg.out, out)
     if cfg.report:
         from more.calib.report import write_report
 
-        folder = report_folder(cfg.out)
-        write_report(folder, out, spec, result.corners, result.T_world_board)
+        write_report(claim_folder(folder, "rig-report"), out, spec, result.corners,
+                     result.T_world_board)  # fmt: skip
     return out
 
 
@@ -582,13 +619,11 @@ def report_folder(rig_path: Path) -> Path:
 
 
 def read_rig(path: Path | str) -> dict[str, Any]:
-    import json
-
     path = Path(path)
     if not path.is_file():
         raise MoreError(f"{path}: no such rig file")
+    rig = read_json(path, "a rig file")
     try:
-        rig = json.loads(path.read_text())
         for s, c in rig["cameras"].items():
             CameraInfo.from_json(c, f"{path}: camera {s}")
             np.asarray(c["T_world_cam"], float).reshape(4, 4)

@@ -45,6 +45,7 @@ from more.core.episode import (
     write_shard,
 )
 from more.core.errors import MoreError
+from more.core.folders import check_folder, claim_folder
 from more.core.io import remove_stale_temporaries
 from more.sim import assets as A
 from more.sim import bodies as B
@@ -458,8 +459,9 @@ def _shard_task(args: tuple[EpisodeSpec, int]) -> tuple[int, Episode | None, lis
 def generate(cfg: GenerateConfig) -> GenerateResult:
     """Make the missing shards of ``cfg``'s slice; see the module docstring."""
     t_start = time.perf_counter()
+    check_folder(cfg.out, "dataset", allow_unmarked=True)
     _check_folder(cfg)
-    cfg.out.mkdir(parents=True, exist_ok=True)
+    claim_folder(cfg.out, "dataset", allow_unmarked=True)
     remove_stale_temporaries(cfg.out)
     config = cfg.dataset_config
     if not (cfg.out / MANIFEST_NAME).exists():

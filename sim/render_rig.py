@@ -27,9 +27,10 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from more.calib.board import BoardSpec, board_image, load_spec, save_spec
+from more.calib.board import BOARD_NAME, BoardSpec, board_image, load_spec, save_spec
 from more.core.capture import CameraInfo, CaptureWriter, read_cameras
 from more.core.errors import MoreError
+from more.core.folders import check_folder, claim_folder
 from more.core.geometry import rotation_z
 from more.sim import render as R
 
@@ -59,7 +60,8 @@ class RenderRigConfig:
     """none, brown_conrady or inverse_brown_conrady (a D455's colour stream)."""
     seed: int = 0
     board: Path | None = None
-    """Board spec (YAML) for board scenes; the default 8x6 board (A3) without it."""
+    """Board spec (YAML) for board scenes; without it the default 8x6 board of 45 mm squares
+    (``more calib board`` prints it on A3)."""
     supersample: int = 2
     """Rays per pixel per axis for the colour image (anti-aliasing)."""
     depth_noise: bool = True
@@ -98,9 +100,12 @@ def _rig(cfg: RenderRigConfig) -> tuple[dict[str, CameraInfo], dict[str, np.ndar
 
 def render_rig(cfg: RenderRigConfig) -> Path:
     cams, T_world_cam = _rig(cfg)
+    board = cfg.scene in ("board", "board-on-robot")
+    spec = load_spec(cfg.board) if board and cfg.board is not None else BoardSpec()
+    check_folder(cfg.out, "capture")
     if (cfg.out / "cameras.json").is_file() and read_cameras(cfg.out).keys() != cams.keys():
         raise MoreError(f"{cfg.out} holds a capture of other cameras; choose another --out")
-    writer = CaptureWriter(cfg.out, cams)
+    writer = CaptureWriter(claim_folder(cfg.out, "capture"), cams)
     opts = R.RenderOptions(cfg.supersample, cfg.depth_noise, cfg.holes)
     truth: dict[str, Any] = {
         "world": "sim",
@@ -111,8 +116,7 @@ def render_rig(cfg: RenderRigConfig) -> Path:
     bar = tqdm(total=cfg.poses, initial=writer.next_index, desc=f"render {cfg.scene}",
                unit="frame", disable=not cfg.progress)  # fmt: skip
     if cfg.scene == "board":
-        spec = load_spec(cfg.board) if cfg.board is not None else BoardSpec()
-        save_spec(spec, cfg.out / "board.yaml")
+        save_spec(spec, cfg.out / BOARD_NAME)
         boards = R.sample_board_poses(cfg.poses, spec, np.random.default_rng([cfg.seed, 1]))
         truth["board_poses"] = [T.tolist() for T in boards]
         truth["board"] = spec.to_json()
@@ -129,8 +133,7 @@ def render_rig(cfg: RenderRigConfig) -> Path:
             writer.write_frame(i, color, depth, masks, stamps=_stamps(cams, i))
             bar.update(1)
     elif cfg.scene == "board-on-robot":
-        spec = load_spec(cfg.board) if cfg.board is not None else BoardSpec()
-        save_spec(spec, cfg.out / "board.yaml")
+        save_spec(spec, cfg.out / BOARD_NAME)
         truth["board"] = spec.to_json()
         truth.update(_render_robot(cfg, cams, T_world_cam, writer, opts, todo, bar, spec))
         writer.write_ground_truth(truth)

@@ -41,8 +41,9 @@ def board_cmd(argv: list[str]) -> int:
         else:
             save_spec(spec, yaml_path)
             print(f"wrote the board spec {yaml_path}")
-    write_pdf(spec, cfg.out)
-    print(f"wrote {cfg.out}: {spec.describe()}; print at 100 % scale")
+    _, paper = write_pdf(spec, cfg.out)
+    print(f"wrote {cfg.out}: {spec.describe()}; page {paper}; print at 100 % scale "
+          f"(one square measures {spec.square_length * 1e3:.1f} mm)")  # fmt: skip
     return 0
 
 
@@ -57,6 +58,8 @@ def rig_cmd(argv: list[str]) -> int:
           f"({res['outliers']} rejected), solved in {rig['solve_seconds']:.1f} s")  # fmt: skip
     for s, c in res["per_camera"].items():
         print(f"  {s}: {c['rms_px']:.3f} px over {c['observations']} corners")
+    for line in rig.get("warnings", []):
+        print(f"warning: {line}")
     return 0
 
 

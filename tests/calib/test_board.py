@@ -83,9 +83,21 @@ def test_spec_yaml_round_trip_and_errors(tmp_path: Path) -> None:
     spec = BoardSpec(squares_x=9, squares_y=6, square_length=0.03, marker_length=0.022)
     save_spec(spec, tmp_path / "b.yaml")
     assert load_spec(tmp_path / "b.yaml") == spec
-    (tmp_path / "bad.yaml").write_text("squares_x: 7\nsquare_length: 35\nmarker_length: 26\n")
+    full = "squares_x: 7\nsquares_y: 5\ndictionary: DICT_5X5_100\nlegacy_pattern: false\n"
+    (tmp_path / "bad.yaml").write_text(full + "square_length: 35\nmarker_length: 26\n")
     with pytest.raises(MoreError, match="lengths are metres"):
         load_spec(tmp_path / "bad.yaml")
+    # A partial spec is refused, not filled in with the default board's values.
+    (tmp_path / "partial.yaml").write_text("squares_x: 7\nsquares_y: 5\nsquare_length: 0.04\n")
+    with pytest.raises(MoreError, match=r"missing board field.*marker_length, dictionary"):
+        load_spec(tmp_path / "partial.yaml")
+    # The printed PDF, or any binary file, handed over by mistake: one line, no traceback.
+    write_pdf(spec, tmp_path / "board.pdf")
+    with pytest.raises(MoreError, match=r"printed PDF.*board\.yaml"):
+        load_spec(tmp_path / "board.pdf")
+    (tmp_path / "img.yaml").write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
+    with pytest.raises(MoreError, match="not a text file"):
+        load_spec(tmp_path / "img.yaml")
     (tmp_path / "typo.yaml").write_text("squares: 7\n")
     with pytest.raises(MoreError, match="unknown board field"):
         load_spec(tmp_path / "typo.yaml")
@@ -95,20 +107,34 @@ def test_spec_yaml_round_trip_and_errors(tmp_path: Path) -> None:
         BoardSpec(squares_x=12, squares_y=12, dictionary="DICT_4X4_50")
 
 
-def test_pdf_is_true_scale(tmp_path: Path) -> None:
+def test_pdf_page_is_the_smallest_iso_sheet_that_holds_the_board(tmp_path: Path) -> None:
+    # ISO 216: A3 is 297 x 420 mm, A4 210 x 297 mm. The default 8x6 board of 45 mm
+    # squares (360 x 270 mm) with 10 mm margins fits A3 landscape, and no A4.
     spec = BoardSpec()
-    out = write_pdf(spec, tmp_path / "board.pdf", margin=0.015)
+    out, paper = write_pdf(spec, tmp_path / "board.pdf", margin=0.01)
+    assert paper == "A3 landscape"
     w, h = pdf_page_size_m(out)
+    assert (w, h) == (pytest.approx(0.420, abs=2e-4), pytest.approx(0.297, abs=2e-4))
     bw, bh = spec.size_m
-    assert w == pytest.approx(bw + 0.03, abs=2e-4)
-    assert h == pytest.approx(bh + 0.03 + 0.012, abs=2e-4)
+    assert bw + 0.02 <= w and bh + 0.02 <= h
+    small = BoardSpec(squares_x=5, squares_y=7, square_length=0.03, marker_length=0.022)
+    _, paper = write_pdf(small, tmp_path / "small.pdf")
+    w, h = pdf_page_size_m(tmp_path / "small.pdf")
+    assert paper == "A4 portrait" and (w, h) == (pytest.approx(0.210, abs=2e-4),
+                                                  pytest.approx(0.297, abs=2e-4))  # fmt: skip
+    huge = BoardSpec(squares_x=10, squares_y=8, square_length=0.2, marker_length=0.15)
+    _, paper = write_pdf(huge, tmp_path / "huge.pdf", dpmm=1)
+    assert paper == "custom"
+    w, h = pdf_page_size_m(tmp_path / "huge.pdf")
+    assert w == pytest.approx(2.0 + 0.02, abs=2e-4)
 
 
 def test_calib_board_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["calib", "board", "--out", str(tmp_path / "b.pdf")]) == 0
     assert load_spec(tmp_path / "b.yaml") == BoardSpec()
     assert (tmp_path / "b.pdf").read_bytes()[:5] == b"%PDF-"
-    (tmp_path / "s.yaml").write_text("squares_x: 1\n")
+    bad = BoardSpec().to_json() | {"squares_x": 1}
+    (tmp_path / "s.yaml").write_text("".join(f"{k}: {v}\n" for k, v in bad.items()))
     capsys.readouterr()
     argv = ["calib", "board", "--spec", str(tmp_path / "s.yaml"), "--out", str(tmp_path / "c.pdf")]
     assert main(argv) == 2

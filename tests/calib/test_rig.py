@@ -120,6 +120,15 @@ def test_bad_inputs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
             "--out", str(tmp_path / "good.json")]  # fmt: skip
     assert main(argv) == 0
     capsys.readouterr()
+    # The same capture with a board of the wrong square size: it still calibrates (and
+    # reprojects well, at the wrong scale), so the capture's own board.yaml is compared.
+    save_spec(BoardSpec(square_length=0.04, marker_length=0.03), tmp_path / "scaled.yaml")
+    argv = ["calib", "rig", str(tmp_path / "good"), "--board", str(tmp_path / "scaled.yaml"),
+            "--out", str(tmp_path / "scaled.json"), "--no-report"]  # fmt: skip
+    assert main(argv) == 0
+    warned = [x for x in capsys.readouterr().out.splitlines() if x.startswith("warning:")]
+    assert len(warned) == 1 and "square_length 0.04 (capture: 0.045)" in warned[0], warned
+    assert json.loads((tmp_path / "scaled.json").read_text())["warnings"]
     rig = json.loads((tmp_path / "good.json").read_text())
     rig["cameras"]["zz"] = rig["cameras"].pop("c1")
     (tmp_path / "foreign.json").write_text(json.dumps(rig))

@@ -181,3 +181,27 @@ def test_instability_flags_a_folding_body_but_not_rigid_motion_or_a_squeeze() ->
     assert instability(folded, first, first, extent0, dt) == "collapsed"
     # A rebound out of a fold is caught too.
     assert instability(first, folded, first, extent0, dt) == "collapsed"
+
+
+def test_generate_and_render_rig_refuse_each_others_folders(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from more.core.folders import MARKER_NAME, folder_kind
+
+    data, cap = tmp_path / "data", tmp_path / "cap"
+    generate(_cfg(data, episodes=1))
+    assert folder_kind(data) == "dataset" and (data / MARKER_NAME).is_file()
+    render = ["sim", "render-rig", "--scene", "board", "--cameras", "1", "--poses", "1",
+              "--resolution", "848x480", "--no-progress"]  # fmt: skip
+    assert main([*render, "--out", str(cap)]) == 0
+    assert folder_kind(cap) == "capture"
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    capsys.readouterr()
+    assert main([*render, "--out", str(data)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "episode dataset" in err[0] and "camera capture" in err[0], err
+    argv = ["sim", "generate", "--regime", "rigid_np", "--episodes", "1", "--out", str(cap)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "camera capture" in err[0] and "episode dataset" in err[0], err
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before

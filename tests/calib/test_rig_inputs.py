@@ -1,0 +1,57 @@
+"""``more calib rig``: inputs refused before anything is written (no rendering, fast)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from more.calib.board import BoardSpec, save_spec, write_pdf
+from more.calib.rig import board_mismatch
+from more.core.folders import claim_folder
+from more.tools.cli import main
+
+
+def _err(capsys: pytest.CaptureFixture[str]) -> str:
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("more: error:"), lines
+    return lines[0]
+
+
+def test_the_printed_pdf_as_board_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    write_pdf(BoardSpec(), tmp_path / "board.pdf")
+    argv = ["calib", "rig", str(tmp_path / "cap"), "--board", str(tmp_path / "board.pdf"),
+            "--out", str(tmp_path / "rig.json")]  # fmt: skip
+    assert main(argv) == 2
+    assert "printed PDF" in _err(capsys) and not (tmp_path / "rig.json").exists()
+
+
+def test_a_report_folder_of_another_kind_is_refused_before_writing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    save_spec(BoardSpec(), tmp_path / "board.yaml")
+    claim_folder(tmp_path / "rig_report", "dataset")
+    argv = ["calib", "rig", str(tmp_path / "cap"), "--board", str(tmp_path / "board.yaml"),
+            "--out", str(tmp_path / "rig.json")]  # fmt: skip
+    assert main(argv) == 2
+    err = _err(capsys)
+    assert "episode dataset" in err and "calibration report" in err
+    assert not (tmp_path / "rig.json").exists()
+
+
+def test_a_capture_board_that_differs_is_named_field_by_field(tmp_path: Path) -> None:
+    cap = tmp_path / "cap"
+    cap.mkdir()
+    assert board_mismatch(cap, BoardSpec()) is None  # no board.yaml: nothing to compare
+    save_spec(BoardSpec(), cap / "board.yaml")
+    assert board_mismatch(cap, BoardSpec()) is None
+    wrong = BoardSpec(square_length=0.04, marker_length=0.03)
+    warning = board_mismatch(cap, wrong)
+    assert warning is not None
+    assert "square_length 0.04 (capture: 0.045)" in warning
+    assert "marker_length 0.03 (capture: 0.034)" in warning and "squares_x" not in warning
+    (cap / "board.yaml").write_text("squares_x: 8\n")  # partial: compared, not trusted
+    warning = board_mismatch(cap, BoardSpec())
+    assert warning is not None and "missing board field" in warning
