@@ -1,0 +1,75 @@
+"""``more report`` never mixes trials run with other settings, and says where each row came from."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from more.core.errors import MoreError
+from more.plan.episode import EpisodeConfig
+from more.plan.report import ReportConfig, markdown, report
+from more.plan.trials import Factories, RunConfig, run_trials
+from tests.plan.conftest import FakeDriver, box_cloud
+
+GOAL = box_cloud(256) + np.array([0.03, 0.012, 0.0], np.float32)
+
+
+def _run(out: Path, seed: int = 0, **kw: object) -> None:
+    cfg = RunConfig(task="push-fake", out=out, baseline="heuristic", object_points=256,
+                    tool_points=20, trials=2, progress=False, episode=EpisodeConfig(seed=seed),
+                    **kw)  # type: ignore[arg-type]  # fmt: skip
+    run_trials(cfg, Factories(lambda s: FakeDriver(), lambda s: GOAL, None))
+
+
+def _finals(folder: Path) -> list[float]:
+    return [json.loads(p.read_text())["final_cd"] for p in sorted(folder.glob("trial_*.json"))]
+
+
+def test_trials_with_another_goal_get_their_own_row(tmp_path: Path) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    _run(a)
+    far = tmp_path / "far.npy"
+    np.save(far, GOAL + np.float32(0.05))  # seed 0 and 1 again, against another goal
+    _run(b, goal=far)
+    res = report(ReportConfig([a, b], out=tmp_path / "rep"))
+    rows = res["tasks"]["push-fake"]
+    assert set(rows) == {f"heuristic@{a}", f"heuristic@{b}"}
+    for d in (a, b):
+        r = rows[f"heuristic@{d}"]
+        assert r["trials"] == 2
+        assert r["final_cd_mean"] == pytest.approx(np.mean(_finals(d / "push-fake" / "heuristic")))
+        assert res["sources"]["push-fake"][f"heuristic@{d}"] == [str(d)]
+    assert rows[f"heuristic@{b}"]["final_cd_mean"] > rows[f"heuristic@{a}"]["final_cd_mean"]
+    assert res["notes"] == ["push-fake/heuristic: one row per folder; they differ in goal"]
+    md = markdown(res)
+    assert f"| {a} |" in md and f"| {b} |" in md and "differ in goal" in md
+
+
+def test_the_same_settings_in_two_folders_share_a_row(tmp_path: Path) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    _run(a, seed=0)
+    _run(b, seed=2)  # trials 2 and 3: the same experiment, continued elsewhere
+    res = report(ReportConfig([a, b], out=tmp_path / "rep"))
+    r = res["tasks"]["push-fake"]["heuristic"]
+    finals = _finals(a / "push-fake" / "heuristic") + _finals(b / "push-fake" / "heuristic")
+    assert r["trials"] == 4 and r["final_cd_mean"] == pytest.approx(np.mean(finals))
+    assert res["sources"]["push-fake"]["heuristic"] == [str(a), str(b)]
+    assert res["notes"] == []
+
+
+def test_one_trial_counted_twice_is_refused(tmp_path: Path) -> None:
+    a = tmp_path / "a"
+    _run(a)
+    with pytest.raises(MoreError, match="seed 0 was run in more than one"):
+        report(ReportConfig([a, a], out=tmp_path / "rep"))
+
+
+def test_a_folder_of_another_kind_is_refused(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "manifest.json").write_text("{}")
+    with pytest.raises(MoreError, match="holds an episode dataset"):
+        report(ReportConfig([data]))
