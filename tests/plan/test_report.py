@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -17,10 +18,10 @@ from tests.plan.conftest import FakeDriver, box_cloud
 GOAL = box_cloud(256) + np.array([0.03, 0.012, 0.0], np.float32)
 
 
-def _run(out: Path, seed: int = 0, **kw: object) -> None:
+def _run(out: Path, seed: int = 0, **kw: Any) -> None:
     cfg = RunConfig(task="push-fake", out=out, baseline="heuristic", object_points=256,
                     tool_points=20, trials=2, progress=False, episode=EpisodeConfig(seed=seed),
-                    **kw)  # type: ignore[arg-type]  # fmt: skip
+                    **kw)  # fmt: skip
     run_trials(cfg, Factories(lambda s: FakeDriver(), lambda s: GOAL, None))
 
 
