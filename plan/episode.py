@@ -33,6 +33,7 @@ import numpy as np
 from more.core.errors import MoreError
 from more.core.geometry import chamfer_np
 from more.core.io import atomic_path
+from more.core.show import recording
 from more.plan import mpc as M
 from more.plan.driver import Driver, DriverFault, Executed, Observation, Trajectory
 
@@ -159,30 +160,18 @@ class EpisodeLog:
         self._write_rrd(stem.with_suffix(".rrd"))
 
     def _write_rrd(self, path: Path) -> None:
-        import uuid
-
-        import rerun as rr
-
-        rec = rr.RecordingStream("more-mpc", recording_id=uuid.uuid4())
-        with atomic_path(path) as tmp:
-            rec.save(tmp)
-            rec.log("summary", rr.TextDocument(json.dumps(self.summary(), indent=1)), static=True)
-            rec.log("world/goal", rr.Points3D(self.goal, colors=[40, 200, 80]), static=True)
+        with recording(path, "more-mpc") as r:
+            r.text("summary", json.dumps(self.summary(), indent=1))
+            r.points("goal", self.goal, static=True)
             planned = {s["frame"]: s for s in self.steps}
             for k, (obs, phase) in enumerate(self.frames):
-                rec.set_time("frame", sequence=k)
-                rec.set_time("time", duration=obs.stamp)
-                rec.log("world/object", rr.Points3D(obs.object_points, colors=[230, 120, 40]))
-                rec.log("world/tool", rr.Points3D(obs.tool_points, colors=[90, 90, 230]))
-                rec.log("phase", rr.TextLog(PHASES[phase]))
+                r.at(k, obs.stamp)
+                r.points("object", obs.object_points)
+                r.points("tool", obs.tool_points)
+                r.event("phase", PHASES[phase])
                 if k in planned:
-                    s = planned[k]
-                    rec.log("world/prediction", rr.Points3D(s["prediction"], colors=[200, 60, 200]))
-                    rec.log("cost/chamfer", rr.Scalars(s["cd_before"]))
-            rec.flush()
-            rec.disconnect()
-            if not tmp.is_file():
-                raise MoreError(f"{path}: rerun wrote no recording (is RERUN=off set?)")
+                    r.points("prediction", planned[k]["prediction"])
+                    r.scalar("cost/chamfer", planned[k]["cd_before"])
 
 
 # ----------------------------------------------------------------------------- motions
