@@ -419,7 +419,20 @@ class XArm:
             self.stop(f"stopped on {getattr(exc[0], '__name__', 'an exception')}")
         self.close()
 
+    def recover(self) -> None:
+        """After a stop, once a person has checked the cell: clear the controller's error,
+        set the limits and servo mode again, and accept commands again."""
+        with self._lock:
+            self.stopped = None
+            self.watchdog.tripped = None
+        self._note("recover: clearing the stop")
+        self._enable()
+
     def connect(self) -> None:
+        self._enable()
+        self.sdk.register_error_warn_changed_callback(self._on_error_warn)
+
+    def _enable(self) -> None:
         s = self.cfg.safety
         lo = np.asarray(s.workspace_min)
         hi = np.asarray(s.workspace_max)
@@ -436,9 +449,8 @@ class XArm:
         if self.cfg.gripper:
             self._call("set_gripper_mode", 0)
             self._call("set_gripper_enable", True)
-        self.sdk.register_error_warn_changed_callback(self._on_error_warn)
         self._note(
-            f"connected: reduced mode box {np.round(box).astype(int).tolist()} mm, "
+            f"enabled: reduced mode box {np.round(box).astype(int).tolist()} mm, "
             f"{s.max_speed * REDUCED_SPEED_FACTOR * 1000:.0f} mm/s"
         )
 

@@ -35,7 +35,11 @@ Known SDK behaviour that the code handles:
 - the syncer emits its very first frame alone, so the virtual source primes each
   device with one frame pair that is not delivered;
 - a playback may lose its first frame set (the pipeline starts playing before real
-  time can be switched off): the source reports it in ``stats.lost_at_start``;
+  time is off, unless it is switched off on the resolved device first, and its syncer
+  emits the first frame unpaired): the source reports it in ``stats.lost_at_start``;
+- ``rs.align`` leaves a few per cent of pixels without depth (a moire of holes where
+  the mapping crosses pixel boundaries), even between identical intrinsics; the
+  depth it does fill agrees with the source to one unit on >= 99 % of them;
 - a recording is finalised only when the recorder and every sensor reference are
   released (:class:`VirtualDevice.close` drops them all).
 """
@@ -264,12 +268,15 @@ class _MatchedSource:
         self._last: dict[str, int] = {s: -1 for s in cameras}
         self._run: dict[str, int] = {s: 0 for s in cameras}
         self._closed = False
+        self._fault: CameraLost | None = None
 
     @property
     def cameras(self) -> dict[str, CameraInfo]:
         return dict(self._cameras)
 
     def next(self) -> FrameSet:
+        if self._fault is not None:
+            raise self._fault
         for s, stream in self._streams.items():
             if s not in self._heads and not stream.ended:
                 got = stream.poll()
@@ -294,14 +301,14 @@ class _MatchedSource:
         for s in missing:
             self.stats.missing[s] += 1
             self._run[s] += 1
-            if self._run[s] >= lost_after:
+            if self._run[s] >= lost_after and self._fault is None:
                 last = self._last[s]
                 when = f"after frame set {last}" if last >= 0 else "before the first frame set"
-                raise CameraLost(
+                self._fault = CameraLost(
                     f"camera {s} stopped delivering frames {when} ({self._run[s]} sets in a "
                     "row without it): unplugged, or its recording ended early"
                 )
-        return FrameSet(index, frames, missing)
+        return FrameSet(index, frames, missing)  # this set is delivered; the fault comes next
 
     def __next__(self) -> FrameSet:
         return self.next()
@@ -333,6 +340,12 @@ class _PipelineStream:
     def __init__(self, cfg: Any, timeout_s: float, playback: bool, where: str) -> None:
         self.pipe = rs.pipeline()
         try:
+            if playback:
+                # Real time off before the pipeline starts: resolve() opens the playback
+                # device that start() then reuses (the context keeps it by file name), so
+                # no frame races past; only the syncer's unpaired first frame may be lost.
+                resolved = cfg.resolve(rs.pipeline_wrapper(self.pipe))
+                resolved.get_device().as_playback().set_real_time(False)
             self.profile = self.pipe.start(cfg)
         except RuntimeError as exc:
             raise MoreError(
@@ -340,8 +353,6 @@ class _PipelineStream:
             ) from None
         dev = self.profile.get_device()
         self.playback = dev.as_playback() if playback else None
-        if self.playback is not None:
-            self.playback.set_real_time(False)
         self.timeout_ms = int(timeout_s * 1000)
         self.where = where
         self.align = _Aligner()
@@ -406,6 +417,17 @@ def list_devices() -> list[DeviceInfo]:
     return out
 
 
+def check_usb(serial: str, usb: str, settings: StreamSettings) -> None:
+    """Refuse a camera on a USB 2 link when the settings need USB 3."""
+    if usb.startswith("2") and settings.needs_usb3:
+        w, h, f = USB2_MAX
+        raise MoreError(
+            f"camera {serial} is on a USB {usb} link, but {settings.width}x{settings.height} at "
+            f"{settings.fps} fps needs USB 3 (use a USB 3 port and cable, or at most {w}x{h} "
+            f"at {f} fps)"
+        )
+
+
 class LiveSource(_MatchedSource):
     """Connected cameras by serial; depth and colour at ``settings``, aligned to colour.
 
@@ -424,13 +446,7 @@ class LiveSource(_MatchedSource):
             shown = ", ".join(sorted(found)) or "none"
             raise MoreError(f"camera {absent[0]} is not connected (connected: {shown})")
         for s in serials:
-            usb = found[s].usb
-            if usb.startswith("2") and settings.needs_usb3:
-                raise MoreError(
-                    f"camera {s} is on a USB {usb} link, but {settings.width}x{settings.height} "
-                    f"at {settings.fps} fps needs USB 3 (use a USB 3 port and cable, or at most "
-                    f"{USB2_MAX[0]}x{USB2_MAX[1]} at {USB2_MAX[2]} fps)"
-                )
+            check_usb(s, found[s].usb, settings)
         streams: dict[str, _PipelineStream] = {}
         try:
             for k, s in enumerate(serials):

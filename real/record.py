@@ -27,8 +27,10 @@ from more.core.folders import check_folder, claim_folder, require_kind
 from more.real.realsense import (
     FPS_CHOICES,
     CameraLost,
+    FrameSource,
     LiveSource,
     PlaybackSource,
+    SourceStats,
     StreamSettings,
     record_virtual,
 )
@@ -125,30 +127,36 @@ def record(cfg: RecordConfig) -> RecordResult:
             keep.mkdir(parents=True, exist_ok=True)
         source = LiveSource(list(cfg.serials), cfg.settings, record_to=keep)
     with source:
-        if cfg.resume and (cfg.out / CAMERAS_NAME).is_file():
-            stored = read_cameras(cfg.out)
-            if set(stored) != set(source.cameras):
-                raise MoreError(
-                    f"{cfg.out} holds cameras {', '.join(sorted(stored))}, the source has "
-                    f"{', '.join(sorted(source.cameras))}; choose another --out"
-                )
-        claim_folder(cfg.out, "capture")
-        writer = CaptureWriter(cfg.out, source.cameras)
-        return _record_loop(cfg, source, writer)
+        return record_from(source, cfg)
 
 
-def _record_loop(
-    cfg: RecordConfig, source: LiveSource | PlaybackSource, writer: CaptureWriter
-) -> RecordResult:
+def record_from(source: FrameSource, cfg: RecordConfig) -> RecordResult:
+    """Write ``source``'s frame sets into ``cfg.out`` (any source: live, playback, virtual)."""
+    _check_out(cfg)
+    if cfg.resume and (cfg.out / CAMERAS_NAME).is_file():
+        stored = read_cameras(cfg.out)
+        if set(stored) != set(source.cameras):
+            raise MoreError(
+                f"{cfg.out} holds cameras {', '.join(sorted(stored))}, the source has "
+                f"{', '.join(sorted(source.cameras))}; choose another --out"
+            )
+    claim_folder(cfg.out, "capture")
+    writer = CaptureWriter(cfg.out, source.cameras)
+    return _record_loop(cfg, source, writer)
+
+
+def _record_loop(cfg: RecordConfig, source: FrameSource, writer: CaptureWriter) -> RecordResult:
     start_index = writer.next_index
     t0 = time.monotonic()
     stopped = "end"
     bar = tqdm(desc=f"record {cfg.out.name}", unit="set", disable=not cfg.progress)
     written = {s: 0 for s in source.cameras}
+    sets = 0
+    stats = getattr(source, "stats", None) or SourceStats()
     fault: CameraLost | None = None
     try:
         while True:
-            if cfg.frames is not None and bar.n >= cfg.frames:
+            if cfg.frames is not None and sets >= cfg.frames:
                 stopped = "limit"
                 break
             if cfg.seconds is not None and time.monotonic() - t0 >= cfg.seconds:
@@ -170,21 +178,22 @@ def _record_loop(
             )
             for s in fs.frames:
                 written[s] += 1
+            sets += 1
             bar.update(1)
             dt = max(time.monotonic() - t0, 1e-9)
             bar.set_postfix_str(
                 " ".join(f"{s}:{n}" for s, n in written.items())
-                + f" dropped:{source.stats.incomplete} {bar.n / dt:.1f} fps"
+                + f" dropped:{stats.incomplete} {sets / dt:.1f} fps"
             )
     except KeyboardInterrupt:
         stopped = "interrupted"
     finally:
         bar.close()
     if fault is not None:
-        raise MoreError(f"{fault}; {cfg.out} keeps the {bar.n} frame set(s) written") from None
+        raise MoreError(f"{fault}; {cfg.out} keeps the {sets} frame set(s) written") from None
     return RecordResult(
-        cfg.out, written, bar.n, source.stats.incomplete, time.monotonic() - t0,
-        dict(source.stats.lost_at_start), stopped,
+        cfg.out, written, sets, stats.incomplete, time.monotonic() - t0,
+        dict(stats.lost_at_start), stopped,
     )  # fmt: skip
 
 

@@ -42,14 +42,18 @@ MAX_STEP_M = 0.02
 MAX_ROT_SPEED_RADPS = 1.0
 MAX_GRIPPER_WIDTH_M = 0.085
 """The xArm Gripper's full opening."""
-WORKSPACE_MIN_M = (0.25, -0.35, 0.0)
-WORKSPACE_MAX_M = (0.75, 0.35, 0.45)
+WORKSPACE_MIN_M = (0.25, -0.30, 0.0)
+WORKSPACE_MAX_M = (0.60, 0.30, 0.35)
+"""The tool-centre box: where an xArm6 reaches with the tool upright or tilted a little
+(the planner's default box reaches 0.75 m, beyond the arm at its corners)."""
 WATCHDOG_PERIODS = 3
 """The watchdog stops the arm after this many control periods without news."""
 SETTLE_PERIODS_MAX = 40
 SETTLE_TOL_M = 1e-4
 ROTATION_TOL = 1e-5
 """How far ``R^T R`` may stray from the identity before a 'rotation' is refused."""
+START_TOL_M = 0.002
+"""A measured start pose this close outside the box (tracking error) counts as inside."""
 CLIP_REPORT_M = 1e-4
 """Clips smaller than this (rounding) are not reported."""
 
@@ -181,11 +185,12 @@ class SafetyLayer:
                 counts.setdefault(reason, []).append(by)
 
         prev = np.asarray(start, float)[:3, 3].copy()
-        if not lim.inside(prev):
+        if not (np.all(prev >= lo - START_TOL_M) and np.all(prev <= hi + START_TOL_M)):
             raise DriverFault(
                 f"safety: the tool is at {np.round(prev, 4).tolist()}, outside the workspace "
                 f"box {list(lim.workspace_min)}..{list(lim.workspace_max)}; move it in by hand"
             )
+        prev = prev.clip(lo, hi)  # a measured start may sit a hair outside a wall it was sent to
         rot = Rotation.from_matrix(np.asarray(start, float)[:3, :3])
         vel = np.zeros(3)
         out_p, out_w = [], []
@@ -247,14 +252,18 @@ class SafetyLayer:
 class Watchdog:
     """Calls ``on_trip(reason)`` once when armed and not fed within ``timeout_s``.
 
-    A daemon thread polls a monotonic clock four times per timeout; :meth:`feed` is
-    called on every fresh observation and every command sent.
+    A daemon thread polls a monotonic clock every ``poll_s`` (a quarter of the timeout
+    unless told), so it trips at most ``timeout_s + poll_s`` after the last feed;
+    :meth:`feed` is called on every fresh observation and every command sent.
     """
 
-    def __init__(self, timeout_s: float, on_trip: Callable[[str], None]) -> None:
+    def __init__(
+        self, timeout_s: float, on_trip: Callable[[str], None], poll_s: float | None = None
+    ) -> None:
         if not timeout_s > 0:
             raise MoreError(f"watchdog: the timeout must be positive, got {timeout_s}")
         self.timeout_s = timeout_s
+        self.poll_s = timeout_s / 4.0 if poll_s is None else poll_s
         self.on_trip = on_trip
         self.tripped: str | None = None
         self._last = time.monotonic()
@@ -277,7 +286,7 @@ class Watchdog:
             self._armed = False
 
     def _run(self) -> None:
-        while not self._stop.wait(self.timeout_s / 4.0):
+        while not self._stop.wait(self.poll_s):
             with self._lock:
                 late = time.monotonic() - self._last
                 fire = self._armed and self.tripped is None and late > self.timeout_s

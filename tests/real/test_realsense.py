@@ -1,0 +1,289 @@
+"""The capture pipeline on the RealSense SDK itself: software devices, recordings, playback.
+
+No mock of pyrealsense2: every test runs the SDK (software devices, rs.recorder,
+rs.pipeline playback, rs.syncer, rs.align). Images are small analytic ones so these
+run in a few seconds; the rendered-rig checks are in test_rendered.py (slow).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyrealsense2 as rs
+import pytest
+
+from more.core.capture import CameraInfo, CaptureWriter, open_capture, read_frames
+from more.core.errors import MoreError
+from more.real.realsense import (
+    PlaybackSource,
+    StreamSettings,
+    VirtualSource,
+    check_usb,
+    list_devices,
+    virtual_offsets,
+)
+from more.real.record import RecordConfig, record_from
+from more.tools.cli import main
+
+W, H = 160, 120
+CAM = CameraInfo(
+    W, H, np.array([[140.0, 0, 79.3], [0, 139.0, 60.8], [0, 0, 1]]), "inverse_brown_conrady",
+    np.array([-0.055, 0.065, -0.0005, 0.0007, -0.02]),
+)  # fmt: skip
+
+
+def _images(i: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Frame i of camera k: random colour, a smooth depth ramp with a raised box (edges)."""
+    rng = np.random.default_rng([i, k])
+    colour = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+    v, u = np.mgrid[0:H, 0:W]
+    depth = (600 + 2 * u + v + 10 * k).astype(np.uint16)
+    depth[40:80, 50 + i : 110 + i] -= 120
+    depth[:3, :5] = 0  # a hole
+    return colour, depth
+
+
+def _capture(root: Path, serials: list[str], frames: int) -> Path:
+    w = CaptureWriter(root, {s: CAM for s in serials})
+    for i in range(frames):
+        imgs = {s: _images(i, k) for k, s in enumerate(serials)}
+        w.write_frame(
+            i, {s: c for s, (c, _) in imgs.items()}, {s: d for s, (_, d) in imgs.items()},
+            stamps={s: (i / 30.0, 1000.0 + i / 30.0 + 0.004) for s in serials},
+        )  # fmt: skip
+    return root
+
+
+ALIGN_HOLES_MAX = 0.06
+"""rs.align (2.59) leaves this much of an image without depth even between identical
+intrinsics (measured: 3.9-4.8 % on these 160x120 images, about 2 % at 848x480)."""
+
+
+def _check_depth(aligned: np.ndarray, source: np.ndarray) -> None:
+    """Depth through rs.align: within one unit on >= 99 % of the pixels it fills."""
+    d, d0 = aligned.astype(int), source.astype(int)
+    filled = (d > 0) & (d0 > 0)
+    assert np.mean((d0 > 0) & (d == 0)) <= ALIGN_HOLES_MAX
+    assert np.mean(np.abs(d - d0)[filled] <= 1) >= 0.99
+    assert not np.any((d0 == 0) & (d > 0) & (np.abs(d - d0) > 1) & ~_near(d0 > 0))
+
+
+def _near(valid: np.ndarray) -> np.ndarray:
+    """Pixels next to a valid source pixel (align may spread depth one pixel into a hole)."""
+    import cv2
+
+    return cv2.dilate(valid.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+
+
+def _one_line(capsys: pytest.CaptureFixture[str]) -> str:
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("more: error:") and "\n" not in err and "Traceback" not in err, err
+    return err
+
+
+def test_virtual_recordings_play_back_through_the_pipeline(tmp_path: Path) -> None:
+    serials = ["111", "222", "333"]
+    cap0 = open_capture(_capture(tmp_path / "render", serials, 6))
+    assert main(["real", "record", "--virtual", str(cap0.root), "--out", str(tmp_path / "rec"),
+                 "--no-progress"]) == 0  # fmt: skip
+    assert sorted(p.name for p in (tmp_path / "rec").glob("*.db3")) == [f"{s}.db3" for s in serials]
+    out = tmp_path / "cap"
+    assert main(["real", "record", "--playback", str(tmp_path / "rec"), "--out", str(out),
+                 "--no-progress"]) == 0  # fmt: skip
+    cap = open_capture(out)
+    offsets = virtual_offsets(serials)
+    seen: dict[str, list[int]] = {s: [] for s in serials}
+    for rec in cap.frames:
+        for s, stamp in rec.cameras.items():
+            # The render frame this is, from its device timestamp (the camera's offset off).
+            i = round((stamp["device_ts"] - offsets[s]) * 30.0)
+            seen[s].append(i)
+            assert stamp["device_ts"] == pytest.approx(i / 30.0 + offsets[s], abs=1e-6)
+            assert stamp["host_ts"] == pytest.approx(cap0.frames[i].cameras[s]["host_ts"], abs=6e-4)
+            assert np.array_equal(cap.color(s, rec.index), cap0.color(s, i))
+            _check_depth(cap.depth(s, rec.index), cap0.depth(s, i))
+    for s in serials:
+        # The SDK's playback may lose a camera's first frame; nothing else is lost.
+        assert seen[s] == list(range(seen[s][0], 6)) and seen[s][0] <= 1, seen
+        got = cap.cameras[s]
+        assert got.dist_model == CAM.dist_model and got.depth_scale == CAM.depth_scale
+        np.testing.assert_allclose(got.K, CAM.K, rtol=1e-6)
+        np.testing.assert_allclose(got.dist, CAM.dist, rtol=1e-6)
+
+
+def _foreign_recording(path: Path, frames: int) -> list[np.ndarray]:
+    """A recording written with the SDK alone (a plain software device, no project code)."""
+    dev = rs.software_device()
+    dev.register_info(rs.camera_info.serial_number, path.stem)
+    depth_sensor, colour_sensor = dev.add_sensor("Depth"), dev.add_sensor("Color")
+    intr = rs.intrinsics()
+    intr.width, intr.height, intr.fx, intr.fy, intr.ppx, intr.ppy = W, H, 150.0, 150.0, 80.0, 60.0
+    intr.model, intr.coeffs = rs.distortion.brown_conrady, [0.0] * 5
+    profiles = []
+    streams = ((depth_sensor, rs.stream.depth, rs.format.z16, 2, 0),
+               (colour_sensor, rs.stream.color, rs.format.rgb8, 3, 1))  # fmt: skip
+    for sensor, kind, fmt, bpp, uid in streams:
+        vs = rs.video_stream()
+        vs.type, vs.index, vs.uid, vs.width, vs.height = kind, 0, uid, W, H
+        vs.fps, vs.bpp, vs.fmt, vs.intrinsics = 30, bpp, fmt, intr
+        profiles.append(sensor.add_video_stream(vs).as_video_stream_profile())
+    depth_sensor.add_read_only_option(rs.option.depth_units, 0.001)
+    recorder = rs.recorder(str(path), dev)
+    sync = rs.syncer()
+    colours = []
+    for sensor, p in zip((depth_sensor, colour_sensor), profiles, strict=True):
+        sensor.open(p)
+        sensor.start(sync)
+    for n in range(frames):
+        colour, depth = _images(n, 7)
+        colours.append(colour)
+        for sensor, p, img, bpp in ((depth_sensor, profiles[0], depth, 2),
+                                    (colour_sensor, profiles[1], colour, 3)):  # fmt: skip
+            f = rs.software_video_frame()
+            f.pixels, f.bpp, f.stride, f.profile = img, bpp, W * bpp, p
+            f.timestamp, f.frame_number = n * 1000.0 / 30, n
+            f.domain = rs.timestamp_domain.hardware_clock
+            sensor.on_video_frame(f)
+        while sync.try_wait_for_frames(50)[0]:
+            pass
+    for sensor in (depth_sensor, colour_sensor):
+        sensor.stop()
+        sensor.close()
+    del recorder, depth_sensor, colour_sensor, profiles, sync, dev
+    return colours
+
+
+def test_playback_reads_a_recording_this_project_did_not_write(tmp_path: Path) -> None:
+    (tmp_path / "rec").mkdir()
+    colours = _foreign_recording(tmp_path / "rec" / "F1.db3", 8)
+    with PlaybackSource(tmp_path / "rec") as src:
+        assert list(src.cameras) == ["F1"] and src.cameras["F1"].dist_model == "brown_conrady"
+        sets = list(src)
+    numbers = [fs.frames["F1"].frame_number for fs in sets]
+    lost = src.stats.lost_at_start["F1"]
+    assert lost <= 1 and numbers == list(range(lost, 8)), numbers
+    for fs, n in zip(sets, numbers, strict=True):
+        assert np.array_equal(fs.frames["F1"].colour, colours[n])
+        assert fs.frames["F1"].device_ts == pytest.approx(n / 30.0, abs=1e-6)
+
+
+def _render_fn(serials: list[str], stop: dict[str, int]):  # type: ignore[no-untyped-def]
+    def render(i: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        return {s: _images(i, k) for k, s in enumerate(serials) if i < stop.get(s, 10**9)}
+
+    return render
+
+
+def test_virtual_source_feeds_syncer_and_align(tmp_path: Path) -> None:
+    serials = ["a1", "b2"]
+    with VirtualSource({s: CAM for s in serials}, _render_fn(serials, {}), frames=4) as src:
+        sets = list(src)
+    assert [fs.index for fs in sets] == [0, 1, 2, 3] and all(not fs.missing for fs in sets)
+    for fs in sets:
+        for k, s in enumerate(serials):
+            colour, depth = _images(fs.index, k)
+            f = fs.frames[s]
+            assert np.array_equal(f.colour, colour) and f.depth.dtype == np.uint16
+            _check_depth(f.depth, depth)
+        ts = [fs.frames[s].device_ts for s in serials]
+        assert max(ts) - min(ts) < src.tolerance_s  # matched across cameras
+
+
+def test_unplugged_camera_stops_the_recording_and_keeps_the_folder(tmp_path: Path) -> None:
+    serials = ["a1", "b2"]
+    src = VirtualSource({s: CAM for s in serials}, _render_fn(serials, {"b2": 5}), frames=200)
+    cfg = RecordConfig(out=tmp_path / "cap", virtual=tmp_path / "unused", progress=False)
+    with (
+        src,
+        pytest.raises(MoreError, match=r"camera b2 stopped delivering frames after frame set 4"),
+    ):
+        record_from(src, cfg)
+    cap = open_capture(tmp_path / "cap")
+    assert [set(f.cameras) for f in cap.frames[:5]] == [set(serials)] * 5
+    assert all(set(f.cameras) == {"a1"} for f in cap.frames[5:]) and len(cap.frames) > 5
+    assert src.stats.missing["b2"] == len(cap.frames) - 5  # counted, not dropped in silence
+
+
+def test_rerun_refuses_and_resume_appends(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _capture(tmp_path / "render", ["c1"], 3)
+    rec, out = tmp_path / "rec", tmp_path / "cap"
+    assert main(["real", "record", "--virtual", str(tmp_path / "render"), "--out", str(rec),
+                 "--no-progress"]) == 0  # fmt: skip
+    argv = ["real", "record", "--playback", str(rec), "--out", str(out), "--no-progress"]
+    assert main(argv) == 0
+    n = len(read_frames(out))
+    capsys.readouterr()
+    assert main(argv) == 2
+    assert "pass --resume" in _one_line(capsys)
+    assert len(read_frames(out)) == n
+    assert main([*argv, "--resume"]) == 0
+    frames = read_frames(out)
+    # Appended after the first run's frames (a playback may lose its first frame set).
+    assert n - 1 <= len(frames) - n <= n and [f.index for f in frames] == list(range(len(frames)))
+
+
+def test_bad_inputs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert list_devices() == []  # no camera on a test machine
+    assert main(["real", "list"]) == 0
+    assert "no RealSense device found" in capsys.readouterr().out
+    # A serial that is not connected.
+    assert main(["real", "record", "--serials", "123456", "--out", str(tmp_path / "x")]) == 2
+    assert "camera 123456 is not connected (connected: none)" in _one_line(capsys)
+    assert not (tmp_path / "x").exists()
+    # A recording that this SDK version cannot read.
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "S9.db3").write_bytes(b"#ROSBAG V2.0\n" + bytes(200))
+    assert main(["real", "record", "--playback", str(tmp_path / "bad"), "--out",
+                 str(tmp_path / "y")]) == 2  # fmt: skip
+    assert f"pyrealsense2 {rs.__version__} cannot open it" in _one_line(capsys)
+    assert not (tmp_path / "y").exists()
+    # USB 2 where the settings need USB 3.
+    with pytest.raises(MoreError, match=r"camera 77 is on a USB 2\.1 link.*needs USB 3"):
+        check_usb("77", "2.1", StreamSettings(1280, 720, 30))
+    check_usb("77", "2.1", StreamSettings(848, 480, 15))
+    check_usb("77", "3.2", StreamSettings(1280, 720, 60))
+    # A capture is not a recordings folder, and the other way round.
+    _capture(tmp_path / "render", ["c1"], 2)
+    assert main(["real", "record", "--playback", str(tmp_path / "render"), "--out",
+                 str(tmp_path / "z")]) == 2  # fmt: skip
+    assert "holds a camera capture" in _one_line(capsys)
+    # A rig file whose serials do not match the capture.
+    rig = tmp_path / "rig.json"
+    rig.write_text(
+        json.dumps({"cameras": {"other": {**CAM.to_json(), "T_world_cam": np.eye(4).tolist()}}})
+    )
+    for cmd in (
+        ["segment", "--out", str(tmp_path / "render")],
+        ["fuse", "--out", str(tmp_path / "c.h5")],
+    ):
+        assert main(["real", cmd[0], str(tmp_path / "render"), "--rig", str(rig), *cmd[1:]]) == 2
+        assert "a rig file from another capture" in _one_line(capsys)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["real", "list", "--bogus"],
+        ["real", "record", "--out", "x"],  # no source
+        ["real", "record", "--serials", "1", "--out", "x", "--size", "640x480"],
+        ["real", "record", "--serials", "1", "--out", "x", "--fps", "25"],
+        ["real", "segment", "cap"],  # no --rig / --out
+        ["real", "segment", "cap", "--rig", "r.json", "--out", "cap", "--segmenter", "magic"],
+        ["real", "fuse", "cap", "--rig", "r.json"],
+        ["real", "fuse", "cap", "--rig", "r.json", "--out", "clouds.txt"],
+    ],
+)
+def test_bad_invocations(
+    argv: list[str],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    _one_line(capsys)
+    assert not any(tmp_path.iterdir())
