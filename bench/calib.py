@@ -61,7 +61,11 @@ def main() -> None:
     ap.add_argument("--poses", type=int, default=24)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    tmp = Path(tempfile.mkdtemp(prefix="more-bench-calib-"))
+    with tempfile.TemporaryDirectory(prefix="more-bench-calib-") as name:  # removed after
+        _bench(args, Path(name))
+
+
+def _bench(args: argparse.Namespace, tmp: Path) -> None:
     capture = args.capture
     if capture is None:
         capture = tmp / "capture"

@@ -45,11 +45,19 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--frames", type=int, default=6, help="object scenes (1-3 objects each)")
     ap.add_argument("--seed", type=int, default=7)
-    ap.add_argument("--workdir", type=Path, default=None)
+    keep = "keep the rendered captures here (default: a temporary folder, removed after)"
+    ap.add_argument("--workdir", type=Path, default=None, help=keep)
     args = ap.parse_args()
+    if args.workdir is not None:  # kept, to look at
+        _bench(args, args.workdir)
+        return
+    with tempfile.TemporaryDirectory(prefix="more-bench-fusion-") as name:  # removed after
+        _bench(args, Path(name))
+
+
+def _bench(args: argparse.Namespace, work: Path) -> None:
     torch.set_num_threads(1)
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
-    work = args.workdir or Path(tempfile.mkdtemp(prefix="more-bench-fusion-"))
     common: dict[str, Any] = dict(cameras=4, resolution="848x480", seed=args.seed, progress=False)
     board_cap, obj_cap = work / "board", work / "objects"
     render_rig(RenderRigConfig("board", board_cap, poses=20, **common))

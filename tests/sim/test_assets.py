@@ -45,8 +45,10 @@ def test_rigid_objects_are_normalised_and_centred(asset_id: str) -> None:
     assert 0.05 <= extent.max() <= 0.20
     assert np.isclose(extent.max(), asset.size, rtol=1e-6)
     hull = trimesh.Trimesh(asset.hull_vertices).convex_hull
-    if hull.is_volume:  # the body frame is the hull's centre of mass (what physics uses)
-        assert np.allclose(hull.center_mass, 0.0, atol=1e-6)
+    # Every sampled object's hull encloses a volume, and the body frame is the hull's
+    # centre of mass (what physics uses); a flat hull would have no mass to simulate.
+    assert hull.is_volume, asset_id
+    assert np.allclose(hull.center_mass, 0.0, atol=1e-6)
     assert asset.hull_path.exists()
 
 

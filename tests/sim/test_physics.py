@@ -14,6 +14,7 @@ import torch
 
 from more.core.episode import Episode, list_shards, read_shard
 from more.core.geometry import laplacian_error, rigidity_error
+from more.sim import assets as A
 from more.sim.generate import GenerateConfig, generate
 
 RIGIDITY_MAX_M = 1e-4
@@ -89,15 +90,21 @@ def test_episode_shapes_and_correspondence(rigid: list[Episode]) -> None:
     e = rigid[0]
     assert e.object_points.shape == (24, 512, 3) and e.tool_points.shape == (24, 100, 3)
     assert e.object_points.dtype == np.float32
-    # Tool points ride on the recorded tool poses (the flat tools are single parts).
+    # Tool points ride on the recorded tool poses: every pushing tool is one rigid part.
     for ep in rigid:
-        if ep.tool_id in ("tool/flat_pusher", "tool/cylinder_pusher") and ep.tool_poses is not None:
-            rel = np.einsum(
-                "tij,tnj->tni",
-                np.linalg.inv(ep.tool_poses[:, :3, :3]),
-                ep.tool_points - ep.tool_poses[:, None, :3, 3],
-            )
-            assert np.allclose(rel, rel[:1], atol=1e-5)
+        assert len(A.load_tool(ep.tool_id).parts) == 1, ep.tool_id
+        rel = _in_tool_frame(ep)
+        assert np.allclose(rel, rel[:1], atol=1e-5), ep.tool_id
+
+
+def _in_tool_frame(ep: Episode) -> np.ndarray:
+    """The episode's tool points in the frame of its recorded tool pose, (T, M, 3)."""
+    assert ep.tool_poses is not None
+    return np.einsum(
+        "tij,tnj->tni",
+        np.linalg.inv(ep.tool_poses[:, :3, :3]),
+        ep.tool_points - ep.tool_poses[:, None, :3, 3],
+    )
 
 
 @pytest.mark.slow
@@ -118,3 +125,9 @@ def test_grasped_objects_follow_the_lift(deform_p: list[Episode]) -> None:
         lift = float(e.tool_poses[-1, 2, 3] - e.tool_poses[0, 2, 3])
         rise = float(e.object_points[-1, :, 2].mean() - e.object_points[0, :, 2].mean())
         assert lift > 0.02 and rise > LIFT_FOLLOW * lift, (e.object_id, lift, rise)
+        # Relative to the tool, the fingers only close along y, by half the width each.
+        rel = _in_tool_frame(e)
+        assert np.allclose(rel[..., [0, 2]], rel[:1, :, [0, 2]], atol=1e-5)
+        half = np.asarray(e.info["gripper_width"]) / 2
+        dy = np.abs(rel[..., 1] - rel[:1, :, 1])
+        assert np.allclose(dy, np.abs(half - half[0])[:, None], atol=1e-5)
