@@ -1,7 +1,7 @@
 """The ``Driver`` protocol: what the executor needs from a robot, simulated or real.
 
 Units and frames: metres, seconds; every point and pose is in the world frame,
-which is the robot's base frame (see design.md). A tool pose is ``T_world_tool``
+which is the robot's base frame (docs/conventions.md). A tool pose is ``T_world_tool``
 (4x4): the tool frame of :mod:`more.sim.assets` on the simulated robot, the
 tool-centre point on the real one. ``width`` is the gripper opening in metres
 (0 for tools without fingers).
