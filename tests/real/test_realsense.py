@@ -18,6 +18,7 @@ from more.core.capture import CameraInfo, CaptureWriter, open_capture, read_fram
 from more.core.errors import MoreError
 from more.real.realsense import (
     PlaybackSource,
+    Render,
     StreamSettings,
     VirtualSource,
     check_usb,
@@ -169,7 +170,7 @@ def test_playback_reads_a_recording_this_project_did_not_write(tmp_path: Path) -
         assert fs.frames["F1"].device_ts == pytest.approx(n / 30.0, abs=1e-6)
 
 
-def _render_fn(serials: list[str], stop: dict[str, int]):  # type: ignore[no-untyped-def]
+def _render_fn(serials: list[str], stop: dict[str, int]) -> Render:
     def render(i: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         return {s: _images(i, k) for k, s in enumerate(serials) if i < stop.get(s, 10**9)}
 
