@@ -269,8 +269,10 @@ def _prepare_run(cfg: TrainConfig, mcfg: ModelConfig) -> None:
     A config.json without any checkpoint is what a start that failed left behind: it
     holds nothing to continue, so it is replaced by this run's.
     """
-    claim_folder(cfg.out, "run")
     path = cfg.out / C.CONFIG_NAME
+    if cfg.resume and not path.is_file():
+        raise MoreError(f"{cfg.out}: nothing to resume (no {C.CONFIG_NAME})")
+    claim_folder(cfg.out, "run")
     mine = {"model": mcfg.to_json(), "train": cfg.to_json()}
     if path.is_file() and C.latest(cfg.out) is not None:
         if not cfg.resume:
@@ -296,8 +298,6 @@ def _prepare_run(cfg: TrainConfig, mcfg: ModelConfig) -> None:
                 "rerun with the original values"
             )
         return
-    if cfg.resume and not path.is_file():
-        raise MoreError(f"{cfg.out}: nothing to resume (no {C.CONFIG_NAME})")
     write_json_atomic(path, mine)
 
 

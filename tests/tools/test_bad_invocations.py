@@ -1,0 +1,399 @@
+"""Every subcommand, given a bad command line, answers with one ``more: error:`` line.
+
+The CLI is driven in process (``more.tools.cli.main``) through a table of bad
+invocations: wrong types, negative or zero numbers, missing, wrong-kind or
+truncated files, empty folders. Each must exit 2 with exactly one line starting
+``more: error:`` on stderr and no traceback; where a case names a phrase, the
+line must say it. tyro's own parse errors (a wrong type, an unknown or missing
+option) come through :func:`more.tools.args.parse` as one line of the shape
+``more: error: <prog>: <what tyro said> (see <prog> --help)``.
+
+The table is ``CASES`` (hand-written, ``{name}`` placeholders are the fixture
+files below) plus ``parse_cases()`` (generated from each command's config: a
+word for every number, an unknown option, a stray word). To cover a new
+command, add its config to ``CONFIGS`` and its cases to ``CASES``; the ``more
+real`` commands are covered by their own tests (``tests/real``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import typing
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from more.tools.cli import COMMANDS, main
+from tests.model.conftest import M, N, write_dataset
+
+CONFIGS: dict[tuple[str, ...], str] = {
+    ("sim", "generate"): "more.sim.generate:GenerateConfig",
+    ("sim", "render-rig"): "more.sim.render_rig:RenderRigConfig",
+    ("data", "info"): "more.tools.data_cmds:InfoConfig",
+    ("data", "check"): "more.tools.data_cmds:CheckConfig",
+    ("data", "show"): "more.tools.data_cmds:ShowConfig",
+    ("calib", "board"): "more.tools.calib_cmds:BoardConfig",
+    ("calib", "rig"): "more.calib.rig:RigConfig",
+    ("calib", "check"): "more.calib.rig:CheckConfig",
+    ("fuse",): "more.calib.fusion:FuseConfig",
+    ("train",): "more.model.train:TrainConfig",
+    ("eval",): "more.model.metrics:EvalConfig",
+    ("run",): "more.plan.trials:RunConfig",
+    ("report",): "more.plan.report:ReportConfig",
+}
+"""Each command's config: the generated cases read its numeric fields."""
+
+TESTED_ELSEWHERE = ("real",)
+"""Command groups whose bad invocations live in their own test folder."""
+
+# A base command line per command that is valid up to the part a generated case breaks.
+BASE: dict[tuple[str, ...], str] = {
+    ("sim", "generate"): "sim generate --regime rigid_np --episodes 1 --out {out}",
+    ("sim", "render-rig"): "sim render-rig --scene board --out {out}",
+    ("data", "info"): "data info {data}",
+    ("data", "check"): "data check {data}",
+    ("data", "show"): "data show {data} --out {out}.png",
+    ("calib", "board"): "calib board --out {out}.pdf",
+    ("calib", "rig"): "calib rig {empty} --board {yaml} --out {out}",
+    ("calib", "check"): "calib check {empty} --rig {json}",
+    ("fuse",): "fuse {empty} --rig {json} --frame 0 --object toy --out {out}.ply",
+    ("train",): f"train --data {{data}} --out {{out}} --object-points {N} --tool-points {M}",
+    ("eval",): "eval --ckpt {run} --data {data}",
+    ("run",): "run --task push-box --baseline heuristic --out {out}",
+    ("report",): "report {empty}",
+}
+
+TRAIN = BASE[("train",)]
+RUN = BASE[("run",)]
+EVAL = BASE[("eval",)]
+
+CASES: list[tuple[str, str | None]] = [
+    # the dispatcher
+    ("nosuch", "unknown command"),
+    ("sim nosuch", "unknown command"),
+    ("sim", "needs a command"),
+    ("data", "needs a command"),
+    ("calib", "needs a command"),
+    # more sim generate
+    ("sim generate --regime rigid_np --episodes 0 --out {out}", "episodes"),
+    ("sim generate --regime rigid_np --episodes -3 --out {out}", "episodes"),
+    ("sim generate --regime jelly --episodes 1 --out {out}", "jelly"),
+    ("sim generate --regime rigid_np --episodes 1 --backend mujoco --out {out}", "mujoco"),
+    ("sim generate --regime rigid_np --episodes 1 --workers -1 --out {out}", "workers"),
+    ("sim generate --regime rigid_np --episodes 1 --shard-size 0 --out {out}", "shard"),
+    ("sim generate --regime rigid_np --episodes 1 --shard 3/2 --out {out}", "shard"),
+    ("sim generate --regime rigid_np --episodes 1 --shard x --out {out}", "shard"),
+    ("sim generate --regime rigid_np --episodes 1 --frames 0 --out {out}", "frames"),
+    ("sim generate --regime rigid_np --episodes 1 --frames -2 --out {out}", "frames"),
+    ("sim generate --regime rigid_np --episodes 1 --object-points 0 --out {out}", "points"),
+    ("sim generate --regime rigid_np --episodes 1 --tool-points -1 --out {out}", "points"),
+    ("sim generate --regime rigid_np --episodes 1 --control-hz 0 --out {out}", "hz"),
+    ("sim generate --regime rigid_np --episodes 1 --split sideways --out {out}", "sideways"),
+    ("sim generate --regime rigid_np --episodes 1 --out {run}", "training run"),
+    ("sim generate --regime rigid_np --episodes 1 --out {json}", None),
+    ("sim generate --regime rigid_np --out {out}", "--episodes"),
+    # more sim render-rig
+    ("sim render-rig --scene moon --out {out}", "moon"),
+    ("sim render-rig --scene board --cameras 0 --out {out}", "cameras"),
+    ("sim render-rig --scene board --poses 0 --out {out}", "poses"),
+    ("sim render-rig --scene board --poses -4 --out {out}", "poses"),
+    ("sim render-rig --scene board --resolution big --out {out}", "resolution"),
+    ("sim render-rig --scene board --resolution 0x0 --out {out}", "resolution"),
+    ("sim render-rig --scene board --distortion wobbly --out {out}", "wobbly"),
+    ("sim render-rig --scene board --supersample 0 --out {out}", "supersample"),
+    ("sim render-rig --scene board --board {missing} --out {out}", "no such"),
+    ("sim render-rig --scene board --board {pdf} --out {out}", "PDF"),
+    ("sim render-rig --scene board --board {bad_yaml} --out {out}", None),
+    ("sim render-rig --scene board --out {dataset}", "dataset"),
+    ("sim render-rig --scene board --out {run}", "training run"),
+    # more data info / check / show
+    ("data info {missing}", None),
+    ("data info {empty}", None),
+    ("data info {json}", None),
+    ("data info {truncated_data}", None),
+    ("data check {missing}", None),
+    ("data check {empty}", None),
+    ("data check {json}", None),
+    ("data check {pdf}", None),
+    ("data check", "DIR"),
+    ("data show {data} --out {out}.png --frames 0", "--frames"),
+    ("data show {data} --out {out}.png --frames -1", "--frames"),
+    ("data show {data} --out {out}.png --episode -1", "--episode"),
+    ("data show {data} --out {out}.png --episode 100000", "out of range"),
+    ("data show {data} --out {out}.gif", "use .png or .rrd"),
+    ("data show {data} --out {out}", "use .png or .rrd"),
+    ("data show {missing} --out {out}.png", None),
+    ("data show {empty} --out {out}.png", None),
+    ("data show {truncated_data} --out {out}.png", None),
+    ("data show {data}", "--out"),
+    # more calib board
+    ("calib board --out {out}.png", ".pdf"),
+    ("calib board --out {out}.pdf --spec {missing}", "no such"),
+    ("calib board --out {out}.pdf --spec {pdf}", "PDF"),
+    ("calib board --out {out}.pdf --spec {bad_yaml}", None),
+    ("calib board --out {out}.pdf --spec {partial_yaml}", None),
+    ("calib board --out {out}.pdf --spec {json_list}", None),
+    ("calib board", "--out"),
+    # more calib rig
+    ("calib rig {empty} --board {pdf} --out {out}", "PDF"),
+    ("calib rig {empty} --board {missing} --out {out}", None),
+    ("calib rig {empty} --board {bad_yaml} --out {out}", None),
+    ("calib rig {empty} --board {partial_yaml} --out {out}", None),
+    ("calib rig {empty} --board {yaml} --out {out}", None),
+    ("calib rig {missing} --board {yaml} --out {out}", None),
+    ("calib rig {data} --board {yaml} --out {out}", None),
+    ("calib rig {json} --board {yaml} --out {out}", None),
+    ("calib rig {empty} --board {yaml} --out {out} --intrinsics guess", None),
+    ("calib rig {empty} --board {yaml} --out {out} --world moon", None),
+    ("calib rig {empty} --board {yaml} --out {out} --holdout-every -1", None),
+    ("calib rig {empty} --board {yaml} --out {out} --min-corners 0", None),
+    ("calib rig {empty} --board {yaml} --out {out} --max-view-angle -5", None),
+    ("calib rig {empty} --board {yaml}", "--out"),
+    # more calib check
+    ("calib check {empty} --rig {json}", None),
+    ("calib check {empty} --rig {missing}", None),
+    ("calib check {empty} --rig {bad_json}", None),
+    ("calib check {empty} --rig {pdf}", None),
+    ("calib check {missing} --rig {json}", None),
+    ("calib check {data} --rig {json}", None),
+    ("calib check {empty} --rig {json} --board {pdf}", None),
+    ("calib check {empty} --rig {json} --max-view-angle 0", None),
+    ("calib check {empty}", "--rig"),
+    # more fuse
+    ("fuse {empty} --rig {json} --frame 0 --object toy --out {out}.ply", None),
+    ("fuse {missing} --rig {json} --frame 0 --object toy --out {out}.ply", None),
+    ("fuse {data} --rig {json} --frame 0 --object toy --out {out}.ply", None),
+    ("fuse {empty} --rig {bad_json} --frame 0 --object toy --out {out}.ply", None),
+    ("fuse {empty} --rig {missing} --frame 0 --object toy --out {out}.ply", None),
+    ("fuse {empty} --rig {json} --frame -1 --object toy --out {out}.ply", None),
+    ("fuse {empty} --rig {json} --frame 0 --object toy --out {out}.ply --points 0", None),
+    ("fuse {empty} --rig {json} --frame 0 --object toy --out {out}.ply --points -5", None),
+    ("fuse {empty} --rig {json} --frame 0 --object toy --out {out}.txt", None),
+    ("fuse {empty} --rig {json} --frame 0 --object toy", "--out"),
+    # more train
+    (f"{TRAIN} --lr -1", "--lr"),
+    (f"{TRAIN} --lr 0", "--lr"),
+    (f"{TRAIN} --lr nan", "--lr"),
+    (f"{TRAIN} --steps 0", "--steps"),
+    (f"{TRAIN} --steps -5", "--steps"),
+    (f"{TRAIN} --batch-size 0", "--batch-size"),
+    (f"{TRAIN} --weight-decay -0.1", "--weight-decay"),
+    (f"{TRAIN} --lr-warmup -1", "--lr-warmup"),
+    (f"{TRAIN} --lr-final-ratio 2", "--lr-final-ratio"),
+    (f"{TRAIN} --clip 0", "--clip"),
+    (f"{TRAIN} --gate-weight -1", "--gate-weight"),
+    (f"{TRAIN} --warmup-fraction 1.5", "--warmup-fraction"),
+    (f"{TRAIN} --workers -1", "--workers"),
+    (f"{TRAIN} --log-every 0", "--log-every"),
+    (f"{TRAIN} --val-every 0", "--val-every"),
+    (f"{TRAIN} --val-batches 0", "--val-batches"),
+    (f"{TRAIN} --checkpoint-every 0", "--checkpoint-every"),
+    (f"{TRAIN} --threads -2", "--threads"),
+    (f"{TRAIN} --config huge", "huge"),
+    (f"{TRAIN} --method magic", "magic"),
+    (f"{TRAIN} --device tpu", "--device"),
+    (f"{TRAIN} --amp maybe", "--amp"),
+    (f"{TRAIN} --pretrained-static {{missing}}", "no such file"),
+    ("train --data {data} --out {out} --object-points 0", "--object-points"),
+    ("train --data {data} --out {out}", "object / "),  # the data has 64/16, tiny wants 512/100
+    (f"train --data {{missing}} --out {{out}} --object-points {N} --tool-points {M}", None),
+    (f"train --data {{empty}} --out {{out}} --object-points {N} --tool-points {M}", None),
+    (f"train --data {{run}} --out {{out}} --object-points {N} --tool-points {M}", "training run"),
+    (f"train --data {{truncated_data}} --out {{out}} --object-points {N} --tool-points {M}", None),
+    (f"train --data {{data}} --out {{dataset}} --object-points {N} --tool-points {M}", "dataset"),
+    (f"train --data {{data}} --out {{json}} --object-points {N} --tool-points {M}", "file"),
+    (f"train --data {{data}} --out {{run}} --object-points {N} --tool-points {M}", "--resume"),
+    (f"{TRAIN} --resume", "nothing to resume"),
+    ("train --out {out}", "--data"),
+    # more eval
+    ("eval --data {data}", "--ckpt"),
+    (f"{EVAL} --split holdout", "holdout"),
+    (f"{EVAL} --batch-episodes 0", "--batch-episodes"),
+    (f"{EVAL} --max-episodes -1", "--max-episodes"),
+    (f"{EVAL} --threads -1", "--threads"),
+    (f"{EVAL} --device tpu", "--device"),
+    (f"{EVAL} --json {{out}}.txt", ".json"),
+    ("eval --ckpt {missing} --data {data}", None),
+    ("eval --ckpt {empty} --data {data}", "not a run folder"),
+    ("eval --ckpt {dataset} --data {data}", "dataset"),
+    ("eval --ckpt {bad_run} --data {data}", "not valid JSON"),
+    ("eval --ckpt {run} --data {missing}", None),
+    ("eval --ckpt {run} --data {empty}", None),
+    ("eval --ckpt {run} --data {run}", "training run"),
+    ("eval --ckpt {run} --data {truncated_data}", None),
+    ("eval --ckpt heuristic --data {empty}", None),
+    # more run
+    (f"{RUN} --trials 0", "--trials"),
+    (f"{RUN} --trials -2", "--trials"),
+    (f"{RUN} --max-steps 0", "max_steps"),
+    (f"{RUN} --probes -1", "probes"),
+    (f"{RUN} --threshold 0", "threshold"),
+    (f"{RUN} --threshold -0.01", "threshold"),
+    (f"{RUN} --mpc.contacts 0", "contacts"),
+    (f"{RUN} --contacts 0", "contacts"),  # the flag's name before --mpc.contacts
+    (f"{RUN} --mpc.directions 0", "directions"),
+    (f"{RUN} --mpc.grasp-samples 0", "grasp_samples"),
+    (f"{RUN} --mpc.refine annealing", "annealing"),
+    (f"{RUN} --object-points 0", "--object-points"),
+    (f"{RUN} --tool-points -1", "--tool-points"),
+    (f"{RUN} --threads -1", "--threads"),
+    (f"{RUN} --perception telepathy", "telepathy"),
+    (f"{RUN} --driver quantum", "quantum"),
+    (f"{RUN} --object no-such-object", None),
+    ("run --task push-cat --baseline heuristic --out {out}", "push-cat"),
+    ("run --task push-box --baseline magic --out {out}", "magic"),
+    ("run --task push-box --out {out}", "--ckpt"),
+    ("run --task push-box --ckpt {missing} --out {out}", None),
+    ("run --task push-box --ckpt {empty} --out {out}", "not a run folder"),
+    ("run --task push-box --ckpt {dataset} --out {out}", "dataset"),
+    ("run --task push-box --ckpt {bad_run} --out {out}", "not valid JSON"),
+    (f"{RUN} --goal {{missing_npy}}", "no such goal"),
+    (f"{RUN} --goal {{pickled_npy}}", "not a .npy point cloud"),
+    (f"{RUN} --goal {{truncated_npy}}", "not a .npy point cloud"),
+    (f"{RUN} --goal {{flat_npy}}", "(N, 3)"),
+    (f"{RUN} --goal {{nan_npy}}", "non-finite"),
+    (f"{RUN} --goal {{text_npy}}", "not a .npy point cloud"),
+    (f"{RUN} --goal {{bad_ply}}", "no points"),
+    (f"{RUN} --goal {{json}}", ".ply or a .npy"),
+    (f"{RUN} --goal {{empty}}", ".ply or a .npy"),
+    (f"{RUN} --perception rendered", "--rig"),
+    ("run --task push-box --baseline heuristic --out {dataset}", "dataset"),
+    ("run --task push-box --baseline heuristic --out {data}", "not empty"),
+    ("run --task push-box --baseline heuristic --out {run}", "training run"),
+    ("run --task push-box --baseline heuristic --out {json}", "file"),
+    ("run --baseline heuristic --out {out}", "--task"),
+    # more report
+    ("report", "at least one"),
+    ("report {empty}", "no trials"),
+    ("report {missing}", "no such folder"),
+    ("report {dataset}", "dataset"),
+    ("report {data}", "no trials"),
+    ("report {run}", "training run"),
+    ("report {bad_trials}", "not a trial summary"),
+    ("report {bad_json_trials}", "not valid JSON"),
+    ("report {empty} --threshold 0", "--threshold"),
+    ("report {empty} --threshold -1", "--threshold"),
+]
+
+
+def _resolve(target: str) -> type:
+    import importlib
+
+    module, name = target.split(":")
+    cls: type = getattr(importlib.import_module(module), name)
+    return cls
+
+
+def _numeric_flags(cls: type, prefix: str = "") -> list[str]:
+    """``--flag`` of every int or float field (nested configs included)."""
+    hints = typing.get_type_hints(cls)
+    flags = []
+    for f in dataclasses.fields(cls):
+        hint = hints[f.name]
+        args = set(typing.get_args(hint)) or {hint}
+        if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+            # RunConfig's episode options take no prefix; those nested deeper take theirs.
+            flags += _numeric_flags(hint, "" if f.name == "episode" else f"{prefix}{f.name}.")
+        elif args & {int, float} and bool not in args:
+            flags.append(f"--{prefix}{f.name.replace('_', '-')}")
+    return flags
+
+
+def parse_cases() -> list[tuple[str, str | None]]:
+    """For every command: a word where a number goes, an unknown option, a stray word."""
+    cases: list[tuple[str, str | None]] = []
+    for words, target in CONFIGS.items():
+        base = BASE[words]
+        for flag in _numeric_flags(_resolve(target)):
+            cases.append((f"{base} {flag} twelve", flag))
+        cases.append((f"{base} --no-such-option 1", "--no-such-option"))
+        if words not in (("report",), ("data", "info"), ("data", "check")):  # take several DIRs
+            cases.append((f"{base} stray-word", "stray-word"))
+    return cases
+
+
+ALL_CASES = CASES + parse_cases()
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
+    root = tmp_path_factory.mktemp("bad")
+    data = write_dataset(root / "data", per_regime=4)
+    run = root / "run"
+    argv = ["train", "--data", str(data), "--out", str(run), "--steps", "1", "--batch-size", "2"]
+    argv += ["--object-points", str(N), "--tool-points", str(M), "--workers", "0", "--no-progress"]
+    assert main(argv) == 0
+    bad_run = root / "bad_run"
+    bad_run.mkdir()
+    (bad_run / "config.json").write_text('{"model": {"name": "ti')  # truncated
+    truncated = root / "truncated_data"
+    shutil.copytree(data / "rigid_np", truncated)
+    for shard in sorted(truncated.glob("*.h5")):
+        shard.write_bytes(shard.read_bytes()[:700])
+    (root / "empty").mkdir()
+    np.save(root / "pickled.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    np.save(root / "flat.npy", np.zeros((10, 2)))
+    nan = np.zeros((10, 3))
+    nan[2, 1] = np.nan
+    np.save(root / "nan.npy", nan)
+    np.save(root / "whole.npy", np.zeros((100, 3)))
+    (root / "truncated.npy").write_bytes((root / "whole.npy").read_bytes()[:90])
+    (root / "text.npy").write_text("0 0 0\n1 1 1\n")
+    (root / "bad.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\n")
+    (root / "board.pdf").write_bytes(b"%PDF-1.4\n\xe2\xe3\xcf\xd3\n1 0 obj\n")
+    (root / "bad.yaml").write_text("squares_x: [1, 2\n")
+    (root / "partial.yaml").write_text("squares_x: 8\n")
+    (root / "list.yaml").write_text("- 1\n- 2\n")
+    (root / "board.yaml").write_text("squares_x: 8\nsquares_y: 6\n")
+    (root / "rig.json").write_text('{"cameras": {}}')
+    (root / "bad.json").write_text('{"cameras": ')
+    trials = root / "bad_trials" / "push-box" / "heuristic"
+    trials.mkdir(parents=True)
+    (trials / "trial_0000.json").write_text('{"seed": 0}')
+    broken = root / "bad_json_trials" / "push-box" / "heuristic"
+    broken.mkdir(parents=True)
+    (broken / "trial_0000.json").write_text('{"task": "push-box", "meth')
+    names = {
+        "data": data, "dataset": data / "rigid_np", "run": run, "bad_run": bad_run,
+        "truncated_data": truncated,
+        "empty": root / "empty", "missing": root / "nothing-here",
+        "missing_npy": root / "nothing.npy", "pickled_npy": root / "pickled.npy",
+        "flat_npy": root / "flat.npy", "nan_npy": root / "nan.npy",
+        "truncated_npy": root / "truncated.npy", "text_npy": root / "text.npy",
+        "bad_ply": root / "bad.ply", "pdf": root / "board.pdf", "bad_yaml": root / "bad.yaml",
+        "partial_yaml": root / "partial.yaml", "json_list": root / "list.yaml",
+        "yaml": root / "board.yaml", "json": root / "rig.json", "bad_json": root / "bad.json",
+        "bad_trials": root / "bad_trials", "bad_json_trials": root / "bad_json_trials",
+    }  # fmt: skip
+    return {k: str(v) for k, v in names.items()}
+
+
+def test_the_table_covers_every_command() -> None:
+    assert len(ALL_CASES) >= 200
+    for words in COMMANDS:
+        if words[0] in TESTED_ELSEWHERE:
+            continue
+        assert words in CONFIGS, f"more {' '.join(words)}: add its config and cases here"
+        n = sum(c[0].startswith(" ".join(words) + " ") for c in ALL_CASES)
+        assert n >= 5, f"more {' '.join(words)} has only {n} bad invocations"
+
+
+@pytest.mark.parametrize(("template", "phrase"), ALL_CASES)
+def test_a_bad_invocation_gives_one_error_line(
+    template: str,
+    phrase: str | None,
+    files: dict[str, str],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    argv = template.format(out=tmp_path / "out", **files).split()
+    code = main(argv)
+    err = capsys.readouterr().err
+    errors = [ln for ln in err.splitlines() if ln.startswith("more: error:")]
+    assert code == 2 and len(errors) == 1 and "Traceback" not in err, (code, err)
+    if phrase is not None:
+        assert phrase in errors[0], errors[0]
+    # A refused start leaves nothing behind.
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
