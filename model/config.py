@@ -10,7 +10,8 @@ rebuilt without the command line that made it. The named sizes:
 | base | 256 | 4 / 4 / 2 | 64 / 16 | 8.5 M |
 | paper-1b | 2048 | 8 / 8 / 4 | 128 / 32 | 1.09 B |
 
-(``bench/model.py`` and ``tests/model`` print and check the exact counts.)
+(``tests/model/test_param_count.py`` checks every size's exact count against one
+written out from the architecture, and this table against those counts.)
 """
 
 from __future__ import annotations
