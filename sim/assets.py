@@ -302,13 +302,14 @@ def load_deform(asset_id: str) -> DeformAsset:
         raise MoreError(f"unknown deformable object id {asset_id!r} (see DEFORM_IDS)")
     size = _stable_uniform(asset_id, *DEFORM_SIZE_RANGE_M)
     path = cache_dir() / "tets" / f"{name}-v{PROCESSING_VERSION}.vtk"
-    if path.exists():
-        nodes, tets = read_vtk_tets(path)
-    else:
+    if not path.exists():
         surface = _normalise(_load_source(_DEFORM_SOURCES[name], asset_id), size)
         nodes, tets = _tetrahedralise(surface, size, asset_id)
         with atomic_path(path) as tmp:
             write_vtk_tets(tmp, nodes, tets)
+    # Always the file's nodes (9 significant digits), so a run that builds the cache
+    # simulates exactly what every later run reads from it.
+    nodes, tets = read_vtk_tets(path)
     faces = boundary_faces(nodes, tets)
     return DeformAsset(asset_id, nodes, tets, faces, path, size)
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
@@ -105,3 +107,20 @@ def test_unknown_assets_are_refused() -> None:
         A.load_tool("tool/hammer")
     with pytest.raises(MoreError, match="unknown split"):
         A.object_ids("rigid", "holdout")
+
+
+def test_a_cold_cache_gives_the_nodes_a_warm_one_reads(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The run that tetrahedralises (and writes the cache) must simulate the very nodes
+    # every later run reads back, or the same seed gives other arrays on a fresh machine.
+    monkeypatch.setenv("MORE_CACHE_DIR", str(tmp_path))
+    A.load_deform.cache_clear()
+    try:
+        cold = A.load_deform("deform/sphere")
+        assert cold.vtk_path.parent.parent == tmp_path
+        A.load_deform.cache_clear()
+        warm = A.load_deform("deform/sphere")
+    finally:
+        A.load_deform.cache_clear()
+    assert np.array_equal(cold.nodes, warm.nodes) and np.array_equal(cold.tets, warm.tets)
