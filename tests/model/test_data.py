@@ -5,9 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
-from more.model.data import Batch, ShardStream, batches, episode_windows, scan
+from more.core.episode import read_episode
+from more.model.data import Batch, EpisodeRef, ShardStream, batches, episode_windows, scan
 from tests.model.conftest import T, small_config, synth_episode
 
 
@@ -45,7 +47,7 @@ def _collect(stream: ShardStream, n: int) -> list[Batch]:
     return out
 
 
-def test_stream_is_deterministic_and_ranks_get_disjoint_shards(synth_data: Path) -> None:
+def test_stream_is_deterministic(synth_data: Path) -> None:
     cfg = small_config()
     refs = scan(synth_data, "train", cfg)
     a = _collect(ShardStream(refs, cfg, 4, seed=7), 6)
@@ -53,14 +55,39 @@ def test_stream_is_deterministic_and_ranks_get_disjoint_shards(synth_data: Path)
     assert all(torch.equal(x.obj_hist, y.obj_hist) for x, y in zip(a, b, strict=True))
     c = _collect(ShardStream(refs, cfg, 4, seed=8), 6)
     assert not all(torch.equal(x.obj_hist, y.obj_hist) for x, y in zip(a, c, strict=True))
-    # Each epoch deals every shard to exactly one rank.
-    s0, s1 = ShardStream(refs, cfg, 4, 7, 0, 2), ShardStream(refs, cfg, 4, 7, 1, 2)
-    order = np.random.default_rng([7, 0]).permutation(len(s0.shards))
-    assert set(order[0::2]).isdisjoint(order[1::2])
-    assert len(s0.shards) == len(s1.shards)
     # Labels are the regime's expert index.
     regimes = torch.cat([x.regime for x in a])
     assert set(regimes.tolist()) <= {0, 1, 2}
+
+
+def _shard_of_frame(refs: list[EpisodeRef]) -> dict[bytes, Path]:
+    """Every object frame of the split -> the shard it was read from (frames are unique)."""
+    out: dict[bytes, Path] = {}
+    for r in refs:
+        for frame in read_episode(r.shard, r.index).object_points:
+            assert out.setdefault(frame.tobytes(), r.shard) == r.shard
+    return out
+
+
+@pytest.mark.parametrize("world", [2, 3])
+def test_each_epoch_deals_every_shard_to_exactly_one_rank(synth_data: Path, world: int) -> None:
+    cfg = small_config()
+    refs = scan(synth_data, "train", cfg)
+    where = _shard_of_frame(refs)
+    every = {r.shard for r in refs}
+    for epoch in range(3):
+        seen = []
+        for rank in range(world):
+            stream = ShardStream(refs, cfg, 1, seed=7, rank=rank, world=world)
+            # batch size 1 keeps every window, so every shard a rank reads shows up
+            items = list(stream._epoch(epoch, 0, 1))
+            assert all(isinstance(b, Batch) for b in items)
+            seen.append({where[b.obj_hist[0, -1].numpy().tobytes()] for b in items})
+        for a in range(world):
+            for b in range(a + 1, world):
+                assert seen[a].isdisjoint(seen[b]), (epoch, a, b)
+        assert set().union(*seen) == every
+    assert len(every) > world  # the deal is not trivial
 
 
 def test_loader_workers_and_skip(synth_data: Path) -> None:
