@@ -116,9 +116,7 @@ class Perception:
         t2 = time.perf_counter()
         points = cloud if self._previous is None else track(self._previous, cloud)
         if self._previous is not None:
-            jump = float(
-                np.linalg.norm(object_centre(points)[0] - object_centre(self._previous)[0])
-            )
+            jump = _jump(self._previous, points)
             if jump > self.options.jump_gate_m:
                 raise PerceptionLost(
                     f"the object's centre jumped {jump * 100:.1f} cm in one observation "
@@ -128,6 +126,11 @@ class Perception:
         self._previous = points
         self.times = StageTimes(t1 - t0, t2 - t1, t3 - t2)
         return points
+
+
+def _jump(before: np.ndarray, after: np.ndarray) -> float:
+    """How far the object's centre moved, metres."""
+    return float(np.linalg.norm(object_centre(after)[0] - object_centre(before)[0]))
 
 
 def fuse_masked(
@@ -151,9 +154,13 @@ def fuse_capture_frames(capture: Path, rig_path: Path, out: Path, points: int = 
                         progress: bool = True) -> FuseCaptureResult:  # fmt: skip
     """Per frame of a segmented capture: fuse its masks, FPS, track; write an HDF5 file.
 
-    ``out`` (HDF5): ``points (T, N, 3)`` float32 world frame, ``frames (T,)`` the capture
-    frame indices, ``ids (N,)`` the tracked point ids (point i of every frame is point
-    ``ids[i]``). Written atomically.
+    ``out`` (HDF5, written atomically), world frame of rig.json, metres:
+
+    - ``points (T, N, 3)`` float32, tracked: point i of a track is one material point;
+    - ``fused (T, N, 3)`` float32, each frame's own fused and FPS-sampled cloud;
+    - ``track_start (T,)`` bool: a track starts here (the first frame, or the object's
+      centre jumped beyond the perception gate, as between unrelated scenes);
+    - ``frames (T,)`` the capture frame indices; ``ids (N,)`` the point ids.
     """
     import h5py
     from tqdm import tqdm
@@ -169,6 +176,8 @@ def fuse_capture_frames(capture: Path, rig_path: Path, out: Path, points: int = 
     opts = PerceptionOptions(points=points)
     fuse_opts = FuseOptions(points=points, workspace=opts.workspace, erode=opts.erode)
     clouds: list[np.ndarray] = []
+    fused: list[np.ndarray] = []
+    starts: list[bool] = []
     indices = []
     for rec in tqdm(cap.frames, desc="fuse", unit="frame", disable=not progress):
         views = {
@@ -189,11 +198,18 @@ def fuse_capture_frames(capture: Path, rig_path: Path, out: Path, points: int = 
         except PerceptionLost as exc:
             raise MoreError(f"{capture}: frame {rec.index}: {exc}") from None
         prev = clouds[-1] if clouds else None
-        clouds.append(cloud if prev is None else track(prev, cloud))
+        tracked = cloud if prev is None else track(prev, cloud)
+        if prev is not None and _jump(prev, tracked) > opts.jump_gate_m:
+            tracked = cloud  # another object, or a lost track: a new track starts here
+        starts.append(prev is None or tracked is cloud)
+        clouds.append(tracked)
+        fused.append(cloud)
         indices.append(rec.index)
     with atomic_path(Path(out)) as tmp:
         with h5py.File(tmp, "w") as f:
             f["points"] = np.stack(clouds).astype(np.float32)
+            f["fused"] = np.stack(fused).astype(np.float32)
+            f["track_start"] = np.asarray(starts, bool)
             f["frames"] = np.asarray(indices, np.int64)
             f["ids"] = np.arange(points, dtype=np.int64)
             f.attrs["frame"] = str(rig.get("world", "world"))
