@@ -57,6 +57,8 @@ class EpisodeConfig:
     """Height of a transit above the object's top."""
     mpc: M.MPCConfig = field(default_factory=M.MPCConfig)
     seed: int = 0
+    """Seed of the probes' random moves. ``more run``: the first trial's scene seed
+    (trial k runs seed + k, and its probes draw from that seed)."""
 
     def __post_init__(self) -> None:
         if self.threshold <= 0 or self.max_steps < 1 or self.probes < 0:

@@ -127,11 +127,11 @@ def run(out: Path) -> int:
 
 def headline(out: Path) -> str:
     """Where each output is, and the numbers that say how it went."""
-    import json
+    from more.core.io import read_json
 
-    rig = json.loads((out / "rig.json").read_text())
-    ev = json.loads((out / "eval.json").read_text())
-    mpc = json.loads((out / "mpc.json").read_text())
+    rig = read_json(out / "rig.json", "the rig file")
+    ev = read_json(out / "eval.json", "the eval result")
+    mpc = read_json(out / "mpc.json", "the MPC report")
     lines = ["", "outputs:"]
     for path, what in (
         ("rig.json, rig_report/", "calibrated rig (robot frame) and its report"),
