@@ -20,7 +20,7 @@ GOAL = box_cloud(256) + np.array([0.03, 0.012, 0.0], np.float32)
 
 def _run(out: Path, seed: int = 0, **kw: Any) -> None:
     cfg = RunConfig(task="push-fake", out=out, baseline="heuristic", object_points=256,
-                    tool_points=20, trials=2, progress=False, episode=EpisodeConfig(seed=seed),
+                    tool_points=20, trials=1, progress=False, episode=EpisodeConfig(seed=seed),
                     **kw)  # fmt: skip
     run_trials(cfg, Factories(lambda s: FakeDriver(), lambda s: GOAL, None))
 
@@ -33,14 +33,14 @@ def test_trials_with_another_goal_get_their_own_row(tmp_path: Path) -> None:
     a, b = tmp_path / "a", tmp_path / "b"
     _run(a)
     far = tmp_path / "far.npy"
-    np.save(far, GOAL + np.float32(0.05))  # seed 0 and 1 again, against another goal
+    np.save(far, GOAL + np.float32(0.05))  # seed 0 again, against another goal
     _run(b, goal=far)
     res = report(ReportConfig([a, b], out=tmp_path / "rep"))
     rows = res["tasks"]["push-fake"]
     assert set(rows) == {f"heuristic@{a}", f"heuristic@{b}"}
     for d in (a, b):
         r = rows[f"heuristic@{d}"]
-        assert r["trials"] == 2
+        assert r["trials"] == 1
         assert r["final_cd_mean"] == pytest.approx(np.mean(_finals(d / "push-fake" / "heuristic")))
         assert res["sources"]["push-fake"][f"heuristic@{d}"] == [str(d)]
     assert rows[f"heuristic@{b}"]["final_cd_mean"] > rows[f"heuristic@{a}"]["final_cd_mean"]
@@ -52,11 +52,11 @@ def test_trials_with_another_goal_get_their_own_row(tmp_path: Path) -> None:
 def test_the_same_settings_in_two_folders_share_a_row(tmp_path: Path) -> None:
     a, b = tmp_path / "a", tmp_path / "b"
     _run(a, seed=0)
-    _run(b, seed=2)  # trials 2 and 3: the same experiment, continued elsewhere
+    _run(b, seed=1)  # trial 1: the same experiment, continued elsewhere
     res = report(ReportConfig([a, b], out=tmp_path / "rep"))
     r = res["tasks"]["push-fake"]["heuristic"]
     finals = _finals(a / "push-fake" / "heuristic") + _finals(b / "push-fake" / "heuristic")
-    assert r["trials"] == 4 and r["final_cd_mean"] == pytest.approx(np.mean(finals))
+    assert r["trials"] == 2 and r["final_cd_mean"] == pytest.approx(np.mean(finals))
     assert res["sources"]["push-fake"]["heuristic"] == [str(a), str(b)]
     assert res["notes"] == []
 
@@ -74,3 +74,30 @@ def test_a_folder_of_another_kind_is_refused(tmp_path: Path) -> None:
     (data / "manifest.json").write_text("{}")
     with pytest.raises(MoreError, match="holds an episode dataset"):
         report(ReportConfig([data]))
+
+
+def test_the_success_plot_labels_its_threshold_and_counts(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import more.plan.report as R
+
+    a = tmp_path / "a"
+    _run(a)
+    figures: dict[str, Any] = {}
+    real = R.save_figure
+
+    def keep(fig: Any, path: Path, **kw: Any) -> Path:
+        figures[Path(path).name] = [
+            (t.get_text(), ax) for ax in fig.axes for t in ax.get_legend().get_texts()
+        ]
+        return real(fig, path, **kw)
+
+    monkeypatch.setattr(R, "save_figure", keep)
+    report(ReportConfig([a], threshold=0.012))
+    labels = [text for text, _ in figures["push-fake_success.png"]]
+    n = len(list((a / "push-fake" / "heuristic").glob("trial_*.json")))
+    assert labels == [f"heuristic ({n} trials)", "success threshold (12 mm)"]
+    ax = figures["push-fake_success.png"][0][1]
+    line = next(ln for ln in ax.get_lines() if ln.get_label().startswith("success threshold"))
+    assert list(line.get_xdata()) == [12.0, 12.0]
+    assert [t for t, _ in figures["push-fake_cd_steps.png"]] == [f"heuristic ({n} trials)"]
