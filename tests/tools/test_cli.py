@@ -1,4 +1,4 @@
-"""The dispatcher's own answers: help for a group, the version, and the help texts users asked for."""
+"""The dispatcher's own answers: group help, the version, and the help texts users asked for."""
 
 from __future__ import annotations
 
