@@ -48,6 +48,10 @@ DEFAULT_WORKSPACE = (
 so the table is in the crop and RANSAC can find it."""
 
 
+PLANE_SAMPLE = 6000
+"""Points the table's RANSAC plane fit sees (a random subsample of the workspace crop)."""
+
+
 class View(NamedTuple):
     """One camera's aligned frame and where the camera is."""
 
@@ -112,8 +116,8 @@ def _world_points(v: View, stride: int, max_depth: float) -> tuple[np.ndarray, n
     rays = camera_rays(v.camera)[::stride, ::stride]
     sel = (d > 0) & (d < max_depth)
     pts = rays[sel] * d[sel, None]
-    T = v.T_world_cam
-    world = pts.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    T = v.T_world_cam.astype(np.float32)  # float32 is ample for a crop and a clustering
+    world = pts @ T[:3, :3].T + T[:3, 3]
     rows, cols = np.nonzero(sel)
     return world, np.stack([rows * stride, cols * stride], axis=1)
 
@@ -136,22 +140,28 @@ class GeometricSegmenter:
         for v in views.values():
             p, _ = _world_points(v, o.stride, o.max_depth)
             parts.append(p[np.all((p >= lo) & (p <= hi), axis=1)])
-        pts = np.concatenate(parts) if parts else np.zeros((0, 3))
+        pts = np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
         if len(pts) < o.min_cluster_points:
             raise NoObject(f"no surface inside the workspace {o.workspace} in any view")
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(o.voxel)
-        above = np.asarray(pc.points)
+        # The table plane from a fixed random subsample (RANSAC needs no more), then the
+        # points above it, voxelised: the few thousand left are what DBSCAN clusters.
+        rng = np.random.default_rng(0)
+        sample = pts[rng.integers(0, len(pts), min(len(pts), PLANE_SAMPLE))].astype(np.float64)
         plane = np.array([0.0, 0.0, 1.0, -z0])  # no table found: the crop's floor
-        if len(above) >= 3:
-            found, _ = pc.segment_plane(o.plane_distance, 3, 200)
-            n = np.asarray(found)
+        if len(sample) >= 3:
+            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sample))
+            n = np.asarray(pc.segment_plane(o.plane_distance, 3, 200)[0])
             if n[2] < 0:  # the table's normal points up (+z of the world), towards the object
                 n = -n
             if n[2] > 0.8:  # a table, not a box's side
                 plane = n
-                above = above[above @ n[:3] + n[3] > o.plane_distance]
+        above = pts[pts @ plane[:3].astype(np.float32) + plane[3] > o.plane_distance]
         if len(above) < o.min_cluster_points:
             raise NoObject("nothing stands on the table inside the workspace")
+        voxels = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(above)).voxel_down_sample(
+            o.voxel
+        )
+        above = np.asarray(voxels.points)
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(above))
         labels = np.asarray(cloud.cluster_dbscan(o.cluster_eps, 4))
         clusters = [above[labels == k] for k in range(labels.max() + 1)]
