@@ -74,7 +74,11 @@ class RunConfig:
     """A goal cloud for every trial, world frame, metres, instead of the hidden random
     actions: a .ply (``more fuse`` writes one) or a .npy float array (N, 3)."""
     object: str | None = None
-    """Another object for the task (an asset id)."""
+    """Another object for the task: an asset id, or your own mesh file (.obj, .stl, .ply, ...;
+    metres, see docs/simulation.md)."""
+    tool: str | None = None
+    """Another pushing tool for a push task: a tool id, or your own mesh file (see
+    docs/simulation.md)."""
     object_points: int = 512
     """Object points the driver observes (must match the model's)."""
     tool_points: int = 100
@@ -185,7 +189,7 @@ def load_method(cfg: RunConfig, fac: Factories) -> Loaded:
 
 
 SETTINGS = (
-    "perception", "rig", "goal", "object", "object_points", "tool_points",
+    "perception", "rig", "goal", "object", "tool", "object_points", "tool_points",
     *(f.name for f in dataclasses.fields(EpisodeConfig) if f.name not in ("mpc", "seed")),
     *(_mpc_key(f.name) for f in dataclasses.fields(M.MPCConfig)),
     "ckpt", "step",

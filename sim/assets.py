@@ -270,18 +270,30 @@ def object_ids(family: Literal["rigid", "deform"], split: str = "all") -> list[s
 @functools.lru_cache(maxsize=256)
 def load_rigid(asset_id: str) -> RigidAsset:
     """Load, normalise and hull a rigid object (cached on disk and in memory)."""
-    sources = _rigid_sources()
-    if asset_id not in sources:
-        raise MoreError(f"unknown rigid object id {asset_id!r} (see `more.sim.assets.RIGID_IDS`)")
-    size = _stable_uniform(asset_id, *RIGID_SIZE_RANGE_M)
-    surface = _normalise(_load_source(sources[asset_id], asset_id), size)
+    if asset_id.startswith(FILE_PREFIX["rigid"]):
+        path = _file_of(asset_id, "rigid")
+        mesh = _read_mesh(path, "rigid object")
+        size = _check_extent(mesh, path, "rigid")
+        _convex_hull(mesh, path)
+        stem = f"file-{_file_digest(path)}"
+    else:
+        sources = _rigid_sources()
+        if asset_id not in sources:
+            raise MoreError(
+                f"unknown rigid object id {asset_id!r} (see `more.sim.assets.RIGID_IDS`), "
+                "or a mesh file"
+            )
+        size = _stable_uniform(asset_id, *RIGID_SIZE_RANGE_M)
+        mesh = _load_source(sources[asset_id], asset_id)
+        stem = asset_id.replace("/", "__")
+    surface = _normalise(mesh, size)
     hull = surface.convex_hull
     if len(hull.vertices) > HULL_MAX_VERTICES:
         hull = _reduce_hull(hull, HULL_MAX_VERTICES)
     com = hull.center_mass if hull.is_volume else hull.vertices.mean(axis=0)
     surface.apply_translation(-com)
     hull.apply_translation(-com)
-    path = cache_dir() / "hulls" / f"{asset_id.replace('/', '__')}-v{PROCESSING_VERSION}.obj"
+    path = cache_dir() / "hulls" / f"{stem}-v{PROCESSING_VERSION}.obj"
     if not path.exists():
         with atomic_path(path) as tmp:
             hull.export(tmp, file_type="obj")
@@ -298,12 +310,23 @@ def _reduce_hull(hull: trimesh.Trimesh, n: int) -> trimesh.Trimesh:
 def load_deform(asset_id: str) -> DeformAsset:
     """Load a deformable object, tetrahedralising it on first use (cached as ``.vtk``)."""
     name = asset_id.removeprefix("deform/")
-    if not asset_id.startswith("deform/") or name not in _DEFORM_SOURCES:
-        raise MoreError(f"unknown deformable object id {asset_id!r} (see DEFORM_IDS)")
-    size = _stable_uniform(asset_id, *DEFORM_SIZE_RANGE_M)
+    if asset_id.startswith(FILE_PREFIX["deform"]):
+        source = _file_of(asset_id, "deform")
+        mesh = _read_mesh(source, "deformable object")
+        size = _check_extent(mesh, source, "deform")
+        name = f"file-{_file_digest(source)}"
+    elif not asset_id.startswith("deform/") or name not in _DEFORM_SOURCES:
+        raise MoreError(
+            f"unknown deformable object id {asset_id!r} (see DEFORM_IDS), or a mesh file"
+        )
+    else:
+        size = _stable_uniform(asset_id, *DEFORM_SIZE_RANGE_M)
+        mesh = None
     path = cache_dir() / "tets" / f"{name}-v{PROCESSING_VERSION}.vtk"
     if not path.exists():
-        surface = _normalise(_load_source(_DEFORM_SOURCES[name], asset_id), size)
+        if mesh is None:
+            mesh = _load_source(_DEFORM_SOURCES[name], asset_id)
+        surface = _normalise(mesh, size)
         nodes, tets = _tetrahedralise(surface, size, asset_id)
         with atomic_path(path) as tmp:
             write_vtk_tets(tmp, nodes, tets)
@@ -504,13 +527,14 @@ ToolKind = Literal["pushing", "holding", "lifting", "flattening"]
 class ToolPart:
     """A primitive of a tool, in the tool frame.
 
-    ``shape`` is ``box`` (``size`` = half extents) or ``cylinder`` (``size`` =
-    (radius, half length, unused), axis along the part's local z). ``finger`` is
-    +1/-1 for the two gripper fingers, which slide along the tool's y axis by half
-    the opening width; 0 for fixed parts.
+    ``shape`` is ``box`` (``size`` = half extents), ``cylinder`` (``size`` =
+    (radius, half length, unused), axis along the part's local z) or ``mesh`` (a
+    tool from a file; ``size`` = its bounding box's half extents, collision = its
+    hull). ``finger`` is +1/-1 for the two gripper fingers, which slide along the
+    tool's y axis by half the opening width; 0 for fixed parts.
     """
 
-    shape: Literal["box", "cylinder"]
+    shape: Literal["box", "cylinder", "mesh"]
     size: tuple[float, float, float]
     T_tool_part: tuple[tuple[float, ...], ...] = (
         (1.0, 0.0, 0.0, 0.0),
@@ -519,9 +543,15 @@ class ToolPart:
         (0.0, 0.0, 0.0, 1.0),
     )
     finger: int = 0
+    mesh_file: str = ""
+    """``mesh`` parts (a tool from a file): the mesh, in the part frame, metres."""
+    hull_file: str = ""
+    """``mesh`` parts: the mesh's convex hull as ``.obj``, what both backends collide with."""
 
     def mesh(self) -> trimesh.Trimesh:
-        if self.shape == "box":
+        if self.shape == "mesh":
+            m = _read_mesh(Path(self.mesh_file), "tool")
+        elif self.shape == "box":
             m = trimesh.creation.box(2.0 * np.asarray(self.size))
         else:
             m = trimesh.creation.cylinder(
@@ -620,9 +650,130 @@ TOOL_IDS: tuple[str, ...] = tuple(TOOLS)
 
 
 def load_tool(tool_id: str) -> ToolAsset:
+    """A library tool, or a tool from a mesh file (``tool/file:PATH``, see :func:`tool_file_id`)."""
+    if tool_id.startswith(FILE_PREFIX["tool"]):
+        return _file_tool(tool_id)
     if tool_id not in TOOLS:
-        raise MoreError(f"unknown tool id {tool_id!r}; known: {', '.join(TOOL_IDS)}")
+        raise MoreError(
+            f"unknown tool id {tool_id!r}; known: {', '.join(TOOL_IDS)}, or a mesh file"
+        )
     return TOOLS[tool_id]
+
+
+# --------------------------------------------------------------------------- your own meshes
+
+FILE_PREFIX = {"rigid": "rigid/file:", "deform": "deform/file:", "tool": "tool/file:"}
+"""Ids of assets read from a user's mesh file: the prefix, then the file's absolute path."""
+MESH_SUFFIXES = (".obj", ".stl", ".ply", ".off", ".glb", ".gltf")
+"""Mesh formats read (through trimesh)."""
+FILE_EXTENT_M = {"rigid": (0.05, 0.20), "deform": (0.05, 0.15), "tool": (0.01, 0.20)}
+"""Largest bounding-box side a file's mesh may have, metres: the library's own ranges
+(deformables smaller, for FEM), so a mesh in millimetres is caught."""
+
+
+def _read_mesh(path: Path, what: str) -> trimesh.Trimesh:
+    """One triangle mesh from ``path``, or one ``MoreError`` line saying what is wrong."""
+    if not path.is_file():
+        raise MoreError(f"{path}: no such {what} mesh file")
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise MoreError(f"{path}: a {what} mesh is one of {', '.join(MESH_SUFFIXES)}")
+    try:
+        loaded = trimesh.load(path, force="mesh", process=True)
+    except Exception as exc:  # trimesh raises many types on a bad file
+        raise MoreError(f"{path}: not a readable mesh ({type(exc).__name__}: {exc})") from None
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise MoreError(f"{path}: holds no triangle mesh")
+    if not np.isfinite(loaded.vertices).all():
+        raise MoreError(f"{path}: the mesh has non-finite vertices")
+    return loaded
+
+
+def _file_of(asset_id: str, family: str) -> Path:
+    return Path(asset_id.removeprefix(FILE_PREFIX[family]))
+
+
+def _check_extent(mesh: trimesh.Trimesh, path: Path, family: str) -> float:
+    lo, hi = FILE_EXTENT_M[family]
+    size = float((mesh.bounds[1] - mesh.bounds[0]).max())
+    if not lo <= size <= hi:
+        raise MoreError(
+            f"{path}: the mesh is {size:.4g} across; a {family} mesh must be {lo * 100:g}-"
+            f"{hi * 100:g} cm across, in metres (a mesh in millimetres is 1000x too large)"
+        )
+    return size
+
+
+def _convex_hull(mesh: trimesh.Trimesh, path: Path) -> trimesh.Trimesh:
+    """The mesh's convex hull, what physics collides with; refused unless it has a volume."""
+    try:
+        hull = mesh.convex_hull
+    except Exception:  # qhull raises on flat or degenerate input
+        hull = None
+    if hull is None or not hull.is_volume:
+        raise MoreError(f"{path}: the mesh's convex hull encloses no volume (a flat mesh?)")
+    return hull
+
+
+def _file_digest(path: Path) -> str:
+    return hashlib.sha1(path.read_bytes()).hexdigest()[:16]
+
+
+def object_file_id(path: Path | str, family: Literal["rigid", "deform"]) -> str:
+    """Check a user's object mesh as the library's objects are checked; returns its id.
+
+    Requirements: one triangle mesh in metres (:data:`MESH_SUFFIXES`), its largest side
+    within :data:`FILE_EXTENT_M`; a rigid object's convex hull must enclose a volume
+    (it is what physics collides with), and a deformable must tetrahedralise into at
+    most :data:`DEFORM_MAX_NODES` FEM nodes. The mesh keeps its size; it is centred as
+    the library's objects are (rigid: at its hull's centre of mass; deformable: at its
+    bounding box's centre) and placed upright on the table as given, z up.
+    """
+    path = Path(path).resolve()
+    asset_id = FILE_PREFIX[family] + str(path)
+    if family == "rigid":
+        load_rigid(asset_id)
+    else:
+        load_deform(asset_id)
+    return asset_id
+
+
+def tool_file_id(path: Path | str) -> str:
+    """Check a user's pushing tool mesh; returns its id (``tool/file:PATH``).
+
+    The mesh is the tool in its own frame, metres: the origin is the point the planner
+    places (the tool's centre), the working face points along +x, z up. It is one rigid
+    part: its largest side within :data:`FILE_EXTENT_M` and its convex hull (what
+    physics collides with) a volume, with the origin inside its bounding box and some
+    of it ahead of the origin along +x (the face the planner puts on the object).
+    """
+    path = Path(path).resolve()
+    tool_id = FILE_PREFIX["tool"] + str(path)
+    _file_tool(tool_id)
+    return tool_id
+
+
+@functools.lru_cache(maxsize=16)
+def _file_tool(tool_id: str) -> ToolAsset:
+    path = _file_of(tool_id, "tool")
+    mesh = _read_mesh(path, "tool")
+    _check_extent(mesh, path, "tool")
+    lo, hi = mesh.bounds
+    if not ((lo <= 0.0) & (hi >= 0.0)).all():
+        raise MoreError(
+            f"{path}: the tool's origin lies outside its bounding box ({lo.round(4).tolist()} "
+            f"to {hi.round(4).tolist()} m); model the tool around its own origin"
+        )
+    if hi[0] <= 0.0:
+        raise MoreError(f"{path}: nothing of the tool lies ahead of its origin along +x")
+    hull = _convex_hull(mesh, path)
+    hull_path = cache_dir() / "hulls" / f"tool-{_file_digest(path)}-v{PROCESSING_VERSION}.obj"
+    if not hull_path.exists():
+        with atomic_path(hull_path) as tmp:
+            hull.export(tmp, file_type="obj")
+    half = tuple(float(v) for v in (hi - lo) / 2.0)
+    part = ToolPart("mesh", (half[0], half[1], half[2]), mesh_file=str(path),
+                    hull_file=str(hull_path))  # fmt: skip
+    return ToolAsset(tool_id, "pushing", (part,), f"tool mesh {path.name}", float(hi[0]))
 
 
 @functools.lru_cache(maxsize=64)

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import trimesh
 from scipy.spatial.transform import Rotation
 
 from more.core.errors import MoreError
@@ -282,7 +283,11 @@ class PybulletScene(Scene):
 
     def add_kinematic(self, part: ToolPart, T_world_part: np.ndarray, friction: float) -> int:
         c, p = self._c, self._p
-        if part.shape == "box":
+        if part.shape == "mesh":  # vertices without indices: pybullet collides with the hull
+            hull = trimesh.load(part.hull_file, force="mesh")
+            verts = np.asarray(getattr(hull, "vertices", np.zeros((0, 3)))).tolist()
+            shape = c.createCollisionShape(p.GEOM_MESH, vertices=verts)
+        elif part.shape == "box":
             shape = c.createCollisionShape(p.GEOM_BOX, halfExtents=list(part.size))
         else:
             shape = c.createCollisionShape(
@@ -400,7 +405,9 @@ class SapienScene(Scene):
     def add_kinematic(self, part: ToolPart, T_world_part: np.ndarray, friction: float) -> int:
         b = self._scene.create_actor_builder()
         mat = self._material(friction)
-        if part.shape == "box":
+        if part.shape == "mesh":
+            b.add_convex_collision_from_file(part.hull_file, material=mat)
+        elif part.shape == "box":
             b.add_box_collision(half_size=list(part.size), material=mat)
         else:
             # SAPIEN cylinders lie along local x; ours stand along local z.

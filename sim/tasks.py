@@ -14,8 +14,10 @@ and the object's true points at the end. So every goal is reachable by construct
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from pathlib import Path
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
@@ -63,18 +65,46 @@ TASKS: dict[str, Task] = {
 }
 
 
-def get_task(name: str, object_id: str | None = None) -> Task:
+def get_task(name: str, object_id: str | None = None, tool: str | None = None) -> Task:
+    """Task ``name``, with another object or tool: a library id, or a mesh file.
+
+    A mesh file gets the checks the library's assets get (:func:`more.sim.assets.
+    object_file_id`, :func:`~more.sim.assets.tool_file_id`); a bad one is refused with
+    one line, before any trial starts.
+    """
+    from more.sim import assets as A
+
     if name not in TASKS:
         raise MoreError(f"unknown task {name!r}; choose one of {', '.join(TASKS)}")
     task = TASKS[name]
+    family: Literal["rigid", "deform"] = "rigid" if task.regime == "rigid_np" else "deform"
     if object_id is not None:
-        from more.sim import assets as A
-
-        family = "rigid" if task.regime == "rigid_np" else "deform"
-        if object_id not in A.object_ids(family):
-            raise MoreError(f"task {name} needs a {family} object; {object_id!r} is not one")
-        task = Task(**{**task.__dict__, "object_id": object_id})
+        if _is_file(object_id):
+            object_id = A.object_file_id(object_id, family)
+        elif object_id not in A.object_ids(family):
+            raise MoreError(
+                f"task {name} needs a {family} object (a library id or a mesh file); "
+                f"{object_id!r} is neither"
+            )
+        task = dataclasses.replace(task, object_id=object_id)
+    if tool is not None:
+        if task.prehensile:
+            raise MoreError(
+                f"task {name} grasps with the two-finger gripper; another tool cannot grasp"
+            )
+        if _is_file(tool):
+            tool = A.tool_file_id(tool)
+        elif A.load_tool(tool).kind != "pushing":
+            raise MoreError(f"task {name} pushes; {tool} is not a pushing tool")
+        task = dataclasses.replace(task, tool_id=tool)
     return task
+
+
+def _is_file(name: str) -> bool:
+    """A path to a mesh (by its suffix, or because it exists), not an asset id."""
+    from more.sim.assets import MESH_SUFFIXES
+
+    return Path(name).suffix.lower() in MESH_SUFFIXES or Path(name).is_file()
 
 
 def make_goal(cfg: SimDriverConfig) -> np.ndarray:
@@ -84,8 +114,6 @@ def make_goal(cfg: SimDriverConfig) -> np.ndarray:
     what the rig sees of the end state (fused like every observation), so goal and
     observations are the same kind of cloud (both miss the face the object rests on).
     """
-    import dataclasses
-
     from more.plan.episode import EpisodeConfig, EpisodeLog, Runner, random_action
     from more.sim.driver import RigPerception, SimDriver
 

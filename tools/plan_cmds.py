@@ -18,7 +18,7 @@ def sim_factories(cfg: RunConfig) -> Factories:
     from more.sim.driver import SimDriver, SimDriverConfig, SimOracle
     from more.sim.tasks import get_task, make_goal
 
-    task = get_task(cfg.task, cfg.object)
+    task = get_task(cfg.task, cfg.object, cfg.tool)
 
     def setup(seed: int) -> SimDriverConfig:
         return SimDriverConfig(task, seed, cfg.perception, cfg.rig, cfg.rig_capture,
