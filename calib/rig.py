@@ -402,14 +402,19 @@ def calibrate_rig(cfg: RigConfig) -> RigResult:
     )
     residuals = _summarise(res, rows, list(cams))
     residuals["world_frame"] = world_frame
+    used = [(s, d) for (f, s), d in obs.detections.items() if f in T_world_board]
+    return RigResult(cams, T_world_cam, T_world_board, residuals, frames,
+                     time.perf_counter() - t0, _corners_by_camera(cams, used))  # fmt: skip
+
+
+def _corners_by_camera(
+    cams: dict[str, CameraInfo], views: list[tuple[str, Detection]]
+) -> dict[str, np.ndarray]:
+    """Every corner pixel each camera contributed to the fit, ``(P, 2)`` (the report's)."""
     corners: dict[str, list[np.ndarray]] = {s: [] for s in cams}
-    for (f, s), d in obs.detections.items():
-        if f in T_world_board:
-            corners[s].append(d.corners)
-    return RigResult(
-        cams, T_world_cam, T_world_board, residuals, frames, time.perf_counter() - t0,
-        {s: np.concatenate(v) if v else np.zeros((0, 2)) for s, v in corners.items()},
-    )  # fmt: skip
+    for s, d in views:
+        corners[s].append(d.corners)
+    return {s: np.concatenate(v) if v else np.zeros((0, 2)) for s, v in corners.items()}
 
 
 def _calibrate_robot(
@@ -509,13 +514,9 @@ def _calibrate_robot(
     residuals_out["world_frame"] = None
     residuals_out["T_flange_board"] = T_fb.tolist()
     boards = {f: flange[f] @ T_fb for f in frames}
-    corners_used: dict[str, list[np.ndarray]] = {s: [] for s in cams}
-    for (_, s), d in views.items():
-        corners_used[s].append(d.corners)
-    return RigResult(
-        cams, T_world_cam, boards, residuals_out, frames, time.perf_counter() - t0,
-        {s: np.concatenate(v) if v else np.zeros((0, 2)) for s, v in corners_used.items()},
-    )  # fmt: skip
+    used = [(s, d) for (_, s), d in views.items()]
+    return RigResult(cams, T_world_cam, boards, residuals_out, frames,
+                     time.perf_counter() - t0, _corners_by_camera(cams, used))  # fmt: skip
 
 
 def _summarise(
