@@ -112,7 +112,7 @@ def main() -> None:
     from more.real.perception import fuse_masked
 
     cloud = fuse_masked(views, masks, per._fuse)
-    moved = cloud + np.float32([0.003, 0.0, 0.0])
+    moved = cloud + np.array([0.003, 0.0, 0.0], np.float32)
     t_bare = _median_ms(bare, args.repeat)
     t_align = _median_ms(aligned, args.repeat)
     t_seg = _median_ms(lambda: seg.masks(views), args.repeat)
