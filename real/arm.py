@@ -60,6 +60,9 @@ REDUCED_MARGIN_M = 0.02
 REDUCED_SPEED_FACTOR = 1.2
 """The controller's reduced-mode TCP speed: our tool speed limit times this (the flange
 moves a little faster than the tool tip while the tool turns)."""
+TRACKING_TOL = 0.005
+"""A measured tool pose this close (metres, and rotation-matrix entries) to the last
+command is the servo still tracking it: the next stream continues from the command."""
 FK_AGREE_M = 0.002
 """The controller's own flange pose and our FK of its joints must agree this well."""
 XARM6_URDF = "xarm/xarm6_robot.urdf"
@@ -74,17 +77,33 @@ HOME_T_BASE_TOOL = ((1.0, 0.0, 0.0, 0.45), (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 1.0,
 
 
 def pose_to_sdk(T_base_flange: np.ndarray) -> list[float]:
-    """4x4 metres -> ``[x, y, z, roll, pitch, yaw]`` in mm and degrees (fixed-axis xyz)."""
+    """4x4 metres -> ``[x, y, z, roll, pitch, yaw]`` in mm and degrees.
+
+    The SDK's angles are fixed-axis x, y, z: ``R = Rz(yaw) Ry(pitch) Rx(roll)``. Closed
+    form in numpy (scipy's Rotation costs 0.1 ms a call, once per control period).
+    """
     T = np.asarray(T_base_flange, dtype=np.float64)
-    rpy = Rotation.from_matrix(T[:3, :3]).as_euler("xyz", degrees=True)
-    return [*(T[:3, 3] * 1000.0).tolist(), *rpy.tolist()]
+    R = T[:3, :3]
+    pitch = -np.arcsin(np.clip(R[2, 0], -1.0, 1.0))
+    if abs(R[2, 0]) < 1.0 - 1e-12:
+        roll = np.arctan2(R[2, 1], R[2, 2])
+        yaw = np.arctan2(R[1, 0], R[0, 0])
+    else:  # gimbal lock: pitch at +-90 degrees, put it all in yaw
+        roll, yaw = 0.0, np.arctan2(-R[0, 1], R[1, 1])
+    return [*(T[:3, 3] * 1000.0).tolist(), *np.degrees([roll, pitch, yaw]).tolist()]
 
 
 def pose_from_sdk(pose: Any) -> np.ndarray:
     """``[x, y, z, roll, pitch, yaw]`` in mm and degrees -> 4x4 in metres."""
     v = np.asarray(pose, dtype=np.float64)[:6]
+    r, p, y = np.radians(v[3:6])
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler("xyz", v[3:6], degrees=True).as_matrix()
+    T[:3, :3] = [
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ]
     T[:3, 3] = v[:3] / 1000.0
     return T
 
@@ -369,6 +388,7 @@ class XArm:
         self.events: list[str] = []
         self.stopped: str | None = None
         self._width_sent: float | None = None
+        self._last_sent: np.ndarray | None = None
         self._lock = threading.RLock()
         self.watchdog = Watchdog(cfg.watchdog_periods * self.dt, self.stop)
 
@@ -425,6 +445,7 @@ class XArm:
         with self._lock:
             self.stopped = None
             self.watchdog.tripped = None
+            self._last_sent = None
         self._note("recover: clearing the stop")
         self._enable()
 
@@ -480,6 +501,11 @@ class XArm:
         """See :class:`Arm`. ``on_period`` runs after each command (perception checks)."""
         state = self.read()
         start = state.T_base_flange @ self.T_flange_tool
+        last = self._last_sent
+        if last is not None and np.abs(last - start).max() < TRACKING_TOL:
+            # Continue from the last command, not from the measured pose: the commands
+            # then stay continuous (the servo's tracking error is not a step).
+            start = last
         f: Filtered = self.layer.filter(start, poses, widths, state.width)
         for line in f.clipped:
             self._note(line)
@@ -504,6 +530,7 @@ class XArm:
     def _send(self, T_base_tool: np.ndarray, width: float) -> None:
         mvpose = pose_to_sdk(T_base_tool @ self.T_tool_flange)
         self._call("set_servo_cartesian", mvpose, is_radian=False)
+        self._last_sent = T_base_tool.copy()
         self.watchdog.feed()
         if self.cfg.gripper and (
             self._width_sent is None or abs(width - self._width_sent) > GRIPPER_DEADBAND_M

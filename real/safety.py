@@ -22,14 +22,14 @@ Units: metres, seconds, radians; poses are ``T_base_tool`` (4x4).
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 from more.core.errors import MoreError
 from more.plan.driver import DriverFault
@@ -104,6 +104,23 @@ class Filtered(NamedTuple):
     clipped: list[str]
 
 
+def rotation_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    """The angle (radians) of the rotation from ``Ra`` to ``Rb`` (numpy: scipy's
+    Rotation costs 0.1 ms a call, which the control loop cannot spend per waypoint)."""
+    c = (float(np.trace(Ra.T @ Rb)) - 1.0) / 2.0
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def turn_towards(Ra: np.ndarray, Rb: np.ndarray, angle: float) -> np.ndarray:
+    """``Ra`` turned by ``angle`` about the axis that takes it to ``Rb`` (Rodrigues)."""
+    from scipy.spatial.transform import Rotation
+
+    rel = Rotation.from_matrix(Ra.T @ Rb).as_rotvec()
+    n = float(np.linalg.norm(rel))
+    step: np.ndarray = Ra @ Rotation.from_rotvec(rel / n * angle).as_matrix()
+    return step
+
+
 def check_trajectory(poses: object, widths: object) -> tuple[np.ndarray, np.ndarray | None]:
     """Refuse what is not a trajectory: ``DriverFault`` naming the first fault."""
     try:
@@ -117,11 +134,11 @@ def check_trajectory(poses: object, widths: object) -> tuple[np.ndarray, np.ndar
         raise DriverFault(f"safety: refused widths of shape {W.shape}, need ({len(P)},)")
     if not np.isfinite(P).all() or (W is not None and not np.isfinite(W).all()):
         raise DriverFault("safety: refused a trajectory with non-finite numbers")
-    if not np.allclose(P[:, 3], [0.0, 0.0, 0.0, 1.0], atol=ROTATION_TOL):
+    if np.abs(P[:, 3] - [0.0, 0.0, 0.0, 1.0]).max() > ROTATION_TOL:
         raise DriverFault("safety: refused poses whose last row is not [0, 0, 0, 1]")
     R = P[:, :3, :3]
     gram = np.einsum("tji,tjk->tik", R, R)
-    if not np.allclose(gram, np.eye(3), atol=ROTATION_TOL) or np.any(np.linalg.det(R) <= 0):
+    if np.abs(gram - np.eye(3)).max() > ROTATION_TOL or np.any(np.linalg.det(R) <= 0):
         raise DriverFault("safety: refused poses whose rotation is not a rotation")
     return P, W
 
@@ -191,7 +208,7 @@ class SafetyLayer:
                 f"box {list(lim.workspace_min)}..{list(lim.workspace_max)}; move it in by hand"
             )
         prev = prev.clip(lo, hi)  # a measured start may sit a hair outside a wall it was sent to
-        rot = Rotation.from_matrix(np.asarray(start, float)[:3, :3])
+        rot = np.asarray(start, float)[:3, :3].copy()
         vel = np.zeros(3)
         out_p, out_w = [], []
         targets = [(P[k], float(W[k])) for k in range(len(P))]
@@ -209,10 +226,10 @@ class SafetyLayer:
                 note("speed, step and acceleration", float(np.linalg.norm(p - goal)))
             vel = (p - prev) / self.dt
             prev = p
-            want = Rotation.from_matrix(T[:3, :3])
-            turn = (rot.inv() * want).magnitude()
+            want = T[:3, :3]
+            turn = rotation_angle(rot, want)
             if turn > self.rot_max:
-                rot = Slerp([0.0, 1.0], Rotation.concatenate([rot, want]))(self.rot_max / turn)
+                rot = turn_towards(rot, want, self.rot_max)
                 note("rotation speed", 0.0 if k >= len(targets) else float(turn - self.rot_max))
             else:
                 rot = want
@@ -220,7 +237,7 @@ class SafetyLayer:
             if k < len(targets):
                 note("gripper width", abs(wc - w))
             Tc = np.eye(4)
-            Tc[:3, :3] = rot.as_matrix()
+            Tc[:3, :3] = rot
             Tc[:3, 3] = p
             out_p.append(Tc)
             out_w.append(wc)
@@ -284,6 +301,18 @@ class Watchdog:
     def disarm(self) -> None:
         with self._lock:
             self._armed = False
+
+    @contextlib.contextmanager
+    def paused(self) -> Iterator[None]:
+        """Not watching inside the block (a twin's world time stands still there);
+        re-armed, with a fresh timer, after it if it was armed before."""
+        with self._lock:
+            was, self._armed = self._armed, False
+        try:
+            yield
+        finally:
+            if was:
+                self.arm()
 
     def _run(self) -> None:
         while not self._stop.wait(self.poll_s):

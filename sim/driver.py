@@ -267,6 +267,33 @@ class SimOracle:
         return np.nan_to_num(out, nan=1e3)
 
 
+def visual_world(
+    c: Any, verts: np.ndarray, faces: np.ndarray, tool: A.ToolAsset, part_T: list[np.ndarray]
+) -> int:
+    """Reset pybullet client ``c`` to a visual copy of a scene (the physics bodies have no
+    visual shapes): the table, the object's current mesh and the tool's parts at
+    ``part_T``. Returns the object's body id."""
+    import pybullet as p
+
+    c.resetSimulation()
+    table = c.createVisualShape(p.GEOM_BOX, halfExtents=[1.0, 1.0, 0.025],
+                                rgbaColor=[0.55, 0.5, 0.45, 1])  # fmt: skip
+    c.createMultiBody(0, -1, table, basePosition=[0.0, 0.0, -0.025])
+    vis = c.createVisualShape(p.GEOM_MESH, vertices=verts.tolist(),
+                              indices=np.asarray(faces).reshape(-1).tolist(),
+                              rgbaColor=[0.8, 0.4, 0.2, 1])  # fmt: skip
+    obj = int(c.createMultiBody(0, -1, vis))
+    for part, T in zip(tool.parts, part_T, strict=True):
+        m = part.mesh()
+        m.apply_transform(np.linalg.inv(np.asarray(part.T_tool_part)))
+        v = c.createVisualShape(p.GEOM_MESH, vertices=m.vertices.tolist(),
+                                indices=m.faces.reshape(-1).tolist(),
+                                rgbaColor=[0.3, 0.3, 0.8, 1])  # fmt: skip
+        pos, quat = pose_to_pos_quat(T)
+        c.createMultiBody(0, -1, v, basePosition=pos, baseOrientation=quat)
+    return obj
+
+
 class RigPerception:
     """Render the calibrated rig's cameras at their true poses, fuse through the rig file."""
 
@@ -305,28 +332,11 @@ class RigPerception:
         self, verts: np.ndarray, faces: np.ndarray, tool: A.ToolAsset, part_T: list[np.ndarray],
         step: int,
     ) -> np.ndarray:  # fmt: skip
-        import pybullet as p
-
         from more.calib.fusion import FuseOptions, fuse, track
         from more.sim import render as R
 
         c = self.client
-        c.resetSimulation()
-        table = c.createVisualShape(p.GEOM_BOX, halfExtents=[1.0, 1.0, 0.025],
-                                    rgbaColor=[0.55, 0.5, 0.45, 1])  # fmt: skip
-        c.createMultiBody(0, -1, table, basePosition=[0.0, 0.0, -0.025])
-        vis = c.createVisualShape(p.GEOM_MESH, vertices=verts.tolist(),
-                                  indices=np.asarray(faces).reshape(-1).tolist(),
-                                  rgbaColor=[0.8, 0.4, 0.2, 1])  # fmt: skip
-        obj = c.createMultiBody(0, -1, vis)
-        for part, T in zip(tool.parts, part_T, strict=True):
-            m = part.mesh()
-            m.apply_transform(np.linalg.inv(np.asarray(part.T_tool_part)))
-            v = c.createVisualShape(p.GEOM_MESH, vertices=m.vertices.tolist(),
-                                    indices=m.faces.reshape(-1).tolist(),
-                                    rgbaColor=[0.3, 0.3, 0.8, 1])  # fmt: skip
-            pos, quat = pose_to_pos_quat(T)
-            c.createMultiBody(0, -1, v, basePosition=pos, baseOrientation=quat)
+        obj = visual_world(c, verts, faces, tool, part_T)
         opts = R.RenderOptions(supersample=1)
         rng = np.random.default_rng([self.seed, 11, step])
         views = []

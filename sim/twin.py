@@ -43,8 +43,14 @@ TWIN_URDF = "xarm/xarm6_robot.urdf"
 FLANGE_LINK = 6
 ARM_JOINTS = (1, 2, 3, 4, 5, 6)
 IK_ITERATIONS = 100
+IK_RESTARTS = 20
+IK_RESIDUAL_M = 1e-5
 IK_TOL_M = 1e-3
 IK_TOL_RAD = 1e-2
+"""An IK solution farther than these from the command is a kinematic error."""
+IK_CLOSE_M = 2e-4
+IK_CLOSE_RAD = 2e-3
+"""Restarts stop once this close (what a servo tracks to)."""
 HOLD_FORCE_N = 1e4
 SILENT_REPLY_S = 0.5
 """How long a read blocks before timing out while the twin 'stops reporting'."""
@@ -83,7 +89,9 @@ class Misbehaviour:
     unreachable: bool = False
     """Every call returns 'not connected'."""
     dropped: set[str] = field(default_factory=set)
-    """Camera serials that render nothing."""
+    """Camera serials that render nothing ..."""
+    drop_after: int = 0
+    """... once this many servo commands were received."""
 
 
 class TwinArm:
@@ -115,6 +123,7 @@ class TwinArm:
         self._lock = threading.RLock()
         self.driver: Any = None
         self.cameras: dict[str, tuple[CameraInfo, np.ndarray]] = {}
+        self._visual: Any = None
         if task is not None:
             from more.sim.driver import SimDriver, SimDriverConfig
 
@@ -166,11 +175,13 @@ class TwinArm:
 
         for j, v in zip(ARM_JOINTS, q, strict=True):
             self.client.resetJointState(self.body, j, float(v))
+        self._q = np.asarray(q, dtype=np.float64).copy()
+        if self.driver is None:
+            return  # no physics steps: nothing to hold against
         self.client.setJointMotorControlArray(
             self.body, list(ARM_JOINTS), p.POSITION_CONTROL, targetPositions=[float(v) for v in q],
             forces=[HOLD_FORCE_N] * len(ARM_JOINTS),
         )  # fmt: skip
-        self._q = np.asarray(q, dtype=np.float64).copy()
 
     def flange(self) -> np.ndarray:
         """The true ``T_base_flange`` (4x4, metres)."""
@@ -180,23 +191,33 @@ class TwinArm:
         T[:3, 3] = s[4]
         return T
 
-    def _solve(self, T_base_flange: np.ndarray) -> bool:
-        """IK to a flange pose from the current joints; False (joints kept) if unreachable."""
+    def _solve(self, T_base_flange: np.ndarray, quat: list[float] | None = None) -> bool:
+        """IK to a flange pose from the current joints; False (joints kept) if unreachable.
+
+        pybullet's damped least squares creeps on long moves: it restarts from its own
+        last solution until the pose is within tolerance (measured: 1 restart for a
+        control period's step, 5-10 for a jump across the workspace)."""
         q0 = self._joints()
-        quat = Rotation.from_matrix(T_base_flange[:3, :3]).as_quat().tolist()
-        pos = T_base_flange[:3, 3].tolist()
-        for _ in range(3):  # a few restarts from the last solution sharpen the orientation
+        quat = (
+            Rotation.from_matrix(T_base_flange[:3, :3]).as_quat().tolist() if quat is None else quat
+        )
+        pos = T_base_flange[:3, 3]
+        want = T_base_flange[:3, :3]
+        for _ in range(IK_RESTARTS):
             q = self.client.calculateInverseKinematics(
-                self.body, FLANGE_LINK, pos, quat, maxNumIterations=IK_ITERATIONS,
-                residualThreshold=1e-7,
+                self.body, FLANGE_LINK, pos.tolist(), quat, maxNumIterations=IK_ITERATIONS,
+                residualThreshold=IK_RESIDUAL_M,
             )  # fmt: skip
             self._set_joints(np.asarray(q[: len(ARM_JOINTS)]))
-        T = self.flange()
-        turn = Rotation.from_matrix(T[:3, :3]).inv() * Rotation.from_matrix(T_base_flange[:3, :3])
-        if np.linalg.norm(T[:3, 3] - pos) > IK_TOL_M or turn.magnitude() > IK_TOL_RAD:
-            self._set_joints(q0)
-            return False
-        return True
+            T = self.flange()
+            c = (float(np.trace(T[:3, :3].T @ want)) - 1.0) / 2.0
+            turn = float(np.arccos(np.clip(c, -1.0, 1.0)))
+            if np.linalg.norm(T[:3, 3] - pos) < IK_CLOSE_M and turn < IK_CLOSE_RAD:
+                return True
+        if np.linalg.norm(T[:3, 3] - pos) < IK_TOL_M and turn < IK_TOL_RAD:
+            return True
+        self._set_joints(q0)
+        return False
 
     def true_object_points(self) -> np.ndarray:
         """The object's true material points, world frame ``(N, 3)``."""
@@ -305,9 +326,11 @@ class TwinArm:
         if self._silent():
             time.sleep(SILENT_REPLY_S)
             return self._record("get_position", (), kw, CODE_TIMEOUT), None
-        T = self.flange()
-        rpy = Rotation.from_matrix(T[:3, :3]).as_euler("xyz", degrees=not is_radian)
-        return self._record("get_position", (), kw, 0), [*(T[:3, 3] * 1e3).tolist(), *rpy.tolist()]
+        s = self.client.getLinkState(self.body, FLANGE_LINK, computeForwardKinematics=True)
+        rpy = np.asarray(self.client.getEulerFromQuaternion(s[5]))
+        rpy = rpy if is_radian else np.degrees(rpy)
+        return self._record("get_position", (), kw, 0), [*(np.asarray(s[4]) * 1e3).tolist(),
+                                                         *rpy.tolist()]  # fmt: skip
 
     def set_servo_cartesian(
         self, mvpose: list[float], speed: float | None = None, mvacc: float | None = None,
@@ -328,21 +351,27 @@ class TwinArm:
         self.servo_count += 1
         self.t += self.dt
         v = np.asarray(mvpose, dtype=np.float64)
+        # pybullet's Euler angles are the SDK's: fixed axes x, y, z.
+        quat = self.client.getQuaternionFromEuler(v[3:6] if is_radian else np.radians(v[3:6]))
         T = np.eye(4)
-        T[:3, :3] = Rotation.from_euler("xyz", v[3:6], degrees=not is_radian).as_matrix()
+        T[:3, :3] = np.asarray(self.client.getMatrixFromQuaternion(quat)).reshape(3, 3)
         T[:3, 3] = v[:3] / 1000.0
         code = self._controller_checks(T)
+        if (
+            not code
+            and self.bad.error_after is not None
+            and self.servo_count > self.bad.error_after
+        ):
+            code = self.bad.error_code
         if code:
             self._raise_error(code)
             return self._record("set_servo_cartesian", args, kw, CODE_HAS_ERROR)
-        if self.bad.error_after is not None and self.servo_count > self.bad.error_after:
-            self._raise_error(self.bad.error_code)
-            return self._record("set_servo_cartesian", args, kw, CODE_HAS_ERROR)
-        if not self._solve(T):
-            self._raise_error(ERROR_KINEMATIC)
-            return self._record("set_servo_cartesian", args, kw, CODE_HAS_ERROR)
-        if self.driver is not None:
-            self._drive(float(self._gripper_pulses) * GRIPPER_M_PER_PULSE)
+        with self._lock:  # the cameras may render from another thread
+            if not self._solve(T, list(quat)):
+                self._raise_error(ERROR_KINEMATIC)
+                return self._record("set_servo_cartesian", args, kw, CODE_HAS_ERROR)
+            if self.driver is not None:
+                self._drive(float(self._gripper_pulses) * GRIPPER_M_PER_PULSE)
         return self._record("set_servo_cartesian", args, kw, 0)
 
     def _controller_checks(self, T: np.ndarray) -> int:
@@ -406,20 +435,46 @@ class TwinArm:
         self.cameras[serial] = (cam, np.asarray(T_world_cam, dtype=np.float64))
 
     def render(self, index: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """Every camera's view now: ``{serial: (colour, depth)}``; dropped ones are absent."""
-        from more.sim import render as R
+        """Every camera's view now: ``{serial: (colour, depth)}``; dropped ones are absent.
 
-        opts = R.RenderOptions(supersample=1)
-        out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        for serial, (cam, T) in self.cameras.items():
-            if serial in self.bad.dropped:
-                continue
-            rng = np.random.default_rng([index, len(out)])
-            colour, depth, _ = R.render_pybullet_view(self.client, cam, T, {}, opts, rng)
-            out[serial] = (colour, depth)
+        The physics bodies have no visual shapes, so each call rebuilds a visual copy of
+        the world (:func:`more.sim.driver.visual_world`) with the arm at its joints."""
+        import pybullet as p
+
+        from more.sim import bodies as B
+        from more.sim import render as R
+        from more.sim.driver import visual_world
+        from more.sim.scene import quiet_stdout
+
+        if self.driver is None:
+            raise MoreError("twin: cameras need a task (a world to look at)")
+        with self._lock:
+            if self._visual is None:
+                import pybullet_utils.bullet_client as bc
+
+                with quiet_stdout():
+                    self._visual = bc.BulletClient(connection_mode=p.DIRECT)
+            d = self.driver
+            verts, faces = B.surface_mesh(d.scene, d.body)
+            visual_world(self._visual, verts, faces, d.tool, d.tool.part_poses(d.pose, d.width))
+            urdf = Path(__import__("pybullet_data").getDataPath()) / TWIN_URDF
+            arm = self._visual.loadURDF(str(urdf), useFixedBase=True)
+            for j, q in zip(ARM_JOINTS, self._q, strict=True):
+                self._visual.resetJointState(arm, j, float(q))
+            opts = R.RenderOptions(supersample=1)
+            out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+            for k, (serial, (cam, T)) in enumerate(self.cameras.items()):
+                if serial in self.bad.dropped and self.servo_count >= self.bad.drop_after:
+                    continue
+                rng = np.random.default_rng([index, k])
+                colour, depth, _ = R.render_pybullet_view(self._visual, cam, T, {}, opts, rng)
+                out[serial] = (colour, depth)
         return out
 
     def close(self) -> None:
+        if self._visual is not None:
+            self._visual.disconnect()
+            self._visual = None
         if self.driver is not None:
             self.driver.close()
             self.driver = None

@@ -32,6 +32,12 @@ def test_units_cross_in_one_place() -> None:
     for _ in range(50):
         T = _pose(tuple(rng.uniform(-0.5, 0.5, 3)), tuple(rng.uniform(-80, 80, 3)))
         assert np.allclose(A.pose_from_sdk(A.pose_to_sdk(T)), T, atol=1e-9)
+    # scipy's fixed-axis xyz Euler angles, a second implementation of the SDK's convention.
+    for _ in range(50):
+        rpy = rng.uniform(-170, 170, 3) * [1, 0.5, 1]
+        R = Rotation.from_euler("xyz", rpy, degrees=True).as_matrix()
+        assert np.allclose(A.pose_from_sdk([0, 0, 0, *rpy])[:3, :3], R, atol=1e-12)
+        assert np.allclose(A.pose_to_sdk(_pose((0, 0, 0), tuple(rpy)))[3:], rpy, atol=1e-9)
     # A yaw of 90 degrees turns x onto y (fixed-axis roll-pitch-yaw, as the SDK reads it).
     T = A.pose_from_sdk([100.0, 0.0, 0.0, 0.0, 0.0, 90.0])
     assert np.allclose(T[:3, :3] @ [1, 0, 0], [0, 1, 0], atol=1e-12)

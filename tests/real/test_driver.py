@@ -1,0 +1,315 @@
+"""RealDriver against the twin: fuzzed plans, perception loss, faults, dry run."""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from more.core.errors import MoreError
+from more.plan.driver import DriverFault, PerceptionLost, Trajectory
+from more.real import arm as A
+from more.real.driver import RealDriver, RealDriverConfig
+from more.real.realsense import FrameSet
+from more.real.safety import SafetyLimits
+from more.sim.twin import ERROR_KINEMATIC, TwinArm
+
+FUZZ_PLANS = 10_000
+
+
+class Ticks:
+    """A frame source that always has a complete (empty) frame set: the fuzz is about
+    the arm's boundary, and perception is not called by ``execute``."""
+
+    def __init__(self) -> None:
+        self.i = 0
+        self.cameras: dict[str, object] = {}
+
+    def next(self) -> FrameSet:
+        self.i += 1
+        return FrameSet(self.i, {}, ())
+
+    def close(self) -> None:
+        pass
+
+
+def _tool(T: np.ndarray, width: float) -> np.ndarray:
+    return np.repeat(np.asarray(T)[None, :3, 3], 100, axis=0)
+
+
+def _no_perception(fs: object) -> np.ndarray:
+    raise AssertionError("the fuzz must not observe")
+
+
+def hostile_plans(
+    rng: np.random.Generator, start: np.ndarray, n: int
+) -> Iterator[tuple[str, object, object]]:
+    """``(kind, poses, widths)``: random walks, jumps, far outside the box, too fast,
+    non-finite, wrong shapes, non-rotations, bad widths."""
+    kinds = ["walk", "walk", "fast", "jump", "outside", "nan", "inf", "shape", "rotation",
+             "widths", "empty", "scalar"]  # fmt: skip
+    for i in range(n):
+        kind = kinds[i % len(kinds)]
+        k = int(rng.integers(1, 5))
+        P = np.repeat(start[None], k, axis=0)
+        R = Rotation.from_rotvec(rng.normal(0, 0.1, (k, 3))).as_matrix()
+        P[:, :3, :3] = R @ start[:3, :3]
+        step = {"walk": 0.004, "fast": 0.05, "jump": 0.5, "outside": 0.0}.get(kind, 0.004)
+        P[:, :3, 3] = start[:3, 3] + np.cumsum(rng.normal(0, step, (k, 3)), axis=0)
+        W: object = None
+        if kind == "outside":
+            P[:, :3, 3] += rng.choice([-1.0, 1.0], 3) * rng.uniform(0.5, 5.0, 3)
+        elif kind in ("nan", "inf"):
+            P[int(rng.integers(k)), int(rng.integers(3)), int(rng.integers(4))] = (
+                np.nan if kind == "nan" else rng.choice([np.inf, -np.inf])
+            )
+        elif kind == "shape":
+            yield kind, P[:, :3, :], W
+            continue
+        elif kind == "rotation":
+            P[0, :3, :3] *= rng.uniform(1.1, 3.0)
+        elif kind == "widths":
+            W = rng.choice([-1.0, 0.5, np.nan, 1e9], k)
+        elif kind == "empty":
+            yield kind, np.empty((0, 4, 4)), W
+            continue
+        elif kind == "scalar":
+            yield kind, float(rng.normal()), W
+            continue
+        yield kind, P, W
+
+
+def check_sdk_calls(twin: TwinArm, T_flange_tool: np.ndarray, lim: SafetyLimits) -> int:
+    """Every servo command the twin received: finite, in the box, under the speed,
+    acceleration and rotation-speed limits. Returns how many there were."""
+    servo = [c for c in twin.calls if c.name == "set_servo_cartesian" and c.code == 0]
+    mv = np.asarray([c.args[0] for c in servo], dtype=np.float64)
+    assert np.isfinite(mv).all()
+    T = np.stack([A.pose_from_sdk(v) @ T_flange_tool for v in mv])
+    x = T[:, :3, 3]
+    assert np.all(x >= np.asarray(lim.workspace_min) - 1e-6)
+    assert np.all(x <= np.asarray(lim.workspace_max) + 1e-6)
+    dt = twin.dt
+    t = np.asarray([c.t for c in servo])
+    # One command per period; a gap is a command the twin refused (a kinematic stop),
+    # after which the arm starts again from rest.
+    for seg in np.split(np.arange(len(servo)), np.flatnonzero(np.diff(t) > 1.5 * dt) + 1):
+        if len(seg) < 2:
+            continue
+        v = np.diff(x[seg], axis=0) / dt
+        assert np.linalg.norm(v, axis=1).max() <= lim.max_speed * (1 + 1e-6)
+        if len(seg) > 2:
+            acc = np.linalg.norm(np.diff(v, axis=0), axis=1) / dt
+            assert acc.max() <= lim.max_acc * (1 + 1e-4)  # 1e-4: the SDK's mm and degrees
+        rot = Rotation.from_matrix(T[seg, :3, :3])
+        turn = (rot[:-1].inv() * rot[1:]).magnitude()
+        assert turn.max() <= lim.max_rot_speed * dt * (1 + 1e-4)
+    return len(servo)
+
+
+@pytest.mark.parametrize(
+    "plans", [1_000, pytest.param(FUZZ_PLANS, marks=pytest.mark.slow)], ids=["1k", "10k"]
+)
+def test_fuzzed_plans_never_reach_the_sdk_unsafe(plans: int) -> None:
+    """``plans`` (10,000 in CI) random or hostile plans through RealDriver.execute against the twin
+    (arm only: nothing refused steps physics). Then the same kinds straight into the
+    backend's stream, past the planner's clip, so the safety layer stands alone."""
+    t0 = time.perf_counter()
+    # The fuzz is about what reaches the SDK, not the watchdog (its own test times it):
+    # an unpaced twin on shared cores may stall a few periods of wall time.
+    cfg = A.XArmConfig(realtime=False, watchdog_periods=40)
+    with TwinArm(T_flange_tool=cfg.T_flange_tool) as twin, A.XArm(twin, cfg) as arm:
+        driver = RealDriver(arm, Ticks(), _no_perception, _tool, RealDriverConfig(lockstep=True))
+        rng = np.random.default_rng(22)
+        refused: dict[str, int] = {}
+        stops = 0
+        for i, (kind, P, W) in enumerate(hostile_plans(rng, driver.pose, plans)):
+            target = arm if i % 5 == 4 else None  # every fifth straight into the backend
+            try:
+                if target is None:
+                    driver.execute(Trajectory(P, W))
+                else:
+                    arm.stream(P, W)
+                    driver.pose = arm.tool_pose()
+            except MoreError:
+                if arm.stopped is not None:
+                    # Only the arm's own reach may stop it (a tilted tool near the base
+                    # asks for a wrist flip); never the controller's box or speed limits.
+                    assert twin.error_code == ERROR_KINEMATIC, arm.stopped
+                    stops += 1
+                    arm.recover()
+                    driver.pose = arm.tool_pose()
+                else:
+                    refused[kind] = refused.get(kind, 0) + 1
+        sent = check_sdk_calls(twin, cfg.T_flange_tool, cfg.safety)
+        assert stops < plans // 20  # the reach is the exception, not the rule
+    hostile = {"nan", "inf", "shape", "rotation", "empty", "scalar"}
+    assert set(refused) == hostile | ({"widths"} if "widths" in refused else set())
+    assert sent > plans  # the accepted plans did move the arm
+    took = time.perf_counter() - t0
+    print(f"fuzz: {plans} plans, {sent} servo commands, {stops} kinematic stops, {took:.1f} s")
+
+
+# ------------------------------------------------------------------ perception
+
+
+@contextlib.contextmanager
+def twin_rig(cameras: int, **driver: object) -> Iterator[tuple[TwinArm, RealDriver]]:
+    """push-box on the twin, seen by ``cameras`` rendered D455s through the camera code
+    (VirtualSource: pyrealsense2 software devices), segmented and fused by Perception."""
+    from more.real.perception import Perception
+    from more.real.realsense import VirtualSource
+    from more.real.segment import GeometricSegmenter
+    from more.sim.tasks import get_task
+
+    from .scenes import rig, rig_json
+
+    cams, poses = rig(0)
+    cams = dict(list(cams.items())[:cameras])
+    rig_file = {**rig_json(cams, poses), "world": "robot"}  # the twin's true camera poses
+    cfg = A.XArmConfig(realtime=False, watchdog_periods=10)  # unpaced: see the fuzz
+    with TwinArm(get_task("push-box"), seed=0, T_flange_tool=cfg.T_flange_tool) as twin:
+        for s in cams:
+            twin.add_camera(s, cams[s], poses[s])
+        with A.XArm(twin, cfg) as arm, VirtualSource(cams, twin.render, fps=30) as src:
+            perception = Perception(rig_file, GeometricSegmenter())
+            rd = RealDriver(arm, src, perception.observe, _tool,
+                            RealDriverConfig(lockstep=True, **driver))  # fmt: skip
+            yield twin, rd
+
+
+def _surface_rms(twin: TwinArm, points: np.ndarray) -> float:
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    from more.sim import bodies as B
+
+    verts, faces = B.surface_mesh(twin.driver.scene, twin.driver.body)
+    surface = trimesh.Trimesh(verts, faces).sample(40_000)
+    d = cKDTree(surface).query(points)[0]
+    return float(np.sqrt(np.mean(d**2)))
+
+
+def _push(driver: RealDriver, n: int) -> Trajectory:
+    P = np.repeat(driver.pose[None], n, axis=0)
+    P[:, 0, 3] += np.linspace(0.005, 0.005 * n, n)
+    return Trajectory(P, None)
+
+
+@pytest.mark.slow
+def test_twin_perception_and_a_camera_dropped_mid_trajectory() -> None:
+    """The fused cloud lies on the twin's true object surface (RMS under 3 mm); then a
+    camera goes silent mid-trajectory and the arm stops in that same control period."""
+    with twin_rig(4) as (twin, driver):
+        obs = driver.observe()
+        assert obs.object_points.shape == (512, 3)
+        assert _surface_rms(twin, obs.object_points) < 0.003
+        n0 = twin.servo_count
+        twin.misbehave(dropped={"cam1"}, drop_after=n0 + 3)
+        with pytest.raises(PerceptionLost, match="cam1"):
+            driver.execute(_push(driver, 8))
+        ok = [c for c in twin.calls if c.name == "set_servo_cartesian" and c.code == 0]
+        assert len(ok) == n0 + 3  # not one command after the period the camera went silent
+        assert twin.calls[-1].name == "emergency_stop"
+
+
+@pytest.mark.slow
+def test_object_vanishing_stops_the_arm() -> None:
+    with twin_rig(2) as (twin, driver):
+        driver.observe()
+        driver.execute(_push(driver, 2))
+        d = twin.driver
+        d.scene.client.resetBasePositionAndOrientation(d.body.handle, [2.0, 2.0, 0.1], [0, 0, 0, 1])
+        n = len(twin.calls)
+        with pytest.raises(PerceptionLost):
+            driver.observe()
+        assert [c.name for c in twin.calls[n:]] == ["emergency_stop"]
+        with pytest.raises(DriverFault, match="stopped"):
+            driver.execute(_push(driver, 2))
+
+
+def test_cameras_going_silent_stop_a_streaming_arm_within_a_period() -> None:
+    """Live mode: a reader thread takes frame sets at 60 Hz from software devices; they
+    stop coming while the arm streams at 20 Hz in real time. The camera watchdog stops
+    the arm: at most one command goes out after the last frame set."""
+    from more.real.realsense import VirtualSource
+    from more.sim.render import d455_camera
+
+    cam = d455_camera("848x480", "none")
+    colour = np.full((cam.height, cam.width, 3), 128, np.uint8)
+    depth = np.full((cam.height, cam.width), 800, np.uint16)
+    release = threading.Event()
+    delivered: list[float] = []
+
+    def render(i: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        if i >= 40:  # the cable comes out: nothing more, ever
+            release.wait(5.0)
+            return {}
+        time.sleep(1 / 60)
+        delivered.append(time.monotonic())
+        return {"cam0": (colour, depth)}
+
+    cfg = A.XArmConfig(realtime=True)
+    sent: list[float] = []
+    with TwinArm(T_flange_tool=cfg.T_flange_tool) as twin, A.XArm(twin, cfg) as arm:
+        real_send = twin.set_servo_cartesian
+
+        def timed_send(*a: object, **k: object) -> int:
+            sent.append(time.monotonic())
+            return real_send(*a, **k)
+
+        twin.set_servo_cartesian = timed_send
+        real_stop = twin.emergency_stop
+        stopped: list[float] = []
+
+        def timed_stop() -> None:
+            stopped.append(time.monotonic())
+            real_stop()
+
+        twin.emergency_stop = timed_stop
+        src = VirtualSource({"cam0": cam}, render, fps=60)
+        arrived: list[float] = []
+
+        def next_set() -> FrameSet:
+            fs = real_next()
+            arrived.append(time.monotonic())
+            return fs
+
+        real_next, src.next = src.next, next_set
+        driver = RealDriver(arm, src, _no_perception, _tool, RealDriverConfig())
+        try:
+            while len(delivered) < 3:  # the first frame sets arrive
+                time.sleep(0.01)
+            with pytest.raises(DriverFault, match=r"cameras silent|no frame set"):
+                driver.execute(_push(driver, 40))  # 2 s of motion
+        finally:
+            release.set()
+            driver.close()
+    last = arrived[-1]  # when the last frame set reached the driver
+    assert len([t for t in sent if t <= last]) >= 10  # it was streaming when they stopped
+    assert len(stopped) == 1
+    late = stopped[0] - last
+    # By construction within one period (watchdog timeout + poll = dt); 20 % for the
+    # scheduling of three threads on two loaded cores.
+    assert late <= 1.2 * arm.dt, f"stopped {late * 1e3:.0f} ms after the last frame set"
+    assert len([t for t in sent if t > last]) <= 2
+
+
+@pytest.mark.slow
+def test_dry_run_plans_and_logs_but_never_moves() -> None:
+    with twin_rig(2, dry_run=True) as (twin, driver):
+        before = twin.true_object_points()
+        obs = driver.observe()
+        ex = driver.execute(_push(driver, 6))
+        assert np.allclose(driver.pose[:3, 3], ex.poses[-1, :3, 3])
+        assert driver.pose[0, 3] - obs.tool_pose[0, 3] == pytest.approx(0.03, abs=1e-3)
+        assert any("none sent" in line for line in driver.log)
+        assert driver.observe().tool_pose[0, 3] == pytest.approx(driver.pose[0, 3])
+        sdk = {c.name for c in twin.calls}
+        assert not sdk & {"set_servo_cartesian", "set_gripper_position", "emergency_stop"}
+        assert np.array_equal(twin.true_object_points(), before)
