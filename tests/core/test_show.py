@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from more.core.episode import Episode
 from more.core.show import (
     COLOURS,
     axis_unit,
@@ -19,11 +20,11 @@ from more.core.show import (
 from tests.core.test_episode import make_episode
 
 
-def _table_top(scale: float) -> object:
+def _table_top(scale: float) -> Episode:
     """An episode whose points span ``scale`` metres around a table-top spot."""
     ep = make_episode(3, T=9, N=32, M=6)
-    obj = ep.object_points * np.float32(scale / 6) + np.float32([0.5, 0.0, 0.05])
-    tool = ep.tool_points * np.float32(scale / 6) + np.float32([0.4, 0.0, 0.05])
+    obj = ep.object_points * np.float32(scale / 6) + np.array([0.5, 0.0, 0.05], np.float32)
+    tool = ep.tool_points * np.float32(scale / 6) + np.array([0.4, 0.0, 0.05], np.float32)
     return dataclasses.replace(ep, object_points=obj, tool_points=tool)
 
 

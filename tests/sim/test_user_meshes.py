@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pytest
@@ -54,7 +55,7 @@ def test_a_deformable_file_is_tetrahedralised_within_the_node_budget(tmp_path: P
 
 
 def test_bad_object_and_tool_files_are_one_line(tmp_path: Path) -> None:
-    cases = [
+    cases: list[tuple[Path, Literal["rigid", "deform"], str]] = [
         (_box(tmp_path / "mm.obj", (80.0, 60.0, 50.0)), "rigid", "in millimetres"),
         (_box(tmp_path / "tiny.obj", (0.01, 0.01, 0.01)), "rigid", "5-20 cm across"),
         (tmp_path / "missing.obj", "rigid", "no such"),
@@ -62,13 +63,15 @@ def test_bad_object_and_tool_files_are_one_line(tmp_path: Path) -> None:
     ]
     (tmp_path / "board.pdf").write_bytes(b"%PDF-1.4")
     flat = tmp_path / "flat.obj"
-    trimesh.Trimesh([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0]], [[0, 1, 2]]).export(flat)
+    trimesh.Trimesh(np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0]]), np.array([[0, 1, 2]])).export(
+        flat
+    )
     cases.append((flat, "rigid", "no volume"))
     (tmp_path / "junk.stl").write_bytes(b"\x00\x01 not a mesh")
     cases.append((tmp_path / "junk.stl", "rigid", "mesh"))
     for path, family, words in cases:
         with pytest.raises(MoreError, match=words) as err:
-            A.object_file_id(path, family)  # type: ignore[arg-type]
+            A.object_file_id(path, family)
         assert "\n" not in str(err.value)
     with pytest.raises(MoreError, match="origin lies outside"):
         A.tool_file_id(_box(tmp_path / "away.stl", PUSHER_EXTENTS, shift=0.1))
