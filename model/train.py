@@ -272,7 +272,7 @@ def _prepare_run(cfg: TrainConfig, mcfg: ModelConfig) -> None:
     path = cfg.out / C.CONFIG_NAME
     if cfg.resume and not path.is_file():
         raise MoreError(f"{cfg.out}: nothing to resume (no {C.CONFIG_NAME})")
-    claim_folder(cfg.out, "run")
+    claim_folder(cfg.out, "run", allow_unmarked=_unmarked_run(cfg.out))
     mine = {"model": mcfg.to_json(), "train": cfg.to_json()}
     if path.is_file() and C.latest(cfg.out) is not None:
         if not cfg.resume:
@@ -301,12 +301,22 @@ def _prepare_run(cfg: TrainConfig, mcfg: ModelConfig) -> None:
     write_json_atomic(path, mine)
 
 
+RUN_CONTENTS = {C.CONFIG_NAME, "metrics.csv", "tb", "checkpoints", "ranks"}
+"""What a run folder holds; an unmarked folder of only these (with a config) is a run."""
+
+
+def _unmarked_run(out: Path) -> bool:
+    """True for a run folder written before folders were marked, a failed start's included."""
+    out = Path(out)
+    return (out / C.CONFIG_NAME).is_file() and {p.name for p in out.iterdir()} <= RUN_CONTENTS
+
+
 def _check_inputs(
     cfg: TrainConfig, mcfg: ModelConfig, rank: int = 0
 ) -> tuple[list[Any], list[Any]]:
     """The train and val episodes, after the folders' kinds; nothing is written yet."""
     if rank == 0:  # the writer's check (another rank may look while rank 0 claims it)
-        check_folder(cfg.out, "run")
+        check_folder(cfg.out, "run", allow_unmarked=_unmarked_run(cfg.out))
     require_kind(cfg.data, "dataset", "--data")
     train_refs = scan(cfg.data, "train", mcfg)
     try:

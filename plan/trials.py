@@ -266,8 +266,11 @@ def check_run(cfg: RunConfig) -> None:
 
 
 def _unmarked_trials(out: Path) -> bool:
-    """True for a trials folder written before folders were marked: it resumes as one."""
-    return any(Path(out).glob("*/*/trial_*.json"))
+    """True for a trials folder written before folders were marked: it resumes as one.
+
+    A failed start of those versions left only ``<task>/<method>/config.json``.
+    """
+    return any(Path(out).glob("*/*/trial_*.json")) or any(Path(out).glob("*/*/config.json"))
 
 
 def run_trials(cfg: RunConfig, fac: Factories) -> dict[str, Any]:

@@ -56,12 +56,13 @@ def test_run_reuses_a_folder_left_with_a_config_and_no_trial(tmp_path: Path) -> 
     out = tmp_path / "mpc"
     left = out / "push-box" / "heuristic"
     left.mkdir(parents=True)
-    # What a start that failed before its first trial left (older versions wrote it first).
+    # What a start that failed before its first trial left (older versions wrote the
+    # config first, and marked no folder).
     (left / "config.json").write_text(json.dumps({"max_steps": 0, "threshold": 0.5}))
-    (out / ".more-folder.json").write_text('{"kind": "trials"}')
     assert main([*RUN, "--out", str(out), *FAST]) == 0
     assert len(_trials(out)) == 1
     assert json.loads((left / "config.json").read_text())["max_steps"] == 1
+    assert folder_kind(out) == "trials"
 
 
 def test_a_goal_from_more_fuse_is_accepted(tmp_path: Path) -> None:
@@ -105,13 +106,14 @@ def test_train_reuses_a_folder_left_with_a_config_and_no_checkpoint(
 ) -> None:
     out = tmp_path / "run"
     out.mkdir()
-    # An older version wrote config.json, then crashed on --lr -1 before any checkpoint.
+    # An older version (no folder marks) wrote config.json, then crashed on --lr -1
+    # before any checkpoint.
     bad = {"model": {"name": "tiny"}, "train": {"lr": -1.0}}
     (out / "config.json").write_text(json.dumps(bad))
-    (out / ".more-folder.json").write_text('{"kind": "run"}')
     assert main(_train(data, out, "--resume")) == 0  # --resume with nothing to resume: a start
     stored = json.loads((out / "config.json").read_text())
     assert stored["train"]["lr"] == 1e-3 and stored["model"]["object_points"] == N
+    assert folder_kind(out) == "run"
     # Now there is a checkpoint: a plain rerun is refused, and says how to go on.
     _fails(_train(data, out), capsys, "pass --resume")
 
