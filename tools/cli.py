@@ -15,6 +15,7 @@ stderr and exit status 2. ``more GROUP --help`` lists a group's commands and
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 from collections.abc import Callable, Sequence
 
@@ -112,6 +113,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("more: interrupted; completed outputs are kept, rerun to resume", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # `more data info | head`: the reader left early; silence the rest of the output
+        # (Python's own flush at exit would print a traceback otherwise).
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":
