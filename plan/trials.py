@@ -89,6 +89,7 @@ class RunConfig:
     threads: int = 0
     """torch CPU threads (0: torch's default)."""
     progress: bool = True
+    """Show a progress bar."""
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
