@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from more.calib.fusion import FuseOptions, fuse, track
+from more.core.capture import CameraInfo
 from more.core.errors import MoreError
 from more.core.geometry import object_centre
 from more.plan.driver import PerceptionLost
@@ -133,11 +134,38 @@ def _jump(before: np.ndarray, after: np.ndarray) -> float:
     return float(np.linalg.norm(object_centre(after)[0] - object_centre(before)[0]))
 
 
+CROP_GRID_PX = 32
+"""Crop boxes snap outwards to this grid, so a slowly moving object keeps its box and
+the fusion's per-camera ray cache keeps hitting."""
+
+
+def crop_to_mask(
+    v: View, mask: np.ndarray, erode: int
+) -> tuple[CameraInfo, np.ndarray, np.ndarray, np.ndarray]:
+    """``(camera, T_world_cam, depth, mask)`` cut to the mask's box (plus the erosion
+    margin), with the principal point moved by the crop: the same pixels, the same rays."""
+    rows, cols = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
+    cam, g, pad = v.camera, CROP_GRID_PX, erode + 1
+    r0, c0 = max(0, (rows[0] - pad) // g * g), max(0, (cols[0] - pad) // g * g)
+    r1 = min(cam.height, -(-(rows[-1] + 1 + pad) // g) * g)
+    c1 = min(cam.width, -(-(cols[-1] + 1 + pad) // g) * g)
+    K = cam.K.copy()
+    K[0, 2] -= c0
+    K[1, 2] -= r0
+    crop = CameraInfo(int(c1 - c0), int(r1 - r0), K, cam.dist_model, cam.dist, cam.depth_scale)
+    return crop, v.T_world_cam, v.depth[r0:r1, c0:c1], mask[r0:r1, c0:c1]
+
+
 def fuse_masked(
     views: Mapping[str, View], masks: Mapping[str, np.ndarray], opts: FuseOptions
 ) -> np.ndarray:
-    """Fused (N, 3) float32 world points of the masked views; PerceptionLost if too few."""
-    parts = [(v.camera, v.T_world_cam, v.depth, masks[s]) for s, v in views.items()]
+    """Fused (N, 3) float32 world points of the masked views; PerceptionLost if too few.
+
+    Each view is cropped to its mask's box first (:func:`crop_to_mask`), so fusion
+    back-projects a few thousand pixels rather than the whole image; the result is the
+    same, since every pixel outside the box is outside the mask.
+    """
+    parts = [crop_to_mask(v, masks[s], opts.erode) for s, v in views.items() if masks[s].any()]
     try:
         return fuse(parts, opts).points
     except MoreError as exc:

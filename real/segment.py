@@ -110,10 +110,24 @@ class GeometricOptions:
             raise MoreError("stride, voxel, radius and cluster eps must be positive")
 
 
+_RAYS: dict[tuple[int, int, bytes, str, bytes], np.ndarray] = {}
+
+
+def _rays(cam: CameraInfo) -> np.ndarray:
+    """The camera's full-image rays, kept here for the rig's few cameras (the fusion's
+    small cache also holds cropped cameras, which would push these out)."""
+    key = (cam.width, cam.height, cam.K.tobytes(), cam.dist_model, cam.dist.tobytes())
+    if key not in _RAYS:
+        if len(_RAYS) >= 32:
+            _RAYS.clear()
+        _RAYS[key] = camera_rays(cam)
+    return _RAYS[key]
+
+
 def _world_points(v: View, stride: int, max_depth: float) -> tuple[np.ndarray, np.ndarray]:
     """World points (P, 3) of the valid depth pixels on the stride grid, and their pixels."""
     d = v.depth[::stride, ::stride].astype(np.float32) * np.float32(v.camera.depth_scale)
-    rays = camera_rays(v.camera)[::stride, ::stride]
+    rays = _rays(v.camera)[::stride, ::stride]
     sel = (d > 0) & (d < max_depth)
     pts = rays[sel] * d[sel, None]
     T = v.T_world_cam.astype(np.float32)  # float32 is ample for a crop and a clustering
@@ -196,7 +210,7 @@ class GeometricSegmenter:
         depth = v.depth[r0:r1, c0:c1]
         z = depth.astype(np.float32) * np.float32(v.camera.depth_scale)
         sel = (z > 0) & (z < o.max_depth)
-        pts = camera_rays(v.camera)[r0:r1, c0:c1][sel] * z[sel, None]
+        pts = _rays(v.camera)[r0:r1, c0:c1][sel] * z[sel, None]
         T = v.T_world_cam
         world = pts.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
         near, _ = tree.query(world, distance_upper_bound=o.radius)
