@@ -18,6 +18,7 @@ import pytest
 from more.calib.fusion import write_ply
 from more.core.folders import folder_kind
 from more.core.geometry import chamfer_np
+from more.core.io import temporary_sibling
 from more.tools.cli import main
 from tests.model.conftest import M, N, write_dataset
 
@@ -87,7 +88,7 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def _train(data: Path, out: Path, *extra: str) -> list[str]:
     return ["train", "--data", str(data), "--out", str(out), "--steps", "1", "--batch-size", "2",
             "--object-points", str(N), "--tool-points", str(M), "--workers", "0",
-            "--no-progress", *extra]  # fmt: skip
+            "--log-every", "1", "--no-progress", *extra]  # fmt: skip
 
 
 def test_train_after_a_refused_start(
@@ -99,6 +100,15 @@ def test_train_after_a_refused_start(
     _fails(_train(data, out, "--resume"), capsys, "nothing to resume")
     assert main(_train(data, out)) == 0
     assert (out / "checkpoints" / "latest.json").is_file() and folder_kind(out) == "run"
+    # A crash while metrics.csv was trimmed left its temporary (its writer's pid is gone:
+    # above Linux's largest pid): the resume clears it.
+    mine = temporary_sibling(out / "metrics.csv")
+    stale = mine.with_name(mine.name.rsplit("-", 1)[0] + "-4999999")
+    stale.write_text("step,stage\n")
+    assert main(_train(data, out, "--resume", "--steps", "2")) == 0
+    assert not stale.exists()
+    steps = [row.split(",")[0] for row in (out / "metrics.csv").read_text().splitlines()[1:]]
+    assert steps == ["1", "2"]
 
 
 def test_train_reuses_a_folder_left_with_a_config_and_no_checkpoint(
