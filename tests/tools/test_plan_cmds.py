@@ -100,11 +100,3 @@ def test_a_rig_file_that_does_not_match_the_capture_is_refused(
     assert main(argv) == 2
     assert "a rig file from another capture" in _one_error_line(capsys)
     assert not (tmp_path / "o" / "push-box").exists()  # refused before any trial
-
-
-def test_the_real_driver_is_not_there_yet(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    argv = ["run", "--task", "push-box", "--baseline", "heuristic", "--driver", "real"]
-    assert main([*argv, "--out", str(tmp_path), *FAST]) == 2
-    assert "real driver" in _one_error_line(capsys)
