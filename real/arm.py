@@ -331,11 +331,21 @@ class Arm(Protocol):
 # ------------------------------------------------------------------ the xArm backend
 
 
-def _default_T_flange_tool() -> np.ndarray:
+TOOL_MOUNT_M = 0.05
+"""The default mount: the tool's origin this far out along the flange's axis."""
+
+
+def mount(offset_m: float = TOOL_MOUNT_M) -> np.ndarray:
+    """``T_flange_tool`` of a tool mounted ``offset_m`` out along the flange's z axis, its
+    z axis up when the flange points down (the toolkit's tools are upright in the world)."""
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler("x", np.pi).as_matrix()  # tool z up, flange z down
-    T[2, 3] = 0.05
+    T[:3, :3] = Rotation.from_euler("x", np.pi).as_matrix()
+    T[2, 3] = offset_m
     return T
+
+
+def _default_T_flange_tool() -> np.ndarray:
+    return mount()
 
 
 @dataclass
@@ -507,8 +517,7 @@ class XArm:
             # then stay continuous (the servo's tracking error is not a step).
             start = last
         f: Filtered = self.layer.filter(start, poses, widths, state.width)
-        for line in f.clipped:
-            self._note(line)
+        self.events.extend(f.clipped)  # the caller logs them with its episode
         self.watchdog.arm()
         t_next = time.monotonic()
         try:

@@ -25,6 +25,7 @@ tool's pose in the observations follows the filtered plan.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections.abc import Callable
@@ -76,8 +77,10 @@ class RealDriver:
 
     def __init__(
         self, arm: XArm, frames: Any, perceive: Perceive, tool_points: ToolPoints,
-        cfg: RealDriverConfig,
+        cfg: RealDriverConfig, resources: contextlib.ExitStack | None = None,
     ) -> None:  # fmt: skip
+        """``resources`` (the arm's context, the cameras, a twin) close with the driver."""
+        self.resources = resources
         self.arm = arm
         self.frames = frames
         self.perceive = perceive
@@ -237,6 +240,9 @@ class RealDriver:
             with_frames()
         if self._reader is not None:
             self._reader.join(timeout=2.0)
+        if self.resources is not None:
+            self.resources.close()  # the arm's exit stops it; then the cameras, the twin
+            self.resources = None
 
     def __enter__(self) -> RealDriver:
         return self

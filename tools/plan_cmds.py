@@ -8,6 +8,8 @@ more report runs/mpc
 
 from __future__ import annotations
 
+import itertools
+
 from more.core.errors import MoreError
 from more.plan.report import ReportConfig, markdown, report
 from more.plan.trials import Factories, RunConfig, run_trials
@@ -51,11 +53,14 @@ def _current_flag(arg: str) -> str:
 
 
 def run_cmd(argv: list[str]) -> int:
-    cfg = parse(RunConfig, [_current_flag(a) for a in argv], "more run")
+    argv = [_current_flag(a) for a in argv]
+    if "--driver=real" in argv or ("--driver", "real") in itertools.pairwise(argv):
+        from more.tools.robot_cmds import run_real  # its own flags: --robot, --twin, ...
+
+        return run_real(argv)
+    cfg = parse(RunConfig, argv, "more run")
     if cfg.driver == "sim":
         fac = sim_factories(cfg)
-    elif cfg.driver == "real":
-        raise MoreError("the real driver (real/) is not built yet; use --driver sim")
     else:
         raise MoreError(f"unknown driver {cfg.driver!r}; choose sim or real")
     res = run_trials(cfg, fac)

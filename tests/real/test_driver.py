@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import contextlib
+import json
+import re
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -313,3 +316,70 @@ def test_dry_run_plans_and_logs_but_never_moves() -> None:
         sdk = {c.name for c in twin.calls}
         assert not sdk & {"set_servo_cartesian", "set_gripper_position", "emergency_stop"}
         assert np.array_equal(twin.true_object_points(), before)
+
+
+# ------------------------------------------------------------------ more run --driver real
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["--robot", "xarm://1.2.3"], "not an IPv4 address"),
+        (["--robot", "192.168.1.200"], "xarm://IP"),
+        (["--twin", "--robot", "xarm://10.0.0.2"], "--robot xarm://IP, or --twin"),
+        ([], "--robot xarm://IP, or --twin"),
+        (["--robot", "xarm://10.0.0.2"], "needs --rig"),
+        (["--twin", "--perception", "rendered"], "sees through --rig"),
+    ],
+)
+def test_bad_real_run_lines_are_one_line(argv: list[str], says: str, tmp_path: Path) -> None:
+    from more.tools.plan_cmds import run_cmd
+
+    base = ["--driver", "real", "--task", "push-box", "--baseline", "heuristic", "--out"]
+    with pytest.raises(MoreError, match=re.escape(says)) as err:
+        run_cmd([*base, str(tmp_path / "out"), *argv])
+    assert "\n" not in str(err.value)
+
+
+def test_a_rig_in_the_board_frame_is_refused(tmp_path: Path) -> None:
+    from more.tools.plan_cmds import run_cmd
+
+    from .scenes import rig, rig_json
+
+    cams, poses = rig(0)
+    (tmp_path / "rig.json").write_text(json.dumps({**rig_json(cams, poses), "world": "board"}))
+    argv = ["--driver", "real", "--twin", "--task", "push-box", "--baseline", "heuristic",
+            "--rig", str(tmp_path / "rig.json"), "--out", str(tmp_path / "out")]  # fmt: skip
+    with pytest.raises(MoreError, match="world is 'board'"):
+        run_cmd(argv)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+def test_an_sdk_error_mid_episode_keeps_the_log_and_names_the_code(tmp_path: Path) -> None:
+    """Through the trial loop on the twin: controller error 31 after a few commands stops
+    the arm; the trial's log and summary are written; the fault names code and meaning."""
+    import h5py
+    from xarm.core.config.x_code import ControllerError
+
+    from more.plan.trials import Factories, run_trials
+    from more.tools.robot_cmds import RealRunConfig, real_factories
+
+    cfg = RealRunConfig(task="push-box", out=tmp_path / "out", baseline="heuristic",
+                        driver="real", twin=True, trials=1, progress=False)  # fmt: skip
+    fac = real_factories(cfg)
+
+    def faulty(seed: int) -> RealDriver:
+        d = fac.driver(seed)
+        d.arm.sdk.misbehave(error_after=d.arm.sdk.servo_count + 4, error_code=31)
+        return d
+
+    with pytest.raises(DriverFault) as err:
+        run_trials(cfg, Factories(faulty, fac.goal, None))
+    msg = str(err.value)
+    assert "code 1" in msg and ControllerError(31).title["en"] in msg and "trial_0000.h5" in msg
+    trial = tmp_path / "out" / "push-box" / "heuristic" / "trial_0000"
+    summary = json.loads(trial.with_suffix(".json").read_text())
+    assert summary["status"] == "fault" and ControllerError(31).title["en"] in summary["message"]
+    with h5py.File(trial.with_suffix(".h5")) as f:
+        assert len(f["frames/object_points"]) >= 1 and "fault" in f.attrs["summary"]

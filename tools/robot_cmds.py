@@ -1,0 +1,173 @@
+"""``more run --driver real``: the trials on the xArm, or on its twin.
+
+more run --driver real --robot xarm://192.168.1.200 --rig rig.json --task push-box \
+    --ckpt RUN --dry-run --out runs/dry
+more run --driver real --robot xarm://192.168.1.200 --rig rig.json --task push-box \
+    --ckpt RUN --goal goal.ply --trials 5 --out runs/real
+more run --driver real --twin --task push-box --baseline heuristic --trials 2 --out runs/twin
+
+This is where the real driver meets the rest: ``real/`` gets an SDK-shaped arm
+(``XArmAPI``, or the twin of ``sim/twin.py``), a frame source (live RealSense
+cameras, or the virtual rig the twin renders) and the task's tool geometry (from
+the asset library); ``real/`` and ``sim/`` import nothing of each other.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from more.core.errors import MoreError
+from more.plan.trials import Factories, RunConfig, run_trials
+from more.tools.args import parse
+
+TWIN_CAMERAS = 4
+TWIN_FPS = 30
+
+
+@dataclass
+class RealRunConfig(RunConfig):
+    """``more run --driver real``: the trials on an xArm with RealSense cameras."""
+
+    robot: str | None = None
+    """The arm: xarm://IP (its controller's address)."""
+    twin: bool = False
+    """Run against the arm's twin (a pybullet world behind the SDK's interface) and its
+    rendered cameras instead of hardware."""
+    dry_run: bool = False
+    """Plan and log every step; never command motion."""
+    tool_mount_m: float = 0.05
+    """The task tool's origin, this far out along the flange's axis, metres (T_flange_tool)."""
+    segmenter: str = "geometric"
+    """How the object is found in each view (real/segment.py)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.driver != "real":
+            raise MoreError("RealRunConfig is for --driver real")
+        if self.twin == (self.robot is not None):
+            raise MoreError("give the arm: --robot xarm://IP, or --twin (no hardware)")
+        if self.robot is not None:
+            from more.real.arm import parse_address
+
+            parse_address(self.robot)
+            if self.rig is None:
+                raise MoreError("a real robot needs --rig RIG.json (more calib rig --world robot)")
+            if self.goal is None and not self.dry_run:
+                raise MoreError("a real robot needs --goal cloud.ply (there are no hidden actions)")
+        if not 0.0 <= self.tool_mount_m <= 0.3:
+            raise MoreError(f"--tool-mount-m {self.tool_mount_m} is outside 0..0.3 m")
+        if self.perception != "ground-truth":
+            raise MoreError("--perception is the simulator's; the real driver sees through --rig")
+
+
+def _rig(cfg: RealRunConfig) -> tuple[dict[str, Any], dict[str, tuple[Any, np.ndarray]]]:
+    """The rig perception uses, and the cameras (true poses) a twin renders."""
+    from more.calib.rig import read_rig, rig_cameras
+
+    if cfg.rig is None:  # a twin without a calibrated rig: an ideal one
+        from more.sim import render as R
+
+        rng = np.random.default_rng([cfg.seed, 21])
+        serials = [f"twin{k}" for k in range(TWIN_CAMERAS)]
+        poses = R.sample_camera_poses(TWIN_CAMERAS, rng)
+        cams = {s: R.d455_camera("848x480", "inverse_brown_conrady", rng) for s in serials}
+        entries = {s: {**cams[s].to_json(), "T_world_cam": P.tolist()}
+                   for s, P in zip(serials, poses, strict=True)}  # fmt: skip
+        rig = {"world": "robot", "cameras": entries}
+    else:
+        rig = read_rig(cfg.rig)
+    if rig.get("world") != "robot":
+        raise MoreError(
+            f"{cfg.rig}: world is {rig.get('world')!r}; the robot needs a rig calibrated in "
+            "its base frame (more calib rig --world robot)"
+        )
+    cams, poses = rig_cameras(rig, str(cfg.rig))
+    if (
+        cfg.twin and cfg.rig_capture is not None
+    ):  # render at the true poses, perceive at the calibrated
+        from more.core.capture import open_capture
+
+        truth = open_capture(cfg.rig_capture, check_images=False).ground_truth() or {}
+        poses = {s: np.asarray(truth["cameras"][s]["T_world_cam"], float) for s in cams}
+    return rig, {s: (cams[s], poses[s]) for s in cams}
+
+
+def real_factories(cfg: RealRunConfig) -> Factories:
+    from more.real.arm import XArm, XArmConfig, mount, open_xarm
+    from more.real.driver import RealDriver, RealDriverConfig
+    from more.real.perception import Perception, PerceptionOptions
+    from more.real.segment import make_segmenter
+    from more.sim import assets as A
+    from more.sim import bodies as B
+    from more.sim.tasks import get_task
+
+    task = get_task(cfg.task, cfg.object, cfg.tool)
+    tool = A.load_tool(task.tool_id)
+    local, owner = A.tool_samples(tool.id, cfg.tool_points)
+
+    def tool_points(T: np.ndarray, width: float) -> np.ndarray:
+        return B.tool_points_world(tool.part_poses(T, width), local, owner)
+
+    rig, cameras = _rig(cfg)
+    arm_cfg = XArmConfig(T_flange_tool=mount(cfg.tool_mount_m), gripper=task.prehensile,
+                         realtime=not cfg.twin)  # fmt: skip
+    drv_cfg = RealDriverConfig(cfg.object_points, cfg.tool_points, task.prehensile, cfg.dry_run,
+                               lockstep=cfg.twin)  # fmt: skip
+
+    def driver(seed: int) -> RealDriver:
+        stack = contextlib.ExitStack()
+        try:
+            if cfg.twin:
+                from more.real.realsense import VirtualSource
+                from more.sim.twin import TwinArm
+
+                twin = stack.enter_context(TwinArm(task, seed, arm_cfg.T_flange_tool))
+                for s, (cam, T) in cameras.items():
+                    twin.add_camera(s, cam, T)
+                sdk: Any = twin
+                frames: Any = VirtualSource({s: c for s, (c, _) in cameras.items()},
+                                            twin.render, fps=TWIN_FPS)  # fmt: skip
+            else:
+                from more.real.realsense import LiveSource, StreamSettings
+
+                assert cfg.robot is not None
+                sdk = open_xarm(cfg.robot)
+                frames = LiveSource(list(cameras), StreamSettings())
+            stack.callback(frames.close)
+            arm = stack.enter_context(XArm(sdk, arm_cfg, log=print if cfg.progress else None))
+            seg = make_segmenter(cfg.segmenter)
+            perceive = Perception(rig, seg, PerceptionOptions(points=cfg.object_points)).observe
+            return RealDriver(arm, frames, perceive, tool_points, drv_cfg, resources=stack)
+        except BaseException:
+            stack.close()
+            raise
+
+    def goal(seed: int) -> np.ndarray:
+        if not cfg.twin:
+            raise MoreError("a real robot needs --goal cloud.ply (there are no hidden actions)")
+        from more.sim.driver import SimDriverConfig
+        from more.sim.tasks import make_goal
+
+        return make_goal(SimDriverConfig(task, seed, object_points=cfg.object_points,
+                                         tool_points=cfg.tool_points))  # fmt: skip
+
+    return Factories(driver, goal, None)
+
+
+def run_real(argv: list[str]) -> int:
+    cfg = parse(RealRunConfig, argv, "more run --driver real")
+    if cfg.dry_run:
+        cfg = dataclasses.replace(cfg, trials=1)
+    res = run_trials(cfg, real_factories(cfg))
+    where = "twin" if cfg.twin else cfg.robot
+    print(
+        f"{cfg.task} on {where}: {res['trials']} trials, "
+        f"success {res['success_rate'] * 100:.0f} %, "
+        f"final CD mean {res['final_cd_mean'] * 1e3:.1f} mm; logs in {cfg.out / cfg.task}"
+    )
+    return 0
