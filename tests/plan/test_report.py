@@ -19,9 +19,9 @@ GOAL = box_cloud(256) + np.array([0.03, 0.012, 0.0], np.float32)
 
 
 def _run(out: Path, seed: int = 0, **kw: Any) -> None:
+    episode = EpisodeConfig(seed=seed, max_steps=2)
     cfg = RunConfig(task="push-fake", out=out, baseline="heuristic", object_points=256,
-                    tool_points=20, trials=1, progress=False, episode=EpisodeConfig(seed=seed),
-                    **kw)  # fmt: skip
+                    tool_points=20, trials=1, progress=False, episode=episode, **kw)  # fmt: skip
     run_trials(cfg, Factories(lambda s: FakeDriver(), lambda s: GOAL, None))
 
 
