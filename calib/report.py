@@ -39,17 +39,17 @@ def write_report(
 ) -> Path:
     """``corners``: per camera, all detected corner pixels (P, 2) used in the fit."""
     folder.mkdir(parents=True, exist_ok=True)
-    plot_per_camera(rig, folder / "reprojection_per_camera.png")
-    plot_per_view(rig, folder / "residuals_per_view.png")
-    plot_coverage(rig, corners, folder / "coverage.png")
-    plot_rig_3d(rig, spec, board_poses, folder / "rig_3d.png")
+    save_figure(plot_per_camera(rig), folder / "reprojection_per_camera.png")
+    save_figure(plot_per_view(rig), folder / "residuals_per_view.png")
+    save_figure(plot_coverage(rig, corners), folder / "coverage.png")
+    save_figure(plot_rig_3d(rig, spec, board_poses), folder / "rig_3d.png")
     path = folder / "report.md"
     with atomic_path(path) as tmp:
         tmp.write_text("\n".join(_markdown(rig, spec)))
     return path
 
 
-def plot_per_camera(rig: dict[str, Any], path: Path) -> None:
+def plot_per_camera(rig: dict[str, Any]) -> Any:
     res, serials = rig["residuals"], list(rig["cameras"])
     fig, ax = pyplot().subplots(figsize=(5, 3.2))
     vals = [res["per_camera"][s]["rms_px"] or 0.0 for s in serials]
@@ -58,22 +58,29 @@ def plot_per_camera(rig: dict[str, Any], path: Path) -> None:
     ax.set_ylabel("RMS reprojection error (px)")
     ax.set_title(f"all corners: {res['rms_px']:.3f} px")
     fig.tight_layout()
-    save_figure(fig, path)
+    return fig
 
 
-def held_out_frames(rig: dict[str, Any], frames: int) -> list[int]:
-    """Frames ``0 .. frames-1`` that the fit left out (``more calib rig --holdout-every``)."""
+def held_out_frames(rig: dict[str, Any]) -> list[int]:
+    """The capture's frames that the fit left out (``more calib rig --holdout-every``).
+
+    Rig files written before they were listed: the held-out pattern up to the last
+    fitted frame.
+    """
+    if "held_out_frames" in rig:
+        return [int(f) for f in rig["held_out_frames"]]
     every = int(rig.get("holdout_every") or 0)
-    return [f for f in range(frames) if every > 0 and f % every == every - 1]
+    last = max((int(f) for f in rig["fit_frames"]), default=-1)
+    return [f for f in range(last + 1) if every > 0 and f % every == every - 1]
 
 
-def plot_per_view(rig: dict[str, Any], path: Path) -> None:
+def plot_per_view(rig: dict[str, Any]) -> Any:
     per_view: dict[str, float] = rig["residuals"]["per_view_rms_px"]
-    fit = sorted(int(f) for f in rig["fit_frames"])
-    last = max([*fit, *(int(k.split(":")[0]) for k in per_view)], default=0)
+    held = held_out_frames(rig)
+    seen = [int(f) for f in rig["fit_frames"]] + [int(k.split(":")[0]) for k in per_view]
+    last = max([*seen, *held], default=0)
     frames = np.arange(last + 1)
     fig, ax = pyplot().subplots(figsize=(8, 3.2))
-    held = held_out_frames(rig, last + 1)
     for k, f in enumerate(held):
         ax.axvspan(f - 0.5, f + 0.5, color="0.85", lw=0, label="held out" if k == 0 else None)
     for s in rig["cameras"]:
@@ -92,10 +99,10 @@ def plot_per_view(rig: dict[str, Any], path: Path) -> None:
     ax.set_title("reprojection error per view (gaps: the camera did not see the board)",
                  fontsize=9)  # fmt: skip
     fig.tight_layout()
-    save_figure(fig, path)
+    return fig
 
 
-def plot_coverage(rig: dict[str, Any], corners: dict[str, np.ndarray], path: Path) -> None:
+def plot_coverage(rig: dict[str, Any], corners: dict[str, np.ndarray]) -> Any:
     serials = list(rig["cameras"])
     fig, axes = pyplot().subplots(1, len(serials), figsize=(3.6 * len(serials), 2.9), squeeze=False)
     for ax, s in zip(axes[0], serials, strict=True):
@@ -110,12 +117,10 @@ def plot_coverage(rig: dict[str, Any], corners: dict[str, np.ndarray], path: Pat
         ax.tick_params(labelsize=7)
         ax.set_title(f"{s}: {len(pts)} corners", fontsize=9)
     fig.tight_layout()
-    save_figure(fig, path)
+    return fig
 
 
-def plot_rig_3d(
-    rig: dict[str, Any], spec: BoardSpec, board_poses: dict[int, np.ndarray], path: Path
-) -> None:
+def plot_rig_3d(rig: dict[str, Any], spec: BoardSpec, board_poses: dict[int, np.ndarray]) -> Any:
     robot = rig["world"] == "robot"
     view = np.eye(4) if robot else BOARD_WORLD_UP
     fig = pyplot().figure(figsize=(6, 5))
@@ -153,7 +158,7 @@ def plot_rig_3d(
         ax.set_zlabel("-z (m), towards the cameras")
         frame = rig["residuals"].get("world_frame")
         ax.set_title(f"cameras and board poses (world: the board in frame {frame}, -z up)")
-    save_figure(fig, path)
+    return fig
 
 
 def _markdown(rig: dict[str, Any], spec: BoardSpec) -> list[str]:

@@ -44,7 +44,7 @@ from scipy.sparse import lil_matrix
 
 from more.calib.board import BOARD_NAME, BoardSpec, Detection, Detector, load_spec
 from more.core.camera import pixel_rays, project
-from more.core.capture import CameraInfo, Capture, open_capture
+from more.core.capture import CameraInfo, Capture, open_capture, read_frames
 from more.core.errors import MoreError
 from more.core.folders import check_folder, claim_folder
 from more.core.geometry import transform_points_np
@@ -601,6 +601,9 @@ def run_rig(cfg: RigConfig) -> dict[str, Any]:
         raise MoreError(f"--out {cfg.out} is a folder; name the rig file to write (rig.json)")
     result = calibrate_rig(cfg)
     out = rig_json(cfg, result, spec)
+    out["held_out_frames"] = [
+        f.index for f in read_frames(cfg.capture) if is_held_out(f.index, cfg.holdout_every)
+    ]
     if warning:
         out["warnings"] = [warning]
     write_json_atomic(cfg.out, out)
