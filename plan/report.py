@@ -178,10 +178,14 @@ def markdown(res: dict[str, Any]) -> str:
 def _plots(
     task: str, methods: dict[str, list[dict[str, Any]]], threshold: float, out: Path
 ) -> None:
+    _cd_steps_plot(task, methods, out / f"{task}_cd_steps.png")
+    _success_plot(task, methods, threshold, out / f"{task}_success.png")
+
+
+def _cd_steps_plot(task: str, methods: dict[str, list[dict[str, Any]]], path: Path) -> None:
     import matplotlib.ticker
 
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(5, 3.5))
+    fig, ax = pyplot().subplots(figsize=(5, 3.5))
     for m, ts in sorted(methods.items()):
         done = [t for t in ts if t.get("cd_per_step")]
         if not done:
@@ -194,9 +198,13 @@ def _plots(
     ax.set_title(task)
     ax.legend()
     fig.tight_layout()
-    save_figure(fig, out / f"{task}_cd_steps.png", dpi=120)
+    save_figure(fig, path, dpi=120)
 
-    fig, ax = plt.subplots(figsize=(5, 3.5))
+
+def _success_plot(
+    task: str, methods: dict[str, list[dict[str, Any]]], threshold: float, path: Path
+) -> None:
+    fig, ax = pyplot().subplots(figsize=(5, 3.5))
     finals = {m: np.array([t["final_cd"] for t in ts if t.get("final_cd") is not None])
               for m, ts in methods.items()}  # fmt: skip
     top = max(3 * threshold, max((float(f.max()) for f in finals.values() if len(f)), default=0))
@@ -214,4 +222,4 @@ def _plots(
     ax.set_title(task)
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
-    save_figure(fig, out / f"{task}_success.png", dpi=120)
+    save_figure(fig, path, dpi=120)
