@@ -179,38 +179,46 @@ def paper_for(
     return "custom", (need_w, need_h)
 
 
+CAPTION_M = 0.009
+"""Height of the two caption lines under the board, metres (7 pt text)."""
+
+
 def write_pdf(
-    spec: BoardSpec, out: Path | str, margin: float = 0.01, dpmm: int = 12
+    spec: BoardSpec, out: Path | str, margin: float = 0.008, dpmm: int = 12
 ) -> tuple[Path, str]:
     """A one-page PDF with the board at true scale (print at 100 %); returns ``(out, paper)``.
+
+    See :func:`board_page`; a ``margin`` of 8 mm is inside what office printers can print
+    to, and keeps the default board on A3.
+    """
+    fig, paper = board_page(spec, margin, dpmm)
+    return save_figure(fig, Path(out)), paper
+
+
+def board_page(spec: BoardSpec, margin: float = 0.008, dpmm: int = 12) -> tuple[Any, str]:
+    """The board's page: a figure the size of the paper, and the paper's name.
 
     The page is the smallest ISO sheet (:func:`paper_for`) that holds the board with
     ``margin`` metres on every side and a caption strip; the board is centred on it, a
     raster of ``dpmm`` pixels per millimetre placed at its exact physical size, so the
-    printed squares measure ``square_length``. The caption names the paper and the true
-    square length, to check with a ruler.
+    printed squares measure ``square_length``. The caption names the board, the paper
+    and the true square length, to check with a ruler.
     """
-    out = Path(out)
     w, h = spec.size_m
-    caption = 0.006
-    paper, (page_w, page_h) = paper_for(spec.size_m, margin, caption)
+    paper, (page_w, page_h) = paper_for(spec.size_m, margin, CAPTION_M)
     left = (page_w - w) / 2
-    bottom = (page_h - h + caption) / 2
+    bottom = (page_h - h + CAPTION_M) / 2
     inch = 0.0254
     fig = pyplot().figure(figsize=(page_w / inch, page_h / inch))
     ax = fig.add_axes((left / page_w, bottom / page_h, w / page_w, h / page_h))
     ax.imshow(board_image(spec, dpmm * 1000.0), cmap="gray", vmin=0, vmax=255, interpolation="none")
     ax.set_axis_off()
-    page = f"{paper} paper, {page_w * 1e3:.0f} x {page_h * 1e3:.0f} mm"
-    fig.text(
-        left / page_w,
-        (bottom - caption) / page_h,
-        f"{spec.describe()}. Page: {page}. Print at 100 % (no scaling); one square "
-        f"measures {spec.square_length * 1e3:.1f} mm.",
-        fontsize=7,
+    lines = (
+        f"{spec.describe()}.\n{paper} paper ({page_w * 1e3:.0f} x {page_h * 1e3:.0f} mm). "
+        f"Print at 100 % (no scaling): one square measures {spec.square_length * 1e3:.1f} mm."
     )
-    save_figure(fig, out)
-    return out, paper
+    fig.text(margin / page_w, (bottom - CAPTION_M) / page_h, lines, fontsize=7, va="bottom")
+    return fig, paper
 
 
 def pdf_page_size_m(path: Path | str) -> tuple[float, float]:

@@ -12,6 +12,7 @@ from more.calib.board import (
     BoardSpec,
     Detector,
     board_image,
+    board_page,
     load_spec,
     pdf_page_size_m,
     save_spec,
@@ -109,14 +110,14 @@ def test_spec_yaml_round_trip_and_errors(tmp_path: Path) -> None:
 
 def test_pdf_page_is_the_smallest_iso_sheet_that_holds_the_board(tmp_path: Path) -> None:
     # ISO 216: A3 is 297 x 420 mm, A4 210 x 297 mm. The default 8x6 board of 45 mm
-    # squares (360 x 270 mm) with 10 mm margins fits A3 landscape, and no A4.
+    # squares (360 x 270 mm) with 8 mm margins and its caption fits A3 landscape.
     spec = BoardSpec()
-    out, paper = write_pdf(spec, tmp_path / "board.pdf", margin=0.01)
+    out, paper = write_pdf(spec, tmp_path / "board.pdf")
     assert paper == "A3 landscape"
     w, h = pdf_page_size_m(out)
     assert (w, h) == (pytest.approx(0.420, abs=2e-4), pytest.approx(0.297, abs=2e-4))
     bw, bh = spec.size_m
-    assert bw + 0.02 <= w and bh + 0.02 <= h
+    assert bw + 0.016 <= w and bh + 0.016 <= h
     small = BoardSpec(squares_x=5, squares_y=7, square_length=0.03, marker_length=0.022)
     _, paper = write_pdf(small, tmp_path / "small.pdf")
     w, h = pdf_page_size_m(tmp_path / "small.pdf")
@@ -126,7 +127,26 @@ def test_pdf_page_is_the_smallest_iso_sheet_that_holds_the_board(tmp_path: Path)
     _, paper = write_pdf(huge, tmp_path / "huge.pdf", dpmm=1)
     assert paper == "custom"
     w, h = pdf_page_size_m(tmp_path / "huge.pdf")
-    assert w == pytest.approx(2.0 + 0.02, abs=2e-4)
+    assert w == pytest.approx(2.0 + 2 * 0.008, abs=2e-4)
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [BoardSpec(), BoardSpec(squares_x=5, squares_y=4, square_length=0.02, marker_length=0.015)],
+)
+def test_the_caption_is_on_the_page_below_the_board_and_names_paper_and_square(
+    spec: BoardSpec,
+) -> None:
+    fig, paper = board_page(spec, dpmm=2)
+    renderer = fig.canvas.get_renderer()
+    page = fig.bbox
+    (board,) = fig.axes
+    (caption,) = fig.texts
+    box = caption.get_window_extent(renderer)
+    assert page.x0 <= box.x0 and box.x1 <= page.x1 and page.y0 <= box.y0
+    assert box.y1 < board.get_window_extent(renderer).y0  # under the board, not over it
+    text = caption.get_text()
+    assert paper in text and f"one square measures {spec.square_length * 1e3:.1f} mm" in text
 
 
 def test_calib_board_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
