@@ -377,6 +377,19 @@ class XArmConfig:
         self.T_flange_tool = T
 
 
+SPIN_S = 0.005
+"""The pacer sleeps until this long before a period's start, then spins: a sleeping
+thread wakes late by the OS's and the interpreter's scheduling, a spinning one does not."""
+
+
+def _wait_until(t: float) -> None:
+    left = t - time.monotonic()
+    if left > SPIN_S:
+        time.sleep(left - SPIN_S)
+    while time.monotonic() < t:
+        pass
+
+
 class XArm:
     """The xArm backend of :class:`Arm` on an SDK-shaped object (see the module docstring).
 
@@ -527,7 +540,7 @@ class XArm:
                     on_period()
                 if self.cfg.realtime:
                     t_next += self.dt
-                    time.sleep(max(0.0, t_next - time.monotonic()))
+                    _wait_until(t_next)
         except BaseException as exc:  # Ctrl-C included: stop before anything else
             if self.stopped is None:
                 self.stop(f"stream interrupted ({type(exc).__name__})")
