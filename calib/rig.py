@@ -736,6 +736,9 @@ def check_rig(cfg: CheckConfig) -> dict[str, Any]:
     rig = read_rig(cfg.rig)
     check_rig_matches(cap, rig, str(cfg.rig))
     spec = load_spec(cfg.board) if cfg.board else spec_from_dict(rig["board"], str(cfg.rig))
+    warnings = [w for w in [board_mismatch(cfg.capture, spec)] if w]
+    if cfg.board and spec.to_json() != rig.get("board"):
+        warnings.append(f"--board {cfg.board} is not the board the rig was calibrated with")
     cams, T_world_cam = rig_cameras(rig, str(cfg.rig))
     fit = set(rig.get("fit_frames", []))
     held = [f.index for f in cap.frames if f.index not in fit]
@@ -798,6 +801,8 @@ def check_rig(cfg: CheckConfig) -> dict[str, Any]:
                     "rotation_deg": rotation_angle_deg(e[:3, :3].T @ t[:3, :3]),
                 }
         out["ground_truth"] = gt
+    if warnings:
+        out["warnings"] = warnings
     if cfg.json is not None:
         write_json_atomic(cfg.json, out)
     return out

@@ -88,6 +88,8 @@ def check_cmd(argv: list[str]) -> int:
         if "T_flange_board" in gt:
             e = gt["T_flange_board"]
             print(f"  T_flange_board: {e['position_m'] * 1e3:.3f} mm, {e['rotation_deg']:.4f} deg")
+    for line in out.get("warnings", []):
+        print(f"warning: {line}")
     return 0
 
 

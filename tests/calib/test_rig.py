@@ -129,6 +129,11 @@ def test_bad_inputs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     warned = [x for x in capsys.readouterr().out.splitlines() if x.startswith("warning:")]
     assert len(warned) == 1 and "square_length 0.04 (capture: 0.045)" in warned[0], warned
     assert json.loads((tmp_path / "scaled.json").read_text())["warnings"]
+    argv = ["calib", "check", str(tmp_path / "good"), "--rig", str(tmp_path / "good.json"),
+            "--board", str(tmp_path / "scaled.yaml")]  # fmt: skip
+    assert main(argv) == 0
+    warned = [x for x in capsys.readouterr().out.splitlines() if x.startswith("warning:")]
+    assert len(warned) == 2 and "not the board the rig was calibrated with" in warned[1], warned
     rig = json.loads((tmp_path / "good.json").read_text())
     rig["cameras"]["zz"] = rig["cameras"].pop("c1")
     (tmp_path / "foreign.json").write_text(json.dumps(rig))
