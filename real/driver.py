@@ -218,17 +218,16 @@ class RealDriver:
     def grasp(self) -> None:
         if not self.prehensile:
             raise MoreError("this task's tool does not grasp")
-        if self.cfg.dry_run:
-            self.log.append("dry run: grasp planned, not sent")
-            return
-        self.arm.gripper(self.cfg.grasp_width)
-        self.width = self.arm.read().width
+        self._gripper(self.cfg.grasp_width, "grasp")
 
     def release(self) -> None:
+        self._gripper(self.limits.max_width, "release")
+
+    def _gripper(self, width: float, what: str) -> None:
         if self.cfg.dry_run:
-            self.log.append("dry run: release planned, not sent")
+            self.log.append(f"dry run: {what} planned, not sent")
             return
-        self.arm.gripper(self.limits.max_width)
+        self.arm.gripper(width)
         self.width = self.arm.read().width
 
     def close(self) -> None:

@@ -243,3 +243,15 @@ def test_unreachable_twin_fails_connect_with_the_sdk_meaning() -> None:
         twin.misbehave(unreachable=True)
         with pytest.raises(DriverFault, match="not connected"):
             _arm(twin).__enter__()
+
+
+def test_gripper_width_crosses_in_pulses_and_is_clipped() -> None:
+    with TwinArm() as twin, _arm(twin, gripper=True) as arm:
+        arm.gripper(0.04)
+        call = [c for c in twin.calls if c.name == "set_gripper_position"][-1]
+        assert call.args[0] == pytest.approx(400.0) and call.kwargs["wait"] is True
+        assert arm.read().width == pytest.approx(0.04)
+        arm.gripper(0.5)  # wider than the gripper opens
+        assert arm.read().width == pytest.approx(SafetyLimits().max_width)
+    with TwinArm() as twin, _arm(twin) as arm, pytest.raises(MoreError, match="no gripper"):
+        arm.gripper(0.04)
