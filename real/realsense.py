@@ -34,9 +34,12 @@ Known SDK behaviour that the code handles:
   with the frame rate (timestamp ms = n * 1000 / fps, plus a constant offset);
 - the syncer emits its very first frame alone, so the virtual source primes each
   device with one frame pair that is not delivered;
-- a playback may lose its first frame set (the pipeline starts playing before real
-  time is off, unless it is switched off on the resolved device first, and its syncer
-  emits the first frame unpaired): the source reports it in ``stats.lost_at_start``;
+- a playback through one pipeline with both streams may lose its first frame set
+  (the pipeline starts playing before real time is off, and its syncer emits the
+  first frame unpaired) and, with real time off, may pair colour with the wrong
+  depth frame; so a recording is read through one pipeline per stream, real time
+  switched off on the resolved device before it starts, and paired by timestamp.
+  Whatever a recording still lacks at its start is reported in ``stats.lost_at_start``;
 - ``rs.align`` leaves a few per cent of pixels without depth (a moire of holes where
   the mapping crosses pixel boundaries), even between identical intrinsics; the
   depth it does fill agrees with the source to one unit on >= 99 % of them;
@@ -55,7 +58,7 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 import numpy as np
 import pyrealsense2 as rs
 
-from more.core.capture import CameraInfo, open_capture
+from more.core.capture import CameraInfo, Capture, open_capture
 from more.core.errors import MoreError
 
 SIZES = ((848, 480), (1280, 720))
@@ -223,13 +226,18 @@ def _host_ts(frame: Any) -> float:
 class _Aligner:
     """rs.align to colour, then numpy copies of both images and the two timestamps."""
 
-    def __init__(self) -> None:
+    def __init__(self, tolerance_s: float = 1.0) -> None:
         self.align = rs.align(rs.stream.color)
+        self.tolerance_s = tolerance_s
+        """A colour and a depth frame further apart than this are not a pair."""
 
     def __call__(self, frames: Any) -> CameraFrame | None:
         fs = frames.as_frameset()
-        if not (fs.get_color_frame() and fs.get_depth_frame()):
+        c, d = fs.get_color_frame(), fs.get_depth_frame()
+        if not (c and d):
             return None  # an unpaired frame: the camera is missing from this set
+        if abs(c.get_timestamp() - d.get_timestamp()) > 1000.0 * self.tolerance_s:
+            return None  # paired by the SDK across frames: not one moment, so not a pair
         fs = self.align.process(fs)
         c, d = fs.get_color_frame(), fs.get_depth_frame()
         colour = np.array(np.asanyarray(c.get_data()), dtype=np.uint8, copy=True)
@@ -334,61 +342,136 @@ class _MatchedSource:
 # --- live devices and recordings: rs.pipeline ------------------------------------------------
 
 
+def _start(pipe: Any, cfg: Any, playback: bool, where: str) -> Any:
+    try:
+        if playback:
+            # Real time off before the pipeline starts: resolve() opens the playback
+            # device that start() then reuses (the context keeps it by file name).
+            resolved = cfg.resolve(rs.pipeline_wrapper(pipe))
+            resolved.get_device().as_playback().set_real_time(False)
+        return pipe.start(cfg)
+    except RuntimeError as exc:
+        raise MoreError(f"{where}: pyrealsense2 {rs.__version__} cannot open it ({exc})") from None
+
+
+def _stop(pipe: Any) -> None:
+    try:
+        pipe.stop()
+    except RuntimeError:
+        pass  # already stopped (the end of a recording)
+
+
 class _PipelineStream:
-    """One camera through rs.pipeline: a live device or a recording, same code after start."""
+    """One live camera through rs.pipeline (colour and depth paired by its syncer)."""
 
-    def __init__(self, cfg: Any, timeout_s: float, playback: bool, where: str) -> None:
-        self.pipe = rs.pipeline()
-        try:
-            if playback:
-                # Real time off before the pipeline starts: resolve() opens the playback
-                # device that start() then reuses (the context keeps it by file name), so
-                # no frame races past; only the syncer's unpaired first frame may be lost.
-                resolved = cfg.resolve(rs.pipeline_wrapper(self.pipe))
-                resolved.get_device().as_playback().set_real_time(False)
-            self.profile = self.pipe.start(cfg)
-        except RuntimeError as exc:
-            raise MoreError(
-                f"{where}: pyrealsense2 {rs.__version__} cannot open it ({exc})"
-            ) from None
-        dev = self.profile.get_device()
-        self.playback = dev.as_playback() if playback else None
-        self.timeout_ms = int(timeout_s * 1000)
+    def __init__(self, cfg: Any, where: str) -> None:
+        self.pipe: Any = rs.pipeline()
+        self.profile = _start(self.pipe, cfg, False, where)
+        self.timeout_ms = int(WAIT_TIMEOUT_S * 1000)
         self.where = where
-        self.align = _Aligner()
-        self._ended = False
-        try:
-            colour = self.profile.get_stream(rs.stream.color)
-            self.profile.get_stream(rs.stream.depth)
-            self.info = camera_info(colour, dev.first_depth_sensor().get_depth_scale())
-        except RuntimeError as exc:
-            self.close()
-            raise MoreError(f"{where}: needs a colour and a depth stream ({exc})") from None
-
-    @property
-    def ended(self) -> bool:
-        return self._ended
+        colour = self.profile.get_stream(rs.stream.color)
+        depth_scale = self.profile.get_device().first_depth_sensor().get_depth_scale()
+        self.info = camera_info(colour, depth_scale)
+        self.align = _Aligner(0.5 / colour.fps())
+        self.ended = False
 
     def poll(self) -> CameraFrame | None:
-        while not self._ended:
+        while True:
             ok, frames = self.pipe.try_wait_for_frames(self.timeout_ms)
             if not ok:
-                if self.playback is None:
-                    raise CameraLost(f"{self.where}: no frames for {self.timeout_ms / 1000:.0f} s")
-                self._ended = True
-                return None
+                raise CameraLost(f"{self.where}: no frames for {self.timeout_ms / 1000:.0f} s")
             got = self.align(frames)
             if got is not None:
                 return got
-        return None
 
     def close(self) -> None:
         if self.pipe is not None:
-            try:
-                self.pipe.stop()
-            except RuntimeError:
-                pass  # already stopped (end of a recording)
+            _stop(self.pipe)
             self.pipe = None
+
+
+class _Composer:
+    """Colour and depth frames -> one SDK frame set (a processing block's composite), which
+    is what rs.align takes."""
+
+    def __init__(self) -> None:
+        self._pair: list[Any] = []
+        self.block = rs.processing_block(self._compose)
+        self.queue = rs.frame_queue(2, keep_frames=True)
+        self.block.start(self.queue)
+
+    def _compose(self, frame: Any, source: Any) -> None:
+        source.frame_ready(source.allocate_composite_frame(self._pair))
+
+    def __call__(self, colour: Any, depth: Any) -> Any:
+        self._pair = [colour, depth]
+        self.block.invoke(colour)
+        return self.queue.wait_for_frame(1000)
+
+
+class _PlaybackStream:
+    """One camera's recording: one rs.pipeline per stream over the same file.
+
+    Why not one pipeline with both streams: with real time off, its syncer was seen to
+    pair every colour frame of a recording with the last depth frame (the two sensors'
+    playback threads race; about one file in thirty here). A pipeline per stream hands
+    out every frame in order; colour and depth are then paired by timestamp (within half
+    a frame period) and composed into one frame set for rs.align.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.where = f"recording {path}"
+        self.pipes: dict[Any, Any] = {}
+        profiles = {}
+        try:
+            for kind in (rs.stream.color, rs.stream.depth):
+                cfg = rs.config()
+                cfg.enable_device_from_file(str(path), repeat_playback=False)
+                cfg.enable_stream(kind)
+                pipe = rs.pipeline()
+                profiles[kind] = _start(pipe, cfg, True, self.where)
+                self.pipes[kind] = pipe
+        except MoreError:
+            self.close()
+            raise
+        colour = profiles[rs.stream.color].get_stream(rs.stream.color)
+        scale = profiles[rs.stream.depth].get_device().first_depth_sensor().get_depth_scale()
+        self.info = camera_info(colour, scale)
+        self.fps = int(colour.fps())
+        self.align = _Aligner(0.5 / self.fps)
+        self.compose = _Composer()
+        self.ended = False
+        self.unpaired = 0
+        """Frames of one stream with no partner in the other (counted, not delivered)."""
+
+    def _next(self, kind: Any) -> Any:
+        ok, frames = self.pipes[kind].try_wait_for_frames(int(PLAYBACK_WAIT_S * 1000))
+        if not ok:
+            return None
+        f = frames.get_color_frame() if kind == rs.stream.color else frames.get_depth_frame()
+        f.keep()
+        return f
+
+    def poll(self) -> CameraFrame | None:
+        if self.ended:
+            return None
+        c, d = self._next(rs.stream.color), self._next(rs.stream.depth)
+        tol = 500.0 / self.fps  # ms
+        while c and d and abs(c.get_timestamp() - d.get_timestamp()) > tol:
+            self.unpaired += 1
+            if c.get_timestamp() < d.get_timestamp():
+                c = self._next(rs.stream.color)
+            else:
+                d = self._next(rs.stream.depth)
+        if not (c and d):
+            self.ended = True
+            return None
+        return self.align(self.compose(c, d))
+
+    def close(self) -> None:
+        for pipe in self.pipes.values():
+            _stop(pipe)
+        self.pipes = {}
 
 
 @dataclass(frozen=True)
@@ -428,6 +511,20 @@ def check_usb(serial: str, usb: str, settings: StreamSettings) -> None:
         )
 
 
+def check_serials(serials: list[str], settings: StreamSettings) -> None:
+    """Refuse serials that are not connected (naming those that are), or on USB 2 links
+    that the settings are too much for."""
+    if not serials or len(set(serials)) != len(serials):
+        raise MoreError("give each camera's serial once (--serials S1 S2 ...)")
+    found = {d.serial: d for d in list_devices()}
+    absent = [s for s in serials if s not in found]
+    if absent:
+        shown = ", ".join(sorted(found)) or "none"
+        raise MoreError(f"camera {absent[0]} is not connected (connected: {shown})")
+    for s in serials:
+        check_usb(s, found[s].usb, settings)
+
+
 class LiveSource(_MatchedSource):
     """Connected cameras by serial; depth and colour at ``settings``, aligned to colour.
 
@@ -438,18 +535,15 @@ class LiveSource(_MatchedSource):
     def __init__(
         self, serials: list[str], settings: StreamSettings, record_to: Path | None = None
     ) -> None:
-        if not serials or len(set(serials)) != len(serials):
-            raise MoreError("give each camera's serial once (--serials S1 S2 ...)")
-        found = {d.serial: d for d in list_devices()}
-        absent = [s for s in serials if s not in found]
-        if absent:
-            shown = ", ".join(sorted(found)) or "none"
-            raise MoreError(f"camera {absent[0]} is not connected (connected: {shown})")
-        for s in serials:
-            check_usb(s, found[s].usb, settings)
+        check_serials(serials, settings)
+        # Sync mode, global time and exposure are set before streaming starts.
+        devices = {str(d.get_info(rs.camera_info.serial_number)): d
+                   for d in rs.context().query_devices()}  # fmt: skip
+        for k, s in enumerate(serials):
+            _configure_sensors(devices[s], settings, master=k == 0)
         streams: dict[str, _PipelineStream] = {}
         try:
-            for k, s in enumerate(serials):
+            for s in serials:
                 cfg = rs.config()
                 cfg.enable_device(s)
                 w, h, f = settings.width, settings.height, settings.fps
@@ -457,8 +551,7 @@ class LiveSource(_MatchedSource):
                 cfg.enable_stream(rs.stream.color, w, h, rs.format.rgb8, f)
                 if record_to is not None:
                     cfg.enable_record_to_file(str(Path(record_to) / f"{s}.db3"))
-                streams[s] = _PipelineStream(cfg, WAIT_TIMEOUT_S, False, f"camera {s}")
-                _configure_sensors(streams[s].profile.get_device(), settings, master=k == 0)
+                streams[s] = _PipelineStream(cfg, f"camera {s}")
         except BaseException:
             for st in streams.values():
                 st.close()
@@ -506,18 +599,15 @@ class PlaybackSource(_MatchedSource):
 
     def __init__(self, folder: Path, match_tolerance_s: float | None = None) -> None:
         files = find_recordings(folder)
-        streams: dict[str, _PipelineStream] = {}
+        streams: dict[str, _PlaybackStream] = {}
         try:
             for s, path in files.items():
-                cfg = rs.config()
-                cfg.enable_device_from_file(str(path), repeat_playback=False)
-                streams[s] = _PipelineStream(cfg, PLAYBACK_WAIT_S, True, f"recording {path}")
+                streams[s] = _PlaybackStream(path)
         except BaseException:
             for st in streams.values():
                 st.close()
             raise
-        first = next(iter(streams.values()))
-        fps = int(first.profile.get_stream(rs.stream.color).fps())
+        fps = next(iter(streams.values())).fps
         tol = match_tolerance_s if match_tolerance_s else 0.5 / fps
         super().__init__({s: st.info for s, st in streams.items()}, fps, tol)
         self._streams = dict(streams)
@@ -644,7 +734,7 @@ class _VirtualStream:
     def __init__(self, serial: str, cam: CameraInfo, fps: int, offset_s: float) -> None:
         self.syncer = rs.syncer()
         self.device = VirtualDevice(serial, cam, fps, self.syncer)
-        self.align = _Aligner()
+        self.align = _Aligner(0.5 / fps)
         self.fps, self.offset_s = fps, offset_s
         self.pending: CameraFrame | None = None
         self.ended = False
@@ -741,6 +831,23 @@ def virtual_offsets(serials: list[str]) -> dict[str, float]:
     return {s: k * VIRTUAL_OFFSET_S for k, s in enumerate(serials)}
 
 
+def check_virtual(capture: Path, fps: int) -> Capture:
+    """The capture to record virtually, refused unless its timestamps run at ``fps``."""
+    if fps not in FPS_CHOICES:
+        raise MoreError(f"--fps {fps} is not one of {', '.join(map(str, FPS_CHOICES))}")
+    cap = open_capture(capture, check_images=False)
+    stamps = [f.cameras[s]["device_ts"] for f in cap.frames for s in list(f.cameras)[:1]]
+    if len(stamps) > 1:
+        # The SDK pairs colour and depth only when timestamps agree with the frame rate.
+        period = float(np.median(np.diff(stamps)))
+        if abs(period * fps - 1.0) > 0.1:
+            raise MoreError(
+                f"{capture}: frames are {period:.4f} s apart, but --fps {fps} needs "
+                f"{1 / fps:.4f} s; pass the capture's frame rate"
+            )
+    return cap
+
+
 def record_virtual(
     capture: Path, out: Path, fps: int = 30, progress: Callable[[int], None] | None = None
 ) -> dict[str, Path]:
@@ -751,7 +858,7 @@ def record_virtual(
     Recordings are written under a temporary name and renamed once finalised, so a
     crash leaves no half recording under a real name.
     """
-    cap = open_capture(capture, check_images=False)
+    cap = check_virtual(capture, fps)
     offsets = virtual_offsets(cap.serials)
     out = Path(out)
     paths = {s: out / f"{s}.db3" for s in cap.serials}

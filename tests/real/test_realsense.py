@@ -106,8 +106,7 @@ def test_virtual_recordings_play_back_through_the_pipeline(tmp_path: Path) -> No
             assert np.array_equal(cap.color(s, rec.index), cap0.color(s, i))
             _check_depth(cap.depth(s, rec.index), cap0.depth(s, i))
     for s in serials:
-        # The SDK's playback may lose a camera's first frame; nothing else is lost.
-        assert seen[s] == list(range(seen[s][0], 6)) and seen[s][0] <= 1, seen
+        assert seen[s] == list(range(6)), seen  # every frame, in order, none lost
         got = cap.cameras[s]
         assert got.dist_model == CAM.dist_model and got.depth_scale == CAM.depth_scale
         np.testing.assert_allclose(got.K, CAM.K, rtol=1e-6)
@@ -163,8 +162,7 @@ def test_playback_reads_a_recording_this_project_did_not_write(tmp_path: Path) -
         assert list(src.cameras) == ["F1"] and src.cameras["F1"].dist_model == "brown_conrady"
         sets = list(src)
     numbers = [fs.frames["F1"].frame_number for fs in sets]
-    lost = src.stats.lost_at_start["F1"]
-    assert lost <= 1 and numbers == list(range(lost, 8)), numbers
+    assert src.stats.lost_at_start["F1"] == 0 and numbers == list(range(8)), numbers
     for fs, n in zip(sets, numbers, strict=True):
         assert np.array_equal(fs.frames["F1"].colour, colours[n])
         assert fs.frames["F1"].device_ts == pytest.approx(n / 30.0, abs=1e-6)
@@ -223,8 +221,7 @@ def test_rerun_refuses_and_resume_appends(
     assert len(read_frames(out)) == n
     assert main([*argv, "--resume"]) == 0
     frames = read_frames(out)
-    # Appended after the first run's frames (a playback may lose its first frame set).
-    assert n - 1 <= len(frames) - n <= n and [f.index for f in frames] == list(range(len(frames)))
+    assert len(frames) == 2 * n and [f.index for f in frames] == list(range(2 * n))
 
 
 def test_bad_inputs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -234,6 +231,9 @@ def test_bad_inputs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     # A serial that is not connected.
     assert main(["real", "record", "--serials", "123456", "--out", str(tmp_path / "x")]) == 2
     assert "camera 123456 is not connected (connected: none)" in _one_line(capsys)
+    assert main(["real", "record", "--serials", "123456", "--out", str(tmp_path / "x"),
+                 "--keep-recording"]) == 2  # fmt: skip
+    assert "camera 123456 is not connected" in _one_line(capsys)
     assert not (tmp_path / "x").exists()
     # A recording that this SDK version cannot read.
     (tmp_path / "bad").mkdir()
@@ -242,11 +242,17 @@ def test_bad_inputs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
                  str(tmp_path / "y")]) == 2  # fmt: skip
     assert f"pyrealsense2 {rs.__version__} cannot open it" in _one_line(capsys)
     assert not (tmp_path / "y").exists()
+    _capture(tmp_path / "render0", ["c0"], 3)
     # USB 2 where the settings need USB 3.
     with pytest.raises(MoreError, match=r"camera 77 is on a USB 2\.1 link.*needs USB 3"):
         check_usb("77", "2.1", StreamSettings(1280, 720, 30))
     check_usb("77", "2.1", StreamSettings(848, 480, 15))
     check_usb("77", "3.2", StreamSettings(1280, 720, 60))
+    # A virtual recording at a frame rate its capture's timestamps do not have.
+    assert main(["real", "record", "--virtual", str(tmp_path / "render0"), "--out",
+                 str(tmp_path / "r15"), "--fps", "15"]) == 2  # fmt: skip
+    assert "frames are 0.0333 s apart, but --fps 15 needs 0.0667 s" in _one_line(capsys)
+    assert not (tmp_path / "r15").exists()
     # A capture is not a recordings folder, and the other way round.
     _capture(tmp_path / "render", ["c1"], 2)
     assert main(["real", "record", "--playback", str(tmp_path / "render"), "--out",
