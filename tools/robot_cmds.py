@@ -27,6 +27,9 @@ from more.tools.args import parse
 
 TWIN_CAMERAS = 4
 TWIN_FPS = 30
+TWIN_WIDTH = 640
+"""The default twin rig's D455 mode (640x360): fewer pixels to render each period than
+848x480; at 424x240 the fused box fell below 512 points in one of two trials."""
 
 
 @dataclass
@@ -65,6 +68,17 @@ class RealRunConfig(RunConfig):
             raise MoreError("--perception is the simulator's; the real driver sees through --rig")
 
 
+def _scaled(cam: Any, width: int) -> Any:
+    """A D455's smaller mode (640x360, 424x240): the 848x480 intrinsics scaled, pixel
+    centres kept. The twin renders every control period, so its default rig renders
+    fewer pixels."""
+    f = width / cam.width
+    K = cam.K.copy()
+    K[:2, :2] *= f
+    K[:2, 2] = (K[:2, 2] + 0.5) * f - 0.5
+    return dataclasses.replace(cam, width=width, height=round(cam.height * f), K=K)
+
+
 def _rig(cfg: RealRunConfig) -> tuple[dict[str, Any], dict[str, tuple[Any, np.ndarray]]]:
     """The rig perception uses, and the cameras (true poses) a twin renders."""
     from more.calib.rig import read_rig, rig_cameras
@@ -75,7 +89,8 @@ def _rig(cfg: RealRunConfig) -> tuple[dict[str, Any], dict[str, tuple[Any, np.nd
         rng = np.random.default_rng([cfg.seed, 21])
         serials = [f"twin{k}" for k in range(TWIN_CAMERAS)]
         poses = R.sample_camera_poses(TWIN_CAMERAS, rng)
-        cams = {s: R.d455_camera("848x480", "inverse_brown_conrady", rng) for s in serials}
+        cams = {s: _scaled(R.d455_camera("848x480", "inverse_brown_conrady", rng), TWIN_WIDTH)
+                for s in serials}  # fmt: skip
         entries = {s: {**cams[s].to_json(), "T_world_cam": P.tolist()}
                    for s, P in zip(serials, poses, strict=True)}  # fmt: skip
         rig = {"world": "robot", "cameras": entries}

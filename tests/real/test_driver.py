@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import re
 import threading
@@ -15,7 +16,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from more.core.errors import MoreError
-from more.plan.driver import DriverFault, PerceptionLost, Trajectory
+from more.plan.driver import DriverFault, Observation, PerceptionLost, Trajectory
 from more.real import arm as A
 from more.real.driver import RealDriver, RealDriverConfig
 from more.real.realsense import FrameSet
@@ -383,3 +384,42 @@ def test_an_sdk_error_mid_episode_keeps_the_log_and_names_the_code(tmp_path: Pat
     assert summary["status"] == "fault" and ControllerError(31).title["en"] in summary["message"]
     with h5py.File(trial.with_suffix(".h5")) as f:
         assert len(f["frames/object_points"]) >= 1 and "fault" in f.attrs["summary"]
+
+
+@pytest.mark.slow
+def test_two_heuristic_trials_end_to_end_on_the_twin(tmp_path: Path) -> None:
+    """more run --driver real --twin: 2 trials complete with whole logs, and every fused
+    observation lies on the twin's true object surface (RMS under 3 mm). About 3 min."""
+    from more.plan.trials import Factories, run_trials
+    from more.tools.robot_cmds import RealRunConfig, real_factories
+
+    argv = dict(task="push-box", out=tmp_path / "out", baseline="heuristic", driver="real",
+                twin=True, trials=2, progress=False)  # fmt: skip
+    cfg = RealRunConfig(**argv)
+    cfg.episode = dataclasses.replace(cfg.episode, probes=1, max_steps=1)
+    fac = real_factories(cfg)
+    rms: list[float] = []
+
+    def checked(seed: int) -> RealDriver:
+        d = fac.driver(seed)
+        observe = d.observe
+
+        def observe_and_compare() -> Observation:
+            obs = observe()
+            rms.append(_surface_rms(d.arm.sdk, obs.object_points))
+            return obs
+
+        d.observe = observe_and_compare
+        return d
+
+    res = run_trials(cfg, Factories(checked, fac.goal, None))
+    assert res["trials"] == 2
+    folder = tmp_path / "out" / "push-box" / "heuristic"
+    for seed in (0, 1):
+        summary = json.loads((folder / f"trial_{seed:04d}.json").read_text())
+        assert summary["status"] in ("success", "max_steps") and len(summary["cd_per_step"]) == 2
+        assert (folder / f"trial_{seed:04d}.h5").is_file()
+        assert (folder / f"trial_{seed:04d}.rrd").is_file()
+    assert len(rms) > 10 and max(rms) < 0.003, (
+        f"RMS to the true surface: max {max(rms) * 1e3:.2f} mm"
+    )
