@@ -69,12 +69,12 @@ def test_playback_capture_calibrates_like_the_render(work: Path) -> None:
         return max(e["position_m"] for e in errs), max(e["rotation_deg"] for e in errs)
 
     (pos, rot), (pos0, rot0) = worst(rig), worst(own)
-    # The bounds of tests/calib/test_rig.py, and no worse than the render itself (the
-    # playback may lose a camera's first frame set, so a little slack on the comparison).
+    # The bounds of tests/calib/test_rig.py, and the render's own accuracy: the same
+    # images (colour bit-exact) and intrinsics (to float32) give the same solve.
     assert rig["residuals"]["rms_px"] < 0.5
-    assert rig["residuals"]["rms_px"] <= own["residuals"]["rms_px"] + 0.02
-    assert pos < 1.5e-3 and pos <= pos0 + 3e-4, (pos, pos0)
-    assert rot <= max(0.1, rot0) + 0.03, (rot, rot0)
+    assert abs(rig["residuals"]["rms_px"] - own["residuals"]["rms_px"]) < 5e-3
+    assert pos < 1.5e-3 and abs(pos - pos0) < 1e-4, (pos, pos0)
+    assert abs(rot - rot0) < 1e-2, (rot, rot0)
     check = check_rig(CheckConfig(cap, work / "rig.json"))
     assert check["held_out_rms_px"] < 0.6
 
