@@ -15,23 +15,27 @@ frames already written. A rerun on the same folder is refused; ``--resume`` appe
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from tqdm import tqdm
 
 from more.core.capture import CAMERAS_NAME, CaptureWriter, read_cameras, read_frames
 from more.core.errors import MoreError
 from more.core.folders import check_folder, claim_folder, require_kind
 from more.real.realsense import (
-    FPS_CHOICES,
     CameraLost,
+    FrameSet,
     FrameSource,
     LiveSource,
     PlaybackSource,
     SourceStats,
     StreamSettings,
+    check_serials,
+    check_virtual,
     record_virtual,
 )
 
@@ -119,6 +123,7 @@ def record(cfg: RecordConfig) -> RecordResult:
         require_kind(cfg.playback, "recordings", "--playback")
         source: LiveSource | PlaybackSource = PlaybackSource(cfg.playback, cfg.tolerance)
     else:
+        check_serials(list(cfg.serials), cfg.settings)
         keep = cfg.out / "recordings" if cfg.keep_recording else None
         if keep is not None:
             taken = [p for p in (keep / f"{s}.db3" for s in cfg.serials) if p.exists()]
@@ -130,8 +135,18 @@ def record(cfg: RecordConfig) -> RecordResult:
         return record_from(source, cfg)
 
 
-def record_from(source: FrameSource, cfg: RecordConfig) -> RecordResult:
-    """Write ``source``'s frame sets into ``cfg.out`` (any source: live, playback, virtual)."""
+FlangePose = Callable[[FrameSet], "np.ndarray | None"]
+"""``T_base_flange (4, 4)`` at a frame set's time, or None: the arm's pose per frame."""
+
+
+def record_from(
+    source: FrameSource, cfg: RecordConfig, flange: FlangePose | None = None
+) -> RecordResult:
+    """Write ``source``'s frame sets into ``cfg.out`` (any source: live, playback, virtual).
+
+    ``flange``, where an arm holds the board, gives each frame's ``T_base_flange`` for
+    ``frames.jsonl`` (``more calib rig --world robot``).
+    """
     _check_out(cfg)
     if cfg.resume and (cfg.out / CAMERAS_NAME).is_file():
         stored = read_cameras(cfg.out)
@@ -142,10 +157,12 @@ def record_from(source: FrameSource, cfg: RecordConfig) -> RecordResult:
             )
     claim_folder(cfg.out, "capture")
     writer = CaptureWriter(cfg.out, source.cameras)
-    return _record_loop(cfg, source, writer)
+    return _record_loop(cfg, source, writer, flange)
 
 
-def _record_loop(cfg: RecordConfig, source: FrameSource, writer: CaptureWriter) -> RecordResult:
+def _record_loop(
+    cfg: RecordConfig, source: FrameSource, writer: CaptureWriter, flange: FlangePose | None
+) -> RecordResult:
     start_index = writer.next_index
     t0 = time.monotonic()
     stopped = "end"
@@ -175,6 +192,7 @@ def _record_loop(cfg: RecordConfig, source: FrameSource, writer: CaptureWriter) 
                 {s: f.colour for s, f in fs.frames.items()},
                 {s: f.depth for s, f in fs.frames.items()},
                 stamps={s: (f.device_ts, f.host_ts) for s, f in fs.frames.items()},
+                T_base_flange=None if flange is None else flange(fs),
             )
             for s in fs.frames:
                 written[s] += 1
@@ -201,12 +219,8 @@ def record_virtual_folder(cfg: RecordConfig) -> dict[str, Any]:
     """``--virtual CAPTURE --out REC_DIR``: claim REC_DIR as recordings, write them."""
     assert cfg.virtual is not None
     require_kind(cfg.virtual, "capture", "--virtual")
-    if cfg.fps not in FPS_CHOICES:
-        raise MoreError(f"--fps {cfg.fps} is not one of {FPS_CHOICES}")
     check_folder(cfg.out, "recordings")
-    from more.core.capture import open_capture
-
-    cap = open_capture(cfg.virtual, check_images=False)
+    cap = check_virtual(cfg.virtual, cfg.fps)
     claim_folder(cfg.out, "recordings")
     bar = tqdm(total=len(cap.frames), desc="virtual rig", unit="frame", disable=not cfg.progress)
     paths = record_virtual(cfg.virtual, cfg.out, cfg.fps, progress=lambda _i: bar.update(1))

@@ -17,6 +17,7 @@ import pytest
 from more.core.capture import CameraInfo, CaptureWriter, open_capture, read_frames
 from more.core.errors import MoreError
 from more.real.realsense import (
+    FrameSet,
     PlaybackSource,
     Render,
     StreamSettings,
@@ -203,6 +204,29 @@ def test_unplugged_camera_stops_the_recording_and_keeps_the_folder(tmp_path: Pat
     assert [set(f.cameras) for f in cap.frames[:5]] == [set(serials)] * 5
     assert all(set(f.cameras) == {"a1"} for f in cap.frames[5:]) and len(cap.frames) > 5
     assert src.stats.missing["b2"] == len(cap.frames) - 5  # counted, not dropped in silence
+
+
+def test_ctrl_c_keeps_a_valid_folder_with_the_arm_pose_per_frame(tmp_path: Path) -> None:
+    serials = ["a1", "b2"]
+    inner = _render_fn(serials, {})
+
+    def render(i: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        if i == 4:
+            raise KeyboardInterrupt
+        return inner(i)
+
+    def flange(fs: FrameSet) -> np.ndarray:
+        T = np.eye(4)
+        T[0, 3] = 0.01 * fs.index
+        return T
+
+    cfg = RecordConfig(out=tmp_path / "cap", virtual=tmp_path / "unused", progress=False)
+    with VirtualSource({s: CAM for s in serials}, render, frames=10) as src:
+        res = record_from(src, cfg, flange)
+    assert res.stopped == "interrupted" and res.sets == 4
+    cap = open_capture(tmp_path / "cap")
+    assert [f.index for f in cap.frames] == [0, 1, 2, 3]
+    assert [f.T_base_flange[0, 3] for f in cap.frames] == pytest.approx([0, 0.01, 0.02, 0.03])
 
 
 def test_rerun_refuses_and_resume_appends(
