@@ -75,7 +75,6 @@ LOST_AFTER_S = 1.0
 VIRTUAL_OFFSET_S = 0.0007
 """The virtual rig's camera k runs k * this many seconds behind camera 0 (inter-camera
 jitter well inside the match tolerance)."""
-DEPTH_UNITS_M = 0.001
 
 _DIST_TO_RS = {
     "none": rs.distortion.none,
@@ -168,6 +167,8 @@ class SourceStats:
     """Frame sets each camera was missing from."""
     lost_at_start: dict[str, int] = field(default_factory=dict)
     """Frames a playback lost before its first delivered frame, per camera."""
+    unpaired: dict[str, int] = field(default_factory=dict)
+    """Colour or depth frames of a recording with no partner in the other stream."""
 
 
 @runtime_checkable
@@ -611,6 +612,7 @@ class PlaybackSource(_MatchedSource):
         tol = match_tolerance_s if match_tolerance_s else 0.5 / fps
         super().__init__({s: st.info for s, st in streams.items()}, fps, tol)
         self._streams = dict(streams)
+        self._playback = streams
 
     def next(self) -> FrameSet:
         """As the base, and notes per camera how many frames came out before the first one.
@@ -623,6 +625,9 @@ class PlaybackSource(_MatchedSource):
         for s, f in fs.frames.items():
             if s not in self.stats.lost_at_start:
                 self.stats.lost_at_start[s] = max(0, f.frame_number)
+        for s, st in self._playback.items():
+            if st.unpaired:
+                self.stats.unpaired[s] = st.unpaired
         return fs
 
 

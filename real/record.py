@@ -102,6 +102,8 @@ class RecordResult:
     """Frame sets with a camera missing (written without it)."""
     seconds: float
     lost_at_start: dict[str, int]
+    unpaired: dict[str, int]
+    """Recorded colour or depth frames with no partner in the other stream, per camera."""
     stopped: str
     """Why the recording stopped: "end", "limit" or "interrupted"."""
 
@@ -211,7 +213,7 @@ def _record_loop(
         raise MoreError(f"{fault}; {cfg.out} keeps the {sets} frame set(s) written") from None
     return RecordResult(
         cfg.out, written, sets, stats.incomplete, time.monotonic() - t0,
-        dict(stats.lost_at_start), stopped,
+        dict(stats.lost_at_start), dict(stats.unpaired), stopped,
     )  # fmt: skip
 
 

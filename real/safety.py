@@ -11,7 +11,7 @@ nothing it is given). A trajectory is:
   the tool speed, the tool acceleration, the rotation speed and the gripper range.
   The commanded position follows the requested one like a rate-limited servo:
   its velocity changes by at most ``max_acc * dt`` per period and it brakes in
-  time (``v <= sqrt(2 a d)``) to stop on the last waypoint, so the stream ends at
+  time (discretely: :func:`_braking_speed`) to stop on a waypoint, so the stream ends at
   rest and the next one can start from rest. Settling periods are appended after
   the last waypoint until the tool is there (at most ``SETTLE_PERIODS_MAX``), then
   braking periods bring whatever speed is left to rest.
@@ -143,6 +143,14 @@ def check_trajectory(poses: object, widths: object) -> tuple[np.ndarray, np.ndar
     return P, W
 
 
+def _braking_speed(d: np.ndarray | float, a: float, dt: float) -> np.ndarray:
+    """The fastest speed from which steps that shrink by ``a dt`` each period stop
+    within ``d`` (this period's step included): ``v = n a dt`` with
+    ``a dt^2 n (n + 1) / 2 <= d``."""
+    ad = a * dt
+    return np.asarray(ad * (np.sqrt(0.25 + 2.0 * np.asarray(d) / (ad * dt)) - 0.5))
+
+
 class SafetyLayer:
     """See the module docstring. ``dt`` is the control period, seconds."""
 
@@ -170,7 +178,7 @@ class SafetyLayer:
         a = 0.5 * self.limits.max_acc
         d = target - prev
         dist = float(np.linalg.norm(d))
-        speed = min(self.step_max / self.dt, np.sqrt(2.0 * a * dist), dist / self.dt)
+        speed = min(self.step_max / self.dt, _braking_speed(dist, a, self.dt), dist / self.dt)
         want = d / dist * speed if dist > 0 else np.zeros(3)
         dv = want - vel
         n = float(np.linalg.norm(dv))
@@ -182,8 +190,7 @@ class SafetyLayer:
             v *= self.step_max / s
         lo, hi = np.asarray(self.limits.workspace_min), np.asarray(self.limits.workspace_max)
         wall = np.where(v > 0, hi - prev, prev - lo).clip(0.0, None)
-        ad = self.a_wall * self.dt
-        cap = ad * (np.sqrt(0.25 + 2.0 * wall / (ad * self.dt)) - 0.5)
+        cap = _braking_speed(wall, self.a_wall, self.dt)
         return np.sign(v) * np.minimum(np.abs(v), cap)
 
     def filter(

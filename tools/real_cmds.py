@@ -57,6 +57,9 @@ def record_cmd(argv: list[str]) -> int:
     if lost:
         shown = ", ".join(f"{s} {n}" for s, n in lost.items())
         print(f"the playback lost frames before its first delivered one (SDK behaviour): {shown}")
+    if res.unpaired:
+        shown = ", ".join(f"{s} {n}" for s, n in res.unpaired.items())
+        print(f"recorded frames without a colour or depth partner (left out): {shown}")
     if res.stopped == "interrupted":
         print("interrupted: the frames written are kept; rerun with --resume to append")
         return 130

@@ -114,7 +114,7 @@ def test_virtual_recordings_play_back_through_the_pipeline(tmp_path: Path) -> No
         np.testing.assert_allclose(got.dist, CAM.dist, rtol=1e-6)
 
 
-def _foreign_recording(path: Path, frames: int) -> list[np.ndarray]:
+def _foreign_recording(path: Path, frames: int, skip_depth: int = -1) -> list[np.ndarray]:
     """A recording written with the SDK alone (a plain software device, no project code)."""
     dev = rs.software_device()
     dev.register_info(rs.camera_info.serial_number, path.stem)
@@ -142,6 +142,8 @@ def _foreign_recording(path: Path, frames: int) -> list[np.ndarray]:
         colours.append(colour)
         for sensor, p, img, bpp in ((depth_sensor, profiles[0], depth, 2),
                                     (colour_sensor, profiles[1], colour, 3)):  # fmt: skip
+            if bpp == 2 and n == skip_depth:
+                continue  # a depth frame the camera dropped
             f = rs.software_video_frame()
             f.pixels, f.bpp, f.stride, f.profile = img, bpp, W * bpp, p
             f.timestamp, f.frame_number = n * 1000.0 / 30, n
@@ -167,6 +169,18 @@ def test_playback_reads_a_recording_this_project_did_not_write(tmp_path: Path) -
     for fs, n in zip(sets, numbers, strict=True):
         assert np.array_equal(fs.frames["F1"].colour, colours[n])
         assert fs.frames["F1"].device_ts == pytest.approx(n / 30.0, abs=1e-6)
+    # A depth frame missing from the recording: its colour frame is left out and counted,
+    # and no colour frame is paired with another moment's depth.
+    (tmp_path / "gap").mkdir()
+    colours = _foreign_recording(tmp_path / "gap" / "F2.db3", 8, skip_depth=3)
+    with PlaybackSource(tmp_path / "gap") as src:
+        sets = list(src)
+    assert [fs.frames["F2"].frame_number for fs in sets] == [0, 1, 2, 4, 5, 6, 7]
+    assert src.stats.unpaired == {"F2": 1}
+    for fs in sets:
+        n = fs.frames["F2"].frame_number
+        assert np.array_equal(fs.frames["F2"].colour, colours[n])
+        _check_depth(fs.frames["F2"].depth, _images(n, 7)[1])
 
 
 def _render_fn(serials: list[str], stop: dict[str, int]) -> Render:
