@@ -64,6 +64,8 @@ from more.core.errors import MoreError
 SIZES = ((848, 480), (1280, 720))
 """Colour and depth modes that a D455 offers for both streams."""
 FPS_CHOICES = (15, 30, 60)
+MAX_FPS_1280 = 30
+"""A D455's depth and colour streams reach at most 30 fps at 1280x720."""
 USB2_MAX = (848, 480, 15)
 """The most a USB 2 link carries for colour + depth together (width, height, fps)."""
 WAIT_TIMEOUT_S = 5.0
@@ -110,6 +112,8 @@ class StreamSettings:
             raise MoreError(f"size {self.width}x{self.height} is not one of {shown}")
         if self.fps not in FPS_CHOICES:
             raise MoreError(f"fps {self.fps} is not one of {', '.join(map(str, FPS_CHOICES))}")
+        if (self.width, self.height) == (1280, 720) and self.fps > MAX_FPS_1280:
+            raise MoreError(f"a D455 streams 1280x720 at up to {MAX_FPS_1280} fps; use 848x480")
         if self.exposure_us is not None and not 1 <= self.exposure_us <= 165000:
             raise MoreError(f"exposure {self.exposure_us} us is outside 1..165000")
         if self.match_tolerance_s is not None and not 0 < self.match_tolerance_s < 1:

@@ -285,7 +285,7 @@ def test_bad_inputs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(MoreError, match=r"camera 77 is on a USB 2\.1 link.*needs USB 3"):
         check_usb("77", "2.1", StreamSettings(1280, 720, 30))
     check_usb("77", "2.1", StreamSettings(848, 480, 15))
-    check_usb("77", "3.2", StreamSettings(1280, 720, 60))
+    check_usb("77", "3.2", StreamSettings(1280, 720, 30))
     # A virtual recording at a frame rate its capture's timestamps do not have.
     assert main(["real", "record", "--virtual", str(tmp_path / "render0"), "--out",
                  str(tmp_path / "r15"), "--fps", "15"]) == 2  # fmt: skip
@@ -316,6 +316,7 @@ def test_bad_inputs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
         ["real", "record", "--out", "x"],  # no source
         ["real", "record", "--serials", "1", "--out", "x", "--size", "640x480"],
         ["real", "record", "--serials", "1", "--out", "x", "--fps", "25"],
+        ["real", "record", "--serials", "1", "--out", "x", "--size", "1280x720", "--fps", "60"],
         ["real", "segment", "cap"],  # no --rig / --out
         ["real", "segment", "cap", "--rig", "r.json", "--out", "cap", "--segmenter", "magic"],
         ["real", "fuse", "cap", "--rig", "r.json"],
