@@ -106,3 +106,43 @@ def test_tool_welded_to_the_flange_pushes_the_object() -> None:
             assert np.allclose(twin.driver.pose[:3, 3], sent.poses[-1, :3, 3], atol=1e-3)
         after = twin.true_object_points().mean(axis=0)
     assert after[0] - before[0] > 0.03 and abs(after[2] - before[2]) < 0.01
+
+
+def test_the_same_push_on_the_sim_driver_and_the_twin_ends_alike() -> None:
+    """One scene, one push (down, then 8 cm along +x through the box) through the xArm
+    backend on the twin (safety layer, SDK units, IK, tool welded to the flange); then
+    SimDriver drives its tool directly along the very poses the backend sent.
+
+    A round pusher on a box is chaotic: moving the tool's path sideways by 0.1-0.2 mm
+    (the twin's IK tolerance) moves the box's end by up to about 1 cm. So the tolerance
+    is measured, not chosen: the twin's box ends no farther from the sim's than the
+    sim's own box does under those shifts, plus 2 mm."""
+    from more.plan.driver import Trajectory
+    from more.sim.driver import SimDriver, SimDriverConfig
+
+    task = get_task("push-box")
+    cfg = A.XArmConfig(realtime=False)
+    with TwinArm(task, seed=3, T_flange_tool=cfg.T_flange_tool) as twin:
+        start = twin.true_object_points()
+        with A.XArm(twin, cfg) as arm:
+            T0 = arm.tool_pose()
+            down = np.repeat(T0[None], 12, axis=0)
+            down[:, 2, 3] = np.linspace(T0[2, 3], 0.03, 12)
+            along = np.repeat(down[-1:], 21, axis=0)
+            along[:, 0, 3] += np.linspace(0.01, 0.21, 21)  # 13 cm to contact, 8 cm past
+            sent = [arm.stream(P, None).poses for P in (down, along)]
+        end_twin = twin.true_object_points().mean(axis=0)
+
+    def sim_end(dy: float) -> np.ndarray:
+        with SimDriver(SimDriverConfig(task, seed=3)) as sim:
+            assert np.array_equal(sim._points(), start)  # the same scene
+            for P in sent:
+                Q = P.copy()
+                Q[:, 1, 3] += dy
+                assert sim.execute(Trajectory(Q, None)).clipped == []  # the same tool path
+            return sim._points().mean(axis=0)
+
+    end_sim = sim_end(0.0)
+    assert np.linalg.norm(end_sim - start.mean(axis=0)) > 0.04  # the push did push
+    spread = max(np.linalg.norm(sim_end(dy) - end_sim) for dy in (-2e-4, -1e-4, 1e-4, 2e-4))
+    assert np.linalg.norm(end_twin - end_sim) <= spread + 0.002
