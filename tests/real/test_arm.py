@@ -255,3 +255,15 @@ def test_gripper_width_crosses_in_pulses_and_is_clipped() -> None:
         assert arm.read().width == pytest.approx(SafetyLimits().max_width)
     with TwinArm() as twin, _arm(twin) as arm, pytest.raises(MoreError, match="no gripper"):
         arm.gripper(0.04)
+
+
+def test_a_stream_stops_on_its_target_without_overshoot() -> None:
+    """From rest to a waypoint 10 cm below: the tool comes down at the speed limit,
+    brakes in time, and never passes the target (a push's floor target stays a floor)."""
+    layer = SafetyLayer(SafetyLimits(), 0.05)
+    start = _pose((0.45, 0.0, 0.13), (0, 0, 0))
+    target = _pose((0.45, 0.0, 0.03), (0, 0, 0))
+    f = layer.filter(start, target[None], None, 0.0)
+    z = f.poses[:, 2, 3]
+    assert z.min() >= 0.03 - 1e-9 and z[-1] == pytest.approx(0.03, abs=1e-4)
+    assert np.all(np.diff(z) <= 1e-12)  # monotone: no bounce
