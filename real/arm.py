@@ -582,6 +582,10 @@ class XArm:
             self._note(f"STOP: {reason}")
 
     def close(self) -> None:
+        """Stop (state 4: the arm holds, whatever ran before) and disconnect."""
+        if self.stopped is None:
+            with contextlib.suppress(Exception):
+                self.sdk.set_state(STATE_STOP)
         self.watchdog.close()
         with contextlib.suppress(Exception):
             self.sdk.release_error_warn_changed_callback(self._on_error_warn)

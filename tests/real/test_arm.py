@@ -267,3 +267,33 @@ def test_a_stream_stops_on_its_target_without_overshoot() -> None:
     z = f.poses[:, 2, 3]
     assert z.min() >= 0.03 - 1e-9 and z[-1] == pytest.approx(0.03, abs=1e-4)
     assert np.all(np.diff(z) <= 1e-12)  # monotone: no bounce
+
+
+def test_ctrl_c_mid_stream_stops_the_arm_first() -> None:
+    with TwinArm() as twin:
+        arm = _arm(twin).__enter__()
+        P = np.repeat(arm.tool_pose()[None], 8, axis=0)
+        P[:, 0, 3] += np.linspace(0.004, 0.032, 8)
+        sent = 0
+
+        def interrupt() -> None:
+            nonlocal sent
+            sent += 1
+            if sent == 3:
+                raise KeyboardInterrupt
+
+        with pytest.raises(KeyboardInterrupt):
+            arm.stream(P, None, on_period=interrupt)
+        names = [c.name for c in twin.calls]
+        assert names[-1] == "emergency_stop" and names.count("set_servo_cartesian") == 3
+        assert arm.stopped is not None and "KeyboardInterrupt" in arm.stopped
+        arm.__exit__(KeyboardInterrupt, KeyboardInterrupt(), None)
+        assert twin.state == A.STATE_STOP and not twin.connected
+
+
+def test_closing_leaves_the_arm_stopped() -> None:
+    with TwinArm() as twin:
+        with _arm(twin) as arm:
+            arm.home()
+        assert twin.state == A.STATE_STOP
+        assert [c.name for c in twin.calls][-2:] == ["set_state", "disconnect"]
