@@ -30,6 +30,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -70,6 +71,9 @@ class RealDriverConfig:
     and a camera watchdog stops the arm when none arrives for one control period."""
     grasp_width: float = 0.0
     """The gripper's target when grasping, metres (the gripper stops on the object)."""
+    frames_out: Path | None = None
+    """Keep every observed frame set here as a capture folder (core/capture.py): frame i
+    is observation i of the episode's log, with the measured ``T_base_flange``."""
 
 
 class RealDriver:
@@ -106,6 +110,7 @@ class RealDriver:
         self._reader: threading.Thread | None = None
         self._reader_error: BaseException | None = None
         self._closing = threading.Event()
+        self._writer: Any = None
         self.camera_dog: Watchdog | None = None
         if not cfg.lockstep:
             # Trips at most one control period after the last complete frame set.
@@ -181,12 +186,35 @@ class RealDriver:
             state = self.arm.read()
             self.pose = state.T_base_flange @ self.arm.T_flange_tool
             self.width = state.width
+        if self.cfg.frames_out is not None:
+            self._keep(fs)
         if self.camera_dog is not None:
             self.camera_dog.feed()
         self.arm.watchdog.feed()
         tool = self.tool_points_at(self.pose, self.width).astype(np.float32)
         return Observation(pts, tool, self.pose.copy(), float(self.width),
                            time.monotonic() - self.t0)  # fmt: skip
+
+    def _keep(self, fs: Any) -> None:
+        from more.core.capture import CaptureWriter
+
+        if self._writer is None:
+            out = self.cfg.frames_out
+            assert out is not None
+            if out.exists():  # a rerun of this trial: its frames start again, the old kept
+                k = 1
+                while out.with_name(f"{out.name}.replaced-{k}").exists():
+                    k += 1
+                out.rename(out.with_name(f"{out.name}.replaced-{k}"))
+            self._writer = CaptureWriter(out, self.frames.cameras)
+        frames = fs.frames
+        self._writer.write_frame(
+            self._writer.next_index,
+            {s: f.colour for s, f in frames.items()},
+            {s: f.depth for s, f in frames.items()},
+            stamps={s: (f.device_ts, f.host_ts) for s, f in frames.items()},
+            T_base_flange=self.arm.read().T_base_flange,  # measured, also in a dry run
+        )
 
     def tool_points_at(self, pose: np.ndarray, width: float | None = None) -> np.ndarray:
         w = self.width if width is None else width

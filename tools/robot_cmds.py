@@ -47,6 +47,9 @@ class RealRunConfig(RunConfig):
     """The task tool's origin, this far out along the flange's axis, metres (T_flange_tool)."""
     segmenter: str = "geometric"
     """How the object is found in each view (real/segment.py)."""
+    keep_frames: bool = False
+    """Keep every observed frame set as a capture folder, DIR/<task>/frames/trial_NNNN
+    (frame i is the trial log's observation i)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -131,10 +134,11 @@ def real_factories(cfg: RealRunConfig) -> Factories:
     rig, cameras = _rig(cfg)
     arm_cfg = XArmConfig(T_flange_tool=mount(cfg.tool_mount_m), gripper=task.prehensile,
                          realtime=not cfg.twin)  # fmt: skip
-    drv_cfg = RealDriverConfig(cfg.object_points, cfg.tool_points, task.prehensile, cfg.dry_run,
-                               lockstep=cfg.twin)  # fmt: skip
 
     def driver(seed: int) -> RealDriver:
+        keep = cfg.out / cfg.task / "frames" / f"trial_{seed:04d}" if cfg.keep_frames else None
+        drv_cfg = RealDriverConfig(cfg.object_points, cfg.tool_points, task.prehensile,
+                                   cfg.dry_run, lockstep=cfg.twin, frames_out=keep)  # fmt: skip
         stack = contextlib.ExitStack()
         try:
             if cfg.twin:

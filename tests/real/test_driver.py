@@ -305,8 +305,11 @@ def test_cameras_going_silent_stop_a_streaming_arm_within_a_period() -> None:
 
 
 @pytest.mark.slow
-def test_dry_run_plans_and_logs_but_never_moves() -> None:
-    with twin_rig(2, dry_run=True) as (twin, driver):
+def test_dry_run_plans_and_logs_but_never_moves(tmp_path: Path) -> None:
+    """Also keeps the observed frame sets as a capture folder (frame i = observation i)."""
+    from more.core.capture import open_capture
+
+    with twin_rig(2, dry_run=True, frames_out=tmp_path / "frames") as (twin, driver):
         before = twin.true_object_points()
         obs = driver.observe()
         ex = driver.execute(_push(driver, 6))
@@ -317,6 +320,10 @@ def test_dry_run_plans_and_logs_but_never_moves() -> None:
         sdk = {c.name for c in twin.calls}
         assert not sdk & {"set_servo_cartesian", "set_gripper_position", "emergency_stop"}
         assert np.array_equal(twin.true_object_points(), before)
+    cap = open_capture(tmp_path / "frames")
+    assert [f.index for f in cap.frames] == [0, 1] and sorted(cap.serials) == ["cam0", "cam1"]
+    assert cap.frames[0].T_base_flange is not None
+    assert cap.color("cam0", 1).shape == (480, 848, 3)
 
 
 # ------------------------------------------------------------------ more run --driver real
