@@ -135,6 +135,37 @@ def _views(h: int = 48, w: int = 64) -> dict[str, Any]:
     return {"c": View(cam, np.eye(4), np.zeros((h, w, 3), np.uint8), np.zeros((h, w), np.uint16))}
 
 
+class _Fixed:
+    """A segmenter that returns the masks it was given (for the perception's own checks)."""
+
+    name = "fixed"
+
+    def __init__(self, masks: dict[str, np.ndarray]) -> None:
+        self._masks = masks
+
+    def masks(self, views: Any) -> dict[str, np.ndarray]:
+        return self._masks
+
+
+def test_perception_refuses_too_few_points_and_unknown_cameras() -> None:
+    from more.real.realsense import CameraFrame, FrameSet
+
+    views = _views()
+    cam = views["c"].camera
+    rig = {"cameras": {"c": {**cam.to_json(), "T_world_cam": np.eye(4).tolist()}}}
+    depth = np.full((48, 64), 500, np.uint16)
+    frames = FrameSet(0, {"c": CameraFrame(np.zeros((48, 64, 3), np.uint8), depth, 0.0, 0.0)})
+    small = np.zeros((48, 64), bool)
+    small[20:30, 20:30] = True  # 100 pixels, fewer than the 512 points asked for
+    with pytest.raises(PerceptionLost, match="too few object points"):
+        Perception(rig, _Fixed({"c": small})).observe(frames)
+    with pytest.raises(PerceptionLost, match="no object mask in any of the 1 view"):
+        Perception(rig, _Fixed({"c": np.zeros((48, 64), bool)})).observe(frames)
+    other = FrameSet(0, {"x": frames.frames["c"]})
+    with pytest.raises(MoreError, match="camera x is not in rig"):
+        Perception(rig, _Fixed({"c": small})).observe(other)
+
+
 def test_sam3_adapter_contract(tmp_path: Path) -> None:
     one = np.zeros((1, 1, 48, 64), bool)
     one[0, 0, 10:20, 5:15] = True
