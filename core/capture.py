@@ -134,7 +134,7 @@ def image_path(root: Path, serial: str, kind: str, index: int) -> Path:
     return Path(root) / serial / kind / f"{index:06d}.png"
 
 
-def _write_png(path: Path, image: np.ndarray) -> None:
+def write_png(path: Path, image: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", image)
     if not ok:
         raise MoreError(f"{path}: PNG encoding failed")
@@ -209,13 +209,13 @@ class CaptureWriter:
                     f"frame {index}, camera {serial}: depth must be uint16 "
                     f"({cam.height}, {cam.width}), got {d.dtype} {d.shape}"
                 )
-            _write_png(image_path(self.root, serial, "color", index), rgb[..., ::-1])
-            _write_png(image_path(self.root, serial, "depth", index), d)
+            write_png(image_path(self.root, serial, "color", index), rgb[..., ::-1])
+            write_png(image_path(self.root, serial, "depth", index), d)
             if masks is not None and serial in masks:
                 m = np.asarray(masks[serial])
                 if m.shape != d.shape:
                     raise MoreError(f"frame {index}, camera {serial}: mask size {m.shape}")
-                _write_png(image_path(self.root, serial, "mask", index), m.astype(np.uint16))
+                write_png(image_path(self.root, serial, "mask", index), m.astype(np.uint16))
         stamp = dict(stamps or {})
         cams = {
             s: {

@@ -1,1 +1,2 @@
-"""Real-robot stage: RealSense cameras, segmentation, the arm driver (not built yet)."""
+"""Real-robot stage: RealSense capture (live, recorded, virtual), segmentation, perception,
+the xArm backend with its safety layer, and ``RealDriver``."""

@@ -295,7 +295,7 @@ def segment_capture(
     from tqdm import tqdm
 
     from more.calib.rig import check_rig_matches, read_rig
-    from more.core.capture import _write_png, image_path, open_capture
+    from more.core.capture import image_path, open_capture, write_png
 
     cap = open_capture(capture)
     if Path(out).resolve() != Path(capture).resolve():
@@ -317,7 +317,7 @@ def segment_capture(
         except MoreError as exc:
             raise type(exc)(f"{capture}: frame {rec.index}: {exc}") from None
         for s, m in masks.items():
-            _write_png(paths[s], m.astype(np.uint16))
+            write_png(paths[s], m.astype(np.uint16))
             pixels[s] += int(m.sum())
             written += 1
     return SegmentResult(len(cap.frames), written, pixels)
