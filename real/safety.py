@@ -48,8 +48,11 @@ WORKSPACE_MAX_M = (0.60, 0.30, 0.35)
 (the planner's default box reaches 0.75 m, beyond the arm at its corners)."""
 WATCHDOG_PERIODS = 3
 """The watchdog stops the arm after this many control periods without news."""
-SETTLE_PERIODS_MAX = 40
+SETTLE_PERIODS_MAX = 80
+"""At most this many periods (4 s at 20 Hz) are appended for the tool to reach the last
+waypoint: half a turn at the rotation limit, or 0.8 m at the speed limit."""
 SETTLE_TOL_M = 1e-4
+SETTLE_TOL_RAD = 1e-4
 ROTATION_TOL = 1e-5
 """How far ``R^T R`` may stray from the identity before a 'rotation' is refused."""
 START_TOL_M = 0.002
@@ -222,7 +225,11 @@ class SafetyLayer:
         k = 0
         while k < len(targets) + SETTLE_PERIODS_MAX:
             T, w = targets[min(k, len(targets) - 1)]
-            if k >= len(targets) and np.linalg.norm(T[:3, 3].clip(lo, hi) - prev) < SETTLE_TOL_M:
+            if (
+                k >= len(targets)
+                and np.linalg.norm(T[:3, 3].clip(lo, hi) - prev) < SETTLE_TOL_M
+                and rotation_angle(rot, T[:3, :3]) < SETTLE_TOL_RAD
+            ):
                 break
             goal = T[:3, 3].clip(lo, hi)
             if k < len(targets):

@@ -221,6 +221,21 @@ def flange_to_board(spec: BoardSpec) -> np.ndarray:
     return T
 
 
+def board_on_arm_view(
+    client: Any, cam: CameraInfo, T_world_cam: np.ndarray, spec: BoardSpec,
+    T_world_board: np.ndarray, supersample: int, tex: np.ndarray, rays: Any,
+    opts: R.RenderOptions, rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """One view of the ray-cast table and board with the arm of pybullet ``client`` in
+    front where it is nearer: ``(rgb, depth mm, board mask)``."""
+    grey, d_board, lab = R.board_raw(cam, T_world_cam, spec, T_world_board, supersample, tex,
+                                     rays)  # fmt: skip
+    arm_rgb, d_arm, _ = R.pybullet_raw(client, cam, T_world_cam, supersample)
+    arm = d_arm < d_board
+    rgb = np.where(arm[..., None], arm_rgb, R.grey_to_rgb(grey))
+    return R.finish(rgb, np.where(arm, d_arm, d_board), np.where(arm, 0, lab), opts, rng)
+
+
 def _render_robot(
     cfg: RenderRigConfig,
     cams: dict[str, CameraInfo],
@@ -270,15 +285,10 @@ def _render_robot(
                 continue
             color, depth, masks = {}, {}, {}
             for s, cam in cams.items():
-                grey, d_board, lab = R.board_raw(
-                    cam, T_world_cam[s], spec, boards[-1], cfg.supersample, tex, rays[s]
-                )
-                arm_rgb, d_arm, _ = R.pybullet_raw(client, cam, T_world_cam[s], cfg.supersample)
-                arm = d_arm < d_board
-                rgb = np.where(arm[..., None], arm_rgb, R.grey_to_rgb(grey))
-                color[s], depth[s], masks[s] = R.finish(
-                    rgb, np.where(arm, d_arm, d_board), np.where(arm, 0, lab), opts, rng
-                )
+                color[s], depth[s], masks[s] = board_on_arm_view(
+                    client, cam, T_world_cam[s], spec, boards[-1], cfg.supersample, tex, rays[s],
+                    opts, rng,
+                )  # fmt: skip
             writer.write_frame(i, color, depth, masks, _stamps(cams, i), T_base_flange=T_bf)
             bar.update(1)
     finally:

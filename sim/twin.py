@@ -124,6 +124,7 @@ class TwinArm:
         self.driver: Any = None
         self.cameras: dict[str, tuple[CameraInfo, np.ndarray]] = {}
         self._visual: Any = None
+        self.board: tuple[Any, np.ndarray, np.ndarray] | None = None
         if task is not None:
             from more.sim.driver import SimDriver, SimDriverConfig
 
@@ -446,8 +447,10 @@ class TwinArm:
         from more.sim.driver import visual_world
         from more.sim.scene import quiet_stdout
 
+        if self.board is not None:
+            return self._render_board(index)
         if self.driver is None:
-            raise MoreError("twin: cameras need a task (a world to look at)")
+            raise MoreError("twin: cameras need a task or a board on the flange to look at")
         with self._lock:
             if self._visual is None:
                 import pybullet_utils.bullet_client as bc
@@ -469,6 +472,39 @@ class TwinArm:
                 rng = np.random.default_rng([index, k])
                 colour, depth, _ = R.render_pybullet_view(self._visual, cam, T, {}, opts, rng)
                 out[serial] = (colour, depth)
+        return out
+
+    def add_board(self, spec: Any, T_flange_board: np.ndarray) -> None:
+        """Mount a ChArUco board (calib.board.BoardSpec) on the flange, for a hand-eye
+        session: the cameras then see the table, the board and the arm."""
+        from more.calib.board import board_image
+        from more.sim import render as R
+
+        if self.driver is not None:
+            raise MoreError("twin: a board on the flange replaces the task's world")
+        self.board = (
+            spec,
+            np.asarray(T_flange_board, float),
+            board_image(spec, R.TEXTURE_PX_PER_M),
+        )
+
+    def _render_board(self, index: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        from more.sim import render as R
+        from more.sim.render_rig import board_on_arm_view
+
+        assert self.board is not None
+        spec, T_fb, tex = self.board
+        opts = R.RenderOptions(supersample=1)
+        out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        with self._lock:
+            T_board = self.flange() @ T_fb
+            for k, (serial, (cam, T)) in enumerate(self.cameras.items()):
+                if serial in self.bad.dropped and self.servo_count >= self.bad.drop_after:
+                    continue
+                rng = np.random.default_rng([index, k])
+                rgb, depth, _ = board_on_arm_view(self.client, cam, T, spec, T_board, 1, tex,
+                                                  R.camera_rays(cam, 1), opts, rng)  # fmt: skip
+                out[serial] = (rgb, depth)
         return out
 
     def close(self) -> None:

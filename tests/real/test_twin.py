@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import inspect
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -146,3 +147,68 @@ def test_the_same_push_on_the_sim_driver_and_the_twin_ends_alike() -> None:
     assert np.linalg.norm(end_sim - start.mean(axis=0)) > 0.04  # the push did push
     spread = max(np.linalg.norm(sim_end(dy) - end_sim) for dy in (-2e-4, -1e-4, 1e-4, 2e-4))
     assert np.linalg.norm(end_twin - end_sim) <= spread + 0.002
+
+
+@pytest.mark.slow
+def test_hand_eye_session_on_the_twin_recovers_the_cameras(tmp_path: Path) -> None:
+    """A board on the twin's flange, moved through the xArm backend (safety layer, SDK
+    units) to 20 poses facing the cameras; each frame set recorded by the camera code
+    (real.record.record_from over a VirtualSource) with the arm's measured flange pose;
+    ``more calib rig --world robot``'s solver recovers every T_base_cam within 1 mm and
+    0.1 degrees of the twin's truth."""
+    from more.calib.board import BoardSpec, save_spec
+    from more.calib.rig import CheckConfig, RigConfig, check_rig, run_rig
+    from more.core.io import write_json_atomic
+    from more.real.realsense import VirtualSource
+    from more.real.record import RecordConfig, record_from
+    from more.sim import render as R
+    from more.sim.render_rig import flange_to_board
+
+    rng = np.random.default_rng([5, 0])
+    serials = [f"cam{k}" for k in range(3)]
+    cams = {s: R.d455_camera("848x480", "inverse_brown_conrady", rng) for s in serials}
+    layout = R.sample_camera_poses(3, rng, (0.5, 0.0, 0.2), (0.6, 0.75), (0.35, 0.5),
+                                   np.radians(200))  # fmt: skip
+    poses = dict(zip(serials, layout, strict=True))
+    spec = BoardSpec()
+    T_fb = flange_to_board(spec)
+    cfg = A.XArmConfig(realtime=False, watchdog_periods=10)
+    n = 20
+    cap = tmp_path / "cap"
+    with TwinArm(T_flange_tool=cfg.T_flange_tool) as twin, A.XArm(twin, cfg) as arm:
+        for s in serials:
+            twin.add_camera(s, cams[s], poses[s])
+        twin.add_board(spec, T_fb)
+
+        def move_and_render(i: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+            if i >= n:
+                return {}
+            r = np.random.default_rng([5, 4, i])
+            target = np.array([0.45, 0.0, 0.25]) + r.uniform(
+                [-0.06, -0.1, -0.03], [0.06, 0.1, 0.03]
+            )
+            eye = poses[str(r.choice(serials))][:3, 3]
+            T_bf = R.look_at(target, eye)  # the flange's z (the print's normal) to a camera
+            T_bf[:3, :3] = T_bf[:3, :3] @ R.random_rotation(r, np.radians(20.0))
+            T_bf[:3, 3] = target
+            arm.stream((T_bf @ arm.T_flange_tool)[None], None)
+            return twin.render(i)
+
+        with VirtualSource(cams, move_and_render, fps=30) as src:
+            rec = RecordConfig(out=cap, serials=tuple(serials), progress=False)
+            record_from(src, rec, flange=lambda fs: arm.read().T_base_flange)
+    save_spec(spec, cap / "board.yaml")
+    write_json_atomic(cap / "ground_truth.json", {
+        "world": "sim", "cameras": {s: {"T_world_cam": poses[s].tolist()} for s in serials},
+        "T_flange_board": T_fb.tolist(),
+    })  # fmt: skip
+    out = tmp_path / "rig.json"
+    rig = run_rig(RigConfig(cap, cap / "board.yaml", out, world="robot", report=False))
+    assert rig["world"] == "robot"
+    absolute = check_rig(CheckConfig(cap, out))["ground_truth"]["T_base_cam"]
+    worst = max(e["position_m"] for e in absolute.values()) * 1e3
+    print(f"hand-eye on the twin: worst camera {worst:.2f} mm, "
+          f"{max(e['rotation_deg'] for e in absolute.values()):.3f} deg")  # fmt: skip
+    assert all(e["position_m"] < 1e-3 and e["rotation_deg"] < 0.1 for e in absolute.values()), (
+        absolute
+    )
