@@ -178,7 +178,7 @@ class RealDriver:
         fs = self._frameset()
         try:
             pts = np.asarray(self.perceive(fs), dtype=np.float32)
-        except PerceptionLost as exc:
+        except MoreError as exc:  # lost, no object, several objects: stop first, whatever it is
             raise self._lost(str(exc).removeprefix("perception lost: ")) from None
         if pts.shape != (self.object_points, 3):
             raise self._lost(f"perception gave {pts.shape} points, need ({self.object_points}, 3)")
