@@ -30,16 +30,31 @@ from more.core.io import atomic_path
 @dataclass(frozen=True)
 class FuseOptions:
     points: int = 512
+    """Points in the fused cloud (farthest-point sampled)."""
     workspace: tuple[float, float, float, float, float, float] | None = None
     """Crop box (xmin, xmax, ymin, ymax, zmin, zmax) in the world frame, metres."""
     outlier_neighbours: int = 20
+    """Statistical outlier removal: neighbours per point."""
     outlier_std: float = 2.0
+    """Statistical outlier removal: standard deviations beyond which a point goes."""
     icp: bool = False
     """Refine each camera's points onto the others' (point-to-point ICP, 5 mm gate)."""
     centre: bool = False
+    """Subtract the fused cloud's mean (the cloud's centroid is reported either way)."""
     max_depth: float = 3.0
+    """Depth beyond this many metres is ignored."""
     erode: int = 1
     """Pixels eroded off each mask edge, where depth mixes object and background."""
+
+    def __post_init__(self) -> None:
+        if self.points < 1 or self.outlier_neighbours < 1 or self.erode < 0:
+            raise MoreError("--points and --outlier-neighbours must be >= 1, --erode >= 0")
+        if not (self.outlier_std > 0 and self.max_depth > 0):
+            raise MoreError("--outlier-std and --max-depth must be positive")
+        if self.workspace is not None:
+            x0, x1, y0, y1, z0, z1 = self.workspace
+            if not (x0 < x1 and y0 < y1 and z0 < z1):
+                raise MoreError(f"--workspace {self.workspace}: each min must be below its max")
 
 
 class Fused(NamedTuple):
@@ -153,10 +168,9 @@ class FuseConfig:
     object: str
     """The object's mask label: a number, or a name from ground_truth.json (obj1, ...)."""
     out: Path
-    points: int = 512
-    workspace: tuple[float, float, float, float, float, float] | None = None
-    icp: bool = False
-    centre: bool = False
+    """The fused cloud (.ply)."""
+    fuse: Annotated[FuseOptions, tyro.conf.OmitArgPrefixes] = FuseOptions()
+    """How the views are fused."""
 
 
 def object_label(capture_truth: dict[str, Any] | None, frame: int, name: str) -> int:
@@ -186,8 +200,7 @@ def fuse_capture(cfg: FuseConfig) -> Fused:
         if mask is None:
             raise MoreError(f"{cfg.capture}: frame {cfg.frame}, camera {s} has no mask image")
         views.append((cams[s], poses[s], cap.depth(s, cfg.frame), mask == label))
-    opts = FuseOptions(points=cfg.points, workspace=cfg.workspace, icp=cfg.icp, centre=cfg.centre)
-    fused = fuse(views, opts)
+    fused = fuse(views, cfg.fuse)
     write_ply(cfg.out, fused.points)
     return fused
 

@@ -36,6 +36,7 @@ from scipy.spatial import cKDTree
 from more.calib.fusion import FuseOptions, camera_rays
 from more.core.capture import CameraInfo
 from more.core.errors import MoreError
+from more.core.geometry import transform_points_np
 from more.plan.driver import Limits
 
 _LIMITS = Limits()
@@ -131,7 +132,7 @@ def _world_points(v: View, stride: int, max_depth: float) -> tuple[np.ndarray, n
     sel = (d > 0) & (d < max_depth)
     pts = rays[sel] * d[sel, None]
     T = v.T_world_cam.astype(np.float32)  # float32 is ample for a crop and a clustering
-    world = pts @ T[:3, :3].T + T[:3, 3]
+    world = transform_points_np(T, pts)
     rows, cols = np.nonzero(sel)
     return world, np.stack([rows * stride, cols * stride], axis=1)
 
@@ -212,7 +213,7 @@ class GeometricSegmenter:
         sel = (z > 0) & (z < o.max_depth)
         pts = _rays(v.camera)[r0:r1, c0:c1][sel] * z[sel, None]
         T = v.T_world_cam
-        world = pts.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        world = transform_points_np(T, pts.astype(np.float64))
         near, _ = tree.query(world, distance_upper_bound=o.radius)
         keep = np.isfinite(near) & (world @ plane[:3] + plane[3] > o.plane_distance / 2)
         sub = np.zeros(z.shape, bool)
@@ -235,7 +236,7 @@ def _roi(v: View, obj: np.ndarray, margin: float) -> tuple[int, int, int, int] |
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
                         for z in (lo[2], hi[2])])  # fmt: skip
     T_cam_world = np.linalg.inv(v.T_world_cam)
-    cam_pts = corners @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    cam_pts = transform_points_np(T_cam_world, corners)
     if (cam_pts[:, 2] <= 0.01).any():
         return None
     uv = project(v.camera, cam_pts)

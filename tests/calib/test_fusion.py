@@ -49,7 +49,7 @@ def test_fused_cloud_lies_on_the_true_surface(tmp_path: Path) -> None:
         assert fused.points.shape == (512, 3) and out.stat().st_size > 512 * 12
         d, _ = cKDTree(true_surface(truth, frame, "obj1")).query(fused.points)
         assert np.sqrt((d**2).mean()) < 2e-3, np.sqrt((d**2).mean())
-        centred = fuse_capture(FuseConfig(cap, rig, frame, "obj1", out, centre=True))
+        centred = fuse_capture(FuseConfig(cap, rig, frame, "obj1", out, FuseOptions(centre=True)))
         assert np.allclose(centred.points.mean(0), 0.0, atol=1e-6)
 
 
