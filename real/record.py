@@ -8,8 +8,8 @@ recording per camera (``REC_DIR/<serial>.db3``) through software devices.
 Each frame is complete on disk before its line joins ``frames.jsonl`` (the capture
 writer's rule), so Ctrl-C, a crash or an unplugged camera leaves a valid folder of the
 frames already written. A rerun on the same folder is refused; ``--resume`` appends.
-``T_base_flange`` per frame is left to the arm (``FrameSet`` -> ``write_frame``'s
-``T_base_flange``), which the robot side adds.
+``T_base_flange`` per frame comes from the arm holding the board (``record_from``'s
+``flange``; the hand-eye session of :mod:`more.real.handeye`).
 """
 
 from __future__ import annotations
@@ -70,13 +70,38 @@ class RecordConfig:
     """Append to an existing capture folder of the same cameras."""
     keep_recording: bool = False
     """Also keep each live camera's SDK recording, OUT/recordings/<serial>.db3."""
+    robot: str | None = None
+    """Hand-eye session: the arm holding the board, xarm://IP (with --serials and
+    --board-on-flange); each frame set is written with its T_base_flange."""
+    twin: bool = False
+    """Hand-eye session on the arm's twin and its rendered cameras (no hardware)."""
+    board_on_flange: bool = False
+    """The board is mounted on the flange: the arm takes it through --poses poses."""
+    poses: int = 20
+    """Hand-eye: how many board poses (one frame set written at each)."""
+    seed: int = 0
+    """Hand-eye: the poses' random tilts and turns (and the twin's camera layout)."""
     progress: bool = True
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
-        sources = [bool(self.serials), self.playback is not None, self.virtual is not None]
+        sources = [
+            bool(self.serials) or self.twin, self.playback is not None, self.virtual is not None
+        ]
         if sum(sources) != 1:
-            raise MoreError("give exactly one source: --serials S1 S2 ..., --playback or --virtual")
+            raise MoreError(
+                "give exactly one source: --serials S1 S2 ..., --playback, --virtual or --twin"
+            )
+        if (self.robot is not None or self.twin) != self.board_on_flange:
+            raise MoreError(
+                "a hand-eye session is --robot xarm://IP (or --twin) with --board-on-flange"
+            )
+        if self.robot is not None:
+            from more.real.arm import parse_address
+
+            if self.twin or not self.serials:
+                raise MoreError("--robot records live cameras: give --serials, not --twin")
+            parse_address(self.robot)
         try:
             w, h = (int(v) for v in self.size.lower().split("x"))
         except ValueError:

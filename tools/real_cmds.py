@@ -4,6 +4,8 @@ more real list                                                  # connected Real
 more real record --serials S1 S2 S3 S4 --out CAP --seconds 20   # live cameras -> capture folder
 more real record --playback REC_DIR --out CAP                   # the SDK's recordings -> capture
 more real record --virtual CAPTURE --out REC_DIR                # rendered capture -> recordings
+more real record --serials ... --robot xarm://IP --board-on-flange --out CAP  # hand-eye session
+more real record --twin --board-on-flange --out CAP             # hand-eye on the twin
 more real segment CAP --rig rig.json --out CAP                  # CAP/<serial>/mask/NNNNNN.png
 more real fuse CAP --rig rig.json --out clouds.h5               # masks, fusion, FPS 512, tracking
 """
@@ -48,7 +50,12 @@ def record_cmd(argv: list[str]) -> int:
         print(f"wrote {len(out['recordings'])} SDK recording(s) of {out['frames']} frame(s) "
               f"to {cfg.out}")  # fmt: skip
         return 0
-    res = record(cfg)
+    if cfg.board_on_flange:
+        from more.tools.robot_cmds import record_hand_eye
+
+        res = record_hand_eye(cfg)
+    else:
+        res = record(cfg)
     per = ", ".join(f"{s} {n}" for s, n in res.frames.items())
     print(f"{res.out}: {res.sets} frame set(s) in {res.seconds:.1f} s "
           f"({res.sets / max(res.seconds, 1e-9):.1f} sets/s); frames per camera: {per}; "

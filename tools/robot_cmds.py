@@ -207,3 +207,63 @@ def run_real(argv: list[str]) -> int:
         f"final CD mean {res['final_cd_mean'] * 1e3:.1f} mm; logs in {cfg.out / cfg.task}"
     )
     return 0
+
+
+HAND_EYE_CAMERAS = 4
+LIVE_SETTLE_SETS = 3
+"""Live cameras: frame sets read at each pose, the last one written (0.1 s at 30 fps;
+the camera's queue still holds frames of the move)."""
+
+
+def hand_eye_twin_rig(seed: int) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """The twin's cameras for a hand-eye session (848x480 D455s): on an arc on the
+    table's far side, facing the robot, where ``BoardPoses`` turns the board."""
+    from more.sim import render as R
+
+    rng = np.random.default_rng([seed, 22])
+    serials = [f"twin{k}" for k in range(HAND_EYE_CAMERAS)]
+    cams = {s: R.d455_camera("848x480", "inverse_brown_conrady", rng) for s in serials}
+    layout = R.sample_camera_poses(HAND_EYE_CAMERAS, rng, (0.5, 0.0, 0.2), (0.6, 0.75),
+                                   (0.35, 0.5), np.radians(200))  # fmt: skip
+    return cams, dict(zip(serials, layout, strict=True))
+
+
+def record_hand_eye(cfg: Any) -> Any:
+    """``more real record --robot xarm://IP | --twin --board-on-flange``: the arm (or its
+    twin, with its rendered cameras) takes the board through the session's poses. The
+    twin's capture also holds ``board.yaml`` and its true rig (``ground_truth.json``)."""
+    from more.real.arm import XArm, XArmConfig, open_xarm
+    from more.real.handeye import BoardPoses
+    from more.real.handeye import record_hand_eye as record
+
+    poses = BoardPoses(n=cfg.poses, seed=cfg.seed)
+    arm_cfg = XArmConfig(realtime=not cfg.twin)
+    if not cfg.twin:
+        from more.real.realsense import LiveSource, check_serials
+
+        sdk = open_xarm(cfg.robot)  # within 5 s, one line, when nothing answers
+        with XArm(sdk, arm_cfg) as arm:
+            check_serials(list(cfg.serials), cfg.settings)
+            with LiveSource(list(cfg.serials), cfg.settings) as src:
+                return record(src, arm, cfg, poses, LIVE_SETTLE_SETS)
+    from more.calib.board import BoardSpec, save_spec
+    from more.core.io import write_json_atomic
+    from more.real.realsense import VirtualSource
+    from more.sim.render_rig import flange_to_board
+    from more.sim.twin import TwinArm
+
+    spec = BoardSpec()
+    T_fb = flange_to_board(spec)
+    cams, true_poses = hand_eye_twin_rig(cfg.seed)
+    with TwinArm(T_flange_tool=arm_cfg.T_flange_tool) as twin, XArm(twin, arm_cfg) as arm:
+        for s, cam in cams.items():
+            twin.add_camera(s, cam, true_poses[s])
+        twin.add_board(spec, T_fb)
+        with VirtualSource(cams, twin.render, fps=cfg.fps) as src:
+            res = record(src, arm, cfg, poses)
+    save_spec(spec, cfg.out / "board.yaml")
+    write_json_atomic(cfg.out / "ground_truth.json", {
+        "world": "sim", "T_flange_board": T_fb.tolist(),
+        "cameras": {s: {"T_world_cam": T.tolist()} for s, T in true_poses.items()},
+    })  # fmt: skip
+    return res

@@ -157,7 +157,7 @@ def test_hand_eye_session_on_the_twin_recovers_the_cameras(tmp_path: Path) -> No
     ``more calib rig --world robot``'s solver recovers every T_base_cam within 1 mm and
     0.1 degrees of the twin's truth."""
     from more.calib.board import BoardSpec, save_spec
-    from more.calib.rig import CheckConfig, RigConfig, check_rig, run_rig
+    from more.calib.rig import RigConfig, run_rig
     from more.core.io import write_json_atomic
     from more.real.realsense import VirtualSource
     from more.real.record import RecordConfig, record_from
@@ -205,10 +205,67 @@ def test_hand_eye_session_on_the_twin_recovers_the_cameras(tmp_path: Path) -> No
     out = tmp_path / "rig.json"
     rig = run_rig(RigConfig(cap, cap / "board.yaml", out, world="robot", report=False))
     assert rig["world"] == "robot"
-    absolute = check_rig(CheckConfig(cap, out))["ground_truth"]["T_base_cam"]
+    _assert_recovers_the_rig(cap, out)
+
+
+def _assert_recovers_the_rig(cap: Path, rig: Path) -> None:
+    """Every calibrated T_base_cam within 1 mm and 0.1 degrees of the capture's truth."""
+    from more.calib.rig import CheckConfig, check_rig
+
+    absolute = check_rig(CheckConfig(cap, rig))["ground_truth"]["T_base_cam"]
     worst = max(e["position_m"] for e in absolute.values()) * 1e3
     print(f"hand-eye on the twin: worst camera {worst:.2f} mm, "
           f"{max(e['rotation_deg'] for e in absolute.values()):.3f} deg")  # fmt: skip
     assert all(e["position_m"] < 1e-3 and e["rotation_deg"] < 0.1 for e in absolute.values()), (
         absolute
     )
+
+
+@pytest.mark.slow
+def test_hand_eye_through_the_cli_on_the_twin(tmp_path: Path) -> None:
+    """``more real record --twin --board-on-flange`` then ``more calib rig --world robot``,
+    in process: every T_base_cam of the twin's true rig within 1 mm and 0.1 degrees, and
+    every frame holds the arm's measured T_base_flange."""
+    from more.core.capture import read_frames
+    from more.core.io import read_json
+    from more.tools.cli import main
+    from more.tools.robot_cmds import hand_eye_twin_rig
+
+    cap, rig = tmp_path / "cap", tmp_path / "rig.json"
+    argv = ["real", "record", "--twin", "--board-on-flange", "--poses", "20", "--out", str(cap)]
+    assert main([*argv, "--no-progress"]) == 0
+    frames = read_frames(cap)
+    assert len(frames) == 20 and all(f.T_base_flange is not None for f in frames)
+    # The truth the check reads is the twin's rig, not what the recorder says it was.
+    _, truth = hand_eye_twin_rig(0)
+    stored = read_json(cap / "ground_truth.json", "truth")["cameras"]
+    assert all(np.allclose(stored[s]["T_world_cam"], T) for s, T in truth.items())
+    calib = ["calib", "rig", str(cap), "--board", str(cap / "board.yaml"), "--world", "robot"]
+    assert main([*calib, "--out", str(rig), "--no-report"]) == 0
+    _assert_recovers_the_rig(cap, rig)
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["--serials", "1", "--robot", "xarm://1.2.3", "--board-on-flange"], "not an IPv4"),
+        (["--serials", "1", "--robot", "192.168.1.200", "--board-on-flange"], "xarm://IP"),
+        (["--serials", "1", "--robot", "xarm://127.0.0.1", "--board-on-flange"], "127.0.0.1"),
+        (["--serials", "1", "--robot", "xarm://127.0.0.1"], "--board-on-flange"),
+        (["--twin"], "--board-on-flange"),
+        (["--robot", "xarm://127.0.0.1", "--board-on-flange"], "one source"),
+    ],
+)
+def test_bad_hand_eye_lines_exit_2_with_one_line(
+    argv: list[str], says: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Malformed addresses, and one where nothing answers (within the connect timeout)."""
+    import time
+
+    from more.tools.cli import main
+
+    t0 = time.monotonic()
+    assert main(["real", "record", *argv, "--out", str(tmp_path / "cap")]) == 2
+    assert time.monotonic() - t0 < A.CONNECT_TIMEOUT_S
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("more: error:") and says in err[0], err
