@@ -19,6 +19,9 @@ shards and emits whole batches, so the batch sequence is a pure function of
 (seed, rank, world, workers): a resumed run skips the batches it already
 consumed and sees exactly what an uninterrupted run would. The stream is
 endless (epochs follow each other), so every rank runs the same number of steps.
+
+Mixing (:class:`MixedStream`, ``more train --mix sim=1,real=1``): one such stream per
+named dataset, each with its share of the batch; a batch joins one batch of each.
 """
 
 from __future__ import annotations
@@ -213,11 +216,70 @@ class ShardStream(IterableDataset):
                 )
 
 
+def parse_mix(text: str) -> dict[str, float]:
+    """``sim=1,real=1`` -> ``{"sim": 1.0, "real": 1.0}`` (names unique, weights > 0)."""
+    out: dict[str, float] = {}
+    for part in text.split(","):
+        name, eq, w = part.strip().partition("=")
+        try:
+            weight = float(w) if eq else float("nan")
+        except ValueError:
+            weight = float("nan")
+        if not name or not weight > 0 or not np.isfinite(weight) or name in out:
+            raise MoreError(
+                f"--mix {text!r}: write NAME=WEIGHT,... with distinct names and positive "
+                "weights, e.g. sim=1,real=1"
+            )
+        out[name] = weight
+    if len(out) < 2:
+        raise MoreError(f"--mix {text!r}: a mix names two datasets or more")
+    return out
+
+
+def mix_sizes(batch_size: int, weights: list[float]) -> list[int]:
+    """Windows per batch from each dataset: ``batch_size`` split in the weights' ratio
+    (largest remainders, ties to the first), every dataset at least one."""
+    share = np.asarray(weights, float) / sum(weights) * batch_size
+    sizes = np.floor(share).astype(int)
+    for k in np.argsort(-(share - sizes), kind="stable")[: batch_size - int(sizes.sum())]:
+        sizes[k] += 1
+    if (sizes < 1).any():
+        raise MoreError(
+            f"a batch of {batch_size} per rank cannot hold every dataset of the mix "
+            f"{weights}; raise --batch-size"
+        )
+    return [int(n) for n in sizes]
+
+
+class MixedStream(IterableDataset):
+    """Batches of several datasets at a fixed ratio: each batch is the next batch of
+    every dataset's own :class:`ShardStream` (sized by :func:`mix_sizes`), joined in
+    the mix's order, so every batch holds exactly its share of each."""
+
+    def __init__(self, streams: list[ShardStream]) -> None:
+        self.streams = streams
+        self.batch_size = sum(s.batch_size for s in streams)
+
+    def __iter__(self) -> Iterator[Batch | BadData]:
+        parts = [iter(s) for s in self.streams]
+        while True:
+            got = []
+            for it in parts:
+                item = next(it, None)
+                if item is None:
+                    return
+                if isinstance(item, BadData):
+                    yield item
+                    return
+                got.append(item)
+            yield Batch(*(torch.cat(xs) for xs in zip(*got, strict=True)))
+
+
 def _identity(x: Batch | BadData) -> Batch | BadData:
     return x
 
 
-def batches(stream: ShardStream, workers: int, skip: int = 0) -> Iterator[Batch]:
+def batches(stream: ShardStream | MixedStream, workers: int, skip: int = 0) -> Iterator[Batch]:
     """Iterate the stream through ``workers`` loader processes, skipping the first ``skip``."""
     loader = DataLoader(
         stream,

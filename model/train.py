@@ -42,7 +42,7 @@ from more.core.folders import check_folder, claim_folder, require_kind
 from more.core.io import atomic_path, remove_stale_temporaries, write_json_atomic
 from more.model import checkpoint as C
 from more.model.config import METHODS, ModelConfig, model_config
-from more.model.data import Batch, ShardStream, batches, scan
+from more.model.data import Batch, MixedStream, ShardStream, batches, mix_sizes, parse_mix, scan
 from more.model.world_model import WorldModel, build_model, count_parameters, rollout
 
 LOSS_UNIT = 0.01
@@ -57,6 +57,9 @@ class TrainConfig:
     """Dataset folder, or a parent of several (one per regime, say)."""
     out: Path
     """Run folder: config, checkpoints, metrics.csv, TensorBoard events."""
+    mix: str | None = None
+    """Mix datasets at a fixed ratio in every batch: NAME=WEIGHT,... where each NAME is a
+    dataset folder inside --data (``sim=1,real=1``: the seed paper's 1:1)."""
     config: str = "tiny"
     """Model size: tiny, small, base or paper-1b."""
     method: str = "more"
@@ -145,6 +148,8 @@ class TrainConfig:
         if self.amp not in ("auto", "on", "off"):
             raise MoreError("--amp must be auto, on or off")
         self.model_config()  # the size and the point counts
+        if self.mix is not None:
+            parse_mix(self.mix)
 
     def model_config(self) -> ModelConfig:
         over = {
@@ -318,7 +323,7 @@ def _check_inputs(
     if rank == 0:  # the writer's check (another rank may look while rank 0 claims it)
         check_folder(cfg.out, "run", allow_unmarked=_unmarked_run(cfg.out))
     require_kind(cfg.data, "dataset", "--data")
-    train_refs = scan(cfg.data, "train", mcfg)
+    train_refs = scan(cfg.data, "train", mcfg) if cfg.mix is None else _mix_refs(cfg, mcfg)
     try:
         val_refs = scan(cfg.data, "val", mcfg)
     except MoreError:
@@ -453,7 +458,7 @@ def _train(
             objective, device_ids=[device.index] if device.type == "cuda" else None
         )
 
-    stream = ShardStream(train_refs, mcfg, cfg.batch_size // world, cfg.seed, rank, world)
+    stream = _stream(cfg, mcfg, train_refs, rank, world)
     val = _val_batches(val_refs, mcfg, cfg) if rank == 0 and val_refs else []
     log = MetricsLog(cfg.out, start) if rank == 0 else None
     bar = tqdm(
@@ -515,6 +520,34 @@ def _checkpoint(
             {"step": step, "rank": rank, "sha256": C.weights_digest(model)},
         )
         dist.barrier()
+
+
+def _stream(
+    cfg: TrainConfig, mcfg: ModelConfig, refs: list[Any], rank: int, world: int
+) -> ShardStream | MixedStream:
+    """The training batches: one stream of every episode, or the --mix of named datasets."""
+    if cfg.mix is None:
+        return ShardStream(refs, mcfg, cfg.batch_size // world, cfg.seed, rank, world)
+    mix = parse_mix(cfg.mix)
+    sizes = mix_sizes(cfg.batch_size // world, list(mix.values()))
+    streams = []
+    for name, size in zip(mix, sizes, strict=True):
+        mine = [r for r in refs if (cfg.data / name) in r.shard.parents]
+        streams.append(ShardStream(mine, mcfg, size, cfg.seed, rank, world))
+    return MixedStream(streams)
+
+
+def _mix_refs(cfg: TrainConfig, mcfg: ModelConfig) -> list[Any]:
+    """The train episodes of every dataset the --mix names (each a folder in --data)."""
+    assert cfg.mix is not None
+    refs: list[Any] = []
+    for name in parse_mix(cfg.mix):
+        folder = cfg.data / name
+        if not folder.is_dir():
+            raise MoreError(f"--mix {name}: {folder} is not a dataset folder inside --data")
+        require_kind(folder, "dataset", f"--mix {name}")
+        refs += scan(folder, "train", mcfg)
+    return refs
 
 
 def _val_batches(refs: list[Any], mcfg: ModelConfig, cfg: TrainConfig) -> list[Batch]:

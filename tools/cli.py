@@ -32,6 +32,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("data", "info"): ("more.tools.data_cmds:info", "summarise a dataset"),
     ("data", "check"): ("more.tools.data_cmds:check", "validate every shard of a dataset"),
     ("data", "show"): ("more.tools.data_cmds:show", "plot one episode (PNG) or record it (.rrd)"),
+    ("data", "import-runs"): ("more.tools.data_cmds:import_runs_cmd", "trial logs -> a dataset"),
     ("calib", "board"): ("more.tools.calib_cmds:board_cmd", "print a ChArUco board (PDF)"),
     ("calib", "rig"): ("more.tools.calib_cmds:rig_cmd", "calibrate a camera rig's poses"),
     ("calib", "check"): ("more.tools.calib_cmds:check_cmd", "check a rig on held-out views"),

@@ -1,4 +1,5 @@
-"""``more data info | check | show``: thin wrappers over core.episode and core.show."""
+"""``more data info | check | show | import-runs``: thin wrappers over core.episode,
+core.show and plan.import_runs."""
 
 from __future__ import annotations
 
@@ -151,4 +152,16 @@ def show(argv: list[str]) -> int:
     else:
         record_episode_rrd(ep, cfg.out)
     print(f"wrote {cfg.out}")
+    return 0
+
+
+def import_runs_cmd(argv: list[str]) -> int:
+    from more.plan.import_runs import ImportConfig, import_runs
+
+    cfg = parse(ImportConfig, argv, "more data import-runs")
+    res = import_runs(cfg)
+    print(f"{cfg.out}: {res.episodes} episode(s) of {cfg.regime} ({cfg.split}), {res.frames} "
+          f"frame(s); {res.shards_written} shard(s) written, {res.shards_kept} kept")  # fmt: skip
+    for summary, why in res.skipped.items():
+        print(f"skipped {summary}: {why}")
     return 0

@@ -1,0 +1,175 @@
+"""``more data import-runs``: trial logs (sim, twin or real) -> a dataset of episodes.
+
+more data import-runs runs/real --regime rigid_np --out data/real
+more train data --mix sim=1,real=1 --out runs/mixed        # data/sim beside data/real
+
+Each ``DIR/<task>/<method>/trial_<seed>.h5`` that ``more run`` wrote becomes one
+episode of the dataset schema (:mod:`more.core.episode`): its observed object and
+tool points and tool poses, frame for frame, at the observations' period (the median
+step of their stamps; the pauses while the planner thinks are still frames, with
+nothing moving). What a trial log cannot say is given or derived: the regime
+(``--regime``), the action (a grasp for ``deform_p``, else a push), the split
+(``--split``), and the object and tool (the run's ``--object``/``--tool``, else
+``task:<task>``). ``simulator`` names where it ran: ``real``, ``twin`` or ``sim``.
+
+Shards are written atomically, in sorted trial order, ``--shard-size`` trials each;
+a rerun keeps the shards already complete (the same trials) and writes the rest.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import tyro
+from tqdm import tqdm
+
+from more.core.episode import (
+    REGIMES,
+    SPLIT_NAMES,
+    Episode,
+    read_shard_info,
+    rebuild_manifest,
+    shard_name,
+    write_shard,
+)
+from more.core.errors import MoreError
+from more.core.folders import check_folder, claim_folder, require_kind
+from more.core.io import read_json
+
+
+@dataclass
+class ImportConfig:
+    """``more data import-runs``: the trial logs of ``more run`` folders as a dataset."""
+
+    runs: Annotated[tuple[Path, ...], tyro.conf.Positional, tyro.conf.arg(metavar="RUNS")]
+    """Trial folders (``more run --out DIR``), one or more."""
+    regime: str
+    """The regime of every imported episode: rigid_np, deform_np or deform_p."""
+    out: Path
+    """Dataset folder to write (shards and manifest.json)."""
+    split: str = "train"
+    """The split the episodes join: train, val or test."""
+    shard_size: int = 64
+    """Trials per shard."""
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        self.runs = tuple(Path(r) for r in self.runs)
+        self.out = Path(self.out)
+        if not self.runs:
+            raise MoreError("give at least one trials folder (more run --out DIR)")
+        if self.regime not in REGIMES:
+            raise MoreError(f"--regime {self.regime!r} is not one of {', '.join(REGIMES)}")
+        if self.split not in SPLIT_NAMES:
+            raise MoreError(f"--split {self.split!r} is not one of {', '.join(SPLIT_NAMES)}")
+        if self.shard_size < 1:
+            raise MoreError("--shard-size must be at least 1")
+
+
+@dataclass
+class ImportResult:
+    episodes: int
+    shards_written: int
+    shards_kept: int
+    frames: int
+    skipped: dict[str, str]
+    """Trials left out (no log, or a single frame), and why."""
+
+
+def trial_logs(runs: tuple[Path, ...]) -> tuple[list[Path], dict[str, str]]:
+    """Every trial log under the folders, sorted; trials without a log, with their status."""
+    logs: list[Path] = []
+    skipped: dict[str, str] = {}
+    for root in runs:
+        require_kind(root, "trials", "RUNS")
+        for summary in sorted(root.glob("*/*/trial_*.json")):
+            log = summary.with_suffix(".h5")
+            if not log.is_file():
+                status = read_json(summary, "a trial summary").get("status", "?")
+                skipped[str(summary)] = f"no trial log (status {status})"
+            elif _frames(log) < 2:  # an episode is a motion: two frames at least
+                skipped[str(summary)] = f"{_frames(log)} frame in its log"
+            else:
+                logs.append(log)
+    if not logs:
+        raise MoreError(f"no trial log (trial_NNNN.h5) under {', '.join(map(str, runs))}")
+    return logs, skipped
+
+
+def read_trial(log: Path, cfg: ImportConfig) -> Episode:
+    """One trial log as an episode (see the module docstring for what is derived)."""
+    import h5py
+
+    run = read_json(log.parent / "config.json", "the run's config")
+    try:
+        with h5py.File(log, "r") as f:
+            summary = json.loads(f.attrs["summary"])
+            g = f["frames"]
+            obj = np.asarray(g["object_points"], np.float32)
+            tool = np.asarray(g["tool_points"], np.float32)
+            poses = np.asarray(g["tool_pose"], np.float32)
+            stamps = np.asarray(g["stamp"], np.float64)
+    except (OSError, KeyError, ValueError) as exc:
+        raise MoreError(f"{log}: not a trial log of more run ({exc})") from None
+    steps = np.diff(stamps)
+    steps = steps[steps > 0]
+    if len(steps) == 0:
+        raise MoreError(f"{log}: its observations' stamps never advance; no period to give")
+    task = str(summary["task"])
+    where = "sim" if run.get("driver") != "real" else "twin" if run.get("twin") else "real"
+    info = {
+        "object_split": cfg.split, "source": f"{log.parent.parent.name}/{log.parent.name}/"
+        f"{log.name}", "task": task, "method": summary.get("method"),
+        "status": summary.get("status"), "driver": run.get("driver"),
+    }  # fmt: skip
+    return Episode(
+        obj, tool, cfg.regime, "grasp" if cfg.regime == "deform_p" else "push",
+        run.get("object") or f"task:{task}", run.get("tool") or f"task:{task}", {},
+        int(summary["seed"]), where, "", float(np.median(steps)), poses, info,
+    )  # fmt: skip
+
+
+def import_runs(cfg: ImportConfig) -> ImportResult:
+    """Write the trials of ``cfg.runs`` as the dataset ``cfg.out`` (resumable)."""
+    logs, skipped = trial_logs(cfg.runs)
+    check_folder(cfg.out, "dataset")
+    chunks = [logs[i : i + cfg.shard_size] for i in range(0, len(logs), cfg.shard_size)]
+    claim_folder(cfg.out, "dataset")
+    written = kept = frames = 0
+    bar = tqdm(total=len(logs), desc="import-runs", unit="trial", disable=not cfg.progress)
+    for k, chunk in enumerate(chunks):
+        path = cfg.out / shard_name(k)
+        sources = [str(p) for p in chunk]
+        if path.is_file():
+            _, info = read_shard_info(path)
+            if info.get("sources") != sources:
+                raise MoreError(
+                    f"{path} holds other trials than this import's shard {k} (the runs "
+                    "changed since); import into a new --out"
+                )
+            kept += 1
+        else:
+            episodes = [read_trial(p, cfg) for p in chunk]
+            write_shard(path, episodes, {"sources": sources, "discarded": []})
+            written += 1
+        frames += sum(_frames(p) for p in chunk)
+        bar.update(len(chunk))
+    bar.close()
+    config = {"import_runs": [str(r) for r in cfg.runs], "regime": cfg.regime,
+              "split": cfg.split, "shard_size": cfg.shard_size}  # fmt: skip
+    manifest = rebuild_manifest(cfg.out, config)
+    return ImportResult(manifest["episodes"], written, kept, frames, skipped)
+
+
+def _frames(log: Path) -> int:
+    import h5py
+
+    try:
+        with h5py.File(log, "r") as f:
+            return int(f["frames/object_points"].shape[0])
+    except (OSError, KeyError) as exc:
+        raise MoreError(f"{log}: not a trial log of more run ({exc})") from None

@@ -1,0 +1,81 @@
+"""``more data import-runs``: trial logs become dataset episodes, frame for frame."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from more.core.episode import check_dataset, read_manifest, read_shard
+from more.core.folders import require_kind
+from more.model.config import model_config
+from more.model.data import scan
+from more.tools.cli import main
+from tests.plan.test_report import _run
+
+
+def test_imported_episodes_are_the_trial_logs_observations(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    runs, out = tmp_path / "runs", tmp_path / "data"
+    _run(runs, seed=0)
+    _run(runs, seed=1)
+    argv = ["data", "import-runs", str(runs), "--regime", "rigid_np", "--out", str(out),
+            "--shard-size", "1", "--no-progress"]  # fmt: skip
+    assert main(argv) == 0
+    require_kind(out, "dataset", "--out")
+    report = check_dataset(out)
+    assert report.ok and report.episodes == 2 and read_manifest(out)["episodes"] == 2
+    logs = sorted((runs / "push-fake" / "heuristic").glob("trial_*.h5"))
+    episodes = [ep for shard in sorted(out.glob("shard-*.h5")) for ep in read_shard(shard)]
+    for log, ep in zip(logs, episodes, strict=True):
+        with h5py.File(log, "r") as f:
+            g = f["frames"]
+            assert np.array_equal(ep.object_points, g["object_points"][()])
+            assert np.array_equal(ep.tool_points, g["tool_points"][()])
+            assert ep.tool_poses is not None
+            # The schema's poses are float32; the log keeps the driver's float64.
+            assert np.array_equal(ep.tool_poses, g["tool_pose"][()].astype(np.float32))
+            period = np.median(np.diff(g["stamp"][()]))
+        assert ep.regime == "rigid_np" and ep.action_kind == "push" and ep.simulator == "sim"
+        assert ep.dt == pytest.approx(period) and ep.info["object_split"] == "train"
+    # The training reader takes them as they are.
+    mcfg = model_config("tiny", "more", object_points=256, tool_points=20)
+    assert len(scan(out, "train", mcfg)) == 2
+    # A rerun keeps what is written.
+    capsys.readouterr()
+    assert main(argv) == 0
+    assert "0 shard(s) written, 2 kept" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [(["--regime", "soft"], "is not one of"), (["--regime", "rigid_np", "--split", "x"], "--split"),
+     (["--regime", "rigid_np", "--shard-size", "0"], "--shard-size")],
+)  # fmt: skip
+def test_bad_imports_exit_2_with_one_line(
+    tmp_path: Path, argv: list[str], says: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Refused while parsing: no folder is read, none is written.
+    assert main(["data", "import-runs", str(tmp_path), *argv, "--out", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and says in err[0], err
+    assert not (tmp_path / "d").exists()
+
+
+def test_a_folder_that_is_not_trials_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    data = tmp_path / "data"
+    _run(tmp_path / "runs")
+    assert main(["data", "import-runs", str(tmp_path / "runs"), "--regime", "rigid_np",
+                 "--out", str(data), "--no-progress"]) == 0  # fmt: skip
+    capsys.readouterr()
+    # A dataset is no trials folder, and trials are no dataset.
+    assert main(["data", "import-runs", str(data), "--regime", "rigid_np", "--out",
+                 str(tmp_path / "d2")]) == 2  # fmt: skip
+    assert main(["data", "import-runs", str(tmp_path / "runs"), "--regime", "rigid_np",
+                 "--out", str(tmp_path / "runs")]) == 2  # fmt: skip
+    assert len(capsys.readouterr().err.strip().splitlines()) == 2
