@@ -190,6 +190,72 @@ def _render_fn(serials: list[str], stop: dict[str, int]) -> Render:
     return render
 
 
+def _align_coincident() -> tuple[np.ndarray, np.ndarray]:
+    """One pinhole software device whose depth and colour grids coincide exactly, through
+    rs.syncer and rs.align; returns (aligned depth, the depth fed)."""
+    w, h = 96, 64
+    v, u = np.mgrid[0:h, 0:w]
+    depth = (700 + 3 * u + v).astype(np.uint16)  # a tilted plane: 3 units per pixel
+    dev = rs.software_device()
+    sensors = dev.add_sensor("Depth"), dev.add_sensor("Colour")
+    profiles = []
+    streams = ((sensors[0], rs.stream.depth, rs.format.z16, 2, 0),
+               (sensors[1], rs.stream.color, rs.format.rgb8, 3, 1))  # fmt: skip
+    for sensor, kind, fmt, bpp, uid in streams:
+        i = rs.intrinsics()
+        i.width, i.height, i.fx, i.fy, i.ppx, i.ppy = w, h, 80.0, 80.0, 47.5, 31.5
+        i.model, i.coeffs = rs.distortion.none, [0.0] * 5
+        vs = rs.video_stream()
+        vs.type, vs.index, vs.uid, vs.fmt, vs.bpp = kind, 0, uid, fmt, bpp
+        vs.width, vs.height, vs.fps, vs.intrinsics = w, h, 30, i
+        profiles.append(sensor.add_video_stream(vs).as_video_stream_profile())
+    sensors[0].add_read_only_option(rs.option.depth_units, 0.001)
+    ident = rs.extrinsics()
+    ident.rotation, ident.translation = [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0], [0.0, 0.0, 0.0]
+    profiles[0].register_extrinsics_to(profiles[1], ident)
+    sync, align = rs.syncer(), rs.align(rs.stream.color)
+    for sensor, profile in zip(sensors, profiles, strict=True):
+        sensor.open(profile)
+        sensor.start(sync)
+    colour = np.zeros((h, w, 3), np.uint8)
+    out = None
+    for n in range(3):  # the syncer emits its first frame alone
+        for sensor, profile, img, bpp in ((sensors[1], profiles[1], colour, 3),
+                                          (sensors[0], profiles[0], depth, 2)):  # fmt: skip
+            f = rs.software_video_frame()
+            f.pixels, f.bpp, f.stride, f.profile = img, bpp, w * bpp, profile
+            f.timestamp, f.frame_number = n * 1000.0 / 30, n
+            f.domain = rs.timestamp_domain.hardware_clock
+            if bpp == 2:
+                f.depth_units = 0.001
+            sensor.on_video_frame(f)
+        ok, frames = sync.try_wait_for_frames(500)
+        if ok and frames.get_depth_frame() and frames.get_color_frame():
+            out = np.asanyarray(align.process(frames).get_depth_frame().get_data()).copy()
+    for sensor in sensors:
+        sensor.stop()
+        sensor.close()
+    assert out is not None, "the syncer paired no colour and depth frames"
+    return out, depth
+
+
+def test_sdk_align_between_coincident_grids_leaves_tie_holes() -> None:
+    """Why the round trip's depth bound counts filled pixels: the SDK's align, not our code.
+
+    rs.align splats each depth pixel over the colour pixels its corners round to. On
+    exactly coincident grids (the virtual rig, whose depth is already aligned) the corners
+    fall on rounding ties, so some whole rows and columns get no depth, while the rest is
+    copied. Declaring the depth grid a fraction of a pixel off removed the holes for some
+    intrinsics and shifted every pixel by one for others (measured), so the virtual rig
+    keeps the grids coincident. If a later SDK fills these holes, this test fails and
+    ALIGN_HOLES_MAX can go.
+    """
+    aligned, depth = _align_coincident()
+    holes = aligned == 0
+    assert 0.01 < holes.mean() <= ALIGN_HOLES_MAX
+    assert np.mean(np.abs(aligned.astype(int) - depth)[~holes] <= 1) >= 0.99
+
+
 def test_virtual_source_feeds_syncer_and_align(tmp_path: Path) -> None:
     serials = ["a1", "b2"]
     with VirtualSource({s: CAM for s in serials}, _render_fn(serials, {}), frames=4) as src:
