@@ -61,7 +61,8 @@ class RunConfig:
     """heuristic | single-expert (then --ckpt is a single-expert run) | oracle (the
     simulator itself as the model)."""
     driver: str = "sim"
-    """sim (the simulated robot) | real (not built yet)"""
+    """sim (the simulated robot) | real (an xArm with RealSense cameras, or its twin:
+    --robot xarm://IP | --twin; see docs/real.md)"""
     trials: int = 10
     """How many trials: trial k runs scene seed ``seed + k``."""
     perception: str = "ground-truth"

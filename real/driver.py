@@ -15,8 +15,9 @@ property of the task, which the CLI resolves anyway.
 
 Perception loss stops the arm first and then raises
 :class:`~more.plan.driver.PerceptionLost`: a camera missing from a frame set, no
-frame set for one control period (the camera watchdog; ``lockstep`` sources are
-read once per period instead, in the twin's own time), or no object.
+frame set for one control period after the next one was due (the camera watchdog,
+:func:`camera_timeout`; ``lockstep`` sources are read once per period instead, in
+the twin's own time), or no object.
 
 ``dry_run`` plans and logs every step and never commands motion: the arm is only
 read, the safety layer still filters every plan (and its clips are logged), and the
@@ -52,6 +53,16 @@ CAMERA_POLLS = 20
 """The camera watchdog looks this many times per control period."""
 
 ToolPoints = Callable[[np.ndarray, float], np.ndarray]
+
+
+def camera_timeout(control_dt: float, fps: float | None) -> float:
+    """How long the cameras may go without a complete frame set before the arm stops:
+    one control period after the next set was due, ``control_dt + 1 / fps`` (83 ms at
+    20 Hz and 30 fps). One control period alone left a 30 fps rig 17 ms of margin
+    for delivery and matching, so a live run could stop on a late, not a lost, set."""
+    return control_dt + (1.0 / fps if fps else 0.0)
+
+
 Perceive = Callable[[Any], np.ndarray]
 
 
@@ -68,7 +79,7 @@ class RealDriverConfig:
     lockstep: bool = False
     """Read one frame set per control period, in the caller's thread (a twin's cameras,
     rendered in its own time); otherwise a reader thread keeps the latest frame set
-    and a camera watchdog stops the arm when none arrives for one control period."""
+    and a camera watchdog stops the arm when none arrives for :func:`camera_timeout`."""
     grasp_width: float = 0.0
     """The gripper's target when grasping, metres (the gripper stops on the object)."""
     frames_out: Path | None = None
@@ -112,10 +123,11 @@ class RealDriver:
         self._closing = threading.Event()
         self._writer: Any = None
         self.camera_dog: Watchdog | None = None
+        self.camera_timeout = camera_timeout(self.control_dt, getattr(frames, "fps", None))
         if not cfg.lockstep:
-            # Trips at most one control period after the last complete frame set.
+            # Trips at most camera_timeout after the last complete frame set.
             poll = self.control_dt / CAMERA_POLLS
-            self.camera_dog = Watchdog(self.control_dt - poll, self._cameras_silent, poll)
+            self.camera_dog = Watchdog(self.camera_timeout - poll, self._cameras_silent, poll)
             self._reader = threading.Thread(target=self._read_frames, name="cameras", daemon=True)
             self._reader.start()
 
@@ -149,13 +161,13 @@ class RealDriver:
         else:
             if self._reader_error is not None:
                 raise self._lost(f"the cameras stopped ({self._reader_error})")
-            # Wait (one period at most) for a frame set taken after the last command.
-            deadline = time.monotonic() + self.control_dt
+            # Wait (the camera timeout at most) for a frame set taken after the last command.
+            deadline = time.monotonic() + self.camera_timeout
             while self._latest_at <= self._since and time.monotonic() < deadline:
                 time.sleep(self.control_dt / CAMERA_POLLS)
             fs, at = self._latest, self._latest_at
-            if fs is None or time.monotonic() - at > self.control_dt:
-                raise self._lost("no frame set within one control period")
+            if fs is None or time.monotonic() - at > self.camera_timeout:
+                raise self._lost(f"no frame set within {self.camera_timeout * 1e3:.0f} ms")
         missing = tuple(getattr(fs, "missing", ()))
         if missing:
             raise self._lost(f"camera {', '.join(missing)} delivered no frame")

@@ -86,7 +86,9 @@ class RecordConfig:
     def __post_init__(self) -> None:
         self.out = Path(self.out)
         sources = [
-            bool(self.serials) or self.twin, self.playback is not None, self.virtual is not None
+            bool(self.serials) or self.twin,
+            self.playback is not None,
+            self.virtual is not None,
         ]
         if sum(sources) != 1:
             raise MoreError(

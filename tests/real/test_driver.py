@@ -240,7 +240,8 @@ def test_object_vanishing_stops_the_arm() -> None:
 def test_cameras_going_silent_stop_a_streaming_arm_within_a_period() -> None:
     """Live mode: a reader thread takes frame sets at 60 Hz from software devices; they
     stop coming while the arm streams at 20 Hz in real time. The camera watchdog stops
-    the arm: at most one command goes out after the last frame set."""
+    the arm one control period after the next frame set was due: at most two commands
+    go out after the last frame set."""
     from more.real.realsense import VirtualSource
     from more.sim.render import d455_camera
 
@@ -298,9 +299,12 @@ def test_cameras_going_silent_stop_a_streaming_arm_within_a_period() -> None:
     assert len([t for t in sent if t <= last]) >= 10  # it was streaming when they stopped
     assert len(stopped) == 1
     late = stopped[0] - last
-    # By construction within one period (watchdog timeout + poll = dt); 20 % for the
-    # scheduling of three threads on two loaded cores.
-    assert late <= 1.2 * arm.dt, f"stopped {late * 1e3:.0f} ms after the last frame set"
+    # By construction within dt + 1/60 s (watchdog timeout + poll), computed here from
+    # the rule, not read from the driver; 20 % of a period for the scheduling of three
+    # threads on two loaded cores.
+    assert driver.camera_timeout == pytest.approx(arm.dt + 1 / 60)
+    bound = arm.dt + 1 / 60 + 0.2 * arm.dt
+    assert late <= bound, f"stopped {late * 1e3:.0f} ms after the last frame set"
     assert len([t for t in sent if t > last]) <= 2
 
 
