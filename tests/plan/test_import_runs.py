@@ -8,12 +8,24 @@ import h5py
 import numpy as np
 import pytest
 
-from more.core.episode import check_dataset, read_manifest, read_shard
+from more.core.episode import Episode, check_dataset, read_manifest, read_shard
 from more.core.folders import require_kind
 from more.model.config import model_config
 from more.model.data import scan
 from more.tools.cli import main
 from tests.plan.test_report import _run
+
+
+def assert_episode_is_log(ep: Episode, log: Path) -> None:
+    """The episode's arrays are the trial log's observations, frame for frame."""
+    with h5py.File(log, "r") as f:
+        g = f["frames"]
+        assert np.array_equal(ep.object_points, g["object_points"][()])
+        assert np.array_equal(ep.tool_points, g["tool_points"][()])
+        assert ep.tool_poses is not None
+        # The schema's poses are float32; the log keeps the driver's float64.
+        assert np.array_equal(ep.tool_poses, g["tool_pose"][()].astype(np.float32))
+        assert ep.dt == pytest.approx(np.median(np.diff(g["stamp"][()])))
 
 
 def test_imported_episodes_are_the_trial_logs_observations(
@@ -31,16 +43,9 @@ def test_imported_episodes_are_the_trial_logs_observations(
     logs = sorted((runs / "push-fake" / "heuristic").glob("trial_*.h5"))
     episodes = [ep for shard in sorted(out.glob("shard-*.h5")) for ep in read_shard(shard)]
     for log, ep in zip(logs, episodes, strict=True):
-        with h5py.File(log, "r") as f:
-            g = f["frames"]
-            assert np.array_equal(ep.object_points, g["object_points"][()])
-            assert np.array_equal(ep.tool_points, g["tool_points"][()])
-            assert ep.tool_poses is not None
-            # The schema's poses are float32; the log keeps the driver's float64.
-            assert np.array_equal(ep.tool_poses, g["tool_pose"][()].astype(np.float32))
-            period = np.median(np.diff(g["stamp"][()]))
+        assert_episode_is_log(ep, log)
         assert ep.regime == "rigid_np" and ep.action_kind == "push" and ep.simulator == "sim"
-        assert ep.dt == pytest.approx(period) and ep.info["object_split"] == "train"
+        assert ep.info["object_split"] == "train"
     # The training reader takes them as they are.
     mcfg = model_config("tiny", "more", object_points=256, tool_points=20)
     assert len(scan(out, "train", mcfg)) == 2

@@ -245,6 +245,29 @@ def test_hand_eye_through_the_cli_on_the_twin(tmp_path: Path) -> None:
     _assert_recovers_the_rig(cap, rig)
 
 
+@pytest.mark.slow
+def test_a_stopped_hand_eye_session_resumes_at_its_next_pose(tmp_path: Path) -> None:
+    """Stopped after 2 of 4 poses (--frames 2), then --resume: 4 frames, each at its own
+    pose of the session (the measured flange within 1 mm and 0.1 degrees of it)."""
+    from more.core.capture import read_frames
+    from more.real.handeye import BoardPoses
+    from more.tools.cli import main
+
+    cap = tmp_path / "cap"
+    argv = ["real", "record", "--twin", "--board-on-flange", "--poses", "4", "--out", str(cap),
+            "--no-progress"]  # fmt: skip
+    assert main([*argv, "--frames", "2"]) == 0
+    assert len(read_frames(cap)) == 2
+    assert main([*argv, "--resume"]) == 0
+    frames = read_frames(cap)
+    assert [f.index for f in frames] == [0, 1, 2, 3]
+    for f, T in zip(frames, BoardPoses(n=4).poses(), strict=True):
+        assert f.T_base_flange is not None
+        assert np.linalg.norm(f.T_base_flange[:3, 3] - T[:3, 3]) < 1e-3
+        cos = (np.trace(f.T_base_flange[:3, :3].T @ T[:3, :3]) - 1) / 2
+        assert np.degrees(np.arccos(min(cos, 1.0))) < 0.1
+
+
 @pytest.mark.parametrize(
     ("argv", "says"),
     [
