@@ -19,6 +19,7 @@ from typing import Annotated, Any, NamedTuple
 import numpy as np
 import open3d as o3d
 import tyro
+from scipy.spatial import cKDTree
 
 from more.core.camera import pixel_rays
 from more.core.capture import CameraInfo, open_capture
@@ -231,15 +232,13 @@ def track(previous: np.ndarray, cloud: np.ndarray) -> np.ndarray:
     )  # fmt: skip
     T = np.asarray(reg.transformation)
     moved = transform_points_np(T, previous.astype(np.float64))
-    tree = o3d.geometry.KDTreeFlann(dst)
+    # Bulk kNN through scipy's cKDTree: Open3D's KDTreeFlann answers one query per Python
+    # call (two loops over N points were most of this function's time); both are exact
+    # kNN, so the neighbours are the same ones (up to the order of exact ties).
     new = np.asarray(cloud, dtype=np.float64)
-    offset = np.empty_like(moved)
-    for i, p in enumerate(moved):
-        _, idx, _ = tree.search_knn_vector_3d(p, 1)
-        offset[i] = new[idx[0]] - p
-    own = o3d.geometry.KDTreeFlann(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(moved)))
-    smooth = np.empty_like(offset)
-    for i, p in enumerate(moved):
-        _, idx, _ = own.search_knn_vector_3d(p, TRACK_SMOOTH_K)
-        smooth[i] = offset[np.asarray(idx)].mean(axis=0)
+    _, nearest = cKDTree(new).query(moved, k=1)
+    offset = new[nearest] - moved
+    k = min(TRACK_SMOOTH_K, len(moved))
+    _, idx = cKDTree(moved).query(moved, k=k)
+    smooth = offset[idx.reshape(len(moved), k)].mean(axis=1)
     return (moved + smooth).astype(np.float32)
