@@ -27,21 +27,11 @@ from pathlib import Path
 import numpy as np
 
 from more.calib.board import Detector, load_spec
-from more.calib.rig import (
-    CheckConfig,
-    RigConfig,
-    RigResult,
-    _bundle_adjust,
-    _chain,
-    check_rig,
-    detect_all,
-    drop_grazing_views,
-    invert,
-    is_held_out,
-    pnp_points,
-    pose_errors,
-    rig_json,
-)
+from more.calib.init import board_world_guess
+from more.calib.poses import invert, pnp_points, pose_errors
+from more.calib.rig import CheckConfig, RigConfig, RigResult, check_rig, rig_json
+from more.calib.solve import solve_board_world
+from more.calib.views import detect_all, drop_grazing_views, is_held_out
 from more.core.capture import CameraInfo, open_capture
 from more.core.io import write_json_atomic
 from more.sim.render_rig import RenderRigConfig, render_rig
@@ -127,12 +117,8 @@ def _bench(args: argparse.Namespace, tmp: Path) -> None:
     cfg = RigConfig(capture, capture / "board.yaml", tmp / "rig.json")
     fit = [f for f in frames if not is_held_out(f, cfg.holdout_every)]
     t0 = time.perf_counter()
-    T_cam, T_board = _chain(cap.cameras, spec, obs, fit)
-    world = min(T_board)
-    to_world = invert(T_board[world])
-    T_cam = {s: to_world @ T for s, T in T_cam.items()}
-    T_board = {f: to_world @ T for f, T in T_board.items()}
-    T_world_cam, _, _, _ = _bundle_adjust(cap.cameras, spec, obs, T_cam, T_board, world)
+    T_cam, T_board, world = board_world_guess(cap.cameras, spec, obs, fit)
+    T_world_cam, _, _, _ = solve_board_world(cap.cameras, spec, obs, T_cam, T_board, world)
     t_solve = time.perf_counter() - t0
     joint = _mean(pose_errors(T_world_cam, truth, ref))
     rows.append(("joint bundle adjustment (more calib rig)", *joint))

@@ -1,0 +1,131 @@
+"""Board detections and the filters on them: which views the calibration fits.
+
+Detection runs ``cv2.aruco``'s ChArUco detector (``calib.board``) on every (frame,
+camera) image; views seen too obliquely or whose PnP fails are dropped; every N-th
+frame is held out of the fit for ``more calib check``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from more.calib.board import BOARD_NAME, BoardSpec, Detection, Detector, load_spec
+from more.calib.poses import try_pnp
+from more.core.capture import CameraInfo, Capture
+from more.core.errors import MoreError
+
+MIN_VIEWS = 3
+"""A camera needs board detections in at least this many fitted frames."""
+
+
+@dataclass
+class Observations:
+    """Board detections: ``(frame, serial) -> Detection``."""
+
+    detections: dict[tuple[int, str], Detection] = field(default_factory=dict)
+
+    def frames_of(self, serial: str) -> list[int]:
+        return sorted(f for f, s in self.detections if s == serial)
+
+
+def detect_all(cap: Capture, spec: BoardSpec, min_corners: int = 6) -> Observations:
+    det = Detector(spec, min_corners)
+    obs = Observations()
+    for f in cap.frames:
+        for serial in f.cameras:
+            d = det.detect(cap.color(serial, f.index))
+            if d is not None:
+                obs.detections[(f.index, serial)] = d
+    return obs
+
+
+def view_angle_deg(T_cam_board: np.ndarray, spec: BoardSpec) -> float:
+    """Angle between the board's normal and the ray from the camera to the board's centre."""
+    w, h = spec.size_m
+    centre = T_cam_board[:3, :3] @ np.array([w / 2, h / 2, 0.0]) + T_cam_board[:3, 3]
+    n = T_cam_board[:3, 2]
+    return float(np.degrees(np.arccos(abs(n @ centre) / np.linalg.norm(centre))))
+
+
+def drop_grazing_views(
+    cams: dict[str, CameraInfo], spec: BoardSpec, obs: Observations, max_angle: float
+) -> Observations:
+    """Keep views whose board faces the camera within ``max_angle`` degrees (corners of a
+    board seen nearly edge-on are detected with biases of pixels) and whose PnP solves."""
+    kept = {}
+    for k, d in obs.detections.items():
+        T = try_pnp(cams[k[1]], spec, d)
+        if T is not None and view_angle_deg(T, spec) <= max_angle:
+            kept[k] = d
+    return Observations(kept)
+
+
+def is_held_out(frame: int, every: int) -> bool:
+    return every > 0 and frame % every == every - 1
+
+
+def require_views(
+    serials: list[str], obs: Observations, frames: list[int], max_angle: float
+) -> None:
+    """Refuse, naming the camera, when one sees the board in fewer than MIN_VIEWS fitted frames."""
+    for s in serials:
+        n = sum(1 for f in obs.frames_of(s) if f in frames)
+        if n < MIN_VIEWS:
+            raise MoreError(
+                f"camera {s} sees the board in {n} fitted frame(s) (views within "
+                f"{max_angle:.0f} deg of face-on); it needs at least {MIN_VIEWS}"
+            )
+
+
+def calibrate_intrinsics(
+    cap: Capture, spec: BoardSpec, obs: Observations, serial: str
+) -> CameraInfo:
+    cam = cap.cameras[serial]
+    frames = obs.frames_of(serial)
+    objs = [
+        spec.corner_points()[obs.detections[(f, serial)].ids].astype(np.float32) for f in frames
+    ]
+    imgs = [obs.detections[(f, serial)].corners.astype(np.float32) for f in frames]
+    _, K, dist, _, _ = cv2.calibrateCamera(
+        objs, imgs, (cam.width, cam.height), cam.K.copy(), np.zeros(5),
+        flags=cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_K3,
+    )  # fmt: skip
+    return CameraInfo(cam.width, cam.height, K, "brown_conrady", dist.reshape(-1)[:5])
+
+
+def corners_by_camera(
+    cams: dict[str, CameraInfo], views: list[tuple[str, Detection]]
+) -> dict[str, np.ndarray]:
+    """Every corner pixel each camera contributed to the fit, ``(P, 2)`` (the report's)."""
+    corners: dict[str, list[np.ndarray]] = {s: [] for s in cams}
+    for s, d in views:
+        corners[s].append(d.corners)
+    return {s: np.concatenate(v) if v else np.zeros((0, 2)) for s, v in corners.items()}
+
+
+def board_mismatch(capture: Path, spec: BoardSpec, flag: str = "--board") -> str | None:
+    """A warning when ``capture`` carries its own ``board.yaml`` that differs from ``spec``.
+
+    The fit cannot tell a wrong board from a right one by its reprojection error (a wrong
+    ``square_length`` scales the rig and still reprojects well), so the capture's own
+    record of its board is compared with the one given.
+    """
+    path = Path(capture) / BOARD_NAME
+    if not path.is_file():
+        return None
+    try:
+        own = load_spec(path)
+    except MoreError as exc:
+        return f"the capture's {BOARD_NAME} cannot be compared with {flag}: {exc}"
+    if own == spec:
+        return None
+    mine, theirs = own.to_json(), spec.to_json()
+    diff = [f"{k} {theirs[k]!r} (capture: {mine[k]!r})" for k in mine if mine[k] != theirs[k]]
+    return (
+        f"{flag} differs from the capture's own {path}: {', '.join(diff)}; "
+        "check which board was really in view"
+    )
