@@ -434,3 +434,14 @@ def test_two_heuristic_trials_end_to_end_on_the_twin(tmp_path: Path) -> None:
     assert len(rms) > 10 and max(rms) < 0.003, (
         f"RMS to the true surface: max {max(rms) * 1e3:.2f} mm"
     )
+    # The twin's trials as dataset episodes (more data import-runs).
+    from more.core.episode import read_shard
+    from more.plan.import_runs import ImportConfig, import_runs
+    from tests.plan.test_import_runs import assert_episode_is_log
+
+    data = tmp_path / "data"
+    assert import_runs(ImportConfig((cfg.out,), "rigid_np", data, progress=False)).episodes == 2
+    episodes = read_shard(data / "shard-00000.h5")
+    for seed, ep in enumerate(episodes):
+        assert ep.simulator == "twin" and ep.seed == seed
+        assert_episode_is_log(ep, folder / f"trial_{seed:04d}.h5")
