@@ -87,6 +87,15 @@ def _erode(mask: np.ndarray, px: int) -> np.ndarray:
     return cv2.erode(mask.astype(np.uint8), kernel).astype(bool)
 
 
+def inside_box(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Which rows of ``p (P, 3)`` lie in the box [lo, hi] (bounds included): one axis at
+    a time, without the (P, 3) temporaries of ``np.all((p >= lo) & (p <= hi), axis=1)``."""
+    keep = (p[:, 0] >= lo[0]) & (p[:, 0] <= hi[0])
+    for a in (1, 2):
+        keep &= (p[:, a] >= lo[a]) & (p[:, a] <= hi[a])
+    return keep
+
+
 def back_project(
     cam: CameraInfo, T_world_cam: np.ndarray, depth: np.ndarray, mask: np.ndarray, opts: FuseOptions
 ) -> np.ndarray:
@@ -111,7 +120,7 @@ def fuse(
     if opts.workspace is not None:
         x0, x1, y0, y1, z0, z1 = opts.workspace
         lo, hi = np.array([x0, y0, z0]), np.array([x1, y1, z1])
-        parts = [p[np.all((p >= lo) & (p <= hi), axis=1)] for p in parts]
+        parts = [p[inside_box(p, lo, hi)] for p in parts]
     if opts.icp and len(parts) > 1:
         parts = _icp_refine(parts)
     pts = np.concatenate(parts) if parts else np.zeros((0, 3))

@@ -33,7 +33,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from more.calib.fusion import FuseOptions, camera_rays
+from more.calib.fusion import FuseOptions, camera_rays, inside_box
 from more.core.capture import CameraInfo
 from more.core.errors import MoreError
 from more.core.geometry import transform_points_np
@@ -111,30 +111,28 @@ class GeometricOptions:
             raise MoreError("stride, voxel, radius and cluster eps must be positive")
 
 
-_RAYS: dict[tuple[int, int, bytes, str, bytes], np.ndarray] = {}
+_RAYS: dict[tuple[int, int, bytes, str, bytes, int], np.ndarray] = {}
 
 
-def _rays(cam: CameraInfo) -> np.ndarray:
-    """The camera's full-image rays, kept here for the rig's few cameras (the fusion's
-    small cache also holds cropped cameras, which would push these out)."""
-    key = (cam.width, cam.height, cam.K.tobytes(), cam.dist_model, cam.dist.tobytes())
+def _rays(cam: CameraInfo, stride: int = 1) -> np.ndarray:
+    """The camera's full-image rays (every ``stride``-th row and column, contiguous, so
+    the strided 3D steps index a compact array), kept here for the rig's few cameras
+    (the fusion's small cache also holds cropped cameras, which would push these out)."""
+    key = (cam.width, cam.height, cam.K.tobytes(), cam.dist_model, cam.dist.tobytes(), stride)
     if key not in _RAYS:
         if len(_RAYS) >= 32:
             _RAYS.clear()
-        _RAYS[key] = camera_rays(cam)
+        _RAYS[key] = np.ascontiguousarray(camera_rays(cam)[::stride, ::stride])
     return _RAYS[key]
 
 
-def _world_points(v: View, stride: int, max_depth: float) -> tuple[np.ndarray, np.ndarray]:
-    """World points (P, 3) of the valid depth pixels on the stride grid, and their pixels."""
+def _world_points(v: View, stride: int, max_depth: float) -> np.ndarray:
+    """World points (P, 3) float32 of the valid depth pixels on the stride grid."""
     d = v.depth[::stride, ::stride].astype(np.float32) * np.float32(v.camera.depth_scale)
-    rays = _rays(v.camera)[::stride, ::stride]
     sel = (d > 0) & (d < max_depth)
-    pts = rays[sel] * d[sel, None]
+    pts = _rays(v.camera, stride)[sel] * d[sel, None]
     T = v.T_world_cam.astype(np.float32)  # float32 is ample for a crop and a clustering
-    world = transform_points_np(T, pts)
-    rows, cols = np.nonzero(sel)
-    return world, np.stack([rows * stride, cols * stride], axis=1)
+    return transform_points_np(T, pts)
 
 
 class GeometricSegmenter:
@@ -153,8 +151,8 @@ class GeometricSegmenter:
         lo, hi = np.array([x0, y0, z0]), np.array([x1, y1, z1])
         parts = []
         for v in views.values():
-            p, _ = _world_points(v, o.stride, o.max_depth)
-            parts.append(p[np.all((p >= lo) & (p <= hi), axis=1)])
+            p = _world_points(v, o.stride, o.max_depth)
+            parts.append(p[inside_box(p, lo, hi)])
         pts = np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
         if len(pts) < o.min_cluster_points:
             raise NoObject(f"no surface inside the workspace {o.workspace} in any view")
@@ -214,8 +212,12 @@ class GeometricSegmenter:
         pts = _rays(v.camera)[r0:r1, c0:c1][sel] * z[sel, None]
         T = v.T_world_cam
         world = transform_points_np(T, pts.astype(np.float64))
-        near, _ = tree.query(world, distance_upper_bound=o.radius)
-        keep = np.isfinite(near) & (world @ plane[:3] + plane[3] > o.plane_distance / 2)
+        # Only pixels above the table and inside the object's box grown by the radius can
+        # be within the radius of the object; the tree is asked about those alone.
+        keep = world @ plane[:3] + plane[3] > o.plane_distance / 2
+        keep &= inside_box(world, obj.min(axis=0) - o.radius, obj.max(axis=0) + o.radius)
+        near, _ = tree.query(world[keep], distance_upper_bound=o.radius)
+        keep[keep] = np.isfinite(near)
         sub = np.zeros(z.shape, bool)
         sub[sel] = keep
         # Depth-edge cleanup: a pixel on the far side of a depth step is background or a
