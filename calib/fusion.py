@@ -87,6 +87,16 @@ def _erode(mask: np.ndarray, px: int) -> np.ndarray:
     return cv2.erode(mask.astype(np.uint8), kernel).astype(bool)
 
 
+def ray_points(rays: np.ndarray, z: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    """``rays[sel] * z[sel, None]``, the camera-frame points of the selected pixels.
+
+    ``np.compress`` on the flattened arrays gives the same values several times faster
+    than boolean indexing of the (H, W, 3) ray image, which was much of the fusion's
+    and the segmenter's back-projection time."""
+    flat = sel.ravel()
+    return np.compress(flat, rays.reshape(-1, 3), axis=0) * np.compress(flat, z.ravel())[:, None]
+
+
 def inside_box(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Which rows of ``p (P, 3)`` lie in the box [lo, hi] (bounds included): one axis at
     a time, without the (P, 3) temporaries of ``np.all((p >= lo) & (p <= hi), axis=1)``."""
@@ -107,7 +117,7 @@ def back_project(
         )
     z = depth.astype(np.float32) * np.float32(cam.depth_scale)
     sel = _erode(mask, opts.erode) & (z > 0) & (z < opts.max_depth)
-    pts = camera_rays(cam)[sel] * z[sel, None]
+    pts = ray_points(camera_rays(cam), z, sel)
     return transform_points_np(T_world_cam, pts.astype(np.float64))
 
 

@@ -33,7 +33,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from more.calib.fusion import FuseOptions, camera_rays, inside_box
+from more.calib.fusion import FuseOptions, camera_rays, inside_box, ray_points
 from more.core.capture import CameraInfo
 from more.core.errors import MoreError
 from more.core.geometry import transform_points_np
@@ -130,7 +130,7 @@ def _world_points(v: View, stride: int, max_depth: float) -> np.ndarray:
     """World points (P, 3) float32 of the valid depth pixels on the stride grid."""
     d = v.depth[::stride, ::stride].astype(np.float32) * np.float32(v.camera.depth_scale)
     sel = (d > 0) & (d < max_depth)
-    pts = _rays(v.camera, stride)[sel] * d[sel, None]
+    pts = ray_points(_rays(v.camera, stride), d, sel)
     T = v.T_world_cam.astype(np.float32)  # float32 is ample for a crop and a clustering
     return transform_points_np(T, pts)
 
@@ -209,7 +209,7 @@ class GeometricSegmenter:
         depth = v.depth[r0:r1, c0:c1]
         z = depth.astype(np.float32) * np.float32(v.camera.depth_scale)
         sel = (z > 0) & (z < o.max_depth)
-        pts = _rays(v.camera)[r0:r1, c0:c1][sel] * z[sel, None]
+        pts = ray_points(_rays(v.camera)[r0:r1, c0:c1], z, sel)
         T = v.T_world_cam
         world = transform_points_np(T, pts.astype(np.float64))
         # Only pixels above the table and inside the object's box grown by the radius can
