@@ -1,10 +1,12 @@
-"""The calibration report: a markdown summary and four PNG plots beside ``rig.json``.
+"""The calibration report: a markdown summary and PNG plots beside ``rig.json``.
 
 - ``reprojection_per_camera.png``: RMS reprojection error per camera;
 - ``residuals_per_view.png``: RMS per (frame, camera) view over the frames, with the
   frames held out of the fit marked (``more calib check`` scores them); a camera's
   line is broken where it did not see the board, never drawn across those frames;
 - ``coverage.png``: where each camera saw board corners in its image (pixels);
+- ``pose_uncertainty.png``: each camera's 1σ position and rotation relative to the
+  reference camera (``calib/uncertainty.py``), when ``rig.json`` has them;
 - ``rig_3d.png``: camera frusta and board poses in the rig's world, drawn with that
   world's up direction up (the robot base's +z; for ``--world board``, the side of
   the board the cameras look from, its -z, since the board frame's z points into the
@@ -43,6 +45,8 @@ def write_report(
     save_figure(plot_per_view(rig), folder / "residuals_per_view.png")
     save_figure(plot_coverage(rig, corners), folder / "coverage.png")
     save_figure(plot_rig_3d(rig, spec, board_poses), folder / "rig_3d.png")
+    if has_sigmas(rig):
+        save_figure(plot_uncertainty(rig), folder / "pose_uncertainty.png")
     path = folder / "report.md"
     with atomic_path(path) as tmp:
         tmp.write_text("\n".join(_markdown(rig, spec)))
@@ -57,6 +61,27 @@ def plot_per_camera(rig: dict[str, Any]) -> Any:
     ax.set_xlabel("camera")
     ax.set_ylabel("RMS reprojection error (px)")
     ax.set_title(f"all corners: {res['rms_px']:.3f} px")
+    fig.tight_layout()
+    return fig
+
+
+def has_sigmas(rig: dict[str, Any]) -> bool:
+    return all("sigma" in c for c in rig["cameras"].values())
+
+
+def plot_uncertainty(rig: dict[str, Any]) -> Any:
+    """1σ of each camera's pose relative to the reference camera: position and rotation."""
+    serials = list(rig["cameras"])
+    sig = [rig["cameras"][s]["sigma"] for s in serials]
+    ref = rig["residuals"].get("sigma_reference_camera", serials[0])
+    fig, (a, b) = pyplot().subplots(1, 2, figsize=(8, 3.2))
+    a.bar(serials, [x["relative_position_mm"] for x in sig], color="tab:orange")
+    a.set_ylabel("1σ position (mm)")
+    b.bar(serials, [x["relative_rotation_deg"] for x in sig], color="tab:green")
+    b.set_ylabel("1σ rotation (deg)")
+    for ax in (a, b):
+        ax.set_xlabel("camera")
+    fig.suptitle(f"pose uncertainty relative to camera {ref} (bundle-adjustment covariance)")
     fig.tight_layout()
     return fig
 
@@ -176,15 +201,21 @@ def _markdown(rig: dict[str, Any], spec: BoardSpec) -> list[str]:
         "out (`more calib check` reports them)",
         *(f"- **warning**: {w}" for w in rig.get("warnings", [])),
         "",
-        "| camera | RMS (px) | corners | position (m) |",
-        "|---|---|---|---|",
+        "| camera | RMS (px) | corners | position (m) | 1σ relative: position, rotation |",
+        "|---|---|---|---|---|",
     ]
     for s in rig["cameras"]:
         t = np.asarray(rig["cameras"][s]["T_world_cam"])[:3, 3]
         c = res["per_camera"][s]
+        sig = rig["cameras"][s].get("sigma")
+        sigma = (
+            f"{sig['relative_position_mm']:.3f} mm, {sig['relative_rotation_deg']:.4f}°"
+            if sig
+            else "-"
+        )
         lines.append(
             f"| {s} | {c['rms_px']:.3f} | {c['observations']} | "
-            f"({t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}) |"
+            f"({t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}) | {sigma} |"
         )
     lines += [
         "",
@@ -192,6 +223,7 @@ def _markdown(rig: dict[str, Any], spec: BoardSpec) -> list[str]:
         "![per view](residuals_per_view.png)",
         "![coverage](coverage.png)",
         "![rig](rig_3d.png)",
+        *(["![uncertainty](pose_uncertainty.png)"] if has_sigmas(rig) else []),
         "",
     ]
     return lines

@@ -10,16 +10,10 @@ Pipeline:
    placed breadth-first through the PnP poses; a camera that shares no view with
    the others is named in an error;
 5. one joint bundle adjustment of all camera poses and board poses, the board
-   corners fixed in the board frame (they are known), with a robust (soft-L1)
-   loss, then outlier rejection (residuals over ``max(3 RMS, 1.5 px)``) and a
-   second solve. Residuals are reprojection errors in distorted pixels, through
-   the camera's own model.
-
-Why scipy's least squares and not pycolmap's bundle adjuster: RealSense colour
-streams use the inverse Brown-Conrady model, which is not among COLMAP's camera
-models (its OPENCV model is the forward one), so pycolmap could only refine an
-approximation of the factory distortion. The problem is small (6 parameters per
-camera and per board pose) and has a known sparsity, which least_squares uses.
+   corners fixed in the board frame (they are known), with a robust loss, then
+   outlier rejection (residuals over ``max(3 RMS, 1.5 px)``) and a second solve:
+   on pycolmap (``calib/colmap_ba.py``, Ceres) or scipy (``calib/solve.py``). The
+   robot world (hand-eye) is solved by scipy's core (docs/calibration.md says why).
 
 World frame: ``--world board``: the board's frame in the first fitted frame
 that sees it. Frames ``k`` with ``k % holdout_every == holdout_every - 1`` are
@@ -45,9 +39,17 @@ from more.calib.check import (
     read_rig,
     rig_cameras,
 )
+from more.calib.colmap_ba import solve_board_world_colmap
 from more.calib.init import board_world_guess, robot_world_guess
-from more.calib.poses import pose_errors
-from more.calib.solve import solve_board_world, solve_robot_world, summarise
+from more.calib.poses import invert, pose_errors
+from more.calib.solve import (
+    board_world_problem,
+    robot_world_problem,
+    solve_board_world,
+    solve_robot_world,
+    summarise,
+)
+from more.calib.uncertainty import pose_sigmas
 from more.calib.views import (
     MIN_VIEWS,
     Observations,
@@ -99,6 +101,14 @@ class RigConfig:
     min_corners: int = 6
     max_view_angle: float = 70.0
     """Drop views whose board is seen more obliquely than this (degrees)."""
+    solver: str = "pycolmap"
+    """pycolmap (Ceres; the board world) or scipy (least squares). The robot world is
+    always solved by scipy (docs/calibration.md says why)."""
+    loss: str | None = None
+    """Robust loss: cauchy, huber or soft_l1 (default: cauchy on pycolmap, soft_l1 on
+    scipy)."""
+    loss_scale: float = 1.0
+    """The loss's scale, in pixels: residuals beyond it are down-weighted."""
     report: bool = True
 
     def __post_init__(self) -> None:
@@ -109,6 +119,14 @@ class RigConfig:
             raise MoreError("--world must be board or robot")
         if self.holdout_every < 0 or self.holdout_every == 1:
             raise MoreError("--holdout-every must be 0 or >= 2")
+        if self.solver not in ("pycolmap", "scipy"):
+            raise MoreError("--solver must be pycolmap or scipy")
+        if self.loss is None:
+            self.loss = "cauchy" if self.solver == "pycolmap" else "soft_l1"
+        if self.loss not in ("cauchy", "huber", "soft_l1"):
+            raise MoreError("--loss must be cauchy, huber or soft_l1")
+        if not self.loss_scale > 0:
+            raise MoreError("--loss-scale must be > 0 (pixels)")
 
 
 @dataclass
@@ -121,6 +139,8 @@ class RigResult:
     seconds: float
     corners: dict[str, np.ndarray] = field(default_factory=dict)
     """Per camera, the corner pixels that the fit used (for the coverage plot)."""
+    sigmas: dict[str, dict[str, float]] = field(default_factory=dict)
+    """Per camera, the 1σ of its pose (``calib.uncertainty.pose_sigmas``)."""
 
 
 def calibrate_rig(cfg: RigConfig) -> RigResult:
@@ -139,14 +159,27 @@ def calibrate_rig(cfg: RigConfig) -> RigResult:
     if cfg.world == "robot":
         return _calibrate_robot(cfg, cap, cams, spec, obs, frames, t0)
     T_cam, T_board, world_frame = board_world_guess(cams, spec, obs, frames)
-    T_world_cam, T_world_board, res, rows = solve_board_world(
-        cams, spec, obs, T_cam, T_board, world_frame
-    )
+    views = [(k, d) for k, d in sorted(obs.detections.items()) if k[0] in T_board]
+    if cfg.solver == "pycolmap":
+        T_world_cam, T_world_board, res, rows = solve_board_world_colmap(
+            cams, spec, views, T_cam, T_board, world_frame, cfg.loss or "cauchy", cfg.loss_scale
+        )
+    else:
+        T_world_cam, T_world_board, res, rows = solve_board_world(
+            cams, spec, obs, T_cam, T_board, world_frame, cfg.loss or "soft_l1", cfg.loss_scale
+        )
     residuals = summarise(res, rows, list(cams))
     residuals["world_frame"] = world_frame
+    problem, boards = board_world_problem(
+        cams, spec, views, world_frame, T_world_board[world_frame]
+    )
+    kept = np.isfinite(res[:, 0])
+    poses = [invert(T_world_cam[s]) for s in cams]
+    sigmas = pose_sigmas(problem, poses, [T_world_board[f] for f in boards], kept, min(cams))
+    residuals["sigma_reference_camera"] = min(cams)
     used = [(s, d) for (f, s), d in obs.detections.items() if f in T_world_board]
     return RigResult(cams, T_world_cam, T_world_board, residuals, frames,
-                     time.perf_counter() - t0, corners_by_camera(cams, used))  # fmt: skip
+                     time.perf_counter() - t0, corners_by_camera(cams, used), sigmas)  # fmt: skip
 
 
 def _calibrate_robot(
@@ -170,26 +203,41 @@ def _calibrate_robot(
         )
     views = {k: d for k, d in obs.detections.items() if k[0] in frames}
     T_cam_base, T_fb0 = robot_world_guess(cams, spec, views, flange)
-    T_world_cam, T_fb, res, rows = solve_robot_world(cams, spec, views, flange, T_cam_base, T_fb0)
+    loss = cfg.loss if cfg.solver == "scipy" else "soft_l1"
+    T_world_cam, T_fb, res, rows = solve_robot_world(
+        cams, spec, views, flange, T_cam_base, T_fb0, loss or "soft_l1", cfg.loss_scale
+    )
     residuals_out = summarise(res, rows, list(cams))
     residuals_out["world_frame"] = None
+    kept = np.isfinite(res[:, 0])
+    poses = [invert(T_world_cam[s]) for s in cams]
+    problem = robot_world_problem(cams, spec, views, flange)
+    sigmas = pose_sigmas(problem, poses, [T_fb], kept, min(cams))
+    residuals_out["sigma_reference_camera"] = min(cams)
     residuals_out["T_flange_board"] = T_fb.tolist()
     boards = {f: flange[f] @ T_fb for f in frames}
     used = [(s, d) for (_, s), d in views.items()]
     return RigResult(cams, T_world_cam, boards, residuals_out, frames,
-                     time.perf_counter() - t0, corners_by_camera(cams, used))  # fmt: skip
+                     time.perf_counter() - t0, corners_by_camera(cams, used), sigmas)  # fmt: skip
 
 
 def rig_json(cfg: RigConfig, result: RigResult, spec: BoardSpec) -> dict[str, Any]:
     return {
         "world": cfg.world,
         "cameras": {
-            s: {**cam.to_json(), "T_world_cam": result.T_world_cam[s].tolist()}
+            s: {
+                **cam.to_json(),
+                "T_world_cam": result.T_world_cam[s].tolist(),
+                **({"sigma": result.sigmas[s]} if s in result.sigmas else {}),
+            }
             for s, cam in result.cameras.items()
         },
         "residuals": result.residuals,
         "board": spec.to_json(),
         "intrinsics": cfg.intrinsics,
+        "solver": cfg.solver if cfg.world == "board" else "scipy",
+        "loss": cfg.loss,
+        "loss_scale_px": cfg.loss_scale,
         "fit_frames": result.fit_frames,
         "holdout_every": cfg.holdout_every,
         "capture": str(cfg.capture),

@@ -87,19 +87,18 @@ class Problem:
         return np.array([self.serials.index(s) for _, s, _ in self.rows])
 
 
-def bundle_adjust(
-    p: Problem,
-    T_cam_world: list[np.ndarray],
-    blocks: list[np.ndarray],
-    rounds: int,
-    loss: str = "soft_l1",
-    scale: float = 1.0,
-) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
-    """Refine the cameras' ``T_cam_world`` and the blocks; returns them and the corners'
-    residuals in distorted pixels (NaN for the outliers left out)."""
+Unpack = Callable[[np.ndarray], tuple[list[np.ndarray], list[np.ndarray]]]
+
+
+def model(
+    p: Problem, nb: int
+) -> tuple[
+    Unpack, Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray, np.ndarray], np.ndarray]
+]:
+    """The parameters ``x`` (``(rvec, t)`` of every ``T_cam_world``, then of the ``nb``
+    blocks) -> (poses, the corners in the cameras, the kept corners' residuals in pixels)."""
     serials, X, uv, cam_idx = p.serials, p.X, p.uv, p.cam_idx
-    nc, nb = len(serials), len(blocks)
-    x0 = np.concatenate([*(T_to_rt(T) for T in T_cam_world), *(T_to_rt(T) for T in blocks)])
+    nc = len(serials)
 
     def unpack(x: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
         cw = [rt_to_T(x[6 * i : 6 * i + 3], x[6 * i + 3 : 6 * i + 6]) for i in range(nc)]
@@ -132,6 +131,28 @@ def bundle_adjust(
         pc = camera_points(x)
         return ((pc[:, :2] / pc[:, 2:3] - ideal) * focal)[keep].reshape(-1)
 
+    return unpack, camera_points, residuals
+
+
+def pack(T_cam_world: list[np.ndarray], blocks: list[np.ndarray]) -> np.ndarray:
+    return np.concatenate([*(T_to_rt(T) for T in T_cam_world), *(T_to_rt(T) for T in blocks)])
+
+
+def bundle_adjust(
+    p: Problem,
+    T_cam_world: list[np.ndarray],
+    blocks: list[np.ndarray],
+    rounds: int,
+    loss: str = "soft_l1",
+    scale: float = 1.0,
+) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+    """Refine the cameras' ``T_cam_world`` and the blocks; returns them and the corners'
+    residuals in distorted pixels (NaN for the outliers left out)."""
+    serials, X, uv, cam_idx = p.serials, p.X, p.uv, p.cam_idx
+    nc = len(serials)
+    x0 = pack(T_cam_world, blocks)
+    unpack, camera_points, residuals = model(p, len(blocks))
+
     def sparsity(keep: np.ndarray) -> lil_matrix:
         idx = np.nonzero(keep)[0]
         A = lil_matrix((2 * len(idx), len(x0)), dtype=int)
@@ -161,6 +182,29 @@ def _rows(
     return rows, uv, spec.corner_points()[[j for _, _, j in rows]]
 
 
+def board_world_problem(
+    cams: dict[str, CameraInfo],
+    spec: BoardSpec,
+    views: list[tuple[tuple[int, str], Any]],
+    fixed_board: int,
+    T_fixed: np.ndarray,
+) -> tuple[Problem, list[int]]:
+    """The board world's problem: one block per board pose but ``fixed_board`` (held at
+    ``T_fixed``: it is the world); returns it and the blocks' frames."""
+    boards = sorted({f for (f, _), _ in views} - {fixed_board})
+    rows, uv, X = _rows(spec, views)
+    board_idx = np.array([boards.index(f) if f != fixed_board else -1 for f, _, _ in rows])
+
+    def place(wb: list[np.ndarray]) -> np.ndarray:
+        pw = np.empty_like(X)
+        for i in range(-1, len(boards)):
+            sel = board_idx == i
+            pw[sel] = transform_points_np(T_fixed if i < 0 else wb[i], X[sel])
+        return pw
+
+    return Problem(cams, rows, uv, X, board_idx, place), boards
+
+
 def solve_board_world(
     cams: dict[str, CameraInfo],
     spec: BoardSpec,
@@ -174,27 +218,35 @@ def solve_board_world(
     """``T_world_cam`` and ``T_world_board`` refined from the initial guess, the board of
     ``fixed_board`` held (it is the world); and the corners' residuals and rows."""
     serials = list(T_cam)
-    boards = [f for f in sorted(T_board) if f != fixed_board]
     views = [(k, d) for k, d in sorted(obs.detections.items())
              if k[0] in T_board and k[1] in T_cam]  # fmt: skip
-    rows, uv, X = _rows(spec, views)
-    board_idx = np.array([boards.index(f) if f != fixed_board else -1 for f, _, _ in rows])
+    problem, boards = board_world_problem(
+        {s: cams[s] for s in serials}, spec, views, fixed_board, T_board[fixed_board]
+    )
     T_fixed = T_board[fixed_board]
-
-    def place(wb: list[np.ndarray]) -> np.ndarray:
-        pw = np.empty_like(X)
-        for i in range(-1, len(boards)):
-            sel = board_idx == i
-            pw[sel] = transform_points_np(T_fixed if i < 0 else wb[i], X[sel])
-        return pw
-
-    problem = Problem({s: cams[s] for s in serials}, rows, uv, X, board_idx, place)
     cw, wb, res = bundle_adjust(
         problem, [invert(T_cam[s]) for s in serials], [T_board[f] for f in boards], 2, loss, scale
     )
     T_world_cam = {s: invert(cw[i]) for i, s in enumerate(serials)}
     T_world_board = {fixed_board: T_fixed, **{f: wb[i] for i, f in enumerate(boards)}}
-    return T_world_cam, T_world_board, res, rows
+    return T_world_cam, T_world_board, res, problem.rows
+
+
+def robot_world_problem(
+    cams: dict[str, CameraInfo],
+    spec: BoardSpec,
+    views: dict[tuple[int, str], Any],
+    flange: dict[int, np.ndarray],
+) -> Problem:
+    """The robot world's problem: one block, ``T_flange_board``; the flange poses held."""
+    rows, uv, X = _rows(spec, sorted(views.items()))
+    base_flange = np.stack([flange[f] for f, _, _ in rows])
+
+    def place(blocks: list[np.ndarray]) -> np.ndarray:
+        pf = transform_points_np(blocks[0], X)
+        return np.einsum("nij,nj->ni", base_flange[:, :3, :3], pf) + base_flange[:, :3, 3]
+
+    return Problem(cams, rows, uv, X, np.zeros(len(rows), int), place)
 
 
 def solve_robot_world(
@@ -209,19 +261,12 @@ def solve_robot_world(
 ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, list[Row]]:
     """``T_base_cam`` per camera and ``T_flange_board`` refined from the initial guess, the
     flange poses held (the robot measured them); and the corners' residuals and rows."""
-    rows, uv, X = _rows(spec, sorted(views.items()))
-    base_flange = np.stack([flange[f] for f, _, _ in rows])
-
-    def place(blocks: list[np.ndarray]) -> np.ndarray:
-        pf = transform_points_np(blocks[0], X)
-        return np.einsum("nij,nj->ni", base_flange[:, :3, :3], pf) + base_flange[:, :3, 3]
-
     serials = list(cams)
-    problem = Problem(cams, rows, uv, X, np.zeros(len(rows), int), place)
+    problem = robot_world_problem(cams, spec, views, flange)
     cw, blocks, res = bundle_adjust(
         problem, [T_cam_base[s] for s in serials], [T_flange_board], 3, loss, scale
     )
-    return {s: invert(cw[i]) for i, s in enumerate(serials)}, blocks[0], res, rows
+    return {s: invert(cw[i]) for i, s in enumerate(serials)}, blocks[0], res, problem.rows
 
 
 def summarise(res: np.ndarray, rows: list[Row], serials: list[str]) -> dict[str, Any]:

@@ -129,3 +129,23 @@ def board_mismatch(capture: Path, spec: BoardSpec, flag: str = "--board") -> str
         f"{flag} differs from the capture's own {path}: {', '.join(diff)}; "
         "check which board was really in view"
     )
+
+
+def displace_corners(
+    views: list[tuple[tuple[int, str], Detection]],
+    fraction: float,
+    px: tuple[float, float],
+    rng: np.random.Generator,
+) -> tuple[list[tuple[tuple[int, str], Detection]], np.ndarray]:
+    """Outliers for benches and tests: ``fraction`` of the corners moved by ``px[0]`` to
+    ``px[1]`` pixels in random directions; returns the views and the moved corners' mask."""
+    out, moved = [], []
+    for k, d in views:
+        hit = rng.random(len(d.ids)) < fraction
+        step = rng.uniform(px[0], px[1], hit.sum())[:, None]
+        angle = rng.uniform(0, 2 * np.pi, hit.sum())
+        corners = d.corners.copy()
+        corners[hit] += step * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+        out.append((k, d._replace(corners=corners)))
+        moved.append(hit)
+    return out, np.concatenate(moved) if moved else np.zeros(0, bool)

@@ -61,6 +61,7 @@ def test_rig_recovers_rendered_poses(tmp_path: Path) -> None:
         "residuals_per_view.png",
         "coverage.png",
         "rig_3d.png",
+        "pose_uncertainty.png",
     ):
         assert (report / name).is_file(), name
     assert rig["world"] == "board" and set(rig["cameras"]) == {"c0", "c1", "c2"}
@@ -68,6 +69,9 @@ def test_rig_recovers_rendered_poses(tmp_path: Path) -> None:
     est = {s: np.asarray(c["T_world_cam"]) for s, c in rig["cameras"].items()}
     errs = pose_errors(est, truth, "c0")
     assert all(e["position_m"] < 1.5e-3 and e["rotation_deg"] < 0.1 for e in errs.values()), errs
+    assert rig["solver"] == "pycolmap" and rig["residuals"]["sigma_reference_camera"] == "c0"
+    sig = {s: c["sigma"] for s, c in rig["cameras"].items()}
+    assert all(1e3 * e["position_m"] < 3 * sig[s]["relative_position_mm"] for s, e in errs.items())
     # The world is the board of the first fitted frame: its pose maps truth to estimate.
     gt = json.loads((tmp_path / "cap/ground_truth.json").read_text())
     T_sim_board = np.asarray(gt["board_poses"][rig["residuals"]["world_frame"]])
