@@ -121,12 +121,19 @@ def check_rig(cfg: CheckConfig) -> dict[str, Any]:
     cap = open_capture(cfg.capture)
     rig = read_rig(cfg.rig)
     check_rig_matches(cap, rig, str(cfg.rig))
+    if cfg.board is None and "board" not in rig:
+        raise MoreError(f"{cfg.rig} names no board; pass the one it was calibrated with (--board)")
+    if "fit_frames" not in rig:
+        raise MoreError(
+            f"{cfg.rig} has no fit_frames, so its held-out frames cannot be told from the "
+            "fitted ones; calibrate again with more calib rig"
+        )
     spec = load_spec(cfg.board) if cfg.board else spec_from_dict(rig["board"], str(cfg.rig))
     warnings = [w for w in [board_mismatch(cfg.capture, spec)] if w]
     if cfg.board and spec.to_json() != rig.get("board"):
         warnings.append(f"--board {cfg.board} is not the board the rig was calibrated with")
     cams, T_world_cam = rig_cameras(rig, str(cfg.rig))
-    fit = set(rig.get("fit_frames", []))
+    fit = set(rig["fit_frames"])
     held = [f.index for f in cap.frames if f.index not in fit]
     obs = detect_all(cap, spec)
     if not obs.detections:

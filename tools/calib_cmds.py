@@ -93,6 +93,17 @@ def check_cmd(argv: list[str]) -> int:
     return 0
 
 
+def export_cmd(argv: list[str]) -> int:
+    from more.calib.export import ExportConfig, export_rig
+
+    cfg = parse(ExportConfig, argv, "more calib export")
+    fits = export_rig(cfg)
+    print(f"wrote {cfg.out}: a COLMAP model (text and binary) of {len(fits)} cameras, 1 frame")
+    for s, f in fits.items():
+        print(f"  {s}: {f['model']}, largest pixel error of the model {f['fit_error_px']:.3f} px")
+    return 0
+
+
 def fuse_cmd(argv: list[str]) -> int:
     from more.calib.fusion import FuseConfig, fuse_capture
 

@@ -36,6 +36,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("calib", "board"): ("more.tools.calib_cmds:board_cmd", "print a ChArUco board (PDF)"),
     ("calib", "rig"): ("more.tools.calib_cmds:rig_cmd", "calibrate a camera rig's poses"),
     ("calib", "check"): ("more.tools.calib_cmds:check_cmd", "check a rig on held-out views"),
+    ("calib", "export"): ("more.tools.calib_cmds:export_cmd", "write a rig as a COLMAP model"),
     ("fuse",): ("more.tools.calib_cmds:fuse_cmd", "fuse masked RGB-D views into one cloud"),
     ("train",): ("more.tools.model_cmds:train_cmd", "train a world model or a baseline"),
     ("eval",): ("more.tools.model_cmds:eval_cmd", "compare trained runs on a split"),

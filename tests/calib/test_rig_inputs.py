@@ -55,3 +55,25 @@ def test_a_capture_board_that_differs_is_named_field_by_field(tmp_path: Path) ->
     (cap / "board.yaml").write_text("squares_x: 8\n")  # partial: compared, not trusted
     warning = board_mismatch(cap, BoardSpec())
     assert warning is not None and "missing board field" in warning
+
+
+def test_a_rig_file_without_board_or_fit_frames_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+
+    import numpy as np
+
+    from more.core.capture import CameraInfo, CaptureWriter
+
+    cam = CameraInfo(64, 48, np.array([[50.0, 0, 32], [0, 50, 24], [0, 0, 1]]))
+    w = CaptureWriter(tmp_path / "cap", {"c0": cam})
+    w.write_frame(0, {"c0": np.zeros((48, 64, 3), np.uint8)}, {"c0": np.zeros((48, 64), np.uint16)})
+    rig = {"cameras": {"c0": {**cam.to_json(), "T_world_cam": np.eye(4).tolist()}}}
+    (tmp_path / "no_board.json").write_text(json.dumps({**rig, "fit_frames": [0]}))
+    (tmp_path / "no_fit.json").write_text(json.dumps({**rig, "board": BoardSpec().to_json()}))
+    cap = str(tmp_path / "cap")
+    assert main(["calib", "check", cap, "--rig", str(tmp_path / "no_board.json")]) == 2
+    assert "names no board" in _err(capsys)
+    assert main(["calib", "check", cap, "--rig", str(tmp_path / "no_fit.json")]) == 2
+    assert "has no fit_frames" in _err(capsys)

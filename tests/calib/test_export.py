@@ -1,0 +1,81 @@
+"""``more calib export``: the COLMAP model read back by pycolmap equals the rig file."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from more.calib.export import ExportConfig, export_rig
+from more.calib.poses import rt_to_T
+from more.core.camera import project
+from more.core.capture import CameraInfo
+from more.core.io import write_json_atomic
+from more.tools.cli import main
+
+K = np.array([[640.0, 0, 638.2], [0, 641.5, 361.7], [0, 0, 1]])
+MODELS = {
+    "a": ("none", [0, 0, 0, 0, 0]),
+    "b": ("brown_conrady", [-0.05, 0.02, 0.001, -0.0005, 0]),
+    "c": ("brown_conrady", [-0.05, 0.02, 0.001, -0.0005, 0.004]),
+    "d": ("inverse_brown_conrady", [-0.055, 0.065, 0.0007, 0.0009, -0.021]),
+}
+
+
+def _rig(path: Path, rng: np.random.Generator) -> dict[str, CameraInfo]:
+    cams, out = {}, {}
+    for s, (model, dist) in MODELS.items():
+        cams[s] = CameraInfo(1280, 720, K, model, np.asarray(dist, float))
+        T = rt_to_T(rng.normal(0, 0.5, 3), rng.normal(0, 1.0, 3))
+        out[s] = {**cams[s].to_json(), "T_world_cam": T.tolist()}
+    write_json_atomic(path, {"world": "board", "cameras": out})
+    return cams
+
+
+@pytest.mark.parametrize("reader", ["read_text", "read_binary"])
+def test_export_reads_back_as_the_rig(tmp_path: Path, reader: str) -> None:
+    cams = _rig(tmp_path / "rig.json", np.random.default_rng(0))
+    fits = export_rig(ExportConfig(tmp_path / "rig.json", tmp_path / "model"))
+    rec = pycolmap.Reconstruction()
+    getattr(rec, reader)(tmp_path / "model")
+    assert len(rec.images) == 4 and len(rec.frames) == 1 and len(rec.rigs) == 1
+    rig = json.loads((tmp_path / "rig.json").read_text())
+    rng = np.random.default_rng(1)
+    for im in rec.images.values():
+        s = im.name.removesuffix(".png")
+        T_cam_world = np.linalg.inv(np.asarray(rig["cameras"][s]["T_world_cam"]))
+        np.testing.assert_allclose(im.cam_from_world().matrix(), T_cam_world[:3], atol=1e-12)
+        # COLMAP's pixels put the first pixel's centre at (0.5, 0.5), ours at (0, 0).
+        pts = np.concatenate([rng.uniform(-0.5, 0.5, (200, 2)), np.ones((200, 1))], axis=1)
+        theirs = im.camera.img_from_cam(pts)
+        ours = project(cams[s], pts) + 0.5
+        err = np.linalg.norm(theirs - ours, axis=1).max()
+        assert err <= fits[s]["fit_error_px"] + 1e-6, (s, err, fits[s])
+    assert {s: f["model"] for s, f in fits.items()} == {
+        "a": "PINHOLE", "b": "OPENCV", "c": "OPENCV", "d": "OPENCV"
+    }  # fmt: skip
+    assert fits["a"]["fit_error_px"] == fits["b"]["fit_error_px"] == 0.0
+    assert 0 < fits["c"]["fit_error_px"] < 2.0
+
+
+def test_bad_rotations_are_refused_and_nothing_is_written(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _rig(tmp_path / "rig.json", np.random.default_rng(0))
+    rig = json.loads((tmp_path / "rig.json").read_text())
+    rig["cameras"]["b"]["T_world_cam"][0][0] = 1.5
+    (tmp_path / "bent.json").write_text(json.dumps(rig))
+    argv = ["calib", "export", str(tmp_path / "bent.json"), "--out", str(tmp_path / "m")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("more: error:") and "camera b" in err and "orthonormal" in err, err
+    assert not (tmp_path / "m").exists()
+    argv = ["calib", "export", str(tmp_path / "rig.json"), "--out", str(tmp_path / "m")]
+    assert main(argv) == 0
+    assert "d: OPENCV" in capsys.readouterr().out
+    assert {p.name for p in (tmp_path / "m").iterdir()} >= {
+        "cameras.txt", "images.txt", "points3D.txt", "cameras.bin", "images.bin", "points3D.bin"
+    }  # fmt: skip
