@@ -11,6 +11,9 @@ Prints, for the same capture and the same detections:
   corners the old ``estimatePoseBoard`` used (today's common practice); each with
   the factory distortion and with the distortion zeroed;
 - the joint calibration of ``more calib rig`` (factory intrinsics);
+- the bundle adjustment on pycolmap against scipy's, on the same detections and initial
+  guess, clean and with 2 % of the corners displaced by 5-20 px (BA time, whole time
+  with detection, errors, how many displaced corners were flagged);
 
 each as the mean error of the cameras' poses relative to the first camera
 (position, mm; rotation, degrees), plus the held-out reprojection RMS of the
@@ -26,12 +29,19 @@ from pathlib import Path
 
 import numpy as np
 
-from more.calib.board import Detector, load_spec
+from more.calib.board import BoardSpec, Detector, load_spec
+from more.calib.colmap_ba import solve_board_world_colmap
 from more.calib.init import board_world_guess
 from more.calib.poses import invert, pnp_points, pose_errors
 from more.calib.rig import CheckConfig, RigConfig, RigResult, check_rig, rig_json
 from more.calib.solve import solve_board_world
-from more.calib.views import detect_all, drop_grazing_views, is_held_out
+from more.calib.views import (
+    Observations,
+    detect_all,
+    displace_corners,
+    drop_grazing_views,
+    is_held_out,
+)
 from more.core.capture import CameraInfo, open_capture
 from more.core.io import write_json_atomic
 from more.sim.render_rig import RenderRigConfig, render_rig
@@ -140,6 +150,49 @@ def _bench(args: argparse.Namespace, tmp: Path) -> None:
     print(f"  ({outliers} outlier corners left out)")
     print(f"time: detection {t_detect:.1f} s ({len(obs.detections)} views)")
     print(f"time: chain + bundle adjustment {t_solve:.2f} s")
+    _solvers(cap.cameras, spec, obs, fit, truth, ref, t_detect)
+
+
+def _solvers(
+    cams: dict[str, CameraInfo],
+    spec: BoardSpec,
+    obs: Observations,
+    fit: list[int],
+    truth: dict[str, np.ndarray],
+    ref: str,
+    t_detect: float,
+) -> None:
+    """pycolmap against scipy on the same detections and initial guess, clean and with
+    2 % of the corners displaced by 5-20 px. Not scipy with a Cauchy loss: its trust
+    region crawls (about 4 minutes on a 3-camera, 12-pose rig, against 5 s for soft-L1)."""
+    t0 = time.perf_counter()
+    T_cam, T_board, world = board_world_guess(cams, spec, obs, fit)
+    t_init = time.perf_counter() - t0
+    views = [(k, d) for k, d in sorted(obs.detections.items()) if k[0] in T_board]
+    bad, moved = displace_corners(views, 0.02, (5.0, 20.0), np.random.default_rng(0))
+    n = int(moved.sum())
+    print(f"\nsolvers (initial guess {t_init:.2f} s; detection {t_detect:.1f} s; "
+          f"{n} of {moved.size} corners displaced in the outlier case)\n")  # fmt: skip
+    print("| case | solver, loss | BA time (s) | whole (s) | mean / worst position (mm) "
+          "| mean / worst rotation (deg) | displaced corners flagged |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|")
+    for case, vs in (("clean", views), ("2 % outliers", bad)):
+        for solver, loss in (("pycolmap", "cauchy"), ("scipy", "soft_l1")):
+            t0 = time.perf_counter()
+            if solver == "pycolmap":
+                est, _, res, _ = solve_board_world_colmap(cams, spec, vs, T_cam, T_board, world,
+                                                          loss)  # fmt: skip
+            else:
+                est, _, res, _ = solve_board_world(cams, spec, Observations(dict(vs)), T_cam,
+                                                   T_board, world, loss)  # fmt: skip
+            took = time.perf_counter() - t0
+            errs = pose_errors(est, truth, ref).values()
+            pos = [1e3 * e["position_m"] for e in errs]
+            rot = [e["rotation_deg"] for e in errs]
+            flagged = int(np.isnan(res[moved, 0]).sum()) if case != "clean" else 0
+            print(f"| {case} | {solver}, {loss} | {took:.3f} | {t_detect + t_init + took:.1f} | "
+                  f"{np.mean(pos):.3f} / {max(pos):.3f} | {np.mean(rot):.4f} / {max(rot):.4f} | "
+                  f"{flagged} of {n if case != 'clean' else 0} |")  # fmt: skip
 
 
 if __name__ == "__main__":
