@@ -55,6 +55,8 @@ SETTLE_TOL_M = 1e-4
 SETTLE_TOL_RAD = 1e-4
 ROTATION_TOL = 1e-5
 """How far ``R^T R`` may stray from the identity before a 'rotation' is refused."""
+GOAL_REACH_M = 0.05
+"""How far beyond the box's sides a goal point may lie: the tool pushes from beside it."""
 START_TOL_M = 0.002
 """A measured start pose this close outside the box (tracking error) counts as inside."""
 CLIP_REPORT_M = 1e-4
@@ -97,6 +99,27 @@ class SafetyLimits:
     def inside(self, p: np.ndarray) -> bool:
         lo, hi = np.asarray(self.workspace_min), np.asarray(self.workspace_max)
         return bool(np.all(p >= lo - 1e-9) and np.all(p <= hi + 1e-9))
+
+    def check_goal(self, goal: np.ndarray, where: str) -> None:
+        """Refuse a goal cloud ``(N, 3)`` (world frame, metres) that the tool cannot reach.
+
+        The object rests on the table, so only the horizontal extent counts: every goal
+        point must lie within the box's x and y range, widened by ``GOAL_REACH_M`` (the
+        tool pushes from the object's side), and below its top.
+        """
+        lo = np.asarray(self.workspace_min, float)[:2] - GOAL_REACH_M
+        hi = np.asarray(self.workspace_max, float)[:2] + GOAL_REACH_M
+        pts = np.asarray(goal, dtype=np.float64).reshape(-1, 3)
+        out = np.any((pts[:, :2] < lo) | (pts[:, :2] > hi), axis=1)
+        out |= pts[:, 2] > self.workspace_max[2]
+        if out.any():
+            c = pts.mean(axis=0)
+            raise MoreError(
+                f"{where}: {int(out.sum())} of {len(pts)} goal points lie outside the arm's "
+                f"workspace box x {lo[0]:.2f}..{hi[0]:.2f}, y {lo[1]:.2f}..{hi[1]:.2f} m "
+                f"(z up to {self.workspace_max[2]:.2f}; goal centroid at "
+                f"{c[0]:.3f}, {c[1]:.3f}, {c[2]:.3f} m, world frame)"
+            )
 
 
 class Filtered(NamedTuple):

@@ -199,6 +199,11 @@ def run_real(argv: list[str]) -> int:
     cfg = parse(RealRunConfig, argv, "more run --driver real")
     if cfg.dry_run:
         cfg = dataclasses.replace(cfg, trials=1)
+    if cfg.goal is not None:  # before any arm or camera is touched
+        from more.plan.trials import read_goal
+        from more.real.safety import SafetyLimits
+
+        SafetyLimits().check_goal(read_goal(cfg.goal), f"--goal {cfg.goal}")
     res = run_trials(cfg, real_factories(cfg))
     where = "twin" if cfg.twin else cfg.robot
     print(

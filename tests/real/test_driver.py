@@ -367,6 +367,27 @@ def test_a_rig_in_the_board_frame_is_refused(tmp_path: Path) -> None:
     assert not (tmp_path / "out").exists()
 
 
+def test_a_goal_the_arm_cannot_reach_is_refused_before_anything_starts(tmp_path: Path) -> None:
+    """The twin's own push-box goals pass the reach check; the same goal 1.5 m away stops
+    the run with one line, before an arm, a camera or the output folder is touched."""
+    from more.sim.driver import SimDriverConfig
+    from more.sim.tasks import get_task, make_goal
+    from more.tools.plan_cmds import run_cmd
+
+    task = get_task("push-box")
+    goals = [make_goal(SimDriverConfig(task, seed)) for seed in range(3)]
+    for g in goals:
+        SafetyLimits().check_goal(g, "push-box goal")
+    far = tmp_path / "far.npy"
+    np.save(far, (goals[0] + np.array([1.5, 0.0, 0.0])).astype(np.float32))
+    argv = ["--driver", "real", "--twin", "--task", "push-box", "--baseline", "heuristic",
+            "--goal", str(far), "--out", str(tmp_path / "out")]  # fmt: skip
+    with pytest.raises(MoreError, match="goal points lie outside the arm's workspace box") as err:
+        run_cmd(argv)
+    assert "\n" not in str(err.value)
+    assert not (tmp_path / "out").exists()
+
+
 @pytest.mark.slow
 def test_an_sdk_error_mid_episode_keeps_the_log_and_names_the_code(tmp_path: Path) -> None:
     """Through the trial loop on the twin: controller error 31 after a few commands stops
