@@ -53,9 +53,7 @@ class FuseOptions:
         if not (self.outlier_std > 0 and self.max_depth > 0):
             raise MoreError("--outlier-std and --max-depth must be positive")
         if self.workspace is not None:
-            x0, x1, y0, y1, z0, z1 = self.workspace
-            if not (x0 < x1 and y0 < y1 and z0 < z1):
-                raise MoreError(f"--workspace {self.workspace}: each min must be below its max")
+            box_bounds(self.workspace, "--workspace")
 
 
 class Fused(NamedTuple):
@@ -97,6 +95,17 @@ def ray_points(rays: np.ndarray, z: np.ndarray, sel: np.ndarray) -> np.ndarray:
     return np.compress(flat, rays.reshape(-1, 3), axis=0) * np.compress(flat, z.ravel())[:, None]
 
 
+def box_bounds(
+    workspace: tuple[float, float, float, float, float, float], where: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """The lower and upper corners ``(3,)`` of a box given as (xmin, xmax, ymin, ymax,
+    zmin, zmax), metres; a box whose min is not below its max on every axis is refused."""
+    x0, x1, y0, y1, z0, z1 = workspace
+    if not (x0 < x1 and y0 < y1 and z0 < z1):
+        raise MoreError(f"{where} {workspace}: each min must be below its max")
+    return np.array([x0, y0, z0]), np.array([x1, y1, z1])
+
+
 def inside_box(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Which rows of ``p (P, 3)`` lie in the box [lo, hi] (bounds included): one axis at
     a time, without the (P, 3) temporaries of ``np.all((p >= lo) & (p <= hi), axis=1)``."""
@@ -128,8 +137,7 @@ def fuse(
     parts = [back_project(cam, T, d, m, opts) for cam, T, d, m in views]
     raw = sum(len(p) for p in parts)
     if opts.workspace is not None:
-        x0, x1, y0, y1, z0, z1 = opts.workspace
-        lo, hi = np.array([x0, y0, z0]), np.array([x1, y1, z1])
+        lo, hi = box_bounds(opts.workspace, "--workspace")
         parts = [p[inside_box(p, lo, hi)] for p in parts]
     if opts.icp and len(parts) > 1:
         parts = _icp_refine(parts)

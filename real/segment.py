@@ -33,7 +33,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from more.calib.fusion import FuseOptions, camera_rays, inside_box, ray_points
+from more.calib.fusion import FuseOptions, box_bounds, camera_rays, inside_box, ray_points
 from more.core.capture import CameraInfo
 from more.core.errors import MoreError
 from more.core.geometry import transform_points_np
@@ -104,9 +104,7 @@ class GeometricOptions:
     max_depth: float = 3.0
 
     def __post_init__(self) -> None:
-        x0, x1, y0, y1, z0, z1 = self.workspace
-        if not (x0 < x1 and y0 < y1 and z0 < z1):
-            raise MoreError(f"workspace {self.workspace}: each min must be below its max")
+        box_bounds(self.workspace, "workspace")
         if self.stride < 1 or self.voxel <= 0 or self.radius <= 0 or self.cluster_eps <= 0:
             raise MoreError("stride, voxel, radius and cluster eps must be positive")
 
@@ -147,8 +145,7 @@ class GeometricSegmenter:
         """The chosen object's points (K, 3), world frame (voxel centres), and the table
         plane ``(a, b, c, d)`` (normal up; height = p @ (a, b, c) + d)."""
         o = self.opts
-        x0, x1, y0, y1, z0, z1 = o.workspace
-        lo, hi = np.array([x0, y0, z0]), np.array([x1, y1, z1])
+        lo, hi = box_bounds(o.workspace, "workspace")
         parts = []
         for v in views.values():
             p = _world_points(v, o.stride, o.max_depth)
@@ -160,7 +157,7 @@ class GeometricSegmenter:
         # points above it, voxelised: the few thousand left are what DBSCAN clusters.
         rng = np.random.default_rng(0)
         sample = pts[rng.integers(0, len(pts), min(len(pts), PLANE_SAMPLE))].astype(np.float64)
-        plane = np.array([0.0, 0.0, 1.0, -z0])  # no table found: the crop's floor
+        plane = np.array([0.0, 0.0, 1.0, -lo[2]])  # no table found: the crop's floor
         if len(sample) >= 3:
             pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sample))
             n = np.asarray(pc.segment_plane(o.plane_distance, 3, 200)[0])
@@ -181,9 +178,8 @@ class GeometricSegmenter:
         clusters = [c for c in clusters if len(c) >= o.min_cluster_points]
         if not clusters:
             raise NoObject("no cluster large enough for an object above the table")
-        seed = (
-            np.array(o.seed) if o.seed is not None else np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0])
-        )
+        table_centre = np.array([*((lo[:2] + hi[:2]) / 2), 0.0])
+        seed = np.array(o.seed) if o.seed is not None else table_centre
         dist = np.array([np.linalg.norm(c - seed, axis=1).min() for c in clusters])
         order = np.argsort(dist)
         if len(order) > 1 and dist[order[1]] - dist[order[0]] < o.ambiguity:
