@@ -660,6 +660,63 @@ def load_tool(tool_id: str) -> ToolAsset:
     return TOOLS[tool_id]
 
 
+BASE_TOOL_IDS = (
+    "tool/flat_pusher",
+    "tool/cylinder_pusher",
+    "tool/two_finger_gripper",
+    "tool/spatula",
+    "tool/plate",
+    "tool/roller",
+    "tool/blade_pusher",
+)
+"""The tools of generator versions 1-2 and of the tasks: always in the train split, so
+every (regime, action) keeps a training tool and older datasets' tools stay seen."""
+TOOL_HELD_OUT_PER_KIND = 6
+"""A functional kind holds out one tool for test and one for val per this many tools."""
+
+
+def tool_split_of(tool_id: str) -> Split:
+    """The held-out split of a library tool: a fixed property of the library.
+
+    Rule: within each functional kind, the tools other than :data:`BASE_TOOL_IDS` are
+    ranked by a hash of their id; the first ``n // TOOL_HELD_OUT_PER_KIND`` (``n`` the
+    kind's tool count) are test, the next as many val, the rest train. A tool's split
+    depends only on the ids of its kind, never on list order.
+    """
+    if tool_id not in TOOLS:
+        load_tool(tool_id)  # raises the unknown-id error
+        raise MoreError(f"{tool_id}: a tool from a file has no split")
+    return _tool_splits()[tool_id]
+
+
+@functools.cache
+def _tool_splits() -> dict[str, Split]:
+    out: dict[str, Split] = {}
+    for kind in ("pushing", "holding", "lifting", "flattening"):
+        ids = [t for t in TOOL_IDS if TOOLS[t].kind == kind]
+        k = len(ids) // TOOL_HELD_OUT_PER_KIND
+        held = sorted(
+            (t for t in ids if t not in BASE_TOOL_IDS),
+            key=lambda t: hashlib.sha1(f"tool-split:{t}".encode()).hexdigest(),
+        )
+        for t in ids:
+            out[t] = "train"
+        for t in held[:k]:
+            out[t] = "test"
+        for t in held[k : 2 * k]:
+            out[t] = "val"
+    return out
+
+
+def tool_ids(split: str = "all") -> list[str]:
+    """Library tool ids, optionally restricted to one split (``train|val|test|all``)."""
+    if split == "all":
+        return list(TOOL_IDS)
+    if split not in ("train", "val", "test"):
+        raise MoreError(f"unknown split {split!r}; choose train, val, test or all")
+    return [t for t in TOOL_IDS if tool_split_of(t) == split]
+
+
 # --------------------------------------------------------------------------- your own meshes
 
 FILE_PREFIX = {"rigid": "rigid/file:", "deform": "deform/file:", "tool": "tool/file:"}
