@@ -653,7 +653,8 @@ def rebuild_manifest(folder: Path | str, config: dict[str, Any]) -> dict[str, An
 def summarise(root: Path | str) -> dict[str, Any]:
     """Counts and ranges over every dataset under ``root`` (metadata only, arrays not read).
 
-    Keys: datasets, shards, episodes, regimes, splits ({regime: {train, val, test}}),
+    Keys: datasets, shards, episodes, regimes, splits ({regime: {train, val, test,
+    test-tools}}, see :func:`episode_split`),
     action_kinds, objects, tools,
     simulators (name version -> count), frames / object_points / tool_points
     ({"min", "max"}), params ({name: {"min", "max", "episodes"}}), discarded
@@ -682,7 +683,7 @@ def summarise(root: Path | str) -> dict[str, Any]:
             for ep in _iter_shard(shard, lazy=True):
                 n_episodes += 1
                 counts["regimes"][ep.regime] += 1
-                splits.setdefault(ep.regime, Counter())[object_split(ep)] += 1
+                splits.setdefault(ep.regime, Counter())[episode_split(ep)] += 1
                 counts["action_kinds"][ep.action_kind] += 1
                 counts["objects"][ep.object_id] += 1
                 counts["tools"][ep.tool_id] += 1
@@ -707,17 +708,41 @@ def summarise(root: Path | str) -> dict[str, Any]:
         summary[key] = {"min": min(values), "max": max(values)} if values else None
     summary["params"] = dict(sorted(params.items()))
     summary["discarded"] = dict(discarded.most_common())
-    summary["splits"] = {g: {s: c[s] for s in SPLIT_NAMES} for g, c in sorted(splits.items())}
+    summary["splits"] = {g: {s: c[s] for s in EPISODE_SPLITS} for g, c in sorted(splits.items())}
     return summary
 
 
 SPLIT_NAMES = ("train", "val", "test")
+"""Held-out splits of the asset library, for objects and for tools alike."""
+EPISODE_SPLITS = (*SPLIT_NAMES, "test-tools")
+"""Splits of episodes: an object's split, or ``test-tools`` for a held-out tool."""
 
 
 def object_split(ep: Episode) -> str:
     """The held-out split of an episode's object (``info["object_split"]``; train if unset)."""
     split = ep.info.get("object_split")
     return split if split in SPLIT_NAMES else "train"
+
+
+def tool_split(ep: Episode) -> str:
+    """The held-out split of an episode's tool (``info["tool_split"]``; train if unset)."""
+    split = ep.info.get("tool_split")
+    return split if split in SPLIT_NAMES else "train"
+
+
+def episode_split(ep: Episode) -> str:
+    """The split an episode belongs to: ``train`` only when its object and tool both are.
+
+    A held-out test tool puts the episode in ``test-tools`` whatever its object, a
+    validation tool in ``val``; otherwise the object's split decides. So no episode
+    with a held-out object or tool is ever in ``train``.
+    """
+    tool = tool_split(ep)
+    if tool == "test":
+        return "test-tools"
+    if tool == "val":
+        return "val"
+    return object_split(ep)
 
 
 # --------------------------------------------------------------------------- checking

@@ -9,7 +9,10 @@ A window at frame t of an episode holds
 - ``regime``: the index of the episode's regime in ``ModelConfig.experts``.
 
 The split of an episode is its object's held-out split, which the sim stage
-records as ``info["object_split"]`` (the model never imports the asset library).
+records as ``info["object_split"]`` (the model never imports the asset library),
+or ``test-tools`` when its tool is held out (``info["tool_split"]``; see
+:func:`more.core.episode.episode_split`): training reads only episodes whose
+object and tool are both in the train split.
 
 Streaming (:class:`ShardStream`): each epoch the shard list is shuffled with
 the run's seed, dealt to the distributed ranks (shard k of the shuffled list to
@@ -36,11 +39,18 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from more.core.episode import Episode, dataset_shards, object_split, read_episode, read_shard
+from more.core.episode import (
+    EPISODE_SPLITS,
+    Episode,
+    dataset_shards,
+    episode_split,
+    read_episode,
+    read_shard,
+)
 from more.core.errors import MoreError
 from more.model.config import ModelConfig
 
-SPLITS = ("train", "val", "test", "all")
+SPLITS = (*EPISODE_SPLITS, "all")
 
 
 @dataclass(frozen=True)
@@ -58,7 +68,7 @@ class EpisodeRef:
 
 
 def split_of_episode(ep: Episode) -> str:
-    return object_split(ep)
+    return episode_split(ep)
 
 
 def scan(root: Path | str, split: str, cfg: ModelConfig) -> list[EpisodeRef]:
@@ -91,7 +101,8 @@ def scan(root: Path | str, split: str, cfg: ModelConfig) -> list[EpisodeRef]:
             if split in ("all", s):
                 refs.append(EpisodeRef(shard, i, ep.regime, s, ep.object_id, ep.num_frames))
     if not refs:
-        raise MoreError(f"{root}: the {split} split is empty (no episode of a {split} object)")
+        what = "with a held-out tool" if split == "test-tools" else f"of a {split} object"
+        raise MoreError(f"{root}: the {split} split is empty (no episode {what})")
     return refs
 
 

@@ -63,7 +63,8 @@ class EvalConfig:
     data: Path
     """Dataset folder, or a parent of several."""
     split: str = "test"
-    """train | val | test | all: the episodes of that held-out object split."""
+    """train | val | test | test-tools | all: the episodes of that held-out split (test-tools:
+    episodes whose tool is held out)."""
     json: Path | None = None
     """Write the results here; the markdown (.md) and the error-per-step PNG go beside it."""
     max_episodes: int = 0
@@ -166,8 +167,8 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     every = scan(cfg.data, "all", ref_cfg)
     refs = [r for r in every if cfg.split in ("all", r.split)]
     if not refs:
-        raise MoreError(f"{cfg.data}: the {cfg.split} split is empty (no episode of a "
-                        f"{cfg.split} object)")  # fmt: skip
+        what = "with a held-out tool" if cfg.split == "test-tools" else f"of a {cfg.split} object"
+        raise MoreError(f"{cfg.data}: the {cfg.split} split is empty (no episode {what})")
     held = {g: sum(r.regime == g for r in every) for g in REGIMES}
     gaps = {g: n for g, n in held.items() if not any(r.regime == g for r in refs)}
     if cfg.max_episodes:

@@ -76,11 +76,12 @@ def _counts(title: str, counts: dict[str, int], top: int | None = None) -> list[
 
 
 def _splits(splits: dict[str, dict[str, int]]) -> list[str]:
-    """Per regime, the episodes of each held-out object split (what train and eval read)."""
-    lines = ["splits (train / val / test episodes):"]
+    """Per regime, the episodes of each held-out split (what train and eval read)."""
+    lines = ["splits (train / val / test / test-tools episodes):"]
     width = max((len(g) for g in splits), default=0)
     for g, c in splits.items():
-        lines.append(f"  {g:<{width}}  {c['train']:>5} / {c['val']:>5} / {c['test']:>5}")
+        counts = " / ".join(f"{c.get(s, 0):>5}" for s in ("train", "val", "test", "test-tools"))
+        lines.append(f"  {g:<{width}}  {counts}")
     if not splits:
         lines.append("  (none)")
     return lines

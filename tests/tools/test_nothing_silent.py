@@ -29,11 +29,12 @@ def test_data_info_counts_each_regimes_splits(
     data = _data(tmp_path / "data")
     assert main(["data", "info", str(data)]) == 0
     lines = capsys.readouterr().out.splitlines()
-    at = lines.index("splits (train / val / test episodes):")
+    at = lines.index("splits (train / val / test / test-tools episodes):")
     rows = {ln.split()[0]: ln.split()[1::2] for ln in lines[at + 1 : at + 4]}
-    # written above: 5 episodes cycling train, train, val, test, test; deform_p 2 / 1 / 0
-    assert rows == {"deform_np": ["2", "1", "2"], "deform_p": ["2", "1", "0"],
-                    "rigid_np": ["2", "1", "2"]}  # fmt: skip
+    # written above: 5 episodes cycling train, train, val, test, test; deform_p 2 / 1 / 0;
+    # no episode holds a held-out tool
+    assert rows == {"deform_np": ["2", "1", "2", "0"], "deform_p": ["2", "1", "0", "0"],
+                    "rigid_np": ["2", "1", "2", "0"]}  # fmt: skip
 
 
 def test_eval_names_a_regime_with_no_test_episode(
