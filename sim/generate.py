@@ -357,6 +357,7 @@ def simulate_episode(
         "attempt": attempt,
         "dataset_seed": spec.seed,
         "object_split": A.split_of(d.object_id),
+        "tool_split": A.tool_split_of(d.tool.id),
         "placement": [x, y, yaw],
         "control_hz": spec.control_hz,
         "physics_dt": dt_phys,
