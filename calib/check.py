@@ -39,10 +39,19 @@ def read_rig(path: Path | str) -> dict[str, Any]:
     try:
         for s, c in rig["cameras"].items():
             CameraInfo.from_json(c, f"{path}: camera {s}")
-            np.asarray(c["T_world_cam"], float).reshape(4, 4)
+            check_pose(np.asarray(c["T_world_cam"], float).reshape(4, 4), f"{path}: camera {s}")
     except (ValueError, KeyError, TypeError) as exc:
         raise MoreError(f"{path}: not a rig file ({exc!r})") from None
     return dict(rig)
+
+
+def check_pose(T: np.ndarray, where: str) -> None:
+    """Refuse a ``T_world_cam`` that is not a rigid motion (a hand-edited or corrupted rig)."""
+    R = T[:3, :3]
+    if not np.isfinite(T).all() or not np.allclose(T[3], [0, 0, 0, 1]):
+        raise MoreError(f"{where}: T_world_cam is not a finite 4x4 rigid transform")
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise MoreError(f"{where}: the rotation of T_world_cam is not orthonormal")
 
 
 def rig_cameras(

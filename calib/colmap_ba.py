@@ -21,6 +21,7 @@ pose, over-constraining a problem whose gauge the constant board points already 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +41,11 @@ LOSSES = {
     "soft_l1": pycolmap.LossFunctionType.SOFT_L1,
 }
 
+ANCHOR = np.array([0.0, 0.0, 0.0])
+"""The robot world's one constant point (the flange's origin), seen exactly by the virtual
+reference sensor in every frame: it gives that sensor an image, so that COLMAP refines the
+other sensors' poses, and its residuals are zero and constant."""
+
 
 def rigid(T: np.ndarray) -> pycolmap.Rigid3d:
     return pycolmap.Rigid3d(np.ascontiguousarray(T[:3, :4], dtype=np.float64))
@@ -50,6 +56,19 @@ def matrix(r: pycolmap.Rigid3d | None) -> np.ndarray:
         raise MoreError("the bundle adjustment left a pose unset")
     T = np.eye(4)
     T[:3, :4] = r.matrix()
+    return T
+
+
+def rigid_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """``T`` minimising ``|T src - dst|²`` (Kabsch). Not ``pycolmap.estimate_rigid3d``: it
+    returns None for coplanar points, as a board's are; not ``core.geometry``'s
+    ``best_rigid_fit``, which would import torch into the calibration for one SVD."""
+    a, b = src.mean(0), dst.mean(0)
+    U, _, Vt = np.linalg.svd((src - a).T @ (dst - b))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    T = np.eye(4)
+    T[:3, :3] = Vt.T @ D @ U.T
+    T[:3, 3] = b - T[:3, :3] @ a
     return T
 
 
@@ -75,6 +94,19 @@ def solver_pixels(cam: CameraInfo, uv: np.ndarray) -> np.ndarray:
     return rays * cam.K[[0, 1], [0, 1]] + cam.K[:2, 2]
 
 
+def pnp_colmap(cam: CameraInfo, obj: np.ndarray, uv: np.ndarray) -> np.ndarray | None:
+    """``T_cam_board`` from one view by ``pycolmap.estimate_and_refine_absolute_pose``
+    (LO-RANSAC, P3P, then refinement), on the camera of :func:`colmap_camera`; None if
+    it fails. The bench compares it with :func:`more.calib.poses.pnp_points`."""
+    opts = pycolmap.AbsolutePoseEstimationOptions()
+    opts.ransac.max_error = 4.0
+    opts.ransac.random_seed = 0
+    out = pycolmap.estimate_and_refine_absolute_pose(
+        solver_pixels(cam, uv), np.asarray(obj, np.float64), colmap_camera(cam, 1), opts
+    )
+    return None if out is None else matrix(out["cam_from_world"])
+
+
 @dataclass
 class View:
     """One (frame, camera) view in the problem: its image's camera (sensor) and frame."""
@@ -86,60 +118,93 @@ class View:
     """The detection's corners in the solver's pixels."""
 
 
-def solve_rig(
-    cams: list[pycolmap.Camera],
-    T_sensor_rig: list[np.ndarray],
-    T_rig_board: list[np.ndarray],
-    views: list[View],
-    spec: BoardSpec,
-    loss: str,
-    scale: float,
-    constant: tuple[bool, bool] = (False, False),
-) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """One Ceres solve: ``T_sensor_rig`` (the first is the reference, identity) and the
-    frames' ``T_rig_board``; ``constant`` holds (sensors, frames)."""
-    rec = pycolmap.Reconstruction()
-    for c in cams:
-        rec.add_camera(c)
-    rig = pycolmap.Rig(rig_id=1)
-    sensors = [pycolmap.sensor_t(pycolmap.SensorType.CAMERA, c.camera_id) for c in cams]
-    rig.add_ref_sensor(sensors[0])
-    for s, T in zip(sensors[1:], T_sensor_rig[1:], strict=True):
-        rig.add_sensor(s, rigid(T))
-    rec.add_rig(rig)
+@dataclass
+class RigProblem:
+    """What :func:`solve_rig` solves: the cameras (``cams[0]`` the reference sensor),
+    ``T_sensor_rig`` (the first the identity), the frames' ``T_rig_world``, the views and
+    the board corners in COLMAP's world (``points[j]``: corner id j)."""
+
+    cams: list[pycolmap.Camera]
+    T_sensor_rig: list[np.ndarray]
+    T_rig_world: list[np.ndarray]
+    views: list[View]
+    points: np.ndarray
+    robot: bool = False
+    """The robot world: the frames held (the robot measured them), the points free, and
+    ``cams[0]`` a virtual reference sensor without detections (module doc)."""
+
+
+def _add_frames(
+    rec: pycolmap.Reconstruction, p: RigProblem
+) -> dict[int, list[pycolmap.TrackElement]]:
+    """The frames and their images; returns each corner id's track. In the robot world,
+    each frame also gets an image of the virtual reference sensor that sees one constant
+    point, exactly (track id -1): COLMAP holds every sensor pose of a rig whose reference
+    sensor has no image in the problem."""
     tracks: dict[int, list[pycolmap.TrackElement]] = {}
     by_frame: dict[int, list[int]] = {}
-    for i, v in enumerate(views):
+    for i, v in enumerate(p.views):
         by_frame.setdefault(v.frame, []).append(i)
-    for k, T in enumerate(T_rig_board):
+    next_id = len(p.views) + 1
+    for k, T in enumerate(p.T_rig_world):
         frame = pycolmap.Frame(frame_id=k + 1, rig_id=1, rig_from_world=rigid(T))
         images = []
         for i in by_frame.get(k, []):
-            v = views[i]
-            im = pycolmap.Image(name=str(i), keypoints=v.uv, camera_id=cams[v.sensor].camera_id,
+            v = p.views[i]
+            im = pycolmap.Image(name=str(i), keypoints=v.uv, camera_id=p.cams[v.sensor].camera_id,
                                 image_id=i + 1)  # fmt: skip
-            im.frame_id = k + 1
-            frame.add_data_id(im.data_id)
             images.append(im)
             for idx, j in enumerate(v.detection.ids):
                 tracks.setdefault(int(j), []).append(pycolmap.TrackElement(i + 1, idx))
-        if images:
-            rec.add_frame(frame)
-            for im in images:
-                rec.add_image(im)
-    corners = spec.corner_points()
+        if not images:
+            continue
+        if p.robot:
+            seen = transform_points_np(T, ANCHOR[None])
+            im = pycolmap.Image(name=f"ref{k}", keypoints=seen[:, :2] / seen[:, 2:],
+                                camera_id=p.cams[0].camera_id, image_id=next_id)  # fmt: skip
+            tracks.setdefault(-1, []).append(pycolmap.TrackElement(next_id, 0))
+            next_id += 1
+            images.append(im)
+        for im in images:
+            im.frame_id = k + 1
+            frame.add_data_id(im.data_id)
+        rec.add_frame(frame)
+        for im in images:
+            rec.add_image(im)
+    return tracks
+
+
+def solve_rig(
+    p: RigProblem, loss: str, scale: float
+) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+    """One Ceres solve; returns ``T_sensor_rig``, the frames' ``T_rig_world`` and the
+    points (the board world: sensors and frames free, points held; the robot world:
+    sensors and points free, frames held)."""
+    rec = pycolmap.Reconstruction()
+    for c in p.cams:
+        rec.add_camera(c)
+    rig = pycolmap.Rig(rig_id=1)
+    sensors = [pycolmap.sensor_t(pycolmap.SensorType.CAMERA, c.camera_id) for c in p.cams]
+    rig.add_ref_sensor(sensors[0])
+    for s, T in zip(sensors[1:], p.T_sensor_rig[1:], strict=True):
+        rig.add_sensor(s, rigid(T))
+    rec.add_rig(rig)
+    tracks = _add_frames(rec, p)
     config = pycolmap.BundleAdjustmentConfig()
+    point_ids = {}
     for j, els in tracks.items():
         if len(els) > 1:
-            config.add_constant_point(rec.add_point3D(corners[j], pycolmap.Track(els)))
+            xyz = ANCHOR if j < 0 else p.points[j]
+            point_ids[j] = rec.add_point3D(xyz, pycolmap.Track(els))
+            if p.robot and j >= 0:
+                config.add_variable_point(point_ids[j])
+            else:
+                config.add_constant_point(point_ids[j])
     for image_id in rec.images:
         config.add_image(image_id)
-    for c in cams:
+    for c in p.cams:
         config.set_constant_cam_intrinsics(c.camera_id)
-    if constant[0]:
-        for s in sensors[1:]:
-            config.set_constant_sensor_from_rig_pose(s)
-    if constant[1]:
+    if p.robot:
         for frame_id in rec.frames:
             config.set_constant_rig_from_world_pose(frame_id)
     opts = pycolmap.BundleAdjustmentOptions()
@@ -156,9 +221,13 @@ def solve_rig(
     T_sensor = [np.eye(4)] + [matrix(rig.sensor_from_rig(s)) for s in sensors[1:]]
     T_frames = [
         matrix(rec.frames[k + 1].rig_from_world) if k + 1 in rec.frames else T
-        for k, T in enumerate(T_rig_board)
+        for k, T in enumerate(p.T_rig_world)
     ]
-    return T_sensor, T_frames
+    points = p.points.copy()
+    for j, pid in point_ids.items():
+        if j >= 0:
+            points[j] = rec.points3D[pid].xyz
+    return T_sensor, T_frames, points
 
 
 def pixel_residuals(
@@ -178,6 +247,33 @@ def pixel_residuals(
     return rows, np.concatenate(res) if res else np.zeros((0, 2))
 
 
+def _rounds(
+    cams: dict[str, CameraInfo],
+    spec: BoardSpec,
+    views: list[tuple[tuple[int, str], Detection]],
+    solve: Callable[[list[tuple[tuple[int, str], Detection]]], dict[tuple[int, str], np.ndarray]],
+    rounds: int,
+) -> tuple[np.ndarray, list[Row]]:
+    """A robust solve (``solve``: the kept corners -> every view's ``T_cam_board``), then the
+    outliers (over ``max(3 RMS, 1.5 px)``) left out and solved again, up to ``rounds``;
+    returns the residuals in distorted pixels (NaN: an outlier left out) and their rows."""
+    keep = {k: np.ones(len(d.ids), bool) for k, d in views}
+    rows: list[Row] = []
+    res = np.zeros((0, 2))
+    for _ in range(rounds):
+        kept = [(k, Detection(d.ids[keep[k]], d.corners[keep[k]])) for k, d in views]
+        rows, res = pixel_residuals(cams, spec, views, solve([v for v in kept if len(v[1].ids)]))
+        err = np.linalg.norm(res, axis=1)
+        was = np.concatenate([keep[k] for k, _ in views])
+        now = err < outlier_limit(float(np.sqrt((err[was] ** 2).mean())))
+        if np.array_equal(now, was):
+            break
+        split = np.cumsum([len(d.ids) for _, d in views])[:-1]
+        keep = {k: m for (k, _), m in zip(views, np.split(now, split), strict=True)}
+    final = np.concatenate([keep[k] for k, _ in views])
+    return np.where(final[:, None], res, np.nan), rows
+
+
 def solve_board_world_colmap(
     cams: dict[str, CameraInfo],
     spec: BoardSpec,
@@ -189,39 +285,74 @@ def solve_board_world_colmap(
     scale: float = 1.0,
     rounds: int = 2,
 ) -> tuple[dict[str, np.ndarray], dict[int, np.ndarray], np.ndarray, list[Row]]:
-    """As :func:`more.calib.solve.solve_board_world`, on pycolmap: a robust solve, then the
-    outliers (over ``max(3 RMS, 1.5 px)``) left out and solved again, up to ``rounds``."""
+    """As :func:`more.calib.solve.solve_board_world`, on pycolmap: one rig whose reference
+    sensor is the first camera, one frame per board pose, the corners constant."""
     serials = list(T_cam)
     frames = sorted(T_board)
     ref = serials[0]
+    state = {
+        "sensor": [invert(T_cam[s]) @ T_cam[ref] for s in serials],
+        "frames": [invert(T_cam[ref]) @ T_board[f] for f in frames],
+    }
     colmap_cams = [colmap_camera(cams[s], i + 1) for i, s in enumerate(serials)]
-    T_sensor = [invert(T_cam[s]) @ T_cam[ref] for s in serials]
-    T_frames = [invert(T_cam[ref]) @ T_board[f] for f in frames]
-    solver_uv = {k: solver_pixels(cams[k[1]], d.corners) for k, d in views}
-    keep = {k: np.ones(len(d.ids), bool) for k, d in views}
-    rows: list[Row] = []
-    res = np.zeros((0, 2))
-    for _ in range(rounds):
-        problem = [
-            View(serials.index(k[1]), frames.index(k[0]),
-                 Detection(d.ids[keep[k]], d.corners[keep[k]]), solver_uv[k][keep[k]])
-            for k, d in views
-            if keep[k].any()
-        ]  # fmt: skip
-        T_sensor, T_frames = solve_rig(colmap_cams, T_sensor, T_frames, problem, spec, loss, scale)
-        T_cam_board = {
-            (f, s): T_sensor[serials.index(s)] @ T_frames[frames.index(f)] for (f, s), _ in views
-        }
-        rows, res = pixel_residuals(cams, spec, views, T_cam_board)
-        err = np.linalg.norm(res, axis=1)
-        was = np.concatenate([keep[k] for k, _ in views])
-        now = err < outlier_limit(float(np.sqrt((err[was] ** 2).mean())))
-        if np.array_equal(now, was):
-            break
-        split = np.cumsum([len(d.ids) for _, d in views])[:-1]
-        keep = {k: m for (k, _), m in zip(views, np.split(now, split), strict=True)}
-    final = np.concatenate([keep[k] for k, _ in views])
-    T_world_ref = invert(T_frames[frames.index(fixed_board)])
-    T_world_cam = {s: T_world_ref @ invert(T_sensor[i]) for i, s in enumerate(serials)}
-    T_world_board = {f: T_world_ref @ T_frames[k] for k, f in enumerate(frames)}
-    return T_world_cam, T_world_board, np.where(final[:, None], res, np.nan), rows
+
+    def solve(kept: list[tuple[tuple[int, str], Detection]]) -> dict[tuple[int, str], np.ndarray]:
+        problem = RigProblem(colmap_cams, state["sensor"], state["frames"], [
+            View(serials.index(s), frames.index(f), d, solver_pixels(cams[s], d.corners))
+            for (f, s), d in kept
+        ], spec.corner_points())  # fmt: skip
+        state["sensor"], state["frames"], _ = solve_rig(problem, loss, scale)
+        return {(f, s): state["sensor"][serials.index(s)] @ state["frames"][frames.index(f)]
+                for (f, s), _ in views}  # fmt: skip
+
+    res, rows = _rounds(cams, spec, views, solve, rounds)
+    T_world_ref = invert(state["frames"][frames.index(fixed_board)])
+    T_world_cam = {s: T_world_ref @ invert(state["sensor"][i]) for i, s in enumerate(serials)}
+    T_world_board = {f: T_world_ref @ T for f, T in zip(frames, state["frames"], strict=True)}
+    return T_world_cam, T_world_board, res, rows
+
+
+def solve_robot_world_colmap(
+    cams: dict[str, CameraInfo],
+    spec: BoardSpec,
+    views: dict[tuple[int, str], Detection],
+    flange: dict[int, np.ndarray],
+    T_cam_base: dict[str, np.ndarray],
+    T_flange_board: np.ndarray,
+    loss: str = "cauchy",
+    scale: float = 1.0,
+    rounds: int = 3,
+) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, list[Row]]:
+    """As :func:`more.calib.solve.solve_robot_world`, on pycolmap: COLMAP's world is the
+    flange, the rig is the base (its reference sensor virtual), one frame per flange pose
+    held at the measured ``T_base_flange``, every camera a sensor (``sensor_from_rig`` =
+    ``T_cam_base``) and the corners free points in the flange's frame; ``T_flange_board``
+    is then the rigid fit of the board's corners to them."""
+    serials = list(cams)
+    frames = sorted({f for f, _ in views})
+    items = sorted(views.items())
+    corners = spec.corner_points()
+    virtual = pycolmap.Camera(model="PINHOLE", width=2, height=2, params=[1.0, 1.0, 0.0, 0.0],
+                              camera_id=1)  # fmt: skip
+    colmap_cams = [virtual] + [colmap_camera(cams[s], i + 2) for i, s in enumerate(serials)]
+    T_frames = [flange[f] for f in frames]
+    state = {
+        "sensor": [np.eye(4)] + [T_cam_base[s] for s in serials],
+        "points": transform_points_np(T_flange_board, corners),
+        "board": T_flange_board,
+    }
+
+    def solve(kept: list[tuple[tuple[int, str], Detection]]) -> dict[tuple[int, str], np.ndarray]:
+        problem = RigProblem(colmap_cams, state["sensor"], T_frames, [
+            View(serials.index(s) + 1, frames.index(f), d, solver_pixels(cams[s], d.corners))
+            for (f, s), d in kept
+        ], state["points"], robot=True)  # fmt: skip
+        state["sensor"], _, state["points"] = solve_rig(problem, loss, scale)
+        seen = sorted({int(j) for _, d in kept for j in d.ids})
+        state["board"] = rigid_fit(corners[seen], state["points"][seen])
+        return {(f, s): state["sensor"][serials.index(s) + 1] @ flange[f] @ state["board"]
+                for (f, s), _ in items}  # fmt: skip
+
+    res, rows = _rounds(cams, spec, items, solve, rounds)
+    T_base_cam = {s: invert(state["sensor"][i + 1]) for i, s in enumerate(serials)}
+    return T_base_cam, state["board"], res, rows

@@ -10,8 +10,10 @@ Camera models: nerfstudio and gsplat read ``OPENCV`` and ``PINHOLE``, not
 ``OPENCV`` (k1, k2, p1, p2): exactly for ``brown_conrady`` with k3 = 0; otherwise
 (k3 != 0, or ``inverse_brown_conrady``, which COLMAP lacks) fitted by linear least
 squares to the camera's own model over the image, and the largest pixel error the fit
-leaves is reported. COLMAP puts the first pixel's centre at (0.5, 0.5), this project
-at (0, 0) (docs/conventions.md): the principal point is shifted by half a pixel.
+leaves is reported. With ``--undistort CAPTURE`` the cameras are ``PINHOLE`` of the same
+K instead, exact for the undistorted images written beside the model. COLMAP puts the
+first pixel's centre at (0.5, 0.5), this project at (0, 0) (docs/conventions.md): the
+principal point is shifted by half a pixel.
 """
 
 from __future__ import annotations
@@ -21,15 +23,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
+import cv2
 import numpy as np
 import pycolmap
 import tyro
 
-from more.calib.check import read_rig, rig_cameras
+from more.calib.check import check_rig_matches, read_rig, rig_cameras
 from more.calib.colmap_ba import rigid
 from more.calib.poses import invert
 from more.core.camera import pixel_rays, project
-from more.core.capture import CameraInfo
+from more.core.capture import CameraInfo, open_capture
 from more.core.errors import MoreError
 from more.core.io import atomic_path
 
@@ -46,11 +49,19 @@ class ExportConfig:
     """Folder to write the model into (created; its model files are replaced)."""
     format: str = "colmap"
     """colmap (the only one)."""
+    undistort: Path | None = None
+    """A capture of the rig: its colour images of ``--frame`` are written undistorted to
+    ``OUT/images/SERIAL.png``, and every camera is exported as PINHOLE (exact for them)."""
+    frame: int | None = None
+    """The capture's frame to undistort (default: its first)."""
 
     def __post_init__(self) -> None:
         self.rig, self.out = Path(self.rig), Path(self.out)
+        self.undistort = None if self.undistort is None else Path(self.undistort)
         if self.format not in FORMATS:
             raise MoreError(f"--format must be one of {', '.join(FORMATS)}")
+        if self.frame is not None and self.undistort is None:
+            raise MoreError("--frame names the frame of --undistort CAPTURE; pass both")
 
 
 def opencv_fit(cam: CameraInfo, grid: int = 40) -> tuple[list[float], float]:
@@ -74,13 +85,16 @@ def opencv_fit(cam: CameraInfo, grid: int = 40) -> tuple[list[float], float]:
     return [float(c) for c in coef], float(err.max())
 
 
-def colmap_model(cam: CameraInfo, camera_id: int) -> tuple[pycolmap.Camera, float]:
-    """The COLMAP camera for ``cam`` (see the module's doc), and the fit's largest error (px)."""
+def colmap_model(
+    cam: CameraInfo, camera_id: int, pinhole: bool = False
+) -> tuple[pycolmap.Camera, float]:
+    """The COLMAP camera for ``cam`` (see the module's doc), and the fit's largest error (px);
+    ``pinhole``: PINHOLE of the same K, for images undistorted by :func:`undistort`."""
     fx, fy = cam.K[0, 0], cam.K[1, 1]
     cx, cy = cam.K[0, 2] + 0.5, cam.K[1, 2] + 0.5
     if abs(cam.K[0, 1]) > 1e-9:
         raise MoreError(f"camera {camera_id}: a skewed K has no OPENCV or PINHOLE model")
-    if cam.dist_model == "none" or not np.any(cam.dist):
+    if pinhole or cam.dist_model == "none" or not np.any(cam.dist):
         params, model, err = [fx, fy, cx, cy], "PINHOLE", 0.0
     elif cam.dist_model == "brown_conrady" and cam.dist[4] == 0:
         params, model, err = [fx, fy, cx, cy, *map(float, cam.dist[:4])], "OPENCV", 0.0
@@ -92,11 +106,32 @@ def colmap_model(cam: CameraInfo, camera_id: int) -> tuple[pycolmap.Camera, floa
     return camera, err
 
 
-def check_rotations(poses: dict[str, np.ndarray], where: str) -> None:
-    for s, T in poses.items():
-        R = T[:3, :3]
-        if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-            raise MoreError(f"{where}: camera {s}'s T_world_cam rotation is not orthonormal")
+def undistort(cam: CameraInfo, image: np.ndarray) -> np.ndarray:
+    """``image`` as a pinhole camera of the same K and size sees it (OpenCV's remap; pixels
+    that map outside the image are black)."""
+    u, v = np.meshgrid(np.arange(cam.width, dtype=np.float64), np.arange(cam.height))
+    rays = np.stack([(u - cam.K[0, 2]) / cam.K[0, 0], (v - cam.K[1, 2]) / cam.K[1, 1],
+                     np.ones_like(u)], axis=-1)  # fmt: skip
+    src = project(cam, rays).astype(np.float32)
+    out = cv2.remap(
+        image, src[..., 0], src[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
+    )
+    return np.asarray(out)
+
+
+def _frame_images(cfg: ExportConfig, rig: dict[str, Any]) -> dict[str, np.ndarray]:
+    """The colour images of ``--frame`` of ``--undistort``, one per rig camera (checked)."""
+    assert cfg.undistort is not None
+    cap = open_capture(cfg.undistort)
+    check_rig_matches(cap, rig, str(cfg.rig))
+    frames = {f.index: f for f in cap.frames}
+    index = cfg.frame if cfg.frame is not None else min(frames, default=-1)
+    if index not in frames:
+        raise MoreError(f"{cfg.undistort} has no frame {index}")
+    lacking = sorted(set(rig["cameras"]) - set(frames[index].cameras))
+    if lacking:
+        raise MoreError(f"{cfg.undistort}: frame {index} has no image of camera {lacking[0]}")
+    return {s: cap.color(s, index) for s in rig["cameras"]}
 
 
 def export_rig(cfg: ExportConfig) -> dict[str, Any]:
@@ -105,14 +140,14 @@ def export_rig(cfg: ExportConfig) -> dict[str, Any]:
     cams, poses = rig_cameras(rig_json, str(cfg.rig))
     if not cams:
         raise MoreError(f"{cfg.rig}: the rig file holds no cameras")
-    check_rotations(poses, str(cfg.rig))
     if cfg.out.exists() and not cfg.out.is_dir():
         raise MoreError(f"--out {cfg.out} is a file; name a folder")
+    photos = _frame_images(cfg, rig_json) if cfg.undistort is not None else {}
     rec = pycolmap.Reconstruction()
     serials = list(cams)
     fits = {}
     for i, s in enumerate(serials):
-        camera, err = colmap_model(cams[s], i + 1)
+        camera, err = colmap_model(cams[s], i + 1, pinhole=bool(photos))
         rec.add_camera(camera)
         fits[s] = {"model": camera.model.name, "fit_error_px": err}
     rig = pycolmap.Rig(rig_id=1)
@@ -141,4 +176,9 @@ def export_rig(cfg: ExportConfig) -> dict[str, Any]:
         for f in sorted(Path(scratch).iterdir()):
             with atomic_path(cfg.out / f.name) as tmp:
                 tmp.write_bytes(f.read_bytes())
+    for s, image in photos.items():
+        ok, png = cv2.imencode(".png", undistort(cams[s], image)[..., ::-1])
+        assert ok
+        with atomic_path(cfg.out / "images" / f"{s}.png") as tmp:
+            tmp.write_bytes(png.tobytes())
     return fits

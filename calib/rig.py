@@ -12,8 +12,8 @@ Pipeline:
 5. one joint bundle adjustment of all camera poses and board poses, the board
    corners fixed in the board frame (they are known), with a robust loss, then
    outlier rejection (residuals over ``max(3 RMS, 1.5 px)``) and a second solve:
-   on pycolmap (``calib/colmap_ba.py``, Ceres) or scipy (``calib/solve.py``). The
-   robot world (hand-eye) is solved by scipy's core (docs/calibration.md says why).
+   on pycolmap (``calib/colmap_ba.py``, Ceres) or scipy (``calib/solve.py``), for the
+   board world and the robot world alike.
 
 World frame: ``--world board``: the board's frame in the first fitted frame
 that sees it. Frames ``k`` with ``k % holdout_every == holdout_every - 1`` are
@@ -39,7 +39,7 @@ from more.calib.check import (
     read_rig,
     rig_cameras,
 )
-from more.calib.colmap_ba import solve_board_world_colmap
+from more.calib.colmap_ba import solve_board_world_colmap, solve_robot_world_colmap
 from more.calib.init import board_world_guess, robot_world_guess
 from more.calib.poses import invert, pose_errors
 from more.calib.solve import (
@@ -102,8 +102,7 @@ class RigConfig:
     max_view_angle: float = 70.0
     """Drop views whose board is seen more obliquely than this (degrees)."""
     solver: str = "pycolmap"
-    """pycolmap (Ceres; the board world) or scipy (least squares). The robot world is
-    always solved by scipy (docs/calibration.md says why)."""
+    """pycolmap (Ceres) or scipy (least squares), for either world."""
     loss: str | None = None
     """Robust loss: cauchy, huber or soft_l1 (default: cauchy on pycolmap, soft_l1 on
     scipy)."""
@@ -149,7 +148,11 @@ def calibrate_rig(cfg: RigConfig) -> RigResult:
     spec = load_spec(cfg.board)
     obs = detect_all(cap, spec, cfg.min_corners)
     if not obs.detections:
-        raise MoreError(f"{cfg.capture}: the board ({spec.describe()}) is never detected")
+        raise MoreError(
+            f"{cfg.capture}: the board ({spec.describe()}) is never detected in "
+            f"{sum(len(f.cameras) for f in cap.frames)} images; check its dictionary, squares "
+            "and legacy_pattern against the board in view"
+        )
     frames = sorted({f.index for f in cap.frames if not is_held_out(f.index, cfg.holdout_every)})
     cams = dict(cap.cameras)
     if cfg.intrinsics == "calibrate":
@@ -203,9 +206,9 @@ def _calibrate_robot(
         )
     views = {k: d for k, d in obs.detections.items() if k[0] in frames}
     T_cam_base, T_fb0 = robot_world_guess(cams, spec, views, flange)
-    loss = cfg.loss if cfg.solver == "scipy" else "soft_l1"
-    T_world_cam, T_fb, res, rows = solve_robot_world(
-        cams, spec, views, flange, T_cam_base, T_fb0, loss or "soft_l1", cfg.loss_scale
+    solve = solve_robot_world_colmap if cfg.solver == "pycolmap" else solve_robot_world
+    T_world_cam, T_fb, res, rows = solve(
+        cams, spec, views, flange, T_cam_base, T_fb0, cfg.loss or "cauchy", cfg.loss_scale
     )
     residuals_out = summarise(res, rows, list(cams))
     residuals_out["world_frame"] = None
@@ -235,7 +238,7 @@ def rig_json(cfg: RigConfig, result: RigResult, spec: BoardSpec) -> dict[str, An
         "residuals": result.residuals,
         "board": spec.to_json(),
         "intrinsics": cfg.intrinsics,
-        "solver": cfg.solver if cfg.world == "board" else "scipy",
+        "solver": cfg.solver,
         "loss": cfg.loss,
         "loss_scale_px": cfg.loss_scale,
         "fit_frames": result.fit_frames,

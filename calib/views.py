@@ -7,11 +7,15 @@ frame is held out of the fit for ``more calib check``.
 
 from __future__ import annotations
 
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from more.calib.board import BOARD_NAME, BoardSpec, Detection, Detector, load_spec
 from more.calib.poses import try_pnp
@@ -32,15 +36,24 @@ class Observations:
         return sorted(f for f, s in self.detections if s == serial)
 
 
-def detect_all(cap: Capture, spec: BoardSpec, min_corners: int = 6) -> Observations:
-    det = Detector(spec, min_corners)
-    obs = Observations()
-    for f in cap.frames:
-        for serial in f.cameras:
-            d = det.detect(cap.color(serial, f.index))
-            if d is not None:
-                obs.detections[(f.index, serial)] = d
-    return obs
+def detect_all(
+    cap: Capture, spec: BoardSpec, min_corners: int = 6, workers: int | None = None
+) -> Observations:
+    """Every image's detection, ``workers`` images at a time (default: one per CPU core;
+    threads suffice, as OpenCV releases the GIL while it decodes and detects). Each thread
+    has its own detector; the result does not depend on ``workers``."""
+    local = threading.local()
+
+    def detect(key: tuple[int, str]) -> Detection | None:
+        if not hasattr(local, "det"):
+            local.det = Detector(spec, min_corners)
+        return local.det.detect(cap.color(key[1], key[0]))
+
+    keys = [(f.index, serial) for f in cap.frames for serial in f.cameras]
+    with ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1) as pool:
+        found = list(tqdm(pool.map(detect, keys), total=len(keys), desc="detect the board",
+                          unit="image", leave=False, disable=None))  # fmt: skip
+    return Observations({k: d for k, d in zip(keys, found, strict=True) if d is not None})
 
 
 def view_angle_deg(T_cam_board: np.ndarray, spec: BoardSpec) -> float:

@@ -101,6 +101,12 @@ def export_cmd(argv: list[str]) -> int:
     print(f"wrote {cfg.out}: a COLMAP model (text and binary) of {len(fits)} cameras, 1 frame")
     for s, f in fits.items():
         print(f"  {s}: {f['model']}, largest pixel error of the model {f['fit_error_px']:.3f} px")
+    if cfg.undistort is not None:
+        print(f"wrote {cfg.out / 'images'}: the colour images of {cfg.undistort}, undistorted "
+              "to the PINHOLE cameras")  # fmt: skip
+    elif any(f["fit_error_px"] > 0.5 for f in fits.values()):
+        print("  (OPENCV has no k3 and no inverse model: --undistort CAPTURE exports PINHOLE "
+              "cameras with undistorted images, exactly)")  # fmt: skip
     return 0
 
 

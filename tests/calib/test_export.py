@@ -71,7 +71,7 @@ def test_bad_rotations_are_refused_and_nothing_is_written(
     argv = ["calib", "export", str(tmp_path / "bent.json"), "--out", str(tmp_path / "m")]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("more: error:") and "camera b" in err and "orthonormal" in err, err
+    assert err.startswith("more: error:") and "camera b" in err and "not orthonormal" in err, err
     assert not (tmp_path / "m").exists()
     argv = ["calib", "export", str(tmp_path / "rig.json"), "--out", str(tmp_path / "m")]
     assert main(argv) == 0
@@ -79,3 +79,63 @@ def test_bad_rotations_are_refused_and_nothing_is_written(
     assert {p.name for p in (tmp_path / "m").iterdir()} >= {
         "cameras.txt", "images.txt", "points3D.txt", "cameras.bin", "images.bin", "points3D.bin"
     }  # fmt: skip
+
+
+def _dots(cam: CameraInfo, pts: np.ndarray) -> np.ndarray:
+    """An RGB image of Gaussian dots (sigma 1.5 px) where ``cam`` sees the points."""
+    uv = project(cam, pts)
+    v, u = np.mgrid[0 : cam.height, 0 : cam.width]
+    img = np.zeros((cam.height, cam.width))
+    for x, y in uv:
+        img += np.exp(-((u - x) ** 2 + (v - y) ** 2) / (2 * 1.5**2))
+    return np.repeat((255 * np.clip(img, 0, 1)).astype(np.uint8)[..., None], 3, axis=2)
+
+
+def _centroid(img: np.ndarray, at: np.ndarray, r: int = 5) -> np.ndarray:
+    x0, y0 = np.round(at).astype(int)
+    win = img[y0 - r : y0 + r + 1, x0 - r : x0 + r + 1, 0].astype(float)
+    v, u = np.mgrid[y0 - r : y0 + r + 1, x0 - r : x0 + r + 1]
+    return np.array([(win * u).sum(), (win * v).sum()]) / win.sum()
+
+
+def test_undistorted_images_match_the_pinhole_model(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import cv2
+
+    from more.core.capture import CaptureWriter
+
+    # Small cameras of the four models; dots spread out to the image corners.
+    small = K * np.array([[0.25], [0.25], [1]])
+    cams = {s: CameraInfo(320, 180, small, m, np.asarray(d, float)) for s, (m, d) in MODELS.items()}
+    x, y = np.meshgrid(np.linspace(-0.42, 0.42, 7), np.linspace(-0.24, 0.24, 5))
+    pts = np.stack([x.ravel(), y.ravel(), np.ones(x.size)], axis=1)
+    w = CaptureWriter(tmp_path / "cap", cams)
+    w.write_frame(0, {s: _dots(c, pts) for s, c in cams.items()},
+                  {s: np.zeros((180, 320), np.uint16) for s in cams})  # fmt: skip
+    rig = {s: {**c.to_json(), "T_world_cam": np.eye(4).tolist()} for s, c in cams.items()}
+    write_json_atomic(tmp_path / "rig.json", {"world": "board", "cameras": rig})
+    argv = ["calib", "export", str(tmp_path / "rig.json"), "--out", str(tmp_path / "m"),
+            "--undistort", str(tmp_path / "cap")]  # fmt: skip
+    assert main(argv) == 0
+    assert "undistorted" in capsys.readouterr().out
+    rec = pycolmap.Reconstruction()
+    rec.read_binary(tmp_path / "m")
+    moved = 0.0
+    for im in rec.images.values():
+        s = im.name.removesuffix(".png")
+        assert im.camera.model.name == "PINHOLE"
+        img = cv2.imread(str(tmp_path / "m/images" / im.name))
+        assert img is not None and img.shape == (180, 320, 3)
+        raw = _dots(cams[s], pts)
+        for p in pts:
+            want = im.camera.img_from_cam(p[None])[0] - 0.5  # COLMAP's pixels -> ours
+            err = np.linalg.norm(_centroid(img, want) - want)
+            assert err < 0.15, (s, p, err)
+            moved = max(moved, float(np.linalg.norm(_centroid(raw, want) - want)))
+    assert moved > 0.5  # the distorted images' dots are off the pinhole's by over 3x as much
+    # A frame the capture lacks: one line, nothing written.
+    argv[-1:] = [str(tmp_path / "cap"), "--frame", "3"]
+    argv[4] = str(tmp_path / "m2")
+    assert main(argv) == 2
+    assert "has no frame 3" in capsys.readouterr().err and not (tmp_path / "m2").exists()

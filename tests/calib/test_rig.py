@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -84,6 +86,22 @@ def test_rig_recovers_rendered_poses(tmp_path: Path) -> None:
     assert check["ground_truth"]["mean_position_error_m"] < 1.5e-3
 
 
+def test_partial_views_still_solve(tmp_path: Path) -> None:
+    # No frame is seen by all three cameras, and c2 sees only 3 poses (0, 7, 8): c0 and
+    # c1 share frames 3-6, c1 and c2 share 7 and 8, c2 and c0 share 0.
+    seen = {"c0": [0, 1, 2, 3, 4, 5, 6], "c1": [3, 4, 5, 6, 7, 8, 9], "c2": [0, 7, 8]}
+    truth = _render(tmp_path / "cap", frames=10, seen=seen, seed=4)
+    rig = run_rig(RigConfig(tmp_path / "cap", tmp_path / "cap/board.yaml", tmp_path / "rig.json",
+                            report=False))  # fmt: skip
+    assert rig["residuals"]["per_camera"]["c2"]["observations"] > 0
+    est = {s: np.asarray(c["T_world_cam"]) for s, c in rig["cameras"].items()}
+    errs = pose_errors(est, truth, "c0")
+    sig = {s: c["sigma"] for s, c in rig["cameras"].items()}
+    # The full-view rig's bounds (test_rig_recovers_rendered_poses), and within 3 sigma.
+    assert all(e["position_m"] < 1.5e-3 and e["rotation_deg"] < 0.1 for e in errs.values()), errs
+    assert all(1e3 * e["position_m"] < 3 * sig[s]["relative_position_mm"] for s, e in errs.items())
+
+
 def _one_line(capsys: pytest.CaptureFixture[str]) -> str:
     err = capsys.readouterr().err.strip()
     assert err.startswith("more: error:") and "\n" not in err, err
@@ -104,6 +122,12 @@ def test_bad_inputs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
             "--out", str(tmp_path / "r.json")]  # fmt: skip
     assert main(argv) == 2
     assert "camera c1 sees the board in 2 fitted frame(s)" in _one_line(capsys)
+    # A camera that never sees the board: its images blank.
+    shutil.copytree(tmp_path / "few", tmp_path / "blind")
+    for png in (tmp_path / "blind/c1/color").glob("*.png"):
+        cv2.imwrite(str(png), np.zeros((480, 848, 3), np.uint8))
+    assert main(["calib", "rig", str(tmp_path / "blind"), *argv[3:]]) == 2
+    assert "camera c1 sees the board in 0 fitted frame(s)" in _one_line(capsys)
     # A board never detected (the capture shows another board).
     other = tmp_path / "other.yaml"
     save_spec(BoardSpec(squares_x=5, squares_y=4, dictionary="DICT_4X4_50"), other)
@@ -116,8 +140,17 @@ def test_bad_inputs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
         "--out",
         str(tmp_path / "r.json"),
     ]
+    (tmp_path / "r.json").write_text("an earlier rig")
     assert main(argv) == 2
     assert "never detected" in _one_line(capsys)
+    # The right board with the legacy pattern flag flipped (an even number of rows: the
+    # old pattern shifts the markers): no corners either.
+    legacy = tmp_path / "legacy.yaml"
+    save_spec(BoardSpec(legacy_pattern=True), legacy)
+    argv[4] = str(legacy)
+    assert main(argv) == 2
+    assert "never detected" in _one_line(capsys)
+    assert (tmp_path / "r.json").read_text() == "an earlier rig"  # nothing overwritten
     # A rig file from another capture's cameras.
     _render(tmp_path / "good", frames=6)
     argv = ["calib", "rig", str(tmp_path / "good"), "--board", str(tmp_path / "good/board.yaml"),
@@ -177,6 +210,7 @@ def test_robot_world_hand_eye(tmp_path: Path) -> None:
     out = tmp_path / "rig.json"
     rig = run_rig(RigConfig(cap, cap / "board.yaml", out, world="robot", report=False))
     assert rig["world"] == "robot" and "T_flange_board" in rig["residuals"]
+    assert rig["solver"] == "pycolmap"  # the default, for the robot world too
     check = check_rig(CheckConfig(cap, out))
     absolute = check["ground_truth"]["T_base_cam"]
     assert all(e["position_m"] < 1e-3 and e["rotation_deg"] < 0.1 for e in absolute.values()), (

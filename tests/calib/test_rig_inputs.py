@@ -77,3 +77,14 @@ def test_a_rig_file_without_board_or_fit_frames_is_one_line(
     assert "names no board" in _err(capsys)
     assert main(["calib", "check", cap, "--rig", str(tmp_path / "no_fit.json")]) == 2
     assert "has no fit_frames" in _err(capsys)
+    # A rotation that is not orthonormal (scaled by 1.01): refused on reading, by every
+    # command that reads rig files (check here; export in test_export.py).
+    bent = {**rig, "board": BoardSpec().to_json(), "fit_frames": [0]}
+    bent["cameras"]["c0"]["T_world_cam"] = (np.diag([1.01, 1.01, 1.01, 1.0])).tolist()
+    (tmp_path / "bent.json").write_text(json.dumps(bent))
+    out = tmp_path / "check.json"
+    out.write_text("earlier")
+    argv = ["calib", "check", cap, "--rig", str(tmp_path / "bent.json"), "--json", str(out)]
+    assert main(argv) == 2
+    assert "camera c0" in (err := _err(capsys)) and "not orthonormal" in err, err
+    assert out.read_text() == "earlier"
