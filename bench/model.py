@@ -14,12 +14,14 @@ rate measured in the same run.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from more.model.config import model_config
+from more.model.device import DEVICE_HELP, resolve_device
 from more.model.world_model import build_model, count_parameters
 
 
@@ -59,7 +61,7 @@ def matmul_rate(device: torch.device, n: int = 1024) -> float:
 def bench(size: str, device: torch.device, peak: float) -> list[str]:
     model = build_model(model_config(size)).to(device).eval()
     rows = []
-    with torch.no_grad():
+    with torch.inference_mode():
         obj, tool = _inputs(1, device)
         with FlopCounterMode(display=False) as counter:
             model(obj, tool)
@@ -80,10 +82,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--sizes", nargs="+", default=["tiny", "small"])
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--device", default="auto", help=DEVICE_HELP)
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = resolve_device(args.device)
     sizes = list(args.sizes)
     if device.type == "cuda" and "paper-1b" not in sizes:
         sizes.append("paper-1b")
@@ -91,7 +94,8 @@ def main() -> None:
         sizes.remove("paper-1b")
         print("paper-1b: skipped (its forward pass needs a GPU)")
     peak = matmul_rate(device)
-    print(f"device: {device.type}, torch threads {torch.get_num_threads()}")
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    print(f"device: {device}, torch threads {torch.get_num_threads()}, load average {load}")
     print(f"dense float32 matmul (1024^3): {peak / 1e9:.1f} GFLOP/s\n")
     print("| config | params | batch | predictions/s | MFLOP/prediction | GFLOP/s | of matmul |")
     print("|---|---|---|---|---|---|---|")

@@ -1,7 +1,8 @@
 """MPC replan latency on this machine, and batched against sequential candidate rollout.
 
     python bench/mpc.py                  # tiny and small, 2 threads
-    python bench/mpc.py --sizes tiny --threads 1
+    python bench/mpc.py --sizes tiny --threads 1 --no-sequential
+    python bench/mpc.py --device cuda    # the planner runs where the model is
 
 One replan is what the executor does before each executed push: 48 push
 candidates (16 contacts x 3 directions) on a push-box observation, each rolled out
@@ -9,17 +10,22 @@ over the push's 10 waypoints (480 next-cloud predictions), the Chamfer cost of
 every step, and the choice. "batched" rolls all candidates out together (chunks
 of 64); "sequential" rolls them out one candidate at a time, as a planner without
 batching would. Weights are freshly initialised: speed does not depend on them.
+"FLOP floor" is the replan's matmul FLOPs (``torch.utils.flop_counter``) at the
+dense matmul rate measured in the same run: no replan can be faster than that.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from more.model.config import model_config
+from more.model.device import DEVICE_HELP, resolve_device
 from more.model.world_model import build_model, count_parameters
 from more.plan import mpc as M
 from more.sim.driver import SimDriver, SimDriverConfig
@@ -40,13 +46,23 @@ def _time(fn: object, repeats: int) -> float:
     return float(np.median(times))
 
 
+def matmul_rate(device: torch.device, n: int = 1024) -> float:
+    """FLOP/s of a dense float32 ``n x n`` matmul (median of 5, as bench/model.py measures)."""
+    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    return 2 * n**3 / _time(lambda: (a @ b, sync()), 5)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", nargs="+", default=["tiny", "small"])
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--device", default="auto", help=DEVICE_HELP)
+    ap.add_argument("--no-sequential", action="store_true", help="skip the slow sequential column")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    device = resolve_device(args.device)
 
     with SimDriver(SimDriverConfig(get_task("push-box"), 0)) as d:
         obs = d.observe()
@@ -56,24 +72,35 @@ def main() -> None:
     goal = obs.object_points + np.array([0.03, 0.0, 0.0], np.float32)
     hist = np.repeat(obs.object_points[None], H, axis=0)
     b, steps = cands.poses.shape[:2]
-    print(f"{b} candidates x {steps} steps = {b * steps} predictions per replan; "
-          f"{args.threads} thread(s)\n")  # fmt: skip
-    print("| size | params | replan, batched (s) | replan, sequential (s) | batched / sequential |")
-    print("|---|---|---|---|---|")
+    peak = matmul_rate(device)
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    print(f"{b} candidates x {steps} steps = {b * steps} predictions per replan; {device}, "
+          f"{args.threads} thread(s), load average {load}; dense matmul {peak / 1e9:.1f} "
+          "GFLOP/s\n")  # fmt: skip
+    print("| size | params | replan, batched (s) | FLOP floor (s) | replan, sequential (s) | "
+          "batched / sequential |")  # fmt: skip
+    print("|---|---|---|---|---|---|")
     for size in args.sizes:
         torch.manual_seed(0)
-        model = build_model(model_config(size, "more"))
+        model = build_model(model_config(size, "more")).to(device)
         pred = M.ModelPredictor(model, H)
         pred.route = 0
+        with FlopCounterMode(display=False) as counter:
+            pred.predict(hist, cands)
+        floor = counter.get_total_flops() / peak
 
         def replan(sequential: bool, pred: M.ModelPredictor = pred) -> None:
             preds = pred.predict(hist, cands, sequential=sequential)
             M.choose(M.cost(preds, goal, cands, cfg))
 
         fast = _time(lambda: replan(False), args.repeats)
-        slow = _time(lambda: replan(True), max(1, args.repeats - 1))
-        print(f"| {size} | {count_parameters(model) / 1e6:.2f} M | {fast:.2f} | {slow:.2f} | "
-              f"{fast / slow:.2f} |")  # fmt: skip
+        if args.no_sequential:
+            slow_s = ratio = "—"
+        else:
+            slow = _time(lambda: replan(True), max(1, args.repeats - 1))
+            slow_s, ratio = f"{slow:.2f}", f"{fast / slow:.2f}"
+        print(f"| {size} | {count_parameters(model) / 1e6:.2f} M | {fast:.2f} | {floor:.2f} | "
+              f"{slow_s} | {ratio} |")  # fmt: skip
 
 
 if __name__ == "__main__":

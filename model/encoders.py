@@ -16,10 +16,10 @@ import math
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from more.core.errors import MoreError
-from more.core.geometry import farthest_point_sample
 from more.model.config import ModelConfig
 from more.model.weights import read_safetensors, state_mismatch
 
@@ -36,17 +36,50 @@ def mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
 
 
 def gather(x: Tensor, idx: Tensor) -> Tensor:
-    """``x (B, N, C)`` at ``idx (B, ...)`` -> ``(B, ..., C)``."""
-    b = x.shape[0]
-    flat = idx.reshape(b, -1)
-    out = torch.gather(x, 1, flat.unsqueeze(-1).expand(-1, -1, x.shape[-1]))
-    return out.reshape(*idx.shape, x.shape[-1])
+    """``x (B, N, C)`` at ``idx (B, ...)`` -> ``(B, ..., C)``.
+
+    Rows of the flattened ``(B N, C)`` array picked by ``index_select``: the same values
+    as ``torch.gather`` along N with an index expanded over C, about 3x faster on a CPU
+    (one contiguous row copy per index instead of one element per index and channel).
+    """
+    b, n, c = x.shape
+    offsets = torch.arange(b, device=idx.device).mul_(n).view(b, *([1] * (idx.ndim - 1)))
+    rows = (idx + offsets).reshape(-1)
+    return x.reshape(b * n, c).index_select(0, rows).reshape(*idx.shape, c)
+
+
+def farthest_points(points: Tensor, k: int) -> Tensor:
+    """:func:`~more.core.geometry.farthest_point_sample` from index 0, ``(B, N, 3)`` -> ``(B, k)``.
+
+    The same float64 arithmetic and the same first-maximum rule, so the same indices
+    (``tests/model/test_speed_paths.py`` compares them), but with the coordinates held as
+    three contiguous ``(B, N)`` planes: each of the k - 1 rounds is then a few flat
+    elementwise operations, instead of a reduction over a last axis of size 3 that
+    costs a CPU several times more. It is the loop that dominated the encoders' time.
+    """
+    pts = points.detach().to(torch.float64)
+    bsz, n = pts.shape[:2]
+    if not 1 <= k <= n:
+        raise ValueError(f"k must be in [1, N={n}], got {k}")
+    planes = pts.permute(2, 0, 1).contiguous()  # (3, B, N)
+    idx = torch.zeros(bsz, k, dtype=torch.long, device=points.device)
+    min_d2 = torch.full((bsz, n), float("inf"), dtype=torch.float64, device=points.device)
+    last = idx[:, :1]
+    for i in range(1, k):
+        at = torch.gather(planes, 2, last.unsqueeze(0).expand(3, -1, -1))  # (3, B, 1)
+        diff = planes - at
+        diff.square_()
+        d2 = diff[0].add_(diff[1]).add_(diff[2])  # summed x, y, z in that order, as sum(-1)
+        torch.minimum(min_d2, d2, out=min_d2)
+        last = min_d2.argmax(dim=-1, keepdim=True)  # first maximum on ties
+        idx[:, i : i + 1] = last
+    return idx
 
 
 def group_points(points: Tensor, num_patches: int, group: int) -> tuple[Tensor, Tensor]:
     """FPS centres and their kNN groups: ``(B, G)`` centre indices and ``(B, G, k)`` members."""
     with torch.no_grad():
-        centres_idx = farthest_point_sample(points.detach().float(), num_patches)
+        centres_idx = farthest_points(points.detach().float(), num_patches)
         centres = gather(points.detach(), centres_idx)
         members = torch.cdist(centres, points.detach()).topk(group, largest=False).indices
     return centres_idx, members
@@ -74,6 +107,46 @@ class MoEFeedForward(nn.Module):
         return (outs * weight.unsqueeze(-2)).sum(dim=-1)
 
 
+class Attention(nn.Module):
+    """Multi-head attention with ``nn.MultiheadAttention``'s parameters, names and
+    initialisation (so checkpoints load either way), computed batch-first.
+
+    ``nn.MultiheadAttention`` works sequence-first inside and projects q, k and v one
+    by one; here self-attention projects them in one matmul and cross-attention the
+    keys and values in one, and the heads go to ``F.scaled_dot_product_attention``
+    without a transpose of the batch (tests/model/test_speed_paths.py checks the
+    outputs against ``nn.MultiheadAttention`` on the same weights).
+    """
+
+    def __init__(self, width: int, heads: int) -> None:
+        super().__init__()
+        self.width, self.heads = width, heads
+        self.in_proj_weight = nn.Parameter(torch.empty(3 * width, width))
+        self.in_proj_bias = nn.Parameter(torch.empty(3 * width))
+        self.out_proj = nn.Linear(width, width)
+        # The draws and fills of nn.MultiheadAttention._reset_parameters, in its order.
+        nn.init.xavier_uniform_(self.in_proj_weight)
+        nn.init.zeros_(self.in_proj_bias)
+        nn.init.zeros_(self.out_proj.bias)
+
+    def forward(self, x: Tensor, context: Tensor | None = None) -> Tensor:
+        """``x (B, L, d)`` attends to itself, or to ``context (B, S, d)``."""
+        d, h = self.width, self.heads
+        b, n, _ = x.shape
+        w, bias = self.in_proj_weight, self.in_proj_bias
+        if context is None:
+            qkv = F.linear(x, w, bias).view(b, n, 3, h, d // h).permute(2, 0, 3, 1, 4)
+            q, k, v = qkv[0], qkv[1], qkv[2]
+        else:
+            s = context.shape[1]
+            q = F.linear(x, w[:d], bias[:d]).view(b, n, h, d // h).transpose(1, 2)
+            kv = F.linear(context, w[d:], bias[d:]).view(b, s, 2, h, d // h)
+            kv = kv.permute(2, 0, 3, 1, 4)
+            k, v = kv[0], kv[1]
+        out = F.scaled_dot_product_attention(q, k, v)  # (B, h, L, d / h)
+        return self.out_proj(out.transpose(1, 2).reshape(b, n, d))
+
+
 class Block(nn.Module):
     """Pre-norm transformer block; self-attention, or cross-attention when ``context`` is given."""
 
@@ -83,7 +156,7 @@ class Block(nn.Module):
         ratio = cfg.fusion_ffn_ratio if cross else cfg.ffn_ratio
         self.norm_q = nn.LayerNorm(d)
         self.norm_kv = nn.LayerNorm(d) if cross else None
-        self.attn = nn.MultiheadAttention(d, cfg.heads, batch_first=True)
+        self.attn = Attention(d, cfg.heads)
         self.norm_ff = nn.LayerNorm(d)
         hidden = d * ratio
         self.ff: nn.Module = (
@@ -94,8 +167,8 @@ class Block(nn.Module):
         q = self.norm_q(x)
         if (context is None) != (self.norm_kv is None):
             raise ValueError("a cross-attention block needs a context, a self-attention one none")
-        kv = q if context is None or self.norm_kv is None else self.norm_kv(context)
-        x = x + self.attn(q, kv, kv, need_weights=False)[0]
+        kv = None if context is None or self.norm_kv is None else self.norm_kv(context)
+        x = x + self.attn(q, kv)
         return x + self.ff(self.norm_ff(x))
 
 

@@ -43,6 +43,7 @@ from more.core.io import atomic_path, remove_stale_temporaries, write_json_atomi
 from more.model import checkpoint as C
 from more.model.config import METHODS, ModelConfig, model_config
 from more.model.data import Batch, MixedStream, ShardStream, batches, mix_sizes, parse_mix, scan
+from more.model.device import check_device, resolve_device
 from more.model.world_model import WorldModel, build_model, count_parameters, rollout
 
 LOSS_UNIT = 0.01
@@ -105,7 +106,8 @@ class TrainConfig:
     tool_points: int | None = None
     """Override the config's tool point count (must match the dataset)."""
     device: str = "auto"
-    """auto (CUDA when present), cpu or cuda."""
+    """auto (CUDA when present), cpu, cuda or cuda:N (under torchrun, cuda is each rank's
+    local device)."""
     amp: str = "auto"
     """bf16 autocast: auto (on where the device supports it), on or off."""
     threads: int = 0
@@ -143,8 +145,7 @@ class TrainConfig:
                 raise MoreError(f"--{name.replace('_', '-')} must be >= 1")
         if self.pretrained_static is not None and not Path(self.pretrained_static).is_file():
             raise MoreError(f"--pretrained-static {self.pretrained_static}: no such file")
-        if self.device not in ("auto", "cpu", "cuda"):
-            raise MoreError("--device must be auto, cpu or cuda")
+        check_device(self.device)
         if self.amp not in ("auto", "on", "off"):
             raise MoreError("--amp must be auto, on or off")
         self.model_config()  # the size and the point counts
@@ -251,12 +252,10 @@ def _distributed() -> tuple[int, int, int]:
 
 
 def _device(cfg: TrainConfig, local_rank: int) -> torch.device:
-    if cfg.device == "cpu" or (cfg.device == "auto" and not torch.cuda.is_available()):
-        return torch.device("cpu")
-    if not torch.cuda.is_available():
-        raise MoreError("--device cuda but no CUDA device is visible")
-    torch.cuda.set_device(local_rank)
-    return torch.device("cuda", local_rank)
+    device = resolve_device(cfg.device, local_rank)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    return device
 
 
 def _autocast(cfg: TrainConfig, device: torch.device) -> contextlib.AbstractContextManager[Any]:

@@ -33,6 +33,7 @@ from more.model.experts import (
     CONTACT_FEATURES,
     DisplacementExpert,
     Gate,
+    MotionPrior,
     RigidExpert,
     contact_features,
     grip_statistics,
@@ -127,14 +128,14 @@ class WorldModel(nn.Module):
             fused = blk(fused, tokens)
         fused = self.fusion_norm(fused)
         mp = motion_prior(oh, th, scale) if cfg.motion_prior else None
-        outs = torch.stack([e(fused, cur, tool_step, mp) for e in self.experts], dim=1)  # B,K,N,3
         logits = None
         if self.gate is not None:
             logits = self.gate(fused, tokens, self._gate_statistics(oh, th, scale))
         route: Tensor | None = None
         if logits is None:
-            pred = outs[:, 0]
+            pred = self.experts[0](fused, cur, tool_step, mp)
         elif routing == "soft":
+            outs = torch.stack([e(fused, cur, tool_step, mp) for e in self.experts], dim=1)
             pred = (outs * logits.softmax(dim=-1)[:, :, None, None]).sum(dim=1)
         else:
             if routing == "label":
@@ -143,13 +144,32 @@ class WorldModel(nn.Module):
                 route = labels
             else:
                 route = logits.argmax(dim=-1)
-            # Select with a gather rather than a one-hot product so that the rigid
-            # expert's output comes through bit-exact (exactly rigid).
-            pred = outs[torch.arange(outs.shape[0], device=outs.device), route]
             if self.training:
-                # Touch every expert so DDP sees all parameters used in every step.
+                outs = torch.stack([e(fused, cur, tool_step, mp) for e in self.experts], dim=1)
+                # Select with a gather rather than a one-hot product so that the rigid
+                # expert's output comes through bit-exact (exactly rigid); touch every
+                # expert so DDP sees all parameters used in every step.
+                pred = outs[torch.arange(outs.shape[0], device=outs.device), route]
                 pred = pred + 0.0 * outs.sum(dim=1)
+            else:
+                pred = self._routed(route, fused, cur, tool_step, mp)
         return Prediction(pred / scale + centre, logits, route)
+
+    def _routed(
+        self, route: Tensor, fused: Tensor, cur: Tensor, step: Tensor, mp: MotionPrior | None
+    ) -> Tensor:
+        """Hard routing at inference: each expert runs only on the samples routed to it
+        (the others' outputs would be thrown away), and its output is copied through
+        unchanged, so the rigid expert's stays exactly rigid."""
+        experts = route.unique()
+        if len(experts) == 1:
+            return self.experts[int(experts[0])](fused, cur, step, mp)
+        pred = torch.empty_like(cur)
+        for k in experts.tolist():
+            sel = (route == k).nonzero().squeeze(1)
+            sub = None if mp is None else MotionPrior(*(x[sel] for x in mp))
+            pred[sel] = self.experts[k](fused[sel], cur[sel], step[sel], sub)
+        return pred
 
 
 class HeuristicModel(nn.Module):

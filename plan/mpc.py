@@ -115,38 +115,43 @@ class ModelPredictor:
     """
 
     def __init__(self, model: Model, history: int, chunk: int = 64) -> None:
-        """``chunk``: candidates rolled out per model call (bounds memory)."""
+        """``chunk``: candidates rolled out per model call (bounds memory). The tensors are
+        built on the model's device, so the planner runs wherever the model was put."""
         self.model = model.eval()
         self.history = history
         self.chunk = chunk
         self.route: int | None = None
+        param = next(iter(model.parameters()), None)
+        self.device = param.device if param is not None else torch.device("cpu")
 
-    @torch.no_grad()
+    def _tensor(self, x: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(x, dtype=torch.float32).to(self.device)
+
+    @torch.inference_mode()
     def gate(self, obj_hist: np.ndarray, tool_hist: np.ndarray) -> np.ndarray | None:
-        oh = torch.as_tensor(obj_hist[None], dtype=torch.float32)
-        th = torch.as_tensor(tool_hist[None], dtype=torch.float32)
-        out = self.model(oh, th, "gate")
+        out = self.model(self._tensor(obj_hist[None]), self._tensor(tool_hist[None]), "gate")
         if out.logits is None:
             return None
-        return out.logits.softmax(dim=-1)[0].numpy().astype(np.float64)
+        return out.logits.softmax(dim=-1)[0].cpu().numpy().astype(np.float64)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def predict(
         self, obj_hist: np.ndarray, cands: Candidates, sequential: bool = False
     ) -> np.ndarray:
         b, steps = cands.poses.shape[:2]
         size = 1 if sequential else self.chunk
+        hist = self._tensor(obj_hist)
         out = []
         for i in range(0, b, size):
-            tool = torch.as_tensor(cands.tool_seq[i : i + size], dtype=torch.float32)
+            tool = self._tensor(cands.tool_seq[i : i + size])
             n = tool.shape[0]
-            oh = torch.as_tensor(obj_hist, dtype=torch.float32).expand(n, *obj_hist.shape)
+            oh = hist.expand(n, *obj_hist.shape)
             if self.route is None:
                 r = rollout(self.model, oh, tool, steps, "gate")
             else:
-                labels = torch.full((n,), self.route, dtype=torch.long)
+                labels = torch.full((n,), self.route, dtype=torch.long, device=self.device)
                 r = rollout(self.model, oh, tool, steps, "label", labels)
-            out.append(r.preds.numpy())
+            out.append(r.preds.cpu().numpy())
         return np.concatenate(out)
 
 

@@ -1,0 +1,114 @@
+"""The faster inference paths compute what the paths they replaced computed.
+
+Each reference below is the implementation the model used before (core's FPS,
+``torch.gather`` with an expanded index, ``nn.MultiheadAttention``, every expert run
+and one picked): the whole model with the references patched in must give the same
+outputs, in float64 to 1e-8 m (float64 rounding, amplified by random weights), on
+fixed weights.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from more.core.geometry import farthest_point_sample
+from more.model import encoders as E
+from more.model import world_model as W
+from more.model.config import model_config
+from more.model.world_model import build_model, rollout
+
+
+def reference_gather(x: Tensor, idx: Tensor) -> Tensor:
+    b = x.shape[0]
+    flat = idx.reshape(b, -1)
+    out = torch.gather(x, 1, flat.unsqueeze(-1).expand(-1, -1, x.shape[-1]))
+    return out.reshape(*idx.shape, x.shape[-1])
+
+
+def reference_attention(self: E.Attention, x: Tensor, context: Tensor | None = None) -> Tensor:
+    kv = x if context is None else context
+    out, _ = F.multi_head_attention_forward(
+        x.transpose(0, 1), kv.transpose(0, 1), kv.transpose(0, 1), self.width, self.heads,
+        self.in_proj_weight, self.in_proj_bias, None, None, False, 0.0,
+        self.out_proj.weight, self.out_proj.bias, training=False, need_weights=False,
+    )  # fmt: skip
+    return out.transpose(0, 1)
+
+
+def reference_routed(
+    self: W.WorldModel, route: Tensor, fused: Tensor, cur: Tensor, step: Tensor, mp: object
+) -> Tensor:
+    outs = torch.stack([e(fused, cur, step, mp) for e in self.experts], dim=1)
+    return outs[torch.arange(outs.shape[0]), route]
+
+
+def test_farthest_points_picks_what_core_fps_picks() -> None:
+    g = torch.Generator().manual_seed(0)
+    clouds = torch.randn(6, 300, 3, generator=g)
+    # Ties: a cloud of repeated points, and one on a coarse lattice (equal distances).
+    clouds[1] = clouds[1, :10].repeat(30, 1)
+    clouds[2] = torch.randint(0, 3, (300, 3), generator=g).float()
+    for k in (1, 2, 17, 64):
+        torch.testing.assert_close(
+            E.farthest_points(clouds, k), farthest_point_sample(clouds, k), rtol=0, atol=0
+        )
+
+
+def test_gather_equals_torch_gather() -> None:
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(4, 50, 7, generator=g)
+    for shape in ((4, 9), (4, 9, 5)):
+        idx = torch.randint(0, 50, shape, generator=g)
+        assert torch.equal(E.gather(x, idx), reference_gather(x, idx))
+
+
+def test_attention_has_multihead_attentions_weights_and_outputs() -> None:
+    torch.manual_seed(3)
+    mha = nn.MultiheadAttention(32, 4, batch_first=True)
+    torch.manual_seed(3)
+    mine = E.Attention(32, 4)
+    for k, v in mha.state_dict().items():
+        assert torch.equal(v, mine.state_dict()[k]), k  # same names, same initial draws
+    x, c = torch.randn(3, 11, 32), torch.randn(3, 5, 32)
+    with torch.no_grad():
+        torch.testing.assert_close(mine(x), mha(x, x, x, need_weights=False)[0])
+        torch.testing.assert_close(mine(x, c), mha(x, c, c, need_weights=False)[0])
+
+
+SLOW = pytest.mark.slow
+
+
+@pytest.mark.parametrize(
+    "method",
+    ["more", "implicit-moe", pytest.param("single-expert", marks=SLOW),
+     pytest.param("implicit-router", marks=SLOW)],
+)  # fmt: skip
+def test_the_model_with_the_old_paths_gives_the_same_rollout(
+    method: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    torch.manual_seed(1)
+    model = build_model(model_config("tiny", method, object_points=64, tool_points=16))
+    with torch.no_grad():  # weights away from their zero-initialised heads
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    model = model.double().eval()
+    g = torch.Generator().manual_seed(2)
+    obj = (torch.randn(6, 8, 64, 3, generator=g) * 0.04).double()
+    tool = (torch.randn(6, 11, 16, 3, generator=g) * 0.01 + 0.08).double()
+    with torch.no_grad():
+        fast = rollout(model, obj, tool, 3)
+        with monkeypatch.context() as m:
+            m.setattr(E, "gather", reference_gather)
+            m.setattr(E, "farthest_points", farthest_point_sample)
+            m.setattr(E.Attention, "forward", reference_attention)
+            m.setattr(W.WorldModel, "_routed", reference_routed)
+            slow = rollout(model, obj, tool, 3)
+    torch.testing.assert_close(fast.preds, slow.preds, rtol=0, atol=1e-8)
+    if method == "more":  # the gate routed these samples to more than one expert
+        assert fast.routes[0] is not None and len(fast.routes[0].unique()) > 1
+        for a, b in zip(fast.logits, slow.logits, strict=True):
+            assert a is not None and b is not None
+            torch.testing.assert_close(a, b, rtol=0, atol=1e-8)
