@@ -1,23 +1,23 @@
-"""Rig calibration accuracy and speed on a rendered rig with known poses.
+"""Rig calibration accuracy and speed on rendered rigs with known poses.
 
-    python bench/calib.py                                  # render 4 cams x 24 poses, then solve
-    python bench/calib.py --capture CAPTURE                # an existing rendered board capture
+    python bench/calib.py                        # render 3 rigs (seeds 0 1 2), 4 cams x 24 poses
+    python bench/calib.py --capture CAP [...]    # existing rendered board captures
 
-Prints, for the same capture and the same detections:
+Prints, for each rig, on the same detections and the same initial guess:
 
-- single-snapshot PnP per camera (each camera's pose from one frame that all
-  cameras see, world = that board): on the best-covered frame and averaged over
-  every such frame; fitted to the ChArUco chessboard corners, and to the marker
-  corners the old ``estimatePoseBoard`` used (today's common practice); each with
-  the factory distortion and with the distortion zeroed;
-- the joint calibration of ``more calib rig`` (factory intrinsics);
-- the bundle adjustment on pycolmap against scipy's, on the same detections and initial
-  guess, clean and with 2 % of the corners displaced by 5-20 px (BA time, whole time
-  with detection, errors, how many displaced corners were flagged);
-
-each as the mean error of the cameras' poses relative to the first camera
-(position, mm; rotation, degrees), plus the held-out reprojection RMS of the
-joint solve and its time (detection and solve separately).
+- the joint bundle adjustment on pycolmap (Cauchy) and on scipy (soft-L1): BA time, whole
+  time (detection + initial guess + BA), mean / worst error of the cameras' poses
+  relative to the first camera (position, mm; rotation, degrees), the held-out RMS;
+- the same with 2 % of the corners displaced by 5-20 px, and how many of the displaced
+  corners were flagged as outliers;
+- partial views: the detections cut so that no board pose is seen by all cameras and the
+  last camera sees only 3 poses (solved, or the one-line refusal);
+- detection time over the images, one thread against one per core;
+- per-view PnP (the initial guess's first step), OpenCV's against pycolmap's, against the
+  rendered board poses;
+- on the first rig, single-snapshot PnP per camera (each camera's pose from one frame that
+  all cameras see), on the ChArUco corners and on the marker corners the old
+  ``estimatePoseBoard`` used, with the factory distortion and zeroed.
 """
 
 from __future__ import annotations
@@ -25,14 +25,15 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from more.calib.board import BoardSpec, Detector, load_spec
-from more.calib.colmap_ba import solve_board_world_colmap
+from more.calib.board import BoardSpec, Detection, Detector, load_spec
+from more.calib.colmap_ba import pnp_colmap, solve_board_world_colmap
 from more.calib.init import board_world_guess
-from more.calib.poses import invert, pnp_points, pose_errors
+from more.calib.poses import invert, pnp_points, pose_errors, rotation_angle_deg
 from more.calib.rig import CheckConfig, RigConfig, RigResult, check_rig, rig_json
 from more.calib.solve import solve_board_world
 from more.calib.views import (
@@ -41,158 +42,215 @@ from more.calib.views import (
     displace_corners,
     drop_grazing_views,
     is_held_out,
+    partial_views,
 )
-from more.core.capture import CameraInfo, open_capture
+from more.core.capture import CameraInfo, Capture, open_capture
+from more.core.errors import MoreError
 from more.core.io import write_json_atomic
 from more.sim.render_rig import RenderRigConfig, render_rig
 
+Views = list[tuple[tuple[int, str], Detection]]
 
-def _mean(errs: dict[str, dict[str, float]]) -> tuple[float, float]:
-    return (
-        1e3 * float(np.mean([e["position_m"] for e in errs.values()])),
-        float(np.mean([e["rotation_deg"] for e in errs.values()])),
-    )
+
+@dataclass
+class Rig:
+    name: str
+    path: Path
+    cap: Capture
+    spec: BoardSpec
+    truth: dict[str, np.ndarray]
+    boards: list[np.ndarray]
+    obs: Observations
+    fit: list[int]
+    t_detect: float
+    t_detect_serial: float
+
+
+def _errors(est: dict[str, np.ndarray], truth: dict[str, np.ndarray]) -> str:
+    errs = pose_errors(est, truth, sorted(truth)[0]).values()
+    pos = [1e3 * e["position_m"] for e in errs]
+    rot = [e["rotation_deg"] for e in errs]
+    return f"{np.mean(pos):.3f} / {max(pos):.3f} | {np.mean(rot):.4f} / {max(rot):.4f}"
+
+
+def _load(path: Path, name: str) -> Rig:
+    cap = open_capture(path)
+    spec = load_spec(path / "board.yaml")
+    gt = cap.ground_truth()
+    if gt is None or "board_poses" not in gt:
+        raise SystemExit(f"{path}: a rendered board capture with ground_truth.json is needed")
+    truth = {s: np.asarray(gt["cameras"][s]["T_world_cam"]) for s in cap.serials}
+    t0 = time.perf_counter()
+    detect_all(cap, spec, workers=1)
+    t_serial = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    obs = drop_grazing_views(cap.cameras, spec, detect_all(cap, spec), 70.0)
+    t_detect = time.perf_counter() - t0
+    fit = sorted({f for f, _ in obs.detections if not is_held_out(f, 5)})
+    boards = [np.asarray(T) for T in gt["board_poses"]]
+    return Rig(name, path, cap, spec, truth, boards, obs, fit, t_detect, t_serial)
+
+
+def _solve(
+    rig: Rig, views: Views, solver: str
+) -> tuple[dict[str, np.ndarray], np.ndarray, float, float]:
+    """The initial guess and one solver on ``views``; returns the poses, the residuals, the
+    guess's time and the bundle adjustment's."""
+    cams = dict(rig.cap.cameras)
+    t0 = time.perf_counter()
+    T_cam, T_board, world = board_world_guess(cams, rig.spec, Observations(dict(views)), rig.fit)
+    views = [(k, d) for k, d in views if k[0] in T_board]
+    t1 = time.perf_counter()
+    if solver == "pycolmap":
+        est, _, res, _ = solve_board_world_colmap(cams, rig.spec, views, T_cam, T_board, world)
+    else:
+        est, _, res, _ = solve_board_world(cams, rig.spec, Observations(dict(views)), T_cam,
+                                           T_board, world)  # fmt: skip
+    return est, res, t1 - t0, time.perf_counter() - t1
+
+
+def _held_out(rig: Rig, est: dict[str, np.ndarray], tmp: Path) -> float:
+    cfg = RigConfig(rig.path, rig.path / "board.yaml", tmp / f"{rig.name}.json")
+    result = RigResult(dict(rig.cap.cameras), est, {}, {}, rig.fit, 0.0)
+    write_json_atomic(cfg.out, rig_json(cfg, result, rig.spec))
+    return float(check_rig(CheckConfig(rig.path, cfg.out)).get("held_out_rms_px", np.nan))
+
+
+def _pnp_rows(rig: Rig) -> list[str]:
+    """OpenCV's per-view PnP against pycolmap's, against the rendered board poses."""
+    rows = []
+    corners = rig.spec.corner_points()
+    for name, fn in (("OpenCV IPPE + LM (pnp_points)", pnp_points), ("pycolmap LO-RANSAC + "
+                     "refinement (pnp_colmap)", pnp_colmap)):  # fmt: skip
+        pos, rot, fails = [], [], 0
+        t0 = time.perf_counter()
+        for (f, s), d in rig.obs.detections.items():
+            T = fn(rig.cap.cameras[s], corners[d.ids], d.corners)
+            if T is None:
+                fails += 1
+                continue
+            true = invert(rig.truth[s]) @ rig.boards[f]
+            pos.append(1e3 * np.linalg.norm(T[:3, 3] - true[:3, 3]))
+            rot.append(rotation_angle_deg(T[:3, :3].T @ true[:3, :3]))
+        ms = 1e3 * (time.perf_counter() - t0) / len(rig.obs.detections)
+        p, r = np.percentile(pos, [50, 90]), np.percentile(rot, [50, 90])
+        rows.append(f"| {rig.name} | {name} | {p[0]:.2f} / {p[1]:.2f} | {r[0]:.3f} / {r[1]:.3f} "
+                    f"| {ms:.2f} | {fails} |")  # fmt: skip
+    return rows
+
+
+def _snapshots(rig: Rig) -> None:
+    """Single-snapshot PnP per camera on the frames all cameras see (today's common practice)."""
+    cap, obs, ref = rig.cap, rig.obs, sorted(rig.cap.serials)[0]
+    shared = [f for f in sorted({f for f, _ in obs.detections})
+              if all((f, s) in obs.detections for s in cap.serials)]  # fmt: skip
+    if not shared:
+        return
+    det = Detector(rig.spec)
+    markers = {(f, s): det.detect_markers(cap.color(s, f)) for f in shared for s in cap.serials}
+    points = {
+        "ChArUco corners": {k: (rig.spec.corner_points()[d.ids], d.corners)
+                            for k, d in obs.detections.items() if k[0] in shared},
+        "marker corners (estimatePoseBoard)": {k: m for k, m in markers.items() if m is not None},
+    }  # fmt: skip
+    print(f"\nsingle-snapshot PnP, {rig.name}, mean over the frames all cameras see\n")
+    print("| points | distortion | frames | position (mm) | rotation (deg) |")
+    print("|---|---|---|---|---|")
+    for kind, pts in points.items():
+        frames_ok = [f for f in shared if all((f, s) in pts for s in cap.serials)]
+        for label, zero in (("factory", False), ("zeroed", True)):
+            per_frame = []
+            for f in frames_ok:
+                est = {}
+                for s, cam in cap.cameras.items():
+                    c = CameraInfo(cam.width, cam.height, cam.K, "none") if zero else cam
+                    T = pnp_points(c, *pts[(f, s)])
+                    if T is None:
+                        raise SystemExit(f"PnP failed on frame {f}, camera {s}")
+                    est[s] = invert(T)
+                errs = pose_errors(est, rig.truth, ref).values()
+                per_frame.append([np.mean([1e3 * e["position_m"] for e in errs]),
+                                  np.mean([e["rotation_deg"] for e in errs])])  # fmt: skip
+            pos, rot = np.mean(per_frame, axis=0)
+            print(f"| {kind} | {label} | {len(frames_ok)} | {pos:.3f} | {rot:.4f} |")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--capture", type=Path, default=None)
+    ap.add_argument("--capture", type=Path, action="append", default=None)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--cameras", type=int, default=4)
     ap.add_argument("--poses", type=int, default=24)
-    ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="more-bench-calib-") as name:  # removed after
         _bench(args, Path(name))
 
 
 def _bench(args: argparse.Namespace, tmp: Path) -> None:
-    capture = args.capture
-    if capture is None:
-        capture = tmp / "capture"
+    paths = [(p, p.name) for p in args.capture or []]
+    for seed in [] if args.capture else args.seeds:
+        path = tmp / f"seed{seed}"
         t0 = time.perf_counter()
-        render_rig(RenderRigConfig("board", capture, args.cameras, args.poses, seed=args.seed))
-        took = time.perf_counter() - t0
-        print(f"rendered {args.cameras} cameras x {args.poses} poses in {took:.0f} s")
-    cap = open_capture(capture)
-    spec = load_spec(capture / "board.yaml")
-    truth_json = cap.ground_truth()
-    assert truth_json is not None, "a rendered capture with ground_truth.json is needed"
-    truth = {s: np.asarray(truth_json["cameras"][s]["T_world_cam"]) for s in cap.serials}
-    ref = sorted(cap.serials)[0]
-
-    t0 = time.perf_counter()
-    obs = drop_grazing_views(cap.cameras, spec, detect_all(cap, spec), 70.0)
-    t_detect = time.perf_counter() - t0
-
-    # Single snapshot: every frame that all cameras see, and the best-covered one of them.
-    frames = sorted({f for f, _ in obs.detections})
-    shared = [f for f in frames if all((f, s) in obs.detections for s in cap.serials)]
-    rows = []
-    if shared:
-        best = max(shared, key=lambda f: min(len(obs.detections[(f, s)].ids) for s in cap.serials))
-        # What each camera's one snapshot is fitted to: the chessboard corners of
-        # `more calib rig`, or the marker corners the old estimatePoseBoard used.
-        det = Detector(spec)
-        markers = {(f, s): det.detect_markers(cap.color(s, f)) for f in shared for s in cap.serials}
-        points = {
-            "ChArUco corners": {
-                k: (spec.corner_points()[d.ids], d.corners)
-                for k, d in obs.detections.items()
-                if k[0] in shared
-            },
-            "marker corners (estimatePoseBoard)": {
-                k: m for k, m in markers.items() if m is not None
-            },
-        }
-        for kind, pts in points.items():
-            frames_ok = [f for f in shared if all((f, s) in pts for s in cap.serials)]
-            for label, zero in (("factory distortion", False), ("distortion zeroed", True)):
-                per_frame = []
-                for f in frames_ok:
-                    est = {}
-                    for s, cam in cap.cameras.items():
-                        c = CameraInfo(cam.width, cam.height, cam.K, "none") if zero else cam
-                        T = pnp_points(c, *pts[(f, s)])
-                        if T is None:
-                            raise SystemExit(f"PnP failed on frame {f}, camera {s}")
-                        est[s] = invert(T)
-                    per_frame.append(_mean(pose_errors(est, truth, ref)))
-                    if f == best:
-                        name = f"single-snapshot PnP on {kind}, {label}, best frame ({f})"
-                        rows.append((name, *per_frame[-1]))
-                pos, rot = np.mean(per_frame, axis=0)
-                name = f"single-snapshot PnP on {kind}, {label}, mean of {len(frames_ok)} frames"
-                rows.append((name, pos, rot))
-
-    cfg = RigConfig(capture, capture / "board.yaml", tmp / "rig.json")
-    fit = [f for f in frames if not is_held_out(f, cfg.holdout_every)]
-    t0 = time.perf_counter()
-    T_cam, T_board, world = board_world_guess(cap.cameras, spec, obs, fit)
-    T_world_cam, _, _, _ = solve_board_world(cap.cameras, spec, obs, T_cam, T_board, world)
-    t_solve = time.perf_counter() - t0
-    joint = _mean(pose_errors(T_world_cam, truth, ref))
-    rows.append(("joint bundle adjustment (more calib rig)", *joint))
-    result = RigResult(dict(cap.cameras), T_world_cam, {}, {"world_frame": world}, fit, t_solve)
-    write_json_atomic(cfg.out, rig_json(cfg, result, spec))
-    held = check_rig(CheckConfig(capture, cfg.out))
-
-    n_cams, n_frames = len(cap.serials), len(frames)
-    print(f"\n{n_cams} cameras, {n_frames} frames with detections; poses relative to {ref}\n")
-    print("| method | position error (mm) | rotation error (deg) | joint is lower by |")
-    print("|---|---|---|---|")
-    for name, pos, rot in rows:
-        print(f"| {name} | {pos:.3f} | {rot:.4f} | {pos / joint[0]:.1f}x, {rot / joint[1]:.1f}x |")
-    rms = held.get("held_out_rms_px", float("nan"))
-    outliers = held.get("held_out_outliers", 0)
+        render_rig(RenderRigConfig("board", path, args.cameras, args.poses, seed=seed))
+        print(f"rendered seed {seed}: {args.cameras} cameras x {args.poses} poses in "
+              f"{time.perf_counter() - t0:.0f} s")  # fmt: skip
+        paths.append((path, f"seed {seed}"))
+    rigs = [_load(p, name) for p, name in paths]
+    solves, outliers, partial, speed, pnp = [], [], [], [], []
+    for rig in rigs:
+        views = sorted(rig.obs.detections.items())
+        bad, moved = displace_corners(views, 0.02, (5.0, 20.0), np.random.default_rng(0))
+        for solver in ("pycolmap", "scipy"):
+            loss = "Cauchy" if solver == "pycolmap" else "soft-L1"
+            est, _, guess, took = _solve(rig, views, solver)
+            held = _held_out(rig, est, tmp)
+            whole = rig.t_detect + guess + took
+            solves.append(f"| {rig.name} | {solver}, {loss} | {guess:.2f} | {took:.3f} | "
+                          f"{whole:.1f} | {_errors(est, rig.truth)} | {held:.3f} |")  # fmt: skip
+            est, res, _, took = _solve(rig, bad, solver)
+            fitted = np.isin([f for (f, _), d in bad for _ in d.ids], rig.fit)
+            flagged = int(np.isnan(res[moved[fitted], 0]).sum())
+            n = int(moved[fitted].sum())
+            outliers.append(f"| {rig.name} | {solver}, {loss} | {took:.3f} | "
+                            f"{_errors(est, rig.truth)} | {flagged} of {n} |")  # fmt: skip
+        cut = partial_views([v for v in views if v[0][0] in rig.fit], sorted(rig.cap.serials))
+        seen = {s: len({f for (f, ss), _ in cut if ss == s and f in rig.fit}) for s in rig.truth}
+        all_cams = sum(1 for f in rig.fit if all(((f, s) in dict(cut)) for s in rig.truth))
+        try:
+            est, _, _, took = _solve(rig, cut, "pycolmap")
+            outcome = f"{took:.3f} | {_errors(est, rig.truth)}"
+        except MoreError as exc:
+            outcome = f"refused: {exc} | - | -"
+        partial.append(
+            f"| {rig.name} | {', '.join(map(str, seen.values()))} | {all_cams} | {outcome} |"
+        )
+        speed.append(f"| {rig.name} | {len(rig.cap.frames) * len(rig.truth)} | "
+                     f"{rig.t_detect_serial:.2f} | {rig.t_detect:.2f} |")  # fmt: skip
+        pnp += _pnp_rows(rig)
     print(
-        f"\nheld-out reprojection RMS (joint): {rms:.3f} px over {held['held_out_frames']} frames"
+        "\njoint bundle adjustment (errors relative to the first camera, mean / worst camera;"
+        " whole = detection + guess + BA)\n"
     )
-    print(f"  ({outliers} outlier corners left out)")
-    print(f"time: detection {t_detect:.1f} s ({len(obs.detections)} views)")
-    print(f"time: chain + bundle adjustment {t_solve:.2f} s")
-    _solvers(cap.cameras, spec, obs, fit, truth, ref, t_detect)
-
-
-def _solvers(
-    cams: dict[str, CameraInfo],
-    spec: BoardSpec,
-    obs: Observations,
-    fit: list[int],
-    truth: dict[str, np.ndarray],
-    ref: str,
-    t_detect: float,
-) -> None:
-    """pycolmap against scipy on the same detections and initial guess, clean and with
-    2 % of the corners displaced by 5-20 px. Not scipy with a Cauchy loss: its trust
-    region crawls (about 4 minutes on a 3-camera, 12-pose rig, against 5 s for soft-L1)."""
-    t0 = time.perf_counter()
-    T_cam, T_board, world = board_world_guess(cams, spec, obs, fit)
-    t_init = time.perf_counter() - t0
-    views = [(k, d) for k, d in sorted(obs.detections.items()) if k[0] in T_board]
-    bad, moved = displace_corners(views, 0.02, (5.0, 20.0), np.random.default_rng(0))
-    n = int(moved.sum())
-    print(f"\nsolvers (initial guess {t_init:.2f} s; detection {t_detect:.1f} s; "
-          f"{n} of {moved.size} corners displaced in the outlier case)\n")  # fmt: skip
-    print("| case | solver, loss | BA time (s) | whole (s) | mean / worst position (mm) "
-          "| mean / worst rotation (deg) | displaced corners flagged |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|")
-    for case, vs in (("clean", views), ("2 % outliers", bad)):
-        for solver, loss in (("pycolmap", "cauchy"), ("scipy", "soft_l1")):
-            t0 = time.perf_counter()
-            if solver == "pycolmap":
-                est, _, res, _ = solve_board_world_colmap(cams, spec, vs, T_cam, T_board, world,
-                                                          loss)  # fmt: skip
-            else:
-                est, _, res, _ = solve_board_world(cams, spec, Observations(dict(vs)), T_cam,
-                                                   T_board, world, loss)  # fmt: skip
-            took = time.perf_counter() - t0
-            errs = pose_errors(est, truth, ref).values()
-            pos = [1e3 * e["position_m"] for e in errs]
-            rot = [e["rotation_deg"] for e in errs]
-            flagged = int(np.isnan(res[moved, 0]).sum()) if case != "clean" else 0
-            print(f"| {case} | {solver}, {loss} | {took:.3f} | {t_detect + t_init + took:.1f} | "
-                  f"{np.mean(pos):.3f} / {max(pos):.3f} | {np.mean(rot):.4f} / {max(rot):.4f} | "
-                  f"{flagged} of {n if case != 'clean' else 0} |")  # fmt: skip
+    print("| rig | solver, loss | guess (s) | BA (s) | whole (s) | position (mm) | rotation (deg) "
+          "| held-out RMS (px) |\n|---|---|---|---|---|---|---|---|")  # fmt: skip
+    print("\n".join(solves))
+    print("\n2 % of the corners displaced by 5-20 px\n")
+    print("| rig | solver, loss | BA (s) | position (mm) | rotation (deg) | displaced "
+          "corners flagged (fitted frames) |\n|---|---|---|---|---|---|")  # fmt: skip
+    print("\n".join(outliers))
+    print("\npartial views (pycolmap): no board pose seen by all cameras, the last sees 3\n")
+    print("| rig | fitted frames per camera | frames seen by all | BA (s) | position (mm) "
+          "| rotation (deg) |\n|---|---|---|---|---|---|")  # fmt: skip
+    print("\n".join(partial))
+    print("\ndetection (ChArUco, every image), one thread against one per CPU core\n")
+    print("| rig | images | 1 thread (s) | parallel (s) |\n|---|---|---|---|")
+    print("\n".join(speed))
+    print("\nper-view PnP against the rendered board poses (median / 90th percentile)\n")
+    print("| rig | method | position (mm) | rotation (deg) | time per view (ms) | failed |")
+    print("|---|---|---|---|---|---|")
+    print("\n".join(pnp))
+    if rigs:
+        _snapshots(rigs[0])
 
 
 if __name__ == "__main__":

@@ -1,5 +1,10 @@
 """The initial guess of the bundle adjustments: per-view PnP, then the chain over shared views.
 
+- per-view PnP: ``pycolmap.estimate_and_refine_absolute_pose`` (LO-RANSAC, then
+  refinement; OpenCV's IPPE + LM where it fails): bench/calib.py measured it a little
+  closer to the rendered board poses than OpenCV's alone (median 0.11 against 0.12 mm,
+  90th percentile 0.059 against 0.070 deg) at 2.8 against 1.3 ms a view, and its RANSAC
+  keeps displaced corners out of the initial guess;
 - board world: starting at the camera with the most views, board poses and cameras
   that share a view are placed breadth-first through the per-view PnP poses; a camera
   that shares no view with the others is named in an error;
@@ -16,11 +21,18 @@ from typing import Any
 import cv2
 import numpy as np
 
-from more.calib.board import BoardSpec
+from more.calib.board import BoardSpec, Detection
+from more.calib.colmap_ba import pnp_colmap
 from more.calib.poses import invert, pnp
 from more.calib.views import MIN_VIEWS, Observations
 from more.core.capture import CameraInfo
 from more.core.errors import MoreError
+
+
+def view_pose(cam: CameraInfo, spec: BoardSpec, d: Detection) -> np.ndarray:
+    """One view's ``T_cam_board`` for the initial guess (the module's doc says which PnP)."""
+    T = pnp_colmap(cam, spec.corner_points()[d.ids], d.corners)
+    return T if T is not None else pnp(cam, spec, d)
 
 
 def chain(
@@ -31,7 +43,7 @@ def chain(
 ) -> tuple[dict[str, np.ndarray], dict[int, np.ndarray]]:
     """Initial ``T_ref_cam`` and ``T_ref_board`` by breadth-first search over shared views."""
     views = {k: v for k, v in obs.detections.items() if k[0] in frames}
-    T_cam_board = {k: pnp(cams[k[1]], spec, d) for k, d in views.items()}
+    T_cam_board = {k: view_pose(cams[k[1]], spec, d) for k, d in views.items()}
     counts = {s: sum(1 for (_, ss) in views if ss == s) for s in cams}
     ref = max(cams, key=lambda s: counts[s])
     T_cam: dict[str, np.ndarray] = {ref: np.eye(4)}
@@ -77,7 +89,7 @@ def robot_world_guess(
     flange: dict[int, np.ndarray],
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Per camera ``T_cam_base``, and ``T_flange_board`` from the best-covered camera."""
-    T_cam_board = {k: pnp(cams[k[1]], spec, d) for k, d in views.items()}
+    T_cam_board = {k: view_pose(cams[k[1]], spec, d) for k, d in views.items()}
     T_cam_base: dict[str, np.ndarray] = {}
     T_board_flange: dict[str, np.ndarray] = {}
     for s in cams:

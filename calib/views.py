@@ -162,3 +162,25 @@ def displace_corners(
         out.append((k, d._replace(corners=corners)))
         moved.append(hit)
     return out, np.concatenate(moved) if moved else np.zeros(0, bool)
+
+
+def partial_views(
+    views: list[tuple[tuple[int, str], Detection]], serials: list[str]
+) -> list[tuple[tuple[int, str], Detection]]:
+    """For benches and tests: the views cut so that no frame is seen by all cameras and the
+    last one sees 3 frames. Camera i of the first m sees the frames in the window
+    [i, i + 2) / (m + 1) of the frames' order (neighbours overlap, no frame is in every
+    window); the last camera keeps 3 of its frames, spread out, among those that not all
+    the others see (none, when it has fewer than 3 of those)."""
+    frames = sorted({f for (f, _), _ in views})
+    m = len(serials) - 1
+    pos = {f: i / len(frames) for i, f in enumerate(frames)}
+
+    def sees(i: int, f: int) -> bool:
+        return i / (m + 1) <= pos[f] < (i + 2) / (m + 1)
+
+    last = serials[-1]
+    mine = [f for (f, s), _ in views if s == last and not all(sees(i, f) for i in range(m))]
+    keep = {mine[int(k)] for k in np.linspace(0, len(mine) - 1, 3)} if len(mine) >= 3 else set()
+    return [((f, s), d) for (f, s), d in views
+            if (s == last and f in keep) or (s != last and sees(serials.index(s), f))]  # fmt: skip

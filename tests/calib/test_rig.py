@@ -86,22 +86,6 @@ def test_rig_recovers_rendered_poses(tmp_path: Path) -> None:
     assert check["ground_truth"]["mean_position_error_m"] < 1.5e-3
 
 
-def test_partial_views_still_solve(tmp_path: Path) -> None:
-    # No frame is seen by all three cameras, and c2 sees only 3 poses (0, 7, 8): c0 and
-    # c1 share frames 3-6, c1 and c2 share 7 and 8, c2 and c0 share 0.
-    seen = {"c0": [0, 1, 2, 3, 4, 5, 6], "c1": [3, 4, 5, 6, 7, 8, 9], "c2": [0, 7, 8]}
-    truth = _render(tmp_path / "cap", frames=10, seen=seen, seed=4)
-    rig = run_rig(RigConfig(tmp_path / "cap", tmp_path / "cap/board.yaml", tmp_path / "rig.json",
-                            report=False))  # fmt: skip
-    assert rig["residuals"]["per_camera"]["c2"]["observations"] > 0
-    est = {s: np.asarray(c["T_world_cam"]) for s, c in rig["cameras"].items()}
-    errs = pose_errors(est, truth, "c0")
-    sig = {s: c["sigma"] for s, c in rig["cameras"].items()}
-    # The full-view rig's bounds (test_rig_recovers_rendered_poses), and within 3 sigma.
-    assert all(e["position_m"] < 1.5e-3 and e["rotation_deg"] < 0.1 for e in errs.values()), errs
-    assert all(1e3 * e["position_m"] < 3 * sig[s]["relative_position_mm"] for s, e in errs.items())
-
-
 def _one_line(capsys: pytest.CaptureFixture[str]) -> str:
     err = capsys.readouterr().err.strip()
     assert err.startswith("more: error:") and "\n" not in err, err

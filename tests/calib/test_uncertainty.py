@@ -1,4 +1,5 @@
-"""The 1-sigma pose uncertainty of ``more calib rig`` against the true error, over rendered rigs."""
+"""On five small rendered rigs: the 1-sigma pose uncertainty against the true error, and
+partial views (no board pose seen by all cameras, one camera with 3 poses)."""
 
 from __future__ import annotations
 
@@ -7,9 +8,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from more.calib.board import load_spec
+from more.calib.colmap_ba import solve_board_world_colmap
+from more.calib.init import board_world_guess
 from more.calib.poses import pose_errors
 from more.calib.rig import RigConfig, calibrate_rig
+from more.calib.views import (
+    MIN_VIEWS,
+    Observations,
+    detect_all,
+    drop_grazing_views,
+    is_held_out,
+    partial_views,
+    require_views,
+)
 from more.core.capture import open_capture
+from more.core.errors import MoreError
 from more.sim.render_rig import RenderRigConfig, render_rig
 
 pytestmark = [pytest.mark.timeout(900), pytest.mark.slow]
@@ -17,30 +31,80 @@ pytestmark = [pytest.mark.timeout(900), pytest.mark.slow]
 SEEDS = (10, 11, 12, 13, 14)
 
 
-def test_sigma_is_honest_over_five_rendered_rigs(tmp_path: Path) -> None:
-    """Over 5 rigs (3 cameras x 8 poses, 848x480): the true error of each camera's pose
-    relative to the reference camera lies within 3 sigma for at least 90 % of the cameras,
-    and the mean sigma is within a factor of 3 of the mean true error."""
+@pytest.fixture(scope="module")
+def rigs(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    """Five rigs of 3 cameras x 10 board poses, 848x480, one ray per pixel (the cheapest
+    render; corners are then detected to about 0.3 px)."""
+    out = []
+    for seed in SEEDS:
+        path = tmp_path_factory.mktemp("rigs") / f"rig{seed}"
+        render_rig(RenderRigConfig("board", path, cameras=3, poses=10, resolution="848x480",
+                                   seed=seed, supersample=1, progress=False))  # fmt: skip
+        out.append(path)
+    return out
+
+
+def _truth(path: Path) -> dict[str, np.ndarray]:
+    gt = open_capture(path).ground_truth()
+    assert gt is not None
+    return {s: np.asarray(c["T_world_cam"]) for s, c in gt["cameras"].items()}
+
+
+def test_sigma_is_honest_over_five_rendered_rigs(rigs: list[Path], tmp_path: Path) -> None:
+    """The true error of each camera's pose relative to the reference camera lies within
+    3 sigma for at least 90 % of the cameras, and the mean sigma is within a factor of 3
+    of the mean true error (position and rotation)."""
     sigma: dict[str, list[float]] = {"pos": [], "rot": []}
     true: dict[str, list[float]] = {"pos": [], "rot": []}
-    for seed in SEEDS:
-        cap_dir = tmp_path / f"rig{seed}"
-        render_rig(RenderRigConfig("board", cap_dir, cameras=3, poses=8, resolution="848x480",
-                                   seed=seed, progress=False))  # fmt: skip
-        result = calibrate_rig(RigConfig(cap_dir, cap_dir / "board.yaml", tmp_path / "rig.json"))
-        gt = open_capture(cap_dir).ground_truth()
-        assert gt is not None
-        truth = {s: np.asarray(gt["cameras"][s]["T_world_cam"]) for s in result.cameras}
+    for path in rigs:
+        cfg = RigConfig(path, path / "board.yaml", tmp_path / "rig.json", holdout_every=0)
+        result = calibrate_rig(cfg)
         ref = result.residuals["sigma_reference_camera"]
-        for s, e in pose_errors(result.T_world_cam, truth, ref).items():
+        for s, e in pose_errors(result.T_world_cam, _truth(path), ref).items():
             true["pos"].append(1e3 * e["position_m"])
             true["rot"].append(e["rotation_deg"])
             sigma["pos"].append(result.sigmas[s]["relative_position_mm"])
             sigma["rot"].append(result.sigmas[s]["relative_rotation_deg"])
+    inside, ratio = {}, {}
     for k in ("pos", "rot"):
         s, t = np.asarray(sigma[k]), np.asarray(true[k])
-        inside = float(np.mean(t < 3 * s))
-        ratio = float(s.mean() / t.mean())
-        print(f"{k}: within 3 sigma {inside:.0%} of {t.size}; mean sigma / mean error {ratio:.2f}")
-        assert inside >= 0.9, (k, s, t)
-        assert 1 / 3 < ratio < 3, (k, s, t)
+        inside[k] = float(np.mean(t < 3 * s))
+        ratio[k] = float(s.mean() / t.mean())
+        print(f"{k}: within 3 sigma {inside[k]:.0%} of {t.size}; mean sigma {s.mean():.4f}, "
+              f"mean error {t.mean():.4f}, ratio {ratio[k]:.2f}")  # fmt: skip
+    for k in ("pos", "rot"):
+        assert inside[k] >= 0.9, (k, sigma[k], true[k])
+        assert 1 / 3 < ratio[k] < 3, (k, sigma[k], true[k])
+
+
+def test_partial_views_solve_or_name_the_camera(rigs: list[Path]) -> None:
+    """Each rig's detections cut so that no fitted frame is seen by all cameras and the
+    last camera sees 3: where every camera keeps 3 fitted frames and the views chain, the
+    solve is within the full rig's bounds (test_rig.py); otherwise the refusal names a
+    camera. At least one rig solves."""
+    solved = 0
+    for path in rigs:
+        cap = open_capture(path)
+        spec = load_spec(path / "board.yaml")
+        obs = drop_grazing_views(cap.cameras, spec, detect_all(cap, spec), 70.0)
+        fit = sorted({f for f, _ in obs.detections if not is_held_out(f, 5)})
+        cut = partial_views([v for v in sorted(obs.detections.items()) if v[0][0] in fit],
+                            cap.serials)  # fmt: skip
+        seen = {k for k, _ in cut}
+        assert not any(all((f, s) in seen for s in cap.serials) for f in fit)
+        assert len({f for f, s in seen if s == cap.serials[-1]}) in (0, 3)
+        cams = dict(cap.cameras)
+        try:
+            require_views(cap.serials, Observations(dict(cut)), fit, 70.0)
+            T_cam, T_board, world = board_world_guess(cams, spec, Observations(dict(cut)), fit)
+        except MoreError as exc:
+            assert "camera " in str(exc) and "\n" not in str(exc), exc
+            counts = [len({f for f, ss in seen if ss == s}) for s in cap.serials]
+            assert min(counts) < MIN_VIEWS or "shares no board view" in str(exc), (exc, counts)
+            continue
+        views = [(k, d) for k, d in cut if k[0] in T_board]
+        est, _, _, _ = solve_board_world_colmap(cams, spec, views, T_cam, T_board, world)
+        errs = pose_errors(est, _truth(path), cap.serials[0])
+        assert all(e["position_m"] < 1.5e-3 and e["rotation_deg"] < 0.1 for e in errs.values())
+        solved += 1
+    assert solved >= 1
