@@ -1,0 +1,439 @@
+"""Fan independent tasks out: in this process, in local processes, or on a Ray cluster.
+
+Every embarrassingly parallel stage (dataset shards, MPC trials, evaluation
+chunks) hands a module-level function and a list of items to one
+:class:`Executor` and reads the results back as they complete:
+
+    with make_executor(workers=2, ray=None) as ex:
+        for done in ex.map(make_shard, jobs, progress=bar.update):
+            ...  # a Done(index, value) or a Failed(index, reason, tries)
+
+The task function has the signature ``fn(item, tick) -> value``; ``tick(n)``
+reports ``n`` units of progress (episodes, say) to the driver's bar while the
+task runs, whatever executor runs it.
+
+Faults. A :class:`MoreError` (or any other exception) raised inside a task stops
+the run and is raised again in the driver: bad input and bugs are not retried.
+A task whose *process dies* (a segfaulting physics step, an out-of-memory kill,
+a lost Ray node) is retried up to ``retries`` more times, then reported as
+:class:`Failed` with its reason; the map never waits on a dead worker.
+
+Implementations:
+
+- :class:`InProcess`: the tasks one after another in this process (``--workers 1``);
+- :class:`LocalProcesses`: a pool of ``spawn`` processes on this machine
+  (``--workers N``), one torch/OpenMP thread each;
+- :class:`RayExecutor`: Ray tasks (``--ray local|auto|HOST:PORT``). Ray is an
+  optional extra (``pip install -e '.[ray]'``), imported only here and only when
+  asked for. Each Ray task first compares the package version and a digest of
+  its source files against the driver's, so a node with other code is refused.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import hashlib
+import importlib.util
+import multiprocessing as mp
+import multiprocessing.connection as mpc
+import os
+import socket
+import sys
+import traceback
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from more.core.errors import MoreError
+
+Tick = Callable[[int], None]
+TaskFn = Callable[[Any, Tick], Any]
+
+RETRIES = 2
+"""Default extra tries of a task whose process died (so at most 3 runs)."""
+CONNECT_TIMEOUT_S = 5.0
+"""How long ``--ray HOST:PORT`` waits for the cluster's address to answer."""
+LOCAL_OBJECT_STORE_BYTES = 256 * 1024**2
+"""Object store of a ``--ray local`` instance: small, the tasks share only weights."""
+SUBPACKAGES = ("core", "sim", "real", "calib", "model", "plan", "tools")
+
+
+class VersionMismatch(MoreError):
+    """A worker runs other code than the driver."""
+
+
+@dataclass
+class Done:
+    index: int
+    value: Any
+
+
+@dataclass
+class Failed:
+    index: int
+    reason: str
+    tries: int
+
+
+Outcome = Done | Failed
+
+
+@functools.cache
+def code_digest() -> str:
+    """``<version>+<sha256 prefix>`` of every source file of the ``more`` package."""
+    import more
+
+    h = hashlib.sha256()
+    for name in ("more", *(f"more.{s}" for s in SUBPACKAGES)):
+        spec = importlib.util.find_spec(name)
+        roots = (spec.submodule_search_locations or []) if spec is not None else []
+        for root in roots:
+            for path in sorted(Path(root).rglob("*.py")):
+                h.update(f"{name}/{path.relative_to(root)}".encode())
+                h.update(path.read_bytes())
+    return f"{more.__version__}+{h.hexdigest()[:12]}"
+
+
+def _quiet_threads() -> None:
+    """One torch/OpenMP thread per worker process: the parallelism is the workers."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")  # read by torch when it is imported
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(1)
+
+
+class Executor:
+    """Runs ``fn(item, tick)`` for each item; see the module docstring."""
+
+    name = "in-process"
+    workers = 1
+    distributed = False
+    """True when the tasks may run on other machines (their files must be shared)."""
+
+    def share(self, obj: Any) -> Any:
+        """A handle to ``obj`` that tasks read with :meth:`fetch` (Ray: the object store)."""
+        return obj
+
+    def map(
+        self, fn: TaskFn, items: Sequence[Any], retries: int = RETRIES,
+        progress: Tick | None = None,
+    ) -> Iterator[Outcome]:  # fmt: skip
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self) -> Executor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def fetch(handle: Any) -> Any:
+    """The object behind a :meth:`Executor.share` handle, inside a task."""
+    if type(handle).__name__ == "ObjectRef":
+        import ray
+
+        return ray.get(handle)
+    return handle
+
+
+def _no_tick(n: int) -> None:
+    pass
+
+
+class InProcess(Executor):
+    """One task after another, here (a dying task takes the run with it)."""
+
+    def map(
+        self, fn: TaskFn, items: Sequence[Any], retries: int = RETRIES,
+        progress: Tick | None = None,
+    ) -> Iterator[Outcome]:  # fmt: skip
+        for i, item in enumerate(items):
+            yield Done(i, fn(item, progress or _no_tick))
+
+
+def _worker_main(conn: Any) -> None:
+    """A local worker: run the tasks the driver sends until it sends None."""
+    _quiet_threads()
+    while (msg := conn.recv()) is not None:
+        fn, item = msg
+        try:
+            conn.send(("done", fn(item, lambda n: conn.send(("tick", n)))))
+        except Exception as exc:
+            where = traceback.format_exc()
+            try:
+                conn.send(("error", exc, where))
+            except Exception:  # an exception that does not pickle: its text still travels
+                conn.send(("error", RuntimeError(repr(exc)), where))
+
+
+@dataclass
+class _Worker:
+    proc: Any
+    conn: Any
+    task: int | None = None
+
+
+class LocalProcesses(Executor):
+    """``workers`` ``spawn`` processes on this machine, one task at a time each.
+
+    The driver knows which task each process runs, so a process that dies charges
+    one try to that task only; a fresh process takes its place.
+    """
+
+    name = "processes"
+
+    def __init__(self, workers: int) -> None:
+        self.workers = workers
+        self._ctx = mp.get_context("spawn")  # fresh physics clients and thread pools
+
+    def _start(self) -> _Worker:
+        ours, theirs = self._ctx.Pipe()
+        proc = self._ctx.Process(target=_worker_main, args=(theirs,), daemon=True)
+        proc.start()
+        theirs.close()
+        return _Worker(proc, ours)
+
+    def map(
+        self, fn: TaskFn, items: Sequence[Any], retries: int = RETRIES,
+        progress: Tick | None = None,
+    ) -> Iterator[Outcome]:  # fmt: skip
+        tries = [0] * len(items)
+        todo = list(range(len(items)))[::-1]
+        pool = [self._start() for _ in range(min(self.workers, len(items)))]
+        try:
+            while todo or any(w.task is not None for w in pool):
+                for w in pool:
+                    if w.task is None and todo:
+                        w.task = todo.pop()
+                        w.conn.send((fn, items[w.task]))
+                busy = [w for w in pool if w.task is not None]
+                mpc.wait([w.conn for w in busy] + [w.proc.sentinel for w in busy])
+                for k, w in enumerate(pool):
+                    if w.task is None:
+                        continue
+                    i = w.task
+                    try:
+                        while w.conn.poll():
+                            msg = w.conn.recv()
+                            if msg[0] == "tick":
+                                if progress is not None:
+                                    progress(msg[1])
+                                continue
+                            w.task = None
+                            if msg[0] == "error":
+                                if not isinstance(msg[1], MoreError):  # a bug: its trace
+                                    msg[1].add_note(f"in a worker process:\n{msg[2]}")
+                                raise msg[1]
+                            yield Done(i, msg[1])
+                            break
+                        if w.task is None or w.proc.is_alive():
+                            continue
+                    except (EOFError, ConnectionError):
+                        pass
+                    tries[i] += 1  # the process died while running task i
+                    code = w.proc.exitcode
+                    why = f"signal {-code}" if code is not None and code < 0 else f"exit {code}"
+                    if tries[i] > retries:
+                        yield Failed(i, f"worker process died ({why})", tries[i])
+                    else:
+                        todo.append(i)
+                    pool[k] = self._start()
+        finally:
+            for w in pool:
+                with contextlib.suppress(OSError):
+                    w.conn.send(None)
+            for w in pool:
+                w.proc.join(timeout=2 if w.task is None else 0.1)
+                if w.proc.is_alive():
+                    w.proc.kill()
+                    w.proc.join()
+
+
+# --------------------------------------------------------------------------- Ray
+
+
+def _check_address(address: str) -> None:
+    """Fail fast (one line) when no Ray cluster answers at ``HOST:PORT``.
+
+    ``ray.init`` itself retries for about 20 s and logs each try. First a TCP
+    connect, then one call of the GCS's own ``GetClusterId`` (Ray's generated gRPC
+    stub), so that another server on the port is refused as well.
+    """
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise MoreError(f"--ray {address}: expected local, auto or HOST:PORT (e.g. 10.0.0.1:6379)")
+    try:
+        with socket.create_connection((host, int(port)), timeout=CONNECT_TIMEOUT_S):
+            pass
+        reason = _gcs_fault(f"{host}:{port}")
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__
+    if reason:
+        raise MoreError(
+            f"--ray {address}: no Ray cluster answers there ({reason}); start one with "
+            "`ray start --head` (see docs/scale.md) or use --ray local"
+        )
+
+
+def _gcs_fault(address: str) -> str | None:
+    import grpc
+    from ray.core.generated import gcs_service_pb2 as pb
+    from ray.core.generated import gcs_service_pb2_grpc as stubs
+
+    with grpc.insecure_channel(address) as channel:
+        try:
+            stubs.NodeInfoGcsServiceStub(channel).GetClusterId(
+                pb.GetClusterIdRequest(),  # type: ignore[attr-defined]
+                timeout=CONNECT_TIMEOUT_S,
+            )
+        except grpc.RpcError as exc:
+            code = exc.code()
+            if code in (grpc.StatusCode.UNIMPLEMENTED, grpc.StatusCode.UNAVAILABLE,
+                        grpc.StatusCode.DEADLINE_EXCEEDED):  # fmt: skip
+                return f"not a Ray head node: {code.name.lower()}"
+    return None  # answered (or refused us for want of a token): a Ray GCS
+
+
+def _ray_call(fn: TaskFn, item: Any, counter: Any, digest: str) -> Any:
+    """The body of every Ray task: check the code, then run ``fn`` with a progress tick."""
+    mine = code_digest()
+    if mine != digest:
+        raise VersionMismatch(
+            f"node {socket.gethostname()} runs more {mine}, the driver runs {digest}: "
+            "install the same version of this package on every node"
+        )
+    _quiet_threads()
+    return fn(item, lambda n: counter.add.remote(n))
+
+
+class RayExecutor(Executor):
+    """Ray tasks, one CPU each, on a local instance or a cluster."""
+
+    name = "ray"
+    distributed = True
+
+    def __init__(self, address: str, workers: int = 0) -> None:
+        try:
+            import ray
+        except ImportError:
+            raise MoreError(
+                "--ray needs Ray: pip install -e '.[ray]' (or pip install 'ray>=2.60')"
+            ) from None
+        self._ray = ray
+        self._owner = not ray.is_initialized()
+        if self._owner:
+            if address not in ("local", "auto"):
+                _check_address(address)
+            kw: dict[str, Any] = dict(include_dashboard=False, configure_logging=False,
+                                      log_to_driver=False)  # fmt: skip
+            if address == "local":
+                kw |= dict(num_cpus=workers or os.cpu_count() or 1,
+                           object_store_memory=LOCAL_OBJECT_STORE_BYTES,
+                           _node_ip_address="127.0.0.1")  # fmt: skip
+            try:
+                ray.init(address=address, **kw)
+            except ConnectionError as exc:
+                raise MoreError(f"--ray {address}: {str(exc).splitlines()[0]}") from None
+        self.digest = code_digest()  # before any task starts, so later edits show up
+        cpus = int(ray.cluster_resources().get("CPU", 1))
+        self.workers = min(workers, cpus) if workers else cpus
+        self.address = address
+
+    def share(self, obj: Any) -> Any:
+        return self._ray.put(obj)
+
+    def map(
+        self, fn: TaskFn, items: Sequence[Any], retries: int = RETRIES,
+        progress: Tick | None = None,
+    ) -> Iterator[Outcome]:  # fmt: skip
+        ray = self._ray
+        counter = _counter_actor(ray).remote()
+        task = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=False)(_ray_call)
+        task = task.options(name=getattr(fn, "__name__", "task"))  # the worker's title: ray::NAME
+        fn_ref, digest = ray.put(fn), self.digest
+        waiting = list(range(len(items)))[::-1]
+        running: dict[Any, int] = {}
+        try:
+            while waiting or running:
+                while waiting and len(running) < self.workers:
+                    i = waiting.pop()
+                    running[task.remote(fn_ref, items[i], counter, digest)] = i
+                ready, _ = ray.wait(list(running), num_returns=1, timeout=0.5)
+                if progress is not None:
+                    n = ray.get(counter.take.remote())
+                    if n:
+                        progress(n)
+                for ref in ready:
+                    i = running.pop(ref)
+                    yield self._outcome(ref, i, retries)
+        finally:
+            for ref in running:
+                ray.cancel(ref, force=True)
+            ray.kill(counter)
+
+    def _outcome(self, ref: Any, i: int, retries: int) -> Outcome:
+        ray = self._ray
+        x = ray.exceptions
+        lost = (x.WorkerCrashedError, x.NodeDiedError, x.OutOfMemoryError, x.ObjectLostError)
+        try:
+            return Done(i, ray.get(ref))
+        except ray.exceptions.RayTaskError as exc:
+            cause = exc.cause
+            if isinstance(cause, MoreError):
+                raise type(cause)(str(cause)) from None
+            raise cause from None
+        except lost as exc:
+            reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            return Failed(i, f"{type(exc).__name__}: {reason}", retries + 1)
+
+    def close(self) -> None:
+        if self._owner and self._ray.is_initialized():
+            self._ray.shutdown()
+
+
+@functools.cache
+def _counter_actor(ray: Any) -> Any:
+    @ray.remote(num_cpus=0)
+    class Counter:
+        """Progress units the tasks report; the driver takes them every half second."""
+
+        def __init__(self) -> None:
+            self.n = 0
+
+        def add(self, n: int) -> None:
+            self.n += n
+
+        def take(self) -> int:
+            n, self.n = self.n, 0
+            return n
+
+    return Counter
+
+
+def make_executor(workers: int = 0, ray: str | None = None) -> Executor:
+    """The one place that reads ``--workers`` and ``--ray``.
+
+    ``workers``: 0 or 1 runs in this process without ``--ray``; N > 1 starts N local
+    processes. With ``--ray`` it bounds the tasks in flight (0: every CPU of the
+    cluster; ``local`` starts an instance with that many CPUs, 0: this machine's).
+    ``ray``: ``local`` (a private instance on the loopback address), ``auto`` (the
+    cluster this machine belongs to: ``RAY_ADDRESS`` or ``ray start``'s), or
+    ``HOST:PORT`` of a head node.
+    """
+    check_parallel(workers, ray)
+    if ray is not None:
+        return RayExecutor(ray, workers)
+    return LocalProcesses(workers) if workers > 1 else InProcess()
+
+
+def check_parallel(workers: int, ray: str | None) -> None:
+    """Validate ``--workers`` and ``--ray`` (called from configs' ``__post_init__``)."""
+    if workers < 0:
+        raise MoreError(f"--workers must be >= 0, got {workers}")
+    if ray is not None and not ray.strip():
+        raise MoreError("--ray needs local, auto or HOST:PORT")

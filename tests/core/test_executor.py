@@ -1,0 +1,123 @@
+"""core/executor.py: the same results on every executor, dead workers retried then
+reported, task errors raised in the driver, Ray imported only on request, and a
+missing cluster refused in one line within seconds."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from more.core.errors import MoreError
+from more.core.executor import (
+    Done,
+    Executor,
+    Failed,
+    InProcess,
+    LocalProcesses,
+    RayExecutor,
+    Tick,
+    _check_address,
+    make_executor,
+)
+from tests.ray_local import ray_local
+
+__all__ = ["ray_local"]
+
+
+def square(item: tuple[int, str], tick: Tick) -> int:
+    """The task: report two progress units, die first (marker ``d``) or always (``x``)."""
+    k, mode = item
+    tick(1)
+    if mode.startswith("x") or (mode.startswith("d") and not Path(mode[1:]).exists()):
+        if mode.startswith("d"):
+            Path(mode[1:]).touch()
+        os.kill(os.getpid(), signal.SIGKILL)
+    if mode == "bad":
+        raise MoreError(f"item {k}: bad input")
+    tick(1)
+    return k * k
+
+
+def _run(ex: Executor, items: list[tuple[int, str]], retries: int = 2) -> tuple[dict, int]:
+    ticks: list[int] = []
+    got = {o.index: o for o in ex.map(square, items, retries=retries, progress=ticks.append)}
+    return got, sum(ticks)
+
+
+def test_in_process_and_local_processes_agree() -> None:
+    items = [(k, "") for k in range(7)]
+    for ex in (InProcess(), LocalProcesses(2)):
+        got, ticks = _run(ex, items)
+        assert {i: o.value for i, o in got.items()} == {k: k * k for k in range(7)}
+        assert all(isinstance(o, Done) for o in got.values()) and ticks == 14
+
+
+def test_a_dead_local_worker_is_retried_then_reported(tmp_path: Path) -> None:
+    items = [(0, ""), (1, f"d{tmp_path / 'once'}"), (2, "x"), (3, "")]
+    got, _ = _run(LocalProcesses(2), items, retries=1)
+    assert [got[i].value for i in (0, 1, 3)] == [0, 1, 9]  # the one that died once: retried
+    assert isinstance(got[2], Failed) and got[2].tries == 2 and "died" in got[2].reason
+
+
+def test_a_task_error_reaches_the_driver_as_it_was(tmp_path: Path) -> None:
+    for ex in (InProcess(), LocalProcesses(2)):
+        with pytest.raises(MoreError, match=r"^item 1: bad input$"):
+            _run(ex, [(0, ""), (1, "bad")])
+
+
+def test_ray_gives_the_same_results_and_survives_dead_workers(
+    ray_local: Any, tmp_path: Path
+) -> None:
+    items = [(0, ""), (1, f"d{tmp_path / 'once'}"), (2, "x"), (3, ""), (4, "")]
+    with make_executor(workers=2, ray="local") as ex:
+        assert isinstance(ex, RayExecutor) and ex.workers == 2
+        got, ticks = _run(ex, items, retries=1)
+        assert [got[i].value for i in (0, 1, 3, 4)] == [0, 1, 9, 16]
+        assert isinstance(got[2], Failed) and got[2].tries == 2
+        assert "WorkerCrashedError" in got[2].reason
+        assert ticks >= 8  # every finished task's two units (a dead try's first one may add)
+        with pytest.raises(MoreError, match=r"^item 1: bad input$"):
+            _run(ex, [(0, ""), (1, "bad")])
+        # A worker with other code (here: the driver's digest changed) is refused.
+        ex.digest = "0.0.0+000000000000"
+        with pytest.raises(MoreError, match="install the same version of this package"):
+            _run(ex, [(0, "")])
+    assert ray_local.is_initialized()  # the executor did not own the test's instance
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "more.tools.cli", *args],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+
+
+def test_no_cluster_at_the_address_is_one_line_within_seconds(tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    for address in ("127.0.0.1:9", "10.255.255.1:6379"):  # refused; unroutable (a timeout)
+        t0 = time.monotonic()
+        with pytest.raises(MoreError, match=f"--ray {address}: no Ray cluster answers there"):
+            _check_address(address)
+        assert time.monotonic() - t0 < 10
+    # Through the command (its own process, where Ray is not started): one line, exit 2.
+    r = _cli("sim", "generate", "--regime", "rigid_np", "--episodes", "2",
+             "--out", str(tmp_path / "d"), "--ray", "127.0.0.1:9")  # fmt: skip
+    err = r.stderr.strip()
+    assert r.returncode == 2 and "\n" not in err, err
+    assert err.startswith("more: error: --ray 127.0.0.1:9: no Ray cluster answers there"), err
+    assert not (tmp_path / "d").exists()  # nothing written
+    r = _cli("sim", "generate", "--regime", "rigid_np", "--episodes", "2",
+             "--out", str(tmp_path / "d"), "--ray", "nowhere")  # fmt: skip
+    assert r.returncode == 2 and "expected local, auto or HOST:PORT" in r.stderr
+
+
+def test_ray_is_imported_only_when_asked_for() -> None:
+    code = ("import sys, more.core.executor, more.sim.generate, more.plan.trials, "
+            "more.model.metrics, more.tools.cli; print('ray' in sys.modules)")  # fmt: skip
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "False", r.stderr
