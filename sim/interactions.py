@@ -19,7 +19,12 @@ from typing import Literal
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from more.sim.assets import FINGER_HALF, SurfaceSamples, ToolAsset, ToolPart, sample_surface
+from more.sim.assets import TOOL_IDS, TOOLS, SurfaceSamples, ToolAsset, ToolPart, sample_surface
+from more.sim.tool_library import (  # noqa: F401 - re-exported: which tools each action uses
+    BASE_TOOLS_BY_ACTION,
+    TOOLS_BY_ACTION,
+    tools_for,
+)
 
 Regime = Literal["rigid_np", "deform_np", "deform_p"]
 
@@ -49,7 +54,8 @@ OBJECT_RANGE_Y = (-0.08, 0.08)
 RIGID_MASS_KG = (0.05, 0.5)
 RIGID_FRICTION = (0.3, 0.9)
 TABLE_FRICTION = (0.3, 0.9)
-SOFT_YOUNGS_PA = (1.5e4, 1.2e5)
+SOFT_YOUNGS_PA = (3.0e3, 1.2e5)
+"""Young's modulus range, Pa (log-uniform): from jelly-soft (3 kPa) to firm foam."""
 SOFT_POISSON = (0.25, 0.42)
 SOFT_DAMPING = (0.005, 0.04)
 SOFT_MASS_KG = (0.05, 0.2)
@@ -60,26 +66,7 @@ ACTIONS_BY_REGIME: dict[str, tuple[str, ...]] = {
     "deform_np": ("push", "reach"),
     "deform_p": ("grasp",),
 }
-TOOLS_BY_ACTION: dict[tuple[str, str], tuple[str, ...]] = {
-    ("rigid_np", "push"): (
-        "tool/flat_pusher",
-        "tool/cylinder_pusher",
-        "tool/blade_pusher",
-        "tool/spatula",
-        "tool/roller",
-    ),
-    ("rigid_np", "reach"): ("tool/flat_pusher", "tool/cylinder_pusher", "tool/blade_pusher"),
-    ("deform_np", "push"): (
-        "tool/flat_pusher",
-        "tool/cylinder_pusher",
-        "tool/blade_pusher",
-        "tool/plate",
-        "tool/roller",
-    ),
-    ("deform_np", "reach"): ("tool/flat_pusher", "tool/cylinder_pusher"),
-    ("deform_p", "grasp"): ("tool/two_finger_gripper",),
-}
-PRESSING_TOOLS = ("tool/plate",)
+PRESSING_TOOLS = tuple(t for t in TOOL_IDS if TOOLS[t].presses)
 """Tools that press down on the object instead of pushing sideways."""
 
 
@@ -322,11 +309,12 @@ def plan_grasp(tool: ToolAsset, points: np.ndarray, frames: int, rng: np.random.
     R = Rotation.from_euler("z", yaw).as_matrix()
     across = R[:, 1]  # fingers close along the tool's y axis
     half_w = float(np.abs((points - centre) @ across).max())
-    finger_y = FINGER_HALF[1]
+    finger = tool.finger_half
+    finger_y = finger[1]
     open_w = 2.0 * (half_w + finger_y) + 0.02
     squeeze = float(rng.uniform(*GRASP_SQUEEZE_FRACTION))
     closed_w = 2.0 * (half_w * (1.0 - squeeze) + finger_y)
-    z = max(float(centre[2]), FINGER_HALF[2] + TOOL_CLEARANCE_M)
+    z = max(float(centre[2]), finger[2] + TOOL_CLEARANCE_M)
     motion = str(rng.choice(GRASP_MOTIONS))
     lift = float(rng.uniform(*LIFT_M))
     hold = int(rng.integers(HOLD_FRAMES[0], HOLD_FRAMES[1] + 1))
@@ -362,7 +350,7 @@ def plan_grasp(tool: ToolAsset, points: np.ndarray, frames: int, rng: np.random.
     pos = np.concatenate([pos, np.repeat(pos[-1:], hold, axis=0)])
     w = np.concatenate([w, np.repeat(w[-1:], hold)])
     pos = _with_noise(pos, rng)
-    pos[:, 2] = np.maximum(pos[:, 2], FINGER_HALF[2] + TOOL_CLEARANCE_M)
+    pos[:, 2] = np.maximum(pos[:, 2], finger[2] + TOOL_CLEARANCE_M)
     return Plan(
         _poses(R, pos),
         w,

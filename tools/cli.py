@@ -29,6 +29,7 @@ from more.core.errors import MoreError
 COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("sim", "generate"): ("more.tools.sim_cmds:generate_cmd", "generate an episode dataset"),
     ("sim", "render-rig"): ("more.tools.sim_cmds:render_rig_cmd", "render a camera-rig capture"),
+    ("sim", "library"): ("more.tools.sim_cmds:library_cmd", "build or re-check the deformables"),
     ("data", "info"): ("more.tools.data_cmds:info", "summarise a dataset"),
     ("data", "check"): ("more.tools.data_cmds:check", "validate every shard of a dataset"),
     ("data", "show"): ("more.tools.data_cmds:show", "plot one episode (PNG) or record it (.rrd)"),
@@ -40,6 +41,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("fuse",): ("more.tools.calib_cmds:fuse_cmd", "fuse masked RGB-D views into one cloud"),
     ("train",): ("more.tools.model_cmds:train_cmd", "train a world model or a baseline"),
     ("eval",): ("more.tools.model_cmds:eval_cmd", "compare trained runs on a split"),
+    ("ship",): ("more.tools.model_cmds:ship_cmd", "a finished run as a shipped checkpoint"),
     ("run",): ("more.tools.plan_cmds:run_cmd", "run probe-then-MPC trials on a robot"),
     ("report",): ("more.tools.plan_cmds:report_cmd", "plot and tabulate MPC trials"),
     ("real", "list"): ("more.tools.real_cmds:list_cmd", "list connected RealSense cameras"),

@@ -2,6 +2,7 @@
 
 more sim generate --regime rigid_np --episodes 256 --out data/rigid --seed 0 --workers 2
 more sim generate --regime deform_p --episodes 64 --out data/grasp --shard 3/8   # one slice
+more sim generate --regime deform_p --episodes 5000 --out /shared/grasp --ray auto  # a Ray cluster
 """
 
 from __future__ import annotations
@@ -30,3 +31,13 @@ def generate_cmd(argv: list[str]) -> int:
         f"{result.shards_skipped} shard(s) already complete; discarded attempts: {discarded}"
     )
     return 0
+
+
+def library_cmd(argv: list[str]) -> int:
+    from more.sim.library import LibraryConfig, run_library
+
+    cfg = parse(LibraryConfig, argv, "more sim library")
+    lines, _, _ = run_library(cfg)
+    print("\n".join(lines))
+    differ = cfg.check and not lines[0].endswith("all as shipped")
+    return 1 if differ else 0
