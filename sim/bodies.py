@@ -154,9 +154,14 @@ def tool_points_world(part_T: list[np.ndarray], local: np.ndarray, owner: np.nda
 
 
 def instability(
-    now: np.ndarray, before: np.ndarray, first: np.ndarray, extent0: float, dt: float
-) -> str:
-    """The first stability limit that ``now`` breaks (a discard reason), or ``""``."""
+    now: np.ndarray, before: np.ndarray, first: np.ndarray, extent0: float, dt: float,
+    rigid: bool = False,
+) -> str:  # fmt: skip
+    """The first stability limit that ``now`` breaks (a discard reason), or ``""``.
+
+    ``rigid``: the points move as one rigid body, whose RMS radius cannot change, so
+    the fold-in check (a third of a rigid frame's pipeline time) is left out.
+    """
     if not np.isfinite(now).all():
         return "non_finite"
     if np.linalg.norm(now - before, axis=1).max() / dt > MAX_POINT_SPEED_MPS:
@@ -171,6 +176,8 @@ def instability(
     # RMS radius about the centroid drops by a third or more within one frame, and
     # the body then rebounds. Rigid motion leaves the radius unchanged, and honest
     # pushes and squeezes change it by a few percent per frame.
+    if rigid:
+        return ""
     r0, r_now, r_before = (rms_radius(p) for p in (first, now, before))
     if abs(r_now - r_before) > MAX_RADIUS_STEP * r0 or r_now < MIN_RADIUS_RATIO * r0:
         return "collapsed"

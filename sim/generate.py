@@ -12,9 +12,14 @@ Data flow of one episode (:func:`simulate_episode`):
 Data flow of a dataset (:func:`generate`): the episodes are cut into shards of
 ``shard_size``; a run makes only the shards whose files are missing (resume)
 and, with ``--shard I/N``, only shards ``k`` with ``k % N == I`` (cluster slices).
-Each shard file is written atomically and the manifest is rebuilt from the
-shard files after each one, so a crash at any point loses at most the shards in
-flight, and the next run completes the rest without duplicating any.
+Each shard is one task (:func:`make_shard`) on an executor (``core/executor.py``:
+this process, ``--workers N`` local processes, or ``--ray`` tasks): the task
+simulates the shard's episodes, reports each to the progress bar and writes the
+shard file atomically into the dataset folder. The driver rebuilds the manifest
+from the shard files after each shard (on Ray: once, at the end), so a crash at
+any point loses at most the shards in flight, and the next run completes the rest
+without duplicating any. A task whose process dies is retried, then listed under
+the manifest's ``failed`` and the run ends with one line and a non-zero exit.
 
 Determinism: episode ``j`` (attempt ``a``) draws everything from
 ``SeedSequence([seed, regime, j, a])``, and each episode runs in a fresh scene,
@@ -23,14 +28,15 @@ so the arrays do not depend on workers, slices or resumes.
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
+import socket
 import time
-from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from more.core.episode import (
     FORMAT_VERSION,
@@ -45,14 +51,15 @@ from more.core.episode import (
     write_shard,
 )
 from more.core.errors import MoreError
+from more.core.executor import Failed, Outcome, check_parallel, make_executor
 from more.core.folders import check_folder, claim_folder
-from more.core.io import remove_stale_temporaries
+from more.core.io import remove_stale_temporaries, write_json_atomic
 from more.sim import assets as A
 from more.sim import bodies as B
 from more.sim import interactions as I
 from more.sim.scene import BACKENDS, Scene, make_scene, pose_to_pos_quat
 
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3
 """Bump when the generated data changes for the same config and seed."""
 MAX_SETTLE_S = 1.2
 SETTLED_SPEED_MPS = 0.02
@@ -83,8 +90,12 @@ class GenerateConfig:
     """Dataset seed; the same seed gives identical arrays on the same backend."""
     backend: str = "pybullet"
     """Physics backend. SAPIEN (PhysX CPU) simulates rigid bodies only."""
-    workers: int = 1
-    """Parallel worker processes (about one per core)."""
+    workers: int = 0
+    """Parallel workers (about one per core): 0 or 1 runs in this process, N > 1 starts N
+    processes; with --ray, the most tasks in flight (0: every CPU of the cluster)."""
+    ray: str | None = None
+    """Run the shards as Ray tasks: local (a private instance here), auto (the cluster
+    of ``ray start``) or HOST:PORT of a head node; see docs/scale.md."""
     shard: str = "0/1"
     """Slice I/N: make only shards k with k % N == I (a Slurm array index, say)."""
     shard_size: int = 16
@@ -110,7 +121,8 @@ class GenerateConfig:
             )
         if self.regime != "rigid_np" and self.backend == "sapien":
             raise MoreError(f"regime {self.regime} needs deformable bodies: use --backend pybullet")
-        for name in ("episodes", "workers", "shard_size", "object_points", "tool_points"):
+        check_parallel(self.workers, self.ray)
+        for name in ("episodes", "shard_size", "object_points", "tool_points"):
             if getattr(self, name) < 1:
                 raise MoreError(
                     f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}"
@@ -299,7 +311,7 @@ def _play(
         tl[k] = B.tool_points_world(part_T, tool_local, owner)
         if d.action == "grasp" and k == plan.info["close_frames"]:
             B.anchor_pinched_nodes(scene, body, tool, parts, part_T)
-        reason = B.instability(obj[k], obj[k - 1], points0, extent0, dt_ctrl)
+        reason = B.instability(obj[k], obj[k - 1], points0, extent0, dt_ctrl, body.rigid)
         if reason:
             return reason
     if d.action == "grasp":
@@ -426,6 +438,8 @@ class GenerateResult:
     episodes_written: int
     discarded: dict[str, int]
     seconds: float
+    failed: list[dict[str, object]] = field(default_factory=list)
+    """Shards whose task died on every try: ``{"file", "shard", "reason", "tries"}``."""
 
 
 def _check_folder(cfg: GenerateConfig) -> None:
@@ -451,10 +465,51 @@ def _check_folder(cfg: GenerateConfig) -> None:
         )
 
 
-def _shard_task(args: tuple[EpisodeSpec, int]) -> tuple[int, Episode | None, list[Discard]]:
-    spec, index = args
-    ep, discards = simulate_with_retries(spec, index)
-    return index, ep, discards
+@dataclass(frozen=True)
+class ShardJob:
+    """One task: simulate shard ``shard``'s episodes and write its file into ``out``."""
+
+    spec: EpisodeSpec
+    shard: int
+    episodes: range
+    out: Path
+    config: dict[str, object]
+
+
+@dataclass
+class ShardDone:
+    shard: int
+    episodes: int
+    discarded: list[dict[str, object]]
+
+
+def check_writable(folder: Path) -> None:
+    """Refuse, in one line, a dataset folder this process cannot create files in."""
+    probe = folder / f".write-probe-{socket.gethostname()}-{os.getpid()}"
+    try:
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise MoreError(
+            f"{folder}: {socket.gethostname()} cannot write the dataset folder "
+            f"({exc.strerror or exc}); --out must be a path every node reads and writes"
+        ) from None
+
+
+def make_shard(job: ShardJob, tick: Callable[[int], None]) -> ShardDone:
+    """The task body: every episode of the shard (with retries), then one atomic write."""
+    check_writable(job.out)
+    eps: list[Episode] = []
+    records: list[dict[str, object]] = []
+    for j in job.episodes:
+        ep, discards = simulate_with_retries(job.spec, j)
+        if ep is not None:
+            eps.append(ep)
+        records += [asdict(d) for d in discards]
+        tick(1)
+    info = {"shard": job.shard, "discarded": records, "config": job.config}
+    write_shard(job.out / shard_name(job.shard), eps, shard_info=info)
+    return ShardDone(job.shard, len(eps), records)
 
 
 def generate(cfg: GenerateConfig) -> GenerateResult:
@@ -462,67 +517,63 @@ def generate(cfg: GenerateConfig) -> GenerateResult:
     t_start = time.perf_counter()
     check_folder(cfg.out, "dataset", allow_unmarked=True)
     _check_folder(cfg)
-    claim_folder(cfg.out, "dataset", allow_unmarked=True)
-    remove_stale_temporaries(cfg.out)
-    config = cfg.dataset_config
-    if not (cfg.out / MANIFEST_NAME).exists():
-        write_manifest(cfg.out, config, [])  # claims the folder for this dataset at once
-    existing = {p.name for p in list_shards(cfg.out)}
-    mine = [k for k in range(cfg.num_shards) if k % cfg.slice_count == cfg.slice_index]
-    todo = [k for k in mine if shard_name(k) not in existing]
-    spec = EpisodeSpec.from_config(cfg)
-    tasks = [(spec, j) for k in todo for j in cfg.shard_episodes(k)]
-
-    written: list[str] = []
-    discarded: dict[str, int] = {}
-    n_eps = 0
-    pending: dict[int, dict[int, tuple[Episode | None, list[Discard]]]] = {k: {} for k in todo}
-    from tqdm import tqdm
-
-    bar = tqdm(total=len(tasks), desc=f"generate {cfg.regime}", unit="ep", disable=not cfg.progress)
-    try:
-        for index, ep, discards in _run_tasks(tasks, cfg.workers):
-            bar.update(1)
-            k = index // cfg.shard_size
-            pending[k][index] = (ep, discards)
-            for d in discards:
-                discarded[d.reason] = discarded.get(d.reason, 0) + 1
-            if len(pending[k]) == len(cfg.shard_episodes(k)):
-                done = pending.pop(k)
-                eps = [done[j][0] for j in sorted(done) if done[j][0] is not None]
-                records = [asdict(d) for j in sorted(done) for d in done[j][1]]
-                write_shard(
-                    cfg.out / shard_name(k),
-                    [e for e in eps if e is not None],
-                    shard_info={"shard": k, "discarded": records, "config": config},
-                )
-                rebuild_manifest(cfg.out, config)
-                written.append(shard_name(k))
-                n_eps += len(eps)
-                bar.set_postfix(shards=len(written), discarded=sum(discarded.values()))
-    finally:
-        bar.close()
-    rebuild_manifest(cfg.out, config)
-    return GenerateResult(
-        cfg.out, written, len(mine) - len(todo), n_eps, discarded, time.perf_counter() - t_start
-    )
+    with make_executor(cfg.workers, cfg.ray) as ex:
+        claim_folder(cfg.out, "dataset", allow_unmarked=True)
+        check_writable(cfg.out)
+        remove_stale_temporaries(cfg.out)
+        config = cfg.dataset_config
+        if not (cfg.out / MANIFEST_NAME).exists():
+            write_manifest(cfg.out, config, [])  # claims the folder for this dataset at once
+        existing = {p.name for p in list_shards(cfg.out)}
+        mine = [k for k in range(cfg.num_shards) if k % cfg.slice_count == cfg.slice_index]
+        todo = [k for k in mine if shard_name(k) not in existing]
+        spec = EpisodeSpec.from_config(cfg)
+        jobs = [ShardJob(spec, k, cfg.shard_episodes(k), cfg.out.resolve(), config) for k in todo]
+        result = GenerateResult(cfg.out, [], len(mine) - len(todo), 0, {}, 0.0)
+        total = sum(len(j.episodes) for j in jobs)
+        bar = tqdm(total=total, desc=f"generate {cfg.regime}", unit="ep",
+                   disable=not cfg.progress)  # fmt: skip
+        try:
+            for outcome in ex.map(make_shard, jobs, progress=bar.update):
+                _record(result, jobs[outcome.index], outcome)
+                if not ex.distributed:  # on a cluster: once, at the end (a rescan per shard)
+                    rebuild_manifest(cfg.out, config)
+                bar.set_postfix(shards=len(result.shards_written),
+                                discarded=sum(result.discarded.values()))  # fmt: skip
+        finally:
+            bar.close()
+            remove_stale_temporaries(cfg.out)  # left by tasks whose process died
+            _finish_manifest(cfg.out, config, result.failed)
+    result.seconds = time.perf_counter() - t_start
+    if result.failed:
+        first = result.failed[0]
+        raise MoreError(
+            f"{cfg.out}: {len(result.failed)} shard(s) failed after {first['tries']} tries "
+            f"({first['file']}: {first['reason']}); the rest are written, the manifest lists "
+            "the failures; rerun the same command to try them again"
+        )
+    return result
 
 
-def _run_tasks(
-    tasks: list[tuple[EpisodeSpec, int]], workers: int
-) -> Iterator[tuple[int, Episode | None, list[Discard]]]:
-    if workers == 1 or len(tasks) <= 1:
-        for t in tasks:
-            yield _shard_task(t)
+def _record(result: GenerateResult, job: ShardJob, outcome: Outcome) -> None:
+    if isinstance(outcome, Failed):
+        result.failed.append({"file": shard_name(job.shard), "shard": job.shard,
+                              "reason": outcome.reason, "tries": outcome.tries})  # fmt: skip
         return
-    # spawn, not fork: each worker gets its own fresh physics clients and thread pools.
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(min(workers, len(tasks)), initializer=_worker_init) as pool:
-        yield from pool.imap(_shard_task, tasks, chunksize=1)
+    done: ShardDone = outcome.value
+    result.shards_written.append(shard_name(done.shard))
+    result.episodes_written += done.episodes
+    for d in done.discarded:
+        reason = str(d["reason"])
+        result.discarded[reason] = result.discarded.get(reason, 0) + 1
 
 
-def _worker_init() -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    import torch
+def _finish_manifest(out: Path, config: dict[str, object], failed: list[dict[str, object]]) -> None:
+    """Rebuild the manifest from the shard files; shards that failed are listed under ``failed``.
 
-    torch.set_num_threads(1)
+    A failed shard has no file, so a rerun makes it again (and the next rebuild drops
+    the record).
+    """
+    manifest = rebuild_manifest(out, config)
+    if failed:
+        write_json_atomic(out / MANIFEST_NAME, {**manifest, "failed": failed})

@@ -19,11 +19,12 @@ import abc
 import atexit
 import contextlib
 import functools
+import math
 import os
 import shutil
 import sys
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -66,9 +67,32 @@ def pose_to_pos_quat(T: np.ndarray) -> tuple[list[float], list[float]]:
     return T[:3, 3].tolist(), Rotation.from_matrix(T[:3, :3]).as_quat().tolist()
 
 
-def pos_quat_to_pose(pos: object, quat_xyzw: object) -> np.ndarray:
+@functools.cache
+def _package_version(name: str) -> str:
+    return metadata.version(name)  # reads the package's metadata files: once per process
+
+
+def pos_quat_to_pose(pos: object, quat_xyzw: Sequence[float]) -> np.ndarray:
+    """(position, quaternion xyzw) -> 4x4.
+
+    The arithmetic of scipy's ``Rotation.from_quat(q).as_matrix()`` (normalise, then
+    the usual products), written out: the same bits (tests/sim/test_scene_speed.py
+    checks it against scipy), without the ~1 ms of dispatch scipy spends on one
+    quaternion, which the rigid regime pays once per recorded frame.
+    """
+    x, y, z, w = (float(v) for v in quat_xyzw)
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if n == 0.0:
+        raise ValueError("zero-norm quaternion")
+    x, y, z, w = x / n, y / n, z / n, w / n
+    x2, y2, z2, w2 = x * x, y * y, z * z, w * w
+    xy, zw, xz, yw, yz, xw = x * y, z * w, x * z, y * w, y * z, x * w
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(np.asarray(quat_xyzw, dtype=np.float64)).as_matrix()
+    T[:3, :3] = [
+        [x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw)],
+        [2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw)],
+        [2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2],
+    ]
     T[:3, 3] = np.asarray(pos, dtype=np.float64)
     return T
 
@@ -223,10 +247,16 @@ class PybulletScene(Scene):
         self._c.setTimeStep(dt)
         self._c.setPhysicsEngineParameter(deterministicOverlappingPairs=1)
         self._constraints: dict[int, int] = {}
+        # The calls made every substep or frame, bound once: BulletClient builds a
+        # partial through inspect on every attribute access, a tenth of a rigid step.
+        cid = {"physicsClientId": self._c._client}
+        self._step = functools.partial(p.stepSimulation, **cid)
+        self._change_constraint = functools.partial(p.changeConstraint, **cid)
+        self._base_pose = functools.partial(p.getBasePositionAndOrientation, **cid)
 
     @property
     def version(self) -> str:
-        return metadata.version("pybullet")
+        return _package_version("pybullet")
 
     def add_table(self, friction: float) -> None:
         c = self._c
@@ -312,15 +342,15 @@ class PybulletScene(Scene):
         if teleport:
             self._c.resetBasePositionAndOrientation(handle, pos, quat_xyzw)
             self._c.resetBaseVelocity(handle, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
-        self._c.changeConstraint(
+        self._change_constraint(
             self._constraints[handle], pos, quat_xyzw, maxForce=KINEMATIC_MAX_FORCE_N
         )
 
     def step(self) -> None:
-        self._c.stepSimulation()
+        self._step()
 
     def rigid_pose(self, handle: int) -> np.ndarray:
-        pos, quat = self._c.getBasePositionAndOrientation(handle)
+        pos, quat = self._base_pose(handle)
         return pos_quat_to_pose(pos, quat)
 
     def rigid_velocity(self, handle: int) -> np.ndarray:
@@ -368,7 +398,7 @@ class SapienScene(Scene):
 
     @property
     def version(self) -> str:
-        return metadata.version("sapien")
+        return _package_version("sapien")
 
     def _material(self, friction: float) -> object:
         return self._sapien.physx.PhysxMaterial(friction, friction, 0.0)
