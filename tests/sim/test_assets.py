@@ -13,9 +13,9 @@ from more.sim import assets as A
 
 
 def test_library_has_the_promised_variety() -> None:
-    assert len(set(A.RIGID_IDS)) == len(A.RIGID_IDS) >= 50
-    assert len(set(A.DEFORM_IDS)) == len(A.DEFORM_IDS) >= 10
-    assert len(A.TOOL_IDS) >= 6
+    assert len(set(A.RIGID_IDS)) == len(A.RIGID_IDS) >= 300
+    assert len(set(A.DEFORM_IDS)) == len(A.DEFORM_IDS) > 11  # >= 300: test_library.py
+    assert len(A.TOOL_IDS) >= 30
     kinds = {A.load_tool(t).kind for t in A.TOOL_IDS}
     assert kinds == {"pushing", "holding", "lifting", "flattening"}
 
@@ -24,6 +24,9 @@ def test_ids_are_stable_strings() -> None:
     # Ids are part of every dataset: renaming one would orphan recorded episodes.
     assert A.RIGID_IDS[0] == "rigid/rand_000" and A.RIGID_IDS[999] == "rigid/rand_999"
     assert "deform/sphere" in A.DEFORM_IDS and "tool/two_finger_gripper" in A.TOOL_IDS
+    # the first 11 deformables and 7 tools keep their ids (tasks and old datasets use them)
+    assert A.DEFORM_IDS[:11] == A.BASE_DEFORM_IDS and A.TOOL_IDS[:7] == A.BASE_TOOL_IDS
+    assert "deform/teddy" in A.BASE_DEFORM_IDS and "tool/blade_pusher" in A.BASE_TOOL_IDS
 
 
 def test_split_is_stable_disjoint_and_covers_each_family() -> None:
@@ -54,7 +57,7 @@ def test_rigid_objects_are_normalised_and_centred(asset_id: str) -> None:
     assert asset.hull_path.exists()
 
 
-@pytest.mark.parametrize("asset_id", A.DEFORM_IDS)
+@pytest.mark.parametrize("asset_id", A.BASE_DEFORM_IDS)  # the rest: tests/sim/test_library.py
 def test_deformables_have_small_closed_tet_meshes(asset_id: str) -> None:
     d = A.load_deform(asset_id)
     assert 40 <= len(d.nodes) <= A.DEFORM_MAX_NODES
