@@ -32,6 +32,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from more.core.errors import MoreError
+from more.core.folders import require_kind
 from more.core.io import TMP_MARK, read_json, temporary_sibling, write_json_atomic
 from more.model.config import ModelConfig
 from more.model.weights import read_safetensors, state_mismatch
@@ -144,9 +145,16 @@ def _named_by_latest(root: Path) -> str | None:
     return str(info.get("dir")) if isinstance(info, dict) else None
 
 
-def load_weights(model: nn.Module, path: Path, cfg_name: str) -> None:
-    """Load ``model.safetensors`` into ``model``; a mismatch names the keys."""
-    state = read_safetensors(path)
+def load_weights(
+    model: nn.Module,
+    path: Path | dict[str, torch.Tensor],
+    cfg_name: str,
+    source: str | None = None,
+) -> None:
+    """Load ``model.safetensors`` (or a state dict read already, named by ``source``)
+    into ``model``; a mismatch names the keys."""
+    state = read_safetensors(path) if isinstance(path, Path) else path
+    where = str(path) if isinstance(path, Path) else source
     mine = model.state_dict()
     missing, unexpected, shapes = state_mismatch(mine, state)
     if missing or unexpected or shapes:
@@ -162,7 +170,7 @@ def load_weights(model: nn.Module, path: Path, cfg_name: str) -> None:
                 f"{tuple(mine[k].shape)})"
             )
         raise MoreError(
-            f"{path}: weights do not fit config {cfg_name} ({'; '.join(detail)}); "
+            f"{where}: weights do not fit config {cfg_name} ({'; '.join(detail)}); "
             "the checkpoint comes from another config"
         )
     model.load_state_dict(state)
@@ -176,8 +184,31 @@ def load_optimizer(optimizer: torch.optim.Optimizer, folder: Path) -> dict[str, 
     return dict(state)
 
 
+def check_ckpt(spec: Path | str, flag: str = "--ckpt") -> None:
+    """For a checkpoint input: a run folder (not a folder of another kind), or the name of
+    a shipped checkpoint that is installed and complete (:mod:`more.model.shipped`)."""
+    from more.model import shipped
+
+    if shipped.looks_shipped(spec):
+        shipped.folder(str(spec))
+        return
+    require_kind(Path(spec), "run", flag)
+
+
 def load_model(run: Path | str, device: str = "cpu") -> tuple[Model, ModelConfig, int]:
-    """Rebuild a run's model from its config and newest checkpoint: ``(model, cfg, step)``."""
+    """Rebuild a run's model from its config and newest checkpoint: ``(model, cfg, step)``.
+
+    ``run`` may also name a shipped checkpoint (``more-small-v1``): its float16 weights
+    load as float32, and the step is the one its provenance records.
+    """
+    from more.model import shipped
+
+    if shipped.looks_shipped(run):
+        cfg, state = shipped.read_weights(str(run))
+        model = build_model(cfg)
+        load_weights(model, state, cfg.name, source=f"shipped checkpoint {run}")
+        model.to(device).eval()
+        return model, cfg, int(shipped.provenance(str(run)).get("steps", 0))
     run = Path(run)
     cfg = ModelConfig.from_json(read_run_config(run)["model"])
     model = build_model(cfg)

@@ -44,6 +44,7 @@ from more.model import checkpoint as C
 from more.model.config import METHODS, ModelConfig, model_config
 from more.model.data import Batch, MixedStream, ShardStream, batches, mix_sizes, parse_mix, scan
 from more.model.device import check_device, resolve_device
+from more.model.recipes import apply_recipe, init_weights, machine, trained_seconds
 from more.model.world_model import WorldModel, build_model, count_parameters, rollout
 
 LOSS_UNIT = 0.01
@@ -63,6 +64,12 @@ class TrainConfig:
     dataset folder inside --data (``sim=1,real=1``: the seed paper's 1:1)."""
     config: str = "tiny"
     """Model size: tiny, small, base or paper-1b."""
+    recipe: str | None = None
+    """A named recipe (``small-v1``: the shipped checkpoints' config, steps and batch; see
+    docs/model.md). It sets those options; giving one of them another value is refused."""
+    init: str | None = None
+    """Start the weights from this run folder or shipped checkpoint (more-small-v1):
+    fine-tuning. Its model config must be the one asked for."""
     method: str = "more"
     """more, single-expert, implicit-router, implicit-moe, no-self-rollout or heuristic."""
     resume: bool = False
@@ -118,6 +125,10 @@ class TrainConfig:
     def __post_init__(self) -> None:
         # Everything is checked here, before a folder is made: a refused start writes nothing.
         self.data, self.out = Path(self.data), Path(self.out)
+        if self.recipe is not None:
+            apply_recipe(self, self.recipe)
+        if self.init is not None:
+            C.check_ckpt(self.init, "--init")
         if self.method not in METHODS:
             raise MoreError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
         for name in ("steps", "batch_size", "log_every", "val_every", "checkpoint_every",
@@ -170,7 +181,8 @@ class TrainConfig:
 
 # Fields that may differ between the original run and its --resume (they do not
 # change what is computed).
-_RESUMABLE = {"resume", "progress", "steps", "log_every", "val_every", "checkpoint_every", "data"}
+_RESUMABLE = {"resume", "progress", "steps", "log_every", "val_every", "checkpoint_every", "data",
+              "init"}  # fmt: skip
 
 
 class Objective(nn.Module):
@@ -427,6 +439,8 @@ def _build(
         start, folder = found
         C.load_weights(model, folder / "model.safetensors", mcfg.name)
         C.load_optimizer(optim, folder)
+    elif cfg.init is not None:
+        init_weights(model, mcfg, cfg.init)
     return model, optim, params, start
 
 
@@ -469,6 +483,7 @@ def _train(
         dynamic_ncols=True,
     )
     warm_steps = round(cfg.warmup_fraction * cfg.steps) if mcfg.gated else 0
+    before = trained_seconds(cfg.out) if start else 0.0  # wall time of the runs resumed
     loss_value = float("nan")
     model.train()
     data = batches(stream, cfg.workers, skip=start) if start < cfg.steps else iter(())
@@ -493,7 +508,8 @@ def _train(
             val_mse = _validate(model, val, device) if validate else None
             log.row(done, stage, lr, stats, val_mse, time.perf_counter() - t0)
         if done % cfg.checkpoint_every == 0 or done == cfg.steps:
-            _checkpoint(cfg, done, model, optim, rank, world)
+            seconds = before + time.perf_counter() - t0
+            _checkpoint(cfg, done, model, optim, rank, world, seconds)
     bar.close()
     if log is not None:
         log.close()
@@ -509,9 +525,11 @@ def _checkpoint(
     optim: torch.optim.Optimizer,
     rank: int,
     world: int,
+    seconds: float,
 ) -> None:
     if rank == 0:
-        C.save_checkpoint(cfg.out, step, model, optim, {"world": world})
+        extra = {"world": world, "machine": machine(), "train_seconds": round(seconds, 1)}
+        C.save_checkpoint(cfg.out, step, model, optim, extra)
     if world > 1:
         # Every rank records a digest of its weights: the replicas must agree exactly.
         write_json_atomic(

@@ -15,7 +15,10 @@ It runs every stage in order (each prints progress; a rerun resumes or skips wha
    in training) into OUT/eval.json, OUT/eval.md and OUT/eval_steps.png;
 6. ``more run`` probe-then-MPC push-box trials in sim, perceiving through the rendered
    rig and the *calibrated* rig file, for MoRE and for the heuristic (OUT/mpc/), and
-   ``more report`` them into OUT/mpc.json, OUT/mpc.md and OUT/push-box_*.png.
+   ``more report`` them into OUT/mpc.json, OUT/mpc.md and OUT/push-box_*.png. With the
+   shipped weights installed the planners are ``more-small-v1``, ``single-expert-small-v1``
+   and the heuristic, 6 trials each; without them, the tiny model and the heuristic, 2
+   trials each, and one line says why (:func:`mpc_methods`).
 
 It ends by printing where each output is and the headline numbers.
 """
@@ -105,12 +108,10 @@ def run(out: Path) -> int:
     evaluate += ["--split", "test", "--json", str(out / "eval.json")]
     steps.append(("evaluate MoRE beside the heuristic on unseen objects", evaluate))
     mpc = out / "mpc"
-    for title, method in (
-        ("MoRE", ["--ckpt", str(model)]),
-        ("the heuristic", ["--baseline", "heuristic", "--ckpt", str(model)]),
-    ):
+    planners, trials = mpc_methods(model)
+    for title, method in planners:
         run = ["run", "--driver", "sim", "--task", DEMO_MPC_TASK, *method, "--out", str(mpc)]
-        run += ["--trials", str(DEMO_MPC_TRIALS), "--perception", "rendered"]
+        run += ["--trials", str(trials), "--perception", "rendered"]
         run += ["--rig", str(out / "rig.json"), "--rig-capture", str(cap), *DEMO_MPC]
         steps.append((f"probe-then-MPC {DEMO_MPC_TASK} with {title}, seen through the rig", run))
     steps.append(("plot and tabulate the MPC trials", ["report", str(mpc), "--out", str(out)]))
@@ -123,6 +124,38 @@ def run(out: Path) -> int:
     print(f"\ndemo finished in {time.perf_counter() - t0:.0f} s")
     print(headline(out))
     return 0
+
+
+SHIPPED_MORE, SHIPPED_VANILLA = "more-small-v1", "single-expert-small-v1"
+DEMO_SHIPPED_TRIALS = 6
+
+
+def mpc_methods(model: Path) -> tuple[list[tuple[str, list[str]]], int]:
+    """The planners the demo compares and the trials each gets.
+
+    With the shipped ``small`` weights installed: MoRE (``more-small-v1``), the Vanilla
+    single expert (``single-expert-small-v1``) and the heuristic, 6 trials each. Without
+    them: the ``tiny`` model just trained and the heuristic, 2 trials each, as before,
+    and one line saying why.
+    """
+    from more.model import shipped
+
+    missing = [n for n in (SHIPPED_MORE, SHIPPED_VANILLA) if n not in shipped.installed()]
+    if not missing:
+        return [
+            ("the shipped MoRE (more-small-v1)", ["--ckpt", SHIPPED_MORE]),
+            ("the shipped Vanilla (single-expert-small-v1)",
+             ["--baseline", "single-expert", "--ckpt", SHIPPED_VANILLA]),
+            ("the heuristic", ["--baseline", "heuristic", "--ckpt", SHIPPED_MORE]),
+        ], DEMO_SHIPPED_TRIALS  # fmt: skip
+    print(
+        f"demo: {', '.join(missing)} not installed (docs/model.md, 'Shipped checkpoints'): "
+        f"planning with the tiny model trained here, {DEMO_MPC_TRIALS} trials per method"
+    )
+    return [
+        ("MoRE", ["--ckpt", str(model)]),
+        ("the heuristic", ["--baseline", "heuristic", "--ckpt", str(model)]),
+    ], DEMO_MPC_TRIALS
 
 
 def headline(out: Path) -> str:

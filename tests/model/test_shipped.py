@@ -1,0 +1,153 @@
+"""Shipped checkpoints: shipping a run, loading it by name anywhere a run folder goes,
+and reproducing its documented numbers on a dataset regenerated from its provenance.
+
+``test_every_shipped_checkpoint_reproduces_its_numbers`` runs over whatever the package
+ships; the other tests ship a tiny run they train in their own temporary folder (no
+weights are committed for them).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from more.core.errors import MoreError
+from more.model import shipped as S
+from more.model.checkpoint import load_model
+from more.model.recipes import init_weights
+from more.model.ship import ShipConfig, ship, verify
+from more.model.train import TrainConfig, train
+from more.model.world_model import build_model
+from more.tools.cli import main
+from tests.model.conftest import M, N, write_dataset
+
+NAME = "tiny-test-v1"
+
+
+@pytest.fixture(scope="module")
+def shipped_tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
+    """(data, run, shipped root): a tiny run trained on the analytic dataset, shipped."""
+    base = tmp_path_factory.mktemp("ship")
+    data = write_dataset(base / "data", per_regime=5)
+    run = base / "run"
+    train(TrainConfig(data=data, out=run, config="tiny", object_points=N, tool_points=M, steps=4,
+                      batch_size=4, workers=0, lr_warmup=2, progress=False))  # fmt: skip
+    root = base / "shipped"
+    ship(ShipConfig(run=run, name=NAME, data=data, root=root, check_episodes=1, progress=False))
+    return data, run, root
+
+
+@pytest.fixture
+def at_root(shipped_tiny: tuple[Path, Path, Path], monkeypatch: pytest.MonkeyPatch) -> Path:
+    monkeypatch.setenv(S.ENV_ROOT, str(shipped_tiny[2]))
+    return shipped_tiny[2]
+
+
+def test_a_shipped_run_loads_by_name_in_float16_and_reproduces(
+    shipped_tiny: tuple[Path, Path, Path], at_root: Path, tmp_path: Path
+) -> None:
+    _, run, root = shipped_tiny
+    info = json.loads((root / NAME / S.PROVENANCE).read_text())
+    # What the issue asks the provenance to hold, and no path of this machine.
+    for key in ("command", "steps", "train_seconds", "machine", "dataset", "test_table"):
+        assert info[key] not in (None, ""), key
+    assert info["steps"] == 4 and info["command"].startswith("more train --data DATA")
+    assert str(tmp_path.parent) not in json.dumps(info) and str(root) not in json.dumps(info)
+    # The weights are the run's, rounded to float16 and back.
+    model, cfg, step = load_model(NAME)
+    original, _, _ = load_model(run)
+    assert step == 4 and cfg == original.cfg
+    for (k, a), b in zip(model.state_dict().items(), original.state_dict().values(), strict=True):
+        assert a.dtype == torch.float32, k
+        torch.testing.assert_close(a, b.half().float(), rtol=0, atol=0)
+    # The test-split table: the float16 copy's RMSE within 1 % of the float32 run's.
+    assert info["float16_rmse_change"] < 0.01
+    # The check table reproduces on the dataset regenerated from the same seeds.
+    again = write_dataset(tmp_path / "again", per_regime=5)
+    assert verify(NAME, again) == []
+    # A different dataset gives other numbers: the check can fail.
+    other = write_dataset(tmp_path / "other", per_regime=5, splits=("train", "test"))
+    assert verify(NAME, other) != []
+
+
+def test_shipped_names_work_in_eval_and_as_a_fine_tuning_start(
+    shipped_tiny: tuple[Path, Path, Path], at_root: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    data, _, _ = shipped_tiny
+    assert main(["eval", "--ckpt", NAME, "heuristic", "--data", str(data), "--no-progress"]) == 0
+    assert "| more |" in capsys.readouterr().out
+    model, cfg, _ = load_model(NAME)
+    fresh = build_model(cfg)
+    init_weights(fresh, cfg, NAME)
+    for a, b in zip(fresh.state_dict().values(), model.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    other = build_model(cfg.__class__(**{**cfg.to_json(), "experts": cfg.experts, "width": 32}))
+    with pytest.raises(MoreError, match=r"width 64 \(asked 32\)"):
+        init_weights(other, other.cfg, NAME)
+
+
+def test_unknown_and_missing_shipped_names_get_one_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv(S.ENV_ROOT, str(tmp_path))
+    with pytest.raises(MoreError, match=r"no shipped checkpoint 'more-large-v9'.*more-small-v1"):
+        load_model("more-large-v9")
+    with pytest.raises(MoreError, match=r"more-small-v1 is not installed.*rebuild it: more train"):
+        load_model("more-small-v1")
+    assert main(["eval", "--ckpt", "more-small-v1", "--data", str(tmp_path)]) == 2
+
+
+def test_a_corrupt_shipped_checkpoint_gets_one_line(
+    shipped_tiny: tuple[Path, Path, Path], at_root: Path
+) -> None:
+    weights = at_root / NAME / S.WEIGHTS
+    good = weights.read_bytes()
+    try:
+        weights.write_bytes(good[:-1] + bytes([good[-1] ^ 1]))
+        with pytest.raises(MoreError, match=r"tiny-test-v1 is corrupt.*rebuild it"):
+            load_model(NAME)
+    finally:
+        weights.write_bytes(good)
+
+
+def test_the_recipe_sets_the_documented_options(tmp_path: Path) -> None:
+    cfg = TrainConfig(data=tmp_path, out=tmp_path / "r", recipe="small-v1")
+    assert (cfg.config, cfg.steps, cfg.batch_size) == ("small", 3000, 16)
+    with pytest.raises(MoreError, match="--recipe small-v1 sets --steps 3000"):
+        TrainConfig(data=tmp_path, out=tmp_path / "r", recipe="small-v1", steps=10)
+    with pytest.raises(MoreError, match="unknown recipe"):
+        TrainConfig(data=tmp_path, out=tmp_path / "r", recipe="huge-v1")
+
+
+def _regenerate(info: dict[str, object], out: Path) -> Path:
+    """The check datasets of a provenance, generated again with their recorded options."""
+    check = info["check"]
+    assert isinstance(check, dict)
+    for ds in check["datasets"]:
+        cfg = dict(ds["config"])
+        cfg.pop("generator_version", None)
+        cfg.pop("format_version", None)
+        argv = [sys.executable, "-m", "more.tools.cli", "sim", "generate", "--no-progress"]
+        argv += ["--out", str(out / ds["folder"])]
+        for k, v in cfg.items():
+            argv += [f"--{k.replace('_', '-')}", str(v)]
+        subprocess.run(argv, check=True)
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", S.installed() or [pytest.param("none", marks=pytest.mark.skip(
+    reason="no shipped checkpoint is installed"))])  # fmt: skip
+def test_every_shipped_checkpoint_reproduces_its_numbers(name: str, tmp_path: Path) -> None:
+    from more.sim.generate import GENERATOR_VERSION
+
+    info = S.provenance(name)
+    versions = {ds["config"].get("generator_version") for ds in info["check"]["datasets"]}
+    assert versions == {GENERATOR_VERSION}, f"{name} was checked on generator {versions}"
+    data = _regenerate(info, tmp_path / "check")
+    assert verify(name, data) == []  # within the recorded relative tolerance (2 %)
