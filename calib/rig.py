@@ -5,7 +5,8 @@ Pipeline:
 1. detect the board's chessboard corners in every (frame, camera) image;
 2. intrinsics: the factory values of ``cameras.json`` (distortion kept), or
    ``--intrinsics calibrate`` (``cv2.calibrateCamera`` per camera, Brown-Conrady);
-3. per-view PnP on the undistorted corners (``cv2.solvePnP``, IPPE for planes);
+3. per-view PnP (``calib/init.py``: pycolmap's LO-RANSAC + refinement, OpenCV's IPPE +
+   LM where it fails);
 4. chain: starting at one camera, board poses and cameras that share a view are
    placed breadth-first through the PnP poses; a camera that shares no view with
    the others is named in an error;
