@@ -120,9 +120,15 @@ BASE_DEFORM_IDS: tuple[str, ...] = tuple(f"deform/{n}" for n in DEFORM_SOURCES)
 """The first 11 deformables (generator versions 1-2)."""
 _PROCEDURAL = frozenset(shapes.candidate_ids())
 """Every procedural candidate (the build loads them all; only those that passed are listed)."""
-DEFORM_IDS: tuple[str, ...] = BASE_DEFORM_IDS + tuple(
-    str(o["id"]) for o in library.read_library() if o["passed"]
-)
+_LIBRARY = [o for o in library.read_library() if o["passed"]]
+DEFORM_IDS: tuple[str, ...] = BASE_DEFORM_IDS + tuple(str(o["id"]) for o in _LIBRARY)
+_SLIPPERY = frozenset(str(o["id"]) for o in _LIBRARY if not o.get("graspable", True))
+
+
+def graspable(asset_id: str) -> bool:
+    """False for a library shape whose check grasp slipped (a flat sheet, say): a deform_p
+    episode of it is likely discarded as ``grasp_slip``."""
+    return asset_id not in _SLIPPERY
 
 
 # --------------------------------------------------------------------------- objects

@@ -64,7 +64,9 @@ def test_one_shape_per_family_is_a_closed_mesh_within_the_budget(family: str) ->
     cross = np.cross(e[:, 1] - e[:, 0], e[:, 2] - e[:, 0])
     vol = np.abs(np.einsum("ij,ij->i", cross, e[:, 3] - e[:, 0])) / 6
     assert vol.min() > 0 and vol.sum() == pytest.approx(surface.volume, rel=1e-6)
-    assert np.ptp(d.nodes, axis=0).max() == pytest.approx(o["params"]["size"], rel=0.02)
+    # the surface is scaled to the size; decimating it to tetgen's triangle budget pulls
+    # the extreme vertices of curved shapes in by a few percent
+    assert np.ptp(d.nodes, axis=0).max() == pytest.approx(o["params"]["size"], rel=0.05)
 
 
 @pytest.mark.slow
