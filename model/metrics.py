@@ -32,23 +32,27 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from more.core.episode import REGIMES, read_episode
+from more.core.episode import REGIMES
 from more.core.errors import MoreError
+from more.core.executor import (
+    InProcess,
+    check_parallel,
+    make_executor,
+)
 from more.core.figures import pyplot, save_figure
 from more.core.folders import require_kind
 from more.core.geometry import chamfer_distance, laplacian_error, rigidity_error
 from more.core.io import atomic_path, read_json, write_json_atomic
-from more.model.checkpoint import load_model
+from more.model.checkpoint import check_ckpt, load_model
 from more.model.config import ModelConfig, model_config
 from more.model.data import (
     SPLITS,
     EpisodeRef,
-    check_finite,
-    episode_windows,
     point_counts,
     scan,
 )
-from more.model.world_model import Model, build_model, rollout
+from more.model.device import check_device, resolve_device
+from more.model.world_model import Model, build_model
 
 METRICS = ("rmse", "cd", "rigidity", "laplacian")
 HEURISTIC = "heuristic"
@@ -72,14 +76,20 @@ class EvalConfig:
     batch_episodes: int = 8
     """Episodes evaluated together in one batch (their windows and long rollouts)."""
     device: str = "cpu"
-    """cpu or cuda."""
+    """auto, cpu, cuda or cuda:N."""
     threads: int = 0
     """torch CPU threads (0: torch's default)."""
+    workers: int = 0
+    """Tasks at once: 0 or 1 evaluates here, N > 1 in N processes; with --ray, the most
+    tasks in flight (0: every CPU of the cluster)."""
+    ray: str | None = None
+    """Split the episodes across Ray tasks: local, auto or HOST:PORT (docs/scale.md)."""
     progress: bool = True
     """Show a progress bar."""
 
     def __post_init__(self) -> None:
         self.data = Path(self.data)
+        check_parallel(self.workers, self.ray)
         if not self.ckpt:
             raise MoreError("--ckpt needs at least one run folder (or 'heuristic')")
         if self.batch_episodes < 1:
@@ -90,8 +100,7 @@ class EvalConfig:
             raise MoreError("--threads must be >= 0")
         if self.split not in SPLITS:
             raise MoreError(f"unknown split {self.split!r}; choose one of {', '.join(SPLITS)}")
-        if self.device not in ("cpu", "cuda"):
-            raise MoreError("--device must be cpu or cuda")
+        check_device(self.device)
         if self.json is not None and Path(self.json).suffix.lower() != ".json":
             raise MoreError(f"--json {self.json}: the results file ends in .json")
 
@@ -142,7 +151,7 @@ def _load(spec: str, like: ModelConfig | None, data: Path) -> tuple[str, Model, 
         else:
             cfg = replace(like, method=HEURISTIC)
         return HEURISTIC, build_model(cfg), cfg, HEURISTIC
-    require_kind(Path(spec), "run", "--ckpt")
+    check_ckpt(spec, "--ckpt")  # a run folder or a shipped name
     model, cfg, _ = load_model(spec)
     return cfg.method, model, cfg, spec
 
@@ -179,46 +188,20 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
                 per[r.regime] += 1
                 kept.append(r)
         refs = kept
-    acc: dict[str, dict[str, _Acc]] = {n: defaultdict(_Acc) for n in names}
-    device = torch.device(cfg.device)
-    for _, model, _, _ in methods:
-        model.to(device).eval()
-    h = ref_cfg.history
     bar = tqdm(total=len(refs), desc=f"eval {cfg.split}", unit="episode", disable=not cfg.progress)
-    with torch.no_grad():
-        for chunk in _chunks(refs, cfg.batch_episodes):
-            regime = chunk[0].regime
-            eps = [read_episode(r.shard, r.index) for r in chunk]
-            for ep, ref in zip(eps, chunk, strict=True):
-                check_finite(ep, ref)
-            label = ref_cfg.experts.index(regime)
-            parts = [episode_windows(ep, ref_cfg, ref_cfg.horizon) for ep in eps]
-            w = {
-                k: torch.from_numpy(np.concatenate([p[k] for p in parts])).to(device)
-                for k in parts[0]
-            }
-            obj = torch.from_numpy(np.stack([ep.object_points for ep in eps])).to(device)
-            tool = torch.from_numpy(np.stack([ep.tool_points for ep in eps])).to(device)
-            long_steps = obj.shape[1] - h
-            for (_, model, mcfg, _), name in zip(methods, names, strict=True):
-                a = acc[name][regime]
-                r = rollout(model, w["obj_hist"], w["tool_seq"], mcfg.horizon)
-                cur = w["obj_hist"][:, -1:].expand_as(r.preds)
-                for k, v in step_metrics(r.preds, w["target"], cur, regime).items():
-                    a.add(k, v)
-                if mcfg.gated and r.routes[0] is not None:
-                    a.gate_hits += int((r.routes[0] == label).sum())
-                    a.gate_total += r.routes[0].numel()
-                lr = rollout(model, obj[:, :h], tool, long_steps)
-                start = obj[:, h - 1 : h].expand_as(lr.preds)
-                m = step_metrics(lr.preds, obj[:, h:], start, regime)
-                for k, v in m.items():
-                    a.add(k, v, long=True)
-                for i in range(len(eps)):
-                    a.per_step["rmse"].append(m["rmse"][i].tolist())
-                    a.per_step["cd"].append(m["cd"][i].tolist())
-            bar.update(len(chunk))
+    from more.model.eval_tasks import EvalJob, eval_chunks, merge, split, value, weights
+
+    chunks = _chunks(refs, cfg.batch_episodes)
+    device = str(resolve_device(cfg.device))
+    with make_executor(cfg.workers, cfg.ray) as ex:
+        if isinstance(ex, InProcess):
+            jobs = [EvalJob(methods, names, chunks, device)]
+        else:  # the weights go once to the tasks; a few chunk groups per worker
+            shipped = ex.share([(m[0], None, m[2], m[3], weights(m[1])) for m in methods])
+            jobs = [EvalJob(shipped, names, c, device) for c in split(chunks, 2 * ex.workers)]
+        parts = {o.index: value(o) for o in ex.map(eval_chunks, jobs, progress=bar.update)}
     bar.close()
+    acc = merge([parts[i] for i in range(len(jobs))], names)
     out = _results(cfg, names, methods, acc, len(refs))
     out["gaps"] = gaps
     return out

@@ -31,7 +31,8 @@ import tyro
 from tqdm import tqdm
 
 from more.core.errors import MoreError
-from more.core.folders import check_folder, claim_folder, require_kind
+from more.core.executor import Failed, Tick, check_parallel, fetch, make_executor
+from more.core.folders import check_folder, claim_folder
 from more.core.io import atomic_path, read_json, write_json_atomic
 from more.plan import mpc as M
 from more.plan.driver import Driver, DriverFault
@@ -87,13 +88,23 @@ class RunConfig:
     episode: Annotated[EpisodeConfig, tyro.conf.arg(name="")] = field(default_factory=EpisodeConfig)
     """The episode and planner options (--probes, --max-steps, --threshold, --seed,
     --mpc.*), declared once in :class:`~more.plan.episode.EpisodeConfig`."""
+    device: str = "cpu"
+    """Where the model plans: auto, cpu, cuda or cuda:N (the planner runs on the model's
+    device)."""
     threads: int = 0
     """torch CPU threads (0: torch's default)."""
+    workers: int = 0
+    """Trials run at once: 0 or 1 one after another here, N > 1 in N processes; with
+    --ray, the most tasks in flight (0: every CPU of the cluster)."""
+    ray: str | None = None
+    """Run the trials as Ray tasks (one simulator each): local, auto or HOST:PORT; the
+    checkpoint goes once into Ray's object store. See docs/scale.md."""
     progress: bool = True
     """Show a progress bar."""
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
+        check_parallel(self.workers, self.ray)
         if self.baseline is not None and self.baseline not in BASELINES:
             raise MoreError(
                 f"unknown baseline {self.baseline!r}; choose one of {', '.join(BASELINES)}"
@@ -109,6 +120,9 @@ class RunConfig:
                 raise MoreError(f"--{name.replace('_', '-')} must be at least 1")
         if self.threads < 0:
             raise MoreError("--threads must be >= 0")
+        from more.model.device import check_device
+
+        check_device(self.device)
         if self.goal is not None and Path(self.goal).suffix.lower() not in GOAL_SUFFIXES:
             raise MoreError(f"--goal {self.goal}: a goal cloud is a .ply or a .npy file")
 
@@ -155,6 +169,45 @@ class Loaded:
     predictor: Callable[[Driver], M.Predictor]
     history: int
     info: dict[str, Any] = field(default_factory=dict)
+    model: Any = None
+    """The world model behind ``predictor`` (None for the oracle)."""
+
+
+@dataclass
+class Shipped:
+    """A :class:`Loaded` method as plain data for a task in another process: the model's
+    config and weights (put once into Ray's object store), not the checkpoint's path."""
+
+    method: str
+    history: int
+    info: dict[str, Any]
+    model_config: Any
+    weights: dict[str, Any] | None
+
+
+def ship(loaded: Loaded) -> Shipped:
+    model = loaded.model
+    if model is None:
+        return Shipped(loaded.method, loaded.history, loaded.info, None, None)
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    return Shipped(loaded.method, loaded.history, loaded.info, model.cfg, state)
+
+
+def unship(s: Shipped, fac: Factories) -> Loaded:
+    """Rebuild the method inside a task, from the weights rather than from disk."""
+    if s.model_config is None:
+        if fac.oracle is None:
+            raise MoreError(f"{s.method}: this driver has no oracle")
+        oracle = fac.oracle
+        return Loaded(s.method, lambda d: oracle(d), s.history, s.info)
+    from more.model.world_model import build_model
+
+    model = build_model(s.model_config)
+    if s.weights:
+        model.load_state_dict(s.weights)
+    model.eval()
+    return Loaded(s.method, lambda d: M.ModelPredictor(model, s.history), s.history, s.info,
+                  model)  # fmt: skip
 
 
 def load_method(cfg: RunConfig, fac: Factories) -> Loaded:
@@ -177,7 +230,9 @@ def load_method(cfg: RunConfig, fac: Factories) -> Loaded:
         model, step = build_model(mc), 0
     else:
         assert cfg.ckpt is not None
-        model, mc, step = load_model(cfg.ckpt)
+        from more.model.device import resolve_device
+
+        model, mc, step = load_model(cfg.ckpt, str(resolve_device(cfg.device)))
         if cfg.baseline == "single-expert" and mc.method != "single-expert":
             raise MoreError(f"--baseline single-expert: {cfg.ckpt} is a {mc.method!r} run")
     if (mc.object_points, mc.tool_points) != (cfg.object_points, cfg.tool_points):
@@ -187,7 +242,8 @@ def load_method(cfg: RunConfig, fac: Factories) -> Loaded:
             "(set --object-points/--tool-points, or use a matching checkpoint)"
         )
     info = {"ckpt": str(cfg.ckpt) if cfg.ckpt else None, "step": step, "size": mc.name}
-    return Loaded(mc.method, lambda d: M.ModelPredictor(model, mc.history), mc.history, info)
+    return Loaded(mc.method, lambda d: M.ModelPredictor(model, mc.history), mc.history, info,
+                  model)  # fmt: skip
 
 
 SETTINGS = (
@@ -260,8 +316,10 @@ def read_goal(path: Path) -> np.ndarray:
 
 def check_run(cfg: RunConfig) -> None:
     """Everything ``run_trials`` can check before it writes: input folders and the goal."""
+    from more.model.checkpoint import check_ckpt
+
     if cfg.ckpt is not None:
-        require_kind(cfg.ckpt, "run", "--ckpt")
+        check_ckpt(cfg.ckpt, "--ckpt")  # a run folder or a shipped name
     if cfg.goal is not None:
         read_goal(cfg.goal)
     check_folder(cfg.out, "trials", allow_unmarked=_unmarked_trials(cfg.out))
@@ -275,11 +333,15 @@ def _unmarked_trials(out: Path) -> bool:
     return any(Path(out).glob("*/*/trial_*.json")) or any(Path(out).glob("*/*/config.json"))
 
 
-def run_trials(cfg: RunConfig, fac: Factories) -> dict[str, Any]:
+def run_trials(
+    cfg: RunConfig, fac: Factories, make_factories: Callable[[RunConfig], Factories] | None = None
+) -> dict[str, Any]:
     """Run (or resume) the trials; returns the per-method summary.
 
     Every input is checked (the method, its checkpoint, the goal, the folder's kind)
-    before anything is written.
+    before anything is written. With ``--workers N`` or ``--ray`` each trial is a task
+    that builds its own driver from ``make_factories(cfg)`` (a module-level function,
+    so that it travels to other processes) and its method from the weights shared once.
     """
     import torch
 
@@ -292,55 +354,93 @@ def run_trials(cfg: RunConfig, fac: Factories) -> dict[str, Any]:
     resolved = {**cfg.settings(), "method": loaded.method, **loaded.info}
     resolved = json.loads(json.dumps(resolved, default=str))
     _check_same_settings(folder, resolved)
+    parallel = cfg.ray is not None or cfg.workers > 1
+    if parallel and make_factories is None:
+        raise MoreError(f"--driver {cfg.driver} runs its trials in one process: "
+                        "leave out --ray and --workers")  # fmt: skip
     claim_folder(cfg.out, "trials", allow_unmarked=_unmarked_trials(cfg.out))
     folder.mkdir(parents=True, exist_ok=True)
     write_json_atomic(folder / "config.json", resolved)
-    summaries: list[dict[str, Any]] = []
-    bar = tqdm(total=cfg.trials, desc=f"{cfg.task} {loaded.method}", unit="trial",
-               disable=not cfg.progress)  # fmt: skip
-    for k in range(cfg.trials):
-        seed = cfg.seed + k
-        stem = folder / f"trial_{seed:04d}"
-        done = stem.with_suffix(".json")
-        if done.is_file():
-            summaries.append(read_json(done, "a trial summary"))
-            bar.update(1)
-            continue
-        meta = {"task": cfg.task, "method": loaded.method, "seed": seed,
-                "threshold": cfg.threshold, "perception": cfg.perception}  # fmt: skip
+    seeds = [cfg.seed + k for k in range(cfg.trials)]
+    summaries = {s: read_json(_stem(folder, s).with_suffix(".json"), "a trial summary")
+                 for s in seeds if _stem(folder, s).with_suffix(".json").is_file()}  # fmt: skip
+    bar = tqdm(total=cfg.trials, initial=len(summaries), desc=f"{cfg.task} {loaded.method}",
+               unit="trial", disable=not cfg.progress)  # fmt: skip
+    with make_executor(cfg.workers, cfg.ray) as ex:  # in this process unless parallel
+        method = ex.share(ship(loaded)) if parallel else loaded
+        where = make_factories if parallel else fac
+        jobs = [TrialJob(cfg, s, folder, method, where) for s in seeds if s not in summaries]
         try:
-            goal = _goal(cfg, fac, seed, task_dir / "goals" / cfg.perception)
-        except DriverFault as exc:
-            # The hidden actions blew this scene up: it has no goal, and no trial.
-            write_json_atomic(done, {**meta, "status": NO_GOAL, "message": str(exc)})
-            bar.update(1)
-            continue
-        log = EpisodeLog(meta, goal)
-        driver = fac.driver(seed)
-        fault: DriverFault | None = None
-        try:
-            predictor = loaded.predictor(driver)
-
-            def progress(step: int, cd: float, seed: int = seed) -> None:
-                bar.set_postfix_str(f"trial {seed} step {step}: CD {cd * 1e3:.1f} mm")
-
-            episode = cfg.trial_episode(seed)
-            run_episode(driver, predictor, goal, episode, log, loaded.history, progress)
-        except DriverFault as exc:
-            fault = exc
+            for outcome in ex.map(run_trial, jobs):
+                job = jobs[outcome.index]
+                if isinstance(outcome, Failed):
+                    raise MoreError(f"trial {job.seed}: {outcome.reason} ({outcome.tries} "
+                                    "tries); rerun the same command to resume")  # fmt: skip
+                summary, fault = outcome.value
+                summaries[job.seed] = summary
+                bar.update(1)
+                if summary.get("final_cd") is not None:
+                    bar.set_postfix_str(f"trial {job.seed}: CD {summary['final_cd'] * 1e3:.1f} mm")
+                if fault is not None:
+                    raise DriverFault(f"trial {job.seed}: {fault}; its log is "
+                                      f"{_stem(folder, job.seed)}.h5")  # fmt: skip
         finally:
-            driver.close()  # stops the robot, whatever happened
-            if log.frames:
-                log.write(stem)
-        summary = log.summary()
-        write_json_atomic(done, summary)
-        summaries.append(summary)
-        bar.update(1)
-        if fault is not None:
             bar.close()
-            raise DriverFault(f"trial {seed}: {fault}; its log is {stem}.h5")
-    bar.close()
-    return summarise(summaries, cfg.threshold)
+    return summarise([summaries[s] for s in seeds if s in summaries], cfg.threshold)
+
+
+def _stem(folder: Path, seed: int) -> Path:
+    return folder / f"trial_{seed:04d}"
+
+
+@dataclass
+class TrialJob:
+    """One trial as a task: the run's config, its scene seed and where its files go."""
+
+    cfg: RunConfig
+    seed: int
+    folder: Path
+    method: Any
+    """A :class:`Loaded` (in this process) or a handle to its :class:`Shipped` weights."""
+    factories: Any
+    """:class:`Factories` (in this process) or the function that makes them."""
+
+
+def run_trial(job: TrialJob, tick: Tick) -> tuple[dict[str, Any], str | None]:
+    """The task body: goal, driver, probe-then-MPC episode, log and summary files.
+
+    Returns the summary and the driver fault's message (None when there was none).
+    """
+    cfg, seed = job.cfg, job.seed
+    fac = job.factories if isinstance(job.factories, Factories) else job.factories(cfg)
+    method = fetch(job.method)
+    loaded = method if isinstance(method, Loaded) else unship(method, fac)
+    task_dir, stem = cfg.out / cfg.task, _stem(job.folder, seed)
+    done = stem.with_suffix(".json")
+    meta = {"task": cfg.task, "method": loaded.method, "seed": seed,
+            "threshold": cfg.threshold, "perception": cfg.perception}  # fmt: skip
+    try:
+        goal = _goal(cfg, fac, seed, task_dir / "goals" / cfg.perception)
+    except DriverFault as exc:
+        # The hidden actions blew this scene up: it has no goal, and no trial.
+        summary = {**meta, "status": NO_GOAL, "message": str(exc)}
+        write_json_atomic(done, summary)
+        return summary, None
+    log = EpisodeLog(meta, goal)
+    driver = fac.driver(seed)
+    fault: str | None = None
+    try:
+        predictor = loaded.predictor(driver)
+        run_episode(driver, predictor, goal, cfg.trial_episode(seed), log, loaded.history)
+    except DriverFault as exc:
+        fault = str(exc)
+    finally:
+        driver.close()  # stops the robot, whatever happened
+        if log.frames:
+            log.write(stem)
+    summary = log.summary()
+    write_json_atomic(done, summary)
+    return summary, fault
 
 
 def summarise(trials: list[dict[str, Any]], threshold: float) -> dict[str, Any]:

@@ -2,6 +2,7 @@
 
 more run --driver sim --task push-box --ckpt runs/small --trials 10 --out runs/mpc
 more run --driver sim --task push-box --baseline oracle --trials 10 --out runs/mpc
+more run --driver sim --task push-box --ckpt runs/small --trials 100 --out runs/mpc --ray auto
 more run --driver sim --task push-box --baseline heuristic --goal cloud.ply --out runs/goal
 more report runs/mpc
 """
@@ -63,7 +64,7 @@ def run_cmd(argv: list[str]) -> int:
         fac = sim_factories(cfg)
     else:
         raise MoreError(f"unknown driver {cfg.driver!r}; choose sim or real")
-    res = run_trials(cfg, fac)
+    res = run_trials(cfg, fac, sim_factories)
     print(
         f"{cfg.task}: {res['trials']} trials, success {res['success_rate'] * 100:.0f} %, "
         f"final CD mean {res['final_cd_mean'] * 1e3:.1f} mm, "
