@@ -202,3 +202,10 @@ def test_robot_world_hand_eye(tmp_path: Path) -> None:
     )
     fb = check["ground_truth"]["T_flange_board"]
     assert fb["position_m"] < 1e-3 and fb["rotation_deg"] < 0.1
+    # The scipy core (rigid board) on the same capture: as accurate (measured on this
+    # capture: worst T_base_cam 0.60 mm against pycolmap's 0.57 mm).
+    run_rig(RigConfig(cap, cap / "board.yaml", out, world="robot", solver="scipy", report=False))
+    theirs = check_rig(CheckConfig(cap, out))["ground_truth"]["T_base_cam"]
+    assert all(e["position_m"] < 1e-3 and e["rotation_deg"] < 0.1 for e in theirs.values())
+    worst = max(e["position_m"] for e in absolute.values())
+    assert worst < max(e["position_m"] for e in theirs.values()) + 2e-4, (absolute, theirs)
