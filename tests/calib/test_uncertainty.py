@@ -88,7 +88,14 @@ def test_partial_views_solve_or_name_the_camera(rigs: list[Path]) -> None:
     for path in rigs:
         cap = open_capture(path)
         spec = load_spec(path / "board.yaml")
-        obs = drop_grazing_views(cap.cameras, spec, detect_all(cap, spec), 70.0)
+        found = detect_all(cap, spec)
+        if path == rigs[0]:  # detection in threads gives what one thread gives
+            one = detect_all(cap, spec, workers=1).detections
+            assert one.keys() == found.detections.keys()
+            assert all(
+                np.array_equal(one[k].corners, d.corners) for k, d in found.detections.items()
+            )
+        obs = drop_grazing_views(cap.cameras, spec, found, 70.0)
         fit = sorted({f for f, _ in obs.detections if not is_held_out(f, 5)})
         cut = partial_views([v for v in sorted(obs.detections.items()) if v[0][0] in fit],
                             cap.serials)  # fmt: skip
