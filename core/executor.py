@@ -264,11 +264,9 @@ def _check_address(address: str) -> None:
     connect, then one call of the GCS's own ``GetClusterId`` (Ray's generated gRPC
     stub), so that another server on the port is refused as well.
     """
-    host, _, port = address.removeprefix("ray://").rpartition(":")
-    if not host or not port.isdigit():
-        raise MoreError(f"--ray {address}: expected local, auto or HOST:PORT (e.g. 10.0.0.1:6379)")
+    host, port = _host_port(address)
     try:
-        with socket.create_connection((host, int(port)), timeout=CONNECT_TIMEOUT_S):
+        with socket.create_connection((host, port), timeout=CONNECT_TIMEOUT_S):
             pass
         reason = _gcs_fault(f"{host}:{port}")
     except OSError as exc:
@@ -278,6 +276,13 @@ def _check_address(address: str) -> None:
             f"--ray {address}: no Ray cluster answers there ({reason}); start one with "
             "`ray start --head` (see docs/scale.md) or use --ray local"
         )
+
+
+def _host_port(address: str) -> tuple[str, int]:
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise MoreError(f"--ray {address}: expected local, auto or HOST:PORT (e.g. 10.0.0.1:6379)")
+    return host, int(port)
 
 
 def _gcs_fault(address: str) -> str | None:
@@ -324,6 +329,8 @@ class RayExecutor(Executor):
             raise MoreError(
                 "--ray needs Ray: pip install -e '.[ray]' (or pip install 'ray>=2.60')"
             ) from None
+        if address not in ("local", "auto"):
+            _host_port(address)
         self._ray = ray
         self._owner = not ray.is_initialized()
         if self._owner:

@@ -1,8 +1,9 @@
 """A local Ray instance for the tests: loopback only, two CPUs, no dashboard, small store.
 
 Import the fixture into a test module (``from tests.ray_local import ray_local``) and
-request it; Ray starts once per module and is shut down after the module's tests.
-Tests that need it are skipped when Ray is not installed (it is in the ``dev`` extra).
+request it. Ray starts once per test session (the first module that asks starts it,
+the others find it running) and is shut down at the session's end. Tests that need
+it are skipped when Ray is not installed (it is in the ``dev`` extra).
 """
 
 from __future__ import annotations
@@ -18,11 +19,12 @@ import pytest
 STORE_BYTES = 96 * 1024**2
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def ray_local() -> Iterator[object]:
     ray = pytest.importorskip("ray")
-    if ray.is_initialized():
-        ray.shutdown()
+    if ray.is_initialized():  # started by another module's copy of this fixture
+        yield ray
+        return
     ray.init(
         address="local",
         num_cpus=2,

@@ -111,9 +111,8 @@ def test_no_cluster_at_the_address_is_one_line_within_seconds(tmp_path: Path) ->
     assert r.returncode == 2 and "\n" not in err, err
     assert err.startswith("more: error: --ray 127.0.0.1:9: no Ray cluster answers there"), err
     assert not (tmp_path / "d").exists()  # nothing written
-    r = _cli("sim", "generate", "--regime", "rigid_np", "--episodes", "2",
-             "--out", str(tmp_path / "d"), "--ray", "nowhere")  # fmt: skip
-    assert r.returncode == 2 and "expected local, auto or HOST:PORT" in r.stderr
+    with pytest.raises(MoreError, match="expected local, auto or HOST:PORT"):
+        make_executor(ray="nowhere")
 
 
 def test_ray_is_imported_only_when_asked_for() -> None:

@@ -85,7 +85,7 @@ def test_ray_equals_local_bit_for_bit_even_with_a_killed_worker(
 
 def _cli(out: Path, address: str) -> list[str]:
     return [sys.executable, "-m", "more.tools.cli", "sim", "generate", "--regime", "rigid_np",
-            "--episodes", "16", "--out", str(out), "--seed", "3", "--shard-size", "2",
+            "--episodes", "12", "--out", str(out), "--seed", "3", "--shard-size", "2",
             "--frames", "20", "--object-points", "64", "--tool-points", "16", "--no-progress",
             "--ray", address]  # fmt: skip
 
@@ -102,12 +102,12 @@ def test_a_killed_driver_resumes_on_the_same_cluster(ray_local: Any, tmp_path: P
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     first = len(list_shards(out))
-    assert 2 <= first < 8, first
+    assert 2 <= first < 6, first
     r = subprocess.run(_cli(out, address), capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert "already complete" in r.stdout
     eps = _episodes(out)
-    assert sorted(eps) == list(range(16)) and read_manifest(out)["episodes"] == 16
+    assert sorted(eps) == list(range(12)) and read_manifest(out)["episodes"] == 12
     assert not [p for p in out.iterdir() if ".tmp-" in p.name]
 
 

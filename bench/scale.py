@@ -1,0 +1,127 @@
+"""Scale-out: episodes per minute on each executor with 1 and 2 workers, in one run.
+
+    python bench/scale.py                      # deform_np, 8 episodes per case (< 5 min idle)
+    python bench/scale.py --regime rigid_np --episodes 32
+
+Each case generates the same small dataset (same seed, shards of 2 episodes) into a
+fresh folder through :func:`more.sim.generate.generate` and times the whole call:
+
+- in-process (1 worker), local processes (1 and 2: ``--workers N``, spawn included),
+  Ray local (1 and 2 CPUs; the instance is started once, before the Ray cases, and
+  its start-up is printed apart since a cluster pays it once per session);
+- ep/min: episodes / wall time; speed-up: the 2-worker rate over the 1-worker rate
+  of the same executor; Ray overhead: Ray's wall time over local processes' at the
+  same worker count, minus one (goals: <= 10 % on deformable regimes, and 2 workers
+  >= 1.8x one);
+- every case's arrays are compared with the in-process case's (bit for bit);
+- last, the rigid regime's pipeline-to-physics ratio (``bench/datagen.py``'s case).
+
+The asset cache is warmed first (a throw-away in-process run of the same episodes),
+and the load average is printed before and after: the cores may be shared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from more.core.episode import list_shards, read_shard
+from more.sim.generate import GenerateConfig, generate
+
+
+def _config(out: Path, args: argparse.Namespace, **kw: object) -> GenerateConfig:
+    return GenerateConfig(regime=args.regime, episodes=args.episodes, out=out, seed=args.seed,
+                          shard_size=2, progress=False, **kw)  # fmt: skip
+
+
+def _arrays(folder: Path) -> list[np.ndarray]:
+    return [e.object_points for p in list_shards(folder) for e in read_shard(p)]
+
+
+@dataclass
+class Case:
+    wall: float
+    episodes: int
+    arrays: list[np.ndarray]
+
+
+def _case(root: Path, name: str, args: argparse.Namespace, **kw: object) -> Case:
+    out = root / name
+    t0 = time.perf_counter()
+    res = generate(_config(out, args, **kw))
+    wall = time.perf_counter() - t0
+    arrays = _arrays(out)
+    shutil.rmtree(out)
+    return Case(wall, res.episodes_written, arrays)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--regime", default="deform_np")
+    ap.add_argument("--episodes", type=int, default=8)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--ratio-episodes", type=int, default=8,
+                    help="rigid episodes for the pipeline/physics ratio (0: skip)")  # fmt: skip
+    args = ap.parse_args()
+    load0 = os.getloadavg()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        t0 = time.perf_counter()
+        generate(_config(root / "warm", args))
+        warm = time.perf_counter() - t0
+        rows.append(("in-process", 1, _case(root, "inproc", args, workers=1)))
+        for n in (1, 2):
+            rows.append(("processes", n, _case(root, f"proc{n}", args, workers=n)))
+        import ray
+
+        t0 = time.perf_counter()
+        ray.init(address="local", num_cpus=2, include_dashboard=False, configure_logging=False,
+                 log_to_driver=False, object_store_memory=256 * 1024**2,
+                 _node_ip_address="127.0.0.1")  # fmt: skip
+        ray_start = time.perf_counter() - t0
+        try:
+            for n in (1, 2):
+                rows.append(("ray", n, _case(root, f"ray{n}", args, workers=n, ray="local")))
+        finally:
+            ray.shutdown()
+    ref = rows[0][2].arrays
+    wall = {(ex, n): r.wall for ex, n, r in rows}
+    head = f"{'executor':<11} {'workers':>7} {'episodes':>8} {'wall s':>8} {'ep/min':>7} " \
+           f"{'speed-up':>8} {'vs processes':>12} {'arrays':>7}"  # fmt: skip
+    print(f"{args.regime}, {args.episodes} episodes per case, shards of 2; "
+          f"warm-up (cold asset cache) {warm:.1f} s; Ray start {ray_start:.1f} s")  # fmt: skip
+    print(head)
+    print("-" * len(head))
+    for ex, n, r in rows:
+        speed = f"{wall[(ex, 1)] / r.wall:.2f}x" if n == 2 else ""
+        over = f"{100 * (r.wall / wall[('processes', n)] - 1):+.1f} %" if ex == "ray" else ""
+        same = len(r.arrays) == len(ref) and all(
+            np.array_equal(a, b) for a, b in zip(r.arrays, ref, strict=True)
+        )
+        print(f"{ex:<11} {n:>7} {r.episodes:>8} {r.wall:>8.1f} "
+              f"{60 * r.episodes / r.wall:>7.1f} {speed:>8} {over:>12} "
+              f"{'same' if same else 'DIFFER':>7}")  # fmt: skip
+    if args.ratio_episodes:
+        from bench.datagen import bench_case
+
+        m = bench_case("rigid_np", "pybullet", args.ratio_episodes)
+        print(f"\nrigid_np pybullet, {args.ratio_episodes} episodes: pipeline/physics "
+              f"{m['ratio']:.2f} ({m['pipeline_s_per_ep']:.3f} s vs "
+              f"{m['physics_s_per_ep']:.3f} s per episode; "
+              f"{m['ep_per_min_core']:.0f} ep/min/core)")  # fmt: skip
+    load1 = os.getloadavg()
+    before, after = (" ".join(f"{x:.2f}" for x in la) for la in (load0, load1))
+    print(f"load average (1, 5, 15 min): before {before}, after {after}; "
+          f"{os.cpu_count()} cores")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
