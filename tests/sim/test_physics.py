@@ -90,9 +90,10 @@ def test_episode_shapes_and_correspondence(rigid: list[Episode]) -> None:
     e = rigid[0]
     assert e.object_points.shape == (24, 512, 3) and e.tool_points.shape == (24, 100, 3)
     assert e.object_points.dtype == np.float32
-    # Tool points ride on the recorded tool poses: every pushing tool is one rigid part.
+    # Tool points ride on the recorded tool poses: a pushing tool's parts (one, or a
+    # hook's bar and handle) are fixed in its frame, none of them a sliding finger.
     for ep in rigid:
-        assert len(A.load_tool(ep.tool_id).parts) == 1, ep.tool_id
+        assert not any(p.finger for p in A.load_tool(ep.tool_id).parts), ep.tool_id
         rel = _in_tool_frame(ep)
         assert np.allclose(rel, rel[:1], atol=1e-5), ep.tool_id
 
