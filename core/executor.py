@@ -444,3 +444,5 @@ def check_parallel(workers: int, ray: str | None) -> None:
         raise MoreError(f"--workers must be >= 0, got {workers}")
     if ray is not None and not ray.strip():
         raise MoreError("--ray needs local, auto or HOST:PORT")
+    if ray is not None and ray not in ("local", "auto"):
+        _host_port(ray)  # the form, before anything starts
