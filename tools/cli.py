@@ -29,6 +29,7 @@ from more.core.errors import MoreError
 COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("sim", "generate"): ("more.tools.sim_cmds:generate_cmd", "generate an episode dataset"),
     ("sim", "render-rig"): ("more.tools.sim_cmds:render_rig_cmd", "render a camera-rig capture"),
+    ("sim", "standard"): ("more.tools.sim_cmds:standard_cmd", "generate the standard dataset"),
     ("sim", "library"): ("more.tools.sim_cmds:library_cmd", "build or re-check the deformables"),
     ("data", "info"): ("more.tools.data_cmds:info", "summarise a dataset"),
     ("data", "check"): ("more.tools.data_cmds:check", "validate every shard of a dataset"),
