@@ -21,8 +21,9 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
+import tyro
 from safetensors.torch import save_file
 
 from more.core.errors import MoreError
@@ -43,7 +44,7 @@ count or torch build moves the means by far less (rounding in the last digits)."
 class ShipConfig:
     """``more ship``: turn a finished training run into a shipped checkpoint."""
 
-    run: Path
+    run: Annotated[Path, tyro.conf.Positional]
     """The run folder (``more train --out``)."""
     name: str
     """The shipped name, e.g. more-small-v1 (lower case, ends in -vN)."""

@@ -43,6 +43,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("train",): ("more.tools.model_cmds:train_cmd", "train a world model or a baseline"),
     ("eval",): ("more.tools.model_cmds:eval_cmd", "compare trained runs on a split"),
     ("ship",): ("more.tools.model_cmds:ship_cmd", "a finished run as a shipped checkpoint"),
+    ("paper",): ("more.tools.paper_cmds:paper_cmd", "the seed paper's tables at equal training"),
     ("run",): ("more.tools.plan_cmds:run_cmd", "run probe-then-MPC trials on a robot"),
     ("report",): ("more.tools.plan_cmds:report_cmd", "plot and tabulate MPC trials"),
     ("real", "list"): ("more.tools.real_cmds:list_cmd", "list connected RealSense cameras"),

@@ -42,6 +42,8 @@ CONFIGS: dict[tuple[str, ...], str] = {
     ("fuse",): "more.calib.fusion:FuseConfig",
     ("train",): "more.model.train:TrainConfig",
     ("eval",): "more.model.metrics:EvalConfig",
+    ("ship",): "more.model.ship:ShipConfig",
+    ("paper",): "more.plan.paper:PaperConfig",
     ("run",): "more.plan.trials:RunConfig",
     ("report",): "more.plan.report:ReportConfig",
 }
@@ -65,6 +67,8 @@ BASE: dict[tuple[str, ...], str] = {
     ("fuse",): "fuse {empty} --rig {json} --frame 0 --object toy --out {out}.ply",
     ("train",): f"train --data {{data}} --out {{out}} --object-points {N} --tool-points {M}",
     ("eval",): "eval --ckpt {run} --data {data}",
+    ("ship",): "ship {run} --name tiny-x-v1 --data {data} --root {out}",
+    ("paper",): "paper --data {data} --out {out} --budget tiny",
     ("run",): "run --task push-box --baseline heuristic --out {out}",
     ("report",): "report {empty}",
 }
@@ -241,6 +245,19 @@ CASES: list[tuple[str, str | None]] = [
     ("eval --ckpt {run} --data {run}", "training run"),
     ("eval --ckpt {run} --data {truncated_data}", None),
     ("eval --ckpt heuristic --data {empty}", None),
+    ("eval --ckpt more-large-v9 --data {data}", "the shipped ones are"),
+    ("eval --ckpt more-small-v1 --data {data}", "rebuild it"),
+    (f"{EVAL} --device cuda:x", "--device"),
+    # more ship
+    ("ship {run} --name Bad_Name --data {data} --root {out}", "a shipped name"),
+    ("ship {run} --name a-v1 --data {data} --root {out} --check-episodes 0", "--check-episodes"),
+    ("ship {dataset} --name a-v1 --data {data} --root {out}", "dataset"),
+    ("ship {run} --name a-v1 --data {run} --root {out}", "training run"),
+    # more paper
+    ("paper --data {data} --out {out} --budget huge", "unknown budget"),
+    ("paper --data {data} --out {out} --methods magic", "--methods"),
+    ("paper --data {data} --out {out} --steps 0", "--steps"),
+    ("paper --data {data} --out {out} --trials 0", "--trials"),
     # more run
     (f"{RUN} --trials 0", "--trials"),
     (f"{RUN} --trials -2", "--trials"),

@@ -1,0 +1,75 @@
+"""``more paper`` end to end on tiny settings: every method trained alike and resumable,
+the tables in the paper's layout, Fig. 4's trials on the same seeds, Wilson intervals."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.stats import binomtest
+
+from more.model.checkpoint import latest
+from more.plan import paper as P
+from more.plan.trials import Factories, RunConfig
+from tests.model.conftest import M, N, write_dataset
+from tests.plan.conftest import FakeDriver, box_cloud
+
+
+class SmallFakeDriver(FakeDriver):
+    """The fake push world with the analytic dataset's point counts."""
+
+    object_points = N
+    tool_points = M
+
+
+def _factories(cfg: RunConfig) -> Factories:
+    goal = box_cloud(N) + np.array([0.02, 0.0, 0.0], np.float32)
+    return Factories(lambda seed: SmallFakeDriver(), lambda seed: goal, None)
+
+
+@pytest.mark.parametrize(("wins", "n"), [(0, 10), (5, 10), (19, 20), (20, 20), (3, 7)])
+def test_wilson_interval_matches_scipy(wins: int, n: int) -> None:
+    ci = binomtest(wins, n).proportion_ci(confidence_level=0.95, method="wilson")
+    np.testing.assert_allclose(P.wilson(wins, n), (ci.low, ci.high), atol=1e-9)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+def test_paper_runs_end_to_end_and_resumes(tmp_path: Path) -> None:
+    data = write_dataset(tmp_path / "data", per_regime=5)
+    out = tmp_path / "paper"
+    cfg = P.PaperConfig(data=data, out=out, budget="tiny", steps=2, trials=2, tasks=("fake",),
+                        oracle_tasks=(), progress=False)  # fmt: skip
+    res = P.run_paper(cfg, _factories)
+    # Every learned method trained with the same budget; the heuristic is a row.
+    for method in P.LEARNED:
+        found = latest(out / "runs" / method)
+        assert found is not None and found[0] == 2, method
+    ev = json.loads((out / "eval.json").read_text())
+    assert set(ev["methods"]) == {*P.LEARNED, "heuristic"}
+    md = (out / "paper.md").read_text()
+    assert "## Table II" in md and "## Table III" in md and "## Fig. 4" in md
+    for method in (*P.LEARNED, "heuristic"):
+        assert f"| rigid_np | {method} |" in md
+    # Fig. 4: MoRE, Vanilla and the heuristic on the same seeds, each with its interval.
+    fig = res["fig4"]["fake"]
+    assert set(fig) == {"more", "single-expert", "heuristic"}
+    seeds = {
+        m: sorted(p.name for p in (out / "mpc" / "fake" / m).glob("trial_*.json")) for m in fig
+    }
+    assert len({tuple(s) for s in seeds.values()}) == 1 and len(seeds["more"]) == 2
+    for r in fig.values():
+        lo, hi = r["wilson95"]
+        assert lo <= r["success_rate"] <= hi
+    # A rerun skips what is done: the same runs, trials and tables.
+    stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*.safetensors")}
+    P.run_paper(cfg, _factories)
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*.safetensors")} == stamps
+    # More steps resume every run from its checkpoint rather than starting again (the
+    # trials of the 2-step models stay theirs: more run refuses to mix checkpoints).
+    P.train_all(P.PaperConfig(**{**cfg.__dict__, "steps": 3}))
+    for method in P.LEARNED:
+        found = latest(out / "runs" / method)
+        assert found is not None and found[0] == 3
