@@ -54,8 +54,9 @@ OBJECT_RANGE_Y = (-0.08, 0.08)
 RIGID_MASS_KG = (0.05, 0.5)
 RIGID_FRICTION = (0.3, 0.9)
 TABLE_FRICTION = (0.3, 0.9)
-SOFT_YOUNGS_PA = (3.0e3, 1.2e5)
-"""Young's modulus range, Pa (log-uniform): from jelly-soft (3 kPa) to firm foam."""
+SOFT_YOUNGS_PA = (3.0e3, 3.0e4)
+"""Young's modulus range, Pa (log-uniform), jelly to soft foam: pushes change the shape by
+6.7 mm (median, bench/deformation.py) where 15-120 kPa changed it by 1.4 mm."""
 SOFT_POISSON = (0.25, 0.42)
 SOFT_DAMPING = (0.005, 0.04)
 SOFT_MASS_KG = (0.05, 0.2)
