@@ -55,6 +55,8 @@ class StandardConfig:
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
+        if self.out.exists() and not self.out.is_dir():
+            raise MoreError(f"--out {self.out} is a file; give a folder for the three datasets")
         if self.recipe not in RECIPES:
             raise MoreError(f"unknown recipe {self.recipe!r}; known: {', '.join(RECIPES)}")
         version = RECIPES[self.recipe][0]
@@ -63,6 +65,7 @@ class StandardConfig:
                 f"recipe {self.recipe} was written for generator version {version}, but this "
                 f"code is version {GENERATOR_VERSION}: its seeds no longer give those arrays"
             )
+        self.configs()  # every regime's settings checked before anything is written
 
     def configs(self) -> list[GenerateConfig]:
         """One generation config per regime, in the recipe's order (checked up front)."""

@@ -31,6 +31,7 @@ from tests.model.conftest import M, N, write_dataset
 CONFIGS: dict[tuple[str, ...], str] = {
     ("sim", "generate"): "more.sim.generate:GenerateConfig",
     ("sim", "render-rig"): "more.sim.render_rig:RenderRigConfig",
+    ("sim", "standard"): "more.sim.standard:StandardConfig",
     ("data", "info"): "more.tools.data_cmds:InfoConfig",
     ("data", "check"): "more.tools.data_cmds:CheckConfig",
     ("data", "show"): "more.tools.data_cmds:ShowConfig",
@@ -56,6 +57,7 @@ TESTED_ELSEWHERE = ("real",)
 BASE: dict[tuple[str, ...], str] = {
     ("sim", "generate"): "sim generate --regime rigid_np --episodes 1 --out {out}",
     ("sim", "render-rig"): "sim render-rig --scene board --out {out}",
+    ("sim", "standard"): "sim standard --out {out}",
     ("data", "info"): "data info {data}",
     ("data", "check"): "data check {data}",
     ("data", "show"): "data show {data} --out {out}.png",
@@ -84,6 +86,12 @@ CASES: list[tuple[str, str | None]] = [
     ("sim", "needs a command"),
     ("data", "needs a command"),
     ("calib", "needs a command"),
+    # more sim standard
+    ("sim standard --out {out} --recipe nope", "unknown recipe 'nope'"),
+    ("sim standard --out {out} --workers -1", "workers"),
+    ("sim standard --out {out} --ray nowhere", "nowhere"),
+    ("sim standard --out {json}", "is a file"),
+    ("sim standard --out {out} --recipe", None),
     # more sim generate
     ("sim generate --regime rigid_np --episodes 0 --out {out}", "episodes"),
     ("sim generate --regime rigid_np --episodes -3 --out {out}", "episodes"),
