@@ -74,8 +74,8 @@ def run(out: Path) -> int:
                     str(DEMO_SEED),
                     "--workers",
                     str(DEMO_WORKERS),
-                    "--shard-size",
-                    "8",
+                    "--shard-size",  # one shard per worker: a shard is one task
+                    str(-(-n // DEMO_WORKERS)),
                 ],
             )
         )
