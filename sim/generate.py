@@ -108,6 +108,9 @@ class GenerateConfig:
     """Frames per second of the recording (the control rate)."""
     split: str = "all"
     """Draw objects from this split of the asset library (``all`` keeps the held-out ones too)."""
+    tool_split: str = "train"
+    """Draw tools from this split of the tool library: train (no held-out tool enters the
+    data), val, test (data for ``more eval --split test-tools``) or all."""
     progress: bool = True
     """Show a progress bar."""
 
@@ -133,8 +136,10 @@ class GenerateConfig:
             )
         if not self.control_hz > 0:
             raise MoreError(f"--control-hz must be positive, got {self.control_hz}")
-        if self.split not in ("all", "train", "val", "test"):
-            raise MoreError(f"unknown split {self.split!r}; choose all, train, val or test")
+        for name in ("split", "tool_split"):
+            if getattr(self, name) not in ("all", "train", "val", "test"):
+                raise MoreError(f"unknown {name.replace('_', ' ')} {getattr(self, name)!r}; "
+                                "choose all, train, val or test")  # fmt: skip
         self.slice_index, self.slice_count = parse_slice(self.shard)
 
     @property
@@ -151,6 +156,7 @@ class GenerateConfig:
             "tool_points",
             "control_hz",
             "split",
+            "tool_split",
         )
         d = {k: v for k, v in asdict(self).items() if k in keep}
         d["generator_version"] = GENERATOR_VERSION
@@ -208,6 +214,7 @@ class EpisodeSpec:
     tool_points: int
     control_hz: float
     split: str
+    tool_split: str = "train"
 
     @classmethod
     def from_config(cls, cfg: GenerateConfig) -> EpisodeSpec:
@@ -220,6 +227,7 @@ class EpisodeSpec:
             cfg.tool_points,
             cfg.control_hz,
             cfg.split,
+            cfg.tool_split,
         )
 
 
@@ -244,9 +252,12 @@ class _Draw:
 
 def _draw(spec: EpisodeSpec, rng: np.random.Generator) -> _Draw:
     family = "rigid" if spec.regime == "rigid_np" else "deform"
-    object_id = str(rng.choice(A.object_ids(family, spec.split)))
+    objects = A.object_ids(family, spec.split)
+    if spec.regime == "deform_p":  # shapes whose library grasp slipped would be discarded
+        objects = [i for i in objects if A.graspable(i)] or objects
+    object_id = str(rng.choice(objects))
     action = str(rng.choice(I.ACTIONS_BY_REGIME[spec.regime]))
-    tool = A.load_tool(str(rng.choice(I.TOOLS_BY_ACTION[(spec.regime, action)])))
+    tool = A.load_tool(str(rng.choice(I.tools_for(spec.regime, action, spec.tool_split))))
     params = I.sample_physics(spec.regime, rng)
     params["tool_friction"] = B.TOOL_FRICTION
     x, y, yaw = I.sample_placement(rng)

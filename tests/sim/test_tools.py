@@ -144,6 +144,19 @@ def test_generation_never_draws_a_held_out_tool() -> None:
     assert len(drawn) > len(A.BASE_TOOL_IDS)  # the new tools are used
 
 
+def test_a_test_tools_dataset_draws_only_held_out_tools_and_grasps_graspable_shapes() -> None:
+    from more.sim import generate as G
+
+    test = set(A.tool_ids("test"))
+    for regime in ("rigid_np", "deform_np", "deform_p"):
+        spec = G.EpisodeSpec(regime, "pybullet", 0, 20, 16, 8, 20.0, "train", "test")
+        draws = [G._draw(spec, np.random.default_rng(j)) for j in range(200)]
+        assert {d.tool.id for d in draws} <= test, regime
+        assert all(A.split_of(d.object_id) == "train" for d in draws)
+        if regime == "deform_p":  # a shape whose library grasp slipped is never grasped
+            assert all(A.graspable(d.object_id) for d in draws)
+
+
 def test_an_unknown_tool_names_the_nearest() -> None:
     with pytest.raises(MoreError, match="nearest: tool/flat_pusher"):
         A.load_tool("tool/flat_pushr")

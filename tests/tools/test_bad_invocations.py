@@ -107,6 +107,7 @@ CASES: list[tuple[str, str | None]] = [
     ("sim generate --regime rigid_np --episodes 1 --tool-points -1 --out {out}", "points"),
     ("sim generate --regime rigid_np --episodes 1 --control-hz 0 --out {out}", "hz"),
     ("sim generate --regime rigid_np --episodes 1 --split sideways --out {out}", "sideways"),
+    ("sim generate --regime rigid_np --episodes 1 --tool-split aside --out {out}", "aside"),
     ("sim generate --regime rigid_np --episodes 1 --out {run}", "training run"),
     ("sim generate --regime rigid_np --episodes 1 --out {json}", None),
     ("sim generate --regime rigid_np --out {out}", "--episodes"),
