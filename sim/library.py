@@ -291,6 +291,9 @@ class LibraryConfig:
     def __post_init__(self) -> None:
         if self.workers < 1 or self.limit < 0:
             raise MoreError("--workers must be positive and --limit not negative")
+        self.out = Path(self.out)
+        if self.out.is_dir():
+            raise MoreError(f"--out {self.out} is a folder; give the library JSON file to write")
 
 
 def run_library(cfg: LibraryConfig) -> tuple[list[str], float, list[dict[str, object]]]:

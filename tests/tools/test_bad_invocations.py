@@ -32,6 +32,7 @@ CONFIGS: dict[tuple[str, ...], str] = {
     ("sim", "generate"): "more.sim.generate:GenerateConfig",
     ("sim", "render-rig"): "more.sim.render_rig:RenderRigConfig",
     ("sim", "standard"): "more.sim.standard:StandardConfig",
+    ("sim", "library"): "more.sim.library:LibraryConfig",
     ("data", "info"): "more.tools.data_cmds:InfoConfig",
     ("data", "check"): "more.tools.data_cmds:CheckConfig",
     ("data", "show"): "more.tools.data_cmds:ShowConfig",
@@ -58,6 +59,7 @@ BASE: dict[tuple[str, ...], str] = {
     ("sim", "generate"): "sim generate --regime rigid_np --episodes 1 --out {out}",
     ("sim", "render-rig"): "sim render-rig --scene board --out {out}",
     ("sim", "standard"): "sim standard --out {out}",
+    ("sim", "library"): "sim library --out {out}.json",
     ("data", "info"): "data info {data}",
     ("data", "check"): "data check {data}",
     ("data", "show"): "data show {data} --out {out}.png",
@@ -86,6 +88,10 @@ CASES: list[tuple[str, str | None]] = [
     ("sim", "needs a command"),
     ("data", "needs a command"),
     ("calib", "needs a command"),
+    # more sim library
+    ("sim library --out {out}.json --workers 0", "--workers must be positive"),
+    ("sim library --out {out}.json --limit -2", "--limit not negative"),
+    ("sim library --out {empty}", "is a folder"),
     # more sim standard
     ("sim standard --out {out} --recipe nope", "unknown recipe 'nope'"),
     ("sim standard --out {out} --workers -1", "workers"),
