@@ -162,15 +162,22 @@ def instability(
     ``rigid``: the points move as one rigid body, whose RMS radius cannot change, so
     the fold-in check (a third of a rigid frame's pipeline time) is left out.
     """
+    # Written for (512, 3) arrays, where numpy's per-call cost dominates: one min
+    # and one max serve both the box and the floor checks, squared distances
+    # spare the square roots (tests/sim/test_scene_fast_paths.py checks the
+    # verdicts against the plain form).
     if not np.isfinite(now).all():
         return "non_finite"
-    if np.linalg.norm(now - before, axis=1).max() / dt > MAX_POINT_SPEED_MPS:
+    d = now - before
+    if np.einsum("ij,ij->i", d, d).max() > (MAX_POINT_SPEED_MPS * dt) ** 2:
         return "velocity"
-    if float(np.ptp(now, axis=0).max()) > MAX_BBOX_GROWTH * extent0:
+    lo, hi = now.min(0), now.max(0)
+    if float((hi - lo).max()) > MAX_BBOX_GROWTH * extent0:
         return "bbox_growth"
-    if now[:, 2].min() < MIN_Z_M:
+    if lo[2] < MIN_Z_M:
         return "fell_through"
-    if np.linalg.norm(now.mean(0) - first.mean(0)) > MAX_DRIFT_M:
+    drift = now.mean(0) - first.mean(0)
+    if float(drift @ drift) > MAX_DRIFT_M**2:
         return "escaped"
     # Pybullet's NeoHookean bodies sometimes fold in on themselves under a push: the
     # RMS radius about the centroid drops by a third or more within one frame, and

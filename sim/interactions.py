@@ -13,6 +13,7 @@ object rests in front of it (+x), on the table plane z = 0.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -107,17 +108,17 @@ def sample_placement(rng: np.random.Generator) -> tuple[float, float, float]:
     )
 
 
-def _yaw_pose(yaw: float, pos: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler("z", yaw).as_matrix()
-    T[:3, 3] = pos
-    return T
-
-
 def _part_half_height(tool: ToolAsset) -> float:
     """Half the vertical extent of a tool standing in its default orientation."""
+    return _parts_half_height(tool.parts)
+
+
+@functools.cache
+def _parts_half_height(parts: tuple[ToolPart, ...]) -> float:
+    # Cached per process: building each part's mesh was a tenth of a rigid
+    # episode's pipeline time, for a number that depends on the parts alone.
     lo, hi = np.inf, -np.inf
-    for part in tool.parts:
+    for part in parts:
         z = np.asarray(part.mesh().vertices)[:, 2]
         lo, hi = min(lo, z.min()), max(hi, z.max())
     return float(max(-lo, hi))
@@ -235,9 +236,12 @@ def plan_push(
     base = np.array([contact[0], contact[1], z])
 
     standoff = STANDOFF_M
+    T_start = np.eye(4)
+    T_start[:3, :3] = R  # the same yaw at every standoff: only the position changes
     while True:  # back off until the start pose is clear of the object
         start = base + normal * (standoff + tool.contact_offset)
-        if not _penetrates(tool, _yaw_pose(yaw, start), 0.0, points) or standoff > MAX_STANDOFF_M:
+        T_start[:3, 3] = start
+        if not _penetrates(tool, T_start, 0.0, points) or standoff > MAX_STANDOFF_M:
             break
         standoff += 0.005
     end = start + direction * (standoff + distance)

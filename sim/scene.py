@@ -223,6 +223,13 @@ def _scratch_dir() -> Path:
     return folder
 
 
+@functools.cache
+def _hull_vertices(hull_file: str) -> list[list[float]]:
+    """A tool hull's vertices, parsed once per process (a client's shapes cannot be reused)."""
+    hull = trimesh.load(hull_file, force="mesh")
+    return np.asarray(getattr(hull, "vertices", np.zeros((0, 3)))).tolist()
+
+
 @register_backend("pybullet")
 class PybulletScene(Scene):
     supports_deformables = True
@@ -314,9 +321,7 @@ class PybulletScene(Scene):
     def add_kinematic(self, part: ToolPart, T_world_part: np.ndarray, friction: float) -> int:
         c, p = self._c, self._p
         if part.shape == "mesh":  # vertices without indices: pybullet collides with the hull
-            hull = trimesh.load(part.hull_file, force="mesh")
-            verts = np.asarray(getattr(hull, "vertices", np.zeros((0, 3)))).tolist()
-            shape = c.createCollisionShape(p.GEOM_MESH, vertices=verts)
+            shape = c.createCollisionShape(p.GEOM_MESH, vertices=_hull_vertices(part.hull_file))
         elif part.shape == "box":
             shape = c.createCollisionShape(p.GEOM_BOX, halfExtents=list(part.size))
         else:
@@ -374,7 +379,8 @@ class PybulletScene(Scene):
 
     def close(self) -> None:
         if self._c is not None:
-            self._c.resetSimulation(self._p.RESET_USE_DEFORMABLE_WORLD)
+            # A parked client is reset by the next scene's __init__: resetting it here
+            # too cost as much again (a twentieth of a rigid episode).
             if PybulletScene._idle_client is None:
                 PybulletScene._idle_client = self._c
             else:

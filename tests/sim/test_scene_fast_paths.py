@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
+import trimesh
 from scipy.spatial.transform import Rotation
 
+from more.sim import assets as A
+from more.sim import bodies as B
+from more.sim import interactions as I
+from more.sim.assets import TOOLS
 from more.sim.bodies import instability
-from more.sim.scene import pos_quat_to_pose
+from more.sim.scene import _hull_vertices, make_scene, pos_quat_to_pose
 
 
 def test_pose_from_quaternion_is_scipys_bit_for_bit() -> None:
@@ -29,3 +36,80 @@ def test_a_rigid_body_skips_only_the_fold_in_check() -> None:
     assert instability(folded, first, first, extent0, 1.0, rigid=True) == ""
     fast = first + np.array([1.0, 0.0, 0.0])  # the other limits still hold for a rigid body
     assert instability(fast, first, first, extent0, 0.05, rigid=True) == "velocity"
+
+
+def _instability_plain(
+    now: np.ndarray, before: np.ndarray, first: np.ndarray, extent0: float, dt: float
+) -> str:
+    """The rigid verdicts as first written (norms, ptp), before the (512, 3) shortcuts."""
+    if not np.isfinite(now).all():
+        return "non_finite"
+    if np.linalg.norm(now - before, axis=1).max() / dt > B.MAX_POINT_SPEED_MPS:
+        return "velocity"
+    if float(np.ptp(now, axis=0).max()) > B.MAX_BBOX_GROWTH * extent0:
+        return "bbox_growth"
+    if now[:, 2].min() < B.MIN_Z_M:
+        return "fell_through"
+    if np.linalg.norm(now.mean(0) - first.mean(0)) > B.MAX_DRIFT_M:
+        return "escaped"
+    return ""
+
+
+def test_instability_gives_the_plain_forms_verdicts() -> None:
+    rng = np.random.default_rng(2)
+    verdicts = set()
+    for _ in range(3000):
+        first = rng.normal(size=(512, 3)) * 0.03 + [0.5, 0.0, 0.1]
+        extent0 = float(np.ptp(first, axis=0).max())
+        before = first + rng.normal(0.0, 0.05, size=3)
+        # Random rigid-ish motions, some stretched, some through the floor or non-finite.
+        now = before * rng.uniform(0.8, 1.6) + rng.normal(0.0, 0.1, size=3)
+        now += rng.normal(0.0, rng.choice([0.0, 1e-3, 0.1]), size=now.shape)
+        if rng.random() < 0.05:
+            now[rng.integers(512), rng.integers(3)] = np.nan
+        dt = float(rng.choice([0.05, 0.5, 5.0]))
+        want = _instability_plain(now, before, first, extent0, dt)
+        assert instability(now, before, first, extent0, dt, rigid=True) == want
+        verdicts.add(want)
+    assert verdicts == {"", "non_finite", "velocity", "bbox_growth", "fell_through", "escaped"}
+
+
+def test_cached_tool_half_heights_match_the_meshes() -> None:
+    for tool in TOOLS.values():
+        z = np.concatenate([np.asarray(p.mesh().vertices)[:, 2] for p in tool.parts])
+        assert I._part_half_height(tool) == float(max(-z.min(), z.max())), tool.id
+
+
+def test_cached_hull_vertices_are_the_files(tmp_path: Path) -> None:
+    path = tmp_path / "hull.obj"
+    trimesh.creation.box([0.02, 0.03, 0.05]).export(path)
+    want = np.asarray(trimesh.load(path, force="mesh").vertices)
+    assert np.array_equal(np.asarray(_hull_vertices(str(path))), want)
+
+
+def test_a_reused_pybullet_client_replays_a_scene_bit_for_bit() -> None:
+    """close() parks the client without a reset; the next scene's reset must suffice."""
+    asset = A.load_rigid(A.RIGID_IDS[0])
+    T = np.eye(4)
+    T[:3, 3] = [0.5, 0.0, 0.1]
+
+    def run() -> np.ndarray:
+        scene = make_scene("pybullet", B.RIGID_PHYSICS_DT)
+        try:
+            scene.add_table(0.6)
+            h = scene.add_rigid(asset, T, 0.2, 0.5)
+            for _ in range(60):
+                scene.step()
+            return scene.rigid_pose(h)
+        finally:
+            scene.close()
+
+    first = run()
+    other = make_scene("pybullet", B.RIGID_PHYSICS_DT)  # holds the parked client...
+    try:
+        second = run()  # ...so this scene connects a fresh one and disconnects it
+    finally:
+        other.close()
+    third = run()  # the parked client again, left as other.close() left it
+    assert first[2, 3] < 0.1  # it fell onto the table
+    assert np.array_equal(first, second) and np.array_equal(first, third)
