@@ -34,8 +34,8 @@ import trimesh
 LIBRARY_SEED = 20
 """Seed of the procedural library (changing it changes every procedural object)."""
 FAMILY_COUNTS = {
-    "superellipsoid": 50,
-    "blob": 50,
+    "superellipsoid": 60,
+    "blob": 60,
     "limb": 40,
     "plush": 40,
     "ring": 40,
