@@ -1,7 +1,7 @@
 """Data-generation throughput: episodes per minute per core, and pipeline overhead.
 
     python bench/datagen.py                 # all regimes and backends, 8 episodes each
-    python bench/datagen.py --episodes 16 --regimes rigid_np
+    python bench/datagen.py --episodes 16 --regimes rigid_np --repeats 5
 
 For each regime and backend it simulates episodes in one process (one core) with
 the asset cache warm, and prints:
@@ -11,6 +11,9 @@ the asset cache warm, and prints:
 - physics s/ep: wall time inside ``Scene.step`` alone, measured in the same run;
 - pipeline/physics: the ratio of the two (the issue's goal: <= 1.25);
 - write ms/ep: the HDF5 shard write of those episodes, also the same run.
+
+Each case runs its episodes ``--repeats`` times and shows the pass whose ratio
+is the median (physics and pipeline from that same pass).
 
 A cold asset cache (first use of an object: hull, tetgen, FPS of its surface
 samples) is reported separately, since it is paid once per object and machine.
@@ -35,10 +38,7 @@ CASES = (
 )
 
 
-def bench_case(regime: str, backend: str, episodes: int) -> dict[str, float]:
-    spec = EpisodeSpec(regime, backend, 0, 24, 512, 100, 20.0, "all")
-    for j in range(episodes):  # warm the asset cache for exactly these episodes
-        simulate_episode(spec, j)
+def _timed_pass(spec: EpisodeSpec, episodes: int) -> tuple[float, StepTimer, list[Episode]]:
     timer = StepTimer()
     kept: list[Episode] = []
     t0 = time.perf_counter()
@@ -46,7 +46,20 @@ def bench_case(regime: str, backend: str, episodes: int) -> dict[str, float]:
         r = simulate_episode(spec, j, 0, timer)
         if isinstance(r, Episode):
             kept.append(r)
-    total = time.perf_counter() - t0
+    return time.perf_counter() - t0, timer, kept
+
+
+def bench_case(regime: str, backend: str, episodes: int, repeats: int = 3) -> dict[str, float]:
+    spec = EpisodeSpec(regime, backend, 0, 24, 512, 100, 20.0, "all")
+    for j in range(episodes):  # warm the asset cache for exactly these episodes
+        simulate_episode(spec, j)
+    # The same episodes ``repeats`` times; the pass with the median ratio is
+    # reported, since on a shared machine one pass's ratio moves by +-0.2.
+    passes = sorted(
+        (_timed_pass(spec, episodes) for _ in range(repeats)),
+        key=lambda p: p[0] / p[1].physics_s,
+    )
+    total, timer, kept = passes[len(passes) // 2]
     with tempfile.TemporaryDirectory() as tmp:
         t1 = time.perf_counter()
         write_shard(Path(tmp) / "shard-00000.h5", kept)
@@ -92,9 +105,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=8)
     ap.add_argument("--regimes", nargs="*", default=None)
+    ap.add_argument("--repeats", type=int, default=3, help="timed passes; the median is shown")
     args = ap.parse_args()
     rows = [
-        (r, b, bench_case(r, b, args.episodes))
+        (r, b, bench_case(r, b, args.episodes, args.repeats))
         for r, b in CASES
         if args.regimes is None or r in args.regimes
     ]

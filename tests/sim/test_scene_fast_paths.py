@@ -83,7 +83,9 @@ def test_cached_tool_half_heights_match_the_meshes() -> None:
 def test_cached_hull_vertices_are_the_files(tmp_path: Path) -> None:
     path = tmp_path / "hull.obj"
     trimesh.creation.box([0.02, 0.03, 0.05]).export(path)
-    want = np.asarray(trimesh.load(path, force="mesh").vertices)
+    mesh = trimesh.load(path, force="mesh")
+    assert isinstance(mesh, trimesh.Trimesh)
+    want = np.asarray(mesh.vertices)
     assert np.array_equal(np.asarray(_hull_vertices(str(path))), want)
 
 
