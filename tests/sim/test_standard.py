@@ -42,7 +42,11 @@ def test_a_recipe_writes_one_dataset_per_regime_and_resumes(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     P = standard.Part
-    parts = (P("rigid_np", 2, 1), P("deform_np", 1, 3), P("deform_p", 1, 2))
+    parts: tuple[standard.Part, ...] = (
+        P("rigid_np", 2, 1),
+        P("deform_np", 1, 3),
+        P("deform_p", 1, 2),
+    )
     parts = (*parts, P("rigid_np", 1, 4, "test"))
     monkeypatch.setitem(standard.RECIPES, "small", (GENERATOR_VERSION, parts))
     argv = ["sim", "standard", "--out", str(tmp_path), "--recipe", "small", "--no-progress"]
