@@ -5,7 +5,7 @@ same seeds for both) twice in one run:
 
 - ``old``: the first 11 deformables, Young's modulus 15-120 kPa and the 7 first tools
   (generator version 2);
-- ``new``: the whole deformable library (train split), 3-120 kPa and the train tools.
+- ``new``: the whole deformable library (train split), 3-30 kPa and the train tools.
 
 Deformation of an episode: over 64 of its material points, each point's largest change
 of distance to any other point over the episode (``max_t max_j |d_ij(t) - d_ij(0)|``),
