@@ -313,7 +313,12 @@ def _ray_call(fn: TaskFn, item: Any, counter: Any, digest: str) -> Any:
             "install the same version of this package on every node"
         )
     _quiet_threads()
-    return fn(item, lambda n: counter.add.remote(n))
+    import ray
+
+    sent: list[Any] = []
+    value = fn(item, lambda n: sent.append(counter.add.remote(n)))
+    ray.get(sent)  # every tick reaches the counter before the result is ready
+    return value
 
 
 class RayExecutor(Executor):
