@@ -21,8 +21,9 @@ like a stereo sensor's) and holes (dropped pixels at depth edges and at random).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
@@ -179,10 +180,29 @@ class CameraRays:
     centre: np.ndarray  # (H, W, 3) float32, pixel-centre rays
 
 
-def camera_rays(cam: CameraInfo, supersample: int) -> CameraRays:
+def _camera_key(cam: CameraInfo) -> tuple[int, int, bytes, str, bytes]:
+    return (cam.width, cam.height, cam.K.tobytes(), cam.dist_model, cam.dist.tobytes())
+
+
+def _from_key(key: tuple[int, int, bytes, str, bytes]) -> CameraInfo:
+    w, h, k_bytes, model, d_bytes = key
+    return CameraInfo(w, h, np.frombuffer(k_bytes).reshape(3, 3), model, np.frombuffer(d_bytes))
+
+
+@functools.lru_cache(maxsize=16)
+def _rays_for(key: tuple[int, int, bytes, str, bytes], supersample: int) -> CameraRays:
+    cam = _from_key(key)
     centre = pixel_rays(cam, _pixel_grid(cam, 1)).astype(np.float32)
     fine = centre if supersample == 1 else pixel_rays(cam, _pixel_grid(cam, supersample))
-    return CameraRays(supersample, fine.astype(np.float32), centre)
+    out = CameraRays(supersample, fine.astype(np.float32), centre)
+    out.fine.flags.writeable = out.centre.flags.writeable = False  # shared by every caller
+    return out
+
+
+def camera_rays(cam: CameraInfo, supersample: int) -> CameraRays:
+    """The camera's pixel rays, kept per camera model (undistorting a supersampled image
+    costs about a third of a board view's rendering)."""
+    return _rays_for(_camera_key(cam), supersample)
 
 
 def _table_texture(u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -205,16 +225,19 @@ def board_raw(
     if rays is None or rays.supersample != ss:
         rays = camera_rays(cam, ss)
 
-    def cast(rays: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def cast(rays: np.ndarray, shade: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(grey, depth, label)`` along ``rays``; grey only if ``shade`` (the subpixel
+        rays give the colour, the pixel centres depth and label)."""
         R, o = T_world_cam[:3, :3], T_world_cam[:3, 3]
         d = rays @ R.T
         with np.errstate(divide="ignore", invalid="ignore"):
             t_table = np.where(d[..., 2] < 0, -o[2] / d[..., 2], np.inf)
-        value = np.full(d.shape[:-1], 60.0)  # far background
         hit = np.isfinite(t_table)
-        pts = o + d * np.where(hit, t_table, 0.0)[..., None]
-        value = np.where(hit, _table_texture(pts[..., 0], pts[..., 1]), value)
-        depth = t_table.copy()
+        value = np.full(d.shape[:-1], 60.0)  # far background
+        if shade:
+            pts = o[:2] + d[hit, :2] * t_table[hit, None]
+            value[hit] = _table_texture(pts[:, 0], pts[:, 1])
+        depth = t_table
         label = np.zeros(d.shape[:-1], dtype=np.uint16)
         if T_world_board is not None:
             Rb, pb = T_world_board[:3, :3], T_world_board[:3, 3]
@@ -233,20 +256,21 @@ def board_raw(
                 & (local[..., 1] >= -b)
                 & (local[..., 1] <= h + b)
             )
-            front = denom > 0  # the ray runs along +z_board: it sees the printed side
-            mx = (local[..., 0] * TEXTURE_PX_PER_M - 0.5).astype(np.float32)
-            my = (local[..., 1] * TEXTURE_PX_PER_M - 0.5).astype(np.float32)
-            printed = cv2.remap(
-                tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=255
-            ).astype(np.float64)
-            value = np.where(on, np.where(front, printed, 90.0), value)
+            if shade:
+                front = denom > 0  # the ray runs along +z_board: it sees the printed side
+                mx = (local[..., 0] * TEXTURE_PX_PER_M - 0.5).astype(np.float32)
+                my = (local[..., 1] * TEXTURE_PX_PER_M - 0.5).astype(np.float32)
+                printed = cv2.remap(
+                    tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=255
+                ).astype(np.float64)
+                value = np.where(on, np.where(front, printed, 90.0), value)
             depth = np.where(on, t_b, depth)
             label = np.where(on, np.uint16(1), label)
         return value, depth, label
 
-    fine, _, _ = cast(rays.fine)
+    fine, _, _ = cast(rays.fine, shade=True)
     grey = fine.reshape(cam.height, ss, cam.width, ss).mean(axis=(1, 3))
-    _, depth, label = cast(rays.centre)
+    _, depth, label = cast(rays.centre, shade=False)
     return grey, depth, label
 
 
@@ -331,19 +355,19 @@ pinhole. Measured against an analytically ray-cast, tilted box (640x480, one sam
 pixel): 184 silhouette pixels differ at -1, 204 at 0 and 382 at +1 (of 11631)."""
 
 
-def pybullet_raw(
-    client: Any,
-    cam: CameraInfo,
-    T_world_cam: np.ndarray,
-    supersample: int,
-    near: float = 0.05,
-    far: float = 4.0,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(colour float (H, W, 3), depth metres (inf where empty), body id)`` of a pybullet
-    world seen through a distorted camera."""
-    import pybullet as p
+class _Canvas(NamedTuple):
+    """Where a distorted camera's pixels sample TinyRenderer's ideal pinhole canvas."""
 
-    ss = max(1, supersample)
+    width: int
+    height: int
+    K: np.ndarray  # the canvas's pinhole intrinsics
+    centre: tuple[np.ndarray, np.ndarray]  # canvas x, y of each output pixel (depth, ids)
+    fine: tuple[np.ndarray, np.ndarray]  # canvas x, y of each subpixel (colour)
+
+
+@functools.lru_cache(maxsize=16)
+def _canvas_for(key: tuple[int, int, bytes, str, bytes], ss: int) -> _Canvas:
+    cam = _from_key(key)
     rays = pixel_rays(cam, _pixel_grid(cam, 1))  # ideal normalised coordinates of each pixel
     x, y = rays[..., 0], rays[..., 1]
     pad = 2.0 / cam.K[0, 0]
@@ -352,19 +376,51 @@ def pybullet_raw(
     f = cam.K[0, 0] * ss  # canvas focal length (square pixels)
     cw, ch = int(np.ceil((x1 - x0) * f)) + 1, int(np.ceil((y1 - y0) * f)) + 1
     Kc = np.array([[f, 0.0, -x0 * f], [0.0, f, -y0 * f], [0.0, 0.0, 1.0]])
-    view, proj = _gl_matrices(Kc, cw, ch, T_world_cam, near, far)
-    _, _, rgba, zbuf, seg = client.getCameraImage(cw, ch, view, proj, renderer=p.ER_TINY_RENDERER)
+
+    def on_canvas(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return (
+            (r[..., 0] * f + Kc[0, 2]).astype(np.float32),
+            (r[..., 1] * f + Kc[1, 2] + TINY_RENDERER_ROW_OFFSET).astype(np.float32),
+        )
+
+    centre = on_canvas(rays)
+    fine = centre if ss == 1 else on_canvas(pixel_rays(cam, _pixel_grid(cam, ss)))
+    return _Canvas(cw, ch, Kc, centre, fine)
+
+
+def pybullet_raw(
+    client: Any,
+    cam: CameraInfo,
+    T_world_cam: np.ndarray,
+    supersample: int,
+    near: float = 0.05,
+    far: float = 4.0,
+    ids: bool = True,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(colour float (H, W, 3), depth metres (inf where empty), body id)`` of a pybullet
+    world seen through a distorted camera (body ids all 0 unless ``ids``: pybullet then
+    skips its segmentation pass).
+
+    TinyRenderer draws an ideal pinhole canvas wide enough for every pixel's ray; each
+    output pixel then samples it where its undistorted ray lands. The sampling maps are
+    kept per camera model (a twin renders the same cameras every control period, and
+    undistorting every pixel cost as much as the drawing)."""
+    import pybullet as p
+
+    ss = max(1, supersample)
+    cv = _canvas_for(_camera_key(cam), ss)
+    cw, ch = cv.width, cv.height
+    view, proj = _gl_matrices(cv.K, cw, ch, T_world_cam, near, far)
+    flags = 0 if ids else p.ER_NO_SEGMENTATION_MASK
+    _, _, rgba, zbuf, seg = client.getCameraImage(
+        cw, ch, view, proj, renderer=p.ER_TINY_RENDERER, flags=flags
+    )
     rgba = np.asarray(rgba, dtype=np.uint8).reshape(ch, cw, 4)
     zbuf = np.asarray(zbuf, dtype=np.float64).reshape(ch, cw)
-    seg = np.asarray(seg, dtype=np.int64).reshape(ch, cw)
+    seg = np.asarray(seg, dtype=np.int64).reshape(ch, cw) if ids else np.zeros((ch, cw), np.int64)
     z = far * near / (far - (far - near) * zbuf)
     z = np.where(zbuf >= 1.0, np.inf, z)
-    # Canvas coordinates of every output pixel's ideal ray (and of its subpixels, for colour).
-    mx = (x * f + Kc[0, 2]).astype(np.float32)
-    my = (y * f + Kc[1, 2] + TINY_RENDERER_ROW_OFFSET).astype(np.float32)
-    fine = pixel_rays(cam, _pixel_grid(cam, ss))
-    fx_ = (fine[..., 0] * f + Kc[0, 2]).astype(np.float32)
-    fy_ = (fine[..., 1] * f + Kc[1, 2] + TINY_RENDERER_ROW_OFFSET).astype(np.float32)
+    (mx, my), (fx_, fy_) = cv.centre, cv.fine
     colour = cv2.remap(rgba[..., :3], fx_, fy_, cv2.INTER_LINEAR).astype(np.float64)
     colour = colour.reshape(cam.height, ss, cam.width, ss, 3).mean(axis=(1, 3))
     depth = cv2.remap(z.astype(np.float32), mx, my, cv2.INTER_NEAREST).astype(np.float64)
@@ -386,7 +442,7 @@ def render_pybullet_view(
 
     ``labels`` maps pybullet body ids to mask values (others are 0).
     """
-    colour, depth, body = pybullet_raw(client, cam, T_world_cam, opts.supersample)
+    colour, depth, body = pybullet_raw(client, cam, T_world_cam, opts.supersample, ids=bool(labels))
     label = np.zeros(body.shape, np.uint16)
     for uid, value in labels.items():
         label[body == uid] = value

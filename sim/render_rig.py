@@ -230,7 +230,7 @@ def board_on_arm_view(
     front where it is nearer: ``(rgb, depth mm, board mask)``."""
     grey, d_board, lab = R.board_raw(cam, T_world_cam, spec, T_world_board, supersample, tex,
                                      rays)  # fmt: skip
-    arm_rgb, d_arm, _ = R.pybullet_raw(client, cam, T_world_cam, supersample)
+    arm_rgb, d_arm, _ = R.pybullet_raw(client, cam, T_world_cam, supersample, ids=False)
     arm = d_arm < d_board
     rgb = np.where(arm[..., None], arm_rgb, R.grey_to_rgb(grey))
     return R.finish(rgb, np.where(arm, d_arm, d_board), np.where(arm, 0, lab), opts, rng)

@@ -419,14 +419,16 @@ def test_an_sdk_error_mid_episode_keeps_the_log_and_names_the_code(tmp_path: Pat
 
 
 @pytest.mark.slow
-def test_two_heuristic_trials_end_to_end_on_the_twin(tmp_path: Path) -> None:
-    """more run --driver real --twin: 2 trials complete with whole logs, and every fused
-    observation lies on the twin's true object surface (RMS under 3 mm). About 3 min."""
+def test_a_heuristic_trial_end_to_end_on_the_twin(tmp_path: Path) -> None:
+    """more run --driver real --twin: a trial completes with its whole log, and every fused
+    observation lies on the twin's true object surface (RMS under 3 mm). One trial: the
+    twin renders its four cameras every control period (about 0.6 s), 120 periods a trial;
+    the loop over trials and seeds is the sim driver's (tests/plan)."""
     from more.plan.trials import Factories, run_trials
     from more.tools.robot_cmds import RealRunConfig, real_factories
 
     argv = dict(task="push-box", out=tmp_path / "out", baseline="heuristic", driver="real",
-                twin=True, trials=2, progress=False)  # fmt: skip
+                twin=True, trials=1, progress=False)  # fmt: skip
     cfg = RealRunConfig(**argv)
     cfg.episode = dataclasses.replace(cfg.episode, probes=1, max_steps=1)
     fac = real_factories(cfg)
@@ -445,13 +447,11 @@ def test_two_heuristic_trials_end_to_end_on_the_twin(tmp_path: Path) -> None:
         return d
 
     res = run_trials(cfg, Factories(checked, fac.goal, None))
-    assert res["trials"] == 2
+    assert res["trials"] == 1
     folder = tmp_path / "out" / "push-box" / "heuristic"
-    for seed in (0, 1):
-        summary = json.loads((folder / f"trial_{seed:04d}.json").read_text())
-        assert summary["status"] in ("success", "max_steps") and len(summary["cd_per_step"]) == 2
-        assert (folder / f"trial_{seed:04d}.h5").is_file()
-        assert (folder / f"trial_{seed:04d}.rrd").is_file()
+    summary = json.loads((folder / "trial_0000.json").read_text())
+    assert summary["status"] in ("success", "max_steps") and len(summary["cd_per_step"]) == 2
+    assert (folder / "trial_0000.h5").is_file() and (folder / "trial_0000.rrd").is_file()
     assert len(rms) > 10 and max(rms) < 0.003, (
         f"RMS to the true surface: max {max(rms) * 1e3:.2f} mm"
     )
@@ -461,7 +461,7 @@ def test_two_heuristic_trials_end_to_end_on_the_twin(tmp_path: Path) -> None:
     from tests.plan.test_import_runs import assert_episode_is_log
 
     data = tmp_path / "data"
-    assert import_runs(ImportConfig((cfg.out,), "rigid_np", data, progress=False)).episodes == 2
+    assert import_runs(ImportConfig((cfg.out,), "rigid_np", data, progress=False)).episodes == 1
     episodes = read_shard(data / "shard-00000.h5")
     for seed, ep in enumerate(episodes):
         assert ep.simulator == "twin" and ep.seed == seed
