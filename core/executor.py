@@ -16,7 +16,10 @@ Faults. A :class:`MoreError` (or any other exception) raised inside a task stops
 the run and is raised again in the driver: bad input and bugs are not retried.
 A task whose *process dies* (a segfaulting physics step, an out-of-memory kill,
 a lost Ray node) is retried up to ``retries`` more times, then reported as
-:class:`Failed` with its reason; the map never waits on a dead worker.
+:class:`Failed` with its reason; the map never waits on a dead worker. With
+``timeout_s``, a task still running after that long is killed and reported as
+:class:`Failed` at once (a call that hung once, a physics engine's, hangs again);
+worker processes or Ray are needed for that: nothing can stop a call in this process.
 
 Implementations:
 
@@ -40,6 +43,7 @@ import multiprocessing.connection as mpc
 import os
 import socket
 import sys
+import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -118,7 +122,7 @@ class Executor:
 
     def map(
         self, fn: TaskFn, items: Sequence[Any], retries: int = RETRIES,
-        progress: Tick | None = None,
+        progress: Tick | None = None, timeout_s: float | None = None,
     ) -> Iterator[Outcome]:  # fmt: skip
         raise NotImplementedError
 
@@ -150,8 +154,10 @@ class InProcess(Executor):
 
     def map(
         self, fn: TaskFn, items: Sequence[Any], retries: int = RETRIES,
-        progress: Tick | None = None,
+        progress: Tick | None = None, timeout_s: float | None = None,
     ) -> Iterator[Outcome]:  # fmt: skip
+        if timeout_s is not None:
+            raise MoreError("a task time limit needs worker processes (--workers 2 or --ray)")
         for i, item in enumerate(items):
             yield Done(i, fn(item, progress or _no_tick))
 
@@ -176,6 +182,8 @@ class _Worker:
     proc: Any
     conn: Any
     task: int | None = None
+    started: float = 0.0
+    """``time.monotonic()`` when its task was sent."""
 
 
 class LocalProcesses(Executor):
@@ -200,7 +208,7 @@ class LocalProcesses(Executor):
 
     def map(
         self, fn: TaskFn, items: Sequence[Any], retries: int = RETRIES,
-        progress: Tick | None = None,
+        progress: Tick | None = None, timeout_s: float | None = None,
     ) -> Iterator[Outcome]:  # fmt: skip
         tries = [0] * len(items)
         todo = list(range(len(items)))[::-1]
@@ -209,14 +217,24 @@ class LocalProcesses(Executor):
             while todo or any(w.task is not None for w in pool):
                 for w in pool:
                     if w.task is None and todo:
-                        w.task = todo.pop()
+                        w.task, w.started = todo.pop(), time.monotonic()
                         w.conn.send((fn, items[w.task]))
                 busy = [w for w in pool if w.task is not None]
-                mpc.wait([w.conn for w in busy] + [w.proc.sentinel for w in busy])
+                wait = None
+                if timeout_s is not None:
+                    wait = max(0.0, min(w.started for w in busy) + timeout_s - time.monotonic())
+                mpc.wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], wait)
                 for k, w in enumerate(pool):
                     if w.task is None:
                         continue
                     i = w.task
+                    late = timeout_s is not None and time.monotonic() - w.started > timeout_s
+                    if late and not w.conn.poll():  # nothing to read: still in the call
+                        w.proc.kill()  # a hung call: killed, and not tried again
+                        w.proc.join()
+                        pool[k] = self._start()
+                        yield Failed(i, f"timed out after {timeout_s:g} s", tries[i] + 1)
+                        continue
                     try:
                         while w.conn.poll():
                             msg = w.conn.recv()
@@ -304,8 +322,9 @@ def _gcs_fault(address: str) -> str | None:
     return None  # answered (or refused us for want of a token): a Ray GCS
 
 
-def _ray_call(fn: TaskFn, item: Any, counter: Any, digest: str) -> Any:
-    """The body of every Ray task: check the code, then run ``fn`` with a progress tick."""
+def _ray_call(fn: TaskFn, item: Any, counter: Any, digest: str, index: int) -> Any:
+    """The body of every Ray task: check the code, say it began, then run ``fn`` with a
+    progress tick."""
     mine = code_digest()
     if mine != digest:
         raise VersionMismatch(
@@ -315,6 +334,7 @@ def _ray_call(fn: TaskFn, item: Any, counter: Any, digest: str) -> Any:
     _quiet_threads()
     import ray
 
+    counter.begin.remote(index)  # a time limit counts from here, not from the queue
     sent: list[Any] = []
     value = fn(item, lambda n: sent.append(counter.add.remote(n)))
     ray.get(sent)  # every tick reaches the counter before the result is ready
@@ -361,7 +381,7 @@ class RayExecutor(Executor):
 
     def map(
         self, fn: TaskFn, items: Sequence[Any], retries: int = RETRIES,
-        progress: Tick | None = None,
+        progress: Tick | None = None, timeout_s: float | None = None,
     ) -> Iterator[Outcome]:  # fmt: skip
         ray = self._ray
         counter = _counter_actor(ray).remote()
@@ -370,19 +390,28 @@ class RayExecutor(Executor):
         fn_ref, digest = ray.put(fn), self.digest
         waiting = list(range(len(items)))[::-1]
         running: dict[Any, int] = {}
+        began: dict[int, float] = {}  # task -> when the driver heard it began (0.5 s poll)
         try:
             while waiting or running:
                 while waiting and len(running) < self.workers:
                     i = waiting.pop()
-                    running[task.remote(fn_ref, items[i], counter, digest)] = i
+                    running[task.remote(fn_ref, items[i], counter, digest, i)] = i
                 ready, _ = ray.wait(list(running), num_returns=1, timeout=0.5)
-                if progress is not None:
-                    n = ray.get(counter.take.remote())
-                    if n:
-                        progress(n)
+                n, starts = ray.get(counter.take.remote())
+                if n and progress is not None:
+                    progress(n)
+                began |= {i: time.monotonic() for i in starts}
                 for ref in ready:
                     i = running.pop(ref)
                     yield self._outcome(ref, i, retries)
+                if timeout_s is None:
+                    continue
+                now = time.monotonic()
+                for ref, i in list(running.items()):
+                    if i in began and now - began[i] > timeout_s:
+                        ray.cancel(ref, force=True)
+                        del running[ref]
+                        yield Failed(i, f"timed out after {timeout_s:g} s", 1)
         finally:
             for ref in running:
                 ray.cancel(ref, force=True)
@@ -412,17 +441,23 @@ class RayExecutor(Executor):
 def _counter_actor(ray: Any) -> Any:
     @ray.remote(num_cpus=0)
     class Counter:
-        """Progress units the tasks report; the driver takes them every half second."""
+        """Progress units the tasks report, and which tasks began; the driver takes
+        them every half second."""
 
         def __init__(self) -> None:
             self.n = 0
+            self.began: list[int] = []
 
         def add(self, n: int) -> None:
             self.n += n
 
-        def take(self) -> int:
-            n, self.n = self.n, 0
-            return n
+        def begin(self, index: int) -> None:
+            self.began.append(index)
+
+        def take(self) -> tuple[int, list[int]]:
+            """The units since the last take, and the tasks that began since."""
+            n, began, self.n, self.began = self.n, self.began, 0, []
+            return n, began
 
     return Counter
 

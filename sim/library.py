@@ -17,15 +17,15 @@ parameters, FEM nodes, passed, reason): users and CI read it and never rerun the
 checks; ``more sim library --check`` reruns them and compares.
 
 The build is cached per candidate (``$MORE_CACHE_DIR/library/``, atomic), so a
-rerun resumes; candidates run in a process pool with a progress bar.
+rerun resumes; candidates run in worker processes with a progress bar, and one still
+running after :data:`CHECK_TIMEOUT_S` is killed and left out as timed out (pybullet's
+``loadSoftBody`` never returns on some meshes).
 """
 
 from __future__ import annotations
 
 import json
-import os
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -57,6 +57,9 @@ CHECK_PLACEMENT = (0.45, 0.0, 0.3)
 BLOW_UPS = ("non_finite", "velocity", "bbox_growth", "fell_through", "escaped", "collapsed")
 """Discard reasons that fail a candidate. ``grasp_slip`` (a flat sheet slides out of the
 fingers) is no blow-up: it is recorded as ``graspable: false`` and the shape stays."""
+CHECK_TIMEOUT_S = 180.0
+"""A candidate's checks take about 6 s of one core: one still running after this long is
+stuck in pybullet and is killed."""
 CHECK_FRAMES = 8
 """Frames of each check (0.35 s at 20 Hz): a faster push and grasp than generation's,
 which is the harsher test (and keeps the build cheap)."""
@@ -162,8 +165,18 @@ def _cached_check(asset_id: str) -> dict[str, object]:
     return out
 
 
-def _worker_init() -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+def _check_task(asset_id: str, tick: object) -> dict[str, object]:
+    return _cached_check(asset_id)
+
+
+def _timed_out(asset_id: str, why: str) -> dict[str, object]:
+    """The outcome of a candidate whose checks were killed, cached like any other."""
+    family = S.family_of(asset_id) if asset_id in S.candidate_ids() else "base"
+    params = S.candidate_params(asset_id) if asset_id in S.candidate_ids() else {}
+    out = Outcome(asset_id, family, params, 0, False, f"{why}: stuck in pybullet").as_json()
+    with atomic_path(_cache_path(asset_id)) as tmp:
+        tmp.write_text(json.dumps(out))
+    return out
 
 
 UNCHECKED = "unchecked: the build stopped before this one; `more sim library` resumes it"
@@ -204,21 +217,16 @@ def build(
     t0 = time.perf_counter()
     results: dict[str, dict[str, object]] = {}
     bar = tqdm(total=len(ids), desc="deformable library", unit="shape", disable=not progress)
-    try:
-        if workers <= 1:
-            for i in ids:
-                results[i] = _cached_check(i)
-                bar.update(1)
-        else:
-            import multiprocessing as mp
+    from more.core.executor import Done, LocalProcesses
 
-            ctx = mp.get_context("spawn")  # fresh physics clients per worker
-            with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init) as pool:
-                futures = {pool.submit(_cached_check, i): i for i in ids}
-                for fut in as_completed(futures):
-                    results[futures[fut]] = fut.result()
-                    bar.update(1)
-                    bar.set_postfix(failed=sum(not r["passed"] for r in results.values()))
+    # Worker processes even for one worker: only a process can be killed when stuck.
+    try:
+        with LocalProcesses(max(1, workers)) as ex:
+            for o in ex.map(_check_task, ids, retries=0, timeout_s=CHECK_TIMEOUT_S):
+                i = ids[o.index]
+                results[i] = o.value if isinstance(o, Done) else _timed_out(i, o.reason)
+                bar.update(1)
+                bar.set_postfix(failed=sum(not r["passed"] for r in results.values()))
     finally:
         bar.close()
     return [results[i] for i in sorted(ids) if i in results], time.perf_counter() - t0

@@ -1,6 +1,6 @@
 """core/executor.py: the same results on every executor, dead workers retried then
-reported, task errors raised in the driver, Ray imported only on request, and a
-missing cluster refused in one line within seconds."""
+reported, hung tasks killed at their time limit, task errors raised in the driver, Ray
+imported only on request, and a missing cluster refused in one line within seconds."""
 
 from __future__ import annotations
 
@@ -32,9 +32,12 @@ __all__ = ["ray_local"]
 
 
 def square(item: tuple[int, str], tick: Tick) -> int:
-    """The task: report two progress units, die first (marker ``d``) or always (``x``)."""
+    """The task: report two progress units, die first (marker ``d``) or always (``x``),
+    or hang (``hang``)."""
     k, mode = item
     tick(1)
+    if mode == "hang":
+        time.sleep(3600)
     if mode.startswith("x") or (mode.startswith("d") and not Path(mode[1:]).exists()):
         if mode.startswith("d"):
             Path(mode[1:]).touch()
@@ -45,9 +48,12 @@ def square(item: tuple[int, str], tick: Tick) -> int:
     return k * k
 
 
-def _run(ex: Executor, items: list[tuple[int, str]], retries: int = 2) -> tuple[dict, int]:
+def _run(
+    ex: Executor, items: list[tuple[int, str]], retries: int = 2, timeout_s: float | None = None
+) -> tuple[dict, int]:
     ticks: list[int] = []
-    got = {o.index: o for o in ex.map(square, items, retries=retries, progress=ticks.append)}
+    outcomes = ex.map(square, items, retries=retries, progress=ticks.append, timeout_s=timeout_s)
+    got = {o.index: o for o in outcomes}
     return got, sum(ticks)
 
 
@@ -64,6 +70,17 @@ def test_a_dead_local_worker_is_retried_then_reported(tmp_path: Path) -> None:
     got, _ = _run(LocalProcesses(2), items, retries=1)
     assert [got[i].value for i in (0, 1, 3)] == [0, 1, 9]  # the one that died once: retried
     assert isinstance(got[2], Failed) and got[2].tries == 2 and "died" in got[2].reason
+
+
+def test_a_hung_task_is_killed_at_its_time_limit_and_the_rest_finish() -> None:
+    t0 = time.monotonic()
+    got, _ = _run(LocalProcesses(2), [(0, ""), (1, "hang"), (2, ""), (3, "")], timeout_s=3)
+    took = time.monotonic() - t0
+    assert [got[i].value for i in (0, 2, 3)] == [0, 4, 9]
+    assert isinstance(got[1], Failed) and got[1].reason == "timed out after 3 s"
+    assert got[1].tries == 1 and 3 <= took < 30, took  # killed once, never retried
+    with pytest.raises(MoreError, match="needs worker processes"):
+        _run(InProcess(), [(0, "")], timeout_s=3)
 
 
 def test_a_task_error_reaches_the_driver_as_it_was(tmp_path: Path) -> None:
@@ -85,6 +102,9 @@ def test_ray_gives_the_same_results_and_survives_dead_workers(
         assert ticks >= 8  # every finished task's two units (a dead try's first one may add)
         with pytest.raises(MoreError, match=r"^item 1: bad input$"):
             _run(ex, [(0, ""), (1, "bad")])
+        got, _ = _run(ex, [(0, ""), (1, "hang"), (2, "")], timeout_s=2)
+        assert [got[0].value, got[2].value] == [0, 4]
+        assert isinstance(got[1], Failed) and got[1].reason == "timed out after 2 s"
         # A worker with other code (here: the driver's digest changed) is refused.
         ex.digest = "0.0.0+000000000000"
         with pytest.raises(MoreError, match="install the same version of this package"):

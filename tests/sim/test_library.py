@@ -77,21 +77,27 @@ def test_check_reruns_the_stability_checks_and_agrees_with_the_shipped_outcome()
         assert L.compare(SHIPPED, [fresh]) == [], (o, fresh)
 
 
-def test_the_build_resumes_from_its_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("MORE_CACHE_DIR", str(tmp_path))
-    ran: list[str] = []
-
-    def fake(asset_id: str) -> L.Outcome:
-        ran.append(asset_id)
-        return L.Outcome(asset_id, S.family_of(asset_id), {}, 100, True, "")
-
-    monkeypatch.setattr(L, "check_candidate", fake)
-    ids = S.candidate_ids()[:3]
-    L.build(ids[:2], progress=False)
-    out, _ = L.build(ids, progress=False)
-    assert ran == [*ids[:2], ids[2]] and [o["id"] for o in out] == ids
+@pytest.mark.slow  # two candidates' checks in FEM, about 15 s
+def test_the_build_resumes_from_its_cache_and_kills_a_stuck_check(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("MORE_CACHE_DIR", str(tmp_path))  # the worker processes inherit it
+    small = [str(o["id"]) for o in sorted(PASSED, key=lambda o: (o["fem_nodes"], o["id"]))]
+    a, b, c = small[:3]
+    first, _ = L.build([a], progress=False)
+    assert L.compare(SHIPPED, first) == [] and first[0]["passed"]
+    stamp = L._cache_path(a).stat().st_mtime_ns
+    out, _ = L.build([b, a], progress=False)
+    assert L._cache_path(a).stat().st_mtime_ns == stamp  # read back, not rerun
+    assert [o["id"] for o in out] == sorted([a, b]) and L.compare(SHIPPED, out) == []
     L.write_library(out, tmp_path / "lib.json")
     assert L.read_library(tmp_path / "lib.json") == out
+    # A check still running at the time limit is killed and left out with its reason
+    # (cached: a rebuild does not sit in it again; --check reruns it).
+    monkeypatch.setattr(L, "CHECK_TIMEOUT_S", 0.5)
+    out, seconds = L.build([c], progress=False)
+    assert out[0]["reason"] == "timed out after 0.5 s: stuck in pybullet" and not out[0]["passed"]
+    assert json.loads(L._cache_path(c).read_text()) == out[0] and seconds < 20
 
 
 @pytest.mark.slow  # ~20 s: every coarsening and the voxelised fallback are tried
