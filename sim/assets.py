@@ -125,6 +125,17 @@ DEFORM_IDS: tuple[str, ...] = BASE_DEFORM_IDS + tuple(str(o["id"]) for o in _LIB
 _SLIPPERY = frozenset(str(o["id"]) for o in _LIBRARY if not o.get("graspable", True))
 
 
+def library_digest() -> str:
+    """12 hex digits naming what generation may draw: every object id with its split, the
+    deformables whose grasp slips, and every tool id with its split. Datasets record it
+    (``GenerateConfig.dataset_config``): a rebuilt ``sim/deform_library.json`` draws
+    other shapes from the same seeds, so a folder begun on another library is refused."""
+    lines = [f"{i} {split_of(i)}" for i in (*RIGID_IDS, *DEFORM_IDS)]
+    lines += [f"slippery {i}" for i in sorted(_SLIPPERY)]
+    lines += [f"{t} {tool_split_of(t)}" for t in TOOL_IDS]
+    return hashlib.sha256("\n".join(lines).encode()).hexdigest()[:12]
+
+
 def graspable(asset_id: str) -> bool:
     """False for a library shape whose check grasp slipped (a flat sheet, say): a deform_p
     episode of it is likely discarded as ``grasp_slip``."""

@@ -160,6 +160,7 @@ class GenerateConfig:
         )
         d = {k: v for k, v in asdict(self).items() if k in keep}
         d["generator_version"] = GENERATOR_VERSION
+        d["asset_library"] = A.library_digest()
         d["format_version"] = FORMAT_VERSION
         return d
 
@@ -453,16 +454,26 @@ class GenerateResult:
     """Shards whose task died on every try: ``{"file", "shard", "reason", "tries"}``."""
 
 
-def _check_folder(cfg: GenerateConfig) -> None:
-    """Refuse a folder that holds something other than this dataset."""
+def _check_folder(cfg: GenerateConfig) -> dict[str, object]:
+    """Refuse a folder that holds something other than this dataset; return the config
+    to record (a folder begun before datasets recorded their library keeps none)."""
+    want = cfg.dataset_config
     if not cfg.out.exists():
-        return
+        return want
     if not cfg.out.is_dir():
         raise MoreError(f"{cfg.out}: exists and is not a folder")
     manifest = cfg.out / MANIFEST_NAME
     if manifest.exists():
         old = read_manifest(cfg.out).get("config", {})
-        want = cfg.dataset_config
+        if "asset_library" not in old:  # begun before datasets recorded their library
+            want.pop("asset_library")
+        elif old["asset_library"] != want["asset_library"]:
+            raise MoreError(
+                f"{cfg.out} was begun on another asset library (asset_library "
+                f"{old['asset_library']}, installed {want['asset_library']}: "
+                "sim/deform_library.json was rebuilt); its seeds would draw other shapes, so "
+                "finish it with the library it began on, or choose another --out"
+            )
         diff = [f"{k}={old.get(k)!r} (asked {v!r})" for k, v in want.items() if old.get(k) != v]
         if diff:
             raise MoreError(
@@ -474,6 +485,7 @@ def _check_folder(cfg: GenerateConfig) -> None:
             f"{cfg.out} is not empty and holds no manifest.json; "
             "refusing to write a dataset into it"
         )
+    return want
 
 
 @dataclass(frozen=True)
@@ -527,12 +539,11 @@ def generate(cfg: GenerateConfig) -> GenerateResult:
     """Make the missing shards of ``cfg``'s slice; see the module docstring."""
     t_start = time.perf_counter()
     check_folder(cfg.out, "dataset", allow_unmarked=True)
-    _check_folder(cfg)
+    config = _check_folder(cfg)
     with make_executor(cfg.workers, cfg.ray) as ex:
         claim_folder(cfg.out, "dataset", allow_unmarked=True)
         check_writable(cfg.out)
         remove_stale_temporaries(cfg.out)
-        config = cfg.dataset_config
         if not (cfg.out / MANIFEST_NAME).exists():
             write_manifest(cfg.out, config, [])  # claims the folder for this dataset at once
         existing = {p.name for p in list_shards(cfg.out)}

@@ -23,6 +23,7 @@ from more.model.recipes import init_weights
 from more.model.ship import ShipConfig, ship, verify
 from more.model.train import TrainConfig, train
 from more.model.world_model import build_model
+from more.sim import assets as A
 from more.tools.cli import main
 from tests.model.conftest import M, N, write_dataset
 
@@ -132,6 +133,8 @@ def _regenerate(info: dict[str, object], out: Path) -> Path:
         cfg = dict(ds["config"])
         cfg.pop("generator_version", None)
         cfg.pop("format_version", None)
+        library = cfg.pop("asset_library", None)  # recorded since generator version 3
+        assert library in (None, A.library_digest()), f"checked on asset library {library}"
         argv = [sys.executable, "-m", "more.tools.cli", "sim", "generate", "--no-progress"]
         argv += ["--out", str(out / ds["folder"])]
         for k, v in cfg.items():

@@ -62,6 +62,33 @@ def test_resume_completes_missing_shards_only(tmp_path: Path) -> None:
     assert read_manifest(out)["episodes"] == 6
 
 
+def test_a_folder_begun_on_another_asset_library_is_not_resumed(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A rebuilt deformable library draws other shapes from the same seeds: the manifest
+    records the library, and a resume on another one is refused before anything runs."""
+    from more.core.io import write_json_atomic
+    from more.sim import assets as A
+
+    out = tmp_path / "d"
+    generate(_cfg(out, episodes=2))
+    manifest = read_manifest(out)
+    assert manifest["config"]["asset_library"] == A.library_digest()
+    victim = list_shards(out)[0]
+    victim.unlink()
+    # The library as it would be had one more shape failed its checks.
+    monkeypatch.setattr(A, "DEFORM_IDS", A.DEFORM_IDS[:-1])
+    assert A.library_digest() != manifest["config"]["asset_library"]
+    with pytest.raises(MoreError, match=r"begun on another asset library.*deform_library"):
+        generate(_cfg(out, episodes=2))
+    assert not victim.exists()  # nothing ran
+    # A folder begun before datasets recorded their library resumes, and stays unrecorded.
+    del manifest["config"]["asset_library"]
+    write_json_atomic(out / "manifest.json", manifest)
+    generate(_cfg(out, episodes=2))
+    assert victim.exists() and "asset_library" not in read_manifest(out)["config"]
+
+
 def test_slices_together_make_the_whole_dataset(tmp_path: Path) -> None:
     whole = _arrays(generate(_cfg(tmp_path / "whole")).out)
     for i in range(3):
