@@ -45,7 +45,11 @@ from more.core.io import read_json
 class ImportConfig:
     """``more data import-runs``: the trial logs of ``more run`` folders as a dataset."""
 
-    runs: Annotated[tuple[Path, ...], tyro.conf.Positional, tyro.conf.arg(metavar="RUNS")]
+    runs: Annotated[
+        tuple[Path, ...],
+        tyro.conf.Positional,
+        tyro.conf.arg(metavar="RUNS", help_behavior_hint="(required)"),
+    ]
     """Trial folders (``more run --out DIR``), one or more."""
     regime: str
     """The regime of every imported episode: rigid_np, deform_np or deform_p."""

@@ -288,8 +288,9 @@ class LibraryConfig:
     """Rerun the checks, ignoring cached outcomes, and compare with the shipped library."""
     limit: int = 0
     """With --check: re-check only this many candidates (spread over the families); 0: all."""
-    out: Path = LIBRARY_JSON
-    """Where the build writes the library JSON (default: the shipped file)."""
+    out: Path | None = None
+    """Where the build writes the library JSON (default: the shipped
+    sim/deform_library.json of the installed package)."""
     summary: bool = False
     """Print the library's split: objects per family and split, and the held-out tools."""
     cached_only: bool = False
@@ -299,7 +300,7 @@ class LibraryConfig:
     def __post_init__(self) -> None:
         if self.workers < 1 or self.limit < 0:
             raise MoreError("--workers must be positive and --limit not negative")
-        self.out = Path(self.out)
+        self.out = LIBRARY_JSON if self.out is None else Path(self.out)
         if self.out.is_dir():
             raise MoreError(f"--out {self.out} is a folder; give the library JSON file to write")
 
@@ -321,6 +322,7 @@ def run_library(cfg: LibraryConfig) -> tuple[list[str], float, list[dict[str, ob
         outcomes, seconds = cached_outcomes(), 0.0
     else:
         outcomes, seconds = build(None, cfg.workers, cfg.progress)
+    assert cfg.out is not None  # set by __post_init__
     write_library(outcomes, cfg.out)
     passed = sum(bool(o["passed"]) for o in outcomes)
     lines = [f"{cfg.out}: {passed} of {len(outcomes)} candidates passed in {seconds:.0f} s"]
