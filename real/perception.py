@@ -18,6 +18,7 @@ capture folder whose masks ``more real segment`` wrote.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -46,6 +47,11 @@ class PerceptionOptions:
     1 m/s); farther is a lost track (a wrong object, or a bad mask)."""
     erode: int = 1
     """Pixels eroded off each mask edge before back-projection."""
+    follow: bool = False
+    """Put the segmenter's seed (the geometric one's) on the object's last centre: the
+    tool beside the object is then never as near the seed as the object (from the
+    workspace's centre the two can be, and the segmenter refuses to guess). What the
+    driver does during an episode."""
 
     def __post_init__(self) -> None:
         if self.points < 16:
@@ -106,6 +112,10 @@ class Perception:
         """``(N, 3)`` float32 object points, world frame, point i tracked across calls."""
         views = self.views(frameset)
         t0 = time.perf_counter()
+        seg: Any = self.segmenter
+        if self.options.follow and self._previous is not None and hasattr(seg, "opts"):
+            centre = tuple(float(v) for v in self._previous.mean(axis=0))
+            seg.opts = dataclasses.replace(seg.opts, seed=centre)
         try:
             masks = self.segmenter.masks(views)
         except NoObject as exc:

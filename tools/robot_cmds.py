@@ -115,22 +115,6 @@ def _rig(cfg: RealRunConfig) -> tuple[dict[str, Any], dict[str, tuple[Any, np.nd
     return rig, {s: (cams[s], poses[s]) for s in cams}
 
 
-def _following(perception: Any, seg: Any) -> Any:
-    """``perception.observe`` with the geometric segmenter's seed on the object's last
-    centre: the tool beside the object is then never as near the seed as the object
-    (from the workspace's centre the two can be, and the segmenter refuses to guess)."""
-    last: list[np.ndarray] = []
-
-    def observe(frameset: Any) -> np.ndarray:
-        if last and hasattr(seg, "opts"):
-            seg.opts = dataclasses.replace(seg.opts, seed=tuple(float(v) for v in last[0]))
-        points: np.ndarray = perception.observe(frameset)
-        last[:] = [points.mean(axis=0)]
-        return points
-
-    return observe
-
-
 def real_factories(cfg: RealRunConfig) -> Factories:
     from more.real.arm import XArm, XArmConfig, mount, open_xarm
     from more.real.driver import RealDriver, RealDriverConfig
@@ -176,9 +160,10 @@ def real_factories(cfg: RealRunConfig) -> Factories:
             stack.callback(frames.close)
             arm = stack.enter_context(XArm(sdk, arm_cfg, log=print if cfg.progress else None))
             seg = make_segmenter(cfg.segmenter)
-            perception = Perception(rig, seg, PerceptionOptions(points=cfg.object_points))
-            perceive = _following(perception, seg)
-            return RealDriver(arm, frames, perceive, tool_points, drv_cfg, resources=stack)
+            opts = PerceptionOptions(points=cfg.object_points, follow=True)
+            perception = Perception(rig, seg, opts)
+            return RealDriver(arm, frames, perception.observe, tool_points, drv_cfg,
+                              resources=stack)  # fmt: skip
         except BaseException:
             stack.close()
             raise
