@@ -31,7 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from more.calib.board import BoardSpec, Detection, Detector, load_spec
-from more.calib.colmap_ba import pnp_colmap, solve_board_world_colmap
+from more.calib.colmap_ba import solve_board_world_colmap
+from more.calib.colmap_model import pnp_colmap
 from more.calib.init import board_world_guess
 from more.calib.poses import invert, pnp_points, pose_errors, rotation_angle_deg
 from more.calib.rig import CheckConfig, RigConfig, RigResult, check_rig, rig_json

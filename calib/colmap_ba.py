@@ -1,12 +1,13 @@
 """The rig's bundle adjustment on pycolmap (Ceres): the problem as COLMAP sees it.
 
-- cameras: one COLMAP camera per sensor, intrinsics held (they are the factory values,
-  or ``cv2.calibrateCamera``'s from ``--intrinsics calibrate``: the bundle adjustment
-  refines poses only). ``brown_conrady`` is COLMAP's ``FULL_OPENCV`` with k4-k6 zero
-  (held with the rest of the intrinsics, so no subset manifold is needed);
-  ``inverse_brown_conrady`` (a D455's colour stream) has no COLMAP model, so its
-  detections are undistorted through ``core.camera`` and solved on a ``PINHOLE``
-  camera of the same K; ``none`` is ``PINHOLE``;
+- cameras: one COLMAP camera per sensor. ``brown_conrady`` is COLMAP's ``FULL_OPENCV``
+  with k4-k6 zero; ``inverse_brown_conrady`` (a D455's colour stream) has no COLMAP
+  model, so its detections are undistorted through ``core.camera`` and solved on a
+  ``PINHOLE`` camera of the same K; ``none`` is ``PINHOLE``. The intrinsics are held
+  (the factory values, or ``cv2.calibrateCamera``'s), or refined with the poses
+  (``--intrinsics refine``: fx, fy, cx, cy, k1, k2, p1, p2 and k3 of a ``FULL_OPENCV``
+  camera, k4-k6 held at zero by a ``pyceres.SubsetManifold`` on its parameter block;
+  an undistorted ``PINHOLE`` camera cannot be refined, its distortion is outside it);
 - the rig: one sensor per camera, the first camera the reference sensor;
 - frames: one per board pose, ``rig_from_world`` = ``T_ref_board`` (COLMAP's world is
   the board's frame, so every pose shares the board's corners);
@@ -28,9 +29,17 @@ import numpy as np
 import pycolmap
 
 from more.calib.board import BoardSpec, Detection
+from more.calib.colmap_model import (
+    FULL_OPENCV_HELD,
+    camera_info,
+    colmap_camera,
+    matrix,
+    rigid,
+    solver_pixels,
+)
 from more.calib.poses import invert
 from more.calib.solve import Row, outlier_limit
-from more.core.camera import pixel_rays, project
+from more.core.camera import project
 from more.core.capture import CameraInfo
 from more.core.errors import MoreError
 from more.core.geometry import transform_points_np
@@ -47,18 +56,6 @@ reference sensor in every frame: it gives that sensor an image, so that COLMAP r
 other sensors' poses, and its residuals are zero and constant."""
 
 
-def rigid(T: np.ndarray) -> pycolmap.Rigid3d:
-    return pycolmap.Rigid3d(np.ascontiguousarray(T[:3, :4], dtype=np.float64))
-
-
-def matrix(r: pycolmap.Rigid3d | None) -> np.ndarray:
-    if r is None:
-        raise MoreError("the bundle adjustment left a pose unset")
-    T = np.eye(4)
-    T[:3, :4] = r.matrix()
-    return T
-
-
 def rigid_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """``T`` minimising ``|T src - dst|²`` (Kabsch). Not ``pycolmap.estimate_rigid3d``: it
     returns None for coplanar points, as a board's are; not ``core.geometry``'s
@@ -70,41 +67,6 @@ def rigid_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     T[:3, :3] = Vt.T @ D @ U.T
     T[:3, 3] = b - T[:3, :3] @ a
     return T
-
-
-def colmap_camera(cam: CameraInfo, camera_id: int) -> pycolmap.Camera:
-    """The COLMAP camera that solves ``cam``'s detections (see :func:`solver_pixels`)."""
-    fx, fy, cx, cy = cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]
-    if cam.dist_model == "brown_conrady":
-        k1, k2, p1, p2, k3 = np.asarray(cam.dist, float)[:5]
-        params = [fx, fy, cx, cy, k1, k2, p1, p2, k3, 0.0, 0.0, 0.0]
-        model = "FULL_OPENCV"
-    else:
-        params, model = [fx, fy, cx, cy], "PINHOLE"
-    return pycolmap.Camera(model=model, width=cam.width, height=cam.height, params=params,
-                           camera_id=camera_id)  # fmt: skip
-
-
-def solver_pixels(cam: CameraInfo, uv: np.ndarray) -> np.ndarray:
-    """The detections as the COLMAP camera of :func:`colmap_camera` sees them: as detected
-    for brown_conrady and none, undistorted (K times the ray) for inverse_brown_conrady."""
-    if cam.dist_model != "inverse_brown_conrady":
-        return np.asarray(uv, np.float64)
-    rays = pixel_rays(cam, uv)[:, :2]
-    return rays * cam.K[[0, 1], [0, 1]] + cam.K[:2, 2]
-
-
-def pnp_colmap(cam: CameraInfo, obj: np.ndarray, uv: np.ndarray) -> np.ndarray | None:
-    """``T_cam_board`` from one view by ``pycolmap.estimate_and_refine_absolute_pose``
-    (LO-RANSAC, P3P, then refinement), on the camera of :func:`colmap_camera`; None if
-    it fails. The bench compares it with :func:`more.calib.poses.pnp_points`."""
-    opts = pycolmap.AbsolutePoseEstimationOptions()
-    opts.ransac.max_error = 4.0
-    opts.ransac.random_seed = 0
-    out = pycolmap.estimate_and_refine_absolute_pose(
-        solver_pixels(cam, uv), np.asarray(obj, np.float64), colmap_camera(cam, 1), opts
-    )
-    return None if out is None else matrix(out["cam_from_world"])
 
 
 @dataclass
@@ -132,6 +94,8 @@ class RigProblem:
     robot: bool = False
     """The robot world: the frames held (the robot measured them), the points free, and
     ``cams[0]`` a virtual reference sensor without detections (module doc)."""
+    refine_intrinsics: bool = False
+    """Refine every (real) camera's intrinsics with the poses; ``FULL_OPENCV`` cameras only."""
 
 
 def _add_frames(
@@ -179,7 +143,8 @@ def solve_rig(
 ) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
     """One Ceres solve; returns ``T_sensor_rig``, the frames' ``T_rig_world`` and the
     points (the board world: sensors and frames free, points held; the robot world:
-    sensors and points free, frames held)."""
+    sensors and points free, frames held). With ``p.refine_intrinsics`` the refined
+    parameters are written back into ``p.cams``."""
     rec = pycolmap.Reconstruction()
     for c in p.cams:
         rec.add_camera(c)
@@ -202,21 +167,30 @@ def solve_rig(
                 config.add_constant_point(point_ids[j])
     for image_id in rec.images:
         config.add_image(image_id)
+    refined = [c for k, c in enumerate(p.cams) if p.refine_intrinsics and not (p.robot and k == 0)]
     for c in p.cams:
-        config.set_constant_cam_intrinsics(c.camera_id)
+        if c.camera_id not in {r.camera_id for r in refined}:
+            config.set_constant_cam_intrinsics(c.camera_id)
     if p.robot:
         for frame_id in rec.frames:
             config.set_constant_rig_from_world_pose(frame_id)
     opts = pycolmap.BundleAdjustmentOptions()
     opts.print_summary = False
-    opts.refine_focal_length = opts.refine_principal_point = opts.refine_extra_params = False
+    opts.refine_focal_length = opts.refine_principal_point = opts.refine_extra_params = bool(
+        refined
+    )
     opts.ceres.loss_function_type = LOSSES[loss]
     opts.ceres.loss_function_scale = scale
     opts.ceres.solver_options.function_tolerance = 1e-12
     opts.ceres.solver_options.max_num_iterations = 200
-    summary = pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
+    if refined:
+        summary = _solve_refining(opts, config, rec, refined)
+    else:
+        summary = pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
     if summary.termination_type == pycolmap.BundleAdjustmentTerminationType.FAILURE:
         raise MoreError("the bundle adjustment failed (Ceres reports FAILURE)")
+    for c in refined:
+        c.params = rec.cameras[c.camera_id].params.tolist()
     rig = rec.rigs[1]
     T_sensor = [np.eye(4)] + [matrix(rig.sensor_from_rig(s)) for s in sensors[1:]]
     T_frames = [
@@ -228,6 +202,31 @@ def solve_rig(
         if j >= 0:
             points[j] = rec.points3D[pid].xyz
     return T_sensor, T_frames, points
+
+
+def _solve_refining(
+    opts: pycolmap.BundleAdjustmentOptions,
+    config: pycolmap.BundleAdjustmentConfig,
+    rec: pycolmap.Reconstruction,
+    refined: list[pycolmap.Camera],
+) -> pycolmap.BundleAdjustmentSummary:
+    """The Ceres bundle adjuster with k4-k6 of each refined camera held at zero: COLMAP's
+    own manifold on the camera block would refine every extra parameter of FULL_OPENCV."""
+    import pyceres
+
+    adjuster = pycolmap.create_default_ceres_bundle_adjuster(opts, config, rec)
+    manifolds = []  # Ceres holds raw pointers: they must outlive the solve
+    for c in refined:
+        if c.model.name != "FULL_OPENCV":
+            raise MoreError(
+                f"camera {c.camera_id}: --intrinsics refine needs a brown_conrady camera "
+                f"(FULL_OPENCV), not {c.model.name}"
+            )
+        manifolds.append(pyceres.SubsetManifold(len(c.params), FULL_OPENCV_HELD))
+        adjuster.problem.set_manifold(rec.cameras[c.camera_id].params, manifolds[-1])
+    summary = adjuster.solve()
+    del manifolds
+    return summary
 
 
 def pixel_residuals(
@@ -274,6 +273,16 @@ def _rounds(
     return np.where(final[:, None], res, np.nan), rows
 
 
+def _check_refinable(cams: dict[str, CameraInfo], refine: bool) -> None:
+    odd = [s for s, c in cams.items() if refine and c.dist_model != "brown_conrady"]
+    if odd:
+        raise MoreError(
+            f"--intrinsics refine refines brown_conrady cameras; {odd[0]} is "
+            f"{cams[odd[0]].dist_model} (COLMAP has no model for inverse_brown_conrady): "
+            "start from --intrinsics calibrate's, which rig.py does"
+        )
+
+
 def solve_board_world_colmap(
     cams: dict[str, CameraInfo],
     spec: BoardSpec,
@@ -284,9 +293,13 @@ def solve_board_world_colmap(
     loss: str = "cauchy",
     scale: float = 1.0,
     rounds: int = 2,
+    refine_intrinsics: bool = False,
 ) -> tuple[dict[str, np.ndarray], dict[int, np.ndarray], np.ndarray, list[Row]]:
     """As :func:`more.calib.solve.solve_board_world`, on pycolmap: one rig whose reference
-    sensor is the first camera, one frame per board pose, the corners constant."""
+    sensor is the first camera, one frame per board pose, the corners constant. With
+    ``refine_intrinsics``, ``cams`` (brown_conrady) is updated in place with the refined
+    intrinsics."""
+    _check_refinable(cams, refine_intrinsics)
     serials = list(T_cam)
     frames = sorted(T_board)
     ref = serials[0]
@@ -300,8 +313,10 @@ def solve_board_world_colmap(
         problem = RigProblem(colmap_cams, state["sensor"], state["frames"], [
             View(serials.index(s), frames.index(f), d, solver_pixels(cams[s], d.corners))
             for (f, s), d in kept
-        ], spec.corner_points())  # fmt: skip
+        ], spec.corner_points(), refine_intrinsics=refine_intrinsics)  # fmt: skip
         state["sensor"], state["frames"], _ = solve_rig(problem, loss, scale)
+        if refine_intrinsics:
+            cams.update({s: camera_info(colmap_cams[i]) for i, s in enumerate(serials)})
         return {(f, s): state["sensor"][serials.index(s)] @ state["frames"][frames.index(f)]
                 for (f, s), _ in views}  # fmt: skip
 
@@ -322,12 +337,15 @@ def solve_robot_world_colmap(
     loss: str = "cauchy",
     scale: float = 1.0,
     rounds: int = 3,
+    refine_intrinsics: bool = False,
 ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, list[Row]]:
     """As :func:`more.calib.solve.solve_robot_world`, on pycolmap: COLMAP's world is the
     flange, the rig is the base (its reference sensor virtual), one frame per flange pose
     held at the measured ``T_base_flange``, every camera a sensor (``sensor_from_rig`` =
     ``T_cam_base``) and the corners free points in the flange's frame; ``T_flange_board``
-    is then the rigid fit of the board's corners to them."""
+    is then the rigid fit of the board's corners to them. ``refine_intrinsics`` as in
+    :func:`solve_board_world_colmap`."""
+    _check_refinable(cams, refine_intrinsics)
     serials = list(cams)
     frames = sorted({f for f, _ in views})
     items = sorted(views.items())
@@ -346,8 +364,10 @@ def solve_robot_world_colmap(
         problem = RigProblem(colmap_cams, state["sensor"], T_frames, [
             View(serials.index(s) + 1, frames.index(f), d, solver_pixels(cams[s], d.corners))
             for (f, s), d in kept
-        ], state["points"], robot=True)  # fmt: skip
+        ], state["points"], robot=True, refine_intrinsics=refine_intrinsics)  # fmt: skip
         state["sensor"], _, state["points"] = solve_rig(problem, loss, scale)
+        if refine_intrinsics:
+            cams.update({s: camera_info(colmap_cams[i + 1]) for i, s in enumerate(serials)})
         seen = sorted({int(j) for _, d in kept for j in d.ids})
         state["board"] = rigid_fit(corners[seen], state["points"][seen])
         return {(f, s): state["sensor"][serials.index(s) + 1] @ flange[f] @ state["board"]

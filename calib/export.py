@@ -29,7 +29,7 @@ import pycolmap
 import tyro
 
 from more.calib.check import check_rig_matches, read_rig, rig_cameras
-from more.calib.colmap_ba import rigid
+from more.calib.colmap_model import rigid
 from more.calib.poses import invert
 from more.core.camera import pixel_rays, project
 from more.core.capture import CameraInfo, open_capture

@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from more.calib.board import BoardSpec, Detection
-from more.calib.colmap_ba import pnp_colmap
+from more.calib.colmap_model import pnp_colmap
 from more.calib.poses import invert, pnp
 from more.calib.views import MIN_VIEWS, Observations
 from more.core.capture import CameraInfo

@@ -4,7 +4,8 @@ Pipeline:
 
 1. detect the board's chessboard corners in every (frame, camera) image;
 2. intrinsics: the factory values of ``cameras.json`` (distortion kept), or
-   ``--intrinsics calibrate`` (``cv2.calibrateCamera`` per camera, Brown-Conrady);
+   ``--intrinsics calibrate`` (``cv2.calibrateCamera`` per camera, Brown-Conrady), or
+   ``--intrinsics refine`` (calibrate's, refined in the bundle adjustment of step 5);
 3. per-view PnP (``calib/init.py``: pycolmap's LO-RANSAC + refinement, OpenCV's IPPE +
    LM where it fails);
 4. chain: starting at one camera, board poses and cameras that share a view are
@@ -93,7 +94,9 @@ class RigConfig:
     out: Path
     """rig.json to write; the report goes to a folder beside it (``<out stem>_report/``)."""
     intrinsics: str = "factory"
-    """factory (cameras.json, distortion kept) or calibrate (from the board views)."""
+    """factory (cameras.json, distortion kept), calibrate (cv2.calibrateCamera on the board
+    views, then held) or refine (calibrate's, then refined with the poses in the bundle
+    adjustment; pycolmap only)."""
     world: str = "board"
     """board (the board frame in the first fitted frame that sees it) or robot (the robot's
     base; the board is on the flange and frames.jsonl holds T_base_flange per frame)."""
@@ -113,14 +116,17 @@ class RigConfig:
 
     def __post_init__(self) -> None:
         self.capture, self.board, self.out = Path(self.capture), Path(self.board), Path(self.out)
-        if self.intrinsics not in ("factory", "calibrate"):
-            raise MoreError("--intrinsics must be factory or calibrate")
+        if self.intrinsics not in ("factory", "calibrate", "refine"):
+            raise MoreError("--intrinsics must be factory, calibrate or refine")
         if self.world not in ("board", "robot"):
             raise MoreError("--world must be board or robot")
         if self.holdout_every < 0 or self.holdout_every == 1:
             raise MoreError("--holdout-every must be 0 or >= 2")
         if self.solver not in ("pycolmap", "scipy"):
             raise MoreError("--solver must be pycolmap or scipy")
+        if self.intrinsics == "refine" and self.solver != "pycolmap":
+            raise MoreError("--intrinsics refine is a pycolmap bundle adjustment: drop "
+                            "--solver scipy, or use --intrinsics calibrate")  # fmt: skip
         if self.loss is None:
             self.loss = "cauchy" if self.solver == "pycolmap" else "soft_l1"
         if self.loss not in ("cauchy", "huber", "soft_l1"):
@@ -156,7 +162,7 @@ def calibrate_rig(cfg: RigConfig) -> RigResult:
         )
     frames = sorted({f.index for f in cap.frames if not is_held_out(f.index, cfg.holdout_every)})
     cams = dict(cap.cameras)
-    if cfg.intrinsics == "calibrate":
+    if cfg.intrinsics in ("calibrate", "refine"):
         cams = {s: calibrate_intrinsics(cap, spec, obs, s) for s in cams}
     obs = drop_grazing_views(cams, spec, obs, cfg.max_view_angle)
     require_views(cap.serials, obs, frames, cfg.max_view_angle)
@@ -166,8 +172,9 @@ def calibrate_rig(cfg: RigConfig) -> RigResult:
     views = [(k, d) for k, d in sorted(obs.detections.items()) if k[0] in T_board]
     if cfg.solver == "pycolmap":
         T_world_cam, T_world_board, res, rows = solve_board_world_colmap(
-            cams, spec, views, T_cam, T_board, world_frame, cfg.loss or "cauchy", cfg.loss_scale
-        )
+            cams, spec, views, T_cam, T_board, world_frame, cfg.loss or "cauchy", cfg.loss_scale,
+            refine_intrinsics=cfg.intrinsics == "refine",
+        )  # fmt: skip
     else:
         T_world_cam, T_world_board, res, rows = solve_board_world(
             cams, spec, obs, T_cam, T_board, world_frame, cfg.loss or "soft_l1", cfg.loss_scale
@@ -207,10 +214,15 @@ def _calibrate_robot(
         )
     views = {k: d for k, d in obs.detections.items() if k[0] in frames}
     T_cam_base, T_fb0 = robot_world_guess(cams, spec, views, flange)
-    solve = solve_robot_world_colmap if cfg.solver == "pycolmap" else solve_robot_world
-    T_world_cam, T_fb, res, rows = solve(
-        cams, spec, views, flange, T_cam_base, T_fb0, cfg.loss or "cauchy", cfg.loss_scale
-    )
+    if cfg.solver == "pycolmap":
+        T_world_cam, T_fb, res, rows = solve_robot_world_colmap(
+            cams, spec, views, flange, T_cam_base, T_fb0, cfg.loss or "cauchy", cfg.loss_scale,
+            refine_intrinsics=cfg.intrinsics == "refine",
+        )  # fmt: skip
+    else:
+        T_world_cam, T_fb, res, rows = solve_robot_world(
+            cams, spec, views, flange, T_cam_base, T_fb0, cfg.loss or "cauchy", cfg.loss_scale
+        )
     residuals_out = summarise(res, rows, list(cams))
     residuals_out["world_frame"] = None
     kept = np.isfinite(res[:, 0])

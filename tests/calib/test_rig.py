@@ -13,6 +13,7 @@ import pytest
 from more.calib.board import BoardSpec, board_image, save_spec
 from more.calib.rig import CheckConfig, RigConfig, check_rig, pose_errors, run_rig
 from more.core.capture import CaptureWriter
+from more.core.errors import MoreError
 from more.sim import render as R
 from more.tools.cli import main
 
@@ -166,21 +167,35 @@ def test_bad_inputs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_calibrated_intrinsics_also_recover_the_poses(tmp_path: Path) -> None:
+    """``--intrinsics calibrate`` (cv2 per camera, then held) and ``refine`` (the same,
+    then refined with the poses in pycolmap's bundle adjustment) on one rendered rig."""
     truth = _render(tmp_path / "cap", frames=12, seed=1)
-    out = tmp_path / "rig.json"
-    rig = run_rig(RigConfig(tmp_path / "cap", tmp_path / "cap/board.yaml", out,
-                            intrinsics="calibrate", report=False))  # fmt: skip
-    assert all(c["dist_model"] == "brown_conrady" for c in rig["cameras"].values())
-    est = {s: np.asarray(c["T_world_cam"]) for s, c in rig["cameras"].items()}
-    errs = pose_errors(est, truth, "c0")
-    # Intrinsics from ~10 views of one board are much looser than factory ones (measured:
-    # ~1 cm and ~0.65 deg here, the focal length and the depth trade off); the factory
-    # intrinsics give ~0.1 mm on the same capture (test_rig_recovers_rendered_poses).
-    assert all(e["position_m"] < 2.5e-2 and e["rotation_deg"] < 1.5 for e in errs.values()), errs
     gt = json.loads((tmp_path / "cap/cameras.json").read_text())
-    for s, c in rig["cameras"].items():
-        f_true, f_est = gt[s]["K"][0][0], c["K"][0][0]
-        assert abs(f_est - f_true) / f_true < 0.03
+    worst = {}
+    for mode in ("calibrate", "refine"):
+        out = tmp_path / f"{mode}.json"
+        rig = run_rig(RigConfig(tmp_path / "cap", tmp_path / "cap/board.yaml", out,
+                                intrinsics=mode, report=False))  # fmt: skip
+        # rig.json holds Brown-Conrady's five coefficients: a refined camera's k4-k6 came
+        # back from the solve exactly zero (colmap_model.camera_info refuses anything else).
+        assert all(c["dist_model"] == "brown_conrady" for c in rig["cameras"].values())
+        assert rig["intrinsics"] == mode
+        est = {s: np.asarray(c["T_world_cam"]) for s, c in rig["cameras"].items()}
+        errs = pose_errors(est, truth, "c0")
+        worst[mode] = max(e["position_m"] for e in errs.values())
+        # Intrinsics from ~10 views of one board are much looser than factory ones
+        # (measured: calibrate ~1 cm and ~0.65 deg here, the focal length and the depth
+        # trade off); the factory intrinsics give ~0.1 mm on the same capture
+        # (test_rig_recovers_rendered_poses).
+        assert all(e["position_m"] < 2.5e-2 and e["rotation_deg"] < 1.5 for e in errs.values())
+        for s, c in rig["cameras"].items():
+            f_true, f_est = gt[s]["K"][0][0], c["K"][0][0]
+            assert abs(f_est - f_true) / f_true < 0.03
+    # Measured: worst camera 11.8 mm calibrated, 5.1 mm refined.
+    assert worst["refine"] < 0.7 * worst["calibrate"], worst
+    with pytest.raises(MoreError, match="--intrinsics refine is a pycolmap bundle adjustment"):
+        RigConfig(tmp_path / "cap", tmp_path / "cap/board.yaml", tmp_path / "x.json",
+                  intrinsics="refine", solver="scipy")  # fmt: skip
 
 
 def test_robot_world_hand_eye(tmp_path: Path) -> None:
@@ -209,3 +224,11 @@ def test_robot_world_hand_eye(tmp_path: Path) -> None:
     assert all(e["position_m"] < 1e-3 and e["rotation_deg"] < 0.1 for e in theirs.values())
     worst = max(e["position_m"] for e in absolute.values())
     assert worst < max(e["position_m"] for e in theirs.values()) + 2e-4, (absolute, theirs)
+    # Intrinsics refined in the robot world's bundle adjustment too (the virtual
+    # reference sensor's held): the solve runs and stays near the truth.
+    refined = run_rig(RigConfig(cap, cap / "board.yaml", out, world="robot",
+                                intrinsics="refine", report=False))  # fmt: skip
+    assert refined["intrinsics"] == "refine"
+    got = check_rig(CheckConfig(cap, out))["ground_truth"]["T_base_cam"]
+    # Measured: 0.2, 1.06 and 0.25 mm (cv2's Brown-Conrady fit of the D455's inverse model).
+    assert all(e["position_m"] < 5e-3 and e["rotation_deg"] < 0.5 for e in got.values()), got
