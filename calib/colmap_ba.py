@@ -168,9 +168,9 @@ def solve_rig(
     for image_id in rec.images:
         config.add_image(image_id)
     refined = [c for k, c in enumerate(p.cams) if p.refine_intrinsics and not (p.robot and k == 0)]
-    for c in p.cams:
-        if c.camera_id not in {r.camera_id for r in refined}:
-            config.set_constant_cam_intrinsics(c.camera_id)
+    held = {c.camera_id for c in p.cams} - {c.camera_id for c in refined}
+    for camera_id in sorted(held):
+        config.set_constant_cam_intrinsics(camera_id)
     if p.robot:
         for frame_id in rec.frames:
             config.set_constant_rig_from_world_pose(frame_id)

@@ -22,7 +22,7 @@ import tyro
 from scipy.spatial import cKDTree
 
 from more.core.camera import pixel_rays
-from more.core.capture import CameraInfo, open_capture
+from more.core.capture import CameraInfo, CameraKey, open_capture
 from more.core.errors import MoreError
 from more.core.geometry import transform_points_np
 from more.core.io import atomic_path
@@ -63,17 +63,15 @@ class Fused(NamedTuple):
 
 
 @functools.lru_cache(maxsize=16)
-def _rays(cam_key: tuple[int, int, bytes, str, bytes]) -> np.ndarray:
-    w, h, k_bytes, model, d_bytes = cam_key
-    cam = CameraInfo(w, h, np.frombuffer(k_bytes).reshape(3, 3), model, np.frombuffer(d_bytes))
-    v, u = np.mgrid[0:h, 0:w]
+def _rays(cam_key: CameraKey) -> np.ndarray:
+    cam = CameraInfo.from_model_key(cam_key)
+    v, u = np.mgrid[0 : cam.height, 0 : cam.width]
     return pixel_rays(cam, np.stack([u, v], axis=-1).astype(np.float64)).astype(np.float32)
 
 
 def camera_rays(cam: CameraInfo) -> np.ndarray:
     """(H, W, 3) float32 pixel rays with z = 1, cached per camera model."""
-    key = (cam.width, cam.height, cam.K.tobytes(), cam.dist_model, cam.dist.tobytes())
-    return _rays(key)
+    return _rays(cam.model_key())
 
 
 def _erode(mask: np.ndarray, px: int) -> np.ndarray:

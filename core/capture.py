@@ -41,6 +41,10 @@ GROUND_TRUTH_NAME = "ground_truth.json"
 DIST_MODELS = ("none", "brown_conrady", "inverse_brown_conrady")
 
 
+CameraKey = tuple[int, int, bytes, str, bytes]
+"""What :meth:`CameraInfo.model_key` returns."""
+
+
 @dataclass(frozen=True)
 class CameraInfo:
     """Intrinsics of one colour stream (depth is aligned to it)."""
@@ -55,6 +59,17 @@ class CameraInfo:
     def __post_init__(self) -> None:
         object.__setattr__(self, "K", np.asarray(self.K, dtype=np.float64))
         object.__setattr__(self, "dist", np.asarray(self.dist, dtype=np.float64).reshape(-1))
+
+    def model_key(self) -> CameraKey:
+        """The camera model as a hashable value (size, K, distortion): the key of the
+        per-camera ray caches (calib.fusion, real.segment, sim.render)."""
+        return (self.width, self.height, self.K.tobytes(), self.dist_model, self.dist.tobytes())
+
+    @classmethod
+    def from_model_key(cls, key: CameraKey) -> CameraInfo:
+        """The camera of :meth:`model_key` (default depth scale)."""
+        w, h, k_bytes, model, d_bytes = key
+        return cls(w, h, np.frombuffer(k_bytes).reshape(3, 3), model, np.frombuffer(d_bytes))
 
     def fault(self) -> str | None:
         if not (isinstance(self.width, int) and isinstance(self.height, int)):

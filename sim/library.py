@@ -79,13 +79,18 @@ class Outcome:
         return dict(self.__dict__)
 
 
+def _identity(asset_id: str) -> tuple[str, dict[str, object]]:
+    """A candidate's family and parameters (``base`` and none for the first shapes)."""
+    if asset_id in S.candidate_ids():
+        return S.family_of(asset_id), S.candidate_params(asset_id)
+    return "base", {}
+
+
 def check_candidate(asset_id: str) -> Outcome:
     """Mesh ``asset_id`` and run its three checks; never raises for a bad shape."""
     from more.sim import assets as A
 
-    procedural = asset_id in S.candidate_ids()
-    family = S.family_of(asset_id) if procedural else "base"
-    params = S.candidate_params(asset_id) if procedural else {}
+    family, params = _identity(asset_id)
     try:
         d = A.load_deform(asset_id)
     except MoreError as exc:
@@ -171,8 +176,7 @@ def _check_task(asset_id: str, tick: object) -> dict[str, object]:
 
 def _timed_out(asset_id: str, why: str) -> dict[str, object]:
     """The outcome of a candidate whose checks were killed, cached like any other."""
-    family = S.family_of(asset_id) if asset_id in S.candidate_ids() else "base"
-    params = S.candidate_params(asset_id) if asset_id in S.candidate_ids() else {}
+    family, params = _identity(asset_id)
     out = Outcome(asset_id, family, params, 0, False, f"{why}: stuck in pybullet").as_json()
     with atomic_path(_cache_path(asset_id)) as tmp:
         tmp.write_text(json.dumps(out))

@@ -30,7 +30,7 @@ import numpy as np
 
 from more.calib.board import BoardSpec, board_image
 from more.core.camera import pixel_rays
-from more.core.capture import CameraInfo
+from more.core.capture import CameraInfo, CameraKey
 from more.core.errors import MoreError
 from more.core.geometry import rotation_z, transform_points_np
 
@@ -180,18 +180,9 @@ class CameraRays:
     centre: np.ndarray  # (H, W, 3) float32, pixel-centre rays
 
 
-def _camera_key(cam: CameraInfo) -> tuple[int, int, bytes, str, bytes]:
-    return (cam.width, cam.height, cam.K.tobytes(), cam.dist_model, cam.dist.tobytes())
-
-
-def _from_key(key: tuple[int, int, bytes, str, bytes]) -> CameraInfo:
-    w, h, k_bytes, model, d_bytes = key
-    return CameraInfo(w, h, np.frombuffer(k_bytes).reshape(3, 3), model, np.frombuffer(d_bytes))
-
-
 @functools.lru_cache(maxsize=16)
-def _rays_for(key: tuple[int, int, bytes, str, bytes], supersample: int) -> CameraRays:
-    cam = _from_key(key)
+def _rays_for(key: CameraKey, supersample: int) -> CameraRays:
+    cam = CameraInfo.from_model_key(key)
     centre = pixel_rays(cam, _pixel_grid(cam, 1)).astype(np.float32)
     fine = centre if supersample == 1 else pixel_rays(cam, _pixel_grid(cam, supersample))
     out = CameraRays(supersample, fine.astype(np.float32), centre)
@@ -202,7 +193,7 @@ def _rays_for(key: tuple[int, int, bytes, str, bytes], supersample: int) -> Came
 def camera_rays(cam: CameraInfo, supersample: int) -> CameraRays:
     """The camera's pixel rays, kept per camera model (undistorting a supersampled image
     costs about a third of a board view's rendering)."""
-    return _rays_for(_camera_key(cam), supersample)
+    return _rays_for(cam.model_key(), supersample)
 
 
 def _table_texture(u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -366,8 +357,8 @@ class _Canvas(NamedTuple):
 
 
 @functools.lru_cache(maxsize=16)
-def _canvas_for(key: tuple[int, int, bytes, str, bytes], ss: int) -> _Canvas:
-    cam = _from_key(key)
+def _canvas_for(key: CameraKey, ss: int) -> _Canvas:
+    cam = CameraInfo.from_model_key(key)
     rays = pixel_rays(cam, _pixel_grid(cam, 1))  # ideal normalised coordinates of each pixel
     x, y = rays[..., 0], rays[..., 1]
     pad = 2.0 / cam.K[0, 0]
@@ -408,7 +399,7 @@ def pybullet_raw(
     import pybullet as p
 
     ss = max(1, supersample)
-    cv = _canvas_for(_camera_key(cam), ss)
+    cv = _canvas_for(cam.model_key(), ss)
     cw, ch = cv.width, cv.height
     view, proj = _gl_matrices(cv.K, cw, ch, T_world_cam, near, far)
     flags = 0 if ids else p.ER_NO_SEGMENTATION_MASK
