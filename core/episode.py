@@ -545,12 +545,17 @@ def _normalise_shard_entry(entry: dict[str, Any]) -> dict[str, Any]:
 
 
 def write_manifest(
-    folder: Path | str, config: dict[str, Any], shards: list[dict[str, Any]]
+    folder: Path | str,
+    config: dict[str, Any],
+    shards: list[dict[str, Any]],
+    failed: list[dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """Write ``folder/manifest.json`` atomically and return it.
 
     ``shards``: ``[{"file": "shard-00000.h5", "episodes": n, "discarded": [{"episode": j,
     "reason": "..."}]}]``. Totals (``episodes``, ``discarded`` counts by reason) are derived.
+    ``failed``, when not empty: the shards that could not be made (see
+    :func:`rebuild_manifest`).
     """
     folder = Path(folder)
     try:
@@ -563,6 +568,8 @@ def write_manifest(
             "episodes": sum(s["episodes"] for s in entries),
             "discarded": dict(sorted(reasons.items())),
         }
+        if failed:
+            manifest["failed"] = json.loads(_dumps(failed))
     except (KeyError, TypeError, ValueError) as exc:
         raise MoreError(f"{folder / MANIFEST_NAME}: cannot write manifest: {exc!r}") from exc
     write_json_atomic(folder / MANIFEST_NAME, manifest)
@@ -628,12 +635,19 @@ def _folder_lock(folder: Path) -> Iterator[None]:
         os.close(fd)  # closing releases the lock
 
 
-def rebuild_manifest(folder: Path | str, config: dict[str, Any]) -> dict[str, Any]:
+def rebuild_manifest(
+    folder: Path | str, config: dict[str, Any], failed: list[dict[str, Any]] | None = None
+) -> dict[str, Any]:
     """Rescan the complete shards of ``folder`` and rewrite its manifest; returns it.
 
     Each shard's ``shard_info["discarded"]`` gives its discarded-episode records.
     Concurrent writers (cluster slices) call this after each shard: the scan and
     the write run under a lock, so the last call sees every finished shard.
+
+    ``failed``: shards that died on every try in this run (``{"file", "shard", "reason",
+    "tries"}``), listed under the manifest's ``failed``. A record already there is kept
+    while its shard has no file, so one slice's rebuild does not drop another's
+    failures; a new record for the same file replaces it, and a shard made since drops it.
     """
     folder = Path(folder)
     with _folder_lock(folder):
@@ -644,7 +658,23 @@ def rebuild_manifest(folder: Path | str, config: dict[str, Any]) -> dict[str, An
             if not isinstance(discarded, list):
                 raise MoreError(f"{shard}: shard_info 'discarded' is not a list")
             entries.append({"file": shard.name, "episodes": n, "discarded": discarded})
-        return write_manifest(folder, config, entries)
+        made = {e["file"] for e in entries}
+        fresh = {str(f["file"]): f for f in failed or []}
+        before = _previous_failures(folder)
+        keep = [f for f in before if f.get("file") not in made and f.get("file") not in fresh]
+        still = keep + [f for name, f in fresh.items() if name not in made]
+        still.sort(key=lambda f: str(f.get("file")))
+        return write_manifest(folder, config, entries, still)
+
+
+def _previous_failures(folder: Path) -> list[dict[str, Any]]:
+    """The ``failed`` records of ``folder``'s manifest as it stands (none if unreadable)."""
+    try:
+        old = json.loads((folder / MANIFEST_NAME).read_text())
+    except (OSError, ValueError):
+        return []
+    records = old.get("failed", []) if isinstance(old, dict) else []
+    return [f for f in records if isinstance(f, dict)] if isinstance(records, list) else []
 
 
 # --------------------------------------------------------------------------- summaries

@@ -211,6 +211,7 @@ class LocalProcesses(Executor):
         progress: Tick | None = None, timeout_s: float | None = None,
     ) -> Iterator[Outcome]:  # fmt: skip
         tries = [0] * len(items)
+        ticked = [0] * len(items)  # units task i reported: taken back if it is run again
         todo = list(range(len(items)))[::-1]
         pool = [self._start() for _ in range(min(self.workers, len(items)))]
         try:
@@ -239,6 +240,7 @@ class LocalProcesses(Executor):
                         while w.conn.poll():
                             msg = w.conn.recv()
                             if msg[0] == "tick":
+                                ticked[i] += msg[1]
                                 if progress is not None:
                                     progress(msg[1])
                                 continue
@@ -260,6 +262,9 @@ class LocalProcesses(Executor):
                         yield Failed(i, f"worker process died ({why})", tries[i])
                     else:
                         todo.append(i)
+                        if ticked[i] and progress is not None:
+                            progress(-ticked[i])  # the rerun reports them again
+                        ticked[i] = 0
                     pool[k] = self._start()
         finally:
             for w in pool:
@@ -336,7 +341,7 @@ def _ray_call(fn: TaskFn, item: Any, counter: Any, digest: str, index: int) -> A
 
     counter.begin.remote(index)  # a time limit counts from here, not from the queue
     sent: list[Any] = []
-    value = fn(item, lambda n: sent.append(counter.add.remote(n)))
+    value = fn(item, lambda n: sent.append(counter.add.remote(n, index)))
     ray.get(sent)  # every tick reaches the counter before the result is ready
     return value
 
@@ -442,17 +447,22 @@ def _counter_actor(ray: Any) -> Any:
     @ray.remote(num_cpus=0)
     class Counter:
         """Progress units the tasks report, and which tasks began; the driver takes
-        them every half second."""
+        them every half second. A task that Ray runs again (its worker died) begins
+        again: the units its earlier run reported are taken back, since it reports
+        them anew."""
 
         def __init__(self) -> None:
             self.n = 0
             self.began: list[int] = []
+            self.by_task: dict[int, int] = {}
 
-        def add(self, n: int) -> None:
+        def add(self, n: int, index: int) -> None:
             self.n += n
+            self.by_task[index] = self.by_task.get(index, 0) + n
 
         def begin(self, index: int) -> None:
             self.began.append(index)
+            self.n -= self.by_task.pop(index, 0)
 
         def take(self) -> tuple[int, list[int]]:
             """The units since the last take, and the tasks that began since."""

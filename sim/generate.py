@@ -53,7 +53,7 @@ from more.core.episode import (
 from more.core.errors import MoreError
 from more.core.executor import Failed, Outcome, check_parallel, make_executor
 from more.core.folders import check_folder, claim_folder
-from more.core.io import remove_stale_temporaries, write_json_atomic
+from more.core.io import remove_stale_temporaries
 from more.sim import assets as A
 from more.sim import bodies as B
 from more.sim import interactions as I
@@ -565,7 +565,7 @@ def generate(cfg: GenerateConfig) -> GenerateResult:
         finally:
             bar.close()
             remove_stale_temporaries(cfg.out)  # left by tasks whose process died
-            _finish_manifest(cfg.out, config, result.failed)
+            rebuild_manifest(cfg.out, config, result.failed)
     result.seconds = time.perf_counter() - t_start
     if result.failed:
         first = result.failed[0]
@@ -588,14 +588,3 @@ def _record(result: GenerateResult, job: ShardJob, outcome: Outcome) -> None:
     for d in done.discarded:
         reason = str(d["reason"])
         result.discarded[reason] = result.discarded.get(reason, 0) + 1
-
-
-def _finish_manifest(out: Path, config: dict[str, object], failed: list[dict[str, object]]) -> None:
-    """Rebuild the manifest from the shard files; shards that failed are listed under ``failed``.
-
-    A failed shard has no file, so a rerun makes it again (and the next rebuild drops
-    the record).
-    """
-    manifest = rebuild_manifest(out, config)
-    if failed:
-        write_json_atomic(out / MANIFEST_NAME, {**manifest, "failed": failed})

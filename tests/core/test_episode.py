@@ -361,6 +361,26 @@ def test_check_dataset(tmp_path: Path) -> None:
     assert len(report.warnings) == 1 and "tmp-424242" in report.warnings[0]
 
 
+def test_one_slices_rebuild_keeps_another_slices_failures(tmp_path: Path) -> None:
+    """Slice 0 lists shard 1 as failed; slice 1's rebuilds keep the record while shard 1
+    has no file, a newer record of the same shard replaces it, and making it drops it."""
+    write_shard(tmp_path / shard_name(0), [make_episode(0)])
+    lost = {"file": shard_name(1), "shard": 1, "reason": "worker died", "tries": 3}
+    assert rebuild_manifest(tmp_path, {}, [lost])["failed"] == [lost]
+    write_shard(tmp_path / shard_name(2), [make_episode(2)])  # the other slice goes on
+    m = rebuild_manifest(tmp_path, {})
+    assert m["failed"] == [lost] and m["episodes"] == 2
+    assert read_manifest(tmp_path)["failed"] == [lost]
+    again = {**lost, "reason": "timed out after 5 s"}
+    other = {"file": shard_name(3), "shard": 3, "reason": "worker died", "tries": 3}
+    assert rebuild_manifest(tmp_path, {}, [other, again])["failed"] == [again, other]
+    write_shard(tmp_path / shard_name(1), [make_episode(1)])  # a rerun makes shard 1
+    m = rebuild_manifest(tmp_path, {})
+    assert m["failed"] == [other] and m["episodes"] == 3
+    write_shard(tmp_path / shard_name(3), [make_episode(3)])
+    assert "failed" not in rebuild_manifest(tmp_path, {})
+
+
 def test_concurrent_rebuilds_see_every_shard(tmp_path: Path) -> None:
     import threading
 

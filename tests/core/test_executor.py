@@ -1,6 +1,7 @@
 """core/executor.py: the same results on every executor, dead workers retried then
-reported, hung tasks killed at their time limit, task errors raised in the driver, Ray
-imported only on request, and a missing cluster refused in one line within seconds."""
+reported (their progress counted once), hung tasks killed at their time limit, task
+errors raised in the driver, Ray imported only on request, and a missing cluster
+refused in one line within seconds."""
 
 from __future__ import annotations
 
@@ -67,9 +68,12 @@ def test_in_process_and_local_processes_agree() -> None:
 
 def test_a_dead_local_worker_is_retried_then_reported(tmp_path: Path) -> None:
     items = [(0, ""), (1, f"d{tmp_path / 'once'}"), (2, "x"), (3, "")]
-    got, _ = _run(LocalProcesses(2), items, retries=1)
+    got, ticks = _run(LocalProcesses(2), items, retries=1)
     assert [got[i].value for i in (0, 1, 3)] == [0, 1, 9]  # the one that died once: retried
     assert isinstance(got[2], Failed) and got[2].tries == 2 and "died" in got[2].reason
+    # A rerun task's earlier units are taken back: 2 per finished task, and the unit of
+    # the failed task's last try; without that the bar would count 9 of 8.
+    assert ticks == 7
 
 
 def test_a_hung_task_is_killed_at_its_time_limit_and_the_rest_finish() -> None:
@@ -99,7 +103,9 @@ def test_ray_gives_the_same_results_and_survives_dead_workers(
         assert [got[i].value for i in (0, 1, 3, 4)] == [0, 1, 9, 16]
         assert isinstance(got[2], Failed) and got[2].tries == 2
         assert "WorkerCrashedError" in got[2].reason
-        assert ticks >= 8  # every finished task's two units (a dead try's first one may add)
+        # Every finished task's two units; a rerun takes its earlier try's back, so only the
+        # failed task's last try may add one (without that, up to 10 of 10).
+        assert 8 <= ticks <= 9
         with pytest.raises(MoreError, match=r"^item 1: bad input$"):
             _run(ex, [(0, ""), (1, "bad")])
         got, _ = _run(ex, [(0, ""), (1, "hang"), (2, "")], timeout_s=2)
