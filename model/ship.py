@@ -194,12 +194,29 @@ def ship(cfg: ShipConfig) -> dict[str, Any]:
     tmp_dir.mkdir()
     save_file(half, str(tmp_dir / S.WEIGHTS))
     info["sha256"] = S.sha256(tmp_dir / S.WEIGHTS)
-    write_json_atomic(tmp_dir / S.CONFIG, run_cfg)
+    write_json_atomic(tmp_dir / S.CONFIG, portable_config(run_cfg))
     write_json_atomic(tmp_dir / S.PROVENANCE, info)
     if final.exists():
         shutil.rmtree(final)
     tmp_dir.rename(final)
     return info
+
+
+PATH_FIELDS = ("init", "pretrained_static")
+"""Training options that may hold a path of the training machine (besides data and out)."""
+
+
+def portable_config(run_cfg: dict[str, Any]) -> dict[str, Any]:
+    """The run's config as it ships: ``train.data`` and ``train.out`` become ``DATA`` and
+    ``RUN`` (as in the provenance's command), and a path in ``init`` or
+    ``pretrained_static`` keeps only its last part, so no path of the training machine
+    ships (``mix`` holds folder names, not paths)."""
+    train = dict(run_cfg.get("train", {}))
+    train["data"], train["out"] = "DATA", "RUN"
+    for key in PATH_FIELDS:
+        if isinstance(train.get(key), str):
+            train[key] = Path(train[key]).name
+    return {**run_cfg, "train": train}
 
 
 def _largest_change(a: dict[str, Any], b: dict[str, Any]) -> float:

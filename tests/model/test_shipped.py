@@ -59,6 +59,9 @@ def test_a_shipped_run_loads_by_name_in_float16_and_reproduces(
         assert info[key] not in (None, ""), key
     assert info["steps"] == 4 and info["command"].startswith("more train --data DATA")
     assert str(tmp_path.parent) not in json.dumps(info) and str(root) not in json.dumps(info)
+    shipped_cfg = json.loads((root / NAME / S.CONFIG).read_text())
+    assert str(root.parent) not in json.dumps(shipped_cfg)  # the run's data and out: placeholders
+    assert (shipped_cfg["train"]["data"], shipped_cfg["train"]["out"]) == ("DATA", "RUN")
     # The weights are the run's, rounded to float16 and back.
     model, cfg, step = load_model(NAME)
     original, _, _ = load_model(run)
@@ -126,9 +129,11 @@ def test_the_recipe_sets_the_documented_options(tmp_path: Path) -> None:
 
 
 def _regenerate(info: dict[str, object], out: Path) -> Path:
-    """The check datasets of a provenance, generated again with their recorded options."""
+    """The check datasets of a provenance, generated again with their recorded options
+    (side by side: each is one shard, so one process)."""
     check = info["check"]
     assert isinstance(check, dict)
+    procs = []
     for ds in check["datasets"]:
         cfg = dict(ds["config"])
         cfg.pop("generator_version", None)
@@ -139,18 +144,36 @@ def _regenerate(info: dict[str, object], out: Path) -> Path:
         argv += ["--out", str(out / ds["folder"])]
         for k, v in cfg.items():
             argv += [f"--{k.replace('_', '-')}", str(v)]
-        subprocess.run(argv, check=True)
+        procs.append(subprocess.Popen(argv))
+    codes = [p.wait() for p in procs]
+    assert codes == [0] * len(procs), codes
     return out
+
+
+_REGENERATED: dict[str, Path] = {}
+"""Check datasets already made in this session, by their recorded configs: the shipped
+checkpoints share theirs, and a deformable one takes tens of seconds to simulate."""
+
+
+def _check_data(info: dict[str, object], tmp: pytest.TempPathFactory) -> Path:
+    check = info["check"]
+    assert isinstance(check, dict)
+    key = json.dumps(check["datasets"], sort_keys=True)
+    if key not in _REGENERATED:
+        _REGENERATED[key] = _regenerate(info, tmp.mktemp("check"))
+    return _REGENERATED[key]
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", S.installed() or [pytest.param("none", marks=pytest.mark.skip(
     reason="no shipped checkpoint is installed"))])  # fmt: skip
-def test_every_shipped_checkpoint_reproduces_its_numbers(name: str, tmp_path: Path) -> None:
+def test_every_shipped_checkpoint_reproduces_its_numbers(
+    name: str, tmp_path_factory: pytest.TempPathFactory
+) -> None:
     from more.sim.generate import GENERATOR_VERSION
 
     info = S.provenance(name)
     versions = {ds["config"].get("generator_version") for ds in info["check"]["datasets"]}
     assert versions == {GENERATOR_VERSION}, f"{name} was checked on generator {versions}"
-    data = _regenerate(info, tmp_path / "check")
+    data = _check_data(info, tmp_path_factory)
     assert verify(name, data) == []  # within the recorded relative tolerance (2 %)
