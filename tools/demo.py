@@ -11,8 +11,9 @@ It runs every stage in order (each prints progress; a rerun resumes or skips wha
 3. ``more sim generate`` a small dataset per regime into OUT/data/<regime>, then
    ``more data info`` / ``check`` / ``show`` (OUT/<regime>.png and .rrd);
 4. ``more train`` the ``tiny`` MoRE model into OUT/model;
-5. ``more eval`` it beside the ``heuristic`` baseline on the test split (objects unseen
-   in training) into OUT/eval.json, OUT/eval.md and OUT/eval_steps.png;
+5. ``more eval`` it beside the ``heuristic`` baseline (and the shipped ``more-small-v1``
+   and ``single-expert-small-v1`` when installed) on the test split (objects unseen in
+   training) into OUT/eval.json, OUT/eval.md and OUT/eval_steps.png;
 6. ``more run`` probe-then-MPC push-box trials in sim, perceiving through the rendered
    rig and the *calibrated* rig file, for MoRE and for the heuristic (OUT/mpc/), and
    ``more report`` them into OUT/mpc.json, OUT/mpc.md and OUT/push-box_*.png. With the
@@ -104,9 +105,11 @@ def run(out: Path) -> int:
     if (model / "config.json").is_file():
         train.append("--resume")  # a rerun continues (or, when finished, skips) training
     steps.append((f"train the tiny MoRE model ({DEMO_TRAIN_STEPS} steps)", train))
-    evaluate = ["eval", "--ckpt", str(model), "heuristic", "--data", str(out / "data")]
-    evaluate += ["--split", "test", "--json", str(out / "eval.json")]
-    steps.append(("evaluate MoRE beside the heuristic on unseen objects", evaluate))
+    shipped_names = [] if missing_shipped() else [SHIPPED_MORE, SHIPPED_VANILLA]
+    evaluate = ["eval", "--ckpt", str(model), *shipped_names, "heuristic"]
+    evaluate += ["--data", str(out / "data"), "--split", "test", "--json", str(out / "eval.json")]
+    beside = "the shipped models and the heuristic" if shipped_names else "the heuristic"
+    steps.append((f"evaluate the tiny MoRE beside {beside} on unseen objects", evaluate))
     mpc = out / "mpc"
     planners, trials = mpc_methods(model)
     for title, method in planners:
@@ -130,6 +133,13 @@ SHIPPED_MORE, SHIPPED_VANILLA = "more-small-v1", "single-expert-small-v1"
 DEMO_SHIPPED_TRIALS = 6
 
 
+def missing_shipped() -> list[str]:
+    """The shipped checkpoints the demo compares that are not installed."""
+    from more.model import shipped
+
+    return [n for n in (SHIPPED_MORE, SHIPPED_VANILLA) if n not in shipped.installed()]
+
+
 def mpc_methods(model: Path) -> tuple[list[tuple[str, list[str]]], int]:
     """The planners the demo compares and the trials each gets.
 
@@ -138,9 +148,7 @@ def mpc_methods(model: Path) -> tuple[list[tuple[str, list[str]]], int]:
     them: the ``tiny`` model just trained and the heuristic, 2 trials each, as before,
     and one line saying why.
     """
-    from more.model import shipped
-
-    missing = [n for n in (SHIPPED_MORE, SHIPPED_VANILLA) if n not in shipped.installed()]
+    missing = missing_shipped()
     if not missing:
         return [
             ("the shipped MoRE (more-small-v1)", ["--ckpt", SHIPPED_MORE]),
@@ -171,7 +179,7 @@ def headline(out: Path) -> str:
         ("data/", "the generated dataset, one folder per regime"),
         ("<regime>.png, <regime>.rrd", "one episode per regime (plot, rerun recording)"),
         ("model/", "the tiny MoRE checkpoint, metrics.csv, TensorBoard events"),
-        ("eval.json, eval.md, eval_steps.png", "MoRE against the heuristic, unseen objects"),
+        ("eval.json, eval.md, eval_steps.png", "the models and the heuristic, unseen objects"),
         ("mpc/", "MPC trial logs (.h5, .rrd) per task and method"),
         ("mpc.json, mpc.md, *_cd_steps.png, *_success.png", "MPC summary and Fig. 4 plots"),
     ):
