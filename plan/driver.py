@@ -30,6 +30,14 @@ class DriverFault(MoreError):
     """
 
 
+class SceneFault(DriverFault):
+    """A simulated scene blew up (an object fell through the table, a FEM body folded).
+
+    It ends that trial as a fault, as any driver fault does, but ``more run`` goes on
+    with the next trial: the next scene is a new one. A real robot's faults stop the run.
+    """
+
+
 class PerceptionLost(DriverFault):
     """``observe()`` could not produce an object cloud (occluded, out of view, no mask)."""
 

@@ -11,7 +11,9 @@ methods can share a DIR and ``more report`` reads them all):
 
 A rerun skips trials whose summary exists, so a crash loses at most the trial in
 flight. A driver fault writes that trial's log and summary (status ``fault``),
-stops the robot and ends the run with a non-zero exit.
+stops the robot and ends the run with a non-zero exit. A simulated scene that blew up
+(:class:`SceneFault`) ends only its own trial as a fault: the run goes on with the
+next scene, and says at the end how many trials faulted (the report counts them).
 
 :mod:`more.plan` knows only the :class:`Driver` protocol; the command wires in the
 driver, the goals and the oracle through :class:`Factories`.
@@ -35,7 +37,7 @@ from more.core.executor import Failed, Tick, check_parallel, fetch, make_executo
 from more.core.folders import check_folder, claim_folder
 from more.core.io import atomic_path, read_json, write_json_atomic
 from more.plan import mpc as M
-from more.plan.driver import Driver, DriverFault
+from more.plan.driver import Driver, DriverFault, SceneFault
 from more.plan.episode import EpisodeConfig, EpisodeLog, check_goal, run_episode
 
 BASELINES = ("heuristic", "single-expert", "oracle")
@@ -386,6 +388,11 @@ def run_trials(
                                       f"{_stem(folder, job.seed)}.h5")  # fmt: skip
         finally:
             bar.close()
+    faulted = [s for s in seeds if summaries.get(s, {}).get("status") == "fault"]
+    if faulted:
+        first = summaries[faulted[0]]
+        print(f"note: {len(faulted)} of {cfg.trials} trials ended in a fault, counted as "
+              f"failures (trial {faulted[0]}: {first.get('message')})")  # fmt: skip
     return summarise([summaries[s] for s in seeds if s in summaries], cfg.threshold)
 
 
@@ -409,7 +416,8 @@ class TrialJob:
 def run_trial(job: TrialJob, tick: Tick) -> tuple[dict[str, Any], str | None]:
     """The task body: goal, driver, probe-then-MPC episode, log and summary files.
 
-    Returns the summary and the driver fault's message (None when there was none).
+    Returns the summary and the message of a driver fault that must stop the run (None
+    when there was none, or when it was a :class:`SceneFault`, which the summary holds).
     """
     cfg, seed = job.cfg, job.seed
     fac = job.factories if isinstance(job.factories, Factories) else job.factories(cfg)
@@ -432,6 +440,8 @@ def run_trial(job: TrialJob, tick: Tick) -> tuple[dict[str, Any], str | None]:
     try:
         predictor = loaded.predictor(driver)
         run_episode(driver, predictor, goal, cfg.trial_episode(seed), log, loaded.history)
+    except SceneFault:
+        pass  # this scene blew up; the log says so (status fault) and the next one runs
     except DriverFault as exc:
         fault = str(exc)
     finally:

@@ -31,11 +31,11 @@ import numpy as np
 
 from more.core.errors import MoreError
 from more.plan.driver import (
-    DriverFault,
     Executed,
     Limits,
     Observation,
     PerceptionLost,
+    SceneFault,
     Trajectory,
     clip_waypoints,
 )
@@ -221,7 +221,7 @@ class SimDriver:
         now = self._points()
         reason = B.instability(now, before, self._first, self._extent0, self.control_dt)
         if reason:
-            raise DriverFault(f"simulation unstable ({reason}) at step {self.steps}")
+            raise SceneFault(f"simulation unstable ({reason}) at step {self.steps}")
 
 
 class SimOracle:
@@ -255,7 +255,7 @@ class SimOracle:
                 for k in range(cands.poses.shape[1]):
                     try:
                         d._drive_to(cands.poses[b, k], float(cands.widths[b, k]))
-                    except DriverFault:
+                    except SceneFault:
                         out[b, k:] = np.nan
                         break
                     out[b, k] = d._points()

@@ -15,6 +15,7 @@ from more.plan.driver import (
     Limits,
     Observation,
     PerceptionLost,
+    SceneFault,
     Trajectory,
     clip_waypoints,
 )
@@ -37,7 +38,7 @@ class FakeDriver:
     tool_points = 20
     prehensile = False
 
-    def __init__(self, lose_after: int | None = None) -> None:
+    def __init__(self, lose_after: int | None = None, blow_up_after: int | None = None) -> None:
         self.limits = Limits(workspace_min=(0.2, -0.3, 0.01))
         self.cloud = box_cloud(self.object_points).astype(np.float64)
         self.pose = np.eye(4)
@@ -45,6 +46,7 @@ class FakeDriver:
         self.width = 0.0
         self.observed = 0
         self.lose_after = lose_after
+        self.blow_up_after = blow_up_after
         self.closed = False
         ring = np.linspace(0, 2 * np.pi, self.tool_points, endpoint=False)
         self.local = np.stack([0.01 * np.cos(ring), 0.01 * np.sin(ring), np.zeros_like(ring)], 1)
@@ -53,6 +55,8 @@ class FakeDriver:
         self.observed += 1
         if self.lose_after is not None and self.observed > self.lose_after:
             raise PerceptionLost("perception lost: the object left every camera's view")
+        if self.blow_up_after is not None and self.observed > self.blow_up_after:
+            raise SceneFault("simulation unstable (fell_through) at step 3")
         tool = self.tool_points_at(self.pose).astype(np.float32)
         stamp = self.observed * self.control_dt
         return Observation(self.cloud.astype(np.float32), tool, self.pose.copy(), self.width, stamp)

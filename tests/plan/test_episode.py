@@ -73,6 +73,26 @@ def test_lost_perception_stops_safely_and_keeps_the_log(tmp_path: Path) -> None:
         assert json.loads(f.attrs["summary"])["status"] == "fault"
 
 
+def test_a_blown_up_scene_ends_its_trial_and_the_run_goes_on(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    drivers: list[FakeDriver] = []
+
+    def make(seed: int) -> FakeDriver:
+        drivers.append(FakeDriver(blow_up_after=9 if seed == 1 else None))
+        return drivers[-1]
+
+    res = run_trials(_cfg(tmp_path, trials=3), Factories(make, lambda seed: GOAL, None))
+    assert len(drivers) == 3 and all(d.closed for d in drivers)  # trial 2 still ran
+    assert res["trials"] == 3 and res["faults"] == 1
+    folder = tmp_path / "push-fake" / "heuristic"
+    s = json.loads((folder / "trial_0001.json").read_text())
+    assert s["status"] == "fault" and "simulation unstable" in s["message"]
+    assert [json.loads((folder / f"trial_{k:04d}.json").read_text())["status"] != "fault"
+            for k in (0, 2)] == [True, True]  # fmt: skip
+    assert "note: 1 of 3 trials ended in a fault" in capsys.readouterr().out
+
+
 def test_report_writes_the_summary_and_the_plots(tmp_path: Path) -> None:
     run_trials(_cfg(tmp_path), _factories([]))
     res = report(ReportConfig([tmp_path]))

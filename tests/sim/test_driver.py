@@ -12,7 +12,7 @@ from more.core.capture import CaptureWriter
 from more.core.errors import MoreError
 from more.core.geometry import chamfer_np
 from more.plan import mpc as M
-from more.plan.driver import Trajectory
+from more.plan.driver import SceneFault, Trajectory
 from more.plan.episode import EpisodeConfig, EpisodeLog, Runner, run_episode, transit_path
 from more.sim import render as R
 from more.sim.driver import SimDriver, SimDriverConfig, SimOracle
@@ -39,6 +39,15 @@ def test_a_too_fast_command_is_clipped_and_reported() -> None:
         assert len(ex.clipped) == 1 and "step 50.0 mm" in ex.clipped[0]
         moved = d.observe().tool_pose[:3, 3] - start[:3, 3]
         np.testing.assert_allclose(moved, [0.0, d.limits.max_speed * d.control_dt, 0.0], atol=1e-9)
+
+
+def test_an_object_under_the_table_is_a_scene_fault() -> None:
+    """The scene's own stability check, on a box moved through the table: a SceneFault
+    (the run goes on with the next trial), not a fault that stops the run."""
+    with SimDriver(SimDriverConfig(BOX, 0)) as d:
+        d.scene._c.resetBasePositionAndOrientation(d.body.handle, [0.45, 0.0, -0.3], [0, 0, 0, 1])
+        with pytest.raises(SceneFault, match=r"simulation unstable \(\w+\)"):
+            d.execute(Trajectory(d.pose[None]))
 
 
 def test_the_oracle_predicts_what_executing_the_candidate_then_does() -> None:
