@@ -668,12 +668,12 @@ def rebuild_manifest(
 
 
 def _previous_failures(folder: Path) -> list[dict[str, Any]]:
-    """The ``failed`` records of ``folder``'s manifest as it stands (none if unreadable)."""
+    """The ``failed`` records of ``folder``'s manifest as it stands (none if it has no
+    readable manifest yet: the rebuild writes one)."""
     try:
-        old = json.loads((folder / MANIFEST_NAME).read_text())
-    except (OSError, ValueError):
+        records = read_manifest(folder).get("failed", [])
+    except MoreError:
         return []
-    records = old.get("failed", []) if isinstance(old, dict) else []
     return [f for f in records if isinstance(f, dict)] if isinstance(records, list) else []
 
 
