@@ -261,7 +261,7 @@ CASES: list[tuple[str, str | None]] = [
     ("eval --ckpt {run} --data {truncated_data}", None),
     ("eval --ckpt heuristic --data {empty}", None),
     ("eval --ckpt more-large-v9 --data {data}", "the shipped ones are"),
-    ("eval --ckpt more-small-v1 --data {data}", "rebuild it"),
+    ("eval --ckpt more-small-v1 --data {data}", "regenerate the data"),
     (f"{EVAL} --device cuda:x", "--device"),
     # more ship
     ("ship {run} --name Bad_Name --data {data} --root {out}", "a shipped name"),
