@@ -37,6 +37,11 @@ from more.core.errors import MoreError
 from more.core.io import atomic_path
 
 FORMATS = ("colmap",)
+MODEL_FILES = frozenset(
+    f"{name}.{ext}" for name in ("cameras", "images", "points3D", "rigs", "frames")
+    for ext in ("bin", "txt")
+)  # fmt: skip
+"""What a COLMAP model folder holds: an --out holding any of them is refused."""
 
 
 @dataclass
@@ -46,7 +51,8 @@ class ExportConfig:
     rig: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="RIG")]
     """rig.json from ``more calib rig``."""
     out: Path
-    """Folder to write the model into (created; its model files are replaced)."""
+    """Folder to write the model into (created; one that holds a model is refused, unless
+    --overwrite)."""
     format: str = "colmap"
     """colmap (the only one)."""
     undistort: Path | None = None
@@ -54,6 +60,8 @@ class ExportConfig:
     ``OUT/images/SERIAL.png``, and every camera is exported as PINHOLE (exact for them)."""
     frame: int | None = None
     """The capture's frame to undistort (default: its first)."""
+    overwrite: bool = False
+    """Replace the model files (and undistorted images) already in --out."""
 
     def __post_init__(self) -> None:
         self.rig, self.out = Path(self.rig), Path(self.out)
@@ -142,6 +150,10 @@ def export_rig(cfg: ExportConfig) -> dict[str, Any]:
         raise MoreError(f"{cfg.rig}: the rig file holds no cameras")
     if cfg.out.exists() and not cfg.out.is_dir():
         raise MoreError(f"--out {cfg.out} is a file; name a folder")
+    held = sorted(f.name for f in cfg.out.glob("*") if f.name in MODEL_FILES)
+    if held and not cfg.overwrite:
+        raise MoreError(f"--out {cfg.out} already holds a COLMAP model ({held[0]}, ...): choose "
+                        "another --out, or pass --overwrite to replace it")  # fmt: skip
     photos = _frame_images(cfg, rig_json) if cfg.undistort is not None else {}
     rec = pycolmap.Reconstruction()
     serials = list(cams)

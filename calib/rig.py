@@ -113,6 +113,8 @@ class RigConfig:
     loss_scale: float = 1.0
     """The loss's scale, in pixels: residuals beyond it are down-weighted."""
     report: bool = True
+    overwrite: bool = False
+    """Replace an existing --out rig file (without it, an existing one is refused)."""
 
     def __post_init__(self) -> None:
         self.capture, self.board, self.out = Path(self.capture), Path(self.board), Path(self.out)
@@ -274,6 +276,9 @@ def run_rig(cfg: RigConfig) -> dict[str, Any]:
         check_folder(folder, "rig-report")
     if cfg.out.is_dir():
         raise MoreError(f"--out {cfg.out} is a folder; name the rig file to write (rig.json)")
+    if cfg.out.exists() and not cfg.overwrite:
+        raise MoreError(f"--out {cfg.out} exists (a calibration already written): choose another "
+                        "--out, or pass --overwrite to replace it")  # fmt: skip
     result = calibrate_rig(cfg)
     out = rig_json(cfg, result, spec)
     out["held_out_frames"] = [

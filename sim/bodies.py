@@ -153,6 +153,16 @@ def tool_points_world(part_T: list[np.ndarray], local: np.ndarray, owner: np.nda
     return np.einsum("nij,nj->ni", R, local) + t
 
 
+def tool_points_frames(
+    part_T: list[list[np.ndarray]], local: np.ndarray, owner: np.ndarray
+) -> np.ndarray:
+    """:func:`tool_points_world` for several frames at once: ``part_T[f]`` is frame
+    ``f``'s part poses; returns (F, M, 3)."""
+    T = np.asarray(part_T)[:, owner]  # (F, M, 4, 4)
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    return np.einsum("fnij,nj->fni", R, local) + t
+
+
 def instability(
     now: np.ndarray, before: np.ndarray, first: np.ndarray, extent0: float, dt: float,
     rigid: bool = False,
@@ -189,6 +199,34 @@ def instability(
     if abs(r_now - r_before) > MAX_RADIUS_STEP * r0 or r_now < MIN_RADIUS_RATIO * r0:
         return "collapsed"
     return ""
+
+
+def first_rigid_instability(frames: np.ndarray, extent0: float, dt: float) -> tuple[int, str]:
+    """``instability(frames[k], frames[k-1], frames[0], extent0, dt, rigid=True)`` for
+    every recorded frame ``k >= 1`` of a rigid episode at once: the first frame that
+    breaks a limit and its reason, or ``(0, "")``.
+
+    A rigid frame's checks are a dozen numpy calls on (512, 3) arrays, so per frame
+    their dispatch outweighs their arithmetic; over the whole (F, N, 3) stack it is
+    paid once. The limits and their order are :func:`instability`'s
+    (tests/sim/test_scene_fast_paths.py compares the two verdict for verdict).
+    """
+    now, before = frames[1:], frames[:-1]
+    d = now - before
+    bad = {
+        "non_finite": ~np.isfinite(now).all(axis=(1, 2)),
+        "velocity": np.einsum("fij,fij->fi", d, d).max(axis=1) > (MAX_POINT_SPEED_MPS * dt) ** 2,
+        "bbox_growth": (now.max(1) - now.min(1)).max(1) > MAX_BBOX_GROWTH * extent0,
+        "fell_through": now[..., 2].min(1) < MIN_Z_M,
+    }
+    drift = now.mean(1) - frames[0].mean(0)
+    bad["escaped"] = np.einsum("fi,fi->f", drift, drift) > MAX_DRIFT_M**2
+    # A NaN frame fails every comparison above but the first, as in instability().
+    hit = np.logical_or.reduce(list(bad.values()))
+    if not hit.any():
+        return 0, ""
+    k = int(np.argmax(hit))
+    return k + 1, next(reason for reason, b in bad.items() if b[k])
 
 
 def rms_radius(points: np.ndarray) -> float:

@@ -53,6 +53,7 @@ from more.core.episode import (
 from more.core.errors import MoreError
 from more.core.executor import Failed, Outcome, check_parallel, make_executor
 from more.core.folders import check_folder, claim_folder
+from more.core.geometry import transform_points_np
 from more.core.io import remove_stale_temporaries
 from more.sim import assets as A
 from more.sim import bodies as B
@@ -313,6 +314,8 @@ def _play(
     obj[0], tl[0] = points0, B.tool_points_world(part_T0, tool_local, owner)
     extent0 = float(np.ptp(points0, axis=0).max())
     pos_list = sub_pos.tolist()
+    if body.rigid and d.action != "grasp":
+        return _play_rigid(spec, d, scene, body, parts, plan, (obj, tl), quats, pos_list, step)
     for k in range(1, spec.frames):
         for s in range(substeps):
             for i, h in enumerate(parts):
@@ -332,6 +335,33 @@ def _play(
         if rise < MIN_GRASP_FOLLOW * lift:
             return "grasp_slip"
     return obj, tl
+
+
+def _play_rigid(
+    spec: EpisodeSpec, d: _Draw, scene: Scene, body: B.Body, parts: list[int], plan: I.Plan,
+    clouds: tuple[np.ndarray, np.ndarray], quats: list[list[float]], pos_list: list,
+    step: Callable[[], None],
+) -> tuple[np.ndarray, np.ndarray] | str:  # fmt: skip
+    """:func:`_play` for a rigid push: only the body's pose is read per frame, and the
+    clouds and the stability checks are computed for all frames at once after the
+    pushes (the same arrays and the same first verdict as frame by frame; per frame,
+    numpy's dispatch on (512, 3) arrays cost a third of a rigid episode's physics)."""
+    obj, tl = clouds  # frame 0 filled in
+    Ts = np.empty((spec.frames, 4, 4))
+    for k in range(1, spec.frames):
+        for s in range(len(pos_list[k - 1])):
+            for i, h in enumerate(parts):
+                scene.drive_kinematic(h, pos_list[k - 1][s][i], quats[i])
+            step()
+        Ts[k] = scene.rigid_pose(body.handle)
+    obj[1:] = transform_points_np(Ts[1:], body.local_points)
+    tool_local, owner = A.tool_samples(d.tool.id, spec.tool_points)
+    part_T = [d.tool.part_poses(plan.tool_poses[k], float(plan.widths[k]))
+              for k in range(1, spec.frames)]  # fmt: skip
+    tl[1:] = B.tool_points_frames(part_T, tool_local, owner)
+    _, reason = B.first_rigid_instability(obj, float(np.ptp(obj[0], axis=0).max()),
+                                          1.0 / spec.control_hz)  # fmt: skip
+    return reason or (obj, tl)
 
 
 def simulate_episode(

@@ -54,7 +54,8 @@ def run(out: Path) -> int:
     render += ["--seed", str(DEMO_SEED)]
     steps.append(("render a 4-camera rig watching a board on the robot's flange", render))
     rig = ["calib", "rig", str(cap), "--board", str(cap / "board.yaml"), "--world", "robot"]
-    rig += ["--out", str(out / "rig.json")]
+    # The demo's own rig file, solved again from its own capture on a rerun (the same file).
+    rig += ["--out", str(out / "rig.json"), "--overwrite"]
     steps.append(("calibrate the rig in the robot's frame (joint bundle adjustment)", rig))
     check = ["calib", "check", str(cap), "--rig", str(out / "rig.json")]
     steps.append(("check it on held-out views and against ground truth", check))

@@ -61,6 +61,20 @@ def test_export_reads_back_as_the_rig(tmp_path: Path, reader: str) -> None:
     assert 0 < fits["c"]["fit_error_px"] < 2.0
 
 
+def test_a_folder_holding_a_model_is_kept_unless_overwrite(tmp_path: Path) -> None:
+    _rig(tmp_path / "rig.json", np.random.default_rng(0))
+    model = tmp_path / "model"
+    export_rig(ExportConfig(tmp_path / "rig.json", model))
+    before = {f.name: f.read_bytes() for f in model.iterdir()}
+    _rig(tmp_path / "rig.json", np.random.default_rng(5))  # another calibration
+    args = ["calib", "export", str(tmp_path / "rig.json"), "--out", str(model)]
+    assert main(args) == 2
+    assert {f.name: f.read_bytes() for f in model.iterdir()} == before
+    assert main([*args, "--overwrite"]) == 0
+    after = {f.name: f.read_bytes() for f in model.iterdir()}
+    assert after.keys() == before.keys() and after["images.bin"] != before["images.bin"]
+
+
 def test_bad_rotations_are_refused_and_nothing_is_written(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -124,6 +124,7 @@ def test_bad_inputs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
         str(other),
         "--out",
         str(tmp_path / "r.json"),
+        "--overwrite",  # even allowed to replace it, a refused run leaves it as it was
     ]
     (tmp_path / "r.json").write_text("an earlier rig")
     assert main(argv) == 2
@@ -219,7 +220,8 @@ def test_robot_world_hand_eye(tmp_path: Path) -> None:
     assert fb["position_m"] < 1e-3 and fb["rotation_deg"] < 0.1
     # The scipy core (rigid board) on the same capture: as accurate (measured on this
     # capture: worst T_base_cam 0.60 mm against pycolmap's 0.57 mm).
-    run_rig(RigConfig(cap, cap / "board.yaml", out, world="robot", solver="scipy", report=False))
+    run_rig(RigConfig(cap, cap / "board.yaml", out, world="robot", solver="scipy", report=False,
+                      overwrite=True))  # fmt: skip
     theirs = check_rig(CheckConfig(cap, out))["ground_truth"]["T_base_cam"]
     assert all(e["position_m"] < 1e-3 and e["rotation_deg"] < 0.1 for e in theirs.values())
     worst = max(e["position_m"] for e in absolute.values())
@@ -227,7 +229,7 @@ def test_robot_world_hand_eye(tmp_path: Path) -> None:
     # Intrinsics refined in the robot world's bundle adjustment too (the virtual
     # reference sensor's held): the solve runs and stays near the truth.
     refined = run_rig(RigConfig(cap, cap / "board.yaml", out, world="robot",
-                                intrinsics="refine", report=False))  # fmt: skip
+                                intrinsics="refine", report=False, overwrite=True))  # fmt: skip
     assert refined["intrinsics"] == "refine"
     got = check_rig(CheckConfig(cap, out))["ground_truth"]["T_base_cam"]
     # Measured: 0.2, 1.06 and 0.25 mm (cv2's Brown-Conrady fit of the D455's inverse model).

@@ -41,6 +41,21 @@ def test_a_report_folder_of_another_kind_is_refused_before_writing(
     assert not (tmp_path / "rig.json").exists()
 
 
+def test_an_existing_rig_file_is_kept_unless_overwrite(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    save_spec(BoardSpec(), tmp_path / "board.yaml")
+    (tmp_path / "rig.json").write_text('{"a calibration": "already written"}')
+    argv = ["calib", "rig", str(tmp_path / "cap"), "--board", str(tmp_path / "board.yaml"),
+            "--out", str(tmp_path / "rig.json")]  # fmt: skip
+    assert main(argv) == 2
+    assert "--overwrite" in _err(capsys)
+    assert (tmp_path / "rig.json").read_text() == '{"a calibration": "already written"}'
+    # With --overwrite it goes on to the capture (missing here, so refused on that instead).
+    assert main([*argv, "--overwrite"]) == 2
+    assert "--overwrite" not in _err(capsys)
+
+
 def test_a_capture_board_that_differs_is_named_field_by_field(tmp_path: Path) -> None:
     cap = tmp_path / "cap"
     cap.mkdir()
