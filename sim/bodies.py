@@ -211,16 +211,19 @@ def first_rigid_instability(frames: np.ndarray, extent0: float, dt: float) -> tu
     paid once. The limits and their order are :func:`instability`'s
     (tests/sim/test_scene_fast_paths.py compares the two verdict for verdict).
     """
-    now, before = frames[1:], frames[:-1]
-    d = now - before
+    # Coordinates first, points last: numpy reduces a contiguous last axis tens of
+    # times faster than the points axis of (F, N, 3) with its 3-wide rows.
+    xyz = np.ascontiguousarray(np.swapaxes(frames, 1, 2))  # (F, 3, N)
+    now = xyz[1:]
+    d = now - xyz[:-1]
     bad = {
         "non_finite": ~np.isfinite(now).all(axis=(1, 2)),
-        "velocity": np.einsum("fij,fij->fi", d, d).max(axis=1) > (MAX_POINT_SPEED_MPS * dt) ** 2,
-        "bbox_growth": (now.max(1) - now.min(1)).max(1) > MAX_BBOX_GROWTH * extent0,
-        "fell_through": now[..., 2].min(1) < MIN_Z_M,
+        "velocity": (d * d).sum(1).max(1) > (MAX_POINT_SPEED_MPS * dt) ** 2,
+        "bbox_growth": (now.max(2) - now.min(2)).max(1) > MAX_BBOX_GROWTH * extent0,
+        "fell_through": now[:, 2].min(1) < MIN_Z_M,
     }
-    drift = now.mean(1) - frames[0].mean(0)
-    bad["escaped"] = np.einsum("fi,fi->f", drift, drift) > MAX_DRIFT_M**2
+    drift = now.mean(2) - xyz[0].mean(1)
+    bad["escaped"] = (drift * drift).sum(1) > MAX_DRIFT_M**2
     # A NaN frame fails every comparison above but the first, as in instability().
     hit = np.logical_or.reduce(list(bad.values()))
     if not hit.any():

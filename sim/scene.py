@@ -64,7 +64,17 @@ class SoftParams:
 
 def pose_to_pos_quat(T: np.ndarray) -> tuple[list[float], list[float]]:
     """4x4 -> (position, quaternion xyzw) lists."""
-    return T[:3, 3].tolist(), Rotation.from_matrix(T[:3, :3]).as_quat().tolist()
+    T = np.asarray(T, dtype=np.float64)
+    return T[:3, 3].tolist(), list(_quat_of(np.ascontiguousarray(T[:3, :3]).tobytes()))
+
+
+@functools.lru_cache(maxsize=4096)
+def _quat_of(rotation: bytes) -> tuple[float, ...]:
+    """scipy's quaternion of a rotation matrix's exact bits, remembered: tools keep their
+    orientation along a path, and one ``Rotation.from_matrix`` (which orthogonalises its
+    input) costs about 0.25 ms, as much as ten rigid physics steps."""
+    R = np.frombuffer(rotation, dtype=np.float64).reshape(3, 3)
+    return tuple(Rotation.from_matrix(R).as_quat().tolist())
 
 
 @functools.cache
