@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -34,6 +35,9 @@ import numpy as np
 
 from more.core.episode import list_shards, read_shard
 from more.sim.generate import GenerateConfig, generate
+
+if not __package__:  # run as a script (python bench/scale.py): bench.datagen from the root
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def _config(out: Path, args: argparse.Namespace, **kw: object) -> GenerateConfig:
