@@ -147,10 +147,12 @@ def import_runs(cfg: ImportConfig) -> ImportResult:
     bar = tqdm(total=len(logs), desc="import-runs", unit="trial", disable=not cfg.progress)
     for k, chunk in enumerate(chunks):
         path = cfg.out / shard_name(k)
-        sources = [str(p) for p in chunk]
+        # Absolute, so a rerun from another directory (or with the runs typed another
+        # way) recognises its shards; shards of before kept the paths as typed.
+        sources = [str(p.resolve()) for p in chunk]
         if path.is_file():
             _, info = read_shard_info(path)
-            if info.get("sources") != sources:
+            if info.get("sources") not in (sources, [str(p) for p in chunk]):
                 raise MoreError(
                     f"{path} holds other trials than this import's shard {k} (the runs "
                     "changed since); import into a new --out"
@@ -163,7 +165,7 @@ def import_runs(cfg: ImportConfig) -> ImportResult:
         frames += sum(_frames(p) for p in chunk)
         bar.update(len(chunk))
     bar.close()
-    config = {"import_runs": [str(r) for r in cfg.runs], "regime": cfg.regime,
+    config = {"import_runs": [str(r.resolve()) for r in cfg.runs], "regime": cfg.regime,
               "split": cfg.split, "shard_size": cfg.shard_size}  # fmt: skip
     manifest = rebuild_manifest(cfg.out, config)
     return ImportResult(manifest["episodes"], written, kept, frames, skipped)

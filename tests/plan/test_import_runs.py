@@ -49,9 +49,15 @@ def test_imported_episodes_are_the_trial_logs_observations(
     # The training reader takes them as they are.
     mcfg = model_config("tiny", "more", object_points=256, tool_points=20)
     assert len(scan(out, "train", mcfg)) == 2
-    # A rerun keeps what is written.
+    # A rerun keeps what is written, from another directory and with relative paths too.
     capsys.readouterr()
     assert main(argv) == 0
+    assert "0 shard(s) written, 2 kept" in capsys.readouterr().out
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(tmp_path)
+        rel = ["data", "import-runs", "runs", "--regime", "rigid_np", "--out", "data",
+               "--shard-size", "1", "--no-progress"]  # fmt: skip
+        assert main(rel) == 0
     assert "0 shard(s) written, 2 kept" in capsys.readouterr().out
 
 
