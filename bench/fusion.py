@@ -63,7 +63,10 @@ def _bench(args: argparse.Namespace, work: Path) -> None:
     render_rig(RenderRigConfig("board", board_cap, poses=20, **common))
     render_rig(RenderRigConfig("object", obj_cap, poses=args.frames, **common))
     rig_path = work / "rig.json"
-    rig = run_rig(RigConfig(board_cap, board_cap / "board.yaml", rig_path, report=False))
+    # The bench's own rig file: a rerun on the same --workdir solves it again.
+    rig = run_rig(
+        RigConfig(board_cap, board_cap / "board.yaml", rig_path, report=False, overwrite=True)
+    )
     cams, poses = rig_cameras(read_rig(rig_path), str(rig_path))
     board_truth = open_capture(board_cap).ground_truth()
     assert board_truth is not None

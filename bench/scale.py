@@ -1,13 +1,16 @@
 """Scale-out: episodes per minute on each executor with 1 and 2 workers, in one run.
 
-    python bench/scale.py                      # deform_np, 8 episodes per case (< 5 min idle)
-    python bench/scale.py --regime rigid_np --episodes 32
+    python bench/scale.py                  # deform_np, 8 episodes per case, 3 rounds (~10 min)
+    python bench/scale.py --regime rigid_np --episodes 32 --repeats 1
 
-Each case generates the same small dataset (same seed, shards of 2 episodes) into a
-fresh folder through :func:`more.sim.generate.generate` and times the whole call:
+Each case generates the same small dataset (same seed, shards of ``--shard-size``
+episodes) into a fresh folder through :func:`more.sim.generate.generate` and times the
+whole call. The cases run in rounds, every case once per round, so that a slow spell
+of a shared machine falls on all of them; each case's time is its median over the
+rounds, printed with its range:
 
 - in-process (1 worker), local processes (1 and 2: ``--workers N``, spawn included),
-  Ray local (1 and 2 CPUs; the instance is started once, before the Ray cases, and
+  Ray local (1 and 2 CPUs; the instance is started once, before the rounds, and
   its start-up is printed apart since a cluster pays it once per session);
 - ep/min: episodes / wall time; speed-up: the 2-worker rate over the 1-worker rate
   of the same executor; Ray overhead: Ray's wall time over local processes' at the
@@ -30,6 +33,7 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -42,7 +46,7 @@ if not __package__:  # run as a script (python bench/scale.py): bench.datagen fr
 
 def _config(out: Path, args: argparse.Namespace, **kw: object) -> GenerateConfig:
     return GenerateConfig(regime=args.regime, episodes=args.episodes, out=out, seed=args.seed,
-                          shard_size=2, progress=False, **kw)  # fmt: skip
+                          shard_size=args.shard_size, progress=False, **kw)  # fmt: skip
 
 
 def _arrays(folder: Path) -> list[np.ndarray]:
@@ -54,6 +58,11 @@ class Case:
     wall: float
     episodes: int
     arrays: list[np.ndarray]
+
+
+def _median(cs: list[Case]) -> Case:
+    """The median wall time of a case's rounds (its first round's arrays)."""
+    return Case(float(np.median([c.wall for c in cs])), cs[0].episodes, cs[0].arrays)
 
 
 def _case(root: Path, name: str, args: argparse.Namespace, **kw: object) -> Case:
@@ -71,19 +80,26 @@ def main() -> None:
     ap.add_argument("--regime", default="deform_np")
     ap.add_argument("--episodes", type=int, default=8)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--shard-size", type=int, default=1,
+                    help="episodes per shard: the unit of work a worker takes")  # fmt: skip
+    ap.add_argument("--repeats", type=int, default=3, help="rounds of every case")
     ap.add_argument("--ratio-episodes", type=int, default=8,
                     help="rigid episodes for the pipeline/physics ratio (0: skip)")  # fmt: skip
     args = ap.parse_args()
     load0 = os.getloadavg()
-    rows = []
+    cases: list[tuple[str, int, dict[str, Any]]] = [
+        ("in-process", 1, {"workers": 1}),
+        ("processes", 1, {"workers": 1}),
+        ("processes", 2, {"workers": 2}),
+        ("ray", 1, {"workers": 1, "ray": "local"}),
+        ("ray", 2, {"workers": 2, "ray": "local"}),
+    ]
+    runs: dict[tuple[str, int], list[Case]] = {(ex, n): [] for ex, n, _ in cases}
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         t0 = time.perf_counter()
         generate(_config(root / "warm", args))
         warm = time.perf_counter() - t0
-        rows.append(("in-process", 1, _case(root, "inproc", args, workers=1)))
-        for n in (1, 2):
-            rows.append(("processes", n, _case(root, f"proc{n}", args, workers=n)))
         import ray
 
         t0 = time.perf_counter()
@@ -92,25 +108,31 @@ def main() -> None:
                  _node_ip_address="127.0.0.1")  # fmt: skip
         ray_start = time.perf_counter() - t0
         try:
-            for n in (1, 2):
-                rows.append(("ray", n, _case(root, f"ray{n}", args, workers=n, ray="local")))
+            for k in range(args.repeats):
+                for ex, n, kw in cases:
+                    runs[(ex, n)].append(_case(root, f"{ex}{n}-{k}", args, **kw))
         finally:
             ray.shutdown()
+    rows = [(ex, n, _median(runs[(ex, n)])) for ex, n, _ in cases]
     ref = rows[0][2].arrays
     wall = {(ex, n): r.wall for ex, n, r in rows}
-    head = f"{'executor':<11} {'workers':>7} {'episodes':>8} {'wall s':>8} {'ep/min':>7} " \
-           f"{'speed-up':>8} {'vs processes':>12} {'arrays':>7}"  # fmt: skip
-    print(f"{args.regime}, {args.episodes} episodes per case, shards of 2; "
-          f"warm-up (cold asset cache) {warm:.1f} s; Ray start {ray_start:.1f} s")  # fmt: skip
+    head = f"{'executor':<11} {'workers':>7} {'episodes':>8} {'wall s':>8} {'range s':>11} " \
+           f"{'ep/min':>7} {'speed-up':>8} {'vs processes':>12} {'arrays':>7}"  # fmt: skip
+    print(f"{args.regime}, {args.episodes} episodes per case, shards of {args.shard_size}, "
+          f"median of {args.repeats} round(s); warm-up (cold asset cache) {warm:.1f} s; "
+          f"Ray start {ray_start:.1f} s")  # fmt: skip
     print(head)
     print("-" * len(head))
     for ex, n, r in rows:
         speed = f"{wall[(ex, 1)] / r.wall:.2f}x" if n == 2 else ""
         over = f"{100 * (r.wall / wall[('processes', n)] - 1):+.1f} %" if ex == "ray" else ""
-        same = len(r.arrays) == len(ref) and all(
-            np.array_equal(a, b) for a, b in zip(r.arrays, ref, strict=True)
+        same = all(
+            len(c.arrays) == len(ref)
+            and all(np.array_equal(a, b) for a, b in zip(c.arrays, ref, strict=True))
+            for c in runs[(ex, n)]
         )
-        print(f"{ex:<11} {n:>7} {r.episodes:>8} {r.wall:>8.1f} "
+        lo, hi = min(c.wall for c in runs[(ex, n)]), max(c.wall for c in runs[(ex, n)])
+        print(f"{ex:<11} {n:>7} {r.episodes:>8} {r.wall:>8.1f} {f'{lo:.1f}-{hi:.1f}':>11} "
               f"{60 * r.episodes / r.wall:>7.1f} {speed:>8} {over:>12} "
               f"{'same' if same else 'DIFFER':>7}")  # fmt: skip
     if args.ratio_episodes:

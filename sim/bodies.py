@@ -172,21 +172,25 @@ def instability(
     ``rigid``: the points move as one rigid body, whose RMS radius cannot change, so
     the fold-in check (a third of a rigid frame's pipeline time) is left out.
     """
-    # Written for (512, 3) arrays, where numpy's per-call cost dominates: one min
-    # and one max serve both the box and the floor checks, squared distances
-    # spare the square roots (tests/sim/test_scene_fast_paths.py checks the
-    # verdicts against the plain form).
-    if not np.isfinite(now).all():
+    # Written for (512, 3) arrays, where numpy's per-call cost dominates: the points
+    # go to the last axis first (numpy reduces a contiguous last axis several times
+    # faster than the 3-wide rows of (N, 3)), one min and one max serve both the box
+    # and the floor checks, and squared distances spare the square roots. Sums and
+    # means may differ from the plain form's in the last bits, which moves a verdict
+    # only at an exact tie with a limit (tests/sim/test_scene_fast_paths.py checks
+    # the verdicts against the plain form).
+    x = np.ascontiguousarray(now.T)  # (3, N)
+    if not np.isfinite(x).all():
         return "non_finite"
-    d = now - before
-    if np.einsum("ij,ij->i", d, d).max() > (MAX_POINT_SPEED_MPS * dt) ** 2:
+    d = x - np.ascontiguousarray(before.T)
+    if (d * d).sum(0).max() > (MAX_POINT_SPEED_MPS * dt) ** 2:
         return "velocity"
-    lo, hi = now.min(0), now.max(0)
+    lo, hi = x.min(1), x.max(1)
     if float((hi - lo).max()) > MAX_BBOX_GROWTH * extent0:
         return "bbox_growth"
     if lo[2] < MIN_Z_M:
         return "fell_through"
-    drift = now.mean(0) - first.mean(0)
+    drift = x.mean(1) - np.ascontiguousarray(first.T).mean(1)
     if float(drift @ drift) > MAX_DRIFT_M**2:
         return "escaped"
     # Pybullet's NeoHookean bodies sometimes fold in on themselves under a push: the
@@ -199,37 +203,6 @@ def instability(
     if abs(r_now - r_before) > MAX_RADIUS_STEP * r0 or r_now < MIN_RADIUS_RATIO * r0:
         return "collapsed"
     return ""
-
-
-def first_rigid_instability(frames: np.ndarray, extent0: float, dt: float) -> tuple[int, str]:
-    """``instability(frames[k], frames[k-1], frames[0], extent0, dt, rigid=True)`` for
-    every recorded frame ``k >= 1`` of a rigid episode at once: the first frame that
-    breaks a limit and its reason, or ``(0, "")``.
-
-    A rigid frame's checks are a dozen numpy calls on (512, 3) arrays, so per frame
-    their dispatch outweighs their arithmetic; over the whole (F, N, 3) stack it is
-    paid once. The limits and their order are :func:`instability`'s
-    (tests/sim/test_scene_fast_paths.py compares the two verdict for verdict).
-    """
-    # Coordinates first, points last: numpy reduces a contiguous last axis tens of
-    # times faster than the points axis of (F, N, 3) with its 3-wide rows.
-    xyz = np.ascontiguousarray(np.swapaxes(frames, 1, 2))  # (F, 3, N)
-    now = xyz[1:]
-    d = now - xyz[:-1]
-    bad = {
-        "non_finite": ~np.isfinite(now).all(axis=(1, 2)),
-        "velocity": (d * d).sum(1).max(1) > (MAX_POINT_SPEED_MPS * dt) ** 2,
-        "bbox_growth": (now.max(2) - now.min(2)).max(1) > MAX_BBOX_GROWTH * extent0,
-        "fell_through": now[:, 2].min(1) < MIN_Z_M,
-    }
-    drift = now.mean(2) - xyz[0].mean(1)
-    bad["escaped"] = (drift * drift).sum(1) > MAX_DRIFT_M**2
-    # A NaN frame fails every comparison above but the first, as in instability().
-    hit = np.logical_or.reduce(list(bad.values()))
-    if not hit.any():
-        return 0, ""
-    k = int(np.argmax(hit))
-    return k + 1, next(reason for reason, b in bad.items() if b[k])
 
 
 def rms_radius(points: np.ndarray) -> float:

@@ -53,7 +53,6 @@ from more.core.episode import (
 from more.core.errors import MoreError
 from more.core.executor import Failed, Outcome, check_parallel, make_executor
 from more.core.folders import check_folder, claim_folder
-from more.core.geometry import transform_points_np
 from more.core.io import remove_stale_temporaries
 from more.sim import assets as A
 from more.sim import bodies as B
@@ -314,54 +313,29 @@ def _play(
     obj[0], tl[0] = points0, B.tool_points_world(part_T0, tool_local, owner)
     extent0 = float(np.ptp(points0, axis=0).max())
     pos_list = sub_pos.tolist()
-    if body.rigid and d.action != "grasp":
-        return _play_rigid(spec, d, scene, body, parts, plan, (obj, tl), quats, pos_list, step)
     for k in range(1, spec.frames):
         for s in range(substeps):
             for i, h in enumerate(parts):
                 scene.drive_kinematic(h, pos_list[k - 1][s][i], quats[i])
             step()
         obj[k] = B.material_points(scene, body)
-        part_T = tool.part_poses(plan.tool_poses[k], float(plan.widths[k]))
-        tl[k] = B.tool_points_world(part_T, tool_local, owner)
         if d.action == "grasp" and k == plan.info["close_frames"]:
+            part_T = tool.part_poses(plan.tool_poses[k], float(plan.widths[k]))
             B.anchor_pinched_nodes(scene, body, tool, parts, part_T)
         reason = B.instability(obj[k], obj[k - 1], points0, extent0, dt_ctrl, body.rigid)
         if reason:
             return reason
+    # The tool's clouds follow its plan, not the physics: all frames at once, the same
+    # bits as frame by frame (tests/sim/test_scene_fast_paths.py).
+    frames_T = [tool.part_poses(plan.tool_poses[k], float(plan.widths[k]))
+                for k in range(1, spec.frames)]  # fmt: skip
+    tl[1:] = B.tool_points_frames(frames_T, tool_local, owner)
     if d.action == "grasp":
         rise = obj[-1, :, 2].mean() - obj[0, :, 2].mean()
         lift = plan.tool_poses[-1, 2, 3] - plan.tool_poses[0, 2, 3]
         if rise < MIN_GRASP_FOLLOW * lift:
             return "grasp_slip"
     return obj, tl
-
-
-def _play_rigid(
-    spec: EpisodeSpec, d: _Draw, scene: Scene, body: B.Body, parts: list[int], plan: I.Plan,
-    clouds: tuple[np.ndarray, np.ndarray], quats: list[list[float]], pos_list: list,
-    step: Callable[[], None],
-) -> tuple[np.ndarray, np.ndarray] | str:  # fmt: skip
-    """:func:`_play` for a rigid push: only the body's pose is read per frame, and the
-    clouds and the stability checks are computed for all frames at once after the
-    pushes (the same arrays and the same first verdict as frame by frame; per frame,
-    numpy's dispatch on (512, 3) arrays cost a third of a rigid episode's physics)."""
-    obj, tl = clouds  # frame 0 filled in
-    Ts = np.empty((spec.frames, 4, 4))
-    for k in range(1, spec.frames):
-        for s in range(len(pos_list[k - 1])):
-            for i, h in enumerate(parts):
-                scene.drive_kinematic(h, pos_list[k - 1][s][i], quats[i])
-            step()
-        Ts[k] = scene.rigid_pose(body.handle)
-    obj[1:] = transform_points_np(Ts[1:], body.local_points)
-    tool_local, owner = A.tool_samples(d.tool.id, spec.tool_points)
-    part_T = [d.tool.part_poses(plan.tool_poses[k], float(plan.widths[k]))
-              for k in range(1, spec.frames)]  # fmt: skip
-    tl[1:] = B.tool_points_frames(part_T, tool_local, owner)
-    _, reason = B.first_rigid_instability(obj, float(np.ptp(obj[0], axis=0).max()),
-                                          1.0 / spec.control_hz)  # fmt: skip
-    return reason or (obj, tl)
 
 
 def simulate_episode(

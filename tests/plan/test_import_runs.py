@@ -8,7 +8,7 @@ import h5py
 import numpy as np
 import pytest
 
-from more.core.episode import Episode, check_dataset, read_manifest, read_shard
+from more.core.episode import Episode, check_dataset, read_manifest, read_shard, write_shard
 from more.core.folders import require_kind
 from more.model.config import model_config
 from more.model.data import scan
@@ -58,7 +58,15 @@ def test_imported_episodes_are_the_trial_logs_observations(
         rel = ["data", "import-runs", "runs", "--regime", "rigid_np", "--out", "data",
                "--shard-size", "1", "--no-progress"]  # fmt: skip
         assert main(rel) == 0
-    assert "0 shard(s) written, 2 kept" in capsys.readouterr().out
+        assert "0 shard(s) written, 2 kept" in capsys.readouterr().out
+        # A shard written before sources were absolute holds the paths as typed.
+        first = sorted(out.glob("shard-*.h5"))[0]
+        typed = [str(p) for p in sorted(Path("runs").glob("*/*/trial_*.h5"))[:1]]
+        write_shard(first, read_shard(first), {"sources": typed, "discarded": []})
+        assert main(rel) == 0
+        assert "0 shard(s) written, 2 kept" in capsys.readouterr().out
+        write_shard(first, read_shard(first), {"sources": ["elsewhere.h5"], "discarded": []})
+        assert main(rel) == 2  # other trials than this import's: refused
 
 
 @pytest.mark.parametrize(

@@ -74,36 +74,6 @@ def test_instability_gives_the_plain_forms_verdicts() -> None:
     assert verdicts == {"", "non_finite", "velocity", "bbox_growth", "fell_through", "escaped"}
 
 
-def test_the_whole_episode_rigid_check_gives_the_frame_by_frame_verdict() -> None:
-    """first_rigid_instability over (F, N, 3) == instability() frame by frame, stopping at
-    the first frame that breaks a limit (what the rigid regime's pushes did per frame)."""
-    rng = np.random.default_rng(3)
-    verdicts = set()
-    for _ in range(600):
-        frames = 21
-        first = rng.normal(size=(512, 3)) * 0.03 + [0.5, 0.0, 0.1]
-        steps = rng.normal(0.0, rng.choice([1e-3, 0.02, 0.08]), size=(frames - 1, 1, 3))
-        cloud = first + np.concatenate([np.zeros((1, 1, 3)), np.cumsum(steps, axis=0)])
-        if rng.random() < 0.2:  # a stretch from some frame on
-            k = int(rng.integers(1, frames))
-            cloud[k:] = (cloud[k:] - cloud[k:].mean(1, keepdims=True)) * 2.0 + cloud[k:].mean(
-                1, keepdims=True
-            )
-        if rng.random() < 0.1:
-            cloud[int(rng.integers(1, frames)), rng.integers(512), rng.integers(3)] = np.nan
-        extent0 = float(np.ptp(first, axis=0).max())
-        dt = float(rng.choice([0.05, 0.5]))
-        want = (0, "")
-        for k in range(1, frames):
-            reason = instability(cloud[k], cloud[k - 1], cloud[0], extent0, dt, rigid=True)
-            if reason:
-                want = (k, reason)
-                break
-        assert B.first_rigid_instability(cloud, extent0, dt) == want
-        verdicts.add(want[1])
-    assert verdicts == {"", "non_finite", "velocity", "bbox_growth", "fell_through", "escaped"}
-
-
 def test_tool_points_of_all_frames_are_each_frames_bits() -> None:
     rng = np.random.default_rng(4)
     for tool in TOOLS.values():
