@@ -146,21 +146,16 @@ def anchor_pinched_nodes(
     return anchors
 
 
-def tool_points_world(part_T: list[np.ndarray], local: np.ndarray, owner: np.ndarray) -> np.ndarray:
-    """Tool surface samples ``local`` (each in its part's frame, part ``owner``) in the world."""
-    R = np.stack([T[:3, :3] for T in part_T])[owner]
-    t = np.stack([T[:3, 3] for T in part_T])[owner]
-    return np.einsum("nij,nj->ni", R, local) + t
-
-
-def tool_points_frames(
-    part_T: list[list[np.ndarray]], local: np.ndarray, owner: np.ndarray
+def tool_points_world(
+    part_T: list[np.ndarray] | list[list[np.ndarray]], local: np.ndarray, owner: np.ndarray
 ) -> np.ndarray:
-    """:func:`tool_points_world` for several frames at once: ``part_T[f]`` is frame
-    ``f``'s part poses; returns (F, M, 3)."""
-    T = np.asarray(part_T)[:, owner]  # (F, M, 4, 4)
-    R, t = T[..., :3, :3], T[..., :3, 3]
-    return np.einsum("fnij,nj->fni", R, local) + t
+    """Tool surface samples ``local`` (each in its part's frame, part ``owner``) in the world.
+
+    ``part_T``: the parts' poses, (parts, 4, 4), or several frames of them,
+    (F, parts, 4, 4), which gives (F, M, 3) at once.
+    """
+    T = np.asarray(part_T)[..., owner, :, :]  # (..., M, 4, 4)
+    return np.einsum("...nij,nj->...ni", T[..., :3, :3], local) + T[..., :3, 3]
 
 
 def instability(

@@ -329,7 +329,7 @@ def _play(
     # bits as frame by frame (tests/sim/test_scene_fast_paths.py).
     frames_T = [tool.part_poses(plan.tool_poses[k], float(plan.widths[k]))
                 for k in range(1, spec.frames)]  # fmt: skip
-    tl[1:] = B.tool_points_frames(frames_T, tool_local, owner)
+    tl[1:] = B.tool_points_world(frames_T, tool_local, owner)
     if d.action == "grasp":
         rise = obj[-1, :, 2].mean() - obj[0, :, 2].mean()
         lift = plan.tool_poses[-1, 2, 3] - plan.tool_poses[0, 2, 3]

@@ -75,6 +75,7 @@ def test_instability_gives_the_plain_forms_verdicts() -> None:
 
 
 def test_tool_points_of_all_frames_are_each_frames_bits() -> None:
+    """Several frames' part poses at once give each frame's samples, bit for bit."""
     rng = np.random.default_rng(4)
     for tool in TOOLS.values():
         local, owner = A.tool_samples(tool.id, 100)
@@ -84,9 +85,14 @@ def test_tool_points_of_all_frames_are_each_frames_bits() -> None:
             T[:3, :3] = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
             T[:3, 3] = rng.normal(size=3)
             poses.append(tool.part_poses(T, float(rng.uniform(0.0, 0.08))))
-        whole = B.tool_points_frames(poses, local, owner)
+        whole = B.tool_points_world(poses, local, owner)
         for f, part_T in enumerate(poses):
-            assert np.array_equal(whole[f], B.tool_points_world(part_T, local, owner)), tool.id
+            one = B.tool_points_world(part_T, local, owner)
+            assert np.array_equal(whole[f], one), tool.id
+            # Each sample moved by its own part's pose, one point at a time.
+            plain = np.array([part_T[o][:3, :3] @ p + part_T[o][:3, 3]
+                              for p, o in zip(local, owner, strict=True)])  # fmt: skip
+            np.testing.assert_allclose(one, plain, rtol=0, atol=1e-12)
 
 
 def test_cached_tool_half_heights_match_the_meshes() -> None:
