@@ -82,10 +82,10 @@ def get_task(name: str, object_id: str | None = None, tool: str | None = None) -
         if _is_file(object_id):
             object_id = A.object_file_id(object_id, family)
         elif object_id not in A.object_ids(family):
-            raise MoreError(
-                f"task {name} needs a {family} object (a library id or a mesh file); "
-                f"{object_id!r} is neither"
-            )
+            other = "deform" if family == "rigid" else "rigid"
+            if object_id in A.object_ids(other):
+                raise MoreError(f"task {name} needs a {family} object; {object_id!r} is {other}")
+            raise A.unknown_object(object_id)
         task = dataclasses.replace(task, object_id=object_id)
     if tool is not None:
         if task.prehensile:

@@ -83,6 +83,11 @@ def test_unknown_tasks_and_objects_are_refused() -> None:
         get_task("push-cat")
     with pytest.raises(MoreError, match="needs a rigid object"):
         get_task("push-box", "deform/teddy")
+    # A misspelt id names the nearest ones of the task's family (issue: bad input).
+    with pytest.raises(
+        MoreError, match=r"unknown object id 'rigid/prim_cubee'.*nearest: rigid/prim_cube"
+    ):
+        get_task("push-box", "rigid/prim_cubee")
 
 
 @pytest.mark.slow
