@@ -7,9 +7,11 @@ returns results in the input's dtype and device. There are no Python loops over
 points; the only loop runs over farthest-point-sampling iterations.
 
 Functions ending in ``_np`` work on numpy arrays for the stages that work in numpy
-(simulation, capture fusion, calibration, planning). Rotation algebra outside the
-differentiable model path uses scipy's ``Rotation``, and registration Open3D's ICP;
-this module keeps only what the model, the metrics and the planner need.
+(simulation, capture fusion, calibration, planning); those that need no torch live in
+:mod:`more.core.geometry_np`, which a simulation worker imports without torch.
+Rotation algebra outside the differentiable model path uses scipy's ``Rotation``, and
+registration Open3D's ICP; this module keeps only what the model, the metrics and the
+planner need.
 
 Rotation conventions:
 
@@ -27,6 +29,8 @@ from typing import Literal, overload
 import numpy as np
 import torch
 from torch import Tensor
+
+from more.core.geometry_np import fps_np, rotation_z, transform_points_np
 
 __all__ = [
     "best_rigid_fit",
@@ -240,11 +244,6 @@ def farthest_point_sample(points: Tensor, k: int, start_index: int = 0) -> Tenso
         min_d2 = torch.minimum(min_d2, d2)
         idx[:, i] = min_d2.argmax(dim=-1)  # first maximum on ties
     return idx.reshape(*batch, k)
-
-
-def fps_np(points: np.ndarray, k: int, start: int = 0) -> np.ndarray:
-    """numpy wrapper of :func:`farthest_point_sample`: ``(..., N, 3)`` -> ``(..., k)`` int64."""
-    return _to_numpy(farthest_point_sample(_as_tensor(points), k, start_index=start))
 
 
 def _knn_indices(points: Tensor, k: int) -> Tensor:
@@ -579,25 +578,6 @@ def scale_rotation(rot: Tensor, a: Tensor | float) -> Tensor:
     half = a_t * torch.atan2(s, w)
     k = torch.where(s > 1e-7, torch.sin(half) / s.clamp(min=1e-12), a_t)
     return _quat_xyzw_to_matrix(torch.cat([v * k, torch.cos(half)], dim=-1))
-
-
-def transform_points_np(T: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Apply ``T (..., 4, 4)`` to points ``p (..., N, 3)``: ``p @ R.T + t`` (T's last row unused).
-
-    With the ``T_a_b`` naming (docs/conventions.md), ``transform_points_np(T_a_b, p_b)``
-    gives ``p_a``; leading dims broadcast. Plain numpy (float64 for float64 input), so
-    every stage that works in numpy moves points with the same arithmetic.
-    """
-    T = np.asarray(T)
-    if T.shape[-2:] != (4, 4):
-        raise ValueError(f"T must have shape (..., 4, 4), got {T.shape}")
-    return np.asarray(p) @ np.swapaxes(T[..., :3, :3], -1, -2) + T[..., None, :3, 3]
-
-
-def rotation_z(angle: float) -> np.ndarray:
-    """The ``(3, 3)`` float64 rotation by ``angle`` radians about +z (a yaw)."""
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 @overload

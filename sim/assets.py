@@ -40,7 +40,7 @@ import numpy as np
 import trimesh
 
 from more.core.errors import MoreError
-from more.core.geometry import fps_np
+from more.core.geometry_np import fps_np
 from more.core.io import atomic_path
 from more.sim import library, shapes
 from more.sim.meshes import (  # noqa: F401 - re-exported

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from more.core.geometry import transform_points_np
+from more.core.geometry_np import transform_points_np
 from more.sim import assets as A
 from more.sim.scene import Scene, SoftParams
 

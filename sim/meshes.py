@@ -13,7 +13,7 @@ import numpy as np
 import trimesh
 
 from more.core.errors import MoreError
-from more.core.geometry import fps_np
+from more.core.geometry_np import fps_np
 
 DEFORM_TARGET_FACES = (300, 200, 140, 100)
 """Surface triangle counts tried in turn until tetgen's mesh fits :data:`DEFORM_MAX_NODES`."""

@@ -32,7 +32,7 @@ from more.calib.board import BoardSpec, board_image
 from more.core.camera import pixel_rays
 from more.core.capture import CameraInfo, CameraKey
 from more.core.errors import MoreError
-from more.core.geometry import rotation_z, transform_points_np
+from more.core.geometry_np import rotation_z, transform_points_np
 
 # D455 colour stream intrinsics (typical factory values; each unit differs slightly).
 D455_INTRINSICS = {

@@ -31,7 +31,7 @@ from more.calib.board import BOARD_NAME, BoardSpec, board_image, load_spec, save
 from more.core.capture import CameraInfo, CaptureWriter, read_cameras
 from more.core.errors import MoreError
 from more.core.folders import check_folder, claim_folder
-from more.core.geometry import rotation_z
+from more.core.geometry_np import rotation_z
 from more.sim import render as R
 
 SCENES = ("board", "board-on-robot", "object")

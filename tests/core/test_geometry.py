@@ -119,6 +119,20 @@ def test_fps_batched_equals_per_element_and_is_deterministic():
     assert torch.equal(idx, g.farthest_point_sample(pts, 20, start_index=5))
 
 
+@pytest.mark.parametrize("np_dtype", [np.float32, np.float64])
+def test_numpy_fps_picks_what_the_torch_kernel_picks(np_dtype):
+    # Two implementations of one algorithm: random clouds in a batch, and a grid
+    # whose distances tie exactly (ties go to the lowest index in both).
+    rng = _rng(4)
+    batch = _cloud(rng, 2 * 3 * 700).reshape(2, 3, 700, 3).astype(np_dtype)
+    grid = np.stack(np.meshgrid(*[np.arange(6.0) * 0.01] * 3), axis=-1).reshape(-1, 3)
+    for pts, k, start in ((batch, 64, 9), (grid.astype(np_dtype), 40, 0), (grid, 216, 5)):
+        ours = g.fps_np(pts, k, start=start)
+        theirs = g.farthest_point_sample(torch.from_numpy(pts), k, start_index=start).numpy()
+        assert ours.dtype == np.int64
+        np.testing.assert_array_equal(ours, theirs)
+
+
 def test_fps_spreads_points_farther_than_any_other_greedy_choice():
     # Independent property: each chosen point maximises the distance to the points
     # chosen before it (checked by brute force in numpy).
@@ -138,6 +152,31 @@ def test_fps_rejects_bad_input():
         g.farthest_point_sample(pts, 3, start_index=10)
     with pytest.raises(ValueError):
         g.farthest_point_sample(torch.zeros(10, 2), 3)
+    for bad in (dict(k=11), dict(k=3, start=10)):
+        with pytest.raises(ValueError):
+            g.fps_np(np.zeros((10, 3)), **bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError):
+        g.fps_np(np.zeros((10, 2)), 3)
+
+
+def test_a_simulation_worker_runs_without_torch(tmp_path):
+    # The generator's worker processes simulate, they do not run the model: importing
+    # torch would cost each of them 1.5-2 s (core/geometry_np.py). One rigid episode,
+    # generated and written in a fresh interpreter, must not load it.
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from pathlib import Path; from more.sim.generate import GenerateConfig, "
+        "generate; generate(GenerateConfig(regime='rigid_np', episodes=1, out=Path(sys.argv[1]), "
+        "progress=False)); print('torch' in sys.modules)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path / "data")], capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "False"
+    assert (tmp_path / "data" / "manifest.json").is_file()
 
 
 # ----------------------------------------------------------------------------
