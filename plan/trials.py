@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, NamedTuple
@@ -42,6 +42,8 @@ from more.plan.episode import EpisodeConfig, EpisodeLog, check_goal, run_episode
 
 BASELINES = ("heuristic", "single-expert", "oracle")
 NO_GOAL = "no_goal"
+MAX_SEEDS_PER_TRIAL = 2
+"""Seeds drawn per trial asked for, at most, when some of them have no goal."""
 """Status of a trial whose goal could not be made (the scene went unstable): not counted."""
 
 
@@ -67,7 +69,9 @@ class RunConfig:
     """sim (the simulated robot) | real (an xArm with RealSense cameras, or its twin:
     --robot xarm://IP | --twin; see docs/real.md)"""
     trials: int = 10
-    """How many trials: trial k runs scene seed ``seed + k``."""
+    """How many trials: trial k runs scene seed ``seed + k``. A seed whose goal cannot be
+    made (the hidden actions blew the scene up) is recorded as ``no_goal`` and the next
+    seed after the last runs in its place (at most twice as many seeds as trials)."""
     perception: str = "ground-truth"
     """ground-truth | rendered (render the rig, fuse through the calibrated --rig)"""
     rig: Path | None = None
@@ -363,29 +367,48 @@ def run_trials(
     claim_folder(cfg.out, "trials", allow_unmarked=_unmarked_trials(cfg.out))
     folder.mkdir(parents=True, exist_ok=True)
     write_json_atomic(folder / "config.json", resolved)
-    seeds = [cfg.seed + k for k in range(cfg.trials)]
-    summaries = {s: read_json(_stem(folder, s).with_suffix(".json"), "a trial summary")
-                 for s in seeds if _stem(folder, s).with_suffix(".json").is_file()}  # fmt: skip
-    bar = tqdm(total=cfg.trials, initial=len(summaries), desc=f"{cfg.task} {loaded.method}",
-               unit="trial", disable=not cfg.progress)  # fmt: skip
+    seeds: list[int] = []
+    summaries: dict[int, dict[str, Any]] = {}
+    bar = tqdm(total=cfg.trials, desc=f"{cfg.task} {loaded.method}", unit="trial",
+               disable=not cfg.progress)  # fmt: skip
     with make_executor(cfg.workers, cfg.ray) as ex:  # in this process unless parallel
         method = ex.share(ship(loaded)) if parallel else loaded
         where = make_factories if parallel else fac
-        jobs = [TrialJob(cfg, s, folder, method, where) for s in seeds if s not in summaries]
         try:
-            for outcome in ex.map(run_trial, jobs):
-                job = jobs[outcome.index]
-                if isinstance(outcome, Failed):
-                    raise MoreError(f"trial {job.seed}: {outcome.reason} ({outcome.tries} "
-                                    "tries); rerun the same command to resume")  # fmt: skip
-                summary, fault = outcome.value
-                summaries[job.seed] = summary
-                bar.update(1)
-                if summary.get("final_cd") is not None:
-                    bar.set_postfix_str(f"trial {job.seed}: CD {summary['final_cd'] * 1e3:.1f} mm")
-                if fault is not None:
-                    raise DriverFault(f"trial {job.seed}: {fault}; its log is "
-                                      f"{_stem(folder, job.seed)}.h5")  # fmt: skip
+            # A seed whose hidden actions blow the scene up has no goal: the next seed
+            # after the last takes its place, so N trials are N goals reached for.
+            # Whether a seed has a goal does not depend on the method, so every
+            # method runs the same seeds.
+            while (short := cfg.trials - _with_goal(summaries, seeds)) > 0:
+                if len(seeds) >= MAX_SEEDS_PER_TRIAL * cfg.trials:
+                    print(f"note: only {cfg.trials - short} of the first {len(seeds)} seeds "
+                          f"have a goal; {cfg.trials - short} trials")  # fmt: skip
+                    break
+                new = range(cfg.seed + len(seeds), cfg.seed + len(seeds) + short)
+                seeds += new
+                for s in new:
+                    if _stem(folder, s).with_suffix(".json").is_file():
+                        summaries[s] = read_json(_stem(folder, s).with_suffix(".json"),
+                                                 "a trial summary")  # fmt: skip
+                bar.update(_with_goal(summaries, new))
+                jobs = [TrialJob(cfg, s, folder, method, where) for s in new if s not in summaries]
+                for outcome in ex.map(run_trial, jobs):
+                    job = jobs[outcome.index]
+                    if isinstance(outcome, Failed):
+                        raise MoreError(f"trial {job.seed}: {outcome.reason} ({outcome.tries} "
+                                        "tries); rerun the same command to resume")  # fmt: skip
+                    summary, fault = outcome.value
+                    summaries[job.seed] = summary
+                    if summary.get("status") == NO_GOAL:
+                        bar.set_postfix_str(f"seed {job.seed}: no goal, the next seed instead")
+                        continue
+                    bar.update(1)
+                    if summary.get("final_cd") is not None:
+                        cd = summary["final_cd"] * 1e3
+                        bar.set_postfix_str(f"trial {job.seed}: CD {cd:.1f} mm")
+                    if fault is not None:
+                        raise DriverFault(f"trial {job.seed}: {fault}; its log is "
+                                          f"{_stem(folder, job.seed)}.h5")  # fmt: skip
         finally:
             bar.close()
     faulted = [s for s in seeds if summaries.get(s, {}).get("status") == "fault"]
@@ -394,6 +417,11 @@ def run_trials(
         print(f"note: {len(faulted)} of {cfg.trials} trials ended in a fault, counted as "
               f"failures (trial {faulted[0]}: {first.get('message')})")  # fmt: skip
     return summarise([summaries[s] for s in seeds if s in summaries], cfg.threshold)
+
+
+def _with_goal(summaries: dict[int, dict[str, Any]], seeds: Iterable[int]) -> int:
+    """How many of ``seeds`` ran as trials (had a goal)."""
+    return sum(s in summaries and summaries[s].get("status") != NO_GOAL for s in seeds)
 
 
 def _stem(folder: Path, seed: int) -> Path:

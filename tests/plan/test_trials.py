@@ -1,0 +1,61 @@
+"""A seed without a goal is replaced by the next one, on resume too, within a bound."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from more.plan.driver import SceneFault
+from more.plan.episode import EpisodeConfig
+from more.plan.trials import MAX_SEEDS_PER_TRIAL, NO_GOAL, Factories, RunConfig, run_trials
+from tests.plan.conftest import FakeDriver, box_cloud
+
+GOAL = box_cloud(256) + np.array([0.03, 0.012, 0.0], np.float32)
+
+
+def _factories(blown_up: set[int]) -> Factories:
+    def goal(seed: int) -> np.ndarray:
+        if seed in blown_up:  # what SimDriver raises when the hidden actions blow up
+            raise SceneFault(f"simulation unstable (collapsed) in the hidden actions of {seed}")
+        return GOAL
+
+    return Factories(lambda s: FakeDriver(), goal, None)
+
+
+def _run(out: Path, trials: int, blown_up: set[int]) -> dict:
+    cfg = RunConfig(task="push-fake", out=out, baseline="heuristic", object_points=256,
+                    tool_points=20, trials=trials, progress=False,
+                    episode=EpisodeConfig(max_steps=1))  # fmt: skip
+    return run_trials(cfg, _factories(blown_up))
+
+
+def _statuses(out: Path) -> dict[int, str]:
+    folder = out / "push-fake" / "heuristic"
+    return {int(p.stem.split("_")[1]): json.loads(p.read_text()).get("status", "")
+            for p in sorted(folder.glob("trial_*.json"))}  # fmt: skip
+
+
+def test_seeds_without_a_goal_are_replaced_by_the_next_ones(tmp_path: Path) -> None:
+    out = tmp_path / "runs"
+    res = _run(out, 3, blown_up={1, 3})
+    st = _statuses(out)
+    assert sorted(st) == [0, 1, 2, 3, 4]
+    assert [s for s, v in st.items() if v == NO_GOAL] == [1, 3]
+    assert res["trials"] == 3
+    # A rerun runs nothing again; one more trial draws one more seed.
+    stamps = {p: p.stat().st_mtime_ns for p in out.rglob("trial_*.json")}
+    assert _run(out, 3, blown_up={1, 3})["trials"] == 3
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("trial_*.json")} == stamps
+    assert _run(out, 4, blown_up={1, 3})["trials"] == 4
+    assert sorted(_statuses(out)) == [0, 1, 2, 3, 4, 5]
+
+
+def test_seed_replacement_stops_at_its_bound(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "runs"
+    res = _run(out, 2, blown_up=set(range(100)))
+    assert res["trials"] == 0
+    assert len(_statuses(out)) == MAX_SEEDS_PER_TRIAL * 2
+    assert "only 0 of the first 4 seeds have a goal" in capsys.readouterr().out
