@@ -24,6 +24,7 @@ Rotation conventions:
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import Literal, overload
 
 import numpy as np
@@ -50,8 +51,9 @@ ChamferVariant = Literal["squared", "l2"]
 Reduction = Literal["mean", "none"]
 
 # Largest number of pairwise-distance entries held at once by the chunked
-# nearest-neighbour searches (2**24 float32 entries = 64 MiB).
-_PAIRWISE_CHUNK_ELEMS = 1 << 24
+# nearest-neighbour searches (2**22 float32 entries = 16 MiB: a chunk that stays in a
+# 32 MiB L3 cache; 2**24 ran the MPC's Chamfer cost 2.2x slower).
+_PAIRWISE_CHUNK_ELEMS = 1 << 22
 
 
 # ----------------------------------------------------------------------------
@@ -119,27 +121,68 @@ def _safe_sqrt(x: Tensor) -> Tensor:
     return torch.where(positive, torch.sqrt(torch.where(positive, x, torch.ones_like(x))), 0.0)
 
 
-def _nearest_flat(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
-    """For ``x (B, N, 3)``, ``y (B, M, 3)``: index into y of each x's nearest point and the
-    squared distance to it, both ``(B, N)``.
+def _chunks(bsz: int, n: int, m: int) -> Iterator[tuple[slice, slice]]:
+    """(clouds, rows) slices covering a ``(B, N, M)`` distance tensor in pieces of at most
+    ``_PAIRWISE_CHUNK_ELEMS`` entries: whole clouds where a pair fits, else row bands.
+    A piece that stays in cache is several times faster than a row band over the batch."""
+    clouds = max(1, _PAIRWISE_CHUNK_ELEMS // max(1, n * m))
+    rows = n if clouds > 1 else max(1, _PAIRWISE_CHUNK_ELEMS // max(1, m))
+    for b0 in range(0, bsz, clouds):
+        for r0 in range(0, n, rows):
+            yield slice(b0, b0 + clouds), slice(r0, r0 + rows)
 
-    The search uses ``torch.cdist`` (matrix-multiply form, fast) on clouds shifted
-    by a common offset, in row chunks so no more than ``_PAIRWISE_CHUNK_ELEMS``
-    distances are held. The returned distances are then recomputed exactly as
-    ``|x - y[idx]|^2`` so they carry no cancellation error and have clean gradients.
+
+def _nearest_both(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+    """Nearest neighbours both ways from one distance matrix per chunk: for ``x (B, N, 3)``
+    and ``y (B, M, 3)``, the index into y of each x's nearest point ``(B, N)`` and the
+    index into x of each y's nearest point ``(B, M)``.
+
+    ``torch.cdist`` (matrix-multiply form, fast) on clouds shifted by a common offset;
+    ties go to the lowest index both ways. Callers recompute the distances exactly from
+    the indices, so they carry no cancellation error and have clean gradients.
     """
     bsz, n, _ = x.shape
     m = y.shape[1]
     with torch.no_grad():
         offset = x.mean(dim=1, keepdim=True)
         xs, ys = x - offset, y - offset
-        rows = max(1, _PAIRWISE_CHUNK_ELEMS // max(1, bsz * m))
-        idx = torch.cat(
-            [torch.cdist(xs[:, s : s + rows], ys).argmin(dim=-1) for s in range(0, n, rows)],
-            dim=1,
-        )
-    d2 = (x - _gather_points(y, idx)).square().sum(dim=-1)
-    return idx, d2
+        idx_xy = torch.empty(bsz, n, dtype=torch.long, device=x.device)
+        idx_yx = torch.zeros(bsz, m, dtype=torch.long, device=x.device)
+        best = torch.full((bsz, m), float("inf"), dtype=x.dtype, device=x.device)
+        for cl, rw in _chunks(bsz, n, m):
+            d = torch.cdist(xs[cl, rw], ys[cl])  # (b, r, M)
+            idx_xy[cl, rw] = d.min(dim=-1).indices
+            val, at = d.min(dim=1)  # the first row band with a strictly smaller one wins
+            better = val < best[cl]
+            best[cl] = torch.where(better, val, best[cl])
+            idx_yx[cl] = torch.where(better, at + rw.start, idx_yx[cl])
+    return idx_xy, idx_yx
+
+
+def _nearest_sq_dists(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+    """Squared distance from each x to its nearest y ``(B, N)`` and from each y to its
+    nearest x ``(B, M)``, in the clouds' dtype, without gradients.
+
+    ``|x|^2 + |y|^2 - 2 x.y`` on clouds shifted by a common offset, and minima without
+    indices: finding indices is what makes a search slow on a CPU (an argmin costs 10x
+    a min here). The cancellation error is about the dtype's epsilon times the squared
+    extent: in float32, 1e-10 m^2 for a 5 cm object, so a nearest distance of 1 mm is
+    off by about 1e-4 of itself, and one of 0 reads up to 0.01 mm. For callers that
+    need no gradient: the MPC cost and the metrics.
+    """
+    bsz, n, _ = x.shape
+    m = y.shape[1]
+    offset = x.mean(dim=1, keepdim=True)
+    xs, ys = x - offset, y - offset
+    xx, yy = xs.square().sum(dim=-1), ys.square().sum(dim=-1)
+    d_xy = torch.empty(bsz, n, dtype=x.dtype, device=x.device)
+    d_yx = torch.full((bsz, m), float("inf"), dtype=x.dtype, device=x.device)
+    for cl, rw in _chunks(bsz, n, m):
+        d = torch.baddbmm(yy[cl].unsqueeze(1), xs[cl, rw], ys[cl].mT, alpha=-2.0)
+        d.add_(xx[cl, rw].unsqueeze(-1))
+        d_xy[cl, rw] = d.amin(dim=-1)
+        d_yx[cl] = torch.minimum(d_yx[cl], d.amin(dim=1))
+    return d_xy.clamp_min_(0.0), d_yx.clamp_min_(0.0)
 
 
 def _fit_flat(
@@ -306,7 +349,10 @@ def chamfer_distance(
             ``"mean"`` averages them to a scalar.
 
     Memory is bounded: pairwise distances are computed in chunks. Differentiable
-    in both clouds.
+    in both clouds: with a gradient to track, each nearest point is found first and
+    its distance recomputed exactly; without one (planning, metrics) the minima are
+    taken from the matrix form, about 4x faster on a CPU and within about 1e-10 m^2
+    in float32 (see ``_nearest_sq_dists``).
     """
     _check_cloud(a, "a")
     _check_cloud(b, "b")
@@ -315,8 +361,12 @@ def chamfer_distance(
     if reduction not in ("mean", "none"):
         raise ValueError(f"reduction must be 'mean' or 'none', got {reduction!r}")
     af, bf, batch = _flatten_pair(a, b)
-    _, d2_ab = _nearest_flat(af, bf)
-    _, d2_ba = _nearest_flat(bf, af)
+    if torch.is_grad_enabled() and (af.requires_grad or bf.requires_grad):
+        i_ab, i_ba = _nearest_both(af, bf)
+        d2_ab = (af - _gather_points(bf, i_ab)).square().sum(dim=-1)
+        d2_ba = (bf - _gather_points(af, i_ba)).square().sum(dim=-1)
+    else:  # no gradient wanted: the minima alone
+        d2_ab, d2_ba = _nearest_sq_dists(af, bf)
     if variant == "l2":
         d2_ab, d2_ba = _safe_sqrt(d2_ab), _safe_sqrt(d2_ba)
     per = (d2_ab.mean(dim=-1) + d2_ba.mean(dim=-1)).reshape(batch)

@@ -216,10 +216,32 @@ def test_chamfer_batched_broadcast_and_chunked(monkeypatch, variant):
     np.testing.assert_allclose(per.numpy(), ref, rtol=1e-12)
     mean = g.chamfer_distance(_t(cands), _t(goal), variant=variant)
     assert float(mean) == pytest.approx(ref.mean(), rel=1e-12)
-    # Force one-row chunks: the result must not change.
-    monkeypatch.setattr(g, "_PAIRWISE_CHUNK_ELEMS", 5)
-    per_chunked = g.chamfer_distance(_t(cands), _t(goal), variant=variant, reduction="none")
-    np.testing.assert_allclose(per_chunked.numpy(), ref, rtol=1e-12)
+    # Chunks of one row, of row bands (4 rows) and of two whole clouds (the nearest
+    # point of the goal's side is then combined across bands): the result must not change.
+    for elems in (5, 30, 200):
+        monkeypatch.setattr(g, "_PAIRWISE_CHUNK_ELEMS", elems)
+        per_chunked = g.chamfer_distance(_t(cands), _t(goal), variant=variant, reduction="none")
+        np.testing.assert_allclose(per_chunked.numpy(), ref, rtol=1e-12)
+
+
+@pytest.mark.parametrize("variant", ["squared", "l2"])
+def test_chamfer_without_gradient_is_within_its_float32_bound(variant):
+    # The no-gradient path (minima of |x|^2 + |y|^2 - 2 x.y, no indices) on float32
+    # candidate clouds a few mm off a 5 cm goal, against the float64 brute force and
+    # against the gradient path (nearest index, then the exact distance).
+    F32 = torch.float32
+    rng = _rng(16)
+    goal = (_cloud(rng, 60, (0.05, 0.05, 0.05)) + np.array([0.45, 0.0, 0.03])).astype(np.float32)
+    cands = (goal + rng.normal(size=(5, 60, 3)) * 0.002).astype(np.float32)
+    ref = np.array([_chamfer_brute(c.astype(np.float64), goal, variant) for c in cands])
+    fast = g.chamfer_distance(_t(cands, F32), _t(goal, F32), variant=variant, reduction="none")
+    np.testing.assert_allclose(fast.numpy(), ref, rtol=1e-4)
+    tracked = _t(cands, F32).requires_grad_(True)
+    exact = g.chamfer_distance(tracked, _t(goal, F32), variant=variant, reduction="none")
+    np.testing.assert_allclose(exact.detach().numpy(), ref, rtol=1e-6)
+    # The cancellation floor: identical clouds read (nearly) zero, within the bound.
+    floor = float(g.chamfer_distance(_t(goal, F32), _t(goal, F32), variant=variant))
+    assert 0.0 <= floor < (2e-5 if variant == "l2" else 1e-9)
 
 
 def test_chamfer_gradients_finite_on_identical_clouds():
