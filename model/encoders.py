@@ -187,8 +187,14 @@ class PatchEmbed(nn.Module):
         centres = gather(points, centres_idx)  # (B, G, 3)
         local = gather(points, members) - centres.unsqueeze(2)  # (B, G, k, 3)
         f = self.first(local)
-        f = torch.cat([f, f.amax(dim=2, keepdim=True).expand_as(f)], dim=-1)
-        tokens = self.second(f).amax(dim=2)
+        # second(cat[f, max over the group]) with its first layer split in two: the
+        # pooled half is the same for every member, so it is projected once per group
+        # and broadcast (half the FLOPs, and no (B, G, k, d) concatenation).
+        lin, h = self.second[0], f.shape[-1]
+        assert isinstance(lin, nn.Linear)
+        x = F.linear(f, lin.weight[:, :h], lin.bias)
+        x = x + F.linear(f.amax(dim=2, keepdim=True), lin.weight[:, h:])
+        tokens = self.second[2](self.second[1](x)).amax(dim=2)
         return tokens + self.pos(fourier_features(centres, self.frequencies))
 
 

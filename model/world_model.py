@@ -117,7 +117,15 @@ class WorldModel(nn.Module):
         oh = (obj_hist - centre.unsqueeze(1)) * scale
         th = (tool_hist - centre.unsqueeze(1)) * scale
         cur = oh[:, -1]
-        point_feats, _, centres_idx, members = self.static(cur)
+        if obj_hist.shape[0] > 1 and obj_hist.stride(0) == 0:
+            # One history expanded over the batch (a planner's candidates all start from
+            # the observation): its geometry is encoded once, for every sample.
+            feats, _, idx, members = self.static(cur[:1])
+            b = obj_hist.shape[0]
+            point_feats = feats.expand(b, -1, -1)
+            centres_idx, members = idx.expand(b, -1), members.expand(b, -1, -1)
+        else:
+            point_feats, _, centres_idx, members = self.static(cur)
         tokens = self.motion(oh, th, centres_idx, members)
         tool_step = th[:, -1].mean(dim=1) - th[:, -2].mean(dim=1)  # (B, 3), scaled units
         fused = point_feats
