@@ -192,8 +192,9 @@ class PatchEmbed(nn.Module):
         # and broadcast (half the FLOPs, and no (B, G, k, d) concatenation).
         lin, h = self.second[0], f.shape[-1]
         assert isinstance(lin, nn.Linear)
-        x = F.linear(f, lin.weight[:, :h], lin.bias)
-        x = x + F.linear(f.amax(dim=2, keepdim=True), lin.weight[:, h:])
+        # (contiguous halves: a column slice as the weight makes addmm 2x slower here)
+        x = F.linear(f, lin.weight[:, :h].contiguous(), lin.bias)
+        x = x + F.linear(f.amax(dim=2, keepdim=True), lin.weight[:, h:].contiguous())
         tokens = self.second[2](self.second[1](x)).amax(dim=2)
         return tokens + self.pos(fourier_features(centres, self.frequencies))
 
