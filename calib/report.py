@@ -47,6 +47,8 @@ def write_report(
     save_figure(plot_rig_3d(rig, spec, board_poses), folder / "rig_3d.png")
     if has_sigmas(rig):
         save_figure(plot_uncertainty(rig), folder / "pose_uncertainty.png")
+    else:  # a report of an earlier solve (--overwrite) may have left its plot here
+        (folder / "pose_uncertainty.png").unlink(missing_ok=True)
     path = folder / "report.md"
     with atomic_path(path) as tmp:
         tmp.write_text("\n".join(_markdown(rig, spec)))

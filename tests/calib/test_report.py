@@ -95,3 +95,11 @@ def test_the_report_folder_holds_the_plots_and_the_warning(tmp_path: Path) -> No
     assert names == ["coverage.png", "report.md", "reprojection_per_camera.png",
                      "residuals_per_view.png", "rig_3d.png"]  # fmt: skip
     assert "**warning**: --board differs" in md.read_text()
+    # A solve with pose sigmas adds their plot; a later one without them (the same
+    # folder, as --overwrite reuses it) leaves no stale plot behind.
+    sigma = {"relative_position_mm": 0.1, "relative_rotation_deg": 0.01}
+    with_sigmas = {**rig, "cameras": {s: {**c, "sigma": sigma} for s, c in rig["cameras"].items()}}
+    write_report(tmp_path / "r", with_sigmas, BoardSpec(), corners, {0: np.eye(4)})
+    assert (tmp_path / "r" / "pose_uncertainty.png").is_file()
+    write_report(tmp_path / "r", rig, BoardSpec(), corners, {0: np.eye(4)})
+    assert sorted(p.name for p in md.parent.iterdir()) == names
