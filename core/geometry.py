@@ -167,8 +167,9 @@ def _nearest_sq_dists(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
     indices: finding indices is what makes a search slow on a CPU (an argmin costs 10x
     a min here). The cancellation error is about the dtype's epsilon times the squared
     extent: in float32, 1e-10 m^2 for a 5 cm object, so a nearest distance of 1 mm is
-    off by about 1e-4 of itself, and one of 0 reads up to 0.01 mm. For callers that
-    need no gradient: the MPC cost and the metrics.
+    off by about 1e-4 of itself, and one of 0 reads about 0.005 mm (under 0.01 mm): an
+    MPC cost or a float32 metric moves by a few 1e-6 of itself. For callers that need
+    no gradient: the MPC cost and the metrics (:func:`chamfer_np` works in float64).
     """
     bsz, n, _ = x.shape
     m = y.shape[1]
@@ -239,10 +240,6 @@ def _as_tensor(x: np.ndarray | Tensor) -> Tensor:
     if not arr.flags.writeable:
         arr = arr.copy()
     return torch.from_numpy(np.ascontiguousarray(arr))
-
-
-def _to_numpy(x: Tensor) -> np.ndarray:
-    return x.detach().cpu().numpy()
 
 
 # ----------------------------------------------------------------------------
@@ -351,8 +348,9 @@ def chamfer_distance(
     Memory is bounded: pairwise distances are computed in chunks. Differentiable
     in both clouds: with a gradient to track, each nearest point is found first and
     its distance recomputed exactly; without one (planning, metrics) the minima are
-    taken from the matrix form, about 4x faster on a CPU and within about 1e-10 m^2
-    in float32 (see ``_nearest_sq_dists``).
+    taken from the matrix form, several times faster on a CPU (the MPC cost of 480
+    clouds: 0.78 -> 0.06-0.21 s) and within about 1e-10 m^2 in float32 (see
+    ``_nearest_sq_dists``).
     """
     _check_cloud(a, "a")
     _check_cloud(b, "b")
@@ -376,9 +374,12 @@ def chamfer_distance(
 def chamfer_np(a: np.ndarray, b: np.ndarray, variant: ChamferVariant = "squared") -> float:
     """numpy wrapper of :func:`chamfer_distance` (``"squared"`` by default, m^2).
 
-    ``a (..., N, 3)``, ``b (..., M, 3)``; a batch is averaged to one float.
+    ``a (..., N, 3)``, ``b (..., M, 3)``; a batch is averaged to one float. It works in
+    float64, so a trial's success (its final distance against the threshold) carries
+    no float32 cancellation error.
     """
-    return float(chamfer_distance(_as_tensor(a), _as_tensor(b), variant=variant, reduction="mean"))
+    a64, b64 = _as_tensor(a).double(), _as_tensor(b).double()
+    return float(chamfer_distance(a64, b64, variant=variant, reduction="mean"))
 
 
 @overload

@@ -30,7 +30,7 @@ def fps_np(points: np.ndarray, k: int, start: int = 0) -> np.ndarray:
     if not 1 <= k <= n:
         raise ValueError(f"k must be in [1, N={n}], got {k}")
     if not 0 <= start < n:
-        raise ValueError(f"start_index must be in [0, N={n}), got {start}")
+        raise ValueError(f"start must be in [0, N={n}), got {start}")
     batch = pts.shape[:-2]
     flat = pts.reshape(-1, n, 3).astype(np.float64)
     rows = np.arange(flat.shape[0])

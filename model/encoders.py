@@ -195,7 +195,7 @@ class PatchEmbed(nn.Module):
         # (contiguous halves: a column slice as the weight makes addmm 2x slower here)
         x = F.linear(f, lin.weight[:, :h].contiguous(), lin.bias)
         x = x + F.linear(f.amax(dim=2, keepdim=True), lin.weight[:, h:].contiguous())
-        tokens = self.second[2](self.second[1](x)).amax(dim=2)
+        tokens = self.second[1:](x).amax(dim=2)
         return tokens + self.pos(fourier_features(centres, self.frequencies))
 
 

@@ -120,9 +120,9 @@ class WorldModel(nn.Module):
         if obj_hist.shape[0] > 1 and obj_hist.stride(0) == 0:
             # One history expanded over the batch (a planner's candidates all start from
             # the observation): its geometry is encoded once, for every sample.
-            feats, _, idx, members = self.static(cur[:1])
+            once, _, idx, members = self.static(cur[:1])
             b = obj_hist.shape[0]
-            point_feats = feats.expand(b, -1, -1)
+            point_feats = once.expand(b, -1, -1)
             centres_idx, members = idx.expand(b, -1), members.expand(b, -1, -1)
         else:
             point_feats, _, centres_idx, members = self.static(cur)

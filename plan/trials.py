@@ -42,9 +42,9 @@ from more.plan.episode import EpisodeConfig, EpisodeLog, check_goal, run_episode
 
 BASELINES = ("heuristic", "single-expert", "oracle")
 NO_GOAL = "no_goal"
+"""Status of a trial whose goal could not be made (the scene went unstable): not counted."""
 MAX_SEEDS_PER_TRIAL = 2
 """Seeds drawn per trial asked for, at most, when some of them have no goal."""
-"""Status of a trial whose goal could not be made (the scene went unstable): not counted."""
 
 
 GOAL_SUFFIXES = (".npy", ".ply")
@@ -379,12 +379,14 @@ def run_trials(
             # after the last takes its place, so N trials are N goals reached for.
             # Whether a seed has a goal does not depend on the method, so every
             # method runs the same seeds.
+            cap = MAX_SEEDS_PER_TRIAL * cfg.trials
             while (short := cfg.trials - _with_goal(summaries, seeds)) > 0:
-                if len(seeds) >= MAX_SEEDS_PER_TRIAL * cfg.trials:
-                    print(f"note: only {cfg.trials - short} of the first {len(seeds)} seeds "
-                          f"have a goal; {cfg.trials - short} trials")  # fmt: skip
+                if len(seeds) >= cap:
+                    bar.write(f"note: only {cfg.trials - short} of the first {len(seeds)} "
+                              f"seeds have a goal; {cfg.trials - short} trials")  # fmt: skip
                     break
-                new = range(cfg.seed + len(seeds), cfg.seed + len(seeds) + short)
+                start = cfg.seed + len(seeds)
+                new = range(start, start + min(short, cap - len(seeds)))
                 seeds += new
                 for s in new:
                     if _stem(folder, s).with_suffix(".json").is_file():
@@ -414,8 +416,9 @@ def run_trials(
     faulted = [s for s in seeds if summaries.get(s, {}).get("status") == "fault"]
     if faulted:
         first = summaries[faulted[0]]
-        print(f"note: {len(faulted)} of {cfg.trials} trials ended in a fault, counted as "
-              f"failures (trial {faulted[0]}: {first.get('message')})")  # fmt: skip
+        ran = _with_goal(summaries, seeds)
+        print(f"note: {len(faulted)} of {ran} trials ended in a fault, counted as failures "
+              f"(trial {faulted[0]}: {first.get('message')})")  # fmt: skip
     return summarise([summaries[s] for s in seeds if s in summaries], cfg.threshold)
 
 
@@ -457,8 +460,9 @@ def run_trial(job: TrialJob, tick: Tick) -> tuple[dict[str, Any], str | None]:
             "threshold": cfg.threshold, "perception": cfg.perception}  # fmt: skip
     try:
         goal = _goal(cfg, fac, seed, task_dir / "goals" / cfg.perception)
-    except DriverFault as exc:
-        # The hidden actions blew this scene up: it has no goal, and no trial.
+    except SceneFault as exc:
+        # The hidden actions blew this scene up: it has no goal, and no trial. (Any other
+        # fault stops the run: it could strike one method's run and not another's.)
         summary = {**meta, "status": NO_GOAL, "message": str(exc)}
         write_json_atomic(done, summary)
         return summary, None

@@ -218,14 +218,20 @@ def split_of(asset_id: str) -> Split:
     return split
 
 
-def unknown_object(asset_id: str) -> MoreError:
-    """The error for an object id not in the library, naming the nearest ids."""
+def unknown_object(asset_id: str, family: str | None = None) -> MoreError:
+    """The error for an object id not in the library, naming the nearest ids (of
+    ``family``, rigid or deform, when the caller needs one)."""
     import difflib
 
-    ids = RIGID_IDS if asset_id.startswith("rigid/") else DEFORM_IDS
+    if family is not None:
+        ids = RIGID_IDS if family == "rigid" else DEFORM_IDS
+        pool = ids
+    else:
+        ids = RIGID_IDS if asset_id.startswith("rigid/") else DEFORM_IDS
+        pool = RIGID_IDS + DEFORM_IDS
     near = difflib.get_close_matches(asset_id, ids, n=4, cutoff=0.5)
-    if not near:  # a bare name: try it under both prefixes
-        near = difflib.get_close_matches(asset_id, RIGID_IDS + DEFORM_IDS, n=4, cutoff=0.3)
+    if not near:  # a bare name: try it under every prefix allowed
+        near = difflib.get_close_matches(asset_id, pool, n=4, cutoff=0.3)
     hint = f"nearest: {', '.join(near)}" if near else "see RIGID_IDS and DEFORM_IDS"
     return MoreError(f"unknown object id {asset_id!r} ({hint}), or a mesh file")
 

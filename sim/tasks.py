@@ -85,7 +85,7 @@ def get_task(name: str, object_id: str | None = None, tool: str | None = None) -
             other = "deform" if family == "rigid" else "rigid"
             if object_id in A.object_ids(other):
                 raise MoreError(f"task {name} needs a {family} object; {object_id!r} is {other}")
-            raise A.unknown_object(object_id)
+            raise A.unknown_object(object_id, family)
         task = dataclasses.replace(task, object_id=object_id)
     if tool is not None:
         if task.prehensile:

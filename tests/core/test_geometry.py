@@ -218,10 +218,20 @@ def test_chamfer_batched_broadcast_and_chunked(monkeypatch, variant):
     assert float(mean) == pytest.approx(ref.mean(), rel=1e-12)
     # Chunks of one row, of row bands (4 rows) and of two whole clouds (the nearest
     # point of the goal's side is then combined across bands): the result must not change.
+    # The gradient path (nearest indices, combined across bands) gives the same values
+    # and the gradient of the one-chunk search.
+    tracked = _t(cands).requires_grad_(True)
+    whole = g.chamfer_distance(tracked, _t(goal), variant=variant)
+    (grad,) = torch.autograd.grad(whole, tracked)
     for elems in (5, 30, 200):
         monkeypatch.setattr(g, "_PAIRWISE_CHUNK_ELEMS", elems)
         per_chunked = g.chamfer_distance(_t(cands), _t(goal), variant=variant, reduction="none")
         np.testing.assert_allclose(per_chunked.numpy(), ref, rtol=1e-12)
+        tracked = _t(cands).requires_grad_(True)
+        per_tracked = g.chamfer_distance(tracked, _t(goal), variant=variant, reduction="none")
+        np.testing.assert_allclose(per_tracked.detach().numpy(), ref, rtol=1e-12)
+        (again,) = torch.autograd.grad(per_tracked.mean(), tracked)
+        torch.testing.assert_close(again, grad, rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("variant", ["squared", "l2"])
@@ -235,13 +245,13 @@ def test_chamfer_without_gradient_is_within_its_float32_bound(variant):
     cands = (goal + rng.normal(size=(5, 60, 3)) * 0.002).astype(np.float32)
     ref = np.array([_chamfer_brute(c.astype(np.float64), goal, variant) for c in cands])
     fast = g.chamfer_distance(_t(cands, F32), _t(goal, F32), variant=variant, reduction="none")
-    np.testing.assert_allclose(fast.numpy(), ref, rtol=1e-4)
+    np.testing.assert_allclose(fast.numpy(), ref, rtol=1e-5)
     tracked = _t(cands, F32).requires_grad_(True)
     exact = g.chamfer_distance(tracked, _t(goal, F32), variant=variant, reduction="none")
     np.testing.assert_allclose(exact.detach().numpy(), ref, rtol=1e-6)
     # The cancellation floor: identical clouds read (nearly) zero, within the bound.
     floor = float(g.chamfer_distance(_t(goal, F32), _t(goal, F32), variant=variant))
-    assert 0.0 <= floor < (2e-5 if variant == "l2" else 1e-9)
+    assert 0.0 <= floor < (1e-5 if variant == "l2" else 1e-9)  # under 0.01 mm
 
 
 def test_chamfer_gradients_finite_on_identical_clouds():

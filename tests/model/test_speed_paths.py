@@ -139,8 +139,19 @@ def test_the_model_with_the_old_paths_gives_the_same_rollout(
             m.setattr(E.PatchEmbed, "forward", reference_patch_embed)
             m.setattr(E.StaticEncoder, "forward", reference_static)
             slow = rollout(model, obj, tool, 3)
-        # One history expanded over the batch (a planner's candidates) is encoded once.
-        shared = rollout(model, obj[:1].expand_as(obj), tool, 3)
+        # One history expanded over the batch (a planner's candidates) is encoded once,
+        # at the first step only, and the rollout is the one of its copy.
+        batches: list[int] = []
+        static = E.StaticEncoder.forward
+
+        def counted(self: E.StaticEncoder, points: Tensor) -> tuple[Tensor, ...]:
+            batches.append(points.shape[0])
+            return static(self, points)
+
+        with monkeypatch.context() as m:
+            m.setattr(E.StaticEncoder, "forward", counted)
+            shared = rollout(model, obj[:1].expand_as(obj), tool, 3)
+        assert batches == [1, 6, 6]
         apart = rollout(model, obj[:1].expand_as(obj).contiguous(), tool, 3)
     torch.testing.assert_close(fast.preds, slow.preds, rtol=0, atol=1e-7)
     torch.testing.assert_close(shared.preds, apart.preds, rtol=0, atol=1e-7)

@@ -53,9 +53,17 @@ def test_seeds_without_a_goal_are_replaced_by_the_next_ones(tmp_path: Path) -> N
     assert sorted(_statuses(out)) == [0, 1, 2, 3, 4, 5]
 
 
-def test_seed_replacement_stops_at_its_bound(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+@pytest.mark.parametrize(
+    ("trials", "blown_up", "ran"), [(2, set(range(100)), 0), (3, {0, 1, 3, 4}, 2)]
+)
+def test_seed_replacement_stops_at_its_bound(
+    tmp_path: Path, capsys: pytest.CaptureFixture, trials: int, blown_up: set[int], ran: int
+) -> None:
+    # The bound holds inside a round too: 3 trials with seeds 0, 1, 3 and 4 blown up
+    # draw seeds 0-5 (the second round asks for 2 more but only 1 fits), not 0-6.
     out = tmp_path / "runs"
-    res = _run(out, 2, blown_up=set(range(100)))
-    assert res["trials"] == 0
-    assert len(_statuses(out)) == MAX_SEEDS_PER_TRIAL * 2
-    assert "only 0 of the first 4 seeds have a goal" in capsys.readouterr().out
+    res = _run(out, trials, blown_up=blown_up)
+    assert res["trials"] == ran
+    assert sorted(_statuses(out)) == list(range(MAX_SEEDS_PER_TRIAL * trials))
+    seen = capsys.readouterr()
+    assert f"only {ran} of the first {2 * trials} seeds have a goal" in seen.out + seen.err

@@ -88,6 +88,8 @@ def test_unknown_tasks_and_objects_are_refused() -> None:
         MoreError, match=r"unknown object id 'rigid/prim_cubee'.*nearest: rigid/prim_cube"
     ):
         get_task("push-box", "rigid/prim_cubee")
+    with pytest.raises(MoreError, match=r"'deform/tedy' \(nearest: rigid/"):
+        get_task("push-box", "deform/tedy")  # the task's family is suggested
 
 
 @pytest.mark.slow
