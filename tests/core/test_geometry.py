@@ -154,7 +154,7 @@ def test_fps_rejects_bad_input():
         g.farthest_point_sample(torch.zeros(10, 2), 3)
     for bad in (dict(k=11), dict(k=3, start=10)):
         with pytest.raises(ValueError):
-            g.fps_np(np.zeros((10, 3)), **bad)  # type: ignore[arg-type]
+            g.fps_np(np.zeros((10, 3)), **bad)
     with pytest.raises(ValueError):
         g.fps_np(np.zeros((10, 2)), 3)
 
