@@ -90,7 +90,7 @@ def test_tasks_take_files_and_refuse_what_cannot_work(tmp_path: Path) -> None:
         get_task("manipulate-toy", None, str(tool))
     with pytest.raises(MoreError, match="not a pushing tool"):
         get_task("push-box", None, "tool/two_finger_gripper")
-    with pytest.raises(MoreError, match="needs a rigid object; .deform/sphere. is deform"):
+    with pytest.raises(MoreError, match=r"needs a rigid object; .deform/sphere. is deform"):
         get_task("push-box", "deform/sphere")
 
 
