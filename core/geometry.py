@@ -4,7 +4,7 @@ Conventions (docs/conventions.md): SI units (metres, radians); a point cloud is
 ``(N, 3)``, a batch ``(B, N, 3)``. Every torch function here accepts any number
 of leading batch dimensions, ``(..., N, 3)``, works on float32 and float64 and
 returns results in the input's dtype and device. There are no Python loops over
-points; the only loop runs over farthest-point-sampling iterations.
+points; the only loop runs over farthest-point-sampling iterations (in numpy).
 
 Functions ending in ``_np`` work on numpy arrays for the stages that work in numpy
 (simulation, capture fusion, calibration, planning); those that need no torch live in
@@ -255,6 +255,8 @@ def farthest_point_sample(points: Tensor, k: int, start_index: int = 0) -> Tenso
     This is the algorithm of Open3D's ``PointCloud.farthest_point_down_sample(k)``
     (which starts at index 0) and it picks the same points. Distances are
     accumulated in float64, as Open3D does, so float32 input selects the same set.
+    The loop is :func:`~more.core.geometry_np.fps_np`'s (one implementation, on the
+    CPU; the model's own FPS is ``more.model.encoders.farthest_points``).
 
     Args:
         points: ``(..., N, 3)`` points, metres.
@@ -262,28 +264,15 @@ def farthest_point_sample(points: Tensor, k: int, start_index: int = 0) -> Tenso
         start_index: index of the first sample, the same for every batch element.
 
     Returns:
-        ``(..., k)`` long indices into the N axis, in selection order. Deterministic.
+        ``(..., k)`` long indices into the N axis, in selection order, on the points'
+        device. Deterministic.
     """
     _check_cloud(points, "points")
     n = points.shape[-2]
-    if not 1 <= k <= n:
-        raise ValueError(f"k must be in [1, N={n}], got {k}")
     if not 0 <= start_index < n:
         raise ValueError(f"start_index must be in [0, N={n}), got {start_index}")
-    batch = points.shape[:-2]
-    work = torch.float64 if points.device.type != "mps" else points.dtype
-    pts = points.detach().reshape(-1, n, 3).to(work)
-    bsz = pts.shape[0]
-    idx = torch.empty(bsz, k, dtype=torch.long, device=points.device)
-    idx[:, 0] = start_index
-    min_d2 = torch.full((bsz, n), float("inf"), dtype=work, device=points.device)
-    rows = torch.arange(bsz, device=points.device)
-    for i in range(1, k):
-        last = pts[rows, idx[:, i - 1]]  # (B, 3)
-        d2 = (pts - last.unsqueeze(1)).square().sum(dim=-1)
-        min_d2 = torch.minimum(min_d2, d2)
-        idx[:, i] = min_d2.argmax(dim=-1)  # first maximum on ties
-    return idx.reshape(*batch, k)
+    idx = fps_np(points.detach().cpu().numpy(), k, start=start_index)
+    return torch.from_numpy(idx).to(points.device)
 
 
 def _knn_indices(points: Tensor, k: int) -> Tensor:

@@ -17,11 +17,12 @@ __all__ = ["fps_np", "rotation_z", "transform_points_np"]
 def fps_np(points: np.ndarray, k: int, start: int = 0) -> np.ndarray:
     """Farthest point sampling in numpy: ``(..., N, 3)`` -> ``(..., k)`` int64 indices.
 
-    The same algorithm and arithmetic as :func:`more.core.geometry.farthest_point_sample`
-    (squared distances accumulated in float64, ties to the lowest index, first index
-    ``start``), so both pick the same points; tests/core check that they do, and that
-    both pick Open3D's ``farthest_point_down_sample`` set. Open3D is not used here
-    because it takes no batch and importing it costs a worker more than this loop.
+    Each next index is the point whose squared distance (accumulated in float64) to the
+    chosen set is largest, ties to the lowest index, the first one ``start``;
+    :func:`more.core.geometry.farthest_point_sample` is this loop for tensors.
+    tests/core check it against a brute-force greedy choice and Open3D's
+    ``farthest_point_down_sample`` set. Open3D is not used here because it takes no
+    batch and importing it costs a worker more than this loop.
     """
     pts = np.asarray(points)
     if pts.ndim < 2 or pts.shape[-1] != 3:

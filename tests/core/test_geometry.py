@@ -119,18 +119,33 @@ def test_fps_batched_equals_per_element_and_is_deterministic():
     assert torch.equal(idx, g.farthest_point_sample(pts, 20, start_index=5))
 
 
+def _fps_brute(pts: np.ndarray, k: int, start: int) -> np.ndarray:
+    """Greedy FPS from scratch: each step the distance to every chosen point, in float64."""
+    p = pts.astype(np.float64)
+    chosen = [start]
+    for _ in range(1, k):
+        d2 = ((p[:, None, :] - p[chosen][None]) ** 2).sum(-1).min(axis=1)
+        chosen.append(int(np.argmax(d2)))  # first maximum on ties
+    return np.array(chosen)
+
+
 @pytest.mark.parametrize("np_dtype", [np.float32, np.float64])
-def test_numpy_fps_picks_what_the_torch_kernel_picks(np_dtype):
-    # Two implementations of one algorithm: random clouds in a batch, and a grid
-    # whose distances tie exactly (ties go to the lowest index in both).
+def test_fps_picks_the_greedy_choice_in_batches_and_ties(np_dtype):
+    # Random clouds in a batch, and a grid whose distances tie exactly (ties go to the
+    # lowest index), against greedy FPS recomputed from the chosen set at every step;
+    # the tensor entry point gives the same indices on the tensor's device.
     rng = _rng(4)
     batch = _cloud(rng, 2 * 3 * 700).reshape(2, 3, 700, 3).astype(np_dtype)
     grid = np.stack(np.meshgrid(*[np.arange(6.0) * 0.01] * 3), axis=-1).reshape(-1, 3)
     for pts, k, start in ((batch, 64, 9), (grid.astype(np_dtype), 40, 0), (grid, 216, 5)):
         ours = g.fps_np(pts, k, start=start)
-        theirs = g.farthest_point_sample(torch.from_numpy(pts), k, start_index=start).numpy()
+        flat = pts.reshape(-1, *pts.shape[-2:])
+        want = np.stack([_fps_brute(c, k, start) for c in flat]).reshape(*pts.shape[:-2], k)
         assert ours.dtype == np.int64
-        np.testing.assert_array_equal(ours, theirs)
+        np.testing.assert_array_equal(ours, want)
+        tensor = g.farthest_point_sample(torch.from_numpy(pts), k, start_index=start)
+        assert tensor.dtype == torch.long
+        np.testing.assert_array_equal(tensor.numpy(), want)
 
 
 def test_fps_spreads_points_farther_than_any_other_greedy_choice():
