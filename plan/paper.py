@@ -30,7 +30,7 @@ from typing import Any
 
 from more.core.episode import REGIMES
 from more.core.errors import MoreError
-from more.core.io import atomic_path, write_json_atomic
+from more.core.io import atomic_path, read_json, write_json_atomic
 from more.model.checkpoint import latest
 from more.model.config import METHODS
 from more.model.data import point_counts
@@ -139,7 +139,23 @@ def train_all(cfg: PaperConfig) -> dict[str, Path]:
     return runs
 
 
+def _eval_inputs(cfg: PaperConfig, runs: dict[str, Path]) -> dict[str, Any]:
+    """What OUT/eval.json was computed from: each run's newest step and the episode cap."""
+    steps = {m: (found[0] if (found := latest(run)) else None) for m, run in runs.items()}
+    return {"data": str(cfg.data), "steps": steps, "max_episodes": cfg.setting("eval_episodes")}
+
+
 def evaluate_all(cfg: PaperConfig, runs: dict[str, Path]) -> dict[str, Any]:
+    """The test-split evaluation, or the one already in OUT/eval.json when it was made
+    from the same checkpoints (OUT/eval_inputs.json says which): a rerun skips it."""
+    inputs = _eval_inputs(cfg, runs)
+    done, marker = cfg.out / "eval.json", cfg.out / "eval_inputs.json"
+    if done.is_file() and marker.is_file() and read_json(marker, "eval inputs") == inputs:
+        print("paper: evaluation of these checkpoints done, skipped")
+        ev_done = read_json(done, "an evaluation")
+        if isinstance(ev_done, dict) and "methods" in ev_done:
+            return ev_done
+    marker.unlink(missing_ok=True)  # an eval.json of other checkpoints is being replaced
     ev = EvalConfig(
         ckpt=[*map(str, runs.values()), "heuristic"],
         data=cfg.data,
@@ -149,7 +165,9 @@ def evaluate_all(cfg: PaperConfig, runs: dict[str, Path]) -> dict[str, Any]:
         device=cfg.device,
         progress=cfg.progress,
     )
-    return run_eval(ev)[0]
+    result = run_eval(ev)[0]
+    write_json_atomic(marker, inputs)
+    return result
 
 
 def plan_all(
@@ -203,9 +221,96 @@ def _mm(x: float | None, scale: float = 1e3, digits: int = 3) -> str:
     )
 
 
+ABLATIONS = ("implicit-router", "implicit-moe", "no-self-rollout")
+GATE_ACCURACY_MIN = 0.97
+RIGID_EXACT_M = 1e-6
+
+
+def _regime_rows(
+    ev: dict[str, Any], table: str, cells: Callable[[str, str, dict[str, Any]], str]
+) -> list[str]:
+    """One markdown row per regime and method that ``ev[table]`` holds."""
+    return [
+        f"| {regime} | {name} | {cells(regime, name, row)} |"
+        for regime in REGIMES
+        for name in ev["methods"]
+        if (row := ev[table].get(name, {}).get(regime)) is not None
+    ]
+
+
+def _lower(ev: dict[str, Any], a: str, b: str, metric: str) -> tuple[list[str], list[str]]:
+    """Regimes where ``a``'s 3-step ``metric`` is below ``b``'s, and the regimes both have."""
+    ma, mb = ev["methods"].get(a, {}), ev["methods"].get(b, {})
+    both = [r for r in REGIMES if r in ma and r in mb]
+    return [r for r in both if ma[r][metric] < mb[r][metric]], both
+
+
+def _pairs(ev: dict[str, Any], a: str, b: str, metric: str) -> str:
+    scale = 1e6 if metric == "cd" else 1e3
+    ma, mb = ev["methods"][a], ev["methods"][b]
+    return ", ".join(
+        f"{r} {_mm(ma[r][metric], scale)} vs {_mm(mb[r][metric], scale)}"
+        for r in REGIMES
+        if r in ma and r in mb
+    )
+
+
+def claims(ev: dict[str, Any]) -> list[str]:
+    """The seed paper's claims checked on this evaluation: one line each, met or missed.
+
+    Computed from the numbers, never asserted: "worse" and "below" compare the 3-step
+    figures of Table II, per regime. An ablation is worse than MoRE where its CD is
+    higher (the paper's planning metric).
+    """
+    m = ev["methods"]
+    if "more" not in m:
+        return []
+    out = ["", "## The paper's claims on these numbers", ""]
+
+    def line(ok: bool, text: str) -> None:
+        out.append(f"- {'met' if ok else '**missed**'}: {text}")
+
+    if "heuristic" in m:
+        r, both = _lower(ev, "more", "heuristic", "rmse")
+        c, _ = _lower(ev, "more", "heuristic", "cd")
+        line(len(r) == len(c) == len(both) > 0,
+             f"MoRE below the heuristic in RMSE and CD on every regime (RMSE on {len(r)} of "
+             f"{len(both)}, CD on {len(c)} of {len(both)}; RMSE mm: "
+             f"{_pairs(ev, 'more', 'heuristic', 'rmse')})")  # fmt: skip
+    if "single-expert" in m:
+        c, both = _lower(ev, "more", "single-expert", "cd")
+        line(len(c) >= 2, f"MoRE below single-expert in CD on at least 2 of 3 regimes ({len(c)} "
+             f"of {len(both)}; CD mm²: {_pairs(ev, 'more', 'single-expert', 'cd')})")  # fmt: skip
+    for ab in (a for a in ABLATIONS if a in m):
+        worse, both = _lower(ev, "more", ab, "cd")
+        rm, _ = _lower(ev, "more", ab, "rmse")
+        line(len(worse) >= 2, f"{ab} worse than MoRE on at least 2 of 3 regimes (CD on "
+             f"{len(worse)} of {len(both)}, RMSE on {len(rm)}; CD mm²: "
+             f"{_pairs(ev, 'more', ab, 'cd')})")  # fmt: skip
+    rigid = m["more"].get("rigid_np", {}).get("rigidity")
+    if rigid is not None:
+        line(rigid <= RIGID_EXACT_M, f"the rigid expert exact: its rigidity error on rigid_np "
+             f"{rigid:.2g} m (<= {RIGID_EXACT_M:g} m)")  # fmt: skip
+    for name, by_regime in ev["gate_accuracy_by_method"].items():
+        low = {r: a for r, a in by_regime.items() if a < GATE_ACCURACY_MIN}
+        shown = ", ".join(f"{r} {100 * a:.1f} %" for r, a in by_regime.items())
+        line(not low, f"{name}'s gate accuracy >= {100 * GATE_ACCURACY_MIN:.0f} % per regime "
+             f"({shown})")  # fmt: skip
+    return out
+
+
 def tables(ev: dict[str, Any], mpc: dict[str, Any]) -> tuple[str, dict[str, Any]]:
-    """Table II, Table III and the Fig. 4 table as markdown, and the Fig. 4 numbers."""
-    methods = list(ev["methods"])
+    """Table II, Table III, the claims and the Fig. 4 table as markdown, and Fig. 4's numbers."""
+
+    def table2(regime: str, name: str, row: dict[str, Any]) -> str:
+        return (f"{_mm(row['rmse'])} | {_mm(row['cd'], 1e6)} | {_mm(row['rigidity'])} | "
+                f"{_mm(row['laplacian'])}")  # fmt: skip
+
+    def table3(regime: str, name: str, long: dict[str, Any]) -> str:
+        gate = ev["gate_accuracy_by_method"].get(name, {}).get(regime)
+        shown = "—" if gate is None else f"{100 * gate:.1f} %"
+        return f"{shown} | {_mm(long['rmse'])} | {_mm(long['cd'], 1e6)}"
+
     lines = [
         f"# The paper's comparisons ({ev['split']} split, {ev['episodes']} episodes)",
         "",
@@ -213,37 +318,14 @@ def tables(ev: dict[str, Any], mpc: dict[str, Any]) -> tuple[str, dict[str, Any]
         "",
         "| regime | method | RMSE | CD | rigidity | Laplacian |",
         "|---|---|---|---|---|---|",
-    ]
-    for regime in REGIMES:
-        for name in methods:
-            row = ev["methods"][name].get(regime)
-            if row is not None:
-                lines.append(
-                    f"| {regime} | {name} | {_mm(row['rmse'])} | {_mm(row['cd'], 1e6)} "
-                    f"| {_mm(row['rigidity'])} | {_mm(row['laplacian'])} |"
-                )
-    lines += [
+        *_regime_rows(ev, "methods", table2),
         "",
         "## Table III: routing and long rollouts",
         "",
         "| regime | method | gate accuracy | long RMSE (mm) | long CD (mm²) |",
         "|---|---|---|---|---|",
-    ]
-    for regime in REGIMES:
-        for name in methods:
-            long = ev["long"][name].get(regime)
-            if long is None:
-                continue
-            gate = ev["gate_accuracy_by_method"].get(name, {}).get(regime)
-            shown = "—" if gate is None else f"{100 * gate:.1f} %"
-            lines.append(
-                f"| {regime} | {name} | {shown} | {_mm(long['rmse'])} | {_mm(long['cd'], 1e6)} |"
-            )
-    rigid = ev["methods"].get("more", {}).get("rigid_np", {}).get("rigidity")
-    lines += [
-        "",
-        f"Rigid expert exactness (MoRE's rigidity error on rigid_np): "
-        f"{'—' if rigid is None else f'{rigid:.2g} m'} (the criterion: <= 1e-6 m).",
+        *_regime_rows(ev, "long", table3),
+        *claims(ev),
     ]
     fig4: dict[str, Any] = {}
     lines += [

@@ -35,6 +35,36 @@ def test_wilson_interval_matches_scipy(wins: int, n: int) -> None:
     np.testing.assert_allclose(P.wilson(wins, n), (ci.low, ci.high), atol=1e-9)
 
 
+def _ev(cd: dict[str, list[float]], gate: list[float]) -> dict[str, object]:
+    """An evaluation of the methods ``cd`` names: CD per regime in mm², RMSE its square root."""
+    rows = {
+        m: {r: {"rmse": 1e-3 * np.sqrt(c), "cd": 1e-6 * c, "rigidity": 1e-9, "laplacian": None}
+            for r, c in zip(P.REGIMES, v, strict=True)}
+        for m, v in cd.items()
+    }  # fmt: skip
+    gates = {"more": dict(zip(P.REGIMES, gate, strict=True))}
+    return {"methods": rows, "long": rows, "split": "test", "episodes": 3,
+            "gate_accuracy_by_method": gates}  # fmt: skip
+
+
+def test_claims_are_computed_from_the_numbers() -> None:
+    met = _ev({"more": [1, 1, 1], "single-expert": [2, 0.5, 2], "heuristic": [3, 3, 3],
+               "implicit-moe": [2, 2, 0.5]}, [1.0, 0.98, 0.99])  # fmt: skip
+    lines = P.claims(met)
+    assert [ln.split(":")[0] for ln in lines if ln.startswith("- ")] == ["- met"] * 5
+    assert any("implicit-moe worse than MoRE" in ln and "CD on 2 of 3" in ln for ln in lines)
+    # Each claim misses on its own numbers: a regime where MoRE is not below the
+    # heuristic, single-expert ahead on 2 regimes, an ablation ahead on 2, a low gate.
+    missed = _ev({"more": [1, 1, 1], "single-expert": [2, 0.5, 0.5], "heuristic": [3, 3, 0.9],
+                  "implicit-moe": [2, 0.5, 0.5]}, [1.0, 0.96, 0.99])  # fmt: skip
+    lines = P.claims(missed)
+    flagged = [ln for ln in lines if ln.startswith("- **missed**")]
+    assert len(flagged) == 4, lines
+    assert any("deform_np 96.0 %" in ln for ln in flagged)
+    md, _ = P.tables(missed, {"tasks": {}, "threshold": 0.01})
+    assert "## The paper's claims on these numbers" in md and "| deform_p | implicit-moe |" in md
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
 def test_paper_runs_end_to_end_and_resumes(tmp_path: Path) -> None:
@@ -65,11 +95,17 @@ def test_paper_runs_end_to_end_and_resumes(tmp_path: Path) -> None:
         assert lo <= r["success_rate"] <= hi
     # A rerun skips what is done: the same runs, trials and tables.
     stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*.safetensors")}
+    stamps[out / "eval.json"] = (out / "eval.json").stat().st_mtime_ns
     P.run_paper(cfg, _factories)
-    assert {p: p.stat().st_mtime_ns for p in out.rglob("*.safetensors")} == stamps
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     # More steps resume every run from its checkpoint rather than starting again (the
     # trials of the 2-step models stay theirs: more run refuses to mix checkpoints).
-    P.train_all(P.PaperConfig(**{**cfg.__dict__, "steps": 3}))
+    more_steps = P.PaperConfig(**{**cfg.__dict__, "steps": 3})
+    runs = P.train_all(more_steps)
     for method in P.LEARNED:
         found = latest(out / "runs" / method)
         assert found is not None and found[0] == 3
+    # ... and the evaluation of the 2-step checkpoints is not reused for them.
+    P.evaluate_all(more_steps, runs)
+    assert (out / "eval.json").stat().st_mtime_ns > stamps[out / "eval.json"]
+    assert json.loads((out / "eval_inputs.json").read_text())["steps"]["more"] == 3
