@@ -6,14 +6,16 @@ Data flow (every stage resumes; a rerun after an interruption skips what is done
                                          (a finished run is skipped, a partial one resumed
                                          from its newest checkpoint)
         --eval---> OUT/eval.json         the test split (objects unseen in training), the
-                                         heuristic as a row
+                                         heuristic as a row (reused while the checkpoints
+                                         and data are those of OUT/eval_inputs.json)
         --MPC----> OUT/mpc/<task>/...    probe-then-MPC trials of MoRE, single-expert
                                          (Vanilla), the heuristic and the oracle on the same
                                          seeds (a finished trial is skipped)
         --report-> OUT/paper.md, paper.json, mpc.json, <task>_success.png, <task>_cd_steps.png
 
 ``paper.md`` holds Table II (RMSE, CD, rigidity or Laplacian per regime and method),
-Table III (gate accuracy per regime, the rigid expert's exactness, long rollouts) and
+Table III (gate accuracy per regime, long rollouts), the checks of the paper's
+comparisons on these numbers (:func:`claims`: met or missed, with the figures) and
 the Fig. 4 table: success rate with its 95 % Wilson interval and the final Chamfer
 distance per task and method. Only :mod:`more.plan` and :mod:`more.model` are used here;
 the command wires in the simulator's drivers (``factories``).
@@ -28,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from more.core.episode import REGIMES
+from more.core.episode import MANIFEST_NAME, REGIMES
 from more.core.errors import MoreError
 from more.core.io import atomic_path, read_json, write_json_atomic
 from more.model.checkpoint import latest
@@ -139,23 +141,52 @@ def train_all(cfg: PaperConfig) -> dict[str, Path]:
     return runs
 
 
+def _file_stamp(path: Path) -> list[int] | None:
+    return [(st := path.stat()).st_mtime_ns, st.st_size] if path.is_file() else None
+
+
 def _eval_inputs(cfg: PaperConfig, runs: dict[str, Path]) -> dict[str, Any]:
-    """What OUT/eval.json was computed from: each run's newest step and the episode cap."""
-    steps = {m: (found[0] if (found := latest(run)) else None) for m, run in runs.items()}
-    return {"data": str(cfg.data), "steps": steps, "max_episodes": cfg.setting("eval_episodes")}
+    """What an evaluation is made from: each run's newest checkpoint (its step, and the
+    weights file's time and size, so a run trained again to the same step differs),
+    the dataset's manifests and the episode cap."""
+    ckpts = {}
+    for method, run in runs.items():
+        found = latest(run)
+        ckpts[method] = None if found is None else {
+            "step": found[0], "weights": _file_stamp(found[1] / "model.safetensors")}  # fmt: skip
+    data = cfg.data.resolve()
+    manifests = {
+        str(p.relative_to(data)): _file_stamp(p) for p in sorted(data.rglob(MANIFEST_NAME))
+    }
+    return {"data": str(data), "manifests": manifests, "checkpoints": ckpts,
+            "max_episodes": cfg.setting("eval_episodes")}  # fmt: skip
+
+
+def _reusable(out: Path, inputs: dict[str, Any]) -> dict[str, Any] | None:
+    """OUT/eval.json when OUT/eval_inputs.json says it was made from ``inputs`` and the
+    file is the one written then (not replaced since by hand); else None."""
+    done, marker = out / "eval.json", out / "eval_inputs.json"
+    try:
+        saved = read_json(marker, "eval inputs") if marker.is_file() else None
+        if not isinstance(saved, dict) or saved.get("inputs") != inputs:
+            return None
+        if saved.get("eval_json") != _file_stamp(done):
+            return None
+        ev = read_json(done, "an evaluation")
+    except MoreError:  # unreadable: evaluated again
+        return None
+    return ev if isinstance(ev, dict) and "methods" in ev else None
 
 
 def evaluate_all(cfg: PaperConfig, runs: dict[str, Path]) -> dict[str, Any]:
-    """The test-split evaluation, or the one already in OUT/eval.json when it was made
-    from the same checkpoints (OUT/eval_inputs.json says which): a rerun skips it."""
+    """The test-split evaluation; a rerun reuses OUT/eval.json when it was made from the
+    same checkpoints and data (OUT/eval_inputs.json records them)."""
     inputs = _eval_inputs(cfg, runs)
-    done, marker = cfg.out / "eval.json", cfg.out / "eval_inputs.json"
-    if done.is_file() and marker.is_file() and read_json(marker, "eval inputs") == inputs:
-        print("paper: evaluation of these checkpoints done, skipped")
-        ev_done = read_json(done, "an evaluation")
-        if isinstance(ev_done, dict) and "methods" in ev_done:
-            return ev_done
-    marker.unlink(missing_ok=True)  # an eval.json of other checkpoints is being replaced
+    marker = cfg.out / "eval_inputs.json"
+    if (ev_done := _reusable(cfg.out, inputs)) is not None:
+        print("paper: the evaluation of these checkpoints is done, skipped")
+        return ev_done
+    marker.unlink(missing_ok=True)  # the eval.json about to be written is not of it yet
     ev = EvalConfig(
         ckpt=[*map(str, runs.values()), "heuristic"],
         data=cfg.data,
@@ -166,7 +197,7 @@ def evaluate_all(cfg: PaperConfig, runs: dict[str, Path]) -> dict[str, Any]:
         progress=cfg.progress,
     )
     result = run_eval(ev)[0]
-    write_json_atomic(marker, inputs)
+    write_json_atomic(marker, {"inputs": inputs, "eval_json": _file_stamp(cfg.out / "eval.json")})
     return result
 
 
@@ -246,6 +277,7 @@ def _lower(ev: dict[str, Any], a: str, b: str, metric: str) -> tuple[list[str], 
 
 
 def _pairs(ev: dict[str, Any], a: str, b: str, metric: str) -> str:
+    """``a``'s and ``b``'s ``metric`` per regime, in mm (RMSE) or mm² (CD)."""
     scale = 1e6 if metric == "cd" else 1e3
     ma, mb = ev["methods"][a], ev["methods"][b]
     return ", ".join(
@@ -256,46 +288,61 @@ def _pairs(ev: dict[str, Any], a: str, b: str, metric: str) -> str:
 
 
 def claims(ev: dict[str, Any]) -> list[str]:
-    """The seed paper's claims checked on this evaluation: one line each, met or missed.
+    """The comparisons the seed paper's tables make, checked on this evaluation: one line
+    each, met or missed, with the figures it rests on.
 
-    Computed from the numbers, never asserted: "worse" and "below" compare the 3-step
-    figures of Table II, per regime. An ablation is worse than MoRE where its CD is
-    higher (the paper's planning metric).
+    "Below" and "worse" compare the 3-step figures of Table II per regime; an ablation
+    is worse than MoRE where its CD is higher (the planner's cost). A regime that one
+    of the two methods lacks counts as not below, and so does a NaN.
     """
     m = ev["methods"]
     if "more" not in m:
         return []
-    out = ["", "## The paper's claims on these numbers", ""]
+    n = len(REGIMES)
+    out = ["", "## Checks on these numbers", ""]
 
     def line(ok: bool, text: str) -> None:
         out.append(f"- {'met' if ok else '**missed**'}: {text}")
 
     if "heuristic" in m:
-        r, both = _lower(ev, "more", "heuristic", "rmse")
+        r, _ = _lower(ev, "more", "heuristic", "rmse")
         c, _ = _lower(ev, "more", "heuristic", "cd")
-        line(len(r) == len(c) == len(both) > 0,
-             f"MoRE below the heuristic in RMSE and CD on every regime (RMSE on {len(r)} of "
-             f"{len(both)}, CD on {len(c)} of {len(both)}; RMSE mm: "
-             f"{_pairs(ev, 'more', 'heuristic', 'rmse')})")  # fmt: skip
+        figures = _pairs(ev, "more", "heuristic", "rmse")
+        line(
+            len(r) == len(c) == n,
+            f"MoRE below the heuristic in RMSE and CD on every regime (RMSE on {len(r)} "
+            f"of {n}, CD on {len(c)} of {n}; RMSE mm: {figures})",
+        )
     if "single-expert" in m:
-        c, both = _lower(ev, "more", "single-expert", "cd")
-        line(len(c) >= 2, f"MoRE below single-expert in CD on at least 2 of 3 regimes ({len(c)} "
-             f"of {len(both)}; CD mm²: {_pairs(ev, 'more', 'single-expert', 'cd')})")  # fmt: skip
+        c, _ = _lower(ev, "more", "single-expert", "cd")
+        figures = _pairs(ev, "more", "single-expert", "cd")
+        line(
+            len(c) >= 2,
+            f"MoRE below single-expert in CD on at least 2 of {n} regimes ({len(c)} of {n}; "
+            f"CD mm²: {figures})",
+        )
     for ab in (a for a in ABLATIONS if a in m):
-        worse, both = _lower(ev, "more", ab, "cd")
+        worse, _ = _lower(ev, "more", ab, "cd")
         rm, _ = _lower(ev, "more", ab, "rmse")
-        line(len(worse) >= 2, f"{ab} worse than MoRE on at least 2 of 3 regimes (CD on "
-             f"{len(worse)} of {len(both)}, RMSE on {len(rm)}; CD mm²: "
-             f"{_pairs(ev, 'more', ab, 'cd')})")  # fmt: skip
+        figures = _pairs(ev, "more", ab, "cd")
+        line(
+            len(worse) >= 2,
+            f"{ab} worse than MoRE on at least 2 of {n} regimes (CD on {len(worse)} of {n}, "
+            f"RMSE on {len(rm)}; CD mm²: {figures})",
+        )
     rigid = m["more"].get("rigid_np", {}).get("rigidity")
-    if rigid is not None:
-        line(rigid <= RIGID_EXACT_M, f"the rigid expert exact: its rigidity error on rigid_np "
-             f"{rigid:.2g} m (<= {RIGID_EXACT_M:g} m)")  # fmt: skip
-    for name, by_regime in ev["gate_accuracy_by_method"].items():
-        low = {r: a for r, a in by_regime.items() if a < GATE_ACCURACY_MIN}
-        shown = ", ".join(f"{r} {100 * a:.1f} %" for r, a in by_regime.items())
-        line(not low, f"{name}'s gate accuracy >= {100 * GATE_ACCURACY_MIN:.0f} % per regime "
-             f"({shown})")  # fmt: skip
+    shown = "—" if rigid is None else f"{rigid:.2g} m"
+    line(
+        rigid is not None and rigid <= RIGID_EXACT_M,
+        f"the rigid expert exact: MoRE's rigidity error on rigid_np {shown} "
+        f"(<= {RIGID_EXACT_M:g} m)",
+    )
+    gates = ev["gate_accuracy_by_method"].get("more", {})
+    shown = ", ".join(f"{r} {100 * gates[r]:.1f} %" if r in gates else f"{r} —" for r in REGIMES)
+    line(
+        all(gates.get(r, 0.0) >= GATE_ACCURACY_MIN for r in REGIMES),
+        f"MoRE's gate accuracy >= {100 * GATE_ACCURACY_MIN:.0f} % per regime ({shown})",
+    )
     return out
 
 

@@ -54,15 +54,69 @@ def test_claims_are_computed_from_the_numbers() -> None:
     assert [ln.split(":")[0] for ln in lines if ln.startswith("- ")] == ["- met"] * 5
     assert any("implicit-moe worse than MoRE" in ln and "CD on 2 of 3" in ln for ln in lines)
     # Each claim misses on its own numbers: a regime where MoRE is not below the
-    # heuristic, single-expert ahead on 2 regimes, an ablation ahead on 2, a low gate.
+    # heuristic, single-expert ahead on 2 regimes, an ablation ahead on 2, a low gate,
+    # a rigid expert that bends.
     missed = _ev({"more": [1, 1, 1], "single-expert": [2, 0.5, 0.5], "heuristic": [3, 3, 0.9],
                   "implicit-moe": [2, 0.5, 0.5]}, [1.0, 0.96, 0.99])  # fmt: skip
+    missed["methods"]["more"]["rigid_np"]["rigidity"] = 2e-6  # type: ignore[index]
     lines = P.claims(missed)
     flagged = [ln for ln in lines if ln.startswith("- **missed**")]
-    assert len(flagged) == 4, lines
+    assert len(flagged) == 5, lines
     assert any("deform_np 96.0 %" in ln for ln in flagged)
+    assert any("rigid_np 2e-06 m" in ln for ln in flagged)
     md, _ = P.tables(missed, {"tasks": {}, "threshold": 0.01})
-    assert "## The paper's claims on these numbers" in md and "| deform_p | implicit-moe |" in md
+    assert "## Checks on these numbers" in md and "| deform_p | implicit-moe |" in md
+
+
+def test_claims_count_a_missing_regime_or_nan_as_not_below() -> None:
+    ev = _ev({"more": [1, 1, 1], "heuristic": [3, 3, 3]}, [1.0, 1.0, 1.0])
+    del ev["methods"]["heuristic"]["deform_p"]  # type: ignore[index]
+    assert P.claims(ev)[3].startswith("- **missed**: MoRE below the heuristic")
+    ev = _ev({"more": [1, float("nan"), 1], "heuristic": [3, 3, 3]}, [1.0, 1.0, 1.0])
+    assert "CD on 2 of 3" in P.claims(ev)[3] and "**missed**" in P.claims(ev)[3]
+    # A gate figure missing for a regime is not a pass; no MoRE row, no checks.
+    ev = _ev({"more": [1, 1, 1]}, [1.0, 1.0, 1.0])
+    del ev["gate_accuracy_by_method"]["more"]["deform_p"]  # type: ignore[index]
+    assert "**missed**" in P.claims(ev)[-1] and "deform_p —" in P.claims(ev)[-1]
+    assert P.claims(_ev({"heuristic": [3, 3, 3]}, [1.0, 1.0, 1.0])) == []
+
+
+def _fake_run(run: Path, step: int, weights: bytes) -> None:
+    folder = run / "checkpoints" / f"step-{step:08d}"
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "model.safetensors").write_bytes(weights)
+    (run / "checkpoints" / "latest.json").write_text(json.dumps({"step": step, "dir": folder.name}))
+
+
+def test_evaluation_is_reused_only_for_the_same_checkpoints(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    data, out = tmp_path / "data", tmp_path / "paper"
+    (data / "rigid").mkdir(parents=True)
+    (data / "rigid" / "manifest.json").write_text("{}")
+    out.mkdir()
+    runs = {"more": out / "runs" / "more"}
+    _fake_run(runs["more"], 2, b"a")
+    calls: list[int] = []
+
+    def fake_eval(ev: object) -> tuple[dict[str, object], None]:
+        calls.append(1)
+        (out / "eval.json").write_text(json.dumps({"methods": {"n": len(calls)}}))
+        return {"methods": {"n": len(calls)}}, None
+
+    monkeypatch.setattr(P, "run_eval", fake_eval)
+    cfg = P.PaperConfig(data=data, out=out, budget="tiny", progress=False)
+    assert P.evaluate_all(cfg, runs)["methods"] == {"n": 1}
+    assert P.evaluate_all(cfg, runs)["methods"] == {"n": 1}  # reused
+    _fake_run(runs["more"], 2, b"bb")  # trained again to the same step
+    assert P.evaluate_all(cfg, runs)["methods"] == {"n": 2}
+    (data / "rigid" / "manifest.json").write_text('{"episodes": 1}')  # the data changed
+    assert P.evaluate_all(cfg, runs)["methods"] == {"n": 3}
+    (out / "eval.json").write_text(json.dumps({"methods": {"by": "hand"}}))  # replaced
+    assert P.evaluate_all(cfg, runs)["methods"] == {"n": 4}
+    (out / "eval_inputs.json").write_text("{not json")
+    assert P.evaluate_all(cfg, runs)["methods"] == {"n": 5}
+    assert P.evaluate_all(cfg, runs)["methods"] == {"n": 5}
 
 
 @pytest.mark.slow
@@ -95,9 +149,10 @@ def test_paper_runs_end_to_end_and_resumes(tmp_path: Path) -> None:
         assert lo <= r["success_rate"] <= hi
     # A rerun skips what is done: the same runs, trials and tables.
     stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*.safetensors")}
-    stamps[out / "eval.json"] = (out / "eval.json").stat().st_mtime_ns
+    evaluated = (out / "eval.json").stat().st_mtime_ns
     P.run_paper(cfg, _factories)
-    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*.safetensors")} == stamps
+    assert (out / "eval.json").stat().st_mtime_ns == evaluated
     # More steps resume every run from its checkpoint rather than starting again (the
     # trials of the 2-step models stay theirs: more run refuses to mix checkpoints).
     more_steps = P.PaperConfig(**{**cfg.__dict__, "steps": 3})
@@ -107,5 +162,6 @@ def test_paper_runs_end_to_end_and_resumes(tmp_path: Path) -> None:
         assert found is not None and found[0] == 3
     # ... and the evaluation of the 2-step checkpoints is not reused for them.
     P.evaluate_all(more_steps, runs)
-    assert (out / "eval.json").stat().st_mtime_ns > stamps[out / "eval.json"]
-    assert json.loads((out / "eval_inputs.json").read_text())["steps"]["more"] == 3
+    assert (out / "eval.json").stat().st_mtime_ns > evaluated
+    saved = json.loads((out / "eval_inputs.json").read_text())
+    assert saved["inputs"]["checkpoints"]["more"]["step"] == 3
