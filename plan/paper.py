@@ -325,6 +325,9 @@ def claims(ev: dict[str, Any]) -> list[str]:
         worse, _ = _lower(ev, "more", ab, "cd")
         rm, _ = _lower(ev, "more", ab, "rmse")
         figures = _pairs(ev, "more", ab, "cd")
+        bend = [m[k].get("rigid_np", {}).get("rigidity") for k in ("more", ab)]
+        if None not in bend:  # what a soft mixture costs a rigid object, beside the errors
+            figures += f"; rigidity on rigid_np {_mm(bend[0])} vs {_mm(bend[1])} mm"
         line(
             len(worse) >= 2,
             f"{ab} worse than MoRE on at least 2 of {n} regimes (CD on {len(worse)} of {n}, "

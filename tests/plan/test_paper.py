@@ -52,7 +52,8 @@ def test_claims_are_computed_from_the_numbers() -> None:
                "implicit-moe": [2, 2, 0.5]}, [1.0, 0.98, 0.99])  # fmt: skip
     lines = P.claims(met)
     assert [ln.split(":")[0] for ln in lines if ln.startswith("- ")] == ["- met"] * 5
-    assert any("implicit-moe worse than MoRE" in ln and "CD on 2 of 3" in ln for ln in lines)
+    assert any("implicit-moe worse than MoRE" in ln and "CD on 2 of 3" in ln
+               and "rigidity on rigid_np 1e-06 vs 1e-06 mm" in ln for ln in lines)  # fmt: skip
     # Each claim misses on its own numbers: a regime where MoRE is not below the
     # heuristic, single-expert ahead on 2 regimes, an ablation ahead on 2, a low gate,
     # a rigid expert that bends.
