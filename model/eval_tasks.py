@@ -22,7 +22,7 @@ from more.core.episode import read_episode
 from more.core.errors import MoreError
 from more.core.executor import Done, Failed, Outcome, Tick, fetch
 from more.model.data import EpisodeRef, check_finite, episode_windows
-from more.model.metrics import _Acc, step_metrics
+from more.model.metrics import MIX_OWN, MIX_TOP, _Acc, step_metrics
 from more.model.world_model import Model, build_model, rollout
 
 Sums = dict[str, dict[str, _Acc]]
@@ -93,6 +93,10 @@ def eval_chunks(job: EvalJob, tick: Tick) -> Sums:
                 if mcfg.gated and r.routes[0] is not None:
                     a.gate_hits += int((r.routes[0] == label).sum())
                     a.gate_total += r.routes[0].numel()
+                if mcfg.method == "implicit-router" and r.logits[0] is not None:
+                    mix = r.logits[0].double().softmax(dim=-1)  # the weights it mixes by
+                    a.add(MIX_TOP, mix.max(dim=-1).values)
+                    a.add(MIX_OWN, mix[:, label])
                 lr = rollout(model, obj[:, :h], tool, long_steps)
                 start = obj[:, h - 1 : h].expand_as(lr.preds)
                 m = step_metrics(lr.preds, obj[:, h:], start, regime)

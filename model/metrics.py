@@ -10,7 +10,11 @@ For every episode of the chosen split and every method:
   end, feeding predictions back; the same metrics averaged over all the steps,
   plus the per-step curves that the PNG shows;
 - **gate accuracy**: the share of windows whose hard gate choice at the first
-  step is the episode's regime (gated methods only).
+  step is the episode's regime (gated methods only);
+- **mixture weights** (implicit-router, which mixes its experts by the gate's
+  softmax instead of choosing one): the largest weight and the weight of the
+  episode's own regime's expert at the first step, averaged over the windows.
+  A router that routes puts about 1 on one expert; an average of the three, 1/3.
 
 Units in the JSON: metres (RMSE, rigidity, Laplacian) and m^2 (Chamfer,
 the squared bidirectional variant). The markdown shows mm and mm^2.
@@ -55,6 +59,8 @@ from more.model.device import check_device, resolve_device
 from more.model.world_model import Model, build_model
 
 METRICS = ("rmse", "cd", "rigidity", "laplacian")
+MIX_TOP, MIX_OWN = "mix_top", "mix_own"
+"""Running-sum names of the mixture weights (the largest, and the episode's regime's)."""
 HEURISTIC = "heuristic"
 
 
@@ -235,6 +241,7 @@ def _results(
         "long": {},
         "per_step": {},
         "gate_accuracy_by_method": {},
+        "mixture_by_method": {},
         "runs": {n: m[3] for n, m in zip(names, methods, strict=True)},
         "units": {"rmse": "m", "cd": "m^2", "rigidity": "m", "laplacian": "m"},
     }
@@ -253,6 +260,11 @@ def _results(
                 out["gate_accuracy_by_method"].setdefault(name, {})[regime] = (
                     a.gate_hits / a.gate_total
                 )
+            if a.counts.get(MIX_TOP):
+                out["mixture_by_method"].setdefault(name, {})[regime] = {
+                    "largest": a.mean(MIX_TOP),
+                    "own_regime": a.mean(MIX_OWN),
+                }
     gated = [n for n in names if n in out["gate_accuracy_by_method"]]
     if gated:
         first = "more" if "more" in gated else gated[0]
@@ -309,6 +321,15 @@ def markdown(res: dict[str, Any]) -> str:
                 f"{_fmt(lg['rmse'], 1e3)} | {_fmt(lg['cd'], 1e6)} | "
                 f"{'—' if gate is None else f'{100 * gate:.1f}%'} |"
             )
+        for name, per in res.get("mixture_by_method", {}).items():
+            if regime in per:
+                top, own = per[regime]["largest"], per[regime]["own_regime"]
+                lines += [
+                    "",
+                    f"{name} mixes its experts by weights whose largest is {top:.2f} on "
+                    f"average; the {regime} expert's weight is {own:.2f} (1 would be "
+                    "routing, 1/3 an even mix).",
+                ]
     return "\n".join(lines) + "\n"
 
 

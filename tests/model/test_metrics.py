@@ -12,8 +12,10 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from more.core.episode import rebuild_manifest, shard_name, write_shard
+from more.core.episode import read_shard, rebuild_manifest, shard_name, write_shard
 from more.core.errors import MoreError
+from more.model.checkpoint import load_model
+from more.model.data import episode_windows
 from more.model.metrics import EvalConfig, run_eval, step_metrics
 from more.model.train import TrainConfig, train
 from tests.model.conftest import M, N, synth_episode
@@ -81,6 +83,32 @@ def test_eval_schema_and_heuristic_exact_on_analytic_motion(tmp_path: Path) -> N
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     curve = res["per_step"]["heuristic"]["deform_np"]["rmse"]
     assert len(curve) == 16 - 8  # frames - history
+
+
+def test_eval_reports_the_implicit_routers_mixture_weights(tmp_path: Path) -> None:
+    data = _analytic_dataset(tmp_path / "data")
+    run = tmp_path / "router"
+    common = dict(object_points=N, tool_points=M, workers=0, progress=False, batch_size=4)
+    train(TrainConfig(data=data, out=run, method="implicit-router", steps=2, **common))
+    res, md = run_eval(EvalConfig(ckpt=[str(run)], data=data, progress=False, batch_episodes=2))
+    mix = res["mixture_by_method"]["implicit-router"]
+    assert set(mix) == {"rigid_np", "deform_np"} and res["gate_accuracy_by_method"] == {}
+    # The same weights recomputed here, window by window, from the model's own logits.
+    model, cfg, _ = load_model(run)
+    for regime, got in mix.items():
+        eps = [e for e in read_shard(data / shard_name(0)) if e.regime == regime]
+        eps = [e for e in eps if e.info["object_split"] == "test"]
+        w = [episode_windows(e, cfg, cfg.horizon) for e in eps]
+        oh = torch.from_numpy(np.concatenate([x["obj_hist"] for x in w]))
+        ts = torch.from_numpy(np.concatenate([x["tool_seq"] for x in w]))
+        with torch.no_grad():
+            p = model(oh, ts[:, : cfg.history + 1]).logits.double().softmax(-1)
+        own = p[:, cfg.experts.index(regime)]
+        assert math.isclose(got["largest"], float(p.max(-1).values.mean()), rel_tol=1e-6)
+        assert math.isclose(got["own_regime"], float(own.mean()), rel_tol=1e-6)
+        # The largest of three weights summing to 1 is at least 1/3 and at least the own.
+        assert got["own_regime"] <= got["largest"] + 1e-12 and got["largest"] >= 1 / 3 - 1e-12
+    assert "implicit-router mixes its experts by weights whose largest is" in md
 
 
 def test_eval_bad_input(tmp_path: Path) -> None:
