@@ -116,7 +116,8 @@ def _rays(cam: CameraInfo, stride: int = 1) -> np.ndarray:
     """The camera's full-image rays (every ``stride``-th row and column, contiguous, so
     the strided 3D steps index a compact array), kept here for the rig's few cameras
     (the fusion's small cache also holds cropped cameras, which would push these out)."""
-    key = (*cam.model_key(), stride)
+    w, h, k, model, dist = cam.model_key()
+    key = (w, h, k, model, dist, stride)
     if key not in _RAYS:
         if len(_RAYS) >= 32:
             _RAYS.clear()
