@@ -2,13 +2,15 @@
 
     python bench/model.py                 # tiny and small on the CPU
     python bench/model.py --sizes base    # any sizes; paper-1b runs only on a GPU
+    python bench/model.py --precisions bf16
 
 For each size: one "prediction" is one next-cloud forward pass of MoRE (512
 object points, 100 tool points, history 8). It prints predictions/s at batch 1
 and at batch 48, the FLOPs of one prediction (``torch.utils.flop_counter``,
 which counts matmuls and convolutions, so FPS and pointwise ops are left out),
-the achieved FLOP rate, and that rate as a fraction of a dense float32 matmul's
-rate measured in the same run.
+the achieved FLOP rate, and that rate as a fraction of a dense matmul's rate in the
+row's precision (float32, or bfloat16 for ``bf16``: the layers under autocast,
+geometry in float32), measured in the same run.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from more.model.config import model_config
-from more.model.device import DEVICE_HELP, resolve_device
+from more.model.device import DEVICE_HELP, PRECISIONS, resolve_device
 from more.model.world_model import build_model, count_parameters
 
 
@@ -52,14 +54,18 @@ def _rate(fn: object, device: torch.device, min_seconds: float = 1.5) -> float:
             return n / dt
 
 
-def matmul_rate(device: torch.device, n: int = 1024) -> float:
-    a = torch.randn(n, n, device=device)
-    b = torch.randn(n, n, device=device)
+DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
+
+
+def matmul_rate(device: torch.device, n: int = 1024, precision: str = "fp32") -> float:
+    a = torch.randn(n, n, device=device, dtype=DTYPES[precision])
+    b = torch.randn(n, n, device=device, dtype=DTYPES[precision])
     return _rate(lambda: a @ b, device) * 2 * n**3
 
 
-def bench(size: str, device: torch.device, peak: float) -> list[str]:
+def bench(size: str, device: torch.device, peak: float, precision: str) -> list[str]:
     model = build_model(model_config(size)).to(device).eval()
+    model.precision = precision
     rows = []
     with torch.inference_mode():
         obj, tool = _inputs(1, device)
@@ -72,7 +78,8 @@ def bench(size: str, device: torch.device, peak: float) -> list[str]:
             pred_s = calls * b
             achieved = pred_s * flops
             rows.append(
-                f"| {size} | {count_parameters(model) / 1e6:.2f} M | {b} | {pred_s:.1f} | "
+                f"| {size} | {precision} | {count_parameters(model) / 1e6:.2f} M | {b} | "
+                f"{pred_s:.1f} | "
                 f"{flops / 1e6:.1f} | {achieved / 1e9:.2f} | {achieved / peak:.1%} |"
             )
     return rows
@@ -83,6 +90,7 @@ def main() -> None:
     ap.add_argument("--sizes", nargs="+", default=["tiny", "small"])
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--device", default="auto", help=DEVICE_HELP)
+    ap.add_argument("--precisions", nargs="+", default=list(PRECISIONS), choices=PRECISIONS)
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -93,15 +101,18 @@ def main() -> None:
     if device.type == "cpu" and "paper-1b" in sizes:
         sizes.remove("paper-1b")
         print("paper-1b: skipped (its forward pass needs a GPU)")
-    peak = matmul_rate(device)
+    peaks = {p: matmul_rate(device, precision=p) for p in args.precisions}
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     print(f"device: {device}, torch threads {torch.get_num_threads()}, load average {load}")
-    print(f"dense float32 matmul (1024^3): {peak / 1e9:.1f} GFLOP/s\n")
-    print("| config | params | batch | predictions/s | MFLOP/prediction | GFLOP/s | of matmul |")
-    print("|---|---|---|---|---|---|---|")
+    rates = ", ".join(f"{p} {r / 1e9:.1f}" for p, r in peaks.items())
+    print(f"dense matmul (1024^3), GFLOP/s: {rates}\n")
+    print("| config | precision | params | batch | predictions/s | MFLOP/prediction | GFLOP/s | "
+          "of matmul |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|")
     for size in sizes:
-        for row in bench(size, device, peak):
-            print(row, flush=True)
+        for precision, peak in peaks.items():
+            for row in bench(size, device, peak, precision):
+                print(row, flush=True)
 
 
 if __name__ == "__main__":

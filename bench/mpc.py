@@ -3,6 +3,7 @@
     python bench/mpc.py                  # tiny and small, 2 threads
     python bench/mpc.py --sizes tiny --threads 1 --no-sequential
     python bench/mpc.py --device cuda    # the planner runs where the model is
+    python bench/mpc.py --precisions bf16
 
 One replan is what the executor does before each executed push: 48 push
 candidates (16 contacts x 3 directions) on a push-box observation, each rolled out
@@ -11,7 +12,9 @@ every step, and the choice. "batched" rolls all candidates out together (chunks
 of 64); "sequential" rolls them out one candidate at a time, as a planner without
 batching would. Weights are freshly initialised: speed does not depend on them.
 "FLOP floor" is the replan's matmul FLOPs (``torch.utils.flop_counter``) at the
-dense matmul rate measured in the same run: no replan can be faster than that.
+dense matmul rate of the row's precision, measured in the same run: no replan can be
+faster than that. ``bf16`` rows run the network under bfloat16 autocast (geometry
+and the Chamfer cost stay float32; see ``more.model.device``).
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from more.model.config import model_config
-from more.model.device import DEVICE_HELP, resolve_device
+from more.model.device import DEVICE_HELP, PRECISIONS, resolve_device
 from more.model.world_model import build_model, count_parameters
 from more.plan import mpc as M
 from more.sim.driver import SimDriver, SimDriverConfig
@@ -46,9 +49,10 @@ def _time(fn: object, repeats: int) -> float:
     return float(np.median(times))
 
 
-def matmul_rate(device: torch.device, n: int = 1024) -> float:
-    """FLOP/s of a dense float32 ``n x n`` matmul (median of 5, as bench/model.py measures)."""
-    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+def matmul_rate(device: torch.device, n: int = 1024, dtype: torch.dtype = torch.float32) -> float:
+    """FLOP/s of a dense ``n x n`` matmul (median of 5, as bench/model.py measures)."""
+    a = torch.randn(n, n, device=device, dtype=dtype)
+    b = torch.randn(n, n, device=device, dtype=dtype)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     return 2 * n**3 / _time(lambda: (a @ b, sync()), 5)
 
@@ -59,6 +63,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--device", default="auto", help=DEVICE_HELP)
+    ap.add_argument("--precisions", nargs="+", default=list(PRECISIONS), choices=PRECISIONS)
     ap.add_argument("--no-sequential", action="store_true", help="skip the slow sequential column")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -72,35 +77,39 @@ def main() -> None:
     goal = obs.object_points + np.array([0.03, 0.0, 0.0], np.float32)
     hist = np.repeat(obs.object_points[None], H, axis=0)
     b, steps = cands.poses.shape[:2]
-    peak = matmul_rate(device)
+    dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
+    peaks = {p: matmul_rate(device, dtype=dtypes[p]) for p in args.precisions}
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    rates = ", ".join(f"{p} {r / 1e9:.0f}" for p, r in peaks.items())
     print(f"{b} candidates x {steps} steps = {b * steps} predictions per replan; {device}, "
-          f"{args.threads} thread(s), load average {load}; dense matmul {peak / 1e9:.1f} "
-          "GFLOP/s\n")  # fmt: skip
-    print("| size | params | replan, batched (s) | FLOP floor (s) | replan, sequential (s) | "
-          "batched / sequential |")  # fmt: skip
-    print("|---|---|---|---|---|---|")
+          f"{args.threads} thread(s), load average {load}; "
+          f"dense matmul GFLOP/s: {rates}\n")  # fmt: skip
+    print("| size | precision | params | replan, batched (s) | FLOP floor (s) | "
+          "replan, sequential (s) | batched / sequential |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|")
     for size in args.sizes:
         torch.manual_seed(0)
         model = build_model(model_config(size, "more")).to(device)
-        pred = M.ModelPredictor(model, H)
-        pred.route = 0
-        with FlopCounterMode(display=False) as counter:
-            pred.predict(hist, cands)
-        floor = counter.get_total_flops() / peak
+        for precision in args.precisions:
+            model.precision = precision
+            pred = M.ModelPredictor(model, H)
+            pred.route = 0
+            with FlopCounterMode(display=False) as counter:
+                pred.predict(hist, cands)
+            floor = counter.get_total_flops() / peaks[precision]
 
-        def replan(sequential: bool, pred: M.ModelPredictor = pred) -> None:
-            preds = pred.predict(hist, cands, sequential=sequential)
-            M.choose(M.cost(preds, goal, cands, cfg))
+            def replan(sequential: bool, pred: M.ModelPredictor = pred) -> None:
+                preds = pred.predict(hist, cands, sequential=sequential)
+                M.choose(M.cost(preds, goal, cands, cfg))
 
-        fast = _time(lambda: replan(False), args.repeats)
-        if args.no_sequential:
-            slow_s = ratio = "—"
-        else:
-            slow = _time(lambda: replan(True), max(1, args.repeats - 1))
-            slow_s, ratio = f"{slow:.2f}", f"{fast / slow:.2f}"
-        print(f"| {size} | {count_parameters(model) / 1e6:.2f} M | {fast:.2f} | {floor:.2f} | "
-              f"{slow_s} | {ratio} |")  # fmt: skip
+            fast = _time(lambda: replan(False), args.repeats)
+            if args.no_sequential:
+                slow_s = ratio = "—"
+            else:
+                slow = _time(lambda: replan(True), max(1, args.repeats - 1))
+                slow_s, ratio = f"{slow:.2f}", f"{fast / slow:.2f}"
+            print(f"| {size} | {precision} | {count_parameters(model) / 1e6:.2f} M | {fast:.2f} | "
+                  f"{floor:.2f} | {slow_s} | {ratio} |")  # fmt: skip
 
 
 if __name__ == "__main__":

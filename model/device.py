@@ -10,11 +10,22 @@ here, so one spelling means one thing everywhere:
 - ``cuda:N``: device N.
 
 Anything else, or a CUDA device that is not there, is refused with one line.
+
+Inference precision, ``--precision fp32|bf16``, is resolved here too. ``bf16`` runs
+the network's matrix products (linear layers, attention, the feature propagation)
+under ``torch.autocast`` in bfloat16, and everything geometric in float32: grouping,
+the statistics, the motion prior and each expert's last step (the rigid expert's
+rotation stays exactly rigid). It is for planning and evaluation, where a CPU with
+AVX512-BF16 multiplies bfloat16 matrices about 5x faster than float32 ones
+(docs/model.md gives the measured effect on speed and on the predictions). Training
+keeps its own ``--amp``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import re
+from typing import Any
 
 import torch
 
@@ -49,3 +60,31 @@ def resolve_device(spec: str, local_rank: int = 0) -> torch.device:
     if index >= count:
         raise MoreError(f"--device {spec}: {count} CUDA device(s) visible (0..{count - 1})")
     return torch.device("cuda", index)
+
+
+PRECISIONS = ("fp32", "bf16")
+PRECISION_HELP = "fp32, or bf16 (the network's matrix products in bfloat16; geometry stays float32)"
+
+
+def check_precision(spec: str) -> str:
+    """``spec`` if it names an inference precision; else one MoreError line."""
+    if spec not in PRECISIONS:
+        raise MoreError(f"--precision {spec!r}: choose {PRECISION_HELP}")
+    return spec
+
+
+def network_precision(precision: str, device_type: str) -> contextlib.AbstractContextManager[Any]:
+    """The context the network's layers run in: bfloat16 autocast for ``bf16``.
+
+    ``fp32`` gives a null context, not a disabled autocast, so an autocast that a
+    caller opened (training's ``--amp``) still holds inside it.
+    """
+    if check_precision(precision) == "fp32":
+        return contextlib.nullcontext()
+    return torch.autocast(device_type, dtype=torch.bfloat16)
+
+
+def full_precision(device_type: str) -> contextlib.AbstractContextManager[Any]:
+    """Autocast off: for geometry inside a region that may run under autocast (a rigid
+    motion's rotation and its product with the cloud stay float32)."""
+    return torch.autocast(device_type, enabled=False)

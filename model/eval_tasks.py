@@ -43,6 +43,7 @@ class EvalJob:
     names: list[str]
     chunks: list[list[EpisodeRef]]
     device: str
+    precision: str = "fp32"
 
 
 def weights(model: Model) -> dict[str, torch.Tensor]:
@@ -66,6 +67,7 @@ def eval_chunks(job: EvalJob, tick: Tick) -> Sums:
         if model is None:  # shipped: rebuilt from the weights, not from the run folder
             model = build_model(mcfg)
             model.load_state_dict(weights[0])
+        model.precision = job.precision
         models.append((model.to(device).eval(), mcfg))
     ref_cfg, h = models[0][1], models[0][1].history
     acc: Sums = {n: defaultdict(_Acc) for n in job.names}

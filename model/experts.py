@@ -27,6 +27,7 @@ from more.core.geometry import (
     rotation_6d_to_matrix,
     scale_rotation,
 )
+from more.model.device import full_precision
 from more.model.encoders import gather, mlp
 
 
@@ -235,18 +236,21 @@ class RigidExpert(nn.Module):
         self, fused: Tensor, current: Tensor, tool_step: Tensor, prior: MotionPrior | None = None
     ) -> Tensor:
         """``tool_step (B, 3)``: the tool's mean translation from now to the next frame."""
-        out = self.net(pool(fused))
-        rot = rotation_6d_to_matrix(out[:, :6])  # (B, 3, 3)
-        centre = current.mean(dim=1, keepdim=True)
-        shift = out[:, 6:9]
-        if self.tool_scaled:
-            shift = shift + out[:, 9:10] * tool_step
-        if self.prior:
-            if prior is None:
-                raise ValueError("this expert was built with a motion prior; pass one")
-            rot = rot @ prior.rot
-            shift = shift + out[:, -1:] * prior.shift
-        return (current - centre) @ rot.mT + centre + shift[:, None]
+        if self.prior and prior is None:
+            raise ValueError("this expert was built with a motion prior; pass one")
+        out = self.net(pool(fused)).to(current.dtype)
+        # The motion itself in float32 even under autocast: a bfloat16 rotation or
+        # product would bend the cloud by a fraction of a millimetre.
+        with full_precision(current.device.type):
+            rot = rotation_6d_to_matrix(out[:, :6])  # (B, 3, 3)
+            centre = current.mean(dim=1, keepdim=True)
+            shift = out[:, 6:9]
+            if self.tool_scaled:
+                shift = shift + out[:, 9:10] * tool_step
+            if prior is not None and self.prior:
+                rot = rot @ prior.rot
+                shift = shift + out[:, -1:] * prior.shift
+            return (current - centre) @ rot.mT + centre + shift[:, None]
 
 
 class DisplacementExpert(nn.Module):
@@ -283,7 +287,7 @@ class DisplacementExpert(nn.Module):
     ) -> Tensor:
         """As :meth:`RigidExpert.forward`."""
         base = current + tool_step[:, None] if self.follows_tool else current
-        out = self.net(fused)
+        out = self.net(fused).to(current.dtype)
         disp = out[..., :3]
         if self.tool_scaled:
             disp = disp + out[..., 3:4] * tool_step[:, None]

@@ -55,7 +55,7 @@ from more.model.data import (
     point_counts,
     scan,
 )
-from more.model.device import check_device, resolve_device
+from more.model.device import check_device, check_precision, resolve_device
 from more.model.world_model import Model, build_model
 
 METRICS = ("rmse", "cd", "rigidity", "laplacian")
@@ -83,6 +83,9 @@ class EvalConfig:
     """Episodes evaluated together in one batch (their windows and long rollouts)."""
     device: str = "cpu"
     """auto, cpu, cuda or cuda:N."""
+    precision: str = "fp32"
+    """fp32, or bf16: the networks' matrix products in bfloat16, geometry in float32
+    (docs/model.md: its speed and its effect on the metrics)."""
     threads: int = 0
     """torch CPU threads (0: torch's default)."""
     workers: int = 0
@@ -107,6 +110,7 @@ class EvalConfig:
         if self.split not in SPLITS:
             raise MoreError(f"unknown split {self.split!r}; choose one of {', '.join(SPLITS)}")
         check_device(self.device)
+        check_precision(self.precision)
         if self.json is not None and Path(self.json).suffix.lower() != ".json":
             raise MoreError(f"--json {self.json}: the results file ends in .json")
 
@@ -201,10 +205,11 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     device = str(resolve_device(cfg.device))
     with make_executor(cfg.workers, cfg.ray) as ex:
         if isinstance(ex, InProcess):
-            jobs = [EvalJob(methods, names, chunks, device)]
+            jobs = [EvalJob(methods, names, chunks, device, cfg.precision)]
         else:  # the weights go once to the tasks; a few chunk groups per worker
             shipped = ex.share([(m[0], None, m[2], m[3], weights(m[1])) for m in methods])
-            jobs = [EvalJob(shipped, names, c, device) for c in split(chunks, 2 * ex.workers)]
+            groups = split(chunks, 2 * ex.workers)
+            jobs = [EvalJob(shipped, names, c, device, cfg.precision) for c in groups]
         parts = {o.index: value(o) for o in ex.map(eval_chunks, jobs, progress=bar.update)}
     bar.close()
     acc = merge([parts[i] for i in range(len(jobs))], names)
@@ -236,6 +241,7 @@ def _results(
         "methods": {},
         "gate_accuracy": {},
         "split": cfg.split,
+        "precision": cfg.precision,
         "episodes": episodes,
         "horizon": methods[0][2].horizon,
         "long": {},
@@ -293,6 +299,8 @@ def markdown(res: dict[str, Any]) -> str:
         "long = rollout from the first full history to the episode's end. "
         "RMSE, rigidity and Laplacian in mm, Chamfer (squared) in mm².",
     ]
+    if res.get("precision", "fp32") != "fp32":
+        lines[-1] += f" The networks ran in {res['precision']} (geometry in float32)."
     gaps: dict[str, int] = res.get("gaps", {})
     for regime in REGIMES:
         if regime in gaps:

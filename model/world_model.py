@@ -28,6 +28,7 @@ from torch import Tensor, nn
 from more.core.errors import MoreError
 from more.core.geometry import object_centre
 from more.model.config import ModelConfig
+from more.model.device import network_precision
 from more.model.encoders import Block, MotionEncoder, StaticEncoder, mlp
 from more.model.experts import (
     CONTACT_FEATURES,
@@ -91,6 +92,9 @@ class WorldModel(nn.Module):
             probe = self._gate_statistics(dummy[:, :h], dummy, cfg.coord_scale)
             self.gate = Gate(cfg.width, len(heads), 0 if probe is None else probe.shape[-1])
         self.experts = nn.ModuleList(heads)
+        self.precision = "fp32"
+        """Inference precision of the network's layers, ``fp32`` or ``bf16``
+        (:func:`more.model.device.network_precision`); not part of the weights."""
 
     def _gate_statistics(self, oh: Tensor, th: Tensor, scale: float) -> Tensor | None:
         """The hand-made statistics the config hands the gate, side by side, or None."""
@@ -117,28 +121,54 @@ class WorldModel(nn.Module):
         oh = (obj_hist - centre.unsqueeze(1)) * scale
         th = (tool_hist - centre.unsqueeze(1)) * scale
         cur = oh[:, -1]
-        if obj_hist.shape[0] > 1 and obj_hist.stride(0) == 0:
-            # One history expanded over the batch (a planner's candidates all start from
-            # the observation): its geometry is encoded once, for every sample.
+        tool_step = th[:, -1].mean(dim=1) - th[:, -2].mean(dim=1)  # (B, 3), scaled units
+        # The geometric inputs first, in float32 whatever the network's precision.
+        feats = None
+        if self.contact is not None:
+            feats = contact_features(cur, th[:, -2], th[:, -1], tool_step, scale)
+        mp = motion_prior(oh, th, scale) if cfg.motion_prior else None
+        stats = None if self.gate is None else self._gate_statistics(oh, th, scale)
+        # One history expanded over the batch (a planner's candidates all start from the
+        # observation): its geometry is encoded once, for every sample.
+        shared = obj_hist.shape[0] > 1 and obj_hist.stride(0) == 0
+        with network_precision(self.precision, obj_hist.device.type):
+            pred, logits, route = self._network(
+                oh, th, cur, tool_step, feats, mp, stats, shared, routing, labels
+            )
+        return Prediction(pred / scale + centre, logits, route)
+
+    def _network(
+        self,
+        oh: Tensor,
+        th: Tensor,
+        cur: Tensor,
+        tool_step: Tensor,
+        feats: Tensor | None,
+        mp: MotionPrior | None,
+        stats: Tensor | None,
+        shared: bool,
+        routing: Routing,
+        labels: Tensor | None,
+    ) -> tuple[Tensor, Tensor | None, Tensor | None]:
+        """The encoders, the fusion, the gate and the routed experts, in scaled
+        coordinates: ``(next cloud, logits, route)``, in the input's dtype."""
+        if shared:
             once, _, idx, members = self.static(cur[:1])
-            b = obj_hist.shape[0]
+            b = oh.shape[0]
             point_feats = once.expand(b, -1, -1)
             centres_idx, members = idx.expand(b, -1), members.expand(b, -1, -1)
         else:
             point_feats, _, centres_idx, members = self.static(cur)
         tokens = self.motion(oh, th, centres_idx, members)
-        tool_step = th[:, -1].mean(dim=1) - th[:, -2].mean(dim=1)  # (B, 3), scaled units
         fused = point_feats
-        if self.contact is not None:
-            feats = contact_features(cur, th[:, -2], th[:, -1], tool_step, scale)
+        if self.contact is not None and feats is not None:
             fused = fused + self.contact(feats)
         for blk in self.fusion:
             fused = blk(fused, tokens)
         fused = self.fusion_norm(fused)
-        mp = motion_prior(oh, th, scale) if cfg.motion_prior else None
         logits = None
         if self.gate is not None:
-            logits = self.gate(fused, tokens, self._gate_statistics(oh, th, scale))
+            logits = self.gate(fused, tokens, stats).to(oh.dtype)
         route: Tensor | None = None
         if logits is None:
             pred = self.experts[0](fused, cur, tool_step, mp)
@@ -161,7 +191,7 @@ class WorldModel(nn.Module):
                 pred = pred + 0.0 * outs.sum(dim=1)
             else:
                 pred = self._routed(route, fused, cur, tool_step, mp)
-        return Prediction(pred / scale + centre, logits, route)
+        return pred, logits, route
 
     def _routed(
         self, route: Tensor, fused: Tensor, cur: Tensor, step: Tensor, mp: MotionPrior | None
@@ -186,6 +216,8 @@ class HeuristicModel(nn.Module):
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg
+        self.precision = "fp32"
+        """As :attr:`WorldModel.precision`; the heuristic has no network to run in it."""
 
     def forward(
         self,

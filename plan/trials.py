@@ -97,6 +97,9 @@ class RunConfig:
     device: str = "cpu"
     """Where the model plans: auto, cpu, cuda or cuda:N (the planner runs on the model's
     device)."""
+    precision: str = "fp32"
+    """fp32, or bf16: the model's matrix products in bfloat16, geometry in float32;
+    several times faster planning on a CPU with AVX512-BF16 (docs/model.md)."""
     threads: int = 0
     """torch CPU threads (0: torch's default)."""
     workers: int = 0
@@ -126,9 +129,10 @@ class RunConfig:
                 raise MoreError(f"--{name.replace('_', '-')} must be at least 1")
         if self.threads < 0:
             raise MoreError("--threads must be >= 0")
-        from more.model.device import check_device
+        from more.model.device import check_device, check_precision
 
         check_device(self.device)
+        check_precision(self.precision)
         if self.goal is not None and Path(self.goal).suffix.lower() not in GOAL_SUFFIXES:
             raise MoreError(f"--goal {self.goal}: a goal cloud is a .ply or a .npy file")
 
@@ -211,6 +215,7 @@ def unship(s: Shipped, fac: Factories) -> Loaded:
     model = build_model(s.model_config)
     if s.weights:
         model.load_state_dict(s.weights)
+    model.precision = s.info.get("precision", "fp32")
     model.eval()
     return Loaded(s.method, lambda d: M.ModelPredictor(model, s.history), s.history, s.info,
                   model)  # fmt: skip
@@ -247,7 +252,9 @@ def load_method(cfg: RunConfig, fac: Factories) -> Loaded:
             f"points, the driver gives {cfg.object_points} / {cfg.tool_points} "
             "(set --object-points/--tool-points, or use a matching checkpoint)"
         )
-    info = {"ckpt": str(cfg.ckpt) if cfg.ckpt else None, "step": step, "size": mc.name}
+    model.precision = cfg.precision
+    info = {"ckpt": str(cfg.ckpt) if cfg.ckpt else None, "step": step, "size": mc.name,
+            "precision": cfg.precision}  # fmt: skip
     return Loaded(mc.method, lambda d: M.ModelPredictor(model, mc.history), mc.history, info,
                   model)  # fmt: skip
 
@@ -256,7 +263,7 @@ SETTINGS = (
     "perception", "rig", "goal", "object", "tool", "object_points", "tool_points",
     *(f.name for f in dataclasses.fields(EpisodeConfig) if f.name not in ("mpc", "seed")),
     *(_mpc_key(f.name) for f in dataclasses.fields(M.MPCConfig)),
-    "ckpt", "step",
+    "ckpt", "step", "precision",
 )  # fmt: skip
 """What the trials of one folder share: a rerun with other values would mix them."""
 
