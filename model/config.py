@@ -35,6 +35,8 @@ METHODS = (
 
 GATED_METHODS = ("more", "no-self-rollout")
 """Methods whose gate is trained against the regime label (hard routing at inference)."""
+SOFT_METHODS = ("implicit-router",)
+"""Methods that mix their experts by the gate's softmax, at training and at inference."""
 
 
 @dataclass(frozen=True)
@@ -121,6 +123,11 @@ class ModelConfig:
     def gated(self) -> bool:
         """True when the gate is trained on the regime label (MoRE and its teacher-forced twin)."""
         return self.method in GATED_METHODS
+
+    @property
+    def mixes_softly(self) -> bool:
+        """True when the experts' outputs are mixed by the gate's softmax (no routing)."""
+        return self.method in SOFT_METHODS
 
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

@@ -95,7 +95,7 @@ def eval_chunks(job: EvalJob, tick: Tick) -> Sums:
                 if mcfg.gated and r.routes[0] is not None:
                     a.gate_hits += int((r.routes[0] == label).sum())
                     a.gate_total += r.routes[0].numel()
-                if mcfg.method == "implicit-router" and r.logits[0] is not None:
+                if mcfg.mixes_softly and r.logits[0] is not None:
                     mix = r.logits[0].double().softmax(dim=-1)  # the weights it mixes by
                     a.add(MIX_TOP, mix.max(dim=-1).values)
                     a.add(MIX_OWN, mix[:, label])

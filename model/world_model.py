@@ -114,7 +114,7 @@ class WorldModel(nn.Module):
         labels: Tensor | None = None,
     ) -> Prediction:
         cfg = self.cfg
-        if self.gate is not None and cfg.method == "implicit-router":
+        if self.gate is not None and cfg.mixes_softly:
             routing = "soft"
         scale = cfg.coord_scale
         centre = object_centre(obj_hist[:, -1])  # (B, 1, 3)

@@ -162,10 +162,10 @@ def _eval_inputs(cfg: PaperConfig, runs: dict[str, Path]) -> dict[str, Any]:
             "max_episodes": cfg.setting("eval_episodes")}  # fmt: skip
 
 
-def _reusable(out: Path, inputs: dict[str, Any]) -> dict[str, Any] | None:
-    """OUT/eval.json when OUT/eval_inputs.json says it was made from ``inputs`` and the
-    file is the one written then (not replaced since by hand); else None."""
-    done, marker = out / "eval.json", out / "eval_inputs.json"
+def _reusable(done: Path, marker: Path, inputs: dict[str, Any]) -> dict[str, Any] | None:
+    """The evaluation ``done`` (OUT/eval.json) when ``marker`` (OUT/eval_inputs.json) says
+    it was made from ``inputs`` and the file is the one written then (not replaced since
+    by hand); else None."""
     try:
         saved = read_json(marker, "eval inputs") if marker.is_file() else None
         if not isinstance(saved, dict) or saved.get("inputs") != inputs:
@@ -182,8 +182,8 @@ def evaluate_all(cfg: PaperConfig, runs: dict[str, Path]) -> dict[str, Any]:
     """The test-split evaluation; a rerun reuses OUT/eval.json when it was made from the
     same checkpoints and data (OUT/eval_inputs.json records them)."""
     inputs = _eval_inputs(cfg, runs)
-    marker = cfg.out / "eval_inputs.json"
-    if (ev_done := _reusable(cfg.out, inputs)) is not None:
+    done, marker = cfg.out / "eval.json", cfg.out / "eval_inputs.json"
+    if (ev_done := _reusable(done, marker, inputs)) is not None:
         print("paper: the evaluation of these checkpoints is done, skipped")
         return ev_done
     marker.unlink(missing_ok=True)  # the eval.json about to be written is not of it yet
@@ -191,13 +191,13 @@ def evaluate_all(cfg: PaperConfig, runs: dict[str, Path]) -> dict[str, Any]:
         ckpt=[*map(str, runs.values()), "heuristic"],
         data=cfg.data,
         split="test",
-        json=cfg.out / "eval.json",
+        json=done,
         max_episodes=int(cfg.setting("eval_episodes")),
         device=cfg.device,
         progress=cfg.progress,
     )
     result = run_eval(ev)[0]
-    write_json_atomic(marker, {"inputs": inputs, "eval_json": _file_stamp(cfg.out / "eval.json")})
+    write_json_atomic(marker, {"inputs": inputs, "eval_json": _file_stamp(done)})
     return result
 
 
@@ -269,11 +269,10 @@ def _regime_rows(
     ]
 
 
-def _lower(ev: dict[str, Any], a: str, b: str, metric: str) -> tuple[list[str], list[str]]:
-    """Regimes where ``a``'s 3-step ``metric`` is below ``b``'s, and the regimes both have."""
+def _lower(ev: dict[str, Any], a: str, b: str, metric: str) -> list[str]:
+    """Regimes where ``a``'s 3-step ``metric`` is below ``b``'s (both must have it)."""
     ma, mb = ev["methods"].get(a, {}), ev["methods"].get(b, {})
-    both = [r for r in REGIMES if r in ma and r in mb]
-    return [r for r in both if ma[r][metric] < mb[r][metric]], both
+    return [r for r in REGIMES if r in ma and r in mb and ma[r][metric] < mb[r][metric]]
 
 
 def _pairs(ev: dict[str, Any], a: str, b: str, metric: str) -> str:
@@ -305,8 +304,8 @@ def claims(ev: dict[str, Any]) -> list[str]:
         out.append(f"- {'met' if ok else '**missed**'}: {text}")
 
     if "heuristic" in m:
-        r, _ = _lower(ev, "more", "heuristic", "rmse")
-        c, _ = _lower(ev, "more", "heuristic", "cd")
+        r = _lower(ev, "more", "heuristic", "rmse")
+        c = _lower(ev, "more", "heuristic", "cd")
         figures = _pairs(ev, "more", "heuristic", "rmse")
         line(
             len(r) == len(c) == n,
@@ -314,7 +313,7 @@ def claims(ev: dict[str, Any]) -> list[str]:
             f"of {n}, CD on {len(c)} of {n}; RMSE mm: {figures})",
         )
     if "single-expert" in m:
-        c, _ = _lower(ev, "more", "single-expert", "cd")
+        c = _lower(ev, "more", "single-expert", "cd")
         figures = _pairs(ev, "more", "single-expert", "cd")
         line(
             len(c) >= 2,
@@ -322,8 +321,8 @@ def claims(ev: dict[str, Any]) -> list[str]:
             f"CD mm²: {figures})",
         )
     for ab in (a for a in ABLATIONS if a in m):
-        worse, _ = _lower(ev, "more", ab, "cd")
-        rm, _ = _lower(ev, "more", ab, "rmse")
+        worse = _lower(ev, "more", ab, "cd")
+        rm = _lower(ev, "more", ab, "rmse")
         figures = _pairs(ev, "more", ab, "cd")
         bend = [m[k].get("rigid_np", {}).get("rigidity") for k in ("more", ab)]
         if None not in bend:  # what a soft mixture costs a rigid object, beside the errors
