@@ -16,6 +16,10 @@ expert of the sample's regime label (MoRE's warm-up stage); ``"soft"`` mixes
 the experts by the gate's softmax (the implicit-router baseline).
 :func:`rollout` feeds predictions back into the history for multi-step
 prediction.
+
+``WorldModel.precision`` (``fp32`` or ``bf16``, :mod:`more.model.device`) is the
+precision of the network's layers at inference; the geometric inputs are computed
+before them and each expert's last step after them, in the input's dtype.
 """
 
 from __future__ import annotations
