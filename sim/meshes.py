@@ -24,8 +24,10 @@ DEFORM_MAX_NODES = 300
 """Meshes with more FEM nodes than this are refused: pybullet's cost grows fast with nodes."""
 DENSE_SAMPLES_PER_POINT = 16
 """Dense surface samples per requested point before farthest point sampling."""
-PROCESSING_VERSION = 1
-"""Bump when the normalisation or meshing changes, so cached files are rebuilt."""
+PROCESSING_VERSION = 2
+"""Bump when the normalisation or meshing changes, so cached files are rebuilt. 2: the
+procedural shapes' powers and exponentials go through the C library (sim/shapes.py), so
+a cache built on an AVX512 machine by version 1 holds other meshes than the library's."""
 
 
 def cache_dir() -> Path:

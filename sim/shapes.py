@@ -26,6 +26,7 @@ around the shape, which gives a closed, consistently wound mesh.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -90,6 +91,25 @@ PBMESH_FILES = (
     "franka_panda/meshes/collision/link2.obj",
 )
 """pybullet_data meshes the ``pbmesh`` family draws from (besides random URDF objects)."""
+
+
+def _pow(x: np.ndarray, y: float | np.ndarray) -> np.ndarray:
+    """``x ** y`` elementwise through the C library's ``pow``, the same on every x86 CPU.
+
+    numpy computes fractional powers (and ``exp``) with AVX512 kernels where the CPU has
+    them, and those differ from the C library's in the last bit. The quadric
+    decimation and tetgen turn a last-bit difference of a surface into another mesh:
+    on an AVX512 machine, 102 of 337 library shapes came out with other node counts
+    than the library was built with. Scalar calls on a few hundred vertices cost
+    nothing next to the meshing.
+    """
+    out = np.frompyfunc(math.pow, 2, 1)(np.asarray(x, np.float64), y)
+    return np.asarray(out, dtype=np.float64)
+
+
+def _exp(x: np.ndarray) -> np.ndarray:
+    """``exp`` elementwise through the C library, for the reason :func:`_pow` gives."""
+    return np.asarray(np.frompyfunc(math.exp, 1, 1)(np.asarray(x, np.float64)), np.float64)
 
 
 def candidate_ids() -> list[str]:
@@ -229,9 +249,9 @@ def _superellipsoid(p: dict) -> trimesh.Trimesh:
 
     def radius(d: np.ndarray) -> np.ndarray:
         # f is homogeneous of degree 2/e1 along a ray, so f(t d) = 1 at t = f(d)^(-e1/2).
-        xy = (np.abs(d[:, 0] / a) ** (2 / e2) + np.abs(d[:, 1] / b) ** (2 / e2)) ** (e2 / e1)
-        f = xy + np.abs(d[:, 2] / c) ** (2 / e1)
-        return f ** (-e1 / 2)
+        xy = _pow(_pow(np.abs(d[:, 0] / a), 2 / e2) + _pow(np.abs(d[:, 1] / b), 2 / e2), e2 / e1)
+        f = xy + _pow(np.abs(d[:, 2] / c), 2 / e1)
+        return _pow(f, -e1 / 2)
 
     return _radial(radius)
 
@@ -241,7 +261,7 @@ def _blob(p: dict) -> trimesh.Trimesh:
 
     def radius(d: np.ndarray) -> np.ndarray:
         sq = ((d[:, None, :] - c[None]) ** 2).sum(-1)
-        return np.maximum(1.0 + (amp * np.exp(-sq / (2 * w**2))).sum(1), 0.4)
+        return np.maximum(1.0 + (amp * _exp(-sq / (2 * w**2))).sum(1), 0.4)
 
     mesh = _radial(radius)
     mesh.apply_scale(p["stretch"])
@@ -340,7 +360,7 @@ def box_tets(p: dict) -> tuple[np.ndarray, np.ndarray]:
     q = 2.0 + 8.0 * (1.0 - float(p["round"]))
     uv = 2.0 * grid[:, :2]
     inf = np.abs(uv).max(1)
-    lq = (np.abs(uv) ** q).sum(1) ** (1.0 / q)
+    lq = _pow(_pow(np.abs(uv), q).sum(1), 1.0 / q)
     grid[:, :2] *= np.where(lq > 0, inf / np.maximum(lq, 1e-12), 1.0)[:, None]
     nodes = grid * dims
     idx = np.arange(len(grid)).reshape(*(n + 1))

@@ -165,3 +165,37 @@ def test_held_out_objects_are_many_and_whole_families_never_reach_train() -> Non
         spec = G.EpisodeSpec(regime, "pybullet", 0, 20, 16, 8, 20.0, "train")
         drawn = {G._draw(spec, np.random.default_rng(j)).object_id for j in range(400)}
         assert drawn and not drawn & held, regime
+
+
+_SURFACE_DIGESTS = """
+import hashlib, sys
+import numpy as np
+from more.sim import shapes as S
+for i in sys.argv[1:]:
+    p = S.candidate_params(i)
+    if S.family_of(i) in ("slab", "sheet"):
+        v = S.box_tets(p)[0]
+    else:
+        v = np.asarray(S.build_surface(S.family_of(i), p).vertices)
+    print(i, hashlib.sha256(np.ascontiguousarray(v, np.float64).tobytes()).hexdigest())
+"""
+
+
+@pytest.mark.slow  # three interpreters that import trimesh, a few seconds
+def test_the_shapes_do_not_depend_on_numpys_cpu_kernels() -> None:
+    # numpy's AVX512 kernels round fractional powers and exponentials differently from
+    # the C library in the last bit, and the meshing turns that into other meshes. With
+    # those kernels turned off, every family's vertices must come out bit for bit the
+    # same (on a CPU without AVX512 both runs take the same path).
+    import os
+    import subprocess
+    import sys
+
+    ids = [f"deform/{f}_{k:03d}" for f in S.FAMILY_COUNTS if f != "pbmesh" for k in (0, 7)]
+    env = dict(os.environ)
+    runs = []
+    for disabled in ("", "X86_V4 AVX512_ICL AVX512_SPR"):
+        env["NPY_DISABLE_CPU_FEATURES"] = disabled
+        argv = [sys.executable, "-c", _SURFACE_DIGESTS, *ids]
+        runs.append(subprocess.run(argv, env=env, capture_output=True, text=True, check=True))
+    assert runs[0].stdout == runs[1].stdout and runs[0].stdout.count("\n") == len(ids)
