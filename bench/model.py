@@ -23,7 +23,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from more.model.config import model_config
-from more.model.device import DEVICE_HELP, PRECISIONS, resolve_device
+from more.model.device import DEVICE_HELP, PRECISION_DTYPES, PRECISIONS, resolve_device
 from more.model.world_model import build_model, count_parameters
 
 
@@ -54,12 +54,9 @@ def _rate(fn: object, device: torch.device, min_seconds: float = 1.5) -> float:
             return n / dt
 
 
-DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
-
-
-def matmul_rate(device: torch.device, n: int = 1024, precision: str = "fp32") -> float:
-    a = torch.randn(n, n, device=device, dtype=DTYPES[precision])
-    b = torch.randn(n, n, device=device, dtype=DTYPES[precision])
+def matmul_rate(device: torch.device, n: int = 1024, dtype: torch.dtype = torch.float32) -> float:
+    a = torch.randn(n, n, device=device, dtype=dtype)
+    b = torch.randn(n, n, device=device, dtype=dtype)
     return _rate(lambda: a @ b, device) * 2 * n**3
 
 
@@ -101,7 +98,7 @@ def main() -> None:
     if device.type == "cpu" and "paper-1b" in sizes:
         sizes.remove("paper-1b")
         print("paper-1b: skipped (its forward pass needs a GPU)")
-    peaks = {p: matmul_rate(device, precision=p) for p in args.precisions}
+    peaks = {p: matmul_rate(device, dtype=PRECISION_DTYPES[p]) for p in args.precisions}
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     print(f"device: {device}, torch threads {torch.get_num_threads()}, load average {load}")
     rates = ", ".join(f"{p} {r / 1e9:.1f}" for p, r in peaks.items())

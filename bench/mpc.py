@@ -28,7 +28,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from more.model.config import model_config
-from more.model.device import DEVICE_HELP, PRECISIONS, resolve_device
+from more.model.device import DEVICE_HELP, PRECISION_DTYPES, PRECISIONS, resolve_device
 from more.model.world_model import build_model, count_parameters
 from more.plan import mpc as M
 from more.sim.driver import SimDriver, SimDriverConfig
@@ -77,8 +77,7 @@ def main() -> None:
     goal = obs.object_points + np.array([0.03, 0.0, 0.0], np.float32)
     hist = np.repeat(obs.object_points[None], H, axis=0)
     b, steps = cands.poses.shape[:2]
-    dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
-    peaks = {p: matmul_rate(device, dtype=dtypes[p]) for p in args.precisions}
+    peaks = {p: matmul_rate(device, dtype=PRECISION_DTYPES[p]) for p in args.precisions}
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     rates = ", ".join(f"{p} {r / 1e9:.0f}" for p, r in peaks.items())
     print(f"{b} candidates x {steps} steps = {b * steps} predictions per replan; {device}, "

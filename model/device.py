@@ -62,7 +62,9 @@ def resolve_device(spec: str, local_rank: int = 0) -> torch.device:
     return torch.device("cuda", index)
 
 
-PRECISIONS = ("fp32", "bf16")
+PRECISION_DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
+"""Each inference precision's dtype (the benches time a dense matmul in it)."""
+PRECISIONS = tuple(PRECISION_DTYPES)
 PRECISION_HELP = "fp32, or bf16 (the network's matrix products in bfloat16; geometry stays float32)"
 
 
@@ -81,7 +83,7 @@ def network_precision(precision: str, device_type: str) -> contextlib.AbstractCo
     """
     if check_precision(precision) == "fp32":
         return contextlib.nullcontext()
-    return torch.autocast(device_type, dtype=torch.bfloat16)
+    return torch.autocast(device_type, dtype=PRECISION_DTYPES[precision])
 
 
 def full_precision(device_type: str) -> contextlib.AbstractContextManager[Any]:
