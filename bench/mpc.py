@@ -8,9 +8,10 @@
 One replan is what the executor does before each executed push: 48 push
 candidates (16 contacts x 3 directions) on a push-box observation, each rolled out
 over the push's 10 waypoints (480 next-cloud predictions), the Chamfer cost of
-every step, and the choice. "batched" rolls all candidates out together (chunks
-of 64); "sequential" rolls them out one candidate at a time, as a planner without
-batching would. Weights are freshly initialised: speed does not depend on them.
+every step, and the choice. "batched" rolls the candidates out together (in
+``ModelPredictor``'s chunks of 24); "sequential" rolls them out one candidate at a
+time, as a planner without batching would. Weights are freshly initialised: speed
+does not depend on them.
 "FLOP floor" is the replan's matmul FLOPs (``torch.utils.flop_counter``) at the
 dense matmul rate of the row's precision, measured in the same run: no replan can be
 faster than that. ``bf16`` rows run the network under bfloat16 autocast (geometry

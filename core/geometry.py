@@ -51,9 +51,11 @@ ChamferVariant = Literal["squared", "l2"]
 Reduction = Literal["mean", "none"]
 
 # Largest number of pairwise-distance entries held at once by the chunked
-# nearest-neighbour searches (2**22 float32 entries = 16 MiB: a chunk that stays in a
-# 32 MiB L3 cache; 2**24 ran the MPC's Chamfer cost 2.2x slower).
-_PAIRWISE_CHUNK_ELEMS = 1 << 22
+# nearest-neighbour searches (2**20 float32 entries = 4 MiB, which stays in the cache a
+# core gets of a shared L3: on a 2-core EPYC slice with 2 MiB of L2 and 32 MiB of L3,
+# the MPC's Chamfer cost of 480 clouds took 48 ms at 2**20, 61 ms at 2**18 and 143 ms
+# at 2**22, measured in one run; 2**24 had been 2.2x slower than 2**22 on another).
+_PAIRWISE_CHUNK_ELEMS = 1 << 20
 
 
 # ----------------------------------------------------------------------------
@@ -159,6 +161,24 @@ def _nearest_both(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
     return idx_xy, idx_yx
 
 
+def squared_distance_factors(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+    """``x (..., N, 3)``, ``y (..., M, 3)`` -> ``(x, |x|^2, 1) (..., N, 5)`` and
+    ``(-2 y, 1, |y|^2) (..., M, 5)``, whose products ``xa @ ya.mT`` are the squared
+    distances ``|x|^2 + |y|^2 - 2 x.y`` of every pair.
+
+    The matrix form of ``torch.cdist`` (with its cancellation error: shift both clouds
+    near the origin first), as a single product: the ``(N, M)`` result is written once,
+    where adding the two norms to a product took two more passes over it, and a CPU adds
+    a ``(1, M)`` row to every row slowly (the MPC's Chamfer cost of 480 clouds: 48 -> 36
+    ms; the model's contact features: 3.5 -> 1.5 ms a tool frame, batch 48).
+    """
+    one_x = torch.ones_like(x[..., :1])
+    one_y = torch.ones_like(y[..., :1])
+    xa = torch.cat([x, x.square().sum(dim=-1, keepdim=True), one_x], dim=-1)
+    ya = torch.cat([-2.0 * y, one_y, y.square().sum(dim=-1, keepdim=True)], dim=-1)
+    return xa, ya
+
+
 def _nearest_sq_dists(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
     """Squared distance from each x to its nearest y ``(B, N)`` and from each y to its
     nearest x ``(B, M)``, in the clouds' dtype, without gradients.
@@ -174,13 +194,11 @@ def _nearest_sq_dists(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
     bsz, n, _ = x.shape
     m = y.shape[1]
     offset = x.mean(dim=1, keepdim=True)
-    xs, ys = x - offset, y - offset
-    xx, yy = xs.square().sum(dim=-1), ys.square().sum(dim=-1)
+    xa, ya = squared_distance_factors(x - offset, y - offset)
     d_xy = torch.empty(bsz, n, dtype=x.dtype, device=x.device)
     d_yx = torch.full((bsz, m), float("inf"), dtype=x.dtype, device=x.device)
     for cl, rw in _chunks(bsz, n, m):
-        d = torch.baddbmm(yy[cl].unsqueeze(1), xs[cl, rw], ys[cl].mT, alpha=-2.0)
-        d.add_(xx[cl, rw].unsqueeze(-1))
+        d = torch.bmm(xa[cl, rw], ya[cl].mT)
         d_xy[cl, rw] = d.amin(dim=-1)
         d_yx[cl] = torch.minimum(d_yx[cl], d.amin(dim=1))
     return d_xy.clamp_min_(0.0), d_yx.clamp_min_(0.0)

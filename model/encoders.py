@@ -143,8 +143,39 @@ class Attention(nn.Module):
             kv = F.linear(context, w[d:], bias[d:]).view(b, s, 2, h, d // h)
             kv = kv.permute(2, 0, 3, 1, 4)
             k, v = kv[0], kv[1]
-        out = F.scaled_dot_product_attention(q, k, v)  # (B, h, L, d / h)
+        if q.device.type == "cpu" and not torch.is_grad_enabled():
+            out = _attention_by_products(q, k, v)
+        else:
+            out = F.scaled_dot_product_attention(q, k, v)  # (B, h, L, d / h)
         return self.out_proj(out.transpose(1, 2).reshape(b, n, d))
+
+
+def _attention_by_products(q: Tensor, k: Tensor, v: Tensor) -> Tensor:
+    """``softmax(q k^T / sqrt(e)) v`` as batched products over slices of the (batch, head)
+    pairs, the softmax in float32 at least: what ``F.scaled_dot_product_attention``
+    computes, for CPU inference.
+
+    Its flash kernel for a CPU works in blocks that suit long sequences: the fusion's 512
+    queries x 40 keys of width 16 at batch 48 took it 11 ms, against 6.5 ms here in
+    float32 and in bfloat16 (whose softmax is slower than float32's on a CPU). Slices of
+    2**18 scores (1 MiB) stay in cache; the whole (192, 512, 40) at once took 4.5-17 ms
+    from one run to the next. Training keeps the fused kernel and its backward.
+    """
+    b, h, n, e = q.shape
+    s = k.shape[2]
+    wide = torch.promote_types(q.dtype, torch.float32)
+    qs, ks, vs = q.reshape(b * h, n, e), k.reshape(b * h, s, e), v.reshape(b * h, s, e)
+    out = torch.empty(b * h, n, e, dtype=v.dtype, device=v.device)
+    rows = max(1, _ATTENTION_SLICE // (n * s))
+    for i in range(0, b * h, rows):
+        scores = torch.bmm(qs[i : i + rows], ks[i : i + rows].mT)
+        weights = scores.to(wide).mul_(e**-0.5).softmax(dim=-1).to(v.dtype)
+        torch.bmm(weights, vs[i : i + rows], out=out[i : i + rows])
+    return out.view(b, h, n, e)
+
+
+_ATTENTION_SLICE = 1 << 18
+"""Scores per slice in :func:`_attention_by_products`."""
 
 
 class Block(nn.Module):

@@ -23,9 +23,9 @@ from torch import Tensor, nn
 
 from more.core.geometry import (
     best_rigid_fit,
-    rigidity_error,
     rotation_6d_to_matrix,
     scale_rotation,
+    squared_distance_factors,
 )
 from more.model.device import full_precision
 from more.model.encoders import gather, mlp
@@ -64,8 +64,35 @@ def motion_statistics(obj_hist: Tensor) -> Tensor:
     with torch.no_grad():  # statistics of the input: no gradient flows through them
         prev, cur = obj_hist[:, :-1], obj_hist[:, 1:]
         moved = (cur - prev).norm(dim=-1).mean(dim=-1)  # (B, H'-1)
-        nonrigid = rigidity_error(prev.double(), cur.double()).to(obj_hist.dtype)
+        nonrigid = step_rigidity_error(obj_hist).to(obj_hist.dtype)
     return torch.cat([torch.log(moved + 1e-4), torch.log(nonrigid + 1e-5)], dim=-1)
+
+
+def step_rigidity_error(obj_hist: Tensor) -> Tensor:
+    """``(B, H', N, 3)`` -> ``(B, H'-1)`` float64: :func:`~more.core.geometry.rigidity_error`
+    of each history step, frame k onto frame k + 1, in closed form.
+
+    With uniform weights the best rigid fit leaves ``|a|^2 + |b|^2 - 2 (s1 + s2 + d s3)``
+    of squared residual (Kabsch: a and b centred, s the singular values of their 3x3
+    covariance, d the sign that keeps the rotation proper), so no fitted cloud is formed;
+    and each frame is centred once, not once per step that it ends and once per step that
+    it starts. It is 3x faster than ``rigidity_error`` on an MPC batch (48 x 7 steps of
+    512 points: 16.5 -> 5.5 ms for the gate's statistics). The float64 cancellation leaves
+    about 1e-8 of a rigid step's residual in scaled units, below the 1e-5 floor that
+    :func:`motion_statistics` adds and below float32 input's own rounding (3e-8);
+    ``tests/model/test_speed_paths.py`` compares it with ``rigidity_error``.
+    """
+    x = obj_hist.double()
+    x = x - x.mean(dim=-2, keepdim=True)
+    n = x.shape[-2]
+    sq = x.square().sum(dim=(-1, -2))  # (B, H')
+    cov = x[:, 1:].mT @ x[:, :-1]  # (B, H'-1, 3, 3): sum_n b_n a_n^T
+    u, sv, vh = torch.linalg.svd(cov)
+    d = torch.sign(torch.linalg.det(u) * torch.linalg.det(vh))
+    d = torch.where(d == 0, 1.0, d)
+    trace = sv[..., 0] + sv[..., 1] + d * sv[..., 2]
+    residual = (sq[:, :-1] + sq[:, 1:] - 2.0 * trace).clamp_min(0.0) / n
+    return residual.sqrt()
 
 
 def tool_statistics(obj_hist: Tensor, tool_hist: Tensor, scale: float) -> Tensor:
@@ -153,10 +180,14 @@ def contact_features(
     parts = []
     with torch.no_grad():
         for tool in (tool_next, tool_now):
-            d, j = torch.cdist(current, tool).min(dim=-1)  # (B, N)
-            v = (gather(tool, j) - current) / mm
-            parts.append(v / (1.0 + v.norm(dim=-1, keepdim=True)))
-            parts.append(torch.exp(-d / (CONTACT_RANGE * scale)).unsqueeze(-1))
+            # The nearest tool point by squared distances in matrix form (torch.cdist's
+            # own form for clouds this size, without its square root of every pair),
+            # then the distance exactly, from the vector to it.
+            xa, ya = squared_distance_factors(current, tool)
+            v = (gather(tool, torch.bmm(xa, ya.mT).argmin(dim=-1)) - current) / mm
+            norm = v.norm(dim=-1, keepdim=True)
+            parts.append(v / (1.0 + norm))
+            parts.append(torch.exp(-norm * (mm / (CONTACT_RANGE * scale))))
         step = tool_step / (0.005 * scale)
         parts.append(step.unsqueeze(1).expand(-1, current.shape[1], -1))
     return torch.cat(parts, dim=-1)

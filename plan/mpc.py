@@ -114,9 +114,13 @@ class ModelPredictor:
     None lets the gate route every rollout step itself.
     """
 
-    def __init__(self, model: Model, history: int, chunk: int = 64) -> None:
-        """``chunk``: candidates rolled out per model call (bounds memory). The tensors are
-        built on the model's device, so the planner runs wherever the model was put."""
+    def __init__(self, model: Model, history: int, chunk: int = 24) -> None:
+        """``chunk``: candidates rolled out per model call. It bounds memory, and on a CPU
+        a batch whose activations stay in cache is faster: the replan of 48 candidates
+        (``bench/mpc.py``, 2 cores, 2 MiB of L2) took 0.81 / 2.38 s for ``tiny`` /
+        ``small`` in chunks of 24 against 0.91 / 2.97 s in one chunk of 48, and 0.86 /
+        2.54 s in chunks of 16, alternated in one run. The tensors are built on the
+        model's device, so the planner runs wherever the model was put."""
         self.model = model.eval()
         self.history = history
         self.chunk = chunk

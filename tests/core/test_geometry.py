@@ -269,6 +269,15 @@ def test_chamfer_without_gradient_is_within_its_float32_bound(variant):
     assert 0.0 <= floor < (1e-5 if variant == "l2" else 1e-9)  # under 0.01 mm
 
 
+def test_squared_distance_factors_multiply_to_squared_distances():
+    rng = _rng(17)
+    x, y = _t(_cloud(rng, 11)[None]), _t(_cloud(rng, 7)[None])
+    xa, ya = g.squared_distance_factors(x, y)
+    assert xa.shape == (1, 11, 5) and ya.shape == (1, 7, 5)
+    brute = ((x[0, :, None] - y[0, None]) ** 2).sum(-1)
+    torch.testing.assert_close((xa @ ya.mT)[0], brute, rtol=0, atol=1e-15)
+
+
 def test_chamfer_gradients_finite_on_identical_clouds():
     a = _t(_cloud(_rng(7), 30)).requires_grad_(True)
     for variant in ("squared", "l2"):

@@ -3,12 +3,13 @@
 Each reference below is the implementation the model used before (core's FPS,
 ``torch.gather`` with an expanded index, ``nn.MultiheadAttention``, every expert run
 and one picked, the patch MLP on the concatenated group maximum, the 3-nearest-centre
-interpolation by gathered tokens): the whole model with the references patched in must give the same
-outputs, in float64 to 1e-7 (float64 rounding, amplified by random weights), on
-fixed weights. On these weights a 1e-15 m change of every input point moves the gate
-logits by 7e-9 and the predictions by 2e-9 m (measured), so float64 rounding in
-another order reaches 1e-8; a path that computes something else moves them by far
-more than 1e-7.
+interpolation by gathered tokens, the contact features by ``torch.cdist``, the gate's
+rigidity statistic by ``rigidity_error``): the whole model with the references patched
+in must give the same outputs, in float64 to 1e-7 (float64 rounding, amplified by
+random weights), on fixed weights. On these weights a 1e-15 m change of every input
+point moves the gate logits by 7e-9 and the predictions by 2e-9 m (measured), so
+float64 rounding in another order reaches 1e-8; a path that computes something else
+moves them by far more than 1e-7.
 """
 
 from __future__ import annotations
@@ -18,8 +19,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from more.core.geometry import farthest_point_sample
+from more.core.geometry import farthest_point_sample, rigidity_error
 from more.model import encoders as E
+from more.model import experts as X
 from more.model import world_model as W
 from more.model.config import model_config
 from more.model.world_model import build_model, rollout
@@ -69,6 +71,24 @@ def reference_static(self: E.StaticEncoder, points: Tensor) -> tuple[Tensor, ...
     return self.point_out(torch.cat([interp, own], dim=-1)), tokens, centres_idx, members
 
 
+def reference_contact_features(
+    current: Tensor, tool_now: Tensor, tool_next: Tensor, tool_step: Tensor, scale: float
+) -> Tensor:
+    mm, parts = 0.001 * scale, []
+    for tool in (tool_next, tool_now):
+        d, j = torch.cdist(current, tool).min(dim=-1)
+        v = (reference_gather(tool, j) - current) / mm
+        parts.append(v / (1.0 + v.norm(dim=-1, keepdim=True)))
+        parts.append(torch.exp(-d / (X.CONTACT_RANGE * scale)).unsqueeze(-1))
+    step = tool_step / (0.005 * scale)
+    parts.append(step.unsqueeze(1).expand(-1, current.shape[1], -1))
+    return torch.cat(parts, dim=-1)
+
+
+def reference_step_rigidity(obj_hist: Tensor) -> Tensor:
+    return rigidity_error(obj_hist[:, :-1].double(), obj_hist[:, 1:].double())
+
+
 def reference_routed(
     self: W.WorldModel, route: Tensor, fused: Tensor, cur: Tensor, step: Tensor, mp: object
 ) -> Tensor:
@@ -109,6 +129,57 @@ def test_attention_has_multihead_attentions_weights_and_outputs() -> None:
         torch.testing.assert_close(mine(x, c), mha(x, c, c, need_weights=False)[0])
 
 
+def test_attention_by_products_is_scaled_dot_product_attention(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # Slices of 3 (batch, head) pairs leave a remainder of 1 of the 10; one slice holds all.
+    g = torch.Generator().manual_seed(4)
+    q = torch.randn(5, 2, 17, 8, generator=g, dtype=torch.float64)
+    k = torch.randn(5, 2, 6, 8, generator=g, dtype=torch.float64)
+    v = torch.randn(5, 2, 6, 8, generator=g, dtype=torch.float64)
+    ref = F.scaled_dot_product_attention(q, k, v)
+    for rows in (3, 10):
+        monkeypatch.setattr(E, "_ATTENTION_SLICE", rows * 17 * 6)
+        torch.testing.assert_close(E._attention_by_products(q, k, v), ref, rtol=0, atol=1e-12)
+    # bfloat16 in, bfloat16 out, within its rounding of the float64 result.
+    low = E._attention_by_products(q.bfloat16(), k.bfloat16(), v.bfloat16())
+    assert low.dtype == torch.bfloat16
+    torch.testing.assert_close(low.double(), ref, rtol=0, atol=0.05)
+    # The module: the same outputs without a gradient (this path) as with one (the kernel).
+    attn = E.Attention(16, 2).double()
+    x, c = torch.randn(3, 9, 16, dtype=torch.float64), torch.randn(3, 4, 16, dtype=torch.float64)
+    for context in (None, c):
+        with torch.no_grad():
+            fast = attn(x, context)
+        torch.testing.assert_close(fast, attn(x, context).detach(), rtol=0, atol=1e-12)
+
+
+def test_step_rigidity_error_is_rigidity_error_of_each_step() -> None:
+    g = torch.Generator().manual_seed(5)
+    base = torch.randn(4, 1, 50, 3, generator=g, dtype=torch.float64) * 0.3
+    # Steps that bend the cloud, then rigid ones, then a flat cloud and a point.
+    bent = base + 0.02 * torch.randn(4, 5, 50, 3, generator=g, dtype=torch.float64).cumsum(1)
+    angles = torch.linspace(0.0, 0.5, 5, dtype=torch.float64)
+    c, s = angles.cos(), angles.sin()
+    z, o = torch.zeros_like(c), torch.ones_like(c)
+    rot = torch.stack([c, -s, z, s, c, z, z, z, o], dim=-1).view(5, 3, 3)
+    rigid = base @ rot.mT + torch.tensor([0.1, -0.2, 0.05], dtype=torch.float64)
+    flat = bent.clone()
+    flat[..., 2] = 0.0
+    point = torch.zeros_like(bent)
+    # A mirrored frame: the best orthogonal map is a reflection, the best rotation is not.
+    mirror = torch.cat([base, base * torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64)], 1)
+    for hist in (bent, flat, point, mirror):
+        torch.testing.assert_close(
+            X.step_rigidity_error(hist), reference_step_rigidity(hist), rtol=1e-9, atol=1e-12
+        )
+    assert float(reference_step_rigidity(bent).min()) > 1e-3
+    # A rigid step leaves float64 rounding: the cancellation of the closed form keeps it
+    # far below the 1e-5 that motion_statistics adds.
+    assert float(X.step_rigidity_error(rigid).max()) < 1e-7
+    assert float(X.step_rigidity_error(rigid.float()).max()) < 1e-6
+
+
 SLOW = pytest.mark.slow
 
 
@@ -138,6 +209,8 @@ def test_the_model_with_the_old_paths_gives_the_same_rollout(
             m.setattr(W.WorldModel, "_routed", reference_routed)
             m.setattr(E.PatchEmbed, "forward", reference_patch_embed)
             m.setattr(E.StaticEncoder, "forward", reference_static)
+            m.setattr(W, "contact_features", reference_contact_features)
+            m.setattr(X, "step_rigidity_error", reference_step_rigidity)
             slow = rollout(model, obj, tool, 3)
         # One history expanded over the batch (a planner's candidates) is encoded once,
         # at the first step only, and the rollout is the one of its copy.
