@@ -59,6 +59,25 @@ class Prediction(NamedTuple):
     """``(B,)`` index of the expert that produced ``next`` (hard routing), else None."""
 
 
+class Geometry(NamedTuple):
+    """The inputs of the network, in scaled coordinates, computed in float32 before it."""
+
+    oh: Tensor
+    """``(B, H', N, 3)`` object history, centred on the current centroid."""
+    th: Tensor
+    """``(B, H'+1, M, 3)`` tool history and the commanded next tool cloud."""
+    cur: Tensor
+    """``(B, N, 3)`` the current object cloud."""
+    tool_step: Tensor
+    """``(B, 3)`` the tool's commanded mean step."""
+    contact: Tensor | None
+    """``(B, N, CONTACT_FEATURES)`` :func:`~more.model.experts.contact_features`, or None."""
+    prior: MotionPrior | None
+    """:func:`~more.model.experts.motion_prior`, or None."""
+    stats: Tensor | None
+    """The gate's hand-made statistics, or None."""
+
+
 class WorldModel(nn.Module):
     """The learned models: MoRE and the learned baselines (``cfg.method`` picks)."""
 
@@ -130,32 +149,22 @@ class WorldModel(nn.Module):
         feats = None
         if self.contact is not None:
             feats = contact_features(cur, th[:, -2], th[:, -1], tool_step, scale)
-        mp = motion_prior(oh, th, scale) if cfg.motion_prior else None
+        prior = motion_prior(oh, th, scale) if cfg.motion_prior else None
         stats = None if self.gate is None else self._gate_statistics(oh, th, scale)
+        geo = Geometry(oh, th, cur, tool_step, feats, prior, stats)
         # One history expanded over the batch (a planner's candidates all start from the
         # observation): its geometry is encoded once, for every sample.
         shared = obj_hist.shape[0] > 1 and obj_hist.stride(0) == 0
         with network_precision(self.precision, obj_hist.device.type):
-            pred, logits, route = self._network(
-                oh, th, cur, tool_step, feats, mp, stats, shared, routing, labels
-            )
+            pred, logits, route = self._network(geo, shared, routing, labels)
         return Prediction(pred / scale + centre, logits, route)
 
     def _network(
-        self,
-        oh: Tensor,
-        th: Tensor,
-        cur: Tensor,
-        tool_step: Tensor,
-        feats: Tensor | None,
-        mp: MotionPrior | None,
-        stats: Tensor | None,
-        shared: bool,
-        routing: Routing,
-        labels: Tensor | None,
+        self, geo: Geometry, shared: bool, routing: Routing, labels: Tensor | None
     ) -> tuple[Tensor, Tensor | None, Tensor | None]:
         """The encoders, the fusion, the gate and the routed experts, in scaled
         coordinates: ``(next cloud, logits, route)``, in the input's dtype."""
+        oh, th, cur, tool_step, feats, mp, stats = geo
         if shared:
             once, _, idx, members = self.static(cur[:1])
             b = oh.shape[0]
