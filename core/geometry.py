@@ -198,7 +198,8 @@ def _nearest_sq_dists(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
     d_xy = torch.empty(bsz, n, dtype=x.dtype, device=x.device)
     d_yx = torch.full((bsz, m), float("inf"), dtype=x.dtype, device=x.device)
     for cl, rw in _chunks(bsz, n, m):
-        d = torch.bmm(xa[cl, rw], ya[cl].mT)
+        with torch.autocast(x.device.type, enabled=False):  # the clouds' dtype, always
+            d = torch.bmm(xa[cl, rw], ya[cl].mT)
         d_xy[cl, rw] = d.amin(dim=-1)
         d_yx[cl] = torch.minimum(d_yx[cl], d.amin(dim=1))
     return d_xy.clamp_min_(0.0), d_yx.clamp_min_(0.0)

@@ -178,7 +178,8 @@ def contact_features(
     """
     mm = 0.001 * scale
     parts = []
-    with torch.no_grad():
+    # Autocast off: under training's --amp a bfloat16 product would pick other neighbours.
+    with torch.no_grad(), full_precision(current.device.type):
         for tool in (tool_next, tool_now):
             # The nearest tool point by squared distances in matrix form (torch.cdist's
             # own form for clouds this size, without its square root of every pair),

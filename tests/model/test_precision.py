@@ -13,8 +13,9 @@ import torch
 from torch import nn
 
 from more.core.errors import MoreError
-from more.core.geometry import rigidity_error
+from more.core.geometry import chamfer_distance, rigidity_error
 from more.model.device import check_precision
+from more.model.experts import contact_features
 from more.model.world_model import WorldModel, build_model
 from tests.model.conftest import small_config
 from tests.model.test_world_model import _inputs, _perturbed
@@ -89,6 +90,23 @@ def test_the_rigid_expert_stays_exactly_rigid_in_bf16_and_under_training_autocas
     assert seen == {torch.bfloat16}
     assert pred.dtype == torch.float32
     assert float(rigidity_error(cur.double(), pred.double()).max()) < 1e-6
+
+
+def test_the_geometric_inputs_ignore_an_outer_autocast() -> None:
+    # Training's --amp opens autocast around the whole forward: the contact features'
+    # nearest tool points and the Chamfer minima must not move to bfloat16 products.
+    g = torch.Generator().manual_seed(6)
+    cur = torch.randn(2, 64, 3, generator=g) * 0.3
+    now = torch.randn(2, 20, 3, generator=g) * 0.3 + 0.2
+    nxt = now + 0.01
+    step = (nxt - now).mean(dim=1)
+    plain = contact_features(cur, now, nxt, step, 10.0)
+    cd = chamfer_distance(cur, now, reduction="none")
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        torch.testing.assert_close(
+            contact_features(cur, now, nxt, step, 10.0), plain, rtol=0, atol=0
+        )
+        torch.testing.assert_close(chamfer_distance(cur, now, reduction="none"), cd)
 
 
 def test_an_unknown_precision_gets_one_line() -> None:
