@@ -51,11 +51,18 @@ ChamferVariant = Literal["squared", "l2"]
 Reduction = Literal["mean", "none"]
 
 # Largest number of pairwise-distance entries held at once by the chunked
-# nearest-neighbour searches (2**20 float32 entries = 4 MiB, which stays in the cache a
-# core gets of a shared L3: on a 2-core EPYC slice with 2 MiB of L2 and 32 MiB of L3,
-# the MPC's Chamfer cost of 480 clouds took 48 ms at 2**20, 61 ms at 2**18 and 143 ms
-# at 2**22, measured in one run; 2**24 had been 2.2x slower than 2**22 on another).
+# nearest-neighbour searches on a CPU (2**20 float32 entries = 4 MiB, which stays in the
+# cache a core gets of a shared L3: on a 2-core EPYC slice with 2 MiB of L2 and 32 MiB
+# of L3, the MPC's Chamfer cost of 480 clouds took 48 ms at 2**20, 61 ms at 2**18 and
+# 143 ms at 2**22, measured in one run; 2**24 had been 2.2x slower than 2**22 on
+# another). On a GPU, where a larger piece only means fewer launches, the size it had
+# before that measurement.
 _PAIRWISE_CHUNK_ELEMS = 1 << 20
+_PAIRWISE_CHUNK_ELEMS_GPU = 1 << 22
+
+
+def _chunk_elems(device: torch.device) -> int:
+    return _PAIRWISE_CHUNK_ELEMS if device.type == "cpu" else _PAIRWISE_CHUNK_ELEMS_GPU
 
 
 # ----------------------------------------------------------------------------
@@ -123,12 +130,13 @@ def _safe_sqrt(x: Tensor) -> Tensor:
     return torch.where(positive, torch.sqrt(torch.where(positive, x, torch.ones_like(x))), 0.0)
 
 
-def _chunks(bsz: int, n: int, m: int) -> Iterator[tuple[slice, slice]]:
+def _chunks(bsz: int, n: int, m: int, device: torch.device) -> Iterator[tuple[slice, slice]]:
     """(clouds, rows) slices covering a ``(B, N, M)`` distance tensor in pieces of at most
-    ``_PAIRWISE_CHUNK_ELEMS`` entries: whole clouds where a pair fits, else row bands.
+    :func:`_chunk_elems` entries: whole clouds where a pair fits, else row bands.
     A piece that stays in cache is several times faster than a row band over the batch."""
-    clouds = max(1, _PAIRWISE_CHUNK_ELEMS // max(1, n * m))
-    rows = n if clouds > 1 else max(1, _PAIRWISE_CHUNK_ELEMS // max(1, m))
+    elems = _chunk_elems(device)
+    clouds = max(1, elems // max(1, n * m))
+    rows = n if clouds > 1 else max(1, elems // max(1, m))
     for b0 in range(0, bsz, clouds):
         for r0 in range(0, n, rows):
             yield slice(b0, b0 + clouds), slice(r0, r0 + rows)
@@ -151,7 +159,7 @@ def _nearest_both(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
         idx_xy = torch.empty(bsz, n, dtype=torch.long, device=x.device)
         idx_yx = torch.zeros(bsz, m, dtype=torch.long, device=x.device)
         best = torch.full((bsz, m), float("inf"), dtype=x.dtype, device=x.device)
-        for cl, rw in _chunks(bsz, n, m):
+        for cl, rw in _chunks(bsz, n, m, x.device):
             d = torch.cdist(xs[cl, rw], ys[cl])  # (b, r, M)
             idx_xy[cl, rw] = d.min(dim=-1).indices
             val, at = d.min(dim=1)  # the first row band with a strictly smaller one wins
@@ -197,7 +205,7 @@ def _nearest_sq_dists(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
     xa, ya = squared_distance_factors(x - offset, y - offset)
     d_xy = torch.empty(bsz, n, dtype=x.dtype, device=x.device)
     d_yx = torch.full((bsz, m), float("inf"), dtype=x.dtype, device=x.device)
-    for cl, rw in _chunks(bsz, n, m):
+    for cl, rw in _chunks(bsz, n, m, x.device):
         with torch.autocast(x.device.type, enabled=False):  # the clouds' dtype, always
             d = torch.bmm(xa[cl, rw], ya[cl].mT)
         d_xy[cl, rw] = d.amin(dim=-1)
@@ -314,7 +322,7 @@ def _knn_indices(points: Tensor, k: int) -> Tensor:
         pts = points.reshape(-1, n, 3)
         pts = pts - pts.mean(dim=1, keepdim=True)
         bsz = pts.shape[0]
-        rows = max(1, _PAIRWISE_CHUNK_ELEMS // max(1, bsz * n))
+        rows = max(1, _chunk_elems(pts.device) // max(1, bsz * n))
         chunks = []
         for s in range(0, n, rows):
             d = torch.cdist(pts[:, s : s + rows], pts)  # (B, r, N)

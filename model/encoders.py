@@ -152,14 +152,16 @@ class Attention(nn.Module):
 
 def _attention_by_products(q: Tensor, k: Tensor, v: Tensor) -> Tensor:
     """``softmax(q k^T / sqrt(e)) v`` as batched products over slices of the (batch, head)
-    pairs, the softmax in float32 at least: what ``F.scaled_dot_product_attention``
-    computes, for CPU inference.
+    pairs, the scores and the softmax in float32 at least: what
+    ``F.scaled_dot_product_attention`` computes, for CPU inference.
 
     Its flash kernel for a CPU works in blocks that suit long sequences: the fusion's 512
-    queries x 40 keys of width 16 at batch 48 took it 11 ms, against 6.5 ms here in
-    float32 and in bfloat16 (whose softmax is slower than float32's on a CPU). Slices of
-    2**18 scores (1 MiB) stay in cache; the whole (192, 512, 40) at once took 4.5-17 ms
-    from one run to the next. Training keeps the fused kernel and its backward.
+    queries x 40 keys of width 16 at batch 48 took it 8-11 ms, against 4.5-6.5 ms here in
+    float32 and in bfloat16 (whose softmax is slower than float32's on a CPU). In
+    bfloat16 the scores are float32 as the kernel's are (mean error against float64
+    4.2e-4, the kernel's 3.8e-4; bfloat16 scores gave 6.4e-4). Slices of 2**18 scores
+    (1 MiB) stay in cache; the whole (192, 512, 40) at once took 4.5-17 ms from one run
+    to the next. Training keeps the fused kernel and its backward.
     """
     b, h, n, e = q.shape
     s = k.shape[2]
@@ -167,10 +169,11 @@ def _attention_by_products(q: Tensor, k: Tensor, v: Tensor) -> Tensor:
     qs, ks, vs = q.reshape(b * h, n, e), k.reshape(b * h, s, e), v.reshape(b * h, s, e)
     out = torch.empty(b * h, n, e, dtype=v.dtype, device=v.device)
     rows = max(1, _ATTENTION_SLICE // (n * s))
-    for i in range(0, b * h, rows):
-        scores = torch.bmm(qs[i : i + rows], ks[i : i + rows].mT)
-        weights = scores.to(wide).mul_(e**-0.5).softmax(dim=-1).to(v.dtype)
-        torch.bmm(weights, vs[i : i + rows], out=out[i : i + rows])
+    with torch.autocast(q.device.type, enabled=False):  # autocast would make them bf16
+        for i in range(0, b * h, rows):
+            scores = torch.bmm(qs[i : i + rows].to(wide), ks[i : i + rows].to(wide).mT)
+            weights = scores.mul_(e**-0.5).softmax(dim=-1).to(v.dtype)
+            torch.bmm(weights, vs[i : i + rows], out=out[i : i + rows])
     return out.view(b, h, n, e)
 
 

@@ -78,9 +78,11 @@ def step_rigidity_error(obj_hist: Tensor) -> Tensor:
     and each frame is centred once, not once per step that it ends and once per step that
     it starts. It is 3x faster than ``rigidity_error`` on an MPC batch (48 x 7 steps of
     512 points: 16.5 -> 5.5 ms for the gate's statistics). The float64 cancellation leaves
-    about 1e-8 of a rigid step's residual in scaled units, below the 1e-5 floor that
-    :func:`motion_statistics` adds and below float32 input's own rounding (3e-8);
-    ``tests/model/test_speed_paths.py`` compares it with ``rigidity_error``.
+    about 1.5e-8 r of a rigid step's residual, r the cloud's RMS radius (scaled units;
+    0.1-0.3 for the objects here), under the 1e-5 that :func:`motion_statistics`
+    adds and under float32 input's own rounding (about 6e-8 r); float64 input fitted
+    exactly, as ``rigidity_error`` fits it, reads about 1e-15.
+    ``tests/model/test_speed_paths.py`` compares the two.
     """
     x = obj_hist.double()
     x = x - x.mean(dim=-2, keepdim=True)

@@ -60,7 +60,8 @@ class Prediction(NamedTuple):
 
 
 class Geometry(NamedTuple):
-    """The inputs of the network, in scaled coordinates, computed in float32 before it."""
+    """The inputs of the network, in scaled coordinates, computed before it in the
+    input's dtype whatever the network's precision."""
 
     oh: Tensor
     """``(B, H', N, 3)`` object history, centred on the current centroid."""

@@ -114,19 +114,20 @@ class ModelPredictor:
     None lets the gate route every rollout step itself.
     """
 
-    def __init__(self, model: Model, history: int, chunk: int = 24) -> None:
-        """``chunk``: candidates rolled out per model call. It bounds memory, and on a CPU
-        a batch whose activations stay in cache is faster: the replan of 48 candidates
-        (``bench/mpc.py``, 2 cores, 2 MiB of L2) took 0.81 / 2.38 s for ``tiny`` /
-        ``small`` in chunks of 24 against 0.91 / 2.97 s in one chunk of 48, and 0.86 /
-        2.54 s in chunks of 16, alternated in one run. The tensors are built on the
-        model's device, so the planner runs wherever the model was put."""
+    def __init__(self, model: Model, history: int, chunk: int | None = None) -> None:
+        """``chunk``: candidates rolled out per model call; by default 24 on a CPU and 64
+        elsewhere. It bounds memory, and on a CPU a batch whose activations stay in cache
+        is faster: the replan of 48 candidates (``bench/mpc.py``, 2 cores, 2 MiB of L2)
+        took 0.81 / 2.38 s for ``tiny`` / ``small`` in chunks of 24 against 0.91 / 2.97 s
+        in one chunk of 48, and 0.86 / 2.54 s in chunks of 16, alternated in one run. The
+        tensors are built on the model's device, so the planner runs wherever the model
+        was put."""
         self.model = model.eval()
         self.history = history
-        self.chunk = chunk
         self.route: int | None = None
         param = next(iter(model.parameters()), None)
         self.device = param.device if param is not None else torch.device("cpu")
+        self.chunk = chunk if chunk is not None else 24 if self.device.type == "cpu" else 64
 
     def _tensor(self, x: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(x, dtype=torch.float32).to(self.device)

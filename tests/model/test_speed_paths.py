@@ -145,6 +145,10 @@ def test_attention_by_products_is_scaled_dot_product_attention(
     low = E._attention_by_products(q.bfloat16(), k.bfloat16(), v.bfloat16())
     assert low.dtype == torch.bfloat16
     torch.testing.assert_close(low.double(), ref, rtol=0, atol=0.05)
+    # Under the network's autocast the scores stay float32, so the output is the same.
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        again = E._attention_by_products(q.bfloat16(), k.bfloat16(), v.bfloat16())
+    torch.testing.assert_close(again, low, rtol=0, atol=0)
     # The module: the same outputs without a gradient (this path) as with one (the kernel).
     attn = E.Attention(16, 2).double()
     x, c = torch.randn(3, 9, 16, dtype=torch.float64), torch.randn(3, 4, 16, dtype=torch.float64)
