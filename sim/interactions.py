@@ -14,6 +14,7 @@ object rests in front of it (+x), on the table plane z = 0.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -90,7 +91,9 @@ def sample_physics(regime: str, rng: np.random.Generator) -> dict[str, float]:
             "table_friction": float(rng.uniform(*TABLE_FRICTION)),
         }
     return {
-        "youngs_modulus": float(np.exp(rng.uniform(*np.log(SOFT_YOUNGS_PA)))),
+        # math, not numpy: numpy's AVX512 exp and log differ from the C library's in the
+        # last bit, and the FEM turns that into another episode (docs/datasets.md).
+        "youngs_modulus": math.exp(rng.uniform(*(math.log(y) for y in SOFT_YOUNGS_PA))),
         "poisson_ratio": float(rng.uniform(*SOFT_POISSON)),
         "damping": float(rng.uniform(*SOFT_DAMPING)),
         "mass": float(rng.uniform(*SOFT_MASS_KG)),
@@ -229,7 +232,7 @@ def plan_push(
     outward /= max(np.linalg.norm(outward), 1e-9)  # away from the robot base
     contact, normal = _pick_contact(surface, rng, outward if reach else None)
     direction = -normal  # into the object: pushes drive it away from the tool
-    yaw = float(np.arctan2(direction[1], direction[0]))
+    yaw = math.atan2(direction[1], direction[0])  # the C library's on every CPU (not numpy's)
     R = Rotation.from_euler("z", yaw).as_matrix()
     half_h = _part_half_height(tool)
     z = float(np.clip(contact[2], half_h + TOOL_CLEARANCE_M, max(top, half_h + TOOL_CLEARANCE_M)))

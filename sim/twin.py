@@ -26,6 +26,7 @@ camera rig to feed on; a dropped camera is missing from the dict.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -212,7 +213,7 @@ class TwinArm:
             self._set_joints(np.asarray(q[: len(ARM_JOINTS)]))
             T = self.flange()
             c = (float(np.trace(T[:3, :3].T @ want)) - 1.0) / 2.0
-            turn = float(np.arccos(np.clip(c, -1.0, 1.0)))
+            turn = math.acos(min(1.0, max(-1.0, c)))  # the C library's on every CPU
             if np.linalg.norm(T[:3, 3] - pos) < IK_CLOSE_M and turn < IK_CLOSE_RAD:
                 return True
         if np.linalg.norm(T[:3, 3] - pos) < IK_TOL_M and turn < IK_TOL_RAD:
