@@ -232,3 +232,36 @@ def test_generate_and_render_rig_refuse_each_others_folders(
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "camera capture" in err[0] and "episode dataset" in err[0], err
     assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+
+
+_EPISODE_DIGESTS = """
+import hashlib, sys
+import numpy as np
+from more.sim import generate as G
+for arg in sys.argv[1:]:
+    regime, seed, split, index = arg.split(":")
+    spec = G.EpisodeSpec(regime, "pybullet", int(seed), 24, 512, 100, 20.0, split)
+    ep = G.simulate_episode(spec, int(index))
+    h = hashlib.sha256()
+    for name in ("object_points", "tool_points", "tool_poses"):
+        h.update(np.ascontiguousarray(getattr(ep, name, None)).tobytes())
+    print(arg, type(ep).__name__, h.hexdigest())
+"""
+
+
+@pytest.mark.slow  # two interpreters, four episodes each, about 20 s
+def test_episodes_do_not_depend_on_numpys_cpu_kernels() -> None:
+    # numpy's AVX512 exp, log, atan2 and acos differ from the C library's in the last
+    # bit even on scalars (the soft body's Young's modulus, a push's yaw); the FEM turned
+    # that into other episodes. With those kernels off, the episodes must be bit for bit
+    # the same. Episode 0 of the deform_np test draw below differed before the fix; on a
+    # CPU without AVX512 both runs take the same path.
+    cases = ["deform_np:3:test:0", "deform_np:3:test:5", "deform_p:2:all:1", "rigid_np:1:all:3"]
+    env = dict(os.environ)
+    runs = []
+    for disabled in ("", "X86_V4 AVX512_ICL AVX512_SPR"):
+        env["NPY_DISABLE_CPU_FEATURES"] = disabled
+        argv = [sys.executable, "-c", _EPISODE_DIGESTS, *cases]
+        runs.append(subprocess.run(argv, env=env, capture_output=True, text=True, check=True))
+    assert runs[0].stdout.count(" Episode ") == len(cases), runs[0].stdout
+    assert runs[0].stdout == runs[1].stdout
