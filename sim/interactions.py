@@ -90,10 +90,11 @@ def sample_physics(regime: str, rng: np.random.Generator) -> dict[str, float]:
             "friction": float(rng.uniform(*RIGID_FRICTION)),
             "table_friction": float(rng.uniform(*TABLE_FRICTION)),
         }
+    # math, not numpy: numpy's AVX512 exp and log differ from the C library's in the
+    # last bit, and the FEM turns that into another episode (docs/datasets.md).
+    e_lo, e_hi = SOFT_YOUNGS_PA
     return {
-        # math, not numpy: numpy's AVX512 exp and log differ from the C library's in the
-        # last bit, and the FEM turns that into another episode (docs/datasets.md).
-        "youngs_modulus": math.exp(rng.uniform(*(math.log(y) for y in SOFT_YOUNGS_PA))),
+        "youngs_modulus": math.exp(rng.uniform(math.log(e_lo), math.log(e_hi))),
         "poisson_ratio": float(rng.uniform(*SOFT_POISSON)),
         "damping": float(rng.uniform(*SOFT_DAMPING)),
         "mass": float(rng.uniform(*SOFT_MASS_KG)),
