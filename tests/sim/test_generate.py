@@ -16,6 +16,7 @@ from more.core.episode import list_shards, read_manifest, read_shard
 from more.core.errors import MoreError
 from more.sim.generate import GenerateConfig, generate
 from more.tools.cli import main
+from tests.sim.conftest import outputs_with_and_without_avx512
 
 
 def _cfg(out: Path, **kw: object) -> GenerateConfig:
@@ -257,11 +258,6 @@ def test_episodes_do_not_depend_on_numpys_cpu_kernels() -> None:
     # the same. Episode 0 of the deform_np test draw below differed before the fix; on a
     # CPU without AVX512 both runs take the same path.
     cases = ["deform_np:3:test:0", "deform_np:3:test:5", "deform_p:2:all:1", "rigid_np:1:all:3"]
-    env = dict(os.environ)
-    runs = []
-    for disabled in ("", "X86_V4 AVX512_ICL AVX512_SPR"):
-        env["NPY_DISABLE_CPU_FEATURES"] = disabled
-        argv = [sys.executable, "-c", _EPISODE_DIGESTS, *cases]
-        runs.append(subprocess.run(argv, env=env, capture_output=True, text=True, check=True))
-    assert runs[0].stdout.count(" Episode ") == len(cases), runs[0].stdout
-    assert runs[0].stdout == runs[1].stdout
+    on, off = outputs_with_and_without_avx512(_EPISODE_DIGESTS, cases)
+    assert on.count(" Episode ") == len(cases), on
+    assert on == off

@@ -14,6 +14,7 @@ from more.core.errors import MoreError
 from more.sim import assets as A
 from more.sim import library as L
 from more.sim import shapes as S
+from tests.sim.conftest import outputs_with_and_without_avx512
 
 SHIPPED = L.read_library()
 PASSED = [o for o in SHIPPED if o["passed"]]
@@ -187,15 +188,6 @@ def test_the_shapes_do_not_depend_on_numpys_cpu_kernels() -> None:
     # the C library in the last bit, and the meshing turns that into other meshes. With
     # those kernels turned off, every family's vertices must come out bit for bit the
     # same (on a CPU without AVX512 both runs take the same path).
-    import os
-    import subprocess
-    import sys
-
     ids = [f"deform/{f}_{k:03d}" for f in S.FAMILY_COUNTS if f != "pbmesh" for k in (0, 7)]
-    env = dict(os.environ)
-    runs = []
-    for disabled in ("", "X86_V4 AVX512_ICL AVX512_SPR"):
-        env["NPY_DISABLE_CPU_FEATURES"] = disabled
-        argv = [sys.executable, "-c", _SURFACE_DIGESTS, *ids]
-        runs.append(subprocess.run(argv, env=env, capture_output=True, text=True, check=True))
-    assert runs[0].stdout == runs[1].stdout and runs[0].stdout.count("\n") == len(ids)
+    on, off = outputs_with_and_without_avx512(_SURFACE_DIGESTS, ids)
+    assert on == off and on.count("\n") == len(ids)
