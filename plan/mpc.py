@@ -22,6 +22,9 @@ itself (the sim driver's oracle). The planner never knows which.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
@@ -143,21 +146,51 @@ class ModelPredictor:
     def predict(
         self, obj_hist: np.ndarray, cands: Candidates, sequential: bool = False
     ) -> np.ndarray:
+        """Roll every candidate out, in chunks of ``self.chunk`` (one at a time when
+        ``sequential``).
+
+        On a CPU with several torch threads, the chunks run side by side, one per
+        Python thread, each op on one core, instead of one chunk after another with
+        every op split over the cores. A chunk's ops are small (a ``tiny`` model's
+        replan is about 90 000 of them), and splitting each costs a synchronisation per
+        op. Alternated in one run on 2 cores (``bench/mpc.py``'s replan): 0.66 -> 0.60 s
+        for ``tiny`` in bf16, 2.73 -> 2.24 s for ``small`` in fp32, 1.60 -> 1.30 s in
+        bf16. The predictions are the same bits (``tests/plan/test_mpc.py``).
+        """
         b, steps = cands.poses.shape[:2]
         size = 1 if sequential else self.chunk
         hist = self._tensor(obj_hist)
-        out = []
-        for i in range(0, b, size):
-            tool = self._tensor(cands.tool_seq[i : i + size])
-            n = tool.shape[0]
-            oh = hist.expand(n, *obj_hist.shape)
-            if self.route is None:
-                r = rollout(self.model, oh, tool, steps, "gate")
-            else:
-                labels = torch.full((n,), self.route, dtype=torch.long, device=self.device)
-                r = rollout(self.model, oh, tool, steps, "label", labels)
-            out.append(r.preds.cpu().numpy())
-        return np.concatenate(out)
+
+        def chunk(i: int) -> np.ndarray:
+            # Grad mode and autocast are per thread: each worker enters its own.
+            with torch.inference_mode():
+                tool = self._tensor(cands.tool_seq[i : i + size])
+                n = tool.shape[0]
+                oh = hist.expand(n, *obj_hist.shape)
+                if self.route is None:
+                    r = rollout(self.model, oh, tool, steps, "gate")
+                else:
+                    labels = torch.full((n,), self.route, dtype=torch.long, device=self.device)
+                    r = rollout(self.model, oh, tool, steps, "label", labels)
+                return r.preds.cpu().numpy()
+
+        starts = range(0, b, size)
+        workers = min(torch.get_num_threads(), len(starts))
+        if self.device.type != "cpu" or workers < 2 or sequential:
+            return np.concatenate([chunk(i) for i in starts])
+        with _intra_op_threads(1), ThreadPoolExecutor(workers) as pool:
+            return np.concatenate(list(pool.map(chunk, starts)))
+
+
+@contextlib.contextmanager
+def _intra_op_threads(n: int) -> Iterator[None]:
+    """torch's intra-op thread count set to ``n`` inside, and put back after."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 # ----------------------------------------------------------------------------- candidates

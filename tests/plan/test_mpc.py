@@ -4,7 +4,7 @@ import torch
 
 from more.core.geometry import chamfer_np
 from more.model.config import ModelConfig
-from more.model.world_model import build_model
+from more.model.world_model import Model, build_model
 from more.plan import mpc as M
 from tests.plan.conftest import FakeDriver, box_cloud
 
@@ -68,10 +68,21 @@ def test_choose_takes_the_best_candidate_and_stop_step() -> None:
     assert M.choose(costs) == (1, 1)
 
 
-def test_batched_rollout_equals_one_candidate_at_a_time() -> None:
+def _moving_model(precision: str = "fp32") -> Model:
+    """A small model whose predictions differ from candidate to candidate: a freshly built
+    one predicts no motion at all (its output layers start at zero)."""
     torch.manual_seed(0)
     cfg = ModelConfig(object_points=256, tool_points=20, object_patches=16, tool_patches=4)
-    pred = M.ModelPredictor(build_model(cfg), H, chunk=16)
+    model = build_model(cfg)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_(0.0, 0.1)
+    model.precision = precision
+    return model
+
+
+def test_batched_rollout_equals_one_candidate_at_a_time() -> None:
+    pred = M.ModelPredictor(_moving_model(), H, chunk=16)
     d = FakeDriver()
     cloud = box_cloud(256)
     c = M.push_candidates(cloud, d.pose, d.tool_points_at, M.MPCConfig(contacts=6, push_frames=3),
@@ -82,7 +93,30 @@ def test_batched_rollout_equals_one_candidate_at_a_time() -> None:
         batched = pred.predict(hist, c)
         one_by_one = pred.predict(hist, c, sequential=True)
         assert batched.shape == (18, 3, 256, 3)
+        assert np.abs(batched[0] - batched[17]).max() > 1e-5  # candidates predict apart
         np.testing.assert_allclose(batched, one_by_one, atol=2e-6)
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_chunks_side_by_side_give_the_bits_of_chunks_in_turn(precision: str) -> None:
+    pred = M.ModelPredictor(_moving_model(precision), H, chunk=4)
+    d = FakeDriver()
+    cloud = box_cloud(256)
+    c = M.push_candidates(cloud, d.pose, d.tool_points_at, M.MPCConfig(contacts=4, push_frames=3),
+                          H, np.random.default_rng(0))  # fmt: skip
+    hist = np.repeat(cloud[None], H, axis=0)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)  # one thread: the chunks run in turn
+        in_turn = pred.predict(hist, c)
+        torch.set_num_threads(2)  # three chunks of 4 over two threads
+        side_by_side = pred.predict(hist, c)
+        assert torch.get_num_threads() == 2  # put back
+    finally:
+        torch.set_num_threads(before)
+    assert side_by_side.shape == (12, 3, 256, 3)
+    assert np.abs(in_turn[0] - in_turn[11]).max() > 1e-5  # candidates predict apart
+    np.testing.assert_array_equal(side_by_side, in_turn)
 
 
 def _heuristic() -> M.ModelPredictor:
