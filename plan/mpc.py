@@ -149,13 +149,15 @@ class ModelPredictor:
         """Roll every candidate out, in chunks of ``self.chunk`` (one at a time when
         ``sequential``).
 
-        On a CPU with several torch threads, the chunks run side by side, one per
-        Python thread, each op on one core, instead of one chunk after another with
-        every op split over the cores. A chunk's ops are small (a ``tiny`` model's
-        replan is about 90 000 of them), and splitting each costs a synchronisation per
-        op. Alternated in one run on 2 cores (``bench/mpc.py``'s replan): 0.66 -> 0.60 s
-        for ``tiny`` in bf16, 2.73 -> 2.24 s for ``small`` in fp32, 1.60 -> 1.30 s in
-        bf16. The predictions are the same bits (``tests/plan/test_mpc.py``).
+        On a CPU with several torch threads and at least as many chunks, the chunks
+        run side by side, one per Python thread, each op on one core, instead of one
+        chunk after another with every op split over the cores. A chunk's ops are
+        small (a ``tiny`` replan is about 94 000 of them), and splitting each costs a
+        synchronisation. The replan of 48 candidates on 2 cores, before and after
+        alternated in one run (docs/planning.md): ``small`` 2.49-2.94 -> 2.16-2.59 s
+        in fp32 and 1.31-1.50 -> 1.09-1.26 s in bf16; ``tiny`` gains less than the
+        noise of those rounds. The predictions are the same bits
+        (``tests/plan/test_mpc.py``).
         """
         b, steps = cands.poses.shape[:2]
         size = 1 if sequential else self.chunk
@@ -175,10 +177,12 @@ class ModelPredictor:
                 return r.preds.cpu().numpy()
 
         starts = range(0, b, size)
-        workers = min(torch.get_num_threads(), len(starts))
-        if self.device.type != "cpu" or workers < 2 or sequential:
+        threads = torch.get_num_threads()
+        # Side by side only where every core gets a chunk: a machine with more cores
+        # than chunks keeps splitting each op over all of them (not measured here).
+        if self.device.type != "cpu" or sequential or threads < 2 or len(starts) < threads:
             return np.concatenate([chunk(i) for i in starts])
-        with _intra_op_threads(1), ThreadPoolExecutor(workers) as pool:
+        with _intra_op_threads(1), ThreadPoolExecutor(threads) as pool:
             return np.concatenate(list(pool.map(chunk, starts)))
 
 

@@ -1,3 +1,5 @@
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import pytest
 import torch
@@ -98,19 +100,32 @@ def test_batched_rollout_equals_one_candidate_at_a_time() -> None:
 
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_chunks_side_by_side_give_the_bits_of_chunks_in_turn(precision: str) -> None:
+def test_chunks_side_by_side_give_the_bits_of_chunks_in_turn(
+    precision: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
     pred = M.ModelPredictor(_moving_model(precision), H, chunk=4)
     d = FakeDriver()
     cloud = box_cloud(256)
     c = M.push_candidates(cloud, d.pose, d.tool_points_at, M.MPCConfig(contacts=4, push_frames=3),
                           H, np.random.default_rng(0))  # fmt: skip
     hist = np.repeat(cloud[None], H, axis=0)
+    pools: list[int] = []
+
+    class CountingPool(ThreadPoolExecutor):
+        def __init__(self, workers: int) -> None:
+            pools.append(workers)
+            super().__init__(workers)
+
+    monkeypatch.setattr(M, "ThreadPoolExecutor", CountingPool)
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(1)  # one thread: the chunks run in turn
         in_turn = pred.predict(hist, c)
+        torch.set_num_threads(4)  # more threads than the 3 chunks: in turn, each op split
+        assert np.array_equal(pred.predict(hist, c), in_turn) and pools == []
         torch.set_num_threads(2)  # three chunks of 4 over two threads
         side_by_side = pred.predict(hist, c)
+        assert pools == [2]
         assert torch.get_num_threads() == 2  # put back
     finally:
         torch.set_num_threads(before)
