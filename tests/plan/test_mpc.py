@@ -8,6 +8,7 @@ from more.core.geometry import chamfer_np
 from more.model.config import ModelConfig
 from more.model.world_model import Model, build_model
 from more.plan import mpc as M
+from tests.model.test_world_model import _perturbed
 from tests.plan.conftest import FakeDriver, box_cloud
 
 H = 8
@@ -76,9 +77,7 @@ def _moving_model(precision: str = "fp32") -> Model:
     torch.manual_seed(0)
     cfg = ModelConfig(object_points=256, tool_points=20, object_patches=16, tool_patches=4)
     model = build_model(cfg)
-    with torch.no_grad():
-        for p in model.parameters():
-            p.normal_(0.0, 0.1)
+    _perturbed(model, 0.1)
     model.precision = precision
     return model
 
