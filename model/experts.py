@@ -22,6 +22,7 @@ import torch
 from torch import Tensor, nn
 
 from more.core.geometry import (
+    argmin_last,
     best_rigid_fit,
     rotation_6d_to_matrix,
     scale_rotation,
@@ -187,7 +188,7 @@ def contact_features(
             # own form for clouds this size, without its square root of every pair),
             # then the distance exactly, from the vector to it.
             xa, ya = squared_distance_factors(current, tool)
-            v = (gather(tool, torch.bmm(xa, ya.mT).argmin(dim=-1)) - current) / mm
+            v = (gather(tool, argmin_last(torch.bmm(xa, ya.mT))) - current) / mm
             norm = v.norm(dim=-1, keepdim=True)
             parts.append(v / (1.0 + norm))
             parts.append(torch.exp(-norm * (mm / (CONTACT_RANGE * scale))))

@@ -278,6 +278,20 @@ def test_squared_distance_factors_multiply_to_squared_distances():
     torch.testing.assert_close((xa @ ya.mT)[0], brute, rtol=0, atol=1e-15)
 
 
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_argmin_last_is_torchs_argmin_with_ties_and_nans(dtype):
+    """NumPy's argmin against torch's: the same first index of equal minima, of the first
+    NaN, on a strided view, and torch's own where NumPy cannot serve."""
+    rng = _rng(23)
+    d = torch.from_numpy(rng.integers(0, 6, size=(4, 33, 100))).to(dtype)  # many ties
+    d[1, 5, 40] = d[1, 5, 7] = float("nan")
+    for view in (d, d.mT, d[:, ::2, 3:]):
+        assert torch.equal(g.argmin_last(view), view.argmin(dim=-1))
+    grad = d.clone().requires_grad_(True)
+    for other in (grad, d.to(torch.bfloat16)):
+        assert torch.equal(g.argmin_last(other), other.argmin(dim=-1))
+
+
 def test_chamfer_gradients_finite_on_identical_clouds():
     a = _t(_cloud(_rng(7), 30)).requires_grad_(True)
     for variant in ("squared", "l2"):
