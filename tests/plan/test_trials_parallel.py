@@ -14,12 +14,14 @@ from more.plan import mpc as M
 from more.plan.trials import Factories, Loaded, RunConfig, ship, unship
 from tests.model.conftest import M as TOOL_POINTS
 from tests.model.conftest import N, T, small_config
+from tests.model.test_world_model import _perturbed
 
 
 def test_shipped_weights_rebuild_the_same_model() -> None:
-    torch.manual_seed(0)
     cfg = small_config("more")
-    model = build_model(cfg).eval()
+    # Random weights: a new model's heads are their priors, so only its gate would tell
+    # a rebuilt model that loaded no weights from this one.
+    model = _perturbed(build_model(cfg), 0.1)
     loaded = Loaded("more", lambda d: M.ModelPredictor(model, cfg.history), cfg.history,
                     {"ckpt": "runs/x", "step": 4}, model)  # fmt: skip
     shipped = pickle.loads(pickle.dumps(ship(loaded)))  # what crosses to a task
