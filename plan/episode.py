@@ -8,7 +8,8 @@
 2. **plan**: sample candidates on the latest observation, roll them out, choose the
    best candidate and stop step (:mod:`more.plan.mpc`);
 3. **execute** the chosen waypoints one control period at a time, observing after
-   each one; push candidates are reached by a transit above the object first;
+   each one; push candidates are reached by a transit above the object first, which
+   comes down clear of the object and moves in at push height;
 4. repeat until the Chamfer distance to the goal is under the threshold, the step
    budget is spent, or the driver faults.
 
@@ -184,24 +185,69 @@ def _steps_between(a: np.ndarray, b: np.ndarray, step: float) -> np.ndarray:
     return a + (np.arange(1, n + 1) / n)[:, None] * (b - a)
 
 
-def transit_path(driver: Driver, start: np.ndarray, target: np.ndarray, top: float) -> Trajectory:
+def transit_path(
+    driver: Driver, start: np.ndarray, target: np.ndarray, top: float,
+    via: np.ndarray | None = None,
+) -> Trajectory:  # fmt: skip
     """Up to ``top``, across, and down to ``target``, inside the speed limit (orientation
-    of ``target``)."""
+    of ``target``). With ``via`` (a position at ``target``'s height), down there instead,
+    then across to ``target`` at that height."""
     step = 0.9 * driver.limits.max_speed * driver.control_dt
     a = start[:3, 3]
     b = target[:3, 3]
+    low = b if via is None else np.asarray(via, dtype=np.float64)
     z = max(top, a[2], b[2])
     up = np.array([a[0], a[1], z])
-    over = np.array([b[0], b[1], z])
+    over = np.array([low[0], low[1], z])
     pts = [
         _steps_between(a, up, step),
         _steps_between(up, over, step),
-        _steps_between(over, b, step),
+        _steps_between(over, low, step),
     ]
+    if via is not None:
+        pts.append(_steps_between(low, b, step))
     pos = np.concatenate(pts)
     poses = np.repeat(target[None], len(pos), axis=0).copy()
     poses[:, :3, 3] = pos
     return Trajectory(poses, None)
+
+
+DESCENT_CLEARANCE_M = 0.02
+"""How far, in the plane, the tool's footprint stays from the observed object where a
+push's transit comes down (:func:`descent_point`)."""
+
+DESCENT_STEP_M = 0.005
+DESCENT_BACK_MAX_M = 0.1
+
+
+def descent_point(
+    driver: Driver, target: np.ndarray, direction: np.ndarray, cloud: np.ndarray
+) -> np.ndarray:
+    """Where a push's transit comes down: the start ``target`` moved back against the
+    push ``direction``, in steps of 5 mm, until the tool's footprint is
+    :data:`DESCENT_CLEARANCE_M` clear of every point of ``cloud`` in the plane (at most
+    10 cm back, and inside the workspace). Returns the position, at ``target``'s height.
+
+    A push starts only a standoff (12 mm) from the observed cloud, and a cloud fused
+    from cameras can miss the side that faces the tool by more than that: on the demo's
+    calibrated rig, the fused push-box's near face sat 3-7 mm inside the true one. A
+    tool that comes down on the object's edge presses it into the table (in the
+    simulator the box went through it). Coming down clear and moving in at push height
+    turns the same error into a nudge sideways.
+    """
+    d = np.array([direction[0], direction[1], 0.0], dtype=np.float64)
+    if np.linalg.norm(d) < 1e-9:  # no horizontal push: back away from the object instead
+        d = np.array([*(cloud.mean(axis=0)[:2] - target[:2, 3]), 0.0])
+    d /= max(float(np.linalg.norm(d)), 1e-9)
+    obj = np.asarray(cloud, dtype=np.float64)[:, :2]
+    pose = target.copy()
+    for k in range(round(DESCENT_BACK_MAX_M / DESCENT_STEP_M) + 1):
+        pose[:3, 3] = driver.limits.clamp(target[:3, 3] - k * DESCENT_STEP_M * d)
+        foot = driver.tool_points_at(pose, 0.0)[:, :2]
+        gap = np.sqrt(((foot[:, None] - obj[None]) ** 2).sum(-1).min())
+        if gap >= DESCENT_CLEARANCE_M:
+            break
+    return pose[:3, 3].copy()
 
 
 def _tool_bottom(driver: Driver, pose: np.ndarray) -> float:
@@ -236,15 +282,19 @@ class Runner:
             self.log.clip(self.driver.execute(traj))
             self.observe(phase)
 
-    def transit_to(self, target: np.ndarray) -> None:
+    def transit_to(self, target: np.ndarray, push: np.ndarray | None = None) -> None:
+        """Over the object to ``target``; for a push (its horizontal ``push`` direction),
+        down clear of the object first (:func:`descent_point`)."""
         obs = self.hist.latest
         top = float(obs.object_points[:, 2].max()) + _tool_bottom(self.driver, target)
-        self.move(transit_path(self.driver, obs.tool_pose, target, top + self.cfg.clearance_m),
-                  "transit", observe_each=False)  # fmt: skip
+        via = None if push is None else descent_point(self.driver, target, push,
+                                                      obs.object_points)  # fmt: skip
+        path = transit_path(self.driver, obs.tool_pose, target, top + self.cfg.clearance_m, via)
+        self.move(path, "transit", observe_each=False)
 
     def run_candidate(self, cands: M.Candidates, b: int, stop: int, phase: str) -> None:
         if cands.kind == "push":
-            self.transit_to(cands.start[b])
+            self.transit_to(cands.start[b], cands.poses[b, -1, :3, 3] - cands.start[b, :3, 3])
         traj = Trajectory(cands.poses[b, : stop + 1], cands.widths[b, : stop + 1])
         self.move(traj, phase, observe_each=True)
 

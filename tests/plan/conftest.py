@@ -1,9 +1,11 @@
 """A fake robot with analytic physics for the planner's tests.
 
-The object is a rigid cloud that moves with the tool's translation while the tool is
-below the object's top and within ``REACH_M`` of its centroid horizontally (a push),
-and stays put otherwise (a transit above it). The heuristic model predicts exactly
-this for a push, which gives the planner a known-perfect model.
+The object is a rigid cloud that moves with the tool's translation on every step that
+starts with the tool below the object's top and its footprint within ``REACH_M`` of
+the cloud in the plane (a push: a push candidate starts a standoff from the cloud), and
+stays put otherwise (a transit above it, or coming down clear of it and moving in).
+The heuristic model predicts exactly this for a push, which gives the planner a
+known-perfect model.
 """
 
 from __future__ import annotations
@@ -19,8 +21,11 @@ from more.plan.driver import (
     Trajectory,
     clip_waypoints,
 )
+from more.plan.mpc import MPCConfig
 
-REACH_M = 0.2
+REACH_M = MPCConfig().standoff_m + 0.002
+"""A push's standoff and 2 mm: a transit's last step, which ends at a push's start,
+starts at least 5 mm farther out (``descent_point`` backs off in 5 mm steps)."""
 
 
 def box_cloud(n: int = 256, size: float = 0.06, seed: int = 0) -> np.ndarray:
@@ -74,10 +79,10 @@ class FakeDriver:
         ex = clip_waypoints(self.pose, trajectory, self.limits, self.control_dt, self.width)
         for T in ex.poses:
             step = T[:3, 3] - self.pose[:3, 3]
-            c = self.cloud.mean(axis=0)
-            low = T[2, 3] < self.cloud[:, 2].max()
-            near = np.linalg.norm(T[:2, 3] - c[:2]) < REACH_M
-            if low and near:
+            low = self.pose[2, 3] < self.cloud[:, 2].max()
+            foot = self.tool_points_at(self.pose)[:, :2]
+            gap = np.sqrt(((foot[:, None] - self.cloud[None, :, :2]) ** 2).sum(-1)).min()
+            if low and gap < REACH_M:
                 self.cloud = self.cloud + np.array([step[0], step[1], 0.0])
             self.pose = T.copy()
         return ex

@@ -12,8 +12,15 @@ from more.core.capture import CaptureWriter
 from more.core.errors import MoreError
 from more.core.geometry import chamfer_np
 from more.plan import mpc as M
-from more.plan.driver import SceneFault, Trajectory
-from more.plan.episode import EpisodeConfig, EpisodeLog, Runner, run_episode, transit_path
+from more.plan.driver import Executed, Observation, SceneFault, Trajectory
+from more.plan.episode import (
+    DESCENT_CLEARANCE_M,
+    EpisodeConfig,
+    EpisodeLog,
+    Runner,
+    run_episode,
+    transit_path,
+)
 from more.sim import render as R
 from more.sim.driver import SimDriver, SimDriverConfig, SimOracle
 from more.sim.tasks import get_task, make_goal
@@ -102,6 +109,49 @@ def test_the_goal_is_reproducible_and_the_oracle_planner_reaches_it() -> None:
         log = EpisodeLog({}, goal)
         s = run_episode(d, SimOracle(d), goal, EpisodeConfig(max_steps=6), log, 8)
     assert s["status"] == "success" and s["final_cd"] < 0.01
+
+
+def test_a_push_comes_down_clear_of_an_object_seen_short_of_its_near_face() -> None:
+    """A fused cloud can miss the face that the tool pushes by more than the standoff.
+    Here the seen box is the true one moved 18 mm away from the tool: its push starts
+    6 mm inside the true box. The transit comes down clear of the seen box and moves in
+    at push height, which nudges the true box sideways; coming down at the start
+    pressed its edge into the table (the box went through it)."""
+    with SimDriver(SimDriverConfig(BOX, 0)) as d:
+        runner = Runner(d, EpisodeConfig(), EpisodeLog({}, np.zeros((1, 3))), 8)
+        true0 = runner.observe("probe").object_points
+        one = M.MPCConfig(contacts=1, directions=1)
+        c = M.push_candidates(true0, d.pose, d.tool_points_at, one, 8, np.random.default_rng(0))
+        push = c.poses[0, -1, :3, 3] - c.start[0, :3, 3]
+        push[2] = 0.0
+        push /= np.linalg.norm(push)
+        obs = runner.hist.latest
+        seen = (true0 + 0.018 * push).astype(np.float32)
+        runner.hist.push(Observation(seen, obs.tool_points, obs.tool_pose, obs.width, obs.stamp))
+        c = M.push_candidates(seen, d.pose, d.tool_points_at, one, 8, np.random.default_rng(0))
+        start_xy = c.start[0, :2, 3]
+        lowest = []
+        execute = d.execute
+
+        def watched(traj: Trajectory) -> Executed:
+            for k in range(len(traj.poses)):  # one waypoint at a time, to watch the box
+                ex = execute(Trajectory(traj.poses[k : k + 1]))
+                lowest.append(float(d._points()[:, 2].min()))
+                T = traj.poses[k]
+                if T[2, 3] > c.start[0, 2, 3] + 1e-6:  # above push height: the descent
+                    foot = d.tool_points_at(T, 0.0)[:, :2]
+                    gap = np.sqrt(((foot[:, None] - seen[None, :, :2]) ** 2).sum(-1)).min()
+                    assert gap >= DESCENT_CLEARANCE_M or T[2, 3] > seen[:, 2].max() + 0.02
+            return ex
+
+        d.execute = watched  # type: ignore[method-assign]
+        runner.transit_to(c.start[0], c.poses[0, -1, :3, 3] - c.start[0, :3, 3])
+        d.execute = execute  # type: ignore[method-assign]
+        true1 = d._points()
+    np.testing.assert_allclose(d.pose[:2, 3], start_xy, atol=1e-9)  # it got to the start
+    assert min(lowest) > -0.002, min(lowest)  # the box stayed on the table
+    moved = (true1 - true0).mean(0)
+    assert abs(moved[2]) < 0.002 and 0.002 < float(moved[:2] @ push[:2]) < 0.012, moved
 
 
 @pytest.mark.slow
