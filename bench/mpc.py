@@ -50,6 +50,20 @@ def _time(fn: object, repeats: int) -> float:
     return float(np.median(times))
 
 
+def replan_flops(pred: M.ModelPredictor, hist: np.ndarray, cands: M.Candidates) -> int:
+    """Matmul FLOPs of one rollout of ``cands``, counted with the chunks in turn on this
+    thread: ``FlopCounterMode`` sees only the thread it was entered in, and on a CPU
+    with several threads ``ModelPredictor`` runs its chunks on others (it read 0)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with FlopCounterMode(display=False) as counter:
+            pred.predict(hist, cands)
+    finally:
+        torch.set_num_threads(threads)
+    return int(counter.get_total_flops())
+
+
 def matmul_rate(device: torch.device, n: int = 1024, dtype: torch.dtype = torch.float32) -> float:
     """FLOP/s of a dense ``n x n`` matmul (median of 5, as bench/model.py measures)."""
     a = torch.randn(n, n, device=device, dtype=dtype)
@@ -94,9 +108,7 @@ def main() -> None:
             model.precision = precision
             pred = M.ModelPredictor(model, H)
             pred.route = 0
-            with FlopCounterMode(display=False) as counter:
-                pred.predict(hist, cands)
-            floor = counter.get_total_flops() / peaks[precision]
+            floor = replan_flops(pred, hist, cands) / peaks[precision]
 
             def replan(sequential: bool, pred: M.ModelPredictor = pred) -> None:
                 preds = pred.predict(hist, cands, sequential=sequential)

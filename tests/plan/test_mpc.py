@@ -133,6 +133,33 @@ def test_chunks_side_by_side_give_the_bits_of_chunks_in_turn(
     np.testing.assert_array_equal(side_by_side, in_turn)
 
 
+def test_the_mpc_bench_counts_a_replans_flops_whatever_the_threads() -> None:
+    """The FLOP counter sees only its own thread; side by side, the chunks run on others."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from bench.mpc import replan_flops
+
+    pred = M.ModelPredictor(_moving_model("fp32"), H, chunk=4)
+    d = FakeDriver()
+    cloud = box_cloud(256)
+    c = M.push_candidates(cloud, d.pose, d.tool_points_at, M.MPCConfig(contacts=4, push_frames=3),
+                          H, np.random.default_rng(0))  # fmt: skip
+    hist = np.repeat(cloud[None], H, axis=0)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)  # the chunks in turn, on this thread
+        with FlopCounterMode(display=False) as in_turn:
+            pred.predict(hist, c)
+        torch.set_num_threads(2)  # where predict runs the three chunks side by side
+        with FlopCounterMode(display=False) as naive:
+            pred.predict(hist, c)
+        assert naive.get_total_flops() < in_turn.get_total_flops()  # what the bench read
+        assert replan_flops(pred, hist, c) == in_turn.get_total_flops() > 0
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 def _heuristic() -> M.ModelPredictor:
     return M.ModelPredictor(build_model(ModelConfig(method="heuristic")), H)
 
