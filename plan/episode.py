@@ -204,7 +204,7 @@ def transit_path(
         _steps_between(up, over, step),
         _steps_between(over, low, step),
     ]
-    if via is not None:
+    if np.linalg.norm(b - low) > 0.0:
         pts.append(_steps_between(low, b, step))
     pos = np.concatenate(pts)
     poses = np.repeat(target[None], len(pos), axis=0).copy()
