@@ -144,9 +144,9 @@ def test_a_push_comes_down_clear_of_an_object_seen_short_of_its_near_face() -> N
                     assert gap >= DESCENT_CLEARANCE_M or T[2, 3] > seen[:, 2].max() + 0.02
             return ex
 
-        d.execute = watched  # type: ignore[method-assign]
+        d.execute = watched
         runner.transit_to(c.start[0], c.poses[0, -1, :3, 3] - c.start[0, :3, 3])
-        d.execute = execute  # type: ignore[method-assign]
+        d.execute = execute
         true1 = d._points()
     np.testing.assert_allclose(d.pose[:2, 3], start_xy, atol=1e-9)  # it got to the start
     assert min(lowest) > -0.002, min(lowest)  # the box stayed on the table
