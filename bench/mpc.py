@@ -54,13 +54,8 @@ def replan_flops(pred: M.ModelPredictor, hist: np.ndarray, cands: M.Candidates) 
     """Matmul FLOPs of one rollout of ``cands``, counted with the chunks in turn on this
     thread: ``FlopCounterMode`` sees only the thread it was entered in, and on a CPU
     with several threads ``ModelPredictor`` runs its chunks on others (it read 0)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        with FlopCounterMode(display=False) as counter:
-            pred.predict(hist, cands)
-    finally:
-        torch.set_num_threads(threads)
+    with M.intra_op_threads(1), FlopCounterMode(display=False) as counter:
+        pred.predict(hist, cands)
     return int(counter.get_total_flops())
 
 

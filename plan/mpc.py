@@ -182,12 +182,12 @@ class ModelPredictor:
         # than chunks keeps splitting each op over all of them (not measured here).
         if self.device.type != "cpu" or sequential or threads < 2 or len(starts) < threads:
             return np.concatenate([chunk(i) for i in starts])
-        with _intra_op_threads(1), ThreadPoolExecutor(threads) as pool:
+        with intra_op_threads(1), ThreadPoolExecutor(threads) as pool:
             return np.concatenate(list(pool.map(chunk, starts)))
 
 
 @contextlib.contextmanager
-def _intra_op_threads(n: int) -> Iterator[None]:
+def intra_op_threads(n: int) -> Iterator[None]:
     """torch's intra-op thread count set to ``n`` inside, and put back after."""
     before = torch.get_num_threads()
     torch.set_num_threads(n)

@@ -98,16 +98,21 @@ def test_batched_rollout_equals_one_candidate_at_a_time() -> None:
         np.testing.assert_allclose(batched, one_by_one, atol=2e-6)
 
 
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_chunks_side_by_side_give_the_bits_of_chunks_in_turn(
-    precision: str, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def _three_chunks(precision: str) -> tuple[M.ModelPredictor, np.ndarray, M.Candidates]:
+    """A moving model's predictor in chunks of 4, a history and 12 push candidates."""
     pred = M.ModelPredictor(_moving_model(precision), H, chunk=4)
     d = FakeDriver()
     cloud = box_cloud(256)
     c = M.push_candidates(cloud, d.pose, d.tool_points_at, M.MPCConfig(contacts=4, push_frames=3),
                           H, np.random.default_rng(0))  # fmt: skip
-    hist = np.repeat(cloud[None], H, axis=0)
+    return pred, np.repeat(cloud[None], H, axis=0), c
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_chunks_side_by_side_give_the_bits_of_chunks_in_turn(
+    precision: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    pred, hist, c = _three_chunks(precision)
     pools: list[int] = []
 
     class CountingPool(ThreadPoolExecutor):
@@ -139,12 +144,7 @@ def test_the_mpc_bench_counts_a_replans_flops_whatever_the_threads() -> None:
 
     from bench.mpc import replan_flops
 
-    pred = M.ModelPredictor(_moving_model("fp32"), H, chunk=4)
-    d = FakeDriver()
-    cloud = box_cloud(256)
-    c = M.push_candidates(cloud, d.pose, d.tool_points_at, M.MPCConfig(contacts=4, push_frames=3),
-                          H, np.random.default_rng(0))  # fmt: skip
-    hist = np.repeat(cloud[None], H, axis=0)
+    pred, hist, c = _three_chunks("fp32")
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(1)  # the chunks in turn, on this thread
