@@ -9,7 +9,7 @@ per frame set of 4 cameras:
 - align: ``rs.align`` to colour and the numpy copies (the capture pipeline's step);
 - segment: the geometric segmenter (crop, RANSAC, DBSCAN, masks in every view);
 - fuse: masks -> ``calib.fusion.fuse`` (back-projection, outliers, FPS to 512);
-- track: ``calib.fusion.track`` onto the previous cloud.
+- track: ``calib.fusion.Track.follow`` onto the next cloud.
 
 The baseline, measured in the same run on the same frame sets: bare ``rs.align`` plus
 Open3D ``PointCloud.create_from_depth_image`` of each aligned depth image.
@@ -28,7 +28,7 @@ import numpy as np
 import open3d as o3d
 import pyrealsense2 as rs
 
-from more.calib.fusion import track
+from more.calib.fusion import Track
 from more.core.capture import open_capture
 from more.real.perception import Perception
 from more.real.realsense import VirtualDevice, _Aligner
@@ -117,7 +117,8 @@ def main() -> None:
     t_align = _median_ms(aligned, args.repeat)
     t_seg = _median_ms(lambda: seg.masks(views), args.repeat)
     t_fuse = _median_ms(lambda: fuse_masked(views, masks, per._fuse), args.repeat)
-    t_track = _median_ms(lambda: track(cloud, moved), args.repeat)
+    first = Track.start(cloud)
+    t_track = _median_ms(lambda: first.follow(moved), args.repeat)
     total = t_align + t_seg + t_fuse + t_track
     print(f"4 x {cam0.width}x{cam0.height} frames, median of {args.repeat} runs each\n")
     print("| stage | ms |")

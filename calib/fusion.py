@@ -236,15 +236,20 @@ TRACK_GATE_M = 0.02
 TRACK_SMOOTH_K = 16
 
 
-def track(previous: np.ndarray, cloud: np.ndarray) -> np.ndarray:
-    """Carry the tracked points ``previous (N, 3)`` onto a new fused ``cloud``, keeping N.
+TRACK_REANCHOR_M = 0.002
+"""Where a point's non-rigid remainder is longer than this, the excess joins the track's
+shape (see :class:`Track`); below it the remainder is sampling noise as often as not."""
 
-    Fused clouds are re-sampled every frame (FPS), so point i of one frame is not
-    point i of the next; the world model needs it to be. This registers the previous
-    tracked points to the new cloud by point-to-point ICP (Open3D), then adds the
-    non-rigid remainder: each point's offset to its nearest new point, averaged over
-    its ``TRACK_SMOOTH_K`` neighbours (so sampling noise averages out and a deforming
-    object is followed). Returns float32 ``(N, 3)``.
+
+def register(previous: np.ndarray, cloud: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One step of tracking: ``previous (N, 3)`` onto a new fused ``cloud``.
+
+    Fused clouds are re-sampled every frame (FPS), so point i of one frame is not point
+    i of the next; the world model needs it to be. This registers ``previous`` to the
+    new cloud by point-to-point ICP (Open3D) and measures the non-rigid remainder: each
+    point's offset to its nearest new point, averaged over its ``TRACK_SMOOTH_K``
+    neighbours (so sampling noise averages out and a deforming object is followed).
+    Returns float64 ``(ICP transform (4, 4), remainder (N, 3))``.
     """
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(previous.astype(np.float64)))
     dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.astype(np.float64)))
@@ -265,5 +270,55 @@ def track(previous: np.ndarray, cloud: np.ndarray) -> np.ndarray:
     offset = new[nearest] - moved
     k = min(TRACK_SMOOTH_K, len(moved))
     _, idx = cKDTree(moved).query(moved, k=k)
-    smooth = offset[idx.reshape(len(moved), k)].mean(axis=1)
-    return (moved + smooth).astype(np.float32)
+    return T, offset[idx.reshape(len(moved), k)].mean(axis=1)
+
+
+def shrink(v: np.ndarray, length: float) -> np.ndarray:
+    """Each row of ``v (N, 3)`` shortened by ``length`` (rows shorter than it become 0)."""
+    norm = np.linalg.norm(v, axis=1, keepdims=True)
+    return v * np.clip(1.0 - length / np.maximum(norm, 1e-300), 0.0, None)
+
+
+@dataclass(frozen=True)
+class Track:
+    """The object's points followed across fused clouds: point i of every frame is one
+    material point.
+
+    ``shape`` is the first cloud, carried by ``pose``; each new cloud moves the pose by
+    ICP from the carried shape (:func:`register`), and the frame's points are the carried
+    shape plus that frame's remainder. Registering frame to frame instead (each frame's
+    points, remainder included, the next one's start) keeps every frame's sampling noise
+    in the points for good, a random walk: on the demo's rendered rig (2 probes and 2 MPC
+    steps, 29-45 frames) the tracked points were 3.4 and 4.5 mm from the true ones on
+    average for a pushed box, 6.5 and 3.2 mm for a pushed teddy and 5.7 mm for a grasped
+    toy, against 1.4, 1.7, 2.8, 1.6 and 5.4 mm carried from the shape. A deformation
+    that lasts (a dent, a bend) joins the shape where the remainder exceeds
+    ``TRACK_REANCHOR_M``, so later frames start from the deformed shape, not from the
+    first cloud. ``tests/calib/test_track.py`` has the analytic cases.
+
+    Immutable: :meth:`follow` returns the next track, so a caller can check it (a jump)
+    before keeping it.
+    """
+
+    shape: np.ndarray
+    """``(N, 3)`` float64: the object's points in the first cloud's pose."""
+    pose: np.ndarray
+    """``(4, 4)``: the shape's rigid motion from the first cloud to now."""
+    points: np.ndarray
+    """``(N, 3)`` float32: this frame's tracked points."""
+
+    @classmethod
+    def start(cls, cloud: np.ndarray) -> Track:
+        """A track whose first frame is ``cloud``."""
+        return cls(cloud.astype(np.float64), np.eye(4), cloud.astype(np.float32))
+
+    def follow(self, cloud: np.ndarray) -> Track:
+        """This track carried onto the next fused ``cloud``."""
+        delta, remainder = register(transform_points_np(self.pose, self.shape), cloud)
+        pose = delta @ self.pose
+        rigid = transform_points_np(pose, self.shape)
+        kept = shrink(remainder, TRACK_REANCHOR_M)
+        shape = self.shape
+        if kept.any():
+            shape = transform_points_np(np.linalg.inv(pose), rigid + kept)
+        return Track(shape, pose, (rigid + remainder).astype(np.float32))

@@ -3,7 +3,7 @@
 Data flow per call of :meth:`Perception.observe`::
 
     FrameSet -> segmenter masks (every view) -> calib.fusion.fuse (back-project, merge,
-    workspace crop, outlier removal, FPS to N points) -> calib.fusion.track (point i
+    workspace crop, outlier removal, FPS to N points) -> calib.fusion.Track (point i
     stays one material point) -> (N, 3) float32, world frame of rig.json
 
 The cloud is *not* centred here: centring by the object mean happens once, in the
@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from more.calib.fusion import FuseOptions, fuse, track
+from more.calib.fusion import FuseOptions, Track, fuse
 from more.core.capture import CameraInfo
 from more.core.errors import MoreError
 from more.core.geometry import object_centre
@@ -89,12 +89,12 @@ class Perception:
         self._fuse = FuseOptions(
             points=self.options.points, workspace=self.options.workspace, erode=self.options.erode
         )
-        self._previous: np.ndarray | None = None
+        self._track: Track | None = None
         self.times = StageTimes()
 
     def reset(self) -> None:
         """Forget the track (a new episode, or after PerceptionLost)."""
-        self._previous = None
+        self._track = None
 
     def views(self, frameset: FrameSet) -> dict[str, View]:
         unknown = [s for s in frameset.frames if s not in self._cams]
@@ -113,8 +113,8 @@ class Perception:
         views = self.views(frameset)
         t0 = time.perf_counter()
         seg: Any = self.segmenter
-        if self.options.follow and self._previous is not None and hasattr(seg, "opts"):
-            centre = tuple(float(v) for v in self._previous.mean(axis=0))
+        if self.options.follow and self._track is not None and hasattr(seg, "opts"):
+            centre = tuple(float(v) for v in self._track.points.mean(axis=0))
             seg.opts = dataclasses.replace(seg.opts, seed=centre)
         try:
             masks = self.segmenter.masks(views)
@@ -125,18 +125,18 @@ class Perception:
             raise PerceptionLost(f"no object mask in any of the {len(views)} view(s)")
         cloud = fuse_masked(views, masks, self._fuse)
         t2 = time.perf_counter()
-        points = cloud if self._previous is None else track(self._previous, cloud)
-        if self._previous is not None:
-            jump = _jump(self._previous, points)
+        track = Track.start(cloud) if self._track is None else self._track.follow(cloud)
+        if self._track is not None:
+            jump = _jump(self._track.points, track.points)
             if jump > self.options.jump_gate_m:
                 raise PerceptionLost(
                     f"the object's centre jumped {jump * 100:.1f} cm in one observation "
                     f"(gate {self.options.jump_gate_m * 100:.1f} cm)"
                 )
         t3 = time.perf_counter()
-        self._previous = points
+        self._track = track
         self.times = StageTimes(t1 - t0, t2 - t1, t3 - t2)
-        return points
+        return track.points
 
 
 def _jump(before: np.ndarray, after: np.ndarray) -> float:
@@ -216,6 +216,7 @@ def fuse_capture_frames(capture: Path, rig_path: Path, out: Path, points: int = 
     clouds: list[np.ndarray] = []
     fused: list[np.ndarray] = []
     starts: list[bool] = []
+    track: Track | None = None
     indices = []
     for rec in tqdm(cap.frames, desc="fuse", unit="frame", disable=not progress):
         views = {
@@ -235,12 +236,15 @@ def fuse_capture_frames(capture: Path, rig_path: Path, out: Path, points: int = 
             cloud = fuse_masked(views, masks, fuse_opts)
         except PerceptionLost as exc:
             raise MoreError(f"{capture}: frame {rec.index}: {exc}") from None
-        prev = clouds[-1] if clouds else None
-        tracked = cloud if prev is None else track(prev, cloud)
-        if prev is not None and _jump(prev, tracked) > opts.jump_gate_m:
-            tracked = cloud  # another object, or a lost track: a new track starts here
-        starts.append(prev is None or tracked is cloud)
-        clouds.append(tracked)
+        if track is None:
+            track, start = Track.start(cloud), True
+        else:
+            nxt = track.follow(cloud)
+            # another object, or a lost track: a new track starts here
+            start = _jump(track.points, nxt.points) > opts.jump_gate_m
+            track = Track.start(cloud) if start else nxt
+        starts.append(start)
+        clouds.append(track.points)
         fused.append(cloud)
         indices.append(rec.index)
     with atomic_path(Path(out)) as tmp:

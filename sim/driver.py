@@ -13,7 +13,7 @@ does. Perception:
 - ``rendered``: the rig of a rendered capture renders the scene (its *true*
   poses), and the views are fused through the *calibrated* rig file
   (:func:`more.calib.fusion.fuse`: masks, back-projection, outlier removal, FPS
-  to N points), then registered frame to frame (:func:`more.calib.fusion.track`)
+  to N points), then tracked (:class:`more.calib.fusion.Track`)
   so point i stays one material point. This is the real robot's perception path.
 
 :class:`SimOracle` is the simulator itself behind the planner's ``Predictor``
@@ -25,7 +25,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -45,6 +45,9 @@ from more.sim import bodies as B
 from more.sim import interactions as I
 from more.sim.scene import PybulletScene, pose_to_pos_quat, quiet_stdout
 from more.sim.tasks import Task
+
+if TYPE_CHECKING:
+    from more.calib.fusion import Track
 
 PERCEPTION = ("ground-truth", "rendered")
 HOME_XY_OFFSET = (-0.13, 0.0)
@@ -326,13 +329,14 @@ class RigPerception:
         self.seed = cfg.seed
         with quiet_stdout():  # pybullet prints its argv on connecting
             self.client: Any = bc.BulletClient(connection_mode=p.DIRECT)
-        self.tracked: np.ndarray | None = None
+        self.track: Track | None = None
 
     def observe(
         self, verts: np.ndarray, faces: np.ndarray, tool: A.ToolAsset, part_T: list[np.ndarray],
         step: int,
     ) -> np.ndarray:  # fmt: skip
-        from more.calib.fusion import FuseOptions, fuse, track
+        from more.calib.fusion import FuseOptions, fuse
+        from more.calib.fusion import Track as _Track
         from more.sim import render as R
 
         c = self.client
@@ -349,8 +353,9 @@ class RigPerception:
             fused = fuse(views, FuseOptions(points=self.points, workspace=WORKSPACE_CROP))
         except MoreError as exc:
             raise PerceptionLost(f"perception lost: {exc}") from None
-        self.tracked = fused.points if self.tracked is None else track(self.tracked, fused.points)
-        return self.tracked
+        prev = self.track
+        self.track = _Track.start(fused.points) if prev is None else prev.follow(fused.points)
+        return self.track.points
 
     def close(self) -> None:
         if self.client is not None:
