@@ -92,6 +92,11 @@ class TrainConfig:
     """lambda of the gate cross-entropy."""
     warmup_fraction: float = 0.4
     """Share of the steps in the label-routed warm-up stage (gated methods)."""
+    history_noise_m: float = 0.0
+    """Add noise like a camera track's to the input histories (not to the targets): each
+    window draws the RMS length of its frames' smooth offset fields uniformly up to this,
+    metres (so clean windows are still seen). 0 trains on the simulator's exact points.
+    See :func:`tracking_noise`."""
     workers: int = 1
     """Data-loader worker processes per rank (0 reads in the training process)."""
     seed: int = 0
@@ -143,7 +148,7 @@ class TrainConfig:
             raise MoreError(f"--lr must be a positive number, got {self.lr}")
         if not (self.clip > 0 and math.isfinite(self.clip)):
             raise MoreError(f"--clip must be a positive number, got {self.clip}")
-        for name in ("weight_decay", "gate_weight"):
+        for name in ("weight_decay", "gate_weight", "history_noise_m"):
             v = getattr(self, name)
             if not (v >= 0 and math.isfinite(v)):
                 raise MoreError(f"--{name.replace('_', '-')} must be >= 0, got {v}")
@@ -185,6 +190,35 @@ _RESUMABLE = {"resume", "progress", "steps", "log_every", "val_every", "checkpoi
               "init"}  # fmt: skip
 
 
+TRACK_NOISE_K = 16
+"""Neighbours a tracking-noise field is averaged over (``calib.fusion.TRACK_SMOOTH_K``)."""
+
+
+def tracking_noise(obj_hist: Tensor, rms: float | Tensor) -> Tensor:
+    """``(B, H', N, 3)`` -> noise like a camera track's, for those histories; ``rms`` is
+    one length for all, or ``(B,)``, one per history.
+
+    A tracked cloud (``calib.fusion.Track``) is the object's shape carried rigidly plus
+    each frame's remainder: the nearest-point offsets to a fresh sample of the surface,
+    averaged over 16 neighbours. On a rigid object that remainder is noise, new in every
+    frame and smooth across the surface. So is this: per frame, Gaussian draws averaged
+    over each point's ``TRACK_NOISE_K`` nearest neighbours in the history's first frame,
+    scaled so that each history's offsets have RMS length ``rms`` (metres). The demo's rendered rig
+    leaves 0.6-0.85 mm of rigid-fit residual per step (docs/real.md); two independent
+    fields of RMS r leave about r * sqrt(2).
+    """
+    b, h, n, _ = obj_hist.shape
+    first = obj_hist[:, 0].float()
+    k = min(TRACK_NOISE_K, n)
+    near = torch.cdist(first, first).topk(k, dim=-1, largest=False).indices  # (B, N, k)
+    draws = torch.randn(b, h, n, 3, device=obj_hist.device)
+    index = near.reshape(b, 1, n * k, 1).expand(b, h, n * k, 3)
+    field = draws.gather(2, index).view(b, h, n, k, 3).mean(dim=3)
+    length = field.square().sum(-1).mean(dim=(1, 2)).sqrt().clamp_min(1e-12)  # (B,)
+    scale = torch.as_tensor(rms, dtype=field.dtype, device=field.device) / length
+    return (field * scale.view(b, 1, 1, 1)).to(obj_hist.dtype)
+
+
 class Objective(nn.Module):
     """The whole training forward (rollout + loss) as one module, so DDP sees one forward."""
 
@@ -193,13 +227,18 @@ class Objective(nn.Module):
         self.model = model
         self.gate_weight = cfg.gate_weight
         self.teacher = model.cfg.method == "no-self-rollout"
+        self.noise = cfg.history_noise_m
 
     def forward(self, b: Batch, label_routing: bool) -> tuple[Tensor, Tensor, Tensor]:
         m = self.model.cfg
         routing = "label" if label_routing else "gate"
+        hist = b.obj_hist
+        if self.noise > 0:
+            rms = self.noise * torch.rand(hist.shape[0], device=hist.device)
+            hist = hist + tracking_noise(hist, rms)
         r = rollout(
             self.model,
-            b.obj_hist,
+            hist,
             b.tool_seq,
             m.horizon,
             routing=routing,
@@ -303,10 +342,12 @@ def _prepare_run(cfg: TrainConfig, mcfg: ModelConfig) -> None:
                 f"{cfg.out} was trained with config {s.name}/{s.method}; you asked for "
                 f"{mcfg.name}/{mcfg.method} (the checkpoint comes from another config)"
             )
+        # An option newer than the stored run reads as its default: the run had it off.
+        defaults = TrainConfig.__dataclass_fields__
         changed = sorted(
             k
             for k, v in mine["train"].items()
-            if k not in _RESUMABLE and stored["train"].get(k) != v
+            if k not in _RESUMABLE and stored["train"].get(k, defaults[k].default) != v
         )
         if changed:
             raise MoreError(

@@ -9,6 +9,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import h5py
 import numpy as np
@@ -200,3 +201,67 @@ def test_torchrun_two_cpu_ranks_match_one_process(tmp_path: Path) -> None:
     diffs = torch.cat([(final[k] - v).abs().flatten() for k, v in model.state_dict().items()])
     assert float(diffs.max()) <= 2 * cfg.lr * steps, float(diffs.max())
     assert float((diffs > 1e-5).float().mean()) < 0.01, float((diffs > 1e-5).float().mean())
+
+
+def test_tracking_noise_is_a_new_smooth_field_in_every_frame() -> None:
+    """The field's RMS length is the one asked; two frames of it on a still rigid cloud
+    leave the rigid-fit residual of two independent fields (RMS r * sqrt 2, less the
+    little a rigid motion absorbs); and neighbouring points move alike."""
+    from more.model.experts import step_rigidity_error
+    from more.model.train import tracking_noise
+
+    torch.manual_seed(0)
+    cloud = torch.randn(512, 3, dtype=torch.float64) * torch.tensor([0.04, 0.03, 0.02])
+    still = cloud.expand(4, 8, 512, 3).clone()
+    noise = tracking_noise(still, 5e-4)
+    assert noise.dtype == still.dtype and noise.shape == still.shape
+    assert float(noise.square().sum(-1).mean().sqrt()) == pytest.approx(5e-4, rel=1e-6)
+    each = tracking_noise(still, torch.tensor([0.0, 1e-4, 2e-4, 3e-4]))
+    lengths = each.square().sum(-1).mean(dim=(1, 2)).sqrt()
+    assert torch.allclose(lengths, torch.tensor([0.0, 1e-4, 2e-4, 3e-4], dtype=torch.float64))
+    residual = step_rigidity_error(still + noise)  # (4, 7), metres
+    assert 0.8 * 5e-4 * 2**0.5 < float(residual.mean()) < 5e-4 * 2**0.5
+    assert float(step_rigidity_error(still).max()) < 1e-9
+    nearest = torch.cdist(cloud, cloud).topk(2, largest=False).indices[:, 1]
+    near = (noise - noise[:, :, nearest]).norm(dim=-1).mean()
+    far = (noise - noise[:, :, torch.randperm(512)]).norm(dim=-1).mean()
+    assert float(near) < 0.5 * float(far)
+
+
+def test_a_run_from_before_an_option_resumes_with_it_off(synth_data: Path, tmp_path: Path) -> None:
+    """config.json written before --history-noise-m existed: --resume continues it (the
+    option reads as off), and asking for the option on it is refused."""
+    train(_cfg(synth_data, tmp_path / "r", steps=3))
+    path = tmp_path / "r/config.json"
+    stored = json.loads(path.read_text())
+    del stored["train"]["history_noise_m"]
+    path.write_text(json.dumps(stored))
+    assert train(_cfg(synth_data, tmp_path / "r", steps=6, resume=True)).steps == 6
+    with pytest.raises(MoreError, match="history_noise_m"):
+        train(_cfg(synth_data, tmp_path / "r", steps=9, resume=True, history_noise_m=1e-3))
+
+
+def test_history_noise_reaches_the_model_and_not_the_targets(synth_data: Path) -> None:
+    cfg = _cfg(synth_data, Path("unused"))
+    mcfg = cfg.model_config()
+    batch = next(iter(ShardStream(scan(synth_data, "train", mcfg), mcfg, 4, seed=0)))
+    assert isinstance(batch, Batch)
+    torch.manual_seed(0)
+    model = build_model(mcfg)
+    seen: list[torch.Tensor] = []
+    forward = model.forward
+
+    def spy(oh: torch.Tensor, *args: Any, **kw: Any) -> Any:
+        seen.append(oh)
+        return forward(oh, *args, **kw)
+
+    model.forward = spy
+    target = batch.target.clone()
+    Objective(model, cfg)(batch, True)
+    Objective(model, _cfg(synth_data, Path("unused"), history_noise_m=1e-3))(batch, True)
+    clean, noisy = seen[0], seen[mcfg.horizon]
+    assert torch.equal(clean, batch.obj_hist)
+    rms = (noisy - clean).square().sum(-1).mean(dim=(1, 2)).sqrt()  # one per window
+    assert float(rms.min()) > 0 and float(rms.max()) <= 1e-3 * (1 + 1e-5)
+    assert len(set(rms.tolist())) == len(rms)  # drawn per window
+    assert torch.equal(batch.target, target)
