@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from more.core.episode import REGIMES
 from more.core.errors import MoreError
 from more.core.geometry import chamfer_np
 from more.core.io import atomic_path
@@ -56,6 +57,11 @@ class EpisodeConfig:
     """Success: bidirectional L2 Chamfer distance to the goal below this, metres."""
     clearance_m: float = 0.03
     """Height of a transit above the object's top."""
+    route: str | None = None
+    """The expert the planning rollouts use, by regime (rigid_np, deform_np, deform_p),
+    instead of the probes' gate reading: for an object whose kind you know. The probes
+    still run and their reading is still logged. Through cameras the shipped gate takes a
+    rigid object for deform_np (docs/real.md). Gated models only."""
     mpc: M.MPCConfig = field(default_factory=M.MPCConfig)
     seed: int = 0
     """Seed of the probes' random moves. ``more run``: the first trial's scene seed
@@ -64,6 +70,8 @@ class EpisodeConfig:
     def __post_init__(self) -> None:
         if self.threshold <= 0 or self.max_steps < 1 or self.probes < 0:
             raise MoreError("episode: threshold > 0, max_steps >= 1 and probes >= 0 are required")
+        if self.route is not None and self.route not in REGIMES:
+            raise MoreError(f"unknown --route {self.route!r}; choose one of {', '.join(REGIMES)}")
 
 
 def check_goal(goal: np.ndarray, where: str) -> np.ndarray:
@@ -370,6 +378,19 @@ def random_action(runner: Runner, distance: float, phase: str) -> None:
     runner.run_candidate(cands, b, cands.poses.shape[1] - 1, phase)
 
 
+def route_index(model: Any, regime: str) -> int:
+    """The index of ``regime``'s expert in ``model``, for ``--route``; a model without
+    experts to pick, or without that one, is refused."""
+    cfg = getattr(model, "cfg", None)
+    if cfg is None or not cfg.gated:
+        raise MoreError("--route needs a gated model (MoRE): this planner has no experts to pick")
+    if regime not in cfg.experts:
+        raise MoreError(
+            f"--route {regime}: the model has no such expert ({', '.join(cfg.experts)})"
+        )
+    return int(cfg.experts.index(regime))
+
+
 def run_episode(
     driver: Driver,
     predictor: M.Predictor,
@@ -402,7 +423,10 @@ def run_episode(
         probs = np.mean(np.stack(got), axis=0) if got else None
         log.meta["gate_probe"] = None if probs is None else probs.tolist()
         route = None if probs is None else int(np.argmax(probs))
+        if cfg.route is not None:
+            route = route_index(getattr(predictor, "model", None), cfg.route)
         log.meta["route"] = route
+        log.meta["route_from"] = "gate" if cfg.route is None else "--route"
         if hasattr(predictor, "route"):
             predictor.route = route
         # The distance to the goal of the latest observation, carried from step to step.

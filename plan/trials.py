@@ -38,7 +38,7 @@ from more.core.folders import check_folder, claim_folder
 from more.core.io import atomic_path, read_json, write_json_atomic
 from more.plan import mpc as M
 from more.plan.driver import Driver, DriverFault, SceneFault
-from more.plan.episode import EpisodeConfig, EpisodeLog, check_goal, run_episode
+from more.plan.episode import EpisodeConfig, EpisodeLog, check_goal, route_index, run_episode
 
 BASELINES = ("heuristic", "single-expert", "oracle")
 NO_GOAL = "no_goal"
@@ -362,6 +362,8 @@ def run_trials(
         torch.set_num_threads(cfg.threads)
     check_run(cfg)
     loaded = load_method(cfg, fac)
+    if cfg.episode.route is not None:
+        route_index(loaded.model, cfg.episode.route)
     task_dir = cfg.out / cfg.task
     folder = task_dir / loaded.method
     resolved = {**cfg.settings(), "method": loaded.method, **loaded.info}

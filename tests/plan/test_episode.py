@@ -132,3 +132,36 @@ def test_a_grasped_probe_lifts_by_its_whole_length() -> None:
         assert np.allclose(np.cross(path, step), 0.0, atol=1e-12)
     assert min(elevations) >= LIFT_MIN_DEG - 1e-9
     assert max(elevations) - min(elevations) > 30.0  # directions vary
+
+
+def test_route_overrides_the_gate_and_keeps_its_reading(tmp_path: Path) -> None:
+    """--route: the planning rollouts use the named expert; the probes' gate reading is
+    still what the gate read (same scene, same probes); bad names and gate-less planners
+    get one line before anything is written."""
+    import torch
+
+    from more.model.config import model_config
+    from more.model.world_model import build_model
+    from more.plan import mpc as M
+    from more.plan.episode import run_episode
+    from tests.model.test_world_model import _perturbed
+
+    torch.manual_seed(0)
+    cfg = model_config("tiny", "more", object_points=256, tool_points=20)
+    model = _perturbed(build_model(cfg), 0.1)
+    logs = {}
+    for route in (None, "rigid_np", "deform_p"):
+        pred = M.ModelPredictor(model, cfg.history)
+        log = EpisodeLog({}, GOAL)
+        ep = EpisodeConfig(max_steps=1, route=route)
+        run_episode(FakeDriver(), pred, GOAL, ep, log, cfg.history)
+        want = cfg.experts.index(route) if route else int(np.argmax(log.meta["gate_probe"]))
+        assert log.meta["route"] == pred.route == want
+        assert log.meta["route_from"] == ("gate" if route is None else "--route")
+        logs[route] = log.meta["gate_probe"]
+    assert logs[None] == logs["rigid_np"] == logs["deform_p"]
+    with pytest.raises(MoreError, match="unknown --route 'rigid'"):
+        EpisodeConfig(route="rigid")
+    with pytest.raises(MoreError, match="needs a gated model"):
+        run_trials(_cfg(tmp_path, episode=EpisodeConfig(route="rigid_np")), _factories([]))
+    assert not (tmp_path / "push-fake").exists()
