@@ -279,7 +279,7 @@ def shrink(v: np.ndarray, length: float) -> np.ndarray:
     return v * np.clip(1.0 - length / np.maximum(norm, 1e-300), 0.0, None)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Track:
     """The object's points followed across fused clouds: point i of every frame is one
     material point.
@@ -291,13 +291,14 @@ class Track:
     in the points for good, a random walk: on the demo's rendered rig (2 probes and 2 MPC
     steps, 29-45 frames) the tracked points were 3.4 and 4.5 mm from the true ones on
     average for a pushed box, 6.5 and 3.2 mm for a pushed teddy and 5.7 mm for a grasped
-    toy, against 1.4, 1.7, 2.8, 1.6 and 5.4 mm carried from the shape. A deformation
-    that lasts (a dent, a bend) joins the shape where the remainder exceeds
-    ``TRACK_REANCHOR_M``, so later frames start from the deformed shape, not from the
-    first cloud. ``tests/calib/test_track.py`` has the analytic cases.
+    toy, against 1.4, 1.7, 2.8, 1.6 and 5.4 mm carried from the shape. Where a frame's
+    remainder exceeds ``TRACK_REANCHOR_M``, the excess joins the shape, so a dent or a
+    bend carries on into later frames; a one-frame bump leaves at most that much of
+    itself in the shape, which the next frames' remainders cancel in the points.
+    ``tests/calib/test_track.py`` has the analytic cases.
 
-    Immutable: :meth:`follow` returns the next track, so a caller can check it (a jump)
-    before keeping it.
+    :meth:`follow` returns the next track and leaves this one as it was, so a caller can
+    check the next one (a jump) before keeping it.
     """
 
     shape: np.ndarray

@@ -194,7 +194,9 @@ TRACK_NOISE_K = 16
 """Neighbours a tracking-noise field is averaged over (``calib.fusion.TRACK_SMOOTH_K``)."""
 
 
-def tracking_noise(obj_hist: Tensor, rms: float | Tensor) -> Tensor:
+def tracking_noise(
+    obj_hist: Tensor, rms: float | Tensor, generator: torch.Generator | None = None
+) -> Tensor:
     """``(B, H', N, 3)`` -> noise like a camera track's, for those histories; ``rms`` is
     one length for all, or ``(B,)``, one per history.
 
@@ -211,12 +213,25 @@ def tracking_noise(obj_hist: Tensor, rms: float | Tensor) -> Tensor:
     first = obj_hist[:, 0].float()
     k = min(TRACK_NOISE_K, n)
     near = torch.cdist(first, first).topk(k, dim=-1, largest=False).indices  # (B, N, k)
-    draws = torch.randn(b, h, n, 3, device=obj_hist.device)
+    draws = torch.randn(b, h, n, 3, device=obj_hist.device, generator=generator)
     index = near.reshape(b, 1, n * k, 1).expand(b, h, n * k, 3)
     field = draws.gather(2, index).view(b, h, n, k, 3).mean(dim=3)
     length = field.square().sum(-1).mean(dim=(1, 2)).sqrt().clamp_min(1e-12)  # (B,)
     scale = torch.as_tensor(rms, dtype=field.dtype, device=field.device) / length
     return (field * scale.view(b, 1, 1, 1)).to(obj_hist.dtype)
+
+
+def noisy(batch: Batch, cfg: TrainConfig, step: int, rank: int) -> Batch:
+    """``batch`` with ``--history-noise-m`` tracking noise in its histories (targets as they
+    were). Step ``step`` of rank ``rank`` draws from its own generator, so a resumed run
+    draws what the uninterrupted one did, and each rank draws its own."""
+    if cfg.history_noise_m <= 0:
+        return batch
+    oh = batch.obj_hist
+    g = torch.Generator(device=oh.device)
+    g.manual_seed((cfg.seed << 40) ^ (step << 8) ^ rank)
+    rms = cfg.history_noise_m * torch.rand(oh.shape[0], device=oh.device, generator=g)
+    return batch._replace(obj_hist=oh + tracking_noise(oh, rms, g))
 
 
 class Objective(nn.Module):
@@ -227,18 +242,13 @@ class Objective(nn.Module):
         self.model = model
         self.gate_weight = cfg.gate_weight
         self.teacher = model.cfg.method == "no-self-rollout"
-        self.noise = cfg.history_noise_m
 
     def forward(self, b: Batch, label_routing: bool) -> tuple[Tensor, Tensor, Tensor]:
         m = self.model.cfg
         routing = "label" if label_routing else "gate"
-        hist = b.obj_hist
-        if self.noise > 0:
-            rms = self.noise * torch.rand(hist.shape[0], device=hist.device)
-            hist = hist + tracking_noise(hist, rms)
         r = rollout(
             self.model,
-            hist,
+            b.obj_hist,
             b.tool_seq,
             m.horizon,
             routing=routing,
@@ -529,7 +539,7 @@ def _train(
     model.train()
     data = batches(stream, cfg.workers, skip=start) if start < cfg.steps else iter(())
     for step in range(start, cfg.steps):
-        b = Batch(*(x.to(device) for x in next(data)))
+        b = noisy(Batch(*(x.to(device) for x in next(data))), cfg, step, rank)
         lr = lr_at(step, cfg)
         label_routing = step < warm_steps
         with _autocast(cfg, device):

@@ -61,7 +61,7 @@ class EpisodeConfig:
     """The expert the planning rollouts use, by regime (rigid_np, deform_np, deform_p),
     instead of the probes' gate reading: for an object whose kind you know. The probes
     still run and their reading is still logged. Through cameras the shipped gate takes a
-    rigid object for deform_np (docs/real.md). Gated models only."""
+    rigid object for deform_np (docs/real.md). Models that route to one expert only."""
     mpc: M.MPCConfig = field(default_factory=M.MPCConfig)
     seed: int = 0
     """Seed of the probes' random moves. ``more run``: the first trial's scene seed
@@ -383,7 +383,10 @@ def route_index(model: Any, regime: str) -> int:
     experts to pick, or without that one, is refused."""
     cfg = getattr(model, "cfg", None)
     if cfg is None or not cfg.gated:
-        raise MoreError("--route needs a gated model (MoRE): this planner has no experts to pick")
+        raise MoreError(
+            "--route needs a model that routes each object to one expert (more, "
+            "no-self-rollout); this planner does not"
+        )
     if regime not in cfg.experts:
         raise MoreError(
             f"--route {regime}: the model has no such expert ({', '.join(cfg.experts)})"
@@ -426,7 +429,9 @@ def run_episode(
         if cfg.route is not None:
             route = route_index(getattr(predictor, "model", None), cfg.route)
         log.meta["route"] = route
-        log.meta["route_from"] = "gate" if cfg.route is None else "--route"
+        log.meta["route_from"] = (
+            "--route" if cfg.route is not None else (None if route is None else "gate")
+        )
         if hasattr(predictor, "route"):
             predictor.route = route
         # The distance to the goal of the latest observation, carried from step to step.

@@ -268,6 +268,16 @@ SETTINGS = (
 """What the trials of one folder share: a rerun with other values would mix them."""
 
 
+def _setting_defaults() -> dict[str, Any]:
+    """Each setting's default as its config.json holds it (the settings that have one)."""
+    fields = [*dataclasses.fields(RunConfig), *dataclasses.fields(EpisodeConfig)]
+    out = {f.name: f.default for f in fields if f.default is not dataclasses.MISSING}
+    out |= {_mpc_key(f.name): f.default for f in dataclasses.fields(M.MPCConfig)
+            if f.default is not dataclasses.MISSING}  # fmt: skip
+    flat: dict[str, Any] = json.loads(json.dumps(out, default=str))
+    return {k: v for k, v in flat.items() if k in SETTINGS}
+
+
 def _check_same_settings(folder: Path, resolved: dict[str, Any]) -> None:
     """Refuse to add trials with other settings to a folder that already holds some.
 
@@ -281,11 +291,16 @@ def _check_same_settings(folder: Path, resolved: dict[str, Any]) -> None:
     if not isinstance(old, dict):
         raise MoreError(f"{path}: a trials config is a JSON object")
     # A key the old config lacks is an option added since: it had its default then.
-    diff = [k for k in SETTINGS if k in old and old[k] != resolved.get(k)]
+    defaults = _setting_defaults()
+    diff = [
+        k for k in SETTINGS
+        if (k in old or k in defaults) and old.get(k, defaults.get(k)) != resolved.get(k)
+    ]  # fmt: skip
     if diff:
         k = diff[0]
         raise MoreError(
-            f"{folder} holds trials run with {k}={old.get(k)!r} (now {resolved.get(k)!r}); "
+            f"{folder} holds trials run with {k}={old.get(k, defaults.get(k))!r} (now "
+            f"{resolved.get(k)!r}); "
             "choose another --out, or rerun with the same settings to resume"
         )
 

@@ -3,7 +3,7 @@ and whole tracks against analytic motions.
 
 The reference below is that implementation, kept verbatim: ICP, then each point's
 offset to its nearest new point through a KDTreeFlann query per point, averaged over
-its 16 neighbours, again one query per point. The vectorised ``track`` must find the
+its 16 neighbours, again one query per point. The vectorised ``register`` must find the
 same neighbours, so both give the same points (1e-6 m) from the same start: the
 track's shape carried by its pose. kNN ties (two neighbours at
 exactly the same distance) may be ordered differently by the two trees, which can
@@ -149,19 +149,21 @@ def _dented(surface: np.ndarray, depth: float) -> np.ndarray:
 
 
 def _sequence(
-    seed: int, dent_m: float, frames: int = 31
+    seed: int, dent_m: float, frames: int = 31, depths: list[float] | None = None
 ) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
     """Fused-like clouds of a box that slides 3 mm and turns 0.6 degrees a frame while a
-    dent grows to ``dent_m``: each frame a fresh subset of a dense surface with 0.5 mm of
-    noise, farthest-point sampled to 512 points (as ``fuse`` does). Returns the clouds,
-    the dense surface's true positions per frame, and which dense point each of the
-    first cloud's points is."""
+    dent grows to ``dent_m`` (or is ``depths[t]`` deep in frame t): each frame a fresh
+    subset of a dense surface with 0.5 mm of noise, farthest-point sampled to 512 points
+    (as ``fuse`` does). Returns the clouds, the dense surface's true positions per
+    frame, and which dense point each of the first cloud's points is."""
     rng = np.random.default_rng(seed)
     dense = _box_surface(rng, 20000, BOX)
+    if depths is None:
+        depths = [dent_m * t / (frames - 1) for t in range(frames)]
     clouds, truths, first = [], [], np.zeros(0, int)
-    for t in range(frames):
+    for t, depth in enumerate(depths):
         T = _rotz(0.6 * t, (0.003 * t, 0.0, 0.0))
-        truth = transform_points_np(T, _dented(dense, dent_m * t / (frames - 1)))
+        truth = transform_points_np(T, _dented(dense, depth))
         pick = rng.permutation(len(dense))[:4000]
         noisy = truth[pick] + rng.normal(scale=5e-4, size=(len(pick), 3))
         fps = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(noisy))
@@ -221,3 +223,17 @@ def test_the_shape_takes_only_what_outlasts_the_noise() -> None:
         moved = np.abs(track.shape - clouds[0]).max()
         assert (moved > TRACK_REANCHOR_M) == changes, moved
         assert changes or np.array_equal(track.shape, clouds[0].astype(np.float64))
+
+
+def test_a_bump_that_lasts_one_frame_leaves_the_points_where_they_were() -> None:
+    """A 6 mm dent in frame 5 only (a finger in front of the object, say): the shape keeps
+    at most ``TRACK_REANCHOR_M`` of it, and the next frames' remainders cancel that in
+    the points, which end as close to the truth as a rigid box's do."""
+    depths = [0.006 if t == 5 else 0.0 for t in range(16)]
+    clouds, truths, first = _sequence(0, 0.0, depths=depths)
+    err = _errors(clouds, truths, first)
+    rigid = _errors(*_sequence(0, 0.0, frames=16))
+    start = truths[0][first]
+    dent = (start[:, 2] > BOX[2] / 2 - 5e-3) & ((start[:, :2] ** 2).sum(axis=1) < 0.01**2)
+    assert err[10:, dent].mean() < rigid[10:, dent].mean() + 1e-3, err[10:, dent].mean()
+    assert err[10:].mean() < rigid[10:].mean() + 2e-4

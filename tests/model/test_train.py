@@ -9,7 +9,6 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
-from typing import Any
 
 import h5py
 import numpy as np
@@ -21,7 +20,7 @@ from more.core.episode import list_shards
 from more.core.errors import MoreError
 from more.model import checkpoint as C
 from more.model.data import Batch, ShardStream, scan
-from more.model.train import Objective, TrainConfig, lr_at, train, train_step
+from more.model.train import Objective, TrainConfig, lr_at, noisy, train, train_step
 from more.model.world_model import WorldModel, build_model
 from tests.model.conftest import M, N, small_config, write_dataset
 
@@ -67,15 +66,16 @@ def test_a_fixed_batch_is_learned(synth_data: Path) -> None:
     assert float(last[2]) < 0.5 * float(first[2])  # the gate learns the labels
 
 
-def test_resume_is_bit_for_bit(synth_data: Path, tmp_path: Path) -> None:
-    straight = train(_cfg(synth_data, tmp_path / "straight"))
+@pytest.mark.parametrize("noise", [0.0, 1e-3])
+def test_resume_is_bit_for_bit(synth_data: Path, tmp_path: Path, noise: float) -> None:
+    straight = train(_cfg(synth_data, tmp_path / "straight", history_noise_m=noise))
     assert straight.steps == 6
     # A crash after the step-3 checkpoint: the same run, its later checkpoint gone.
-    train(_cfg(synth_data, tmp_path / "cut"))
+    train(_cfg(synth_data, tmp_path / "cut", history_noise_m=noise))
     ckpts = tmp_path / "cut/checkpoints"
     shutil.rmtree(ckpts / "step-00000006")
     (ckpts / "latest.json").write_text(json.dumps({"step": 3, "dir": "step-00000003"}))
-    resumed = train(_cfg(synth_data, tmp_path / "cut", steps=6, resume=True))
+    resumed = train(_cfg(synth_data, tmp_path / "cut", steps=6, resume=True, history_noise_m=noise))
     a = load_file(str(tmp_path / "straight/checkpoints/step-00000006/model.safetensors"))
     b = load_file(str(tmp_path / "cut/checkpoints/step-00000006/model.safetensors"))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
@@ -241,27 +241,18 @@ def test_a_run_from_before_an_option_resumes_with_it_off(synth_data: Path, tmp_p
         train(_cfg(synth_data, tmp_path / "r", steps=9, resume=True, history_noise_m=1e-3))
 
 
-def test_history_noise_reaches_the_model_and_not_the_targets(synth_data: Path) -> None:
-    cfg = _cfg(synth_data, Path("unused"))
+def test_history_noise_is_in_the_histories_only_and_drawn_per_step(synth_data: Path) -> None:
+    cfg = _cfg(synth_data, Path("unused"), history_noise_m=1e-3)
     mcfg = cfg.model_config()
     batch = next(iter(ShardStream(scan(synth_data, "train", mcfg), mcfg, 4, seed=0)))
     assert isinstance(batch, Batch)
-    torch.manual_seed(0)
-    model = build_model(mcfg)
-    seen: list[torch.Tensor] = []
-    forward = model.forward
-
-    def spy(oh: torch.Tensor, *args: Any, **kw: Any) -> Any:
-        seen.append(oh)
-        return forward(oh, *args, **kw)
-
-    model.forward = spy
-    target = batch.target.clone()
-    Objective(model, cfg)(batch, True)
-    Objective(model, _cfg(synth_data, Path("unused"), history_noise_m=1e-3))(batch, True)
-    clean, noisy = seen[0], seen[mcfg.horizon]
-    assert torch.equal(clean, batch.obj_hist)
-    rms = (noisy - clean).square().sum(-1).mean(dim=(1, 2)).sqrt()  # one per window
+    a, again, other = noisy(batch, cfg, 5, 0), noisy(batch, cfg, 5, 0), noisy(batch, cfg, 6, 0)
+    assert torch.equal(a.obj_hist, again.obj_hist)  # the same step draws the same
+    assert not torch.equal(a.obj_hist, other.obj_hist)
+    assert not torch.equal(a.obj_hist, noisy(batch, cfg, 5, 1).obj_hist)  # another rank
+    rms = (a.obj_hist - batch.obj_hist).square().sum(-1).mean(dim=(1, 2)).sqrt()
     assert float(rms.min()) > 0 and float(rms.max()) <= 1e-3 * (1 + 1e-5)
     assert len(set(rms.tolist())) == len(rms)  # drawn per window
-    assert torch.equal(batch.target, target)
+    assert torch.equal(a.target, batch.target) and torch.equal(a.tool_seq, batch.tool_seq)
+    off = _cfg(synth_data, Path("unused"))
+    assert noisy(batch, off, 5, 0) is batch

@@ -162,6 +162,24 @@ def test_route_overrides_the_gate_and_keeps_its_reading(tmp_path: Path) -> None:
     assert logs[None] == logs["rigid_np"] == logs["deform_p"]
     with pytest.raises(MoreError, match="unknown --route 'rigid'"):
         EpisodeConfig(route="rigid")
-    with pytest.raises(MoreError, match="needs a gated model"):
+    with pytest.raises(MoreError, match="routes each object to one expert"):
         run_trials(_cfg(tmp_path, episode=EpisodeConfig(route="rigid_np")), _factories([]))
     assert not (tmp_path / "push-fake").exists()
+
+
+def test_a_folder_from_before_an_option_takes_only_trials_with_its_default(
+    tmp_path: Path,
+) -> None:
+    """A trials config.json that lacks a setting (written before the option existed) had
+    the default then: more trials at the default join it, others are refused."""
+    run_trials(_cfg(tmp_path, trials=1), _factories([]))
+    path = tmp_path / "push-fake" / "heuristic" / "config.json"
+    old = json.loads(path.read_text())
+    del old["route"], old["probes"]
+    path.write_text(json.dumps(old))
+    assert run_trials(_cfg(tmp_path, trials=2), _factories([]))["trials"] == 2
+    old = json.loads(path.read_text())
+    del old["probes"]
+    path.write_text(json.dumps(old))
+    with pytest.raises(MoreError, match=r"probes=2 \(now 1\)"):
+        run_trials(_cfg(tmp_path, trials=3, episode=EpisodeConfig(probes=1)), _factories([]))
