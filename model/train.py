@@ -191,7 +191,8 @@ _RESUMABLE = {"resume", "progress", "steps", "log_every", "val_every", "checkpoi
 
 
 TRACK_NOISE_K = 16
-"""Neighbours a tracking-noise field is averaged over (``calib.fusion.TRACK_SMOOTH_K``)."""
+"""Neighbours a tracking-noise field is averaged over: ``calib.fusion.TRACK_SMOOTH_K``,
+written again so that training does not import Open3D for one number."""
 
 
 def tracking_noise(
@@ -205,9 +206,9 @@ def tracking_noise(
     averaged over 16 neighbours. On a rigid object that remainder is noise, new in every
     frame and smooth across the surface. So is this: per frame, Gaussian draws averaged
     over each point's ``TRACK_NOISE_K`` nearest neighbours in the history's first frame,
-    scaled so that each history's offsets have RMS length ``rms`` (metres). The demo's rendered rig
-    leaves 0.6-0.85 mm of rigid-fit residual per step (docs/real.md); two independent
-    fields of RMS r leave about r * sqrt(2).
+    scaled so that each history's offsets have RMS length ``rms`` (metres). The demo's
+    rendered rig leaves 0.6-0.85 mm of rigid-fit residual per step (docs/real.md); two
+    independent fields of RMS r leave about r * sqrt(2).
     """
     b, h, n, _ = obj_hist.shape
     first = obj_hist[:, 0].float()

@@ -291,16 +291,12 @@ def _check_same_settings(folder: Path, resolved: dict[str, Any]) -> None:
     if not isinstance(old, dict):
         raise MoreError(f"{path}: a trials config is a JSON object")
     # A key the old config lacks is an option added since: it had its default then.
-    defaults = _setting_defaults()
-    diff = [
-        k for k in SETTINGS
-        if (k in old or k in defaults) and old.get(k, defaults.get(k)) != resolved.get(k)
-    ]  # fmt: skip
+    was = {**_setting_defaults(), **{k: v for k, v in old.items() if k in SETTINGS}}
+    diff = [k for k in SETTINGS if k in was and was[k] != resolved.get(k)]
     if diff:
         k = diff[0]
         raise MoreError(
-            f"{folder} holds trials run with {k}={old.get(k, defaults.get(k))!r} (now "
-            f"{resolved.get(k)!r}); "
+            f"{folder} holds trials run with {k}={was[k]!r} (now {resolved.get(k)!r}); "
             "choose another --out, or rerun with the same settings to resume"
         )
 

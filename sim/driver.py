@@ -335,8 +335,7 @@ class RigPerception:
         self, verts: np.ndarray, faces: np.ndarray, tool: A.ToolAsset, part_T: list[np.ndarray],
         step: int,
     ) -> np.ndarray:  # fmt: skip
-        from more.calib.fusion import FuseOptions, fuse
-        from more.calib.fusion import Track as _Track
+        from more.calib.fusion import FuseOptions, Track, fuse
         from more.sim import render as R
 
         c = self.client
@@ -354,7 +353,7 @@ class RigPerception:
         except MoreError as exc:
             raise PerceptionLost(f"perception lost: {exc}") from None
         prev = self.track
-        self.track = _Track.start(fused.points) if prev is None else prev.follow(fused.points)
+        self.track = Track.start(fused.points) if prev is None else prev.follow(fused.points)
         return self.track.points
 
     def close(self) -> None:
