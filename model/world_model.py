@@ -136,10 +136,16 @@ class WorldModel(nn.Module):
         tool_hist: Tensor,
         routing: Routing = "gate",
         labels: Tensor | None = None,
+        logits: bool = True,
     ) -> Prediction:
+        """``logits=False`` skips the gate and its statistics where the labels route
+        (``routing="label"``): they would only be reported. A planner whose route is fixed
+        saves about a tenth of a ``tiny`` rollout; the predictions are the same bits."""
         cfg = self.cfg
         if self.gate is not None and cfg.mixes_softly:
             routing = "soft"
+        if not logits and routing != "label":
+            raise ValueError(f"routing={routing!r} uses the gate: only 'label' skips it")
         scale = cfg.coord_scale
         centre = object_centre(obj_hist[:, -1])  # (B, 1, 3)
         oh = (obj_hist - centre.unsqueeze(1)) * scale
@@ -151,20 +157,21 @@ class WorldModel(nn.Module):
         if self.contact is not None:
             feats = contact_features(cur, th[:, -2], th[:, -1], tool_step, scale)
         prior = motion_prior(oh, th, scale) if cfg.motion_prior else None
-        stats = None if self.gate is None else self._gate_statistics(oh, th, scale)
+        gated = self.gate is not None and logits
+        stats = self._gate_statistics(oh, th, scale) if gated else None
         geo = Geometry(oh, th, cur, tool_step, feats, prior, stats)
         # One history expanded over the batch (a planner's candidates all start from the
         # observation): its geometry is encoded once, for every sample.
         shared = obj_hist.shape[0] > 1 and obj_hist.stride(0) == 0
         with network_precision(self.precision, obj_hist.device.type):
-            pred, logits, route = self._network(geo, shared, routing, labels)
-        return Prediction(pred / scale + centre, logits, route)
+            pred, out, route = self._network(geo, shared, routing, labels, gated)
+        return Prediction(pred / scale + centre, out, route)
 
     def _network(
-        self, geo: Geometry, shared: bool, routing: Routing, labels: Tensor | None
+        self, geo: Geometry, shared: bool, routing: Routing, labels: Tensor | None, gated: bool
     ) -> tuple[Tensor, Tensor | None, Tensor | None]:
-        """The encoders, the fusion, the gate and the routed experts, in scaled
-        coordinates: ``(next cloud, logits, route)``, in the input's dtype."""
+        """The encoders, the fusion, the gate (where ``gated``) and the routed experts, in
+        scaled coordinates: ``(next cloud, logits, route)``, in the input's dtype."""
         oh, th, cur, tool_step, feats, mp, stats = geo
         if shared:
             once, _, idx, members = self.static(cur[:1])
@@ -181,12 +188,13 @@ class WorldModel(nn.Module):
             fused = blk(fused, tokens)
         fused = self.fusion_norm(fused)
         logits = None
-        if self.gate is not None:
+        if self.gate is not None and gated:
             logits = self.gate(fused, tokens, stats).to(oh.dtype)
         route: Tensor | None = None
-        if logits is None:
+        if self.gate is None:
             pred = self.experts[0](fused, cur, tool_step, mp)
         elif routing == "soft":
+            assert logits is not None  # forward() refuses to skip them here
             outs = torch.stack([e(fused, cur, tool_step, mp) for e in self.experts], dim=1)
             pred = (outs * logits.softmax(dim=-1)[:, :, None, None]).sum(dim=1)
         else:
@@ -195,6 +203,7 @@ class WorldModel(nn.Module):
                     raise ValueError("routing='label' needs labels")
                 route = labels
             else:
+                assert logits is not None
                 route = logits.argmax(dim=-1)
             if self.training:
                 outs = torch.stack([e(fused, cur, tool_step, mp) for e in self.experts], dim=1)
@@ -239,6 +248,7 @@ class HeuristicModel(nn.Module):
         tool_hist: Tensor,
         routing: Routing = "gate",
         labels: Tensor | None = None,
+        logits: bool = True,
     ) -> Prediction:
         step = tool_hist[:, -1].mean(dim=1) - tool_hist[:, -2].mean(dim=1)  # (B, 3)
         return Prediction(obj_hist[:, -1] + step.unsqueeze(1), None, None)
@@ -268,6 +278,7 @@ def rollout(
     labels: Tensor | None = None,
     truth: Tensor | None = None,
     detach: bool = True,
+    logits: bool = True,
 ) -> Rollout:
     """Predict ``steps`` clouds autoregressively.
 
@@ -278,21 +289,22 @@ def rollout(
             clouds instead of the predictions (teacher forcing).
         detach: cut the gradient through the predictions fed back into the history
             (the paper's self-rollout).
+        logits: as ``WorldModel.forward``'s (False: no gate logits under label routing).
     """
     h = obj_hist.shape[1]
     if tool_seq.shape[1] != h + steps:
         raise ValueError(f"tool_seq has {tool_seq.shape[1]} frames, need {h + steps}")
     hist = obj_hist
-    preds, logits, routes = [], [], []
+    preds, gate_logits, routes = [], [], []
     for s in range(steps):
-        p = model(hist, tool_seq[:, s : s + h + 1], routing, labels)
+        p = model(hist, tool_seq[:, s : s + h + 1], routing, labels, logits)
         preds.append(p.next)
-        logits.append(p.logits)
+        gate_logits.append(p.logits)
         routes.append(p.route)
         if s + 1 < steps:
             fed = truth[:, s] if truth is not None else p.next.detach() if detach else p.next
             hist = torch.cat([hist[:, 1:], fed.unsqueeze(1)], dim=1)
-    return Rollout(torch.stack(preds, dim=1), logits, routes)
+    return Rollout(torch.stack(preds, dim=1), gate_logits, routes)
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -173,7 +173,7 @@ class ModelPredictor:
                     r = rollout(self.model, oh, tool, steps, "gate")
                 else:
                     labels = torch.full((n,), self.route, dtype=torch.long, device=self.device)
-                    r = rollout(self.model, oh, tool, steps, "label", labels)
+                    r = rollout(self.model, oh, tool, steps, "label", labels, logits=False)
                 return r.preds.cpu().numpy()
 
         starts = range(0, b, size)

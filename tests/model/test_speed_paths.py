@@ -237,3 +237,39 @@ def test_the_model_with_the_old_paths_gives_the_same_rollout(
         for a, b in zip(fast.logits, slow.logits, strict=True):
             assert a is not None and b is not None
             torch.testing.assert_close(a, b, rtol=0, atol=1e-7)
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_label_routing_without_the_gate_gives_the_same_bits(precision: str) -> None:
+    """A planner with a fixed route skips the gate (``logits=False``): every expert's
+    rollout is the same bits as with the gate run beside it, and no logits come back."""
+    torch.manual_seed(3)
+    model = build_model(model_config("tiny", "more", object_points=64, tool_points=16))
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    model.eval().precision = precision
+    g = torch.Generator().manual_seed(4)
+    obj = torch.randn(4, 8, 64, 3, generator=g) * 0.04
+    tool = torch.randn(4, 11, 16, 3, generator=g) * 0.01 + 0.08
+    calls: list[int] = []
+    gate = X.Gate.forward
+
+    def counted(self: X.Gate, *args: Tensor | None) -> Tensor:
+        calls.append(1)
+        return gate(self, *args)
+
+    with torch.inference_mode(), pytest.MonkeyPatch.context() as m:
+        m.setattr(X.Gate, "forward", counted)
+        for k in range(3):
+            labels = torch.full((4,), k)
+            full = rollout(model, obj, tool, 3, "label", labels)
+            n = len(calls)
+            lean = rollout(model, obj, tool, 3, "label", labels, logits=False)
+            assert len(calls) == n == 3 * (k + 1)  # the gate ran in `full` only
+            assert all(lg is not None for lg in full.logits)
+            assert lean.logits == [None, None, None]
+            assert torch.equal(full.preds, lean.preds)
+            assert not torch.equal(full.preds, obj[:, -1:].expand_as(full.preds))
+        with pytest.raises(ValueError, match="only 'label' skips it"):
+            rollout(model, obj, tool, 3, "gate", logits=False)
