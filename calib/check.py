@@ -125,11 +125,19 @@ class CheckConfig:
     """Drop views seen more obliquely than this (degrees), as ``more calib rig`` does."""
     json: Path | None = None
 
+    def __post_init__(self) -> None:
+        check_view_angle(self.max_view_angle)
+
+
+def check_view_angle(degrees: float) -> None:
+    """``--max-view-angle``: a board seen at 0 degrees faces the camera, at 90 edge-on."""
+    if not 0.0 < degrees <= 90.0:
+        raise MoreError(f"--max-view-angle {degrees}: choose degrees in (0, 90]")
+
 
 def check_rig(cfg: CheckConfig) -> dict[str, Any]:
-    cap = open_capture(cfg.capture)
+    # The rig and the board files first: a bad one is named before the capture is read.
     rig = read_rig(cfg.rig)
-    check_rig_matches(cap, rig, str(cfg.rig))
     if cfg.board is None and "board" not in rig:
         raise MoreError(f"{cfg.rig} names no board; pass the one it was calibrated with (--board)")
     if "fit_frames" not in rig:
@@ -138,6 +146,8 @@ def check_rig(cfg: CheckConfig) -> dict[str, Any]:
             "fitted ones; calibrate again with more calib rig"
         )
     spec = load_spec(cfg.board) if cfg.board else spec_from_dict(rig["board"], str(cfg.rig))
+    cap = open_capture(cfg.capture)
+    check_rig_matches(cap, rig, str(cfg.rig))
     warnings = [w for w in [board_mismatch(cfg.capture, spec)] if w]
     if cfg.board and spec.to_json() != rig.get("board"):
         warnings.append(f"--board {cfg.board} is not the board the rig was calibrated with")

@@ -198,6 +198,12 @@ class FuseConfig:
     fuse: Annotated[FuseOptions, tyro.conf.OmitArgPrefixes] = FuseOptions()
     """How the views are fused."""
 
+    def __post_init__(self) -> None:
+        if self.frame < 0:
+            raise MoreError(f"--frame {self.frame}: frame indices start at 0")
+        if Path(self.out).suffix.lower() != ".ply":
+            raise MoreError(f"--out {self.out}: the fused cloud is written as .ply")
+
 
 def object_label(capture_truth: dict[str, Any] | None, frame: int, name: str) -> int:
     if name.isdigit():
@@ -212,8 +218,8 @@ def object_label(capture_truth: dict[str, Any] | None, frame: int, name: str) ->
 def fuse_capture(cfg: FuseConfig) -> Fused:
     from more.calib.rig import check_rig_matches, read_rig, rig_cameras
 
+    rig = read_rig(cfg.rig)  # the small file first: a bad one is named before the capture
     cap = open_capture(cfg.capture)
-    rig = read_rig(cfg.rig)
     check_rig_matches(cap, rig, str(cfg.rig))
     cams, poses = rig_cameras(rig, str(cfg.rig))
     rec = next((f for f in cap.frames if f.index == cfg.frame), None)

@@ -38,6 +38,7 @@ from more.calib.check import (
     CheckConfig,
     check_rig,
     check_rig_matches,
+    check_view_angle,
     read_rig,
     rig_cameras,
 )
@@ -124,6 +125,9 @@ class RigConfig:
             raise MoreError("--world must be board or robot")
         if self.holdout_every < 0 or self.holdout_every == 1:
             raise MoreError("--holdout-every must be 0 or >= 2")
+        if self.min_corners < 4:
+            raise MoreError("--min-corners must be >= 4 (a board pose needs four corners)")
+        check_view_angle(self.max_view_angle)
         if self.solver not in ("pycolmap", "scipy"):
             raise MoreError("--solver must be pycolmap or scipy")
         if self.intrinsics == "refine" and self.solver != "pycolmap":
@@ -153,8 +157,8 @@ class RigResult:
 
 def calibrate_rig(cfg: RigConfig) -> RigResult:
     t0 = time.perf_counter()
+    spec = load_spec(cfg.board)  # the small file first: a bad one is named before the capture
     cap = open_capture(cfg.capture)
-    spec = load_spec(cfg.board)
     obs = detect_all(cap, spec, cfg.min_corners)
     if not obs.detections:
         raise MoreError(

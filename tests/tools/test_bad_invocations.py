@@ -3,9 +3,10 @@
 The CLI is driven in process (``more.tools.cli.main``) through a table of bad
 invocations: wrong types, negative or zero numbers, missing, wrong-kind or
 truncated files, empty folders. Each must exit 2 with exactly one line starting
-``more: error:`` on stderr and no traceback; where a case names a phrase, the
-line must say it. tyro's own parse errors (a wrong type, an unknown or missing
-option) come through :func:`more.tools.args.parse` as one line of the shape
+``more: error:`` on stderr and no traceback, and the line must say the case's phrase
+(the fault it was written for, not an earlier one that its fixtures trip). tyro's
+own parse errors (a wrong type, an unknown or missing option) come through
+:func:`more.tools.args.parse` as one line of the shape
 ``more: error: <prog>: <what tyro said> (see <prog> --help)``.
 
 The table is ``CASES`` (hand-written, ``{name}`` placeholders are the fixture
@@ -18,6 +19,7 @@ real`` commands are covered by their own tests (``tests/real``).
 from __future__ import annotations
 
 import dataclasses
+import json
 import shutil
 import typing
 from pathlib import Path
@@ -81,7 +83,7 @@ TRAIN = BASE[("train",)]
 RUN = BASE[("run",)]
 EVAL = BASE[("eval",)]
 
-CASES: list[tuple[str, str | None]] = [
+CASES: list[tuple[str, str]] = [
     # the dispatcher
     ("nosuch", "unknown command"),
     ("sim nosuch", "unknown command"),
@@ -97,7 +99,7 @@ CASES: list[tuple[str, str | None]] = [
     ("sim standard --out {out} --workers -1", "workers"),
     ("sim standard --out {out} --ray nowhere", "nowhere"),
     ("sim standard --out {json}", "is a file"),
-    ("sim standard --out {out} --recipe", None),
+    ("sim standard --out {out} --recipe", "--recipe"),
     # more sim generate
     ("sim generate --regime rigid_np --episodes 0 --out {out}", "episodes"),
     ("sim generate --regime rigid_np --episodes -3 --out {out}", "episodes"),
@@ -115,7 +117,7 @@ CASES: list[tuple[str, str | None]] = [
     ("sim generate --regime rigid_np --episodes 1 --split sideways --out {out}", "sideways"),
     ("sim generate --regime rigid_np --episodes 1 --tool-split aside --out {out}", "aside"),
     ("sim generate --regime rigid_np --episodes 1 --out {run}", "training run"),
-    ("sim generate --regime rigid_np --episodes 1 --out {json}", None),
+    ("sim generate --regime rigid_np --episodes 1 --out {json}", "not a folder"),
     ("sim generate --regime rigid_np --out {out}", "--episodes"),
     # more sim render-rig
     ("sim render-rig --scene moon --out {out}", "moon"),
@@ -128,18 +130,18 @@ CASES: list[tuple[str, str | None]] = [
     ("sim render-rig --scene board --supersample 0 --out {out}", "supersample"),
     ("sim render-rig --scene board --board {missing} --out {out}", "no such"),
     ("sim render-rig --scene board --board {pdf} --out {out}", "PDF"),
-    ("sim render-rig --scene board --board {bad_yaml} --out {out}", None),
+    ("sim render-rig --scene board --board {bad_yaml} --out {out}", "not YAML"),
     ("sim render-rig --scene board --out {dataset}", "dataset"),
     ("sim render-rig --scene board --out {run}", "training run"),
     # more data info / check / show
-    ("data info {missing}", None),
-    ("data info {empty}", None),
-    ("data info {json}", None),
-    ("data info {truncated_data}", None),
-    ("data check {missing}", None),
-    ("data check {empty}", None),
-    ("data check {json}", None),
-    ("data check {pdf}", None),
+    ("data info {missing}", "not a folder"),
+    ("data info {empty}", "no dataset here"),
+    ("data info {json}", "not a folder"),
+    ("data info {truncated_data}", "not a readable HDF5"),
+    ("data check {missing}", "not a folder"),
+    ("data check {empty}", "no dataset here"),
+    ("data check {json}", "not a folder"),
+    ("data check {pdf}", "not a folder"),
     ("data check", "DIR"),
     ("data show {data} --out {out}.png --frames 0", "--frames"),
     ("data show {data} --out {out}.png --frames -1", "--frames"),
@@ -147,60 +149,60 @@ CASES: list[tuple[str, str | None]] = [
     ("data show {data} --out {out}.png --episode 100000", "out of range"),
     ("data show {data} --out {out}.gif", "use .png or .rrd"),
     ("data show {data} --out {out}", "use .png or .rrd"),
-    ("data show {missing} --out {out}.png", None),
-    ("data show {empty} --out {out}.png", None),
-    ("data show {truncated_data} --out {out}.png", None),
+    ("data show {missing} --out {out}.png", "not a folder"),
+    ("data show {empty} --out {out}.png", "no dataset here"),
+    ("data show {truncated_data} --out {out}.png", "not a readable HDF5"),
     ("data show {data}", "--out"),
     # more calib board
     ("calib board --out {out}.png", ".pdf"),
     ("calib board --out {out}.pdf --spec {missing}", "no such"),
     ("calib board --out {out}.pdf --spec {pdf}", "PDF"),
-    ("calib board --out {out}.pdf --spec {bad_yaml}", None),
-    ("calib board --out {out}.pdf --spec {partial_yaml}", None),
-    ("calib board --out {out}.pdf --spec {json_list}", None),
+    ("calib board --out {out}.pdf --spec {bad_yaml}", "not YAML"),
+    ("calib board --out {out}.pdf --spec {partial_yaml}", "missing board field"),
+    ("calib board --out {out}.pdf --spec {json_list}", "mapping of fields"),
     ("calib board", "--out"),
     # more calib rig
     ("calib rig {empty} --board {pdf} --out {out}", "PDF"),
-    ("calib rig {empty} --board {missing} --out {out}", None),
-    ("calib rig {empty} --board {bad_yaml} --out {out}", None),
-    ("calib rig {empty} --board {partial_yaml} --out {out}", None),
-    ("calib rig {empty} --board {yaml} --out {out}", None),
-    ("calib rig {missing} --board {yaml} --out {out}", None),
-    ("calib rig {data} --board {yaml} --out {out}", None),
-    ("calib rig {json} --board {yaml} --out {out}", None),
-    ("calib rig {empty} --board {yaml} --out {out} --intrinsics guess", None),
-    ("calib rig {empty} --board {yaml} --out {out} --world moon", None),
-    ("calib rig {empty} --board {yaml} --out {out} --holdout-every -1", None),
-    ("calib rig {empty} --board {yaml} --out {out} --min-corners 0", None),
-    ("calib rig {empty} --board {yaml} --out {out} --max-view-angle -5", None),
+    ("calib rig {empty} --board {missing} --out {out}", "no such board spec"),
+    ("calib rig {empty} --board {bad_yaml} --out {out}", "not YAML"),
+    ("calib rig {empty} --board {partial_yaml} --out {out}", "missing board field"),
+    ("calib rig {empty} --board {yaml} --out {out}", "not a capture folder"),
+    ("calib rig {missing} --board {yaml} --out {out}", "not a folder"),
+    ("calib rig {data} --board {yaml} --out {out}", "not a capture folder"),
+    ("calib rig {json} --board {yaml} --out {out}", "not a folder"),
+    ("calib rig {empty} --board {yaml} --out {out} --intrinsics guess", "--intrinsics"),
+    ("calib rig {empty} --board {yaml} --out {out} --world moon", "--world"),
+    ("calib rig {empty} --board {yaml} --out {out} --holdout-every -1", "--holdout-every"),
+    ("calib rig {empty} --board {yaml} --out {out} --min-corners 0", "--min-corners"),
+    ("calib rig {empty} --board {yaml} --out {out} --max-view-angle -5", "--max-view-angle"),
     ("calib rig {empty} --board {yaml}", "--out"),
     # more calib export
     ("calib export {missing} --out {out}", "no such rig file"),
-    ("calib export {bad_json} --out {out}", None),
+    ("calib export {bad_json} --out {out}", "not valid JSON"),
     ("calib export {json} --out {out}", "no cameras"),
     ("calib export {json} --out {out} --format ply", "--format"),
     ("calib export {json}", "--out"),
-    ("calib export {yaml} --out {out}", None),
+    ("calib export {yaml} --out {out}", "not valid JSON"),
     # more calib check
-    ("calib check {empty} --rig {json}", None),
-    ("calib check {empty} --rig {missing}", None),
-    ("calib check {empty} --rig {bad_json}", None),
-    ("calib check {empty} --rig {pdf}", None),
-    ("calib check {missing} --rig {json}", None),
-    ("calib check {data} --rig {json}", None),
-    ("calib check {empty} --rig {json} --board {pdf}", None),
-    ("calib check {empty} --rig {json} --max-view-angle 0", None),
+    ("calib check {empty} --rig {json}", "names no board"),
+    ("calib check {empty} --rig {missing}", "no such rig file"),
+    ("calib check {empty} --rig {bad_json}", "not valid JSON"),
+    ("calib check {empty} --rig {pdf}", "not a text file"),
+    ("calib check {missing} --rig {whole_rig}", "not a folder"),
+    ("calib check {data} --rig {whole_rig}", "not a capture folder"),
+    ("calib check {empty} --rig {whole_rig} --board {pdf}", "PDF"),
+    ("calib check {empty} --rig {json} --max-view-angle 0", "--max-view-angle"),
     ("calib check {empty}", "--rig"),
     # more fuse
-    ("fuse {empty} --rig {json} --frame 0 --object toy --out {out}.ply", None),
-    ("fuse {missing} --rig {json} --frame 0 --object toy --out {out}.ply", None),
-    ("fuse {data} --rig {json} --frame 0 --object toy --out {out}.ply", None),
-    ("fuse {empty} --rig {bad_json} --frame 0 --object toy --out {out}.ply", None),
-    ("fuse {empty} --rig {missing} --frame 0 --object toy --out {out}.ply", None),
-    ("fuse {empty} --rig {json} --frame -1 --object toy --out {out}.ply", None),
-    ("fuse {empty} --rig {json} --frame 0 --object toy --out {out}.ply --points 0", None),
-    ("fuse {empty} --rig {json} --frame 0 --object toy --out {out}.ply --points -5", None),
-    ("fuse {empty} --rig {json} --frame 0 --object toy --out {out}.txt", None),
+    ("fuse {empty} --rig {json} --frame 0 --object toy --out {out}.ply", "not a capture folder"),
+    ("fuse {missing} --rig {json} --frame 0 --object toy --out {out}.ply", "not a folder"),
+    ("fuse {data} --rig {json} --frame 0 --object toy --out {out}.ply", "not a capture folder"),
+    ("fuse {empty} --rig {bad_json} --frame 0 --object toy --out {out}.ply", "not valid JSON"),
+    ("fuse {empty} --rig {missing} --frame 0 --object toy --out {out}.ply", "no such rig file"),
+    ("fuse {empty} --rig {json} --frame -1 --object toy --out {out}.ply", "--frame"),
+    ("fuse {empty} --rig {json} --frame 0 --object toy --out {out}.ply --points 0", "--points"),
+    ("fuse {empty} --rig {json} --frame 0 --object toy --out {out}.ply --points -5", "--points"),
+    ("fuse {empty} --rig {json} --frame 0 --object toy --out {out}.txt", ".ply"),
     ("fuse {empty} --rig {json} --frame 0 --object toy", "--out"),
     # more train
     (f"{TRAIN} --mix rigid_np=1", "two datasets or more"),
@@ -234,10 +236,19 @@ CASES: list[tuple[str, str | None]] = [
     (f"{TRAIN} --pretrained-static {{missing}}", "no such file"),
     ("train --data {data} --out {out} --object-points 0", "--object-points"),
     ("train --data {data} --out {out}", "object / "),  # the data has 64/16, tiny wants 512/100
-    (f"train --data {{missing}} --out {{out}} --object-points {N} --tool-points {M}", None),
-    (f"train --data {{empty}} --out {{out}} --object-points {N} --tool-points {M}", None),
+    (
+        f"train --data {{missing}} --out {{out}} --object-points {N} --tool-points {M}",
+        "not a folder",
+    ),
+    (
+        f"train --data {{empty}} --out {{out}} --object-points {N} --tool-points {M}",
+        "no dataset here",
+    ),
     (f"train --data {{run}} --out {{out}} --object-points {N} --tool-points {M}", "training run"),
-    (f"train --data {{truncated_data}} --out {{out}} --object-points {N} --tool-points {M}", None),
+    (
+        f"train --data {{truncated_data}} --out {{out}} --object-points {N} --tool-points {M}",
+        "not a readable HDF5",
+    ),
     (f"train --data {{data}} --out {{dataset}} --object-points {N} --tool-points {M}", "dataset"),
     (f"train --data {{data}} --out {{json}} --object-points {N} --tool-points {M}", "file"),
     (f"train --data {{data}} --out {{run}} --object-points {N} --tool-points {M}", "--resume"),
@@ -252,15 +263,15 @@ CASES: list[tuple[str, str | None]] = [
     (f"{EVAL} --device tpu", "--device"),
     (f"{EVAL} --precision fp16", "--precision"),
     (f"{EVAL} --json {{out}}.txt", ".json"),
-    ("eval --ckpt {missing} --data {data}", None),
+    ("eval --ckpt {missing} --data {data}", "not a run folder"),
     ("eval --ckpt {empty} --data {data}", "not a run folder"),
     ("eval --ckpt {dataset} --data {data}", "dataset"),
     ("eval --ckpt {bad_run} --data {data}", "not valid JSON"),
-    ("eval --ckpt {run} --data {missing}", None),
-    ("eval --ckpt {run} --data {empty}", None),
+    ("eval --ckpt {run} --data {missing}", "not a folder"),
+    ("eval --ckpt {run} --data {empty}", "no dataset here"),
     ("eval --ckpt {run} --data {run}", "training run"),
-    ("eval --ckpt {run} --data {truncated_data}", None),
-    ("eval --ckpt heuristic --data {empty}", None),
+    ("eval --ckpt {run} --data {truncated_data}", "not a readable HDF5"),
+    ("eval --ckpt heuristic --data {empty}", "no dataset here"),
     ("eval --ckpt more-large-v9 --data {data}", "the shipped ones are"),
     ("eval --ckpt more-small-v1 --data {data}", "regenerate the data"),
     (f"{EVAL} --device cuda:x", "--device"),
@@ -292,11 +303,11 @@ CASES: list[tuple[str, str | None]] = [
     (f"{RUN} --precision half", "--precision"),
     (f"{RUN} --perception telepathy", "telepathy"),
     (f"{RUN} --driver quantum", "quantum"),
-    (f"{RUN} --object no-such-object", None),
+    (f"{RUN} --object no-such-object", "unknown object id"),
     ("run --task push-cat --baseline heuristic --out {out}", "push-cat"),
     ("run --task push-box --baseline magic --out {out}", "magic"),
     ("run --task push-box --out {out}", "--ckpt"),
-    ("run --task push-box --ckpt {missing} --out {out}", None),
+    ("run --task push-box --ckpt {missing} --out {out}", "not a run folder"),
     ("run --task push-box --ckpt {empty} --out {out}", "not a run folder"),
     ("run --task push-box --ckpt {dataset} --out {out}", "dataset"),
     ("run --task push-box --ckpt {bad_run} --out {out}", "not valid JSON"),
@@ -352,9 +363,9 @@ def _numeric_flags(cls: type, prefix: str = "") -> list[str]:
     return flags
 
 
-def parse_cases() -> list[tuple[str, str | None]]:
+def parse_cases() -> list[tuple[str, str]]:
     """For every command: a word where a number goes, an unknown option, a stray word."""
-    cases: list[tuple[str, str | None]] = []
+    cases: list[tuple[str, str]] = []
     for words, target in CONFIGS.items():
         base = BASE[words]
         for flag in _numeric_flags(_resolve(target)):
@@ -397,8 +408,16 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
     (root / "bad.yaml").write_text("squares_x: [1, 2\n")
     (root / "partial.yaml").write_text("squares_x: 8\n")
     (root / "list.yaml").write_text("- 1\n- 2\n")
-    (root / "board.yaml").write_text("squares_x: 8\nsquares_y: 6\n")
+    (root / "board.yaml").write_text(  # a whole board spec, so the case's own fault shows
+        "squares_x: 8\nsquares_y: 6\nsquare_length: 0.045\nmarker_length: 0.034\n"
+        "dictionary: DICT_5X5_100\nlegacy_pattern: false\n"
+    )
     (root / "rig.json").write_text('{"cameras": {}}')
+    board = {"squares_x": 8, "squares_y": 6, "square_length": 0.045, "marker_length": 0.034,
+             "dictionary": "DICT_5X5_100", "legacy_pattern": False}  # fmt: skip
+    (root / "whole_rig.json").write_text(  # passes the rig's own checks: the capture's show
+        json.dumps({"cameras": {}, "board": board, "fit_frames": []})
+    )
     (root / "bad.json").write_text('{"cameras": ')
     trials = root / "bad_trials" / "push-box" / "heuristic"
     trials.mkdir(parents=True)
@@ -416,6 +435,7 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
         "bad_ply": root / "bad.ply", "pdf": root / "board.pdf", "bad_yaml": root / "bad.yaml",
         "partial_yaml": root / "partial.yaml", "json_list": root / "list.yaml",
         "yaml": root / "board.yaml", "json": root / "rig.json", "bad_json": root / "bad.json",
+        "whole_rig": root / "whole_rig.json",
         "bad_trials": root / "bad_trials", "bad_json_trials": root / "bad_json_trials",
     }  # fmt: skip
     return {k: str(v) for k, v in names.items()}
@@ -434,7 +454,7 @@ def test_the_table_covers_every_command() -> None:
 @pytest.mark.parametrize(("template", "phrase"), ALL_CASES)
 def test_a_bad_invocation_gives_one_error_line(
     template: str,
-    phrase: str | None,
+    phrase: str,
     files: dict[str, str],
     tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
@@ -444,7 +464,6 @@ def test_a_bad_invocation_gives_one_error_line(
     err = capsys.readouterr().err
     errors = [ln for ln in err.splitlines() if ln.startswith("more: error:")]
     assert code == 2 and len(errors) == 1 and "Traceback" not in err, (code, err)
-    if phrase is not None:
-        assert phrase in errors[0], errors[0]
+    assert phrase in errors[0], errors[0]
     # A refused start leaves nothing behind.
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
