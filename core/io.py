@@ -61,6 +61,19 @@ def write_json_atomic(path: Path, obj: Any) -> None:
         tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
 
 
+def move_aside(path: Path) -> Path | None:
+    """Rename ``path`` (a file or a folder) to ``<name>.replaced-K``, the first K free,
+    before something new is written there: what a rerun replaces is kept, not lost.
+    Returns the new path, or None when nothing was there."""
+    if not path.exists():
+        return None
+    k = 1
+    while (aside := path.with_name(f"{path.name}.replaced-{k}")).exists():
+        k += 1
+    path.rename(aside)
+    return aside
+
+
 def read_json(path: Path, what: str) -> Any:
     """Parse the JSON file ``path``; ``what`` names it in the error ("a run config").
 

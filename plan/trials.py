@@ -35,7 +35,7 @@ from tqdm import tqdm
 from more.core.errors import MoreError
 from more.core.executor import Failed, Tick, check_parallel, fetch, make_executor
 from more.core.folders import check_folder, claim_folder
-from more.core.io import atomic_path, read_json, write_json_atomic
+from more.core.io import atomic_path, move_aside, read_json, write_json_atomic
 from more.plan import mpc as M
 from more.plan.driver import Driver, DriverFault, SceneFault
 from more.plan.episode import EpisodeConfig, EpisodeLog, check_goal, route_index, run_episode
@@ -264,6 +264,9 @@ SETTINGS = (
     *(f.name for f in dataclasses.fields(EpisodeConfig) if f.name not in ("mpc", "seed")),
     *(_mpc_key(f.name) for f in dataclasses.fields(M.MPCConfig)),
     "ckpt", "step", "precision",
+    # The real driver's (absent from a sim run's settings): a twin's, a dry run's and a
+    # robot's trials are not one experiment, nor are two tool mounts.
+    "driver", "twin", "robot", "dry_run", "tool_mount_m", "segmenter",
 )  # fmt: skip
 """What the trials of one folder share: a rerun with other values would mix them."""
 
@@ -486,6 +489,10 @@ def run_trial(job: TrialJob, tick: Tick) -> tuple[dict[str, Any], str | None]:
         summary = {**meta, "status": NO_GOAL, "message": str(exc)}
         write_json_atomic(done, summary)
         return summary, None
+    # A log without its summary is an attempt that was cut short (Ctrl-C, a lost
+    # machine): this rerun writes its own, and the old is kept beside it.
+    for suffix in (".h5", ".rrd"):
+        move_aside(stem.with_suffix(suffix))
     log = EpisodeLog(meta, goal)
     driver = fac.driver(seed)
     fault: str | None = None

@@ -357,12 +357,21 @@ class XArmConfig:
     T_flange_tool: np.ndarray = field(default_factory=_default_T_flange_tool)
     """4x4, metres: the tool frame in the flange frame (the task config's mount)."""
     safety: SafetyLimits = field(default_factory=SafetyLimits)
+    tool_points: np.ndarray | None = None
+    """``(M, 3)`` metres: the tool's surface in its own frame, at every opening it may use.
+    With them no point of the tool is commanded within ``TABLE_CLEARANCE_M`` of the table
+    (:class:`~more.real.safety.SafetyLayer`); ``more run --driver real`` always passes
+    its task's tool."""
     gripper: bool = False
     """The arm carries the xArm Gripper."""
     realtime: bool = True
     """Pace the stream to the wall clock (a twin steps its own clock instead)."""
     watchdog_periods: int = 3
     """The watchdog stops the arm after this many periods without news."""
+    clear_error: bool = False
+    """Clear an error the controller already reports at connect (a person has checked the
+    cell). Without it such a connect is refused, naming the error: a collision stop is
+    not cleared behind anyone's back."""
 
     def __post_init__(self) -> None:
         T = np.asarray(self.T_flange_tool, dtype=np.float64)
@@ -380,6 +389,10 @@ class XArmConfig:
 SPIN_S = 0.005
 """The pacer sleeps until this long before a period's start, then spins: a sleeping
 thread wakes late by the OS's and the interpreter's scheduling, a spinning one does not."""
+
+
+LATE_S = 0.002
+"""A command sent more than this after its period's start restarts the period grid."""
 
 
 def _wait_until(t: float) -> None:
@@ -405,7 +418,7 @@ class XArm:
         self.T_flange_tool = cfg.T_flange_tool
         self.T_tool_flange = np.linalg.inv(cfg.T_flange_tool)
         self.safety = cfg.safety
-        self.layer = SafetyLayer(cfg.safety, self.dt)
+        self.layer = SafetyLayer(cfg.safety, self.dt, cfg.tool_points)
         self.kin = Kinematics()
         self.log = log or (lambda line: None)
         self.events: list[str] = []
@@ -432,7 +445,11 @@ class XArm:
         if self.stopped is not None:
             raise DriverFault(f"the arm is stopped: {self.stopped}")
         ret = getattr(self.sdk, name)(*args, **kwargs)
-        code, value = (ret[0], ret[1]) if isinstance(ret, tuple) else (ret, None)
+        # A bare code, (code, value), or (set_fence_mode) the command's reply list [code].
+        if isinstance(ret, (tuple, list)):
+            code, value = ret[0], (ret[1] if len(ret) > 1 else None)
+        else:
+            code, value = ret, None
         if self.stopped is not None:  # stopped by the watchdog or the callback meanwhile
             after = (
                 f" ({name} then returned code {code}: {code_meaning(int(code))})" if code else ""
@@ -473,6 +490,14 @@ class XArm:
         self._enable()
 
     def connect(self) -> None:
+        err, warn = (int(c or 0) for c in self._call("get_err_warn_code"))
+        if err and not self.cfg.clear_error:
+            raise MoreError(
+                f"xArm: the controller reports {controller_message(err, 0)}; check the cell "
+                "(what stopped it?), then clear it in xArm Studio or rerun with --clear-error"
+            )
+        if err or warn:
+            self._note(f"connect: clearing the controller's {controller_message(err, warn)}")
         self._enable()
         self.sdk.register_error_warn_changed_callback(self._on_error_warn)
 
@@ -481,20 +506,27 @@ class XArm:
         lo = np.asarray(s.workspace_min)
         hi = np.asarray(s.workspace_max)
         reach = float(np.linalg.norm(self.T_flange_tool[:3, 3])) + REDUCED_MARGIN_M
-        box = np.stack([hi + reach, lo - reach], axis=1).reshape(-1) * 1000.0  # xmax, xmin, ...
+        lo_flange = lo - reach
+        # The flange's floor: the tool's, upright, plus the flange's height over the tool
+        # centre then (less the margin, for a tool held a little tilted).
+        upright = self.layer.floor(np.eye(3)) + float(self.T_tool_flange[2, 3])
+        lo_flange[2] = max(lo_flange[2], upright - REDUCED_MARGIN_M)
+        box = np.stack([hi + reach, lo_flange], axis=1).reshape(-1) * 1000.0  # xmax, xmin, ...
         self._call("clean_error")
         self._call("clean_warn")
         self._call("motion_enable", enable=True)
         self._call("set_reduced_tcp_boundary", [round(float(b)) for b in box])
         self._call("set_reduced_max_tcp_speed", round(s.max_speed * REDUCED_SPEED_FACTOR * 1000.0))
         self._call("set_reduced_mode", True)
+        # The boundary is the safety fence's: enforced (error 35) only with fence mode on.
+        self._call("set_fence_mode", True)
         self._call("set_mode", MODE_SERVO)
         self._call("set_state", STATE_READY)
         if self.cfg.gripper:
             self._call("set_gripper_mode", 0)
             self._call("set_gripper_enable", True)
         self._note(
-            f"enabled: reduced mode box {np.round(box).astype(int).tolist()} mm, "
+            f"enabled: reduced mode and fence, box {np.round(box).astype(int).tolist()} mm, "
             f"{s.max_speed * REDUCED_SPEED_FACTOR * 1000:.0f} mm/s"
         )
 
@@ -536,10 +568,14 @@ class XArm:
         try:
             for T, w in zip(f.poses, f.widths, strict=True):
                 self._send(T, float(w))
+                sent = time.monotonic()
                 if on_period is not None:
                     on_period()
                 if self.cfg.realtime:
-                    t_next += self.dt
+                    # A period that ran late moves the grid to its command: catching up
+                    # would send the next steps back to back (a 10 mm step 1 ms after
+                    # the last is 10 m/s), where each must wait a period.
+                    t_next = (sent if sent - t_next > LATE_S else t_next) + self.dt
                     _wait_until(t_next)
         except BaseException as exc:  # Ctrl-C included: stop before anything else
             if self.stopped is None:
@@ -577,15 +613,24 @@ class XArm:
             if first:
                 self.stopped = reason
         if first:
-            with contextlib.suppress(Exception):
+            try:
                 self.sdk.emergency_stop()  # returns None; state 4 stops all motion
+            except Exception as exc:  # the SDK's own stop failed: ask for state 4 instead
+                self._note(f"STOP: emergency_stop raised {type(exc).__name__}: {exc}")
+                with contextlib.suppress(Exception):
+                    self.sdk.set_state(STATE_STOP)
             self._note(f"STOP: {reason}")
 
+    def hold(self) -> None:
+        """State 4 now (the arm holds where it is), from any thread; commands may follow
+        only after :meth:`recover`. What a driver does first when it closes."""
+        with contextlib.suppress(Exception):
+            self.sdk.set_state(STATE_STOP)
+
     def close(self) -> None:
-        """Stop (state 4: the arm holds, whatever ran before) and disconnect."""
-        if self.stopped is None:
-            with contextlib.suppress(Exception):
-                self.sdk.set_state(STATE_STOP)
+        """Stop (state 4: the arm holds, whatever ran before, a stop included) and
+        disconnect."""
+        self.hold()
         self.watchdog.close()
         with contextlib.suppress(Exception):
             self.sdk.release_error_warn_changed_callback(self._on_error_warn)

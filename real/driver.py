@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from more.core.errors import MoreError
+from more.core.io import move_aside
 from more.plan.driver import (
     DriverFault,
     Executed,
@@ -213,11 +214,7 @@ class RealDriver:
         if self._writer is None:
             out = self.cfg.frames_out
             assert out is not None
-            if out.exists():  # a rerun of this trial: its frames start again, the old kept
-                k = 1
-                while out.with_name(f"{out.name}.replaced-{k}").exists():
-                    k += 1
-                out.rename(out.with_name(f"{out.name}.replaced-{k}"))
+            move_aside(out)  # a rerun of this trial: its frames start again, the old kept
             self._writer = CaptureWriter(out, self.frames.cameras)
         frames = fs.frames
         self._writer.write_frame(
@@ -272,16 +269,19 @@ class RealDriver:
 
     def close(self) -> None:
         self._closing.set()
-        if self.camera_dog is not None:
-            self.camera_dog.close()
-        with_frames = getattr(self.frames, "close", None)
-        if with_frames is not None:
-            with_frames()
-        if self._reader is not None:
-            self._reader.join(timeout=2.0)
-        if self.resources is not None:
-            self.resources.close()  # the arm's exit stops it; then the cameras, the twin
-            self.resources = None
+        self.arm.hold()  # the arm first, whatever the cameras do below
+        try:
+            if self.camera_dog is not None:
+                self.camera_dog.close()
+            with_frames = getattr(self.frames, "close", None)
+            if with_frames is not None:
+                with_frames()
+            if self._reader is not None:
+                self._reader.join(timeout=2.0)
+        finally:
+            if self.resources is not None:
+                self.resources.close()  # the arm's exit, then the cameras, the twin
+                self.resources = None
 
     def __enter__(self) -> RealDriver:
         return self

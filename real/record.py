@@ -81,6 +81,9 @@ class RecordConfig:
     """Hand-eye: how many board poses (one frame set written at each)."""
     seed: int = 0
     """Hand-eye: the poses' random tilts and turns (and the twin's camera layout)."""
+    clear_error: bool = False
+    """Hand-eye: clear an error the arm's controller already reports (a person has checked
+    the cell); without it the session is refused, naming the error."""
     progress: bool = True
 
     def __post_init__(self) -> None:

@@ -7,7 +7,9 @@ nothing it is given). A trajectory is:
 
 - **refused** whole, before anything reaches the SDK, when it has the wrong shape,
   a non-finite number, or a rotation that is not one;
-- **clipped**, waypoint by waypoint, to the workspace box, the largest single step,
+- **clipped**, waypoint by waypoint, to the workspace box (its floor raised, when the
+  layer knows the tool's shape, so that no point of the tool comes within
+  ``TABLE_CLEARANCE_M`` of the table top at the rotation it is held), the largest single step,
   the tool speed, the tool acceleration, the rotation speed and the gripper range.
   The commanded position follows the requested one like a rate-limited servo:
   its velocity changes by at most ``max_acc * dt`` per period and it brakes in
@@ -46,6 +48,11 @@ WORKSPACE_MIN_M = (0.25, -0.30, 0.0)
 WORKSPACE_MAX_M = (0.60, 0.30, 0.35)
 """The tool-centre box: where an xArm6 reaches with the tool upright or tilted a little
 (the planner's default box reaches 0.75 m, beyond the arm at its corners)."""
+TABLE_Z_M = 0.0
+"""The table top's height in the base frame (the arm stands on the table)."""
+TABLE_CLEARANCE_M = 0.002
+"""No point of the tool is commanded closer to the table top than this (the planner keeps
+4 mm, so its plans arrive unclipped)."""
 WATCHDOG_PERIODS = 3
 """The watchdog stops the arm after this many control periods without news."""
 SETTLE_PERIODS_MAX = 80
@@ -81,6 +88,8 @@ class SafetyLimits:
     """Tool rotation speed limit, rad/s."""
     max_width: float = MAX_GRIPPER_WIDTH_M
     """Widest gripper opening, metres."""
+    table_z: float = TABLE_Z_M
+    """The table top's height, base frame, metres (see :class:`SafetyLayer`'s tool)."""
 
     def __post_init__(self) -> None:
         lo, hi = np.asarray(self.workspace_min, float), np.asarray(self.workspace_max, float)
@@ -177,12 +186,36 @@ def _braking_speed(d: np.ndarray | float, a: float, dt: float) -> np.ndarray:
     return np.asarray(ad * (np.sqrt(0.25 + 2.0 * np.asarray(d) / (ad * dt)) - 0.5))
 
 
-class SafetyLayer:
-    """See the module docstring. ``dt`` is the control period, seconds."""
+def tool_floor(limits: SafetyLimits, tool_points: np.ndarray | None, R: np.ndarray) -> float:
+    """The lowest tool-centre height allowed with the tool at rotation ``R``: the box's
+    floor, raised so that every point of ``tool_points (M, 3)`` (the tool's surface in its
+    own frame) stays ``TABLE_CLEARANCE_M`` above the table top."""
+    floor = float(limits.workspace_min[2])
+    if tool_points is None:
+        return floor
+    below = -float((tool_points @ np.asarray(R)[2]).min())  # lowest point under the centre
+    return max(floor, limits.table_z + TABLE_CLEARANCE_M + below)
 
-    def __init__(self, limits: SafetyLimits, dt: float) -> None:
+
+class SafetyLayer:
+    """See the module docstring. ``dt`` is the control period, seconds.
+
+    ``tool_points (M, 3)``: the tool's surface points in its own frame (every finger
+    opening the arm may use); with them the box's floor follows the tool's lowest point.
+    Without them the box bounds the tool-centre point alone, and a tool that reaches
+    below its centre can touch the table.
+    """
+
+    def __init__(
+        self, limits: SafetyLimits, dt: float, tool_points: np.ndarray | None = None
+    ) -> None:
         if not dt > 0:
             raise MoreError(f"safety: the control period must be positive, got {dt}")
+        if tool_points is not None:
+            tool_points = np.asarray(tool_points, dtype=np.float64).reshape(-1, 3)
+            if not len(tool_points) or not np.isfinite(tool_points).all():
+                raise MoreError("safety: the tool's points must be finite, and at least one")
+        self.tool_points = tool_points
         self.limits = limits
         self.dt = dt
         self.step_max = min(limits.max_speed * dt, limits.max_step)
@@ -190,9 +223,21 @@ class SafetyLayer:
         self.rot_max = limits.max_rot_speed * dt
         self.a_wall = limits.max_acc / (2.0 * np.sqrt(3.0))
 
-    def _velocity(self, prev: np.ndarray, vel: np.ndarray, target: np.ndarray) -> np.ndarray:
+    def floor(self, R: np.ndarray) -> float:
+        """:func:`tool_floor` of this layer's tool at rotation ``R``."""
+        return tool_floor(self.limits, self.tool_points, R)
+
+    def _box(self, *rotations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The box for the tool-centre point, its floor the highest at ``rotations``."""
+        lo = np.asarray(self.limits.workspace_min, dtype=np.float64).copy()
+        lo[2] = max(self.floor(R) for R in rotations)
+        return lo, np.asarray(self.limits.workspace_max, dtype=np.float64)
+
+    def _velocity(
+        self, prev: np.ndarray, vel: np.ndarray, target: np.ndarray, lo: np.ndarray
+    ) -> np.ndarray:
         """The next commanded velocity (m/s) from ``prev`` moving at ``vel`` towards
-        ``target`` (inside the box).
+        ``target`` (inside the box, whose lower corner this period is ``lo``).
 
         Half the acceleration budget tracks the target (braking in time to stop on
         it); the other half keeps every axis able to stop before its wall: each
@@ -214,7 +259,7 @@ class SafetyLayer:
         s = float(np.linalg.norm(v)) * self.dt
         if s > self.step_max:
             v *= self.step_max / s
-        lo, hi = np.asarray(self.limits.workspace_min), np.asarray(self.limits.workspace_max)
+        hi = np.asarray(self.limits.workspace_max)
         wall = np.where(v > 0, hi - prev, prev - lo).clip(0.0, None)
         cap = _braking_speed(wall, self.a_wall, self.dt)
         return np.sign(v) * np.minimum(np.abs(v), cap)
@@ -225,7 +270,8 @@ class SafetyLayer:
         """Refuse or clip a trajectory that starts at rest at tool pose ``start``."""
         P, W = check_trajectory(poses, widths)
         lim = self.limits
-        lo, hi = np.asarray(lim.workspace_min), np.asarray(lim.workspace_max)
+        rot = np.asarray(start, float)[:3, :3].copy()
+        lo, hi = self._box(rot)
         if W is None:
             W = np.full(len(P), current_width)
         counts: dict[str, list[float]] = {}
@@ -238,38 +284,40 @@ class SafetyLayer:
         if not (np.all(prev >= lo - START_TOL_M) and np.all(prev <= hi + START_TOL_M)):
             raise DriverFault(
                 f"safety: the tool is at {np.round(prev, 4).tolist()}, outside the workspace "
-                f"box {list(lim.workspace_min)}..{list(lim.workspace_max)}; move it in by hand"
+                f"box {np.round(lo, 4).tolist()}..{list(lim.workspace_max)} (the floor keeps "
+                f"the tool {TABLE_CLEARANCE_M * 1e3:.0f} mm over the table); move it in by hand"
             )
         prev = prev.clip(lo, hi)  # a measured start may sit a hair outside a wall it was sent to
-        rot = np.asarray(start, float)[:3, :3].copy()
         vel = np.zeros(3)
         out_p, out_w = [], []
         targets = [(P[k], float(W[k])) for k in range(len(P))]
         k = 0
         while k < len(targets) + SETTLE_PERIODS_MAX:
             T, w = targets[min(k, len(targets) - 1)]
+            want = T[:3, :3]
             if (
                 k >= len(targets)
-                and np.linalg.norm(T[:3, 3].clip(lo, hi) - prev) < SETTLE_TOL_M
-                and rotation_angle(rot, T[:3, :3]) < SETTLE_TOL_RAD
+                and np.linalg.norm(T[:3, 3].clip(*self._box(want)) - prev) < SETTLE_TOL_M
+                and rotation_angle(rot, want) < SETTLE_TOL_RAD
             ):
                 break
+            turn = rotation_angle(rot, want)
+            turned = turn_towards(rot, want, self.rot_max) if turn > self.rot_max else want
+            if turn > self.rot_max:
+                note("rotation speed", 0.0 if k >= len(targets) else float(turn - self.rot_max))
+            # This period's floor: the higher of the tool's rotation now and after this
+            # period's turn (at most rot_max, so the floor moves by a millimetre or so).
+            lo, hi = self._box(rot, turned)
+            rot = turned
             goal = T[:3, 3].clip(lo, hi)
             if k < len(targets):
                 note("outside the workspace box", float(np.linalg.norm(goal - T[:3, 3])))
-            v = self._velocity(prev, vel, goal)
+            v = self._velocity(prev, vel, goal, lo)
             p = (prev + v * self.dt).clip(lo, hi)  # a guard: _velocity keeps it inside
             if k < len(targets):
                 note("speed, step and acceleration", float(np.linalg.norm(p - goal)))
             vel = (p - prev) / self.dt
             prev = p
-            want = T[:3, :3]
-            turn = rotation_angle(rot, want)
-            if turn > self.rot_max:
-                rot = turn_towards(rot, want, self.rot_max)
-                note("rotation speed", 0.0 if k >= len(targets) else float(turn - self.rot_max))
-            else:
-                rot = want
             wc = float(np.clip(w, 0.0, lim.max_width))
             if k < len(targets):
                 note("gripper width", abs(wc - w))
@@ -282,8 +330,9 @@ class SafetyLayer:
         settled = k - len(targets)
         # Whatever is left of the velocity is braked away at the acceleration limit, so
         # every stream ends at rest (the next one starts from rest).
+        lo, hi = self._box(rot)
         while float(np.linalg.norm(vel)) > 1e-9:
-            vel = self._velocity(prev, vel, prev)
+            vel = self._velocity(prev, vel, prev, lo)
             prev = (prev + vel * self.dt).clip(lo, hi)
             Tc = out_p[-1].copy()
             Tc[:3, 3] = prev

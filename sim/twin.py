@@ -117,6 +117,7 @@ class TwinArm:
         self.mode = 0
         self.connected = True
         self.reduced = False
+        self.fence = False
         self._boundary: list[int] | None = None
         self._max_speed: float | None = None
         self._callbacks: list[Callable[[dict[str, Any]], None]] = []
@@ -245,6 +246,12 @@ class TwinArm:
         self._record("disconnect", (), {}, 0)
         self.connected = False
 
+    def get_err_warn_code(self, show: bool = False, lang: str = "en") -> tuple[int, list[int]]:
+        if (c := self._gate("get_err_warn_code", (), {})) is not None:
+            return c, [0, 0]
+        self._record("get_err_warn_code", (), {}, 0)
+        return 0, [self.error_code, self.warn_code]
+
     def clean_error(self) -> int:
         if (c := self._gate("clean_error", (), {})) is not None:
             return c
@@ -294,6 +301,13 @@ class TwinArm:
             return c
         self.reduced = bool(on)
         return self._record("set_reduced_mode", (on,), {}, 0)
+
+    def set_fence_mode(self, on: bool) -> list[int]:
+        # The SDK returns this one's reply as the command's list, [code], not a bare code.
+        if (c := self._gate("set_fence_mode", (on,), {})) is not None:
+            return [c]
+        self.fence = bool(on)
+        return [self._record("set_fence_mode", (on,), {}, 0)]
 
     def register_error_warn_changed_callback(self, callback: Any = None) -> bool:
         self._callbacks.append(callback)
@@ -377,15 +391,14 @@ class TwinArm:
         return self._record("set_servo_cartesian", args, kw, 0)
 
     def _controller_checks(self, T: np.ndarray) -> int:
-        """What the controller's reduced mode refuses: box (mm) and TCP speed (mm/s)."""
-        if not self.reduced:
-            return 0
+        """What the controller refuses: outside the boundary (mm) with fence mode on, over
+        the TCP speed (mm/s) in reduced mode."""
         p = T[:3, 3] * 1000.0
-        if self._boundary is not None:
+        if self.fence and self._boundary is not None:
             xmax, xmin, ymax, ymin, zmax, zmin = self._boundary
             if not (xmin <= p[0] <= xmax and ymin <= p[1] <= ymax and zmin <= p[2] <= zmax):
                 return ERROR_BOUNDARY
-        if self._max_speed is not None:
+        if self.reduced and self._max_speed is not None:
             speed = np.linalg.norm(p - self.flange()[:3, 3] * 1000.0) / self.dt
             if speed > self._max_speed:
                 return ERROR_SPEED

@@ -50,6 +50,9 @@ class RealRunConfig(RunConfig):
     keep_frames: bool = False
     """Keep every observed frame set as a capture folder, DIR/<task>/frames/trial_NNNN
     (frame i is the trial log's observation i)."""
+    clear_error: bool = False
+    """Clear an error the arm's controller already reports (a person has checked the
+    cell); without it the run is refused, naming the error."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -63,8 +66,14 @@ class RealRunConfig(RunConfig):
             parse_address(self.robot)
             if self.rig is None:
                 raise MoreError("a real robot needs --rig RIG.json (more calib rig --world robot)")
-            if self.goal is None and not self.dry_run:
+            if self.goal is None:  # a dry run plans towards one too
                 raise MoreError("a real robot needs --goal cloud.ply (there are no hidden actions)")
+        from more.real.segment import SEGMENTERS
+
+        if self.segmenter not in SEGMENTERS:  # before anything is connected
+            raise MoreError(
+                f"unknown segmenter {self.segmenter!r}; choose one of {', '.join(SEGMENTERS)}"
+            )
         if not 0.0 <= self.tool_mount_m <= 0.3:
             raise MoreError(f"--tool-mount-m {self.tool_mount_m} is outside 0..0.3 m")
         if self.perception != "ground-truth":
@@ -119,6 +128,7 @@ def real_factories(cfg: RealRunConfig) -> Factories:
     from more.real.arm import XArm, XArmConfig, mount, open_xarm
     from more.real.driver import RealDriver, RealDriverConfig
     from more.real.perception import Perception, PerceptionOptions
+    from more.real.safety import MAX_GRIPPER_WIDTH_M
     from more.real.segment import make_segmenter
     from more.sim import assets as A
     from more.sim import bodies as B
@@ -132,13 +142,18 @@ def real_factories(cfg: RealRunConfig) -> Factories:
         return B.tool_points_world(tool.part_poses(T, width), local, owner)
 
     rig, cameras = _rig(cfg)
+    # The tool's surface at every opening it may use, for the safety layer's table floor.
+    openings = (0.0, MAX_GRIPPER_WIDTH_M) if task.prehensile else (0.0,)
+    shape = np.concatenate([tool_points(np.eye(4), w) for w in openings])
     arm_cfg = XArmConfig(T_flange_tool=mount(cfg.tool_mount_m), gripper=task.prehensile,
-                         realtime=not cfg.twin)  # fmt: skip
+                         realtime=not cfg.twin, tool_points=shape,
+                         clear_error=cfg.clear_error)  # fmt: skip
 
     def driver(seed: int) -> RealDriver:
         keep = cfg.out / cfg.task / "frames" / f"trial_{seed:04d}" if cfg.keep_frames else None
         drv_cfg = RealDriverConfig(cfg.object_points, cfg.tool_points, task.prehensile,
                                    cfg.dry_run, lockstep=cfg.twin, frames_out=keep)  # fmt: skip
+        seg = make_segmenter(cfg.segmenter)  # a model that fails to load: before the arm
         stack = contextlib.ExitStack()
         try:
             if cfg.twin:
@@ -159,7 +174,6 @@ def real_factories(cfg: RealRunConfig) -> Factories:
                 frames = LiveSource(list(cameras), StreamSettings())
             stack.callback(frames.close)
             arm = stack.enter_context(XArm(sdk, arm_cfg, log=print if cfg.progress else None))
-            seg = make_segmenter(cfg.segmenter)
             opts = PerceptionOptions(points=cfg.object_points, follow=True)
             perception = Perception(rig, seg, opts)
             return RealDriver(arm, frames, perception.observe, tool_points, drv_cfg,
@@ -227,7 +241,7 @@ def record_hand_eye(cfg: Any) -> Any:
     from more.real.handeye import record_hand_eye as record
 
     poses = BoardPoses(n=cfg.poses, seed=cfg.seed)
-    arm_cfg = XArmConfig(realtime=not cfg.twin)
+    arm_cfg = XArmConfig(realtime=not cfg.twin, clear_error=cfg.clear_error)
     if not cfg.twin:
         from more.real.realsense import LiveSource, check_serials
 

@@ -1,3 +1,4 @@
+import dataclasses
 import json
 from pathlib import Path
 
@@ -183,3 +184,46 @@ def test_a_folder_from_before_an_option_takes_only_trials_with_its_default(
     path.write_text(json.dumps(old))
     with pytest.raises(MoreError, match=r"probes=2 \(now 1\)"):
         run_trials(_cfg(tmp_path, trials=3, episode=EpisodeConfig(probes=1)), _factories([]))
+
+
+def test_twin_dry_run_and_robot_trials_do_not_share_a_folder(tmp_path: Path) -> None:
+    """A folder of twin trials refuses a dry run's or a robot's, and a sim run's (the
+    settings say which driver ran); the same twin settings resume."""
+    from more.plan.trials import _check_same_settings
+    from more.tools.robot_cmds import RealRunConfig
+
+    twin = RealRunConfig(task="push-box", out=tmp_path, driver="real", twin=True,
+                         baseline="heuristic", rig=tmp_path / "rig.json",
+                         goal=tmp_path / "goal.npy")  # fmt: skip
+    folder = tmp_path / "twin-trials"
+    folder.mkdir()
+    (folder / "config.json").write_text(json.dumps(twin.settings()))
+    (folder / "trial_0000.json").write_text("{}")
+    _check_same_settings(folder, twin.settings())
+    robot = dataclasses.replace(twin, twin=False, robot="xarm://192.168.1.200")
+    for other, key in [(dataclasses.replace(robot, dry_run=True), "twin"),
+                       (robot, "twin"), (dataclasses.replace(twin, tool_mount_m=0.08),
+                       "tool_mount_m")]:  # fmt: skip
+        with pytest.raises(MoreError, match=f"run with ({key})="):
+            _check_same_settings(folder, other.settings())
+    sim = tmp_path / "sim"  # a sim folder, then made a twin's
+    run_trials(_cfg(sim, trials=1), _factories([]))
+    path = sim / "push-fake" / "heuristic" / "config.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), "driver": "real", "twin": True}))
+    with pytest.raises(MoreError, match="run with driver='real'"):
+        run_trials(_cfg(sim, trials=2), _factories([]))
+
+
+def test_a_rerun_keeps_the_log_of_an_attempt_that_was_cut_short(tmp_path: Path) -> None:
+    run_trials(_cfg(tmp_path, trials=2), _factories([]))
+    folder = tmp_path / "push-fake" / "heuristic"
+    h5, rrd = folder / "trial_0001.h5", folder / "trial_0001.rrd"
+    before = h5.read_bytes(), rrd.read_bytes()
+    (folder / "trial_0001.json").unlink()  # cut short after its log, before its summary
+    kept_0 = (folder / "trial_0000.h5").read_bytes()
+    assert run_trials(_cfg(tmp_path, trials=2), _factories([]))["trials"] == 2
+    assert (folder / "trial_0001.h5.replaced-1").read_bytes() == before[0]
+    assert (folder / "trial_0001.rrd.replaced-1").read_bytes() == before[1]
+    assert h5.is_file() and (folder / "trial_0001.json").is_file()
+    assert (folder / "trial_0000.h5").read_bytes() == kept_0  # a finished trial is not rerun
+    assert not list(folder.glob("trial_0000.*.replaced-*"))

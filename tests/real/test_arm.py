@@ -139,6 +139,62 @@ def test_safety_layer_invariants_on_random_plans() -> None:
         start = f.poses[-1]
 
 
+def _cylinder(radius: float, half: float, n: int = 64) -> np.ndarray:
+    """A pusher's surface points, its own frame: both rims and the two discs' centres."""
+    a = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+    rim = np.stack([radius * np.cos(a), radius * np.sin(a), np.zeros(n)], axis=1)
+    ends = [rim + np.array([0.0, 0.0, z]) for z in (-half, half)]
+    return np.concatenate([*ends, [[0.0, 0.0, -half], [0.0, 0.0, half]]])
+
+
+def test_no_point_of_the_tool_comes_near_the_table() -> None:
+    """Plans that dive under the table and tilt the tool: every commanded pose keeps the
+    pusher's lowest point (a cylinder's, analytically: h cos(tilt) + r sin(tilt) below its
+    centre) TABLE_CLEARANCE_M above the table top; the clip is reported."""
+    from more.real.safety import TABLE_CLEARANCE_M
+
+    r, h = 0.01, 0.025
+    lim, dt = SafetyLimits(), 0.05
+    layer = SafetyLayer(lim, dt, _cylinder(r, h))
+    bare = SafetyLayer(lim, dt)
+    rng = np.random.default_rng(5)
+    start = _pose((0.45, 0.0, 0.1), (0, 0, 0))
+    lowest = dips = np.inf
+    for trial in range(60):
+        n = int(rng.integers(2, 10))
+        pos = np.column_stack([rng.uniform(0.3, 0.55, n), rng.uniform(-0.2, 0.2, n),
+                               rng.uniform(-0.05, 0.06, n)])  # fmt: skip
+        tilt = rng.uniform(-40, 40, (n, 2))
+        P = np.stack([_pose(tuple(p), (a, b, rng.uniform(-90, 90)))
+                      for p, (a, b) in zip(pos, tilt, strict=True)])  # fmt: skip
+        f = layer.filter(start, P, None, 0.0)
+        cos_t = f.poses[:, 2, 2]  # the tool axis's vertical component
+        below = h * cos_t + r * np.sqrt(1.0 - cos_t**2)
+        gap = f.poses[:, 2, 3] - below - lim.table_z
+        assert gap.min() >= TABLE_CLEARANCE_M - 1e-4, (trial, gap.min())
+        lowest = min(lowest, float(gap.min()))
+        if pos[:, 2].min() < 0.0:
+            assert any("outside the workspace box" in c for c in f.clipped)
+        # Without the tool's shape the box bounds the centre only: the pusher dips in.
+        b = bare.filter(start, P, None, 0.0).poses
+        dips = min(dips, float((b[:, 2, 3] - h * b[:, 2, 2]).min()))
+        start = f.poses[-1]
+    assert lowest < TABLE_CLEARANCE_M + 0.002  # the plans did press down to the floor
+    assert dips < -0.02
+    # Far above the table the floor does not bite: the same plan as without the shape.
+    high = np.stack([_pose((0.5, 0.1, 0.2), (20, 0, 0)), _pose((0.4, 0.0, 0.15), (0, 0, 0))])
+    start = _pose((0.45, 0.0, 0.2), (0, 0, 0))
+    assert np.array_equal(layer.filter(start, high, None, 0.0).poses,
+                          bare.filter(start, high, None, 0.0).poses)  # fmt: skip
+
+
+def test_a_tool_resting_below_the_clearance_is_refused_before_any_motion() -> None:
+    layer = SafetyLayer(SafetyLimits(), 0.05, _cylinder(0.01, 0.025))
+    start = _pose((0.45, 0.0, 0.02), (0, 0, 0))  # the pusher's bottom 5 mm into the table
+    with pytest.raises(DriverFault, match="over the table"):
+        layer.filter(start, start[None], None, 0.0)
+
+
 def test_watchdog_trips_once_when_starved() -> None:
     trips: list[str] = []
     dog = Watchdog(0.05, trips.append)
@@ -162,13 +218,85 @@ def _arm(twin: TwinArm, **kw: object) -> A.XArm:
 def test_connect_sets_reduced_mode_before_servo_mode() -> None:
     with TwinArm() as twin, _arm(twin):
         names = [c.name for c in twin.calls]
-        assert twin.reduced and twin.mode == A.MODE_SERVO and twin.state == A.STATE_READY
+        assert twin.reduced and twin.fence and twin.mode == A.MODE_SERVO
+        assert twin.state == A.STATE_READY
         assert names.index("set_reduced_mode") < names.index("set_mode")
+        assert names.index("set_reduced_tcp_boundary") < names.index("set_fence_mode")
+        assert names.index("set_fence_mode") < names.index("set_mode")
         box = np.asarray(twin._boundary, float).reshape(3, 2)  # (max, min) per axis, mm
         lim = SafetyLimits()
         assert np.all(box[:, 0] > np.asarray(lim.workspace_max) * 1e3)
-        assert np.all(box[:, 1] < np.asarray(lim.workspace_min) * 1e3)
+        assert np.all(box[:2, 1] < np.asarray(lim.workspace_min[:2]) * 1e3)
+        # The flange's floor: an upright tool at the box's floor puts the flange 50 mm
+        # (the default mount) over it, and the margin leaves 20 mm of that for a tilt.
+        mount = A.TOOL_MOUNT_M * 1e3
+        assert box[2, 1] == pytest.approx(lim.workspace_min[2] * 1e3 + mount - 20.0)
         assert twin._max_speed == pytest.approx(lim.max_speed * A.REDUCED_SPEED_FACTOR * 1e3)
+
+
+def test_an_error_the_controller_already_reports_is_not_cleared_behind_anyones_back() -> None:
+    from xarm.core.config.x_code import ControllerError
+
+    with TwinArm() as twin:
+        twin.error_code = 22  # left by the last session: a self-collision stop, say
+        with pytest.raises(MoreError, match="--clear-error") as err:
+            _arm(twin).__enter__()
+        assert ControllerError(22).title["en"] in str(err.value)
+        names = [c.name for c in twin.calls]
+        assert "clean_error" not in names and "motion_enable" not in names
+        assert twin.error_code == 22
+    with TwinArm() as twin:  # the rerun, after a person has checked the cell
+        twin.error_code = 22
+        with _arm(twin, clear_error=True) as arm:
+            assert twin.error_code == 0 and twin.mode == A.MODE_SERVO
+            assert any("clearing the controller's error 22" in e for e in arm.events)
+
+
+def test_a_late_period_is_not_made_up_with_a_burst() -> None:
+    """One period runs 120 ms late (a slow perception check, say): every later command
+    still waits a whole period after the one before it."""
+    cfg = A.XArmConfig(realtime=True, watchdog_periods=10)
+    sent: list[float] = []
+    with TwinArm(T_flange_tool=cfg.T_flange_tool) as twin, A.XArm(twin, cfg) as arm:
+        real_send = twin.set_servo_cartesian
+
+        def timed_send(*a: object, **k: object) -> int:
+            sent.append(time.monotonic())
+            return real_send(*a, **k)
+
+        twin.set_servo_cartesian = timed_send
+        start = arm.tool_pose()
+        P = np.repeat(start[None], 12, axis=0)
+        P[:, 0, 3] += np.linspace(0.002, 0.024, 12)
+        periods = [0]
+
+        def slow_third() -> None:
+            periods[0] += 1
+            if periods[0] == 3:
+                time.sleep(0.12)
+
+        arm.stream(P, None, on_period=slow_third)
+    gaps = np.diff(sent)
+    assert len(gaps) >= 11 and gaps[2] > 0.11  # the late one
+    assert gaps.min() >= arm.dt - A.LATE_S - 1e-3, np.round(gaps * 1e3).tolist()
+
+
+def test_the_twin_pusher_stops_over_the_table() -> None:
+    """A plan that drives the tool centre 2 cm under the table top: the twin's own flange
+    (not our commands) leaves the pusher's lowest point over the table."""
+    from more.real.safety import TABLE_CLEARANCE_M
+
+    pts = _cylinder(0.01, 0.025)
+    with TwinArm() as twin, _arm(twin, tool_points=pts) as arm:
+        arm.home()
+        start = arm.tool_pose()
+        P = np.repeat(start[None], 25, axis=0)
+        P[:, 2, 3] = np.linspace(start[2, 3], -0.02, 25)
+        sent = arm.stream(P, None)
+        assert any("outside the workspace box" in c for c in sent.clipped)
+        T = twin.flange() @ arm.T_flange_tool
+        bottom = float((pts @ T[:3, :3].T)[:, 2].min() + T[2, 3])
+        assert TABLE_CLEARANCE_M - 1e-3 <= bottom <= TABLE_CLEARANCE_M + 2e-3
 
 
 def test_home_reaches_home_and_tool_pose_is_measured() -> None:

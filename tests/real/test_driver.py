@@ -159,6 +159,44 @@ def test_fuzzed_plans_never_reach_the_sdk_unsafe(plans: int) -> None:
     print(f"fuzz: {plans} plans, {sent} servo commands, {stops} kinematic stops, {took:.1f} s")
 
 
+def test_closing_holds_the_arm_first_whatever_the_cameras_do() -> None:
+    """Closing the cameras raises: the arm was already held (state 4) and the driver's
+    resources (the arm's own exit) still closed."""
+
+    class BrokenCameras(Ticks):
+        def close(self) -> None:
+            states.append(twin.state)
+            raise RuntimeError("the camera thread is wedged")
+
+    states: list[int] = []
+    cfg = A.XArmConfig(realtime=False)
+    closed: list[str] = []
+    with TwinArm(T_flange_tool=cfg.T_flange_tool) as twin:
+        arm = A.XArm(twin, cfg).__enter__()
+        stack = contextlib.ExitStack()
+        stack.callback(closed.append, "resources")
+        stack.push(arm)
+        driver = RealDriver(arm, BrokenCameras(), _no_perception, _tool,
+                            RealDriverConfig(lockstep=True), resources=stack)  # fmt: skip
+        assert twin.state != A.STATE_STOP
+        with pytest.raises(RuntimeError, match="wedged"):
+            driver.close()
+        assert states == [A.STATE_STOP] and closed == ["resources"] and not twin.connected
+
+
+def test_a_failing_sdk_stop_still_asks_for_state_4() -> None:
+    cfg = A.XArmConfig(realtime=False)
+    with TwinArm(T_flange_tool=cfg.T_flange_tool) as twin, A.XArm(twin, cfg) as arm:
+
+        def broken() -> None:
+            raise OSError("socket closed")
+
+        twin.emergency_stop = broken
+        arm.stop("a test")
+        assert twin.state == A.STATE_STOP
+        assert any("emergency_stop raised OSError" in e for e in arm.events)
+
+
 # ------------------------------------------------------------------ perception
 
 

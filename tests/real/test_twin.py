@@ -14,8 +14,8 @@ from more.sim.tasks import get_task
 from more.sim.twin import TwinArm
 
 SDK_METHODS = [
-    "clean_error", "clean_warn", "motion_enable", "set_mode", "set_state",
-    "set_reduced_tcp_boundary", "set_reduced_max_tcp_speed", "set_reduced_mode",
+    "get_err_warn_code", "clean_error", "clean_warn", "motion_enable", "set_mode", "set_state",
+    "set_reduced_tcp_boundary", "set_reduced_max_tcp_speed", "set_reduced_mode", "set_fence_mode",
     "register_error_warn_changed_callback", "release_error_warn_changed_callback",
     "emergency_stop", "get_servo_angle", "get_position", "set_servo_cartesian",
     "set_gripper_mode", "set_gripper_enable", "set_gripper_position", "get_gripper_position",
@@ -71,6 +71,13 @@ def test_twin_refuses_like_a_controller_in_reduced_mode() -> None:
         twin.set_mode(1)
         twin.set_state(0)
         _, pose = twin.get_position()
+        # The boundary is the safety fence's: without fence mode the controller lets a
+        # command past it (and this one is slow enough for the reduced speed).
+        past = [pose[0] + 10.0, 0.0, pose[2], 180.0, 0.0, 0.0]
+        twin.set_reduced_tcp_boundary([round(pose[0]) + 5, 200, 300, -300, 400, 0])
+        assert twin.set_servo_cartesian(past) == 0 and twin.error_code == 0
+        assert twin.set_fence_mode(True) == [0]
+        twin.set_reduced_tcp_boundary([600, 200, 300, -300, 400, 0])
         far = [700.0, 0.0, pose[2], 180.0, 0.0, 0.0]
         assert twin.set_servo_cartesian(far) == 1 and twin.error_code == 35 and twin.state == 4
         twin.clean_error()
