@@ -90,6 +90,22 @@ class CameraLost(MoreError):
     """A camera stopped delivering frames (unplugged, or its recording ended early)."""
 
 
+def match_tolerance(fps: int, synced: bool) -> float:
+    """The default frame-set tolerance, seconds: half a frame period for hardware-synced
+    cameras (their frames start together), else one period less ``FREE_RUN_MARGIN_S``.
+
+    Free-running cameras start their frames at unrelated phases, spread over a whole
+    period: at half a period the cameras beyond it from the earliest miss every set
+    (four D455s at 30 fps left most sets incomplete). Within a period each camera's
+    next frame joins, so every set holds one frame of each, at most a period apart.
+    """
+    return 0.5 / fps if synced else 1.0 / fps - FREE_RUN_MARGIN_S
+
+
+FREE_RUN_MARGIN_S = 0.001
+"""Below a whole period, so that a camera's frame after next never joins its set."""
+
+
 @dataclass(frozen=True)
 class StreamSettings:
     """Colour and depth stream settings, the same for every camera of a rig."""
@@ -104,7 +120,7 @@ class StreamSettings:
     """Manual colour exposure in microseconds; None keeps auto exposure."""
     match_tolerance_s: float | None = None
     """Frames of different cameras whose device timestamps differ by at most this
-    many seconds form one frame set; None is half a frame period."""
+    many seconds form one frame set; None: :func:`match_tolerance`."""
 
     def __post_init__(self) -> None:
         if (self.width, self.height) not in SIZES:
@@ -121,7 +137,7 @@ class StreamSettings:
 
     @property
     def tolerance_s(self) -> float:
-        return self.match_tolerance_s if self.match_tolerance_s else 0.5 / self.fps
+        return self.match_tolerance_s or match_tolerance(self.fps, self.sync)
 
     @property
     def needs_usb3(self) -> bool:
@@ -613,7 +629,8 @@ class PlaybackSource(_MatchedSource):
                 st.close()
             raise
         fps = next(iter(streams.values())).fps
-        tol = match_tolerance_s if match_tolerance_s else 0.5 / fps
+        # Whether the cameras were synced is not in their recordings: a period holds both.
+        tol = match_tolerance_s or match_tolerance(fps, synced=False)
         super().__init__({s: st.info for s, st in streams.items()}, fps, tol)
         self._streams = dict(streams)
         self._playback = streams
@@ -784,17 +801,25 @@ class VirtualSource(_MatchedSource):
         render: Render,
         fps: int = 30,
         frames: int | None = None,
+        phases_s: Mapping[str, float] | None = None,
+        tolerance_s: float | None = None,
     ) -> None:
+        """``phases_s``: each camera's device-time offset (default ``k * VIRTUAL_OFFSET_S``,
+        as hardware-synced cameras); offsets spread over a period are free-running
+        cameras, matched by default as :func:`match_tolerance` matches those."""
         if not cameras:
             raise MoreError("a virtual rig needs at least one camera")
         if fps not in FPS_CHOICES:
             raise MoreError(f"fps {fps} is not one of {', '.join(map(str, FPS_CHOICES))}")
-        super().__init__(dict(cameras), fps, 0.5 / fps)
+        phases = {s: k * VIRTUAL_OFFSET_S for k, s in enumerate(cameras)}
+        phases.update(phases_s or {})
+        synced = max(phases.values()) - min(phases.values()) < 0.25 / fps
+        super().__init__(dict(cameras), fps, tolerance_s or match_tolerance(fps, synced))
         self.render, self.limit, self.i = render, frames, 0
         self._virtual: dict[str, _VirtualStream] = {}
         try:
-            for k, (s, cam) in enumerate(self._cameras.items()):
-                self._virtual[s] = _VirtualStream(s, cam, fps, k * VIRTUAL_OFFSET_S)
+            for s, cam in self._cameras.items():
+                self._virtual[s] = _VirtualStream(s, cam, fps, phases[s])
         except BaseException:
             for v in self._virtual.values():
                 v.close()

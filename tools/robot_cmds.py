@@ -53,6 +53,10 @@ class RealRunConfig(RunConfig):
     clear_error: bool = False
     """Clear an error the arm's controller already reports (a person has checked the
     cell); without it the run is refused, naming the error."""
+    sync: bool = False
+    """The rig's cameras are hardware-synced (the first camera of the rig is master; needs
+    the sync cables). Without it they run free and each frame set takes every camera's
+    next frame, up to a period apart (real/realsense.py, match_tolerance)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -171,7 +175,7 @@ def real_factories(cfg: RealRunConfig) -> Factories:
 
                 assert cfg.robot is not None
                 sdk = open_xarm(cfg.robot)
-                frames = LiveSource(list(cameras), StreamSettings())
+                frames = LiveSource(list(cameras), StreamSettings(sync=cfg.sync))
             stack.callback(frames.close)
             arm = stack.enter_context(XArm(sdk, arm_cfg, log=print if cfg.progress else None))
             opts = PerceptionOptions(points=cfg.object_points, follow=True)

@@ -271,6 +271,34 @@ def test_virtual_source_feeds_syncer_and_align(tmp_path: Path) -> None:
         assert max(ts) - min(ts) < src.tolerance_s  # matched across cameras
 
 
+def test_free_running_cameras_form_complete_sets() -> None:
+    """Four cameras at 30 fps whose frames start at phases spread over a period (no sync
+    cable): the default tolerance for them matches every set whole, one frame of each
+    camera a set, never more than a period apart; half a period (the synced rigs'
+    tolerance) leaves most sets incomplete."""
+    from more.real.realsense import match_tolerance
+
+    serials = ["a1", "b2", "c3", "d4"]
+    phases = dict(zip(serials, (0.0, 0.009, 0.017, 0.026), strict=True))
+    with VirtualSource({s: CAM for s in serials}, _render_fn(serials, {}), frames=24,
+                       phases_s=phases) as src:  # fmt: skip
+        assert src.tolerance_s == pytest.approx(match_tolerance(30, synced=False))
+        sets = list(src)
+    # (A software device delivers asynchronously: the last camera's second frame comes
+    # after its set has formed and the next replaces it, one incomplete set, as a
+    # camera's dropped frame gives.)
+    assert len(sets) == 24 and sum(bool(fs.missing) for fs in sets) <= 1
+    for fs in sets:
+        if not fs.missing:
+            ts = [fs.frames[s].device_ts for s in serials]  # seconds
+            assert 0.025 < max(ts) - min(ts) < 1.0 / 30
+    half = 0.5 / 30
+    with VirtualSource({s: CAM for s in serials}, _render_fn(serials, {}), frames=24,
+                       phases_s=phases, tolerance_s=half) as src:  # fmt: skip
+        sets = list(src)
+    assert sum(bool(fs.missing) for fs in sets) == len(sets)
+
+
 def test_unplugged_camera_stops_the_recording_and_keeps_the_folder(tmp_path: Path) -> None:
     serials = ["a1", "b2"]
     src = VirtualSource({s: CAM for s in serials}, _render_fn(serials, {"b2": 5}), frames=200)
