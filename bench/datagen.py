@@ -9,7 +9,7 @@ the asset cache warm, and prints:
 - episodes/min/core: whole pipeline (scene build, settle, planning, stepping,
   point tracking, checks), one process;
 - physics s/ep: wall time inside ``Scene.step`` alone, measured in the same run;
-- pipeline/physics: the ratio of the two (the issue's goal: <= 1.25);
+- pipeline/physics: the ratio of the two (the project's goal: <= 1.25, docs/scale.md);
 - write ms/ep: the HDF5 shard write of those episodes, also the same run.
 
 Each case runs its episodes ``--repeats`` times and shows the pass whose ratio

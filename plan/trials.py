@@ -53,7 +53,9 @@ PERCEPTIONS = ("ground-truth", "rendered")
 
 @dataclass
 class RunConfig:
-    """``more run``: probe-then-plan MPC trials on a (simulated) robot."""
+    """``more run``: probe-then-plan MPC trials on a (simulated) robot. The real robot's
+    own options (--robot, --twin, --dry-run, --sync, --clear-error, ...) are listed by
+    ``more run --driver real --help``."""
 
     task: str
     """push-box | push-toy | manipulate-toy"""

@@ -59,7 +59,7 @@ def test_pycolmap_matches_scipy_and_survives_outliers(tmp_path: Path) -> None:
         est, _, res, _ = solve_board_world_colmap(cams, spec, bad_views, T_cam, T_board, world,
                                                   loss=loss)  # fmt: skip
         worst = _worst(est, truth)
-        # The outlier bound is twice its clean one: the same ratio here.
+        # With outliers, the robust fit stays within twice the clean fit's error.
         assert worst[0] < 2 * clean[0] and worst[1] < 2 * clean[1], (loss, worst, clean)
         # Every displaced corner is flagged as an outlier (left out, NaN).
         assert np.isnan(res[moved]).all(), loss

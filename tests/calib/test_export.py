@@ -153,3 +153,45 @@ def test_undistorted_images_match_the_pinhole_model(
     argv[4] = str(tmp_path / "m2")
     assert main(argv) == 2
     assert "has no frame 3" in capsys.readouterr().err and not (tmp_path / "m2").exists()
+
+
+def test_the_opencv_fit_of_an_inverse_model_is_honest_and_no_worse_than_opencvs() -> None:
+    """Camera d's inverse Brown-Conrady has no exact OPENCV form. OpenCV's own
+    ``projectPoints`` with the exported coefficients gives the reported fit error over the
+    image, and OpenCV's ``calibrateCamera`` of the same distortion (K held, six views of
+    a plane) fits the image no better (measured: RMS 0.49 px against 1.22 px)."""
+    import cv2
+
+    from more.calib.export import opencv_fit
+    from more.core.camera import pixel_rays
+
+    model, dist = MODELS["d"]
+    cam = CameraInfo(1280, 720, K, model, np.asarray(dist, float))
+    coef, err = opencv_fit(cam)
+    u, v = np.meshgrid(np.linspace(0, 1279, 40), np.linspace(0, 719, 40))
+    rays = np.concatenate([pixel_rays(cam, np.stack([u.ravel(), v.ravel()], 1))[:, :2],
+                           np.ones((1600, 1))], axis=1)  # fmt: skip
+    want = project(cam, rays)
+
+    def errors(d: np.ndarray) -> np.ndarray:
+        got, _ = cv2.projectPoints(rays.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, d)
+        return np.linalg.norm(got.reshape(-1, 2) - want, axis=1)
+
+    ours = errors(np.array([*coef, 0.0]))
+    assert abs(ours.max() - err) < 1e-6 and 1.0 < err < 10.0
+    rng = np.random.default_rng(0)
+    objs, imgs = [], []
+    g = np.stack(np.meshgrid(np.linspace(-0.9, 0.9, 25), np.linspace(-0.5, 0.5, 15)), -1)
+    plane = np.concatenate([g.reshape(-1, 2), np.zeros((375, 1))], axis=1)
+    for _ in range(6):
+        R, _ = cv2.Rodrigues(rng.normal(0, 0.15, 3))
+        px = project(cam, plane @ R.T + np.array([0, 0, 1.0]) + rng.normal(0, 0.05, 3))
+        ok = (px[:, 0] >= 0) & (px[:, 0] < 1280) & (px[:, 1] >= 0) & (px[:, 1] < 720)
+        objs.append(plane[ok].astype(np.float32))
+        imgs.append(px[ok].astype(np.float32))
+    flags = (cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_FOCAL_LENGTH
+             | cv2.CALIB_FIX_PRINCIPAL_POINT | cv2.CALIB_FIX_K3)  # fmt: skip
+    _, _, theirs, _, _ = cv2.calibrateCamera(objs, imgs, (1280, 720), K.copy(), np.zeros(5),
+                                             flags=flags)  # fmt: skip
+    ours_rms, theirs_rms = (float(np.sqrt((e**2).mean())) for e in (ours, errors(theirs.ravel())))
+    assert ours_rms <= theirs_rms, (ours_rms, theirs_rms)

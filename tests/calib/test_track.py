@@ -235,5 +235,7 @@ def test_a_bump_that_lasts_one_frame_leaves_the_points_where_they_were() -> None
     rigid = _errors(*_sequence(0, 0.0, frames=16))
     start = truths[0][first]
     dent = (start[:, 2] > BOX[2] / 2 - 5e-3) & ((start[:, :2] ** 2).sum(axis=1) < 0.01**2)
-    assert err[10:, dent].mean() < rigid[10:, dent].mean() + 1e-3, err[10:, dent].mean()
+    # (measured 1.04 against 1.00 mm; a track that kept the 2 mm it folded in would
+    # leave the dent's points about 2 mm further off)
+    assert err[10:, dent].mean() < 1.25 * rigid[10:, dent].mean(), err[10:, dent].mean()
     assert err[10:].mean() < rigid[10:].mean() + 2e-4

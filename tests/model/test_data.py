@@ -55,9 +55,14 @@ def test_stream_is_deterministic(synth_data: Path) -> None:
     assert all(torch.equal(x.obj_hist, y.obj_hist) for x, y in zip(a, b, strict=True))
     c = _collect(ShardStream(refs, cfg, 4, seed=8), 6)
     assert not all(torch.equal(x.obj_hist, y.obj_hist) for x, y in zip(a, c, strict=True))
-    # Labels are the regime's expert index.
-    regimes = torch.cat([x.regime for x in a])
-    assert set(regimes.tolist()) <= {0, 1, 2}
+    # Each label is its episode's regime's expert index (frames are unique per episode).
+    regime_of = {
+        f.tobytes(): r.regime for r in refs for f in read_episode(r.shard, r.index).object_points
+    }
+    for x in a:
+        for hist, label in zip(x.obj_hist, x.regime, strict=True):
+            assert int(label) == cfg.experts.index(regime_of[hist[-1].numpy().tobytes()])
+    assert len(set(torch.cat([x.regime for x in a]).tolist())) > 1
 
 
 def _shard_of_frame(refs: list[EpisodeRef]) -> dict[bytes, Path]:
@@ -96,6 +101,11 @@ def test_loader_workers_and_skip(synth_data: Path) -> None:
     stream = ShardStream(refs, cfg, 4, seed=1)
     it = batches(stream, workers=2)
     first = [next(it) for _ in range(5)]
+    # The deal depends on (seed, rank, world, workers) by design (model/data.py), so two
+    # runs with the same two loader processes agree, batch for batch.
+    again = batches(stream, workers=2)
+    for x, y in zip(first, [next(again) for _ in range(5)], strict=True):
+        assert torch.equal(x.target, y.target) and torch.equal(x.regime, y.regime)
     it2 = batches(stream, workers=2, skip=3)
     resumed = [next(it2) for _ in range(2)]
     for x, y in zip(first[3:], resumed, strict=True):

@@ -54,7 +54,7 @@ def test_a_shipped_run_loads_by_name_in_float16_and_reproduces(
 ) -> None:
     _, run, root = shipped_tiny
     info = json.loads((root / NAME / S.PROVENANCE).read_text())
-    # What the issue asks the provenance to hold, and no path of this machine.
+    # What docs/model.md says the provenance holds, and no path of this machine.
     for key in ("command", "steps", "train_seconds", "machine", "dataset", "test_table"):
         assert info[key] not in (None, ""), key
     assert info["steps"] == 4 and info["command"].startswith("more train --data DATA")

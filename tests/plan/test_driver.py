@@ -46,5 +46,22 @@ def test_bad_trajectories_and_limits_are_refused() -> None:
         Limits(workspace_min=(1, 0, 0), workspace_max=(0, 1, 1))
 
 
-def test_the_fake_driver_satisfies_the_protocol() -> None:
-    assert isinstance(FakeDriver(), Driver)
+@pytest.mark.parametrize("drv", ["fake", "sim", "real"])
+def test_every_driver_satisfies_the_protocol(drv: str) -> None:
+    """Each driver has every method of ``Driver`` with its parameters (names, kinds,
+    defaults), not only the names a runtime-checkable Protocol looks at."""
+    import inspect
+
+    from more.real.driver import RealDriver
+    from more.sim.driver import SimDriver
+
+    cls = {"fake": FakeDriver, "sim": SimDriver, "real": RealDriver}[drv]
+    if drv == "fake":
+        assert isinstance(FakeDriver(), Driver)
+    methods = [n for n, v in vars(Driver).items() if callable(v) and not n.startswith("_")]
+    assert {"observe", "execute", "grasp", "release", "close"} <= set(methods)
+    for name in methods:
+        want = inspect.signature(getattr(Driver, name)).parameters
+        got = inspect.signature(getattr(cls, name)).parameters
+        shape = [(p.name, p.kind, p.default) for p in want.values()]
+        assert [(p.name, p.kind, p.default) for p in got.values()] == shape, (drv, name)

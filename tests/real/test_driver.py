@@ -113,6 +113,10 @@ def check_sdk_calls(twin: TwinArm, T_flange_tool: np.ndarray, lim: SafetyLimits)
         rot = Rotation.from_matrix(T[seg, :3, :3])
         turn = (rot[:-1].inv() * rot[1:]).magnitude()
         assert turn.max() <= lim.max_rot_speed * dt * (1 + 1e-4)
+    # Every gripper command within the gripper's range (the hostile widths included).
+    grip = [A.width_from_sdk(c.args[0]) for c in twin.calls
+            if c.name == "set_gripper_position" and c.code == 0]  # fmt: skip
+    assert all(0.0 <= w <= lim.max_width + 1e-9 for w in grip)
     return len(servo)
 
 
@@ -126,7 +130,7 @@ def test_fuzzed_plans_never_reach_the_sdk_unsafe(plans: int) -> None:
     t0 = time.perf_counter()
     # The fuzz is about what reaches the SDK, not the watchdog (its own test times it):
     # an unpaced twin on shared cores may stall a few periods of wall time.
-    cfg = A.XArmConfig(realtime=False, watchdog_periods=40)
+    cfg = A.XArmConfig(realtime=False, watchdog_periods=40, gripper=True)
     with TwinArm(T_flange_tool=cfg.T_flange_tool) as twin, A.XArm(twin, cfg) as arm:
         driver = RealDriver(arm, Ticks(), _no_perception, _tool, RealDriverConfig(lockstep=True))
         rng = np.random.default_rng(22)
@@ -153,8 +157,11 @@ def test_fuzzed_plans_never_reach_the_sdk_unsafe(plans: int) -> None:
         sent = check_sdk_calls(twin, cfg.T_flange_tool, cfg.safety)
         assert stops < plans // 20  # the reach is the exception, not the rule
     hostile = {"nan", "inf", "shape", "rotation", "empty", "scalar"}
-    assert set(refused) == hostile | ({"widths"} if "widths" in refused else set())
+    # Bad widths are refused where one is not a number, else clipped (checked above).
+    assert set(refused) - {"widths"} == hostile
     assert sent > plans  # the accepted plans did move the arm
+    grips = sum(c.name == "set_gripper_position" for c in twin.calls)
+    assert grips > plans // 20  # the widths did reach the gripper
     took = time.perf_counter() - t0
     print(f"fuzz: {plans} plans, {sent} servo commands, {stops} kinematic stops, {took:.1f} s")
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import h5py
 import numpy as np
@@ -49,8 +50,18 @@ def work(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return work
 
 
-def test_playback_capture_calibrates_like_the_render(work: Path) -> None:
+@pytest.fixture(scope="module")
+def sdk_rig(work: Path) -> tuple[Path, dict[str, Any]]:
+    """The board capture through the SDK and its rig (work/rig.json), for either test."""
     cap = _through_sdk(work / "board", work, "board")
+    board = work / "board" / "board.yaml"
+    return cap, run_rig(RigConfig(cap, board, work / "rig.json", report=False))
+
+
+def test_playback_capture_calibrates_like_the_render(
+    work: Path, sdk_rig: tuple[Path, dict[str, Any]]
+) -> None:
+    cap, rig = sdk_rig
     real, rendered = open_capture(cap), open_capture(work / "board")
     serials = rendered.serials
     for rec in real.frames:  # colour bit-exact, every frame that came out
@@ -60,7 +71,6 @@ def test_playback_capture_calibrates_like_the_render(work: Path) -> None:
     truth = json.loads((work / "board" / "ground_truth.json").read_text())
     poses = {s: np.asarray(c["T_world_cam"]) for s, c in truth["cameras"].items()}
     board = work / "board" / "board.yaml"
-    rig = run_rig(RigConfig(cap, board, work / "rig.json", report=False))
     own = run_rig(RigConfig(work / "board", board, work / "rig_render.json", report=False))
 
     def worst(r: dict) -> tuple[float, float]:
@@ -79,9 +89,9 @@ def test_playback_capture_calibrates_like_the_render(work: Path) -> None:
     assert check["held_out_rms_px"] < 0.6
 
 
-def test_object_recordings_segment_and_fuse_to_the_true_surface(work: Path) -> None:
-    if not (work / "rig.json").is_file():
-        pytest.skip("needs the rig of test_playback_capture_calibrates_like_the_render")
+def test_object_recordings_segment_and_fuse_to_the_true_surface(
+    work: Path, sdk_rig: tuple[Path, dict[str, Any]]
+) -> None:
     cap_path = _through_sdk(work / "objects", work, "objects")
     rig = json.loads((work / "rig.json").read_text())
     board_truth = json.loads((work / "board" / "ground_truth.json").read_text())

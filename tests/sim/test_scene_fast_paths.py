@@ -96,18 +96,33 @@ def test_tool_points_of_all_frames_are_each_frames_bits() -> None:
 
 
 def test_cached_tool_half_heights_match_the_meshes() -> None:
+    """The cached half height against the parts' declared shapes placed in the tool
+    frame: a box's vertical extent is sum |R_zj| s_j, a cylinder's (radius r, half length
+    h, axis R e_z) |R_zz| h + r sqrt(1 - R_zz^2); the meshes' 24-gon cylinders may fall
+    short of that by under 1 % of r."""
     for tool in TOOLS.values():
-        z = np.concatenate([np.asarray(p.mesh().vertices)[:, 2] for p in tool.parts])
-        assert I._part_half_height(tool) == float(max(-z.min(), z.max())), tool.id
+        assert {p.shape for p in tool.parts} <= {"box", "cylinder"}, tool.id
+        want, slack = 0.0, 0.0
+        for p in tool.parts:
+            T = np.asarray(p.T_tool_part)
+            rz = T[2, :3]
+            if p.shape == "box":
+                ext = float(np.abs(rz) @ np.asarray(p.size))
+            else:
+                r, h = p.size[0], p.size[1]
+                ext = abs(rz[2]) * h + r * np.sqrt(max(0.0, 1.0 - rz[2] ** 2))
+                slack = max(slack, 0.01 * r)
+            want = max(want, abs(T[2, 3]) + ext)
+        got = I._part_half_height(tool)
+        assert want - slack - 1e-12 <= got <= want + 1e-12, (tool.id, got, want)
 
 
 def test_cached_hull_vertices_are_the_files(tmp_path: Path) -> None:
     path = tmp_path / "hull.obj"
     trimesh.creation.box([0.02, 0.03, 0.05]).export(path)
-    mesh = trimesh.load(path, force="mesh")
-    assert isinstance(mesh, trimesh.Trimesh)
-    want = np.asarray(mesh.vertices)
-    assert np.array_equal(np.asarray(_hull_vertices(str(path))), want)
+    corners = {(x, y, z) for x in (-0.01, 0.01) for y in (-0.015, 0.015) for z in (-0.025, 0.025)}
+    got = _hull_vertices(str(path))
+    assert len(got) == 8 and {tuple(round(c, 9) for c in v) for v in got} == corners
 
 
 def test_a_reused_pybullet_client_replays_a_scene_bit_for_bit() -> None:
