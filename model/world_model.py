@@ -140,12 +140,13 @@ class WorldModel(nn.Module):
     ) -> Prediction:
         """``logits=False`` skips the gate and its statistics where the labels route
         (``routing="label"``): they would only be reported. A planner whose route is fixed
-        saves about a tenth of a ``tiny`` rollout; the predictions are the same bits."""
+        saves about a tenth of a ``tiny`` rollout; the predictions are the same bits.
+        Where the gate chooses or mixes the experts (``"gate"``, and ``"soft"``, which a
+        softly mixing model always uses) it runs whatever ``logits`` says."""
         cfg = self.cfg
         if self.gate is not None and cfg.mixes_softly:
             routing = "soft"
-        if not logits and routing != "label":
-            raise ValueError(f"routing={routing!r} uses the gate: only 'label' skips it")
+        logits = logits or routing != "label"
         scale = cfg.coord_scale
         centre = object_centre(obj_hist[:, -1])  # (B, 1, 3)
         oh = (obj_hist - centre.unsqueeze(1)) * scale

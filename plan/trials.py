@@ -481,6 +481,8 @@ def run_trial(job: TrialJob, tick: Tick) -> tuple[dict[str, Any], str | None]:
     loaded = method if isinstance(method, Loaded) else unship(method, fac)
     task_dir, stem = cfg.out / cfg.task, _stem(job.folder, seed)
     done = stem.with_suffix(".json")
+    if done.is_file():  # a retried task whose first try finished but did not report
+        return read_json(done, "a trial summary"), None
     meta = {"task": cfg.task, "method": loaded.method, "seed": seed,
             "threshold": cfg.threshold, "perception": cfg.perception}  # fmt: skip
     try:

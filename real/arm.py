@@ -327,6 +327,11 @@ class Arm(Protocol):
         """Stop now (safe from any thread); later commands raise ``DriverFault``."""
         ...
 
+    def hold(self) -> None:
+        """Hold where it is now (state 4), from any thread: what a closing driver does
+        first. The controller refuses motion until the arm is enabled again."""
+        ...
+
 
 # ------------------------------------------------------------------ the xArm backend
 
@@ -567,8 +572,8 @@ class XArm:
         t_next = time.monotonic()
         try:
             for T, w in zip(f.poses, f.widths, strict=True):
+                sent = time.monotonic()  # the period's start as this command saw it
                 self._send(T, float(w))
-                sent = time.monotonic()
                 if on_period is not None:
                     on_period()
                 if self.cfg.realtime:
@@ -622,8 +627,9 @@ class XArm:
             self._note(f"STOP: {reason}")
 
     def hold(self) -> None:
-        """State 4 now (the arm holds where it is), from any thread; commands may follow
-        only after :meth:`recover`. What a driver does first when it closes."""
+        """State 4 now (the arm holds where it is), from any thread: what a driver does
+        first when it closes. The controller refuses motion in state 4 until it is
+        enabled again (a new connect, or :meth:`recover`)."""
         with contextlib.suppress(Exception):
             self.sdk.set_state(STATE_STOP)
 

@@ -189,6 +189,9 @@ class SourceStats:
     """Frames a playback lost before its first delivered frame, per camera."""
     unpaired: dict[str, int] = field(default_factory=dict)
     """Colour or depth frames of a recording with no partner in the other stream."""
+    skipped: dict[str, int] = field(default_factory=dict)
+    """Free-running cameras: frames passed over so that a set pairs each camera's frame
+    nearest the others' (see :class:`_MatchedSource`)."""
 
 
 @runtime_checkable
@@ -286,12 +289,20 @@ class _MatchedSource:
     time; every head within the tolerance of it joins the set, the others (ahead,
     because their camera dropped a frame) wait for the next set. A camera with no head
     is missing from the set; missing for ``LOST_AFTER_S`` in a row, it is lost.
+
+    Free-running cameras (a tolerance over half a period, :func:`match_tolerance`) have
+    their heads tightened first: while passing over the earliest head for that camera's
+    next frame would make the span of the heads shorter, it is passed over (counted in
+    ``stats.skipped``). Otherwise a camera that started late could pair each frame with
+    the others' frames of nearly a period before, for as long as the stream runs.
     """
 
     def __init__(self, cameras: dict[str, CameraInfo], fps: int, tolerance_s: float) -> None:
         self._cameras = cameras
         self.fps, self.tolerance_s = fps, tolerance_s
-        self.stats = SourceStats(frames={s: 0 for s in cameras}, missing={s: 0 for s in cameras})
+        self.free_running = tolerance_s > 0.5 / fps + 1e-9
+        self.stats = SourceStats(frames={s: 0 for s in cameras}, missing={s: 0 for s in cameras},
+                                 skipped={s: 0 for s in cameras})  # fmt: skip
         self._streams: dict[str, _CameraStream] = {}
         self._heads: dict[str, CameraFrame] = {}
         self._last: dict[str, int] = {s: -1 for s in cameras}
@@ -313,6 +324,8 @@ class _MatchedSource:
                     self._heads[s] = got
         if not self._heads:
             raise StopIteration
+        if self.free_running:
+            self._tighten()
         t_ref = min(h.device_ts for h in self._heads.values())
         tol = self.tolerance_s
         frames = {s: h for s, h in self._heads.items() if h.device_ts - t_ref <= tol}
@@ -338,6 +351,26 @@ class _MatchedSource:
                     "row without it): unplugged, or its recording ended early"
                 )
         return FrameSet(index, frames, missing)  # this set is delivered; the fault comes next
+
+    def _tighten(self) -> None:
+        """Pass over the earliest head while its camera's next frame (a period later)
+        would leave the heads spanning less time; stops where a next frame is not there
+        yet (a virtual camera before its next render)."""
+        period = 1.0 / self.fps
+        for _ in range(2 * len(self._heads)):
+            order = sorted(self._heads.items(), key=lambda kv: kv[1].device_ts)
+            if len(order) < 2:
+                return
+            (s0, h0), h1, last = order[0], order[1][1].device_ts, order[-1][1].device_ts
+            span = last - h0.device_ts
+            if max(last, h0.device_ts + period) - h1 >= span - 1e-4:
+                return
+            stream = self._streams.get(s0)
+            nxt = None if stream is None or stream.ended else stream.poll()
+            if nxt is None:
+                return
+            self._heads[s0] = nxt
+            self.stats.skipped[s0] += 1
 
     def __next__(self) -> FrameSet:
         return self.next()

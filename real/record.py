@@ -65,7 +65,8 @@ class RecordConfig:
     exposure: float | None = None
     """Manual colour exposure, microseconds; default auto."""
     tolerance: float | None = None
-    """Frame-set matching tolerance across cameras, seconds; default half a frame period."""
+    """Frame-set matching tolerance across cameras, seconds; default half a frame period
+    with --sync, a period less 1 ms without (real/realsense.py, match_tolerance)."""
     resume: bool = False
     """Append to an existing capture folder of the same cameras."""
     keep_recording: bool = False

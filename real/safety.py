@@ -9,7 +9,8 @@ nothing it is given). A trajectory is:
   a non-finite number, or a rotation that is not one;
 - **clipped**, waypoint by waypoint, to the workspace box (its floor raised, when the
   layer knows the tool's shape, so that no point of the tool comes within
-  ``TABLE_CLEARANCE_M`` of the table top at the rotation it is held), the largest single step,
+  ``TABLE_CLEARANCE_M`` of the table top at any rotation the stream takes: one floor
+  for the whole stream), the largest single step,
   the tool speed, the tool acceleration, the rotation speed and the gripper range.
   The commanded position follows the requested one like a rate-limited servo:
   its velocity changes by at most ``max_acc * dt`` per period and it brakes in
@@ -264,6 +265,19 @@ class SafetyLayer:
         cap = _braking_speed(wall, self.a_wall, self.dt)
         return np.sign(v) * np.minimum(np.abs(v), cap)
 
+    def _rotations(self, rot: np.ndarray, P: np.ndarray) -> list[np.ndarray]:
+        """The rotation of every period the stream may take (rate-limited towards each
+        waypoint's, then settling on the last one's): they do not depend on positions."""
+        out = []
+        for k in range(len(P) + SETTLE_PERIODS_MAX):
+            want = P[min(k, len(P) - 1), :3, :3]
+            turn = rotation_angle(rot, want)
+            if k >= len(P) and turn < SETTLE_TOL_RAD:
+                break
+            rot = turn_towards(rot, want, self.rot_max) if turn > self.rot_max else want
+            out.append(rot)
+        return out
+
     def filter(
         self, start: np.ndarray, poses: object, widths: object, current_width: float
     ) -> Filtered:
@@ -271,7 +285,11 @@ class SafetyLayer:
         P, W = check_trajectory(poses, widths)
         lim = self.limits
         rot = np.asarray(start, float)[:3, :3].copy()
-        lo, hi = self._box(rot)
+        # One box for the whole stream: its floor is the highest that any rotation the
+        # stream takes needs (the rotations come first; they do not depend on positions).
+        # A box that moved from one period to the next would break the velocity law's
+        # guarantees, which hold for a fixed box.
+        lo, hi = self._box(rot, *(self._rotations(rot, P) if self.tool_points is not None else ()))
         if W is None:
             W = np.full(len(P), current_width)
         counts: dict[str, list[float]] = {}
@@ -282,10 +300,17 @@ class SafetyLayer:
 
         prev = np.asarray(start, float)[:3, 3].copy()
         if not (np.all(prev >= lo - START_TOL_M) and np.all(prev <= hi + START_TOL_M)):
+            own = self._box(rot)[0][2]
+            why = (
+                f"the plan turns the tool so that its centre must stay above {lo[2]:.4f} m "
+                "to keep it off the table; lift the tool first"
+                if prev[2] >= own - START_TOL_M and prev[2] < lo[2] - START_TOL_M
+                else "move it in by hand"
+            )
             raise DriverFault(
                 f"safety: the tool is at {np.round(prev, 4).tolist()}, outside the workspace "
-                f"box {np.round(lo, 4).tolist()}..{list(lim.workspace_max)} (the floor keeps "
-                f"the tool {TABLE_CLEARANCE_M * 1e3:.0f} mm over the table); move it in by hand"
+                f"box {np.round(lo, 4).tolist()}..{list(lim.workspace_max)} (its floor keeps "
+                f"the tool {TABLE_CLEARANCE_M * 1e3:.0f} mm over the table): {why}"
             )
         prev = prev.clip(lo, hi)  # a measured start may sit a hair outside a wall it was sent to
         vel = np.zeros(3)
@@ -294,21 +319,12 @@ class SafetyLayer:
         k = 0
         while k < len(targets) + SETTLE_PERIODS_MAX:
             T, w = targets[min(k, len(targets) - 1)]
-            want = T[:3, :3]
             if (
                 k >= len(targets)
-                and np.linalg.norm(T[:3, 3].clip(*self._box(want)) - prev) < SETTLE_TOL_M
-                and rotation_angle(rot, want) < SETTLE_TOL_RAD
+                and np.linalg.norm(T[:3, 3].clip(lo, hi) - prev) < SETTLE_TOL_M
+                and rotation_angle(rot, T[:3, :3]) < SETTLE_TOL_RAD
             ):
                 break
-            turn = rotation_angle(rot, want)
-            turned = turn_towards(rot, want, self.rot_max) if turn > self.rot_max else want
-            if turn > self.rot_max:
-                note("rotation speed", 0.0 if k >= len(targets) else float(turn - self.rot_max))
-            # This period's floor: the higher of the tool's rotation now and after this
-            # period's turn (at most rot_max, so the floor moves by a millimetre or so).
-            lo, hi = self._box(rot, turned)
-            rot = turned
             goal = T[:3, 3].clip(lo, hi)
             if k < len(targets):
                 note("outside the workspace box", float(np.linalg.norm(goal - T[:3, 3])))
@@ -318,6 +334,13 @@ class SafetyLayer:
                 note("speed, step and acceleration", float(np.linalg.norm(p - goal)))
             vel = (p - prev) / self.dt
             prev = p
+            want = T[:3, :3]
+            turn = rotation_angle(rot, want)
+            if turn > self.rot_max:
+                rot = turn_towards(rot, want, self.rot_max)
+                note("rotation speed", 0.0 if k >= len(targets) else float(turn - self.rot_max))
+            else:
+                rot = want
             wc = float(np.clip(w, 0.0, lim.max_width))
             if k < len(targets):
                 note("gripper width", abs(wc - w))
@@ -330,7 +353,6 @@ class SafetyLayer:
         settled = k - len(targets)
         # Whatever is left of the velocity is braked away at the acceleration limit, so
         # every stream ends at rest (the next one starts from rest).
-        lo, hi = self._box(rot)
         while float(np.linalg.norm(vel)) > 1e-9:
             vel = self._velocity(prev, vel, prev, lo)
             prev = (prev + vel * self.dt).clip(lo, hi)

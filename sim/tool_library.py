@@ -98,6 +98,16 @@ class ToolAsset:
             poses.append(T_world_tool @ T)
         return poses
 
+    def vertices(self, width: float = 0.0) -> np.ndarray:
+        """``(V, 3)`` every vertex of the parts' meshes in the tool frame, the fingers at
+        opening ``width``: the tool's extreme points (a cylinder's as its 24-gon's)."""
+        out = []
+        for part, T in zip(self.parts, self.part_poses(np.eye(4), width), strict=True):
+            at_rest = np.asarray(part.mesh().vertices)  # placed by T_tool_part, width 0
+            move = T @ np.linalg.inv(np.asarray(part.T_tool_part, dtype=np.float64))
+            out.append(at_rest @ move[:3, :3].T + move[:3, 3])
+        return np.concatenate(out)
+
     @property
     def finger_half(self) -> tuple[float, float, float]:
         """Half extents of a holding tool's fingers (x, y, z)."""

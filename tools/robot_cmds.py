@@ -146,9 +146,10 @@ def real_factories(cfg: RealRunConfig) -> Factories:
         return B.tool_points_world(tool.part_poses(T, width), local, owner)
 
     rig, cameras = _rig(cfg)
-    # The tool's surface at every opening it may use, for the safety layer's table floor.
+    # The tool's extreme points (its meshes' vertices, not the model's sparse samples) at
+    # every opening it may use, for the safety layer's table floor.
     openings = (0.0, MAX_GRIPPER_WIDTH_M) if task.prehensile else (0.0,)
-    shape = np.concatenate([tool_points(np.eye(4), w) for w in openings])
+    shape = np.concatenate([tool.vertices(w) for w in openings])
     arm_cfg = XArmConfig(T_flange_tool=mount(cfg.tool_mount_m), gripper=task.prehensile,
                          realtime=not cfg.twin, tool_points=shape,
                          clear_error=cfg.clear_error)  # fmt: skip

@@ -271,5 +271,18 @@ def test_label_routing_without_the_gate_gives_the_same_bits(precision: str) -> N
             assert lean.logits == [None, None, None]
             assert torch.equal(full.preds, lean.preds)
             assert not torch.equal(full.preds, obj[:, -1:].expand_as(full.preds))
-        with pytest.raises(ValueError, match="only 'label' skips it"):
-            rollout(model, obj, tool, 3, "gate", logits=False)
+        # Where the gate routes, it runs whatever logits says.
+        routed = rollout(model, obj, tool, 3, "gate", logits=False)
+        assert all(lg is not None for lg in routed.logits)
+        assert torch.equal(routed.preds, rollout(model, obj, tool, 3, "gate").preds)
+    # A softly mixing model (implicit-router) mixes by the gate under any routing: a
+    # planner's fixed route with logits=False gives its soft rollout.
+    soft = build_model(model_config("tiny", "implicit-router", object_points=64, tool_points=16))
+    with torch.no_grad():
+        for p in soft.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    soft.eval()
+    with torch.inference_mode():
+        labels = torch.zeros(4, dtype=torch.long)
+        lean = rollout(soft, obj, tool, 3, "label", labels, logits=False)
+        assert torch.equal(lean.preds, rollout(soft, obj, tool, 3, "soft").preds)

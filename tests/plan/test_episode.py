@@ -227,3 +227,20 @@ def test_a_rerun_keeps_the_log_of_an_attempt_that_was_cut_short(tmp_path: Path) 
     assert h5.is_file() and (folder / "trial_0001.json").is_file()
     assert (folder / "trial_0000.h5").read_bytes() == kept_0  # a finished trial is not rerun
     assert not list(folder.glob("trial_0000.*.replaced-*"))
+
+
+def test_a_retried_task_whose_first_try_finished_reruns_nothing(tmp_path: Path) -> None:
+    """A task retried after its worker died between the summary and the reply: it
+    returns the summary on disk, drives nothing and moves no log aside."""
+    from more.plan.trials import TrialJob, load_method, run_trial
+
+    cfg = _cfg(tmp_path, trials=1)
+    run_trials(cfg, _factories([]))
+    folder = tmp_path / "push-fake" / "heuristic"
+    before = (folder / "trial_0000.h5").read_bytes()
+    drivers: list[FakeDriver] = []
+    fac = _factories(drivers)
+    summary, fault = run_trial(TrialJob(cfg, 0, folder, load_method(cfg, fac), fac), lambda n: None)
+    assert fault is None and summary == json.loads((folder / "trial_0000.json").read_text())
+    assert drivers == [] and (folder / "trial_0000.h5").read_bytes() == before
+    assert not list(folder.glob("*.replaced-*"))

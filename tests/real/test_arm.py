@@ -112,12 +112,14 @@ def test_unreachable_fails_fast_and_restores_the_socket_default(case: str) -> No
 # ------------------------------------------------------------------ the safety layer
 
 
-def test_safety_layer_invariants_on_random_plans() -> None:
+@pytest.mark.parametrize("shape", [None, "pusher"])
+def test_safety_layer_invariants_on_random_plans(shape: str | None) -> None:
     """Whatever comes in, what goes out stays in the box, under the step, speed,
-    acceleration and rotation limits, and ends at rest."""
+    acceleration and rotation limits, and ends at rest; with the tool's shape (whose
+    floor rises as plans tilt it) too."""
     lim = SafetyLimits()
     dt = 0.05
-    layer = SafetyLayer(lim, dt)
+    layer = SafetyLayer(lim, dt, None if shape is None else _cylinder(0.03, 0.06))
     rng = np.random.default_rng(1)
     start = _pose((0.5, 0.0, 0.2), (0, 0, 0))
     lo, hi = np.asarray(lim.workspace_min), np.asarray(lim.workspace_max)
@@ -127,7 +129,17 @@ def test_safety_layer_invariants_on_random_plans() -> None:
         pos = start[:3, 3] + np.cumsum(rng.normal(0, scale, (n, 3)), axis=0)
         P = np.stack([_pose(tuple(p), tuple(rng.uniform(-40, 40, 3))) for p in pos])
         widths = rng.uniform(-0.05, 0.2, n)
-        f = layer.filter(start, P, widths, 0.0)
+        try:
+            f = layer.filter(start, P, widths, 0.0)
+        except DriverFault as exc:  # resting low, and the plan tilts the tool lower
+            assert shape is not None and "lift the tool first" in str(exc), exc
+            start = start.copy()
+            start[2, 3] += 0.1
+            continue
+        if shape is not None:  # the pusher's lowest point (analytic) over the table
+            c = f.poses[:, 2, 2]
+            low = f.poses[:, 2, 3] - 0.06 * np.abs(c) - 0.03 * np.sqrt(1.0 - c**2)
+            assert low.min() >= 0.002 - 2e-3 * 0.03, low.min()
         x = np.concatenate([start[None, :3, 3], f.poses[:, :3, 3], f.poses[-1:, :3, 3]])
         v = np.diff(x, axis=0) / dt
         assert np.all(x >= lo - 1e-9) and np.all(x <= hi + 1e-9)

@@ -114,8 +114,11 @@ def test_virtual_recordings_play_back_through_the_pipeline(tmp_path: Path) -> No
         np.testing.assert_allclose(got.dist, CAM.dist, rtol=1e-6)
 
 
-def _foreign_recording(path: Path, frames: int, skip_depth: int = -1) -> list[np.ndarray]:
-    """A recording written with the SDK alone (a plain software device, no project code)."""
+def _foreign_recording(
+    path: Path, frames: int, skip_depth: int = -1, first: int = 0, phase_ms: float = 0.0
+) -> list[np.ndarray]:
+    """A recording written with the SDK alone (a plain software device, no project code):
+    frames ``first .. first + frames - 1`` at ``n / 30 s + phase_ms``."""
     dev = rs.software_device()
     dev.register_info(rs.camera_info.serial_number, path.stem)
     depth_sensor, colour_sensor = dev.add_sensor("Depth"), dev.add_sensor("Color")
@@ -137,7 +140,7 @@ def _foreign_recording(path: Path, frames: int, skip_depth: int = -1) -> list[np
     for sensor, p in zip((depth_sensor, colour_sensor), profiles, strict=True):
         sensor.open(p)
         sensor.start(sync)
-    for n in range(frames):
+    for n in range(first, first + frames):
         colour, depth = _images(n, 7)
         colours.append(colour)
         for sensor, p, img, bpp in ((depth_sensor, profiles[0], depth, 2),
@@ -146,7 +149,7 @@ def _foreign_recording(path: Path, frames: int, skip_depth: int = -1) -> list[np
                 continue  # a depth frame the camera dropped
             f = rs.software_video_frame()
             f.pixels, f.bpp, f.stride, f.profile = img, bpp, W * bpp, p
-            f.timestamp, f.frame_number = n * 1000.0 / 30, n
+            f.timestamp, f.frame_number = n * 1000.0 / 30 + phase_ms, n
             f.domain = rs.timestamp_domain.hardware_clock
             sensor.on_video_frame(f)
         while sync.try_wait_for_frames(50)[0]:
@@ -297,6 +300,26 @@ def test_free_running_cameras_form_complete_sets() -> None:
                        phases_s=phases, tolerance_s=half) as src:  # fmt: skip
         sets = list(src)
     assert sum(bool(fs.missing) for fs in sets) == len(sets)
+
+
+def test_free_running_playback_pairs_each_frame_with_the_nearest(tmp_path: Path) -> None:
+    """Camera b runs 1.5 ms ahead of camera a, and its recording starts a frame later: the
+    earliest heads are a's frame 1 and b's frame 2, 31.8 ms apart, within the free-running
+    tolerance. The matcher passes over a's frame 1 instead of pairing every frame with
+    the other's of a period before, so every set spans 1.5 ms."""
+    from more.real.realsense import match_tolerance
+
+    _foreign_recording(tmp_path / "a.db3", 8, first=1)
+    _foreign_recording(tmp_path / "b.db3", 8, first=2, phase_ms=-1.5)
+    with PlaybackSource(tmp_path) as src:
+        assert src.tolerance_s == pytest.approx(match_tolerance(30, synced=False))
+        sets = list(src)
+        skipped = dict(src.stats.skipped)
+    both = [fs for fs in sets if not fs.missing]
+    assert len(both) >= 6 and skipped["a"] >= 1
+    for fs in both:
+        span = abs(fs.frames["a"].device_ts - fs.frames["b"].device_ts)
+        assert span == pytest.approx(0.0015, abs=2e-4), span
 
 
 def test_unplugged_camera_stops_the_recording_and_keeps_the_folder(tmp_path: Path) -> None:

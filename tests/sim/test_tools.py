@@ -162,3 +162,25 @@ def test_an_unknown_tool_names_the_nearest() -> None:
         A.load_tool("tool/flat_pushr")
     with pytest.raises(MoreError, match="unknown tool"):
         A.tool_split_of("tool/hammer")
+
+
+def test_tool_vertices_bound_its_surface_samples() -> None:
+    """``ToolAsset.vertices`` (the safety layer's tool shape) against another path to the
+    same surface: the tool model's 100 surface samples (farthest-point, so they reach
+    its extremes) placed by ``part_poses``. The samples lie inside the vertices' box on
+    every axis and reach within 2 mm of each of its faces (finger openings too), and no
+    vertex lies more than 2 cm from a sample."""
+    from scipy.spatial import cKDTree
+
+    from more.sim import bodies as B
+
+    for tool in A.TOOLS.values():
+        for width in (0.0, 0.08) if any(p.finger for p in tool.parts) else (0.0,):
+            v = tool.vertices(width)
+            local, owner = A.tool_samples(tool.id, 100)
+            pts = B.tool_points_world(tool.part_poses(np.eye(4), width), local, owner)
+            assert np.all(pts >= v.min(axis=0) - 1e-9) and np.all(pts <= v.max(axis=0) + 1e-9)
+            assert np.abs(pts.min(axis=0) - v.min(axis=0)).max() < 2e-3, tool.id
+            assert np.abs(pts.max(axis=0) - v.max(axis=0)).max() < 2e-3, tool.id
+            gap, _ = cKDTree(pts).query(v)
+            assert gap.max() < 0.02, (tool.id, gap.max())
