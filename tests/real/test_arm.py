@@ -15,6 +15,7 @@ from more.plan.driver import DriverFault
 from more.real import arm as A
 from more.real.safety import SafetyLayer, SafetyLimits, Watchdog
 from more.sim.twin import TwinArm
+from tests.real.timing import stamp_servo_commands
 
 
 def _pose(xyz: tuple[float, float, float], rpy_deg: tuple[float, float, float]) -> np.ndarray:
@@ -268,15 +269,8 @@ def test_a_late_period_is_not_made_up_with_a_burst() -> None:
     """One period runs 120 ms late (a slow perception check, say): every later command
     still waits a whole period after the one before it."""
     cfg = A.XArmConfig(realtime=True, watchdog_periods=10)
-    sent: list[float] = []
     with TwinArm(T_flange_tool=cfg.T_flange_tool) as twin, A.XArm(twin, cfg) as arm:
-        real_send = twin.set_servo_cartesian
-
-        def timed_send(*a: object, **k: object) -> int:
-            sent.append(time.monotonic())
-            return real_send(*a, **k)
-
-        twin.set_servo_cartesian = timed_send
+        sent = stamp_servo_commands(twin)
         start = arm.tool_pose()
         P = np.repeat(start[None], 12, axis=0)
         P[:, 0, 3] += np.linspace(0.002, 0.024, 12)

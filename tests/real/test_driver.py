@@ -22,6 +22,7 @@ from more.real.driver import RealDriver, RealDriverConfig
 from more.real.realsense import FrameSet
 from more.real.safety import SafetyLimits
 from more.sim.twin import ERROR_KINEMATIC, TwinArm
+from tests.real.timing import stamp_servo_commands
 
 FUZZ_PLANS = 10_000
 
@@ -305,15 +306,8 @@ def test_cameras_going_silent_stop_a_streaming_arm_within_a_period() -> None:
         return {"cam0": (colour, depth)}
 
     cfg = A.XArmConfig(realtime=True)
-    sent: list[float] = []
     with TwinArm(T_flange_tool=cfg.T_flange_tool) as twin, A.XArm(twin, cfg) as arm:
-        real_send = twin.set_servo_cartesian
-
-        def timed_send(*a: object, **k: object) -> int:
-            sent.append(time.monotonic())
-            return real_send(*a, **k)
-
-        twin.set_servo_cartesian = timed_send
+        sent = stamp_servo_commands(twin)
         real_stop = twin.emergency_stop
         stopped: list[float] = []
 
