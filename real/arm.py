@@ -377,6 +377,9 @@ class XArmConfig:
     """Clear an error the controller already reports at connect (a person has checked the
     cell). Without it such a connect is refused, naming the error: a collision stop is
     not cleared behind anyone's back."""
+    motion: bool = True
+    """Enable the arm for motion at connect. False (a dry run): the limits are set on the
+    controller, the arm is read, and it is never enabled; every motion command is refused."""
 
     def __post_init__(self) -> None:
         T = np.asarray(self.T_flange_tool, dtype=np.float64)
@@ -519,21 +522,28 @@ class XArm:
         box = np.stack([hi + reach, lo_flange], axis=1).reshape(-1) * 1000.0  # xmax, xmin, ...
         self._call("clean_error")
         self._call("clean_warn")
-        self._call("motion_enable", enable=True)
+        if self.cfg.motion:
+            self._call("motion_enable", enable=True)
         self._call("set_reduced_tcp_boundary", [round(float(b)) for b in box])
         self._call("set_reduced_max_tcp_speed", round(s.max_speed * REDUCED_SPEED_FACTOR * 1000.0))
         self._call("set_reduced_mode", True)
         # The boundary is the safety fence's: enforced (error 35) only with fence mode on.
         self._call("set_fence_mode", True)
-        self._call("set_mode", MODE_SERVO)
-        self._call("set_state", STATE_READY)
-        if self.cfg.gripper:
-            self._call("set_gripper_mode", 0)
-            self._call("set_gripper_enable", True)
+        if self.cfg.motion:
+            self._call("set_mode", MODE_SERVO)
+            self._call("set_state", STATE_READY)
+            if self.cfg.gripper:
+                self._call("set_gripper_mode", 0)
+                self._call("set_gripper_enable", True)
         self._note(
-            f"enabled: reduced mode and fence, box {np.round(box).astype(int).tolist()} mm, "
+            f"{'enabled' if self.cfg.motion else 'read-only (not enabled)'}: reduced mode and "
+            f"fence, box {np.round(box).astype(int).tolist()} mm, "
             f"{s.max_speed * REDUCED_SPEED_FACTOR * 1000:.0f} mm/s"
         )
+
+    def _may_move(self) -> None:
+        if not self.cfg.motion:
+            raise DriverFault("the arm was connected read-only (a dry run): it never moves")
 
     def read(self) -> ArmState:
         joints = joints_from_sdk(self._call("get_servo_angle", is_radian=False))
@@ -559,6 +569,7 @@ class XArm:
         on_period: Callable[[], None] | None = None,
     ) -> Streamed:  # fmt: skip
         """See :class:`Arm`. ``on_period`` runs after each command (perception checks)."""
+        self._may_move()
         state = self.read()
         start = state.T_base_flange @ self.T_flange_tool
         last = self._last_sent
@@ -608,6 +619,7 @@ class XArm:
     def gripper(self, width: float) -> None:
         if not self.cfg.gripper:
             raise MoreError("this arm has no gripper configured")
+        self._may_move()
         w = float(np.clip(width, 0.0, self.safety.max_width))
         self._call("set_gripper_position", width_to_sdk(w), wait=True)
         self._width_sent = w

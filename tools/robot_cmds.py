@@ -152,7 +152,7 @@ def real_factories(cfg: RealRunConfig) -> Factories:
     shape = np.concatenate([tool.vertices(w) for w in openings])
     arm_cfg = XArmConfig(T_flange_tool=mount(cfg.tool_mount_m), gripper=task.prehensile,
                          realtime=not cfg.twin, tool_points=shape,
-                         clear_error=cfg.clear_error)  # fmt: skip
+                         clear_error=cfg.clear_error, motion=not cfg.dry_run)  # fmt: skip
 
     def driver(seed: int) -> RealDriver:
         keep = cfg.out / cfg.task / "frames" / f"trial_{seed:04d}" if cfg.keep_frames else None

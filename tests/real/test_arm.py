@@ -265,6 +265,21 @@ def test_an_error_the_controller_already_reports_is_not_cleared_behind_anyones_b
             assert any("clearing the controller's error 22" in e for e in arm.events)
 
 
+def test_a_dry_run_arm_is_never_enabled_and_refuses_motion() -> None:
+    with TwinArm() as twin, _arm(twin, motion=False, gripper=True) as arm:
+        names = [c.name for c in twin.calls]
+        assert "set_reduced_mode" in names and "set_fence_mode" in names  # limits still set
+        assert not {"motion_enable", "set_mode", "set_state", "set_gripper_enable"} & set(names)
+        assert twin.mode != A.MODE_SERVO and any("read-only" in e for e in arm.events)
+        T = arm.tool_pose()  # reading works
+        with pytest.raises(DriverFault, match="read-only"):
+            arm.stream(T[None], None)
+        with pytest.raises(DriverFault, match="read-only"):
+            arm.gripper(0.02)
+        assert not any(c.name in ("set_servo_cartesian", "set_gripper_position")
+                       for c in twin.calls)  # fmt: skip
+
+
 def test_a_late_period_is_not_made_up_with_a_burst() -> None:
     """One period runs 120 ms late (a slow perception check, say): every later command
     still waits a whole period after the one before it."""
