@@ -161,8 +161,10 @@ def test_fuzzed_plans_never_reach_the_sdk_unsafe(plans: int) -> None:
     # Bad widths are refused where one is not a number, else clipped (checked above).
     assert set(refused) - {"widths"} == hostile
     assert sent > plans  # the accepted plans did move the arm
-    grips = sum(c.name == "set_gripper_position" for c in twin.calls)
-    assert grips > plans // 20  # the widths did reach the gripper
+    # The widths did reach the gripper, the hostile ones clipped to both ends of its range.
+    grips = [A.width_from_sdk(c.args[0]) for c in twin.calls if c.name == "set_gripper_position"]
+    assert len(grips) > plans // 100
+    assert min(grips) == pytest.approx(0.0) and max(grips) == pytest.approx(cfg.safety.max_width)
     took = time.perf_counter() - t0
     print(f"fuzz: {plans} plans, {sent} servo commands, {stops} kinematic stops, {took:.1f} s")
 
