@@ -378,8 +378,9 @@ class XArmConfig:
     cell). Without it such a connect is refused, naming the error: a collision stop is
     not cleared behind anyone's back."""
     motion: bool = True
-    """Enable the arm for motion at connect. False (a dry run): the limits are set on the
-    controller, the arm is read, and it is never enabled; every motion command is refused."""
+    """Enable the arm for motion at connect. False (a dry run): the arm is never enabled
+    and every motion command is refused; the connect still writes the controller's
+    limits and fence (and clears its warnings), and a stop or close still holds it."""
 
     def __post_init__(self) -> None:
         T = np.asarray(self.T_flange_tool, dtype=np.float64)
@@ -536,14 +537,14 @@ class XArm:
                 self._call("set_gripper_mode", 0)
                 self._call("set_gripper_enable", True)
         self._note(
-            f"{'enabled' if self.cfg.motion else 'read-only (not enabled)'}: reduced mode and "
+            f"{'enabled' if self.cfg.motion else 'not enabled (dry run)'}: reduced mode and "
             f"fence, box {np.round(box).astype(int).tolist()} mm, "
             f"{s.max_speed * REDUCED_SPEED_FACTOR * 1000:.0f} mm/s"
         )
 
     def _may_move(self) -> None:
         if not self.cfg.motion:
-            raise DriverFault("the arm was connected read-only (a dry run): it never moves")
+            raise DriverFault("the arm was connected for a dry run, not enabled: it never moves")
 
     def read(self) -> ArmState:
         joints = joints_from_sdk(self._call("get_servo_angle", is_radian=False))

@@ -353,9 +353,13 @@ class _MatchedSource:
         return FrameSet(index, frames, missing)  # this set is delivered; the fault comes next
 
     def _tighten(self) -> None:
-        """Pass over the earliest head while its camera's next frame (a period later)
-        would leave the heads spanning less time; stops where a next frame is not there
-        yet (a virtual camera before its next render)."""
+        """Pass over the earliest head while all heads would join one set (they span no
+        more than the tolerance) and its camera's next frame, a period later, would make
+        that span shorter by a quarter period or more (less is jitter: two cameras half a
+        period apart would flip between pairings and lose a frame each time). A camera's
+        dropped frame leaves a span of a whole period, over the tolerance, and is not
+        tightened: its partner comes out as an incomplete set, as with synced cameras.
+        Stops where a next frame is not there yet (a virtual camera before its render)."""
         period = 1.0 / self.fps
         for _ in range(2 * len(self._heads)):
             order = sorted(self._heads.items(), key=lambda kv: kv[1].device_ts)
@@ -363,7 +367,8 @@ class _MatchedSource:
                 return
             (s0, h0), h1, last = order[0], order[1][1].device_ts, order[-1][1].device_ts
             span = last - h0.device_ts
-            if max(last, h0.device_ts + period) - h1 >= span - 1e-4:
+            tighter = max(last, h0.device_ts + period) - h1
+            if span > self.tolerance_s or tighter > span - 0.25 * period:
                 return
             stream = self._streams.get(s0)
             nxt = None if stream is None or stream.ended else stream.poll()

@@ -135,6 +135,8 @@ class RecordResult:
     lost_at_start: dict[str, int]
     unpaired: dict[str, int]
     """Recorded colour or depth frames with no partner in the other stream, per camera."""
+    skipped: dict[str, int]
+    """Free-running cameras' frames passed over for a tighter set, per camera."""
     stopped: str
     """Why the recording stopped: "end", "limit" or "interrupted"."""
 
@@ -244,7 +246,7 @@ def _record_loop(
         raise MoreError(f"{fault}; {cfg.out} keeps the {sets} frame set(s) written") from None
     return RecordResult(
         cfg.out, written, sets, stats.incomplete, time.monotonic() - t0,
-        dict(stats.lost_at_start), dict(stats.unpaired), stopped,
+        dict(stats.lost_at_start), dict(stats.unpaired), dict(stats.skipped), stopped,
     )  # fmt: skip
 
 

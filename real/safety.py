@@ -289,7 +289,8 @@ class SafetyLayer:
         # stream takes needs (the rotations come first; they do not depend on positions).
         # A box that moved from one period to the next would break the velocity law's
         # guarantees, which hold for a fixed box.
-        lo, hi = self._box(rot, *(self._rotations(rot, P) if self.tool_points is not None else ()))
+        turns = [*self._rotations(rot, P), P[-1, :3, :3]] if self.tool_points is not None else []
+        lo, hi = self._box(rot, *turns)
         if W is None:
             W = np.full(len(P), current_width)
         counts: dict[str, list[float]] = {}
@@ -301,10 +302,13 @@ class SafetyLayer:
         prev = np.asarray(start, float)[:3, 3].copy()
         if not (np.all(prev >= lo - START_TOL_M) and np.all(prev <= hi + START_TOL_M)):
             own = self._box(rot)[0][2]
+            sides = np.all(prev[:2] >= lo[:2] - START_TOL_M) and np.all(
+                prev[:2] <= hi[:2] + START_TOL_M
+            )
             why = (
                 f"the plan turns the tool so that its centre must stay above {lo[2]:.4f} m "
                 "to keep it off the table; lift the tool first"
-                if prev[2] >= own - START_TOL_M and prev[2] < lo[2] - START_TOL_M
+                if sides and own - START_TOL_M <= prev[2] < lo[2] - START_TOL_M
                 else "move it in by hand"
             )
             raise DriverFault(

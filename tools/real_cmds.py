@@ -60,6 +60,10 @@ def record_cmd(argv: list[str]) -> int:
     print(f"{res.out}: {res.sets} frame set(s) in {res.seconds:.1f} s "
           f"({res.sets / max(res.seconds, 1e-9):.1f} sets/s); frames per camera: {per}; "
           f"{res.incomplete} set(s) with a camera missing")  # fmt: skip
+    skipped = {s: n for s, n in res.skipped.items() if n}
+    if skipped:
+        shown = ", ".join(f"{s} {n}" for s, n in skipped.items())
+        print(f"frames passed over to pair free-running cameras' nearest frames: {shown}")
     lost = {s: n for s, n in res.lost_at_start.items() if n}
     if lost:
         shown = ", ".join(f"{s} {n}" for s, n in lost.items())

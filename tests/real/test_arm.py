@@ -270,11 +270,11 @@ def test_a_dry_run_arm_is_never_enabled_and_refuses_motion() -> None:
         names = [c.name for c in twin.calls]
         assert "set_reduced_mode" in names and "set_fence_mode" in names  # limits still set
         assert not {"motion_enable", "set_mode", "set_state", "set_gripper_enable"} & set(names)
-        assert twin.mode != A.MODE_SERVO and any("read-only" in e for e in arm.events)
+        assert twin.mode != A.MODE_SERVO and any("not enabled" in e for e in arm.events)
         T = arm.tool_pose()  # reading works
-        with pytest.raises(DriverFault, match="read-only"):
+        with pytest.raises(DriverFault, match="dry run, not enabled"):
             arm.stream(T[None], None)
-        with pytest.raises(DriverFault, match="read-only"):
+        with pytest.raises(DriverFault, match="dry run, not enabled"):
             arm.gripper(0.02)
         assert not any(c.name in ("set_servo_cartesian", "set_gripper_position")
                        for c in twin.calls)  # fmt: skip

@@ -115,10 +115,12 @@ def test_virtual_recordings_play_back_through_the_pipeline(tmp_path: Path) -> No
 
 
 def _foreign_recording(
-    path: Path, frames: int, skip_depth: int = -1, first: int = 0, phase_ms: float = 0.0
-) -> list[np.ndarray]:
+    path: Path, frames: int, skip_depth: int = -1, first: int = 0, phase_ms: float = 0.0,
+    jitter_ms: float = 0.0, drop: int = -1,
+) -> list[np.ndarray]:  # fmt: skip
     """A recording written with the SDK alone (a plain software device, no project code):
-    frames ``first .. first + frames - 1`` at ``n / 30 s + phase_ms``."""
+    frames ``first .. first + frames - 1`` at ``n / 30 s + phase_ms``, each odd one
+    ``jitter_ms`` late and each even one as early; frame ``drop`` never sent."""
     dev = rs.software_device()
     dev.register_info(rs.camera_info.serial_number, path.stem)
     depth_sensor, colour_sensor = dev.add_sensor("Depth"), dev.add_sensor("Color")
@@ -142,6 +144,8 @@ def _foreign_recording(
         sensor.start(sync)
     for n in range(first, first + frames):
         colour, depth = _images(n, 7)
+        if n == drop:
+            continue
         colours.append(colour)
         for sensor, p, img, bpp in ((depth_sensor, profiles[0], depth, 2),
                                     (colour_sensor, profiles[1], colour, 3)):  # fmt: skip
@@ -149,7 +153,8 @@ def _foreign_recording(
                 continue  # a depth frame the camera dropped
             f = rs.software_video_frame()
             f.pixels, f.bpp, f.stride, f.profile = img, bpp, W * bpp, p
-            f.timestamp, f.frame_number = n * 1000.0 / 30 + phase_ms, n
+            f.timestamp = n * 1000.0 / 30 + phase_ms + (jitter_ms if n % 2 else -jitter_ms)
+            f.frame_number = n
             f.domain = rs.timestamp_domain.hardware_clock
             sensor.on_video_frame(f)
         while sync.try_wait_for_frames(50)[0]:
@@ -320,6 +325,28 @@ def test_free_running_playback_pairs_each_frame_with_the_nearest(tmp_path: Path)
     for fs in both:
         span = abs(fs.frames["a"].device_ts - fs.frames["b"].device_ts)
         assert span == pytest.approx(0.0015, abs=2e-4), span
+
+
+def test_tightening_leaves_half_a_period_and_a_dropped_frame_alone(tmp_path: Path) -> None:
+    """Two cameras half a period apart, with 0.1 ms of jitter: either pairing spans half a
+    period, and none is passed over. A camera that drops a frame: its partner comes out
+    as an incomplete set, as a synced rig's would, and is not passed over either."""
+    half = tmp_path / "half"
+    half.mkdir()
+    _foreign_recording(half / "a.db3", 12)
+    _foreign_recording(half / "b.db3", 12, phase_ms=1000.0 / 60, jitter_ms=0.1)
+    with PlaybackSource(half) as src:
+        sets = list(src)
+        assert sum(src.stats.skipped.values()) == 0
+    assert len(sets) == 12 and all(not fs.missing for fs in sets)
+    gap = tmp_path / "gap"
+    gap.mkdir()
+    _foreign_recording(gap / "a.db3", 8, drop=3)
+    _foreign_recording(gap / "b.db3", 8)
+    with PlaybackSource(gap) as src:
+        sets = list(src)
+        assert sum(src.stats.skipped.values()) == 0
+    assert [fs.missing for fs in sets].count(("a",)) == 1 and len(sets) == 8
 
 
 def test_unplugged_camera_stops_the_recording_and_keeps_the_folder(tmp_path: Path) -> None:
