@@ -195,7 +195,7 @@ class WorldModel(nn.Module):
         if self.gate is None:
             pred = self.experts[0](fused, cur, tool_step, mp)
         elif routing == "soft":
-            assert logits is not None  # forward() refuses to skip them here
+            assert logits is not None  # forward() runs the gate where it mixes
             outs = torch.stack([e(fused, cur, tool_step, mp) for e in self.experts], dim=1)
             pred = (outs * logits.softmax(dim=-1)[:, :, None, None]).sum(dim=1)
         else:

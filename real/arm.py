@@ -635,8 +635,7 @@ class XArm:
                 self.sdk.emergency_stop()  # returns None; state 4 stops all motion
             except Exception as exc:  # the SDK's own stop failed: ask for state 4 instead
                 self._note(f"STOP: emergency_stop raised {type(exc).__name__}: {exc}")
-                with contextlib.suppress(Exception):
-                    self.sdk.set_state(STATE_STOP)
+                self.hold()
             self._note(f"STOP: {reason}")
 
     def hold(self) -> None:

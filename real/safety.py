@@ -187,17 +187,6 @@ def _braking_speed(d: np.ndarray | float, a: float, dt: float) -> np.ndarray:
     return np.asarray(ad * (np.sqrt(0.25 + 2.0 * np.asarray(d) / (ad * dt)) - 0.5))
 
 
-def tool_floor(limits: SafetyLimits, tool_points: np.ndarray | None, R: np.ndarray) -> float:
-    """The lowest tool-centre height allowed with the tool at rotation ``R``: the box's
-    floor, raised so that every point of ``tool_points (M, 3)`` (the tool's surface in its
-    own frame) stays ``TABLE_CLEARANCE_M`` above the table top."""
-    floor = float(limits.workspace_min[2])
-    if tool_points is None:
-        return floor
-    below = -float((tool_points @ np.asarray(R)[2]).min())  # lowest point under the centre
-    return max(floor, limits.table_z + TABLE_CLEARANCE_M + below)
-
-
 class SafetyLayer:
     """See the module docstring. ``dt`` is the control period, seconds.
 
@@ -225,8 +214,20 @@ class SafetyLayer:
         self.a_wall = limits.max_acc / (2.0 * np.sqrt(3.0))
 
     def floor(self, R: np.ndarray) -> float:
-        """:func:`tool_floor` of this layer's tool at rotation ``R``."""
-        return tool_floor(self.limits, self.tool_points, R)
+        """The lowest tool-centre height allowed with the tool at rotation ``R``: the box's
+        floor, raised so that every point of the tool stays ``TABLE_CLEARANCE_M`` above
+        the table top."""
+        floor = float(self.limits.workspace_min[2])
+        if self.tool_points is None:
+            return floor
+        below = -float((self.tool_points @ np.asarray(R)[2]).min())  # under the centre
+        return max(floor, self.limits.table_z + TABLE_CLEARANCE_M + below)
+
+    def _turn(self, rot: np.ndarray, want: np.ndarray) -> tuple[np.ndarray, float]:
+        """One period's rotation from ``rot`` towards ``want`` (at most ``rot_max``), and
+        the angle that was asked for."""
+        turn = rotation_angle(rot, want)
+        return (turn_towards(rot, want, self.rot_max) if turn > self.rot_max else want), turn
 
     def _box(self, *rotations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The box for the tool-centre point, its floor the highest at ``rotations``."""
@@ -238,7 +239,7 @@ class SafetyLayer:
         self, prev: np.ndarray, vel: np.ndarray, target: np.ndarray, lo: np.ndarray
     ) -> np.ndarray:
         """The next commanded velocity (m/s) from ``prev`` moving at ``vel`` towards
-        ``target`` (inside the box, whose lower corner this period is ``lo``).
+        ``target`` (inside the box, whose lower corner for this stream is ``lo``).
 
         Half the acceleration budget tracks the target (braking in time to stop on
         it); the other half keeps every axis able to stop before its wall: each
@@ -271,10 +272,9 @@ class SafetyLayer:
         out = []
         for k in range(len(P) + SETTLE_PERIODS_MAX):
             want = P[min(k, len(P) - 1), :3, :3]
-            turn = rotation_angle(rot, want)
-            if k >= len(P) and turn < SETTLE_TOL_RAD:
+            if k >= len(P) and rotation_angle(rot, want) < SETTLE_TOL_RAD:
                 break
-            rot = turn_towards(rot, want, self.rot_max) if turn > self.rot_max else want
+            rot, _ = self._turn(rot, want)
             out.append(rot)
         return out
 
@@ -338,13 +338,9 @@ class SafetyLayer:
                 note("speed, step and acceleration", float(np.linalg.norm(p - goal)))
             vel = (p - prev) / self.dt
             prev = p
-            want = T[:3, :3]
-            turn = rotation_angle(rot, want)
+            rot, turn = self._turn(rot, T[:3, :3])
             if turn > self.rot_max:
-                rot = turn_towards(rot, want, self.rot_max)
                 note("rotation speed", 0.0 if k >= len(targets) else float(turn - self.rot_max))
-            else:
-                rot = want
             wc = float(np.clip(w, 0.0, lim.max_width))
             if k < len(targets):
                 note("gripper width", abs(wc - w))

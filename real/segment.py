@@ -254,9 +254,15 @@ SEGMENTERS: dict[str, str] = {
 """Segmenter name -> ``module:factory``; the factory takes keyword options."""
 
 
-def make_segmenter(name: str, **options: Any) -> Segmenter:
+def check_segmenter(name: str) -> str:
+    """``name`` if it names a segmenter; else one MoreError line."""
     if name not in SEGMENTERS:
         raise MoreError(f"unknown segmenter {name!r}; choose one of {', '.join(SEGMENTERS)}")
+    return name
+
+
+def make_segmenter(name: str, **options: Any) -> Segmenter:
+    check_segmenter(name)
     module, attr = SEGMENTERS[name].split(":")
     factory = getattr(importlib.import_module(module), attr)
     seg: Segmenter = factory(**options)

@@ -72,12 +72,9 @@ class RealRunConfig(RunConfig):
                 raise MoreError("a real robot needs --rig RIG.json (more calib rig --world robot)")
             if self.goal is None:  # a dry run plans towards one too
                 raise MoreError("a real robot needs --goal cloud.ply (there are no hidden actions)")
-        from more.real.segment import SEGMENTERS
+        from more.real.segment import check_segmenter
 
-        if self.segmenter not in SEGMENTERS:  # before anything is connected
-            raise MoreError(
-                f"unknown segmenter {self.segmenter!r}; choose one of {', '.join(SEGMENTERS)}"
-            )
+        check_segmenter(self.segmenter)  # before anything is connected
         if not 0.0 <= self.tool_mount_m <= 0.3:
             raise MoreError(f"--tool-mount-m {self.tool_mount_m} is outside 0..0.3 m")
         if self.perception != "ground-truth":
