@@ -11,6 +11,11 @@ which counts matmuls and convolutions, so FPS and pointwise ops are left out),
 the achieved FLOP rate, and that rate as a fraction of a dense matmul's rate in the
 row's precision (float32, or bfloat16 for ``bf16``: the layers under autocast,
 geometry in float32), measured in the same run.
+
+"path": ``gate`` is the model's own forward (the gate routes); ``route, traced`` is
+the planner's step, a route fixed by its probes, run as a TorchScript trace
+(``more.model.traced``; on a CPU, and its FLOPs are those of the same step without
+the gate).
 """
 
 from __future__ import annotations
@@ -18,13 +23,15 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from collections.abc import Callable
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from more.model.config import model_config
 from more.model.device import DEVICE_HELP, PRECISION_DTYPES, PRECISIONS, resolve_device
-from more.model.world_model import build_model, count_parameters
+from more.model.traced import FixedRoute
+from more.model.world_model import Prediction, WorldModel, build_model, count_parameters
 
 
 def _inputs(b: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -60,25 +67,44 @@ def matmul_rate(device: torch.device, n: int = 1024, dtype: torch.dtype = torch.
     return _rate(lambda: a @ b, device) * 2 * n**3
 
 
+def _flops(step: Callable[[torch.Tensor, torch.Tensor], object], device: torch.device) -> int:
+    """Matmul FLOPs of one prediction of ``step``."""
+    obj, tool = _inputs(1, device)
+    with FlopCounterMode(display=False) as counter:
+        step(obj, tool)
+    return int(counter.get_total_flops())
+
+
 def bench(size: str, device: torch.device, peak: float, precision: str) -> list[str]:
     model = build_model(model_config(size)).to(device).eval()
+    assert isinstance(model, WorldModel)
     model.precision = precision
+    fixed = FixedRoute(model)
+
+    def routed(o: torch.Tensor, t: torch.Tensor, m: Callable[..., Prediction]) -> Prediction:
+        labels = torch.zeros(o.shape[0], dtype=torch.long, device=o.device)
+        return m(o, t, "label", labels, False)
+
+    paths: list[tuple[str, Callable[..., object], int, tuple[int, ...]]] = [
+        ("gate", model, _flops(model, device), (1, 48)),
+    ]
+    if device.type == "cpu":  # traces run on a CPU only
+        flops = _flops(lambda o, t: routed(o, t, model), device)
+        paths.append(("route, traced", lambda o, t: routed(o, t, fixed), flops, (48,)))
     rows = []
     with torch.inference_mode():
-        obj, tool = _inputs(1, device)
-        with FlopCounterMode(display=False) as counter:
-            model(obj, tool)
-        flops = counter.get_total_flops()
-        for b in (1, 48):
-            obj, tool = _inputs(b, device)
-            calls = _rate(lambda o=obj, t=tool: model(o, t), device)
-            pred_s = calls * b
-            achieved = pred_s * flops
-            rows.append(
-                f"| {size} | {precision} | {count_parameters(model) / 1e6:.2f} M | {b} | "
-                f"{pred_s:.1f} | "
-                f"{flops / 1e6:.1f} | {achieved / 1e9:.2f} | {achieved / peak:.1%} |"
-            )
+        for path, step, flops, batches in paths:
+            for b in batches:
+                obj, tool = _inputs(b, device)
+                step(obj, tool)  # a key is traced on its second call; _rate warms up once more
+                calls = _rate(lambda o=obj, t=tool, f=step: f(o, t), device)
+                pred_s = calls * b
+                achieved = pred_s * flops
+                rows.append(
+                    f"| {size} | {precision} | {path} | {count_parameters(model) / 1e6:.2f} M | "
+                    f"{b} | {pred_s:.1f} | "
+                    f"{flops / 1e6:.1f} | {achieved / 1e9:.2f} | {achieved / peak:.1%} |"
+                )
     return rows
 
 
@@ -103,9 +129,9 @@ def main() -> None:
     print(f"device: {device}, torch threads {torch.get_num_threads()}, load average {load}")
     rates = ", ".join(f"{p} {r / 1e9:.1f}" for p, r in peaks.items())
     print(f"dense matmul (1024^3), GFLOP/s: {rates}\n")
-    print("| config | precision | params | batch | predictions/s | MFLOP/prediction | GFLOP/s | "
-          "of matmul |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|")
+    print("| config | precision | path | params | batch | predictions/s | MFLOP/prediction | "
+          "GFLOP/s | of matmul |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
     for size in sizes:
         for precision, peak in peaks.items():
             for row in bench(size, device, peak, precision):

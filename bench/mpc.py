@@ -9,9 +9,11 @@ One replan is what the executor does before each executed push: 48 push
 candidates (16 contacts x 3 directions) on a push-box observation, each rolled out
 over the push's 10 waypoints (480 next-cloud predictions), the Chamfer cost of
 every step, and the choice. "batched" rolls the candidates out together (in
-``ModelPredictor``'s chunks of 24); "sequential" rolls them out one candidate at a
-time, as a planner without batching would. Weights are freshly initialised: speed
-does not depend on them.
+``ModelPredictor``'s chunks of 24) as the planner does, with its traced steps
+(``more.model.traced``), after the replans that record them; "eager" is the same
+without the traces, measured in the same run; "sequential" rolls them out one
+candidate at a time, as a planner without batching would. Weights are freshly
+initialised: speed does not depend on them.
 "FLOP floor" is the replan's matmul FLOPs (``torch.utils.flop_counter``) at the
 dense matmul rate of the row's precision, measured in the same run: no replan can be
 faster than that. ``bf16`` rows run the network under bfloat16 autocast (geometry
@@ -93,30 +95,33 @@ def main() -> None:
     print(f"{b} candidates x {steps} steps = {b * steps} predictions per replan; {device}, "
           f"{args.threads} thread(s), load average {load}; "
           f"dense matmul GFLOP/s: {rates}\n")  # fmt: skip
-    print("| size | precision | params | replan, batched (s) | FLOP floor (s) | "
+    print("| size | precision | params | replan, batched (s) | eager (s) | FLOP floor (s) | "
           "replan, sequential (s) | batched / sequential |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for size in args.sizes:
         torch.manual_seed(0)
         model = build_model(model_config(size, "more")).to(device)
         for precision in args.precisions:
             model.precision = precision
             pred = M.ModelPredictor(model, H)
-            pred.route = 0
-            floor = replan_flops(pred, hist, cands) / peaks[precision]
+            plain = M.ModelPredictor(model, H, trace=False)
+            pred.route = plain.route = 0
+            floor = replan_flops(plain, hist, cands) / peaks[precision]
 
             def replan(sequential: bool, pred: M.ModelPredictor = pred) -> None:
                 preds = pred.predict(hist, cands, sequential=sequential)
                 M.choose(M.cost(preds, goal, cands, cfg))
 
+            replan(False)  # records the traces (a key is traced on its second call)
             fast = _time(lambda: replan(False), args.repeats)
+            eager = _time(lambda p=plain: replan(False, p), args.repeats)
             if args.no_sequential:
                 slow_s = ratio = "—"
             else:
                 slow = _time(lambda: replan(True), max(1, args.repeats - 1))
                 slow_s, ratio = f"{slow:.2f}", f"{fast / slow:.2f}"
             print(f"| {size} | {precision} | {count_parameters(model) / 1e6:.2f} M | {fast:.2f} | "
-                  f"{floor:.2f} | {slow_s} | {ratio} |")  # fmt: skip
+                  f"{eager:.2f} | {floor:.2f} | {slow_s} | {ratio} |")  # fmt: skip
 
 
 if __name__ == "__main__":

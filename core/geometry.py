@@ -198,7 +198,41 @@ def argmin_last(d: Tensor) -> Tensor:
     """
     if d.device.type != "cpu" or d.requires_grad or d.dtype not in (torch.float32, torch.float64):
         return d.argmin(dim=-1)
+    return _argmin_last_np(d)
+
+
+# NumPy's kernels behind registered ops, not plain calls: a TorchScript trace
+# (more.model.traced) records an op and replays it on its inputs, where it would keep
+# the result of a NumPy call as a constant.
+
+
+@torch.library.custom_op("more::argmin_last", mutates_args=())
+def _argmin_last_np(d: Tensor) -> Tensor:
     return torch.from_numpy(d.numpy().argmin(axis=-1))
+
+
+@torch.library.custom_op("more::smallest_k", mutates_args=())
+def _smallest_k_np(d: Tensor, k: int) -> Tensor:
+    a = d.numpy()
+    idx = np.sort(np.argpartition(a, k - 1, axis=-1)[..., :k], axis=-1)
+    order = np.argsort(np.take_along_axis(a, idx, axis=-1), axis=-1, kind="stable")
+    return torch.from_numpy(np.take_along_axis(idx, order, axis=-1))
+
+
+def smallest_k(d: Tensor, k: int) -> Tensor:
+    """Indices of the ``k`` smallest values along the last axis, nearest first: the
+    indices of ``d.topk(k, largest=False)``.
+
+    On a CPU float tensor, NumPy's partition (which releases the GIL) picks the ``k``
+    and a stable sort of those orders them, ties by index. torch's ``topk`` on a
+    short last axis costs 2-3x more here: the kNN groups of 32 centres in 512 points at
+    batch 24, 3.7 against 1.6 ms on one core, and the 3 nearest of 32 centres for each
+    of the 512 points, 4.2 against 2.1 ms. The same indices except where equal values
+    straddle the k-th place (``topk`` does not say which it keeps).
+    """
+    if d.device.type != "cpu" or d.dtype not in (torch.float32, torch.float64) or k >= d.shape[-1]:
+        return d.topk(k, dim=-1, largest=False).indices
+    return _smallest_k_np(d.detach(), k)
 
 
 def _nearest_sq_dists(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:

@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from more.core.errors import MoreError
+from more.core.geometry import smallest_k
 from more.model.config import ModelConfig
 from more.model.weights import read_safetensors, state_mismatch
 
@@ -81,7 +82,7 @@ def group_points(points: Tensor, num_patches: int, group: int) -> tuple[Tensor, 
     with torch.no_grad():
         centres_idx = farthest_points(points.detach().float(), num_patches)
         centres = gather(points.detach(), centres_idx)
-        members = torch.cdist(centres, points.detach()).topk(group, largest=False).indices
+        members = smallest_k(torch.cdist(centres, points.detach()), group)
     return centres_idx, members
 
 
@@ -259,7 +260,9 @@ class StaticEncoder(nn.Module):
         # centres (PointNet++ feature propagation), then mix with each point's own position.
         centres = gather(points, centres_idx)
         near = min(3, cfg.object_patches)
-        dist, idx = torch.cdist(points, centres).topk(near, largest=False)
+        to_centres = torch.cdist(points, centres)
+        idx = smallest_k(to_centres, near)
+        dist = to_centres.gather(-1, idx)
         w = 1.0 / (dist + 1e-4)
         w = w / w.sum(dim=-1, keepdim=True)
         # The weights as a (B, N, G) matrix with 3 nonzeros a row, applied by one bmm:

@@ -24,6 +24,7 @@ before them and each expert's last step after them, in the input's dtype.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Literal, NamedTuple
 
 import torch
@@ -271,7 +272,7 @@ class Rollout(NamedTuple):
 
 
 def rollout(
-    model: nn.Module,
+    model: Callable[..., Prediction],
     obj_hist: Tensor,
     tool_seq: Tensor,
     steps: int,

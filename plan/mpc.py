@@ -34,7 +34,8 @@ import torch
 
 from more.core.errors import MoreError
 from more.core.geometry import chamfer_distance, fps_np, rotation_z
-from more.model.world_model import Model, rollout
+from more.model.traced import FixedRoute
+from more.model.world_model import Model, WorldModel, rollout
 
 REFINERS = ("none", "mppi", "cem")
 
@@ -117,15 +118,19 @@ class ModelPredictor:
     None lets the gate route every rollout step itself.
     """
 
-    def __init__(self, model: Model, history: int, chunk: int | None = None) -> None:
+    def __init__(
+        self, model: Model, history: int, chunk: int | None = None, trace: bool = True
+    ) -> None:
         """``chunk``: candidates rolled out per model call; by default 24 on a CPU and 64
         elsewhere. It bounds memory, and on a CPU a batch whose activations stay in cache
         is faster: the replan of 48 candidates (``bench/mpc.py``, 2 cores, 2 MiB of L2)
         took 0.81 / 2.38 s for ``tiny`` / ``small`` in chunks of 24 against 0.91 / 2.97 s
         in one chunk of 48, and 0.86 / 2.54 s in chunks of 16, alternated in one run. The
         tensors are built on the model's device, so the planner runs wherever the model
-        was put."""
+        was put. ``trace``: roll out under a fixed route with traced steps
+        (:mod:`more.model.traced`; the same bits, on a CPU); False runs the model."""
         self.model = model.eval()
+        self._steps = FixedRoute(model) if trace and isinstance(model, WorldModel) else model
         self.history = history
         self.route: int | None = None
         param = next(iter(model.parameters()), None)
@@ -173,7 +178,7 @@ class ModelPredictor:
                     r = rollout(self.model, oh, tool, steps, "gate")
                 else:
                     labels = torch.full((n,), self.route, dtype=torch.long, device=self.device)
-                    r = rollout(self.model, oh, tool, steps, "label", labels, logits=False)
+                    r = rollout(self._steps, oh, tool, steps, "label", labels, logits=False)
                 return r.preds.cpu().numpy()
 
         starts = range(0, b, size)

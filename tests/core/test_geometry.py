@@ -292,6 +292,28 @@ def test_argmin_last_is_torchs_argmin_with_ties_and_nans(dtype):
         assert torch.equal(g.argmin_last(other), other.argmin(dim=-1))
 
 
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_smallest_k_is_topks_indices_nearest_first(dtype):
+    """NumPy's partition against torch's topk: the same indices in the same order where
+    the values are distinct; with ties, the same values and, among equal ones, the lower
+    index first; a strided view; torch's own where NumPy cannot serve."""
+    rng = _rng(29)
+    d = torch.from_numpy(rng.random((3, 40, 64))).to(dtype)
+    for view in (d, d.mT, d[:, ::2, 5:]):
+        for k in (1, 3, 16, view.shape[-1] - 1):
+            assert torch.equal(g.smallest_k(view, k), view.topk(k, largest=False).indices)
+    ties = torch.from_numpy(rng.integers(0, 5, size=(4, 30, 50))).to(dtype)
+    for k in (3, 16):
+        mine = g.smallest_k(ties, k)
+        ref = ties.topk(k, largest=False)
+        assert torch.equal(ties.gather(-1, mine), ref.values)
+        vals = ties.gather(-1, mine)
+        same = vals[..., 1:] == vals[..., :-1]
+        assert bool((mine[..., 1:] > mine[..., :-1])[same].all())
+    for other in (d.to(torch.bfloat16), d[..., :3]):  # no NumPy dtype; k = n
+        assert torch.equal(g.smallest_k(other, 3), other.topk(3, largest=False).indices)
+
+
 def test_chamfer_gradients_finite_on_identical_clouds():
     a = _t(_cloud(_rng(7), 30)).requires_grad_(True)
     for variant in ("squared", "l2"):
