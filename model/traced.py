@@ -19,10 +19,11 @@ observation expanded over the batch (``WorldModel.forward``'s ``shared``), the r
 (the routed expert), the precision and the dtype. Helpers that call NumPy
 (:func:`~more.core.geometry.argmin_last`, :func:`~more.core.geometry.smallest_k`)
 use torch's kernels while a trace records, since a trace would keep NumPy's results
-as constants. A key is traced on its second call (a shape seen once runs eagerly:
-recording costs about two ``tiny`` replans) and only on a CPU, where it was
-measured; anything else (another routing, mixed labels, gradients, training, a GPU)
-runs the model itself.
+as constants. A key is traced on its second call (a shape seen once runs eagerly: recording
+costs about two ``tiny`` replans, and the first in a process about 1.5 s more, for
+torch's imports), at most :data:`MAX_TRACES` per model, and only on a CPU, where it
+was measured; anything else (another routing, mixed labels, gradients, training, a
+GPU) runs the model itself.
 """
 
 from __future__ import annotations
@@ -58,6 +59,10 @@ class _Traces:
         self.done: dict[Hashable, Any] = {}
         self.seen: set[Hashable] = set()
 
+
+MAX_TRACES = 32
+"""Traces kept per model; calls of further keys run the model (a planner needs a few:
+one per chunk size, shared history or not, and route)."""
 
 _TRACES: weakref.WeakKeyDictionary[WorldModel, _Traces] = weakref.WeakKeyDictionary()
 """Per model, so every planner of one model (one per trial) shares its traces."""
@@ -130,7 +135,7 @@ class FixedRoute:
         found = t.done.get(key)
         if found is not None:
             return found
-        if key not in t.seen:
+        if key not in t.seen or len(t.done) >= MAX_TRACES:
             t.seen.add(key)
             return None
         if not t.lock.acquire(blocking=False):

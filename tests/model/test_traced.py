@@ -10,7 +10,8 @@ import torch
 from more.core.geometry import argmin_last, squared_distance_factors
 from more.model import traced as T
 from more.model.checkpoint import load_model
-from more.model.world_model import WorldModel, rollout
+from more.model.config import model_config
+from more.model.world_model import WorldModel, build_model, rollout
 from more.plan import mpc as M
 from more.sim.driver import SimDriver, SimDriverConfig
 from more.sim.tasks import get_task
@@ -127,3 +128,24 @@ def test_the_planner_traces_and_keeps_its_predictions(
         assert np.array_equal(fast.predict(hist.numpy(), cands), want)
     shapes = {key[0][0] for key in T._traces(model).done}
     assert shapes == {24, 6}
+
+
+def test_traces_stop_at_the_cap_and_later_keys_run_the_model(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    torch.manual_seed(0)
+    model = build_model(model_config("tiny", "more", object_points=64, tool_points=16))
+    assert isinstance(model, WorldModel)
+    model.eval()
+    monkeypatch.setattr(T, "MAX_TRACES", 1)
+    fixed = T.FixedRoute(model)
+    g = torch.Generator().manual_seed(1)
+    with torch.inference_mode():
+        for b in (3, 4):  # two keys: two batch sizes
+            obj = torch.randn(b, 8, 64, 3, generator=g) * 0.04
+            tool = torch.randn(b, 9, 16, 3, generator=g) * 0.01 + 0.08
+            labels = torch.zeros(b, dtype=torch.long)
+            for _ in range(3):
+                mine = fixed(obj, tool, "label", labels, False).next
+                assert torch.equal(mine, model(obj, tool, "label", labels, False).next)
+    assert [key[0][0] for key in T._traces(model).done] == [3]
