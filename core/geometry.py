@@ -211,12 +211,22 @@ def _argmin_last_np(d: Tensor) -> Tensor:
     return torch.from_numpy(d.numpy().argmin(axis=-1))
 
 
+@_argmin_last_np.register_fake
+def _argmin_last_shape(d: Tensor) -> Tensor:  # for torch.compile and torch.export
+    return d.new_empty(d.shape[:-1], dtype=torch.long)
+
+
 @torch.library.custom_op("more::smallest_k", mutates_args=())
 def _smallest_k_np(d: Tensor, k: int) -> Tensor:
     a = d.numpy()
     idx = np.sort(np.argpartition(a, k - 1, axis=-1)[..., :k], axis=-1)
     order = np.argsort(np.take_along_axis(a, idx, axis=-1), axis=-1, kind="stable")
     return torch.from_numpy(np.take_along_axis(idx, order, axis=-1))
+
+
+@_smallest_k_np.register_fake
+def _smallest_k_shape(d: Tensor, k: int) -> Tensor:
+    return d.new_empty((*d.shape[:-1], k), dtype=torch.long)
 
 
 def smallest_k(d: Tensor, k: int) -> Tensor:
@@ -230,7 +240,14 @@ def smallest_k(d: Tensor, k: int) -> Tensor:
     of the 512 points, 4.2 against 2.1 ms. The same indices except where equal values
     straddle the k-th place (``topk`` does not say which it keeps).
     """
-    if d.device.type != "cpu" or d.dtype not in (torch.float32, torch.float64) or k >= d.shape[-1]:
+    if k < 0:
+        raise ValueError(f"k must be >= 0, got {k}")
+    if (
+        d.device.type != "cpu"
+        or d.dtype not in (torch.float32, torch.float64)
+        or d.ndim == 0
+        or not 0 < k < d.shape[-1]
+    ):
         return d.topk(k, dim=-1, largest=False).indices
     return _smallest_k_np(d.detach(), k)
 

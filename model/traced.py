@@ -4,30 +4,40 @@
 A planner rolls the candidates out under the route its probes chose
 (``routing="label"``, every label the same, no logits). One such ``tiny`` step is
 thousands of small ATen calls (the rounds of farthest point sampling, linear layers
-over 12 288 points of width 64, autocast's casts), and on a CPU the Python around
-each call costs about as much as the call: the forward's dispatch, not its
-arithmetic, set the ``tiny`` replan's time. :func:`torch.jit.trace` records the
-calls one forward makes and replays them from C++ with the GIL released, so the
-planner's two chunk threads no longer take turns in the interpreter. The replayed
-calls are the same calls on the same inputs, so the predictions are the same bits
-(``tests/model/test_traced.py``, both precisions, the shipped weights).
+over 12 288 points of width 64, autocast's casts), and on a CPU the interpreter around
+each call holds the GIL, so the planner's two chunk threads took turns in it.
+:func:`torch.jit.trace` records the calls one forward makes and replays them from
+C++, with the GIL released except in the two NumPy kernels below (which release it
+inside NumPy). The replayed calls are the same calls on the same inputs, so the
+predictions are the same bits (``tests/model/test_traced.py``, both precisions, the
+shipped weights).
 
 A trace holds whatever Python decided while it was recorded, so a trace is kept per
 everything that decides it: the input shapes (the attention's slices and the
 batch-shared static encoding depend on them), whether the history is one
 observation expanded over the batch (``WorldModel.forward``'s ``shared``), the route
-(the routed expert), the precision and the dtype. Helpers that call NumPy
-(:func:`~more.core.geometry.argmin_last`, :func:`~more.core.geometry.smallest_k`)
-use torch's kernels while a trace records, since a trace would keep NumPy's results
-as constants. A key is traced on its second call (a shape seen once runs eagerly: recording
-costs about two ``tiny`` replans, and the first in a process about 1.5 s more, for
-torch's imports), at most :data:`MAX_TRACES` per model, and only on a CPU, where it
-was measured; anything else (another routing, mixed labels, gradients, training, a
-GPU) runs the model itself.
+(the routed expert), the precision and the dtype; the model's parameters, buffers and
+config are checked on every call, and a change drops its traces. The NumPy kernels
+(:func:`~more.core.geometry.argmin_last`, :func:`~more.core.geometry.smallest_k`) are
+registered ops, which a trace records and replays on its inputs (a plain NumPy call
+would be kept as a constant). A key is traced on its second call (a shape seen once
+runs eagerly: recording costs about two ``tiny`` replans, and the first in a process
+about 1.5 s more, for torch's imports), at most :data:`MAX_TRACES` per model, and only
+on a CPU, where it was measured. Anything else runs the model itself: another routing,
+mixed labels, logits, gradients, training, a GPU, a caller's autocast (its regions
+that turn autocast off are not in a trace), and a key whose recording failed.
+
+torch 2.13 marks :func:`torch.jit.trace` deprecated in favour of ``torch.compile`` and
+``torch.export``. Neither serves here: ``torch.compile`` took 67 s to compile one
+``tiny`` step on this project's 2-core CPU, ran it no faster than the model (40 against
+40-43 ms, the trace 32 ms, batch 24, one thread) and not in the same bits, and an
+exported program runs its calls one by one from Python again. A torch without
+``torch.jit.trace`` fails every recording, so the model runs everything, untraced.
 """
 
 from __future__ import annotations
 
+import sys
 import threading
 import warnings
 import weakref
@@ -52,13 +62,26 @@ class _Step(nn.Module):
 
 
 class _Traces:
-    """One model's traces by key, with the calls seen of keys not traced yet."""
+    """One model's traces by key, with the keys seen once and those whose recording
+    failed, for the parameters and config of ``fingerprint``."""
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
         self.done: dict[Hashable, Any] = {}
         self.seen: set[Hashable] = set()
+        self.failed: set[Hashable] = set()
+        self.fingerprint: tuple[object, ...] = ()
 
+
+def _fingerprint(model: WorldModel) -> tuple[object, ...]:
+    """What a trace holds of the model besides its inputs: its tensors (replaced, not
+    updated in place: a trace sees in-place updates) and its config."""
+    tensors = (*model.parameters(), *model.buffers())
+    return (id(model.cfg), *((id(x), x.data_ptr()) for x in tensors))
+
+
+warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
+"""The tracer warns of every Python decision it records; the key holds them all."""
 
 MAX_TRACES = 32
 """Traces kept per model; calls of further keys run the model (a planner needs a few:
@@ -101,7 +124,9 @@ class FixedRoute:
             and obj_hist.device.type == "cpu"
             and not m.training
             and not torch.is_grad_enabled()
+            and not torch.is_autocast_enabled("cpu")
             and not (m.gate is not None and m.cfg.mixes_softly)
+            and labels.numel() > 0
         )
 
     def __call__(
@@ -126,29 +151,43 @@ class FixedRoute:
         traced = self._trace(key, obj_hist, tool_hist, labels)
         if traced is None:
             return self.model(obj_hist, tool_hist, routing, labels, logits)
-        return Prediction(traced(obj_hist, tool_hist, labels), None, labels)
+        # The model reports no route where it has no gate.
+        route_out = labels if self.model.gate is not None else None
+        return Prediction(traced(obj_hist, tool_hist, labels), None, route_out)
 
     def _trace(self, key: Hashable, obj_hist: Tensor, tool_hist: Tensor, labels: Tensor) -> Any:
         """The key's trace; None where the caller should run the model (the key's first
-        call, or another thread is recording it)."""
+        call, the cap reached, another thread recording, or a failed recording)."""
         t = _traces(self.model)
+        mark = _fingerprint(self.model)
+        if mark != t.fingerprint:
+            with t.lock:
+                t.done, t.seen, t.failed, t.fingerprint = {}, set(), set(), mark
         found = t.done.get(key)
         if found is not None:
             return found
-        if key not in t.seen or len(t.done) >= MAX_TRACES:
+        if key not in t.seen:
+            if len(t.seen) >= _MAX_SEEN:  # shapes that keep changing: start over
+                t.seen.clear()
             t.seen.add(key)
             return None
-        if not t.lock.acquire(blocking=False):
+        if key in t.failed or not t.lock.acquire(blocking=False):
             return None
         try:
-            if key not in t.done:
-                with warnings.catch_warnings():
-                    # The tracer warns of every Python decision it records; the key
-                    # holds all of them (module docstring).
-                    warnings.simplefilter("ignore")
+            if key not in t.done and len(t.done) < MAX_TRACES:
+                try:
                     t.done[key] = torch.jit.trace(
-                        _Step(self.model), (obj_hist, tool_hist, labels), check_trace=False
-                    )
-            return t.done[key]
+                        _Step(self.model), (obj_hist, tool_hist, labels),
+                        check_trace=False, _store_inputs=False,
+                    )  # fmt: skip
+                except Exception as exc:  # any fault of the tracer: the model still serves
+                    t.failed.add(key)
+                    msg = f"more: tracing a fixed-route step failed ({exc}); it runs untraced"
+                    print(msg, file=sys.stderr)
+            return t.done.get(key)
         finally:
             t.lock.release()
+
+
+_MAX_SEEN = 1024
+"""Keys remembered as seen once, before the set starts over."""

@@ -312,6 +312,22 @@ def test_smallest_k_is_topks_indices_nearest_first(dtype):
         assert bool((mine[..., 1:] > mine[..., :-1])[same].all())
     for other in (d.to(torch.bfloat16), d[..., :3]):  # no NumPy dtype; k = n
         assert torch.equal(g.smallest_k(other, 3), other.topk(3, largest=False).indices)
+    nans = d.clone()
+    nans[0, 3, [2, 9]] = float("nan")  # NaN is the largest, for NumPy and topk alike
+    assert torch.equal(g.smallest_k(nans, 62), nans.topk(62, largest=False).indices)
+    for edge, k in ((d, 0), (d[:0], 3)):  # nothing asked for; an empty batch
+        assert torch.equal(g.smallest_k(edge, k), edge.topk(k, largest=False).indices)
+    with pytest.raises(ValueError, match="k must be >= 0"):
+        g.smallest_k(d, -1)
+
+
+def test_the_numpy_kernels_are_whole_registered_ops():
+    """torch's own check of a custom op: its schema, its fake (shape-only) kernel, which
+    torch.compile and torch.export need, and its dispatch under autograd tracing."""
+    d = torch.from_numpy(_rng(31).random((4, 30, 50)))
+    for op, args in ((g._smallest_k_np, (d, 3)), (g._argmin_last_np, (d,))):
+        result = torch.library.opcheck(op, args)
+        assert set(result.values()) == {"SUCCESS"}, result
 
 
 def test_chamfer_gradients_finite_on_identical_clouds():

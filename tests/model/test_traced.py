@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from more.core.geometry import argmin_last, squared_distance_factors
+from more.core.geometry import argmin_last, smallest_k, squared_distance_factors
 from more.model import traced as T
 from more.model.checkpoint import load_model
 from more.model.config import model_config
@@ -67,11 +67,16 @@ def test_traced_rollouts_are_the_models_bits(
                 eager = rollout(model, oh, tool, STEPS, "label", labels, logits=False)
                 moved = (eager.preds[:, -1] - hist[-1]).norm(dim=-1).mean()
                 assert float(moved) > 1e-3  # the clouds move: the inputs differ step to step
-                for _ in range(2):  # a key is traced on its second call
+                # A key is traced on its second call, and a trace's graph is optimised
+                # after its first run: the expanded history's first step runs traced
+                # in the second and third rollouts.
+                for _ in range(3):
                     again = rollout(fixed, oh, tool, STEPS, "label", labels, logits=False)
                     assert torch.equal(again.preds, eager.preds)
                     assert again.logits == [None] * STEPS
-                    assert all(torch.equal(r, labels) for r in again.routes if r is not None)
+                    for mine, theirs in zip(again.routes, eager.routes, strict=True):
+                        assert (mine is None) == (theirs is None)  # None without a gate
+                        assert mine is None or theirs is None or torch.equal(mine, theirs)
     # Per route, the expanded history's first step and every other step: two traces each.
     assert len(T._traces(model).done) == 2 * len(model.experts)
 
@@ -124,7 +129,7 @@ def test_the_planner_traces_and_keeps_its_predictions(
     fast = M.ModelPredictor(model, H)
     plain.route = fast.route = 0
     want = plain.predict(hist.numpy(), cands)
-    for _ in range(2):
+    for _ in range(3):
         assert np.array_equal(fast.predict(hist.numpy(), cands), want)
     shapes = {key[0][0] for key in T._traces(model).done}
     assert shapes == {24, 6}
@@ -133,10 +138,7 @@ def test_the_planner_traces_and_keeps_its_predictions(
 def test_traces_stop_at_the_cap_and_later_keys_run_the_model(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    torch.manual_seed(0)
-    model = build_model(model_config("tiny", "more", object_points=64, tool_points=16))
-    assert isinstance(model, WorldModel)
-    model.eval()
+    model = _tiny()
     monkeypatch.setattr(T, "MAX_TRACES", 1)
     fixed = T.FixedRoute(model)
     g = torch.Generator().manual_seed(1)
@@ -149,3 +151,85 @@ def test_traces_stop_at_the_cap_and_later_keys_run_the_model(
                 mine = fixed(obj, tool, "label", labels, False).next
                 assert torch.equal(mine, model(obj, tool, "label", labels, False).next)
     assert [key[0][0] for key in T._traces(model).done] == [3]
+
+
+def _tiny() -> WorldModel:
+    torch.manual_seed(0)
+    model = build_model(model_config("tiny", "more", object_points=64, tool_points=16))
+    assert isinstance(model, WorldModel)
+    with torch.no_grad():  # weights away from their zero-initialised heads
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    return model.eval()
+
+
+def _inputs(b: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    obj = torch.randn(b, 8, 64, 3, generator=g) * 0.04
+    tool = torch.randn(b, 9, 16, 3, generator=g) * 0.01 + 0.08
+    return obj, tool, torch.zeros(b, dtype=torch.long)
+
+
+def test_a_trace_replays_the_numpy_kernels_on_its_inputs() -> None:
+    """The registered ops are in a trace's graph and follow its inputs; a NumPy call
+    there would have been kept as the recording's result."""
+    g = torch.Generator().manual_seed(5)
+    first, second = torch.rand(4, 30, 50, generator=g), torch.rand(4, 30, 50, generator=g)
+
+    def kernels(d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return smallest_k(d, 3), argmin_last(d)
+
+    with torch.inference_mode():
+        traced = torch.jit.trace(kernels, (first,), check_trace=False)
+        for d in (first, second):
+            for mine, want in zip(traced(d), kernels(d), strict=True):
+                assert torch.equal(mine, want)
+        assert not torch.equal(kernels(first)[0], kernels(second)[0])
+    graph = str(traced.inlined_graph)
+    assert "more::smallest_k" in graph and "more::argmin_last" in graph
+
+
+def test_a_failed_recording_runs_the_model_and_is_not_retried(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    model = _tiny()
+    fixed = T.FixedRoute(model)
+    obj, tool, labels = _inputs(3, 1)
+    calls: list[int] = []
+
+    def broken(*args: object, **kwargs: object) -> None:
+        calls.append(1)
+        raise RuntimeError("unsupported op")
+
+    monkeypatch.setattr(T.torch.jit, "trace", broken)
+    with torch.inference_mode():
+        want = model(obj, tool, "label", labels, False).next
+        for _ in range(4):
+            assert torch.equal(fixed(obj, tool, "label", labels, False).next, want)
+    assert calls == [1] and T._traces(model).done == {}
+    assert "tracing a fixed-route step failed (unsupported op)" in capsys.readouterr().err
+
+
+def test_replaced_weights_drop_the_traces_and_autocast_runs_the_model() -> None:
+    model = _tiny()
+    fixed = T.FixedRoute(model)
+    obj, tool, labels = _inputs(3, 2)
+    with torch.inference_mode():
+        for _ in range(3):
+            fixed(obj, tool, "label", labels, False)
+        assert len(T._traces(model).done) == 1
+        # New tensors in place of the old (assign=True), as a loader may do.
+        state = {k: v + 0.01 if v.is_floating_point() else v for k, v in model.state_dict().items()}
+        model.load_state_dict(state, assign=True)
+        want = model(obj, tool, "label", labels, False).next
+        for _ in range(3):
+            assert torch.equal(fixed(obj, tool, "label", labels, False).next, want)
+        assert len(T._traces(model).done) == 1  # traced again, on the new weights
+        # A caller's autocast: a trace does not hold the regions that turn it off.
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            want = model(obj, tool, "label", labels, False).next
+            obj2, tool2, labels2 = _inputs(4, 3)
+            for _ in range(3):
+                fixed(obj2, tool2, "label", labels2, False)
+            assert torch.equal(fixed(obj, tool, "label", labels, False).next, want)
+        assert len(T._traces(model).done) == 1
