@@ -8,8 +8,10 @@ It runs every stage in order (each prints progress; a rerun resumes or skips wha
    Franka arm (848x480, distorted, 12 arm poses) into OUT/rig_capture;
 2. ``more calib rig --world robot`` it into OUT/rig.json (+ OUT/rig_report/), and
    ``more calib check`` it on held-out frames against the rendered ground truth;
-3. ``more sim generate`` a small dataset per regime into OUT/data/<regime>, then
-   ``more data info`` / ``check`` / ``show`` (OUT/<regime>.png and .rrd);
+3. ``more sim generate`` a small dataset per regime into OUT/data/<regime>, and a few
+   deformable episodes of held-out objects into OUT/data/<regime>-test-objects (for the
+   eval's deformable rows), then ``more data info`` / ``check`` / ``show``
+   (OUT/<regime>.png and .rrd);
 4. ``more train`` the ``tiny`` MoRE model into OUT/model;
 5. ``more eval`` it beside the ``heuristic`` baseline (and the shipped ``more-small-v1``
    and ``single-expert-small-v1`` when installed) on the test split (objects unseen in
@@ -35,6 +37,9 @@ from more.tools.cli import main as more
 
 # (regime, episodes): small enough for a couple of minutes on 2 cores.
 DEMO_DATASETS = (("rigid_np", 32), ("deform_np", 8), ("deform_p", 8))
+# Held-out objects only, for the eval's deformable rows: eight episodes drawn from every
+# split may hold none (seed 0 drew none of either regime), and the eval had no row.
+DEMO_TEST_DATASETS = (("deform_np", 2), ("deform_p", 2))
 DEMO_SEED = 0
 DEMO_WORKERS = 2
 DEMO_TRAIN_STEPS = 150
@@ -43,6 +48,14 @@ DEMO_RIG_POSES = 12
 DEMO_MPC_TASK = "push-box"
 DEMO_MPC_TRIALS = 2
 DEMO_MPC = ["--probes", "1", "--max-steps", "4"]
+
+
+def _generate(regime: str, n: int, folder: Path, split: str = "all") -> list[str]:
+    """``more sim generate`` of ``n`` episodes, one shard per worker (a shard is one task)."""
+    cmd = ["sim", "generate", "--regime", regime, "--episodes", str(n), "--out", str(folder)]
+    cmd += ["--seed", str(DEMO_SEED), "--workers", str(DEMO_WORKERS)]
+    cmd += ["--shard-size", str(-(-n // DEMO_WORKERS))]
+    return cmd if split == "all" else [*cmd, "--split", split]
 
 
 def run(out: Path) -> int:
@@ -60,27 +73,11 @@ def run(out: Path) -> int:
     check = ["calib", "check", str(cap), "--rig", str(out / "rig.json")]
     steps.append(("check it on held-out views and against ground truth", check))
     for regime, n in DEMO_DATASETS:
-        steps.append(
-            (
-                f"generate {n} {regime} episodes",
-                [
-                    "sim",
-                    "generate",
-                    "--regime",
-                    regime,
-                    "--episodes",
-                    str(n),
-                    "--out",
-                    str(out / "data" / regime),
-                    "--seed",
-                    str(DEMO_SEED),
-                    "--workers",
-                    str(DEMO_WORKERS),
-                    "--shard-size",  # one shard per worker: a shard is one task
-                    str(-(-n // DEMO_WORKERS)),
-                ],
-            )
-        )
+        generate = _generate(regime, n, out / "data" / regime)
+        steps.append((f"generate {n} {regime} episodes", generate))
+    for regime, n in DEMO_TEST_DATASETS:
+        generate = _generate(regime, n, out / "data" / f"{regime}-test-objects", "test")
+        steps.append((f"generate {n} {regime} episodes of held-out objects", generate))
     steps.append(("summarise the dataset", ["data", "info", str(out / "data")]))
     steps.append(("validate every shard", ["data", "check", str(out / "data")]))
     for regime, _ in DEMO_DATASETS:
@@ -177,7 +174,7 @@ def headline(out: Path) -> str:
     lines = ["", "outputs:"]
     for path, what in (
         ("rig.json, rig_report/", "calibrated rig (robot frame) and its report"),
-        ("data/", "the generated dataset, one folder per regime"),
+        ("data/", "the generated datasets, one folder per regime (and test objects)"),
         ("<regime>.png, <regime>.rrd", "one episode per regime (plot, rerun recording)"),
         ("model/", "the tiny MoRE checkpoint, metrics.csv, TensorBoard events"),
         ("eval.json, eval.md, eval_steps.png", "the models and the heuristic, unseen objects"),
