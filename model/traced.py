@@ -47,7 +47,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from more.model.world_model import Prediction, Routing, WorldModel
+from more.model.world_model import Prediction, Routing, WorldModel, shares_history
 
 
 class _Step(nn.Module):
@@ -107,7 +107,8 @@ class FixedRoute:
 
     A drop-in for the model in :func:`~more.model.world_model.rollout`: calls it can
     trace (see the module docstring) replay a trace, the others go to the model.
-    ``Prediction.route`` is the labels and ``logits`` None, as the model gives them.
+    ``Prediction.route`` is the labels (None for a model without a gate) and ``logits``
+    None, as the model gives them.
     """
 
     def __init__(self, model: WorldModel) -> None:
@@ -125,7 +126,7 @@ class FixedRoute:
             and not m.training
             and not torch.is_grad_enabled()
             and not torch.is_autocast_enabled("cpu")
-            and not (m.gate is not None and m.cfg.mixes_softly)
+            and not m.mixes
             and labels.numel() > 0
         )
 
@@ -143,9 +144,8 @@ class FixedRoute:
         route = int(labels[0])
         if not bool((labels == route).all()):
             return self.model(obj_hist, tool_hist, routing, labels, logits)
-        shared = obj_hist.shape[0] > 1 and obj_hist.stride(0) == 0
         key = (
-            tuple(obj_hist.shape), tuple(tool_hist.shape), shared, route,
+            tuple(obj_hist.shape), tuple(tool_hist.shape), shares_history(obj_hist), route,
             self.model.precision, obj_hist.dtype, tool_hist.dtype,
         )  # fmt: skip
         traced = self._trace(key, obj_hist, tool_hist, labels)

@@ -121,6 +121,11 @@ class WorldModel(nn.Module):
         """Inference precision of the network's layers, ``fp32`` or ``bf16``
         (:func:`more.model.device.network_precision`); not part of the weights."""
 
+    @property
+    def mixes(self) -> bool:
+        """Whether the gate mixes the experts softly under any routing (implicit-router)."""
+        return self.gate is not None and self.cfg.mixes_softly
+
     def _gate_statistics(self, oh: Tensor, th: Tensor, scale: float) -> Tensor | None:
         """The hand-made statistics the config hands the gate, side by side, or None."""
         cfg = self.cfg
@@ -145,7 +150,7 @@ class WorldModel(nn.Module):
         Where the gate chooses or mixes the experts (``"gate"``, and ``"soft"``, which a
         softly mixing model always uses) it runs whatever ``logits`` says."""
         cfg = self.cfg
-        if self.gate is not None and cfg.mixes_softly:
+        if self.mixes:
             routing = "soft"
         logits = logits or routing != "label"
         scale = cfg.coord_scale
@@ -162,9 +167,7 @@ class WorldModel(nn.Module):
         gated = self.gate is not None and logits
         stats = self._gate_statistics(oh, th, scale) if gated else None
         geo = Geometry(oh, th, cur, tool_step, feats, prior, stats)
-        # One history expanded over the batch (a planner's candidates all start from the
-        # observation): its geometry is encoded once, for every sample.
-        shared = obj_hist.shape[0] > 1 and obj_hist.stride(0) == 0
+        shared = shares_history(obj_hist)
         with network_precision(self.precision, obj_hist.device.type):
             pred, out, route = self._network(geo, shared, routing, labels, gated)
         return Prediction(pred / scale + centre, out, route)
@@ -233,6 +236,12 @@ class WorldModel(nn.Module):
             sub = None if mp is None else MotionPrior(*(x[sel] for x in mp))
             pred[sel] = self.experts[k](fused[sel], cur[sel], step[sel], sub)
         return pred
+
+
+def shares_history(obj_hist: Tensor) -> bool:
+    """One history expanded over the batch (a planner's candidates all start from the
+    observation): ``WorldModel.forward`` encodes its geometry once, for every sample."""
+    return obj_hist.shape[0] > 1 and obj_hist.stride(0) == 0
 
 
 class HeuristicModel(nn.Module):
