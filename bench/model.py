@@ -10,24 +10,28 @@ and at batch 48, the FLOPs of one prediction (``torch.utils.flop_counter``,
 which counts matmuls and convolutions, so FPS and pointwise ops are left out),
 the achieved FLOP rate, and that rate as a fraction of a dense matmul's rate in the
 row's precision (float32, or bfloat16 for ``bf16``: the layers under autocast,
-geometry in float32), measured in the same run.
+geometry in float32), measured in the same run. In float32 on a CPU the dense matmul is
+timed twice, as torch's ``a @ b`` (MKL) and as oneDNN's, and the faster is the rate.
 
 "path": ``gate`` is the model's own forward (the gate routes); ``route, traced`` is
 the planner's step, a route fixed by its probes, run as a TorchScript trace
 (``more.model.traced``; on a CPU, and its FLOPs are those of the same step without
-the gate).
+the gate); ``route, traced, MKL`` is that step with its float32 linear layers on
+MKL, as torch runs them, instead of oneDNN (``more.model.encoders.linear``).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from more.model import encoders
 from more.model.config import model_config
 from more.model.device import DEVICE_HELP, PRECISION_DTYPES, PRECISIONS, resolve_device
 from more.model.traced import FixedRoute
@@ -61,16 +65,38 @@ def _rate(fn: object, device: torch.device, min_seconds: float = 1.5) -> float:
             return n / dt
 
 
-def matmul_rate(device: torch.device, n: int = 1024, dtype: torch.dtype = torch.float32) -> float:
+def dense_matmul_rates(device: torch.device, dtype: torch.dtype, n: int = 1024) -> dict[str, float]:
+    """FLOP/s of a dense ``n x n`` matmul in ``dtype``: torch's ``a @ b`` and, in float32
+    on a CPU, oneDNN's. torch sends a float32 matmul to MKL, whose sgemm on an AMD CPU ran
+    at half of oneDNN's rate (``more.model.encoders.linear``, which the model uses for
+    that reason); the faster of the two is the rate a model's FLOPs are held against."""
     a = torch.randn(n, n, device=device, dtype=dtype)
     b = torch.randn(n, n, device=device, dtype=dtype)
-    return _rate(lambda: a @ b, device) * 2 * n**3
+    rates = {"torch": _rate(lambda: a @ b, device) * 2 * n**3}
+    if device.type == "cpu" and dtype == torch.float32 and encoders.ONEDNN_LINEAR:
+        bt = b.t().contiguous()
+        with torch.inference_mode():
+            rates["oneDNN"] = _rate(lambda: encoders.linear(a, bt), device) * 2 * n**3
+    return rates
+
+
+@contextlib.contextmanager
+def linear_on_mkl() -> Iterator[None]:
+    """The model's float32 linear layers on MKL, as torch runs them, instead of oneDNN
+    (``more.model.encoders.linear``; a trace recorded inside is a key of its own).
+    ``FlopCounterMode`` counts ``aten`` products only, so FLOPs are counted inside."""
+    was = encoders.ONEDNN_LINEAR
+    encoders.ONEDNN_LINEAR = False
+    try:
+        yield
+    finally:
+        encoders.ONEDNN_LINEAR = was
 
 
 def _flops(step: Callable[[torch.Tensor, torch.Tensor], object], device: torch.device) -> int:
     """Matmul FLOPs of one prediction of ``step``."""
     obj, tool = _inputs(1, device)
-    with FlopCounterMode(display=False) as counter:
+    with linear_on_mkl(), FlopCounterMode(display=False) as counter:
         step(obj, tool)
     return int(counter.get_total_flops())
 
@@ -85,12 +111,18 @@ def bench(size: str, device: torch.device, peak: float, precision: str) -> list[
         labels = torch.zeros(o.shape[0], dtype=torch.long, device=o.device)
         return m(o, t, "label", labels, False)
 
+    def mkl(step: Callable[..., Prediction], o: torch.Tensor, t: torch.Tensor) -> Prediction:
+        with linear_on_mkl():
+            return step(o, t, fixed)
+
     paths: list[tuple[str, Callable[..., object], int, tuple[int, ...]]] = [
         ("gate", model, _flops(model, device), (1, 48)),
     ]
     if device.type == "cpu":  # traces run on a CPU only
         flops = _flops(lambda o, t: routed(o, t, model), device)
         paths.append(("route, traced", lambda o, t: routed(o, t, fixed), flops, (48,)))
+        if precision == "fp32" and encoders.ONEDNN_LINEAR:  # the same, linear layers on MKL
+            paths.append(("route, traced, MKL", lambda o, t: mkl(routed, o, t), flops, (48,)))
     rows = []
     with torch.inference_mode():
         for path, step, flops, batches in paths:
@@ -124,11 +156,14 @@ def main() -> None:
     if device.type == "cpu" and "paper-1b" in sizes:
         sizes.remove("paper-1b")
         print("paper-1b: skipped (its forward pass needs a GPU)")
-    peaks = {p: matmul_rate(device, dtype=PRECISION_DTYPES[p]) for p in args.precisions}
+    dense = {p: dense_matmul_rates(device, PRECISION_DTYPES[p]) for p in args.precisions}
+    peaks = {p: max(r.values()) for p, r in dense.items()}
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     print(f"device: {device}, torch threads {torch.get_num_threads()}, load average {load}")
-    rates = ", ".join(f"{p} {r / 1e9:.1f}" for p, r in peaks.items())
-    print(f"dense matmul (1024^3), GFLOP/s: {rates}\n")
+    rates = "; ".join(
+        f"{p} " + ", ".join(f"{k} {v / 1e9:.1f}" for k, v in r.items()) for p, r in dense.items()
+    )
+    print(f'dense matmul (1024^3), GFLOP/s: {rates} ("of matmul": of the faster)\n')
     print("| config | precision | path | params | batch | predictions/s | MFLOP/prediction | "
           "GFLOP/s | of matmul |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|---|")

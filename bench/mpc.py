@@ -11,11 +11,14 @@ over the push's 10 waypoints (480 next-cloud predictions), the Chamfer cost of
 every step, and the choice. "batched" rolls the candidates out together (in
 ``ModelPredictor``'s chunks of 24) as the planner does, with its traced steps
 (``more.model.traced``), after the replans that record them; "eager" is the same
-without the traces, measured in the same run; "sequential" rolls them out one
+without the traces, measured in the same run; "MKL linear" is "batched" with the
+float32 linear layers on MKL, as torch runs them, instead of oneDNN
+(``more.model.encoders.linear``); "sequential" rolls them out one
 candidate at a time, as a planner without batching would. Weights are freshly
 initialised: speed does not depend on them.
 "FLOP floor" is the replan's matmul FLOPs (``torch.utils.flop_counter``) at the
-dense matmul rate of the row's precision, measured in the same run: no replan can be
+dense matmul rate of the row's precision, measured in the same run (in float32 on a
+CPU the faster of torch's and oneDNN's, see bench/model.py): no replan can be
 faster than that. ``bf16`` rows run the network under bfloat16 autocast (geometry
 and the Chamfer cost stay float32; see ``more.model.device``).
 """
@@ -24,18 +27,24 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from more.model import encoders
 from more.model.config import model_config
 from more.model.device import DEVICE_HELP, PRECISION_DTYPES, PRECISIONS, resolve_device
 from more.model.world_model import build_model, count_parameters
 from more.plan import mpc as M
 from more.sim.driver import SimDriver, SimDriverConfig
 from more.sim.tasks import get_task
+
+if not __package__:  # run as a script (python bench/mpc.py): bench.model from the root
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 H = 8
 
@@ -55,21 +64,18 @@ def _time(fn: object, repeats: int) -> float:
 def replan_flops(pred: M.ModelPredictor, hist: np.ndarray, cands: M.Candidates) -> int:
     """Matmul FLOPs of one rollout of ``cands``, counted with the chunks in turn on this
     thread: ``FlopCounterMode`` sees only the thread it was entered in, and on a CPU
-    with several threads ``ModelPredictor`` runs its chunks on others (it read 0)."""
-    with M.intra_op_threads(1), FlopCounterMode(display=False) as counter:
+    with several threads ``ModelPredictor`` runs its chunks on others (it read 0); and
+    with the linear layers on MKL: it counts ``aten`` products only."""
+    from bench.model import linear_on_mkl
+
+    with M.intra_op_threads(1), linear_on_mkl(), FlopCounterMode(display=False) as counter:
         pred.predict(hist, cands)
     return int(counter.get_total_flops())
 
 
-def matmul_rate(device: torch.device, n: int = 1024, dtype: torch.dtype = torch.float32) -> float:
-    """FLOP/s of a dense ``n x n`` matmul (median of 5, as bench/model.py measures)."""
-    a = torch.randn(n, n, device=device, dtype=dtype)
-    b = torch.randn(n, n, device=device, dtype=dtype)
-    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
-    return 2 * n**3 / _time(lambda: (a @ b, sync()), 5)
-
-
 def main() -> None:
+    from bench.model import dense_matmul_rates, linear_on_mkl
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", nargs="+", default=["tiny", "small"])
     ap.add_argument("--threads", type=int, default=2)
@@ -89,15 +95,17 @@ def main() -> None:
     goal = obs.object_points + np.array([0.03, 0.0, 0.0], np.float32)
     hist = np.repeat(obs.object_points[None], H, axis=0)
     b, steps = cands.poses.shape[:2]
-    peaks = {p: matmul_rate(device, dtype=PRECISION_DTYPES[p]) for p in args.precisions}
+    peaks = {
+        p: max(dense_matmul_rates(device, PRECISION_DTYPES[p]).values()) for p in args.precisions
+    }
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     rates = ", ".join(f"{p} {r / 1e9:.0f}" for p, r in peaks.items())
     print(f"{b} candidates x {steps} steps = {b * steps} predictions per replan; {device}, "
           f"{args.threads} thread(s), load average {load}; "
           f"dense matmul GFLOP/s: {rates}\n")  # fmt: skip
-    print("| size | precision | params | replan, batched (s) | eager (s) | FLOP floor (s) | "
-          "replan, sequential (s) | batched / sequential |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|")
+    print("| size | precision | params | replan, batched (s) | eager (s) | MKL linear (s) | "
+          "FLOP floor (s) | replan, sequential (s) | batched / sequential |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
     for size in args.sizes:
         torch.manual_seed(0)
         model = build_model(model_config(size, "more")).to(device)
@@ -115,13 +123,18 @@ def main() -> None:
             replan(False)  # records the traces (a key is traced on its second call)
             fast = _time(lambda: replan(False), args.repeats)
             eager = _time(lambda p=plain: replan(False, p), args.repeats)
+            mkl_s = "—"
+            if precision == "fp32" and device.type == "cpu" and encoders.ONEDNN_LINEAR:
+                with linear_on_mkl():  # traces of their own (a key holds the switch)
+                    replan(False)
+                    mkl_s = f"{_time(lambda: replan(False), args.repeats):.2f}"
             if args.no_sequential:
                 slow_s = ratio = "—"
             else:
                 slow = _time(lambda: replan(True), max(1, args.repeats - 1))
                 slow_s, ratio = f"{slow:.2f}", f"{fast / slow:.2f}"
             print(f"| {size} | {precision} | {count_parameters(model) / 1e6:.2f} M | {fast:.2f} | "
-                  f"{eager:.2f} | {floor:.2f} | {slow_s} | {ratio} |")  # fmt: skip
+                  f"{eager:.2f} | {mkl_s} | {floor:.2f} | {slow_s} | {ratio} |")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -32,8 +32,62 @@ def fourier_features(x: Tensor, frequencies: int) -> Tensor:
     return torch.cat([x, ang.sin(), ang.cos()], dim=-1)
 
 
+def _has_onednn_linear() -> bool:
+    try:
+        return torch.backends.mkldnn.is_available() and bool(torch.ops.mkldnn._linear_pointwise)
+    except (AttributeError, RuntimeError):  # a torch built without oneDNN
+        return False
+
+
+ONEDNN_LINEAR = _has_onednn_linear()
+"""Whether :func:`linear` sends float32 CPU inference to oneDNN (the benches switch it
+off to compare; a trace keeps what was set when it was recorded)."""
+
+
+def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
+    """``F.linear``; in float32 CPU inference, oneDNN's inner product.
+
+    torch sends a float32 ``F.linear`` on a CPU to MKL's sgemm and a bfloat16 one to
+    oneDNN. On this project's AMD EPYC machines MKL's sgemm ran at half of what oneDNN
+    gets from the same cores: 1024^3 at 88 against 188 GFLOP/s on one core, 179 against
+    361 on two, and the fusion's 48 x 256 x 64 -> 256 at 97 against 204 (``bench/model.py``
+    prints both rates). ``torch.ops.mkldnn._linear_pointwise`` is torch's own op for it
+    (what inductor's CPU backend calls), here as a scripted function. Its sums run in another order, so outputs
+    differ from MKL's in the last bits (at most 1.4e-7 m in a ``more-small-v1``
+    prediction). Gradients, autocast and other devices keep ``F.linear``.
+    """
+    if (
+        ONEDNN_LINEAR
+        and x.device.type == "cpu"
+        and x.dtype == torch.float32
+        and weight.dtype == torch.float32
+        and not torch.is_grad_enabled()
+        and not torch.is_autocast_enabled("cpu")
+    ):
+        return _onednn_linear(x, weight, bias)
+    return F.linear(x, weight, bias)
+
+
+def _onednn_linear_op(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+    return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "none", [], "")
+
+
+# Scripted: torch.jit.trace cannot record the op's list of optional scalars (a traced
+# fixed-route step would fail), but records a call of a scripted function; and a call
+# from Python costs less than the op's own binding (38 against 67 us, a 4 x 50 x 48
+# input).
+_onednn_linear = torch.jit.script(_onednn_linear_op) if ONEDNN_LINEAR else _onednn_linear_op
+
+
+class Linear(nn.Linear):
+    """``nn.Linear`` (its parameters, names and initialisation) through :func:`linear`."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return linear(x, self.weight, self.bias)
+
+
 def mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(d_in, d_hidden), nn.GELU(), nn.Linear(d_hidden, d_out))
+    return nn.Sequential(Linear(d_in, d_hidden), nn.GELU(), Linear(d_hidden, d_out))
 
 
 def gather(x: Tensor, idx: Tensor) -> Tensor:
@@ -97,7 +151,7 @@ class MoEFeedForward(nn.Module):
 
     def __init__(self, width: int, hidden: int, experts: int) -> None:
         super().__init__()
-        self.router = nn.Linear(width, experts)
+        self.router = Linear(width, experts)
         self.experts = nn.ModuleList(mlp(width, hidden, width) for _ in range(experts))
 
     def forward(self, x: Tensor) -> Tensor:
@@ -124,7 +178,7 @@ class Attention(nn.Module):
         self.width, self.heads = width, heads
         self.in_proj_weight = nn.Parameter(torch.empty(3 * width, width))
         self.in_proj_bias = nn.Parameter(torch.empty(3 * width))
-        self.out_proj = nn.Linear(width, width)
+        self.out_proj = Linear(width, width)
         # The draws and fills of nn.MultiheadAttention._reset_parameters, in its order.
         nn.init.xavier_uniform_(self.in_proj_weight)
         nn.init.zeros_(self.in_proj_bias)
@@ -136,12 +190,12 @@ class Attention(nn.Module):
         b, n, _ = x.shape
         w, bias = self.in_proj_weight, self.in_proj_bias
         if context is None:
-            qkv = F.linear(x, w, bias).view(b, n, 3, h, d // h).permute(2, 0, 3, 1, 4)
+            qkv = linear(x, w, bias).view(b, n, 3, h, d // h).permute(2, 0, 3, 1, 4)
             q, k, v = qkv[0], qkv[1], qkv[2]
         else:
             s = context.shape[1]
-            q = F.linear(x, w[:d], bias[:d]).view(b, n, h, d // h).transpose(1, 2)
-            kv = F.linear(context, w[d:], bias[d:]).view(b, s, 2, h, d // h)
+            q = linear(x, w[:d], bias[:d]).view(b, n, h, d // h).transpose(1, 2)
+            kv = linear(context, w[d:], bias[d:]).view(b, s, 2, h, d // h)
             kv = kv.permute(2, 0, 3, 1, 4)
             k, v = kv[0], kv[1]
         if q.device.type == "cpu" and not torch.is_grad_enabled():
@@ -228,8 +282,8 @@ class PatchEmbed(nn.Module):
         lin, h = self.second[0], f.shape[-1]
         assert isinstance(lin, nn.Linear)
         # (contiguous halves: a column slice as the weight makes addmm 2x slower here)
-        x = F.linear(f, lin.weight[:, :h].contiguous(), lin.bias)
-        x = x + F.linear(f.amax(dim=2, keepdim=True), lin.weight[:, h:].contiguous())
+        x = linear(f, lin.weight[:, :h].contiguous(), lin.bias)
+        x = x + linear(f.amax(dim=2, keepdim=True), lin.weight[:, h:].contiguous())
         tokens = self.second[1:](x).amax(dim=2)
         return tokens + self.pos(fourier_features(centres, self.frequencies))
 

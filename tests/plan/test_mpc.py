@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from more.core.geometry import chamfer_np
+from more.model import encoders
 from more.model.config import ModelConfig
 from more.model.world_model import Model, build_model
 from more.plan import mpc as M
@@ -139,21 +140,27 @@ def test_chunks_side_by_side_give_the_bits_of_chunks_in_turn(
 
 
 def test_the_mpc_bench_counts_a_replans_flops_whatever_the_threads() -> None:
-    """The FLOP counter sees only its own thread; side by side, the chunks run on others."""
+    """The FLOP counter sees only its own thread; side by side, the chunks run on others.
+    And it counts ``aten`` products only: not the linear layers on oneDNN."""
     from torch.utils.flop_counter import FlopCounterMode
 
+    from bench.model import linear_on_mkl
     from bench.mpc import replan_flops
 
     pred, hist, c = _three_chunks("fp32")
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(1)  # the chunks in turn, on this thread
-        with FlopCounterMode(display=False) as in_turn:
+        with linear_on_mkl(), FlopCounterMode(display=False) as in_turn:
+            pred.predict(hist, c)
+        with FlopCounterMode(display=False) as onednn:
             pred.predict(hist, c)
         torch.set_num_threads(2)  # where predict runs the three chunks side by side
-        with FlopCounterMode(display=False) as naive:
+        with linear_on_mkl(), FlopCounterMode(display=False) as naive:
             pred.predict(hist, c)
         assert naive.get_total_flops() < in_turn.get_total_flops()  # what the bench read
+        if encoders.ONEDNN_LINEAR:
+            assert onednn.get_total_flops() < in_turn.get_total_flops() / 2
         assert replan_flops(pred, hist, c) == in_turn.get_total_flops() > 0
         assert torch.get_num_threads() == 2
     finally:

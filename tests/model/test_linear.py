@@ -1,0 +1,121 @@
+"""The model's linear layers (more.model.encoders.linear): float32 CPU inference on
+oneDNN's inner product, everything else on ``F.linear``; the same products to float32
+rounding, checked against float64."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from more.model import encoders as E
+from more.model import traced as T
+from more.model.config import model_config
+from more.model.world_model import WorldModel, build_model
+
+pytestmark = pytest.mark.skipif(not E.ONEDNN_LINEAR, reason="this torch has no oneDNN")
+
+
+def _inputs() -> dict[str, Tensor]:
+    g = torch.Generator().manual_seed(0)
+    return {
+        "3-d": torch.randn(4, 50, 48, generator=g),
+        "4-d": torch.randn(2, 3, 50, 48, generator=g),
+        "expanded": torch.randn(1, 50, 48, generator=g).expand(4, -1, -1),
+        "transposed": torch.randn(4, 48, 50, generator=g).transpose(1, 2),
+        "empty": torch.randn(0, 48, generator=g),
+    }
+
+
+@pytest.mark.parametrize("name", list(_inputs()))
+@pytest.mark.parametrize("bias", [True, False])
+def test_onednn_products_match_float64(name: str, bias: bool) -> None:
+    x = _inputs()[name]
+    g = torch.Generator().manual_seed(1)
+    w, b = torch.randn(32, 48, generator=g), torch.randn(32, generator=g) if bias else None
+    with torch.inference_mode():
+        mine = E.linear(x, w, b)
+        mkl = F.linear(x, w, b)
+    want = F.linear(x.double(), w.double(), None if b is None else b.double())
+    assert mine.shape == want.shape and mine.dtype == torch.float32
+    # float32 sums of 48 products of unit normals: errors of a few 1e-6 at most
+    torch.testing.assert_close(mine.double(), want, rtol=0, atol=2e-5)
+    torch.testing.assert_close(mine, mkl, rtol=0, atol=2e-5)
+
+
+def _ops(fn: nn.Module, *args: Tensor) -> set[str]:
+    """The ops a trace of ``fn`` records."""
+    graph = torch.jit.trace(fn, args, check_trace=False).inlined_graph
+    return {node.kind() for node in graph.nodes()}
+
+
+def test_only_float32_cpu_inference_goes_to_onednn(monkeypatch: pytest.MonkeyPatch) -> None:
+    lin, lin64 = E.Linear(48, 32), E.Linear(48, 32).double()
+    x = torch.randn(4, 50, 48)
+    with torch.inference_mode():
+        assert "mkldnn::_linear_pointwise" in _ops(lin, x)
+        assert "aten::linear" in _ops(lin64, x.double())
+        with torch.autocast("cpu", dtype=torch.bfloat16):  # bf16: torch's own path
+            assert "aten::linear" in _ops(lin, x)
+        monkeypatch.setattr(E, "ONEDNN_LINEAR", False)
+        assert "aten::linear" in _ops(lin, x)
+    monkeypatch.setattr(E, "ONEDNN_LINEAR", True)
+    x.requires_grad_(True)
+    out = lin(x)  # gradients: F.linear and its backward
+    out.sum().backward()
+    assert x.grad is not None
+    torch.testing.assert_close(x.grad, lin.weight.sum(0).expand_as(x))
+
+
+def _tiny() -> WorldModel:
+    torch.manual_seed(0)
+    model = build_model(model_config("tiny")).eval()
+    assert isinstance(model, WorldModel)
+    return model
+
+
+def test_every_linear_layer_of_the_model_is_routed(monkeypatch: pytest.MonkeyPatch) -> None:
+    """No layer is left on MKL, and the model's float32 predictions move by float32
+    rounding only when its layers change library."""
+    model = _tiny()
+    plain = [m for m in model.modules() if isinstance(m, nn.Linear) and type(m) is not E.Linear]
+    assert plain == []
+    g = torch.Generator().manual_seed(0)
+    obj = torch.randn(6, 8, 512, 3, generator=g) * 0.04
+    tool = torch.randn(6, 9, 100, 3, generator=g) * 0.01 + 0.08
+    with torch.inference_mode():
+        mine = model(obj, tool)
+        assert "mkldnn::_linear_pointwise" in _ops(_Next(model), obj, tool)
+        monkeypatch.setattr(E, "ONEDNN_LINEAR", False)
+        theirs = model(obj, tool)
+        assert "mkldnn::_linear_pointwise" not in _ops(_Next(model), obj, tool)
+    assert mine.logits is not None and theirs.logits is not None
+    torch.testing.assert_close(mine.next, theirs.next, rtol=0, atol=1e-6)
+    torch.testing.assert_close(mine.logits, theirs.logits, rtol=0, atol=1e-4)
+
+
+class _Next(nn.Module):
+    def __init__(self, model: WorldModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, obj: Tensor, tool: Tensor) -> Tensor:
+        return self.model(obj, tool).next
+
+
+def test_a_trace_is_kept_per_linear_library(monkeypatch: pytest.MonkeyPatch) -> None:
+    model = _tiny()
+    fixed = T.FixedRoute(model)
+    obj = torch.randn(4, 8, 512, 3) * 0.04
+    tool = torch.randn(4, 9, 100, 3) * 0.01 + 0.08
+    labels = torch.zeros(4, dtype=torch.long)
+    outs = {}
+    with torch.inference_mode():
+        for onednn in (True, False):
+            monkeypatch.setattr(E, "ONEDNN_LINEAR", onednn)
+            want = model(obj, tool, "label", labels, False).next
+            for _ in range(3):  # the second call records
+                outs[onednn] = fixed(obj, tool, "label", labels, False).next
+                assert torch.equal(outs[onednn], want)
+    assert len(T._traces(model).done) == 2
