@@ -102,6 +102,9 @@ def _flops(step: Callable[[torch.Tensor, torch.Tensor], object], device: torch.d
 
 
 def bench(size: str, device: torch.device, peak: float, precision: str) -> list[str]:
+    # Seeded: on fresh weights the gate's argmax picks an expert at random, and the
+    # experts' heads differ in FLOPs (a tiny gate forward read 74.8 or 70.3 MFLOP).
+    torch.manual_seed(0)
     model = build_model(model_config(size)).to(device).eval()
     assert isinstance(model, WorldModel)
     model.precision = precision
