@@ -52,9 +52,10 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
     gets from the same cores: 1024^3 at 88 against 188 GFLOP/s on one core, 179 against
     361 on two, and the fusion's 48 x 256 x 64 -> 256 at 97 against 204 (``bench/model.py``
     prints both rates). ``torch.ops.mkldnn._linear_pointwise`` is torch's own op for it
-    (what inductor's CPU backend calls), here as a scripted function. Its sums run in another order, so outputs
-    differ from MKL's in the last bits (at most 1.4e-7 m in a ``more-small-v1``
-    prediction). Gradients, autocast and other devices keep ``F.linear``.
+    (what inductor's CPU backend calls), here as a scripted function. Its sums run in
+    another order, so outputs differ from MKL's in the last bits (at most 1.4e-7 m in a
+    ``more-small-v1`` prediction). Gradients, autocast and other devices keep
+    ``F.linear``.
     """
     if (
         ONEDNN_LINEAR
@@ -136,7 +137,8 @@ def group_points(points: Tensor, num_patches: int, group: int) -> tuple[Tensor, 
     with torch.no_grad():
         centres_idx = farthest_points(points.detach().float(), num_patches)
         centres = gather(points.detach(), centres_idx)
-        members = smallest_k(torch.cdist(centres, points.detach()), group)
+        # Unordered: every use of a group is a maximum over its members.
+        members = smallest_k(torch.cdist(centres, points.detach()), group, ordered=False)
     return centres_idx, members
 
 
@@ -315,7 +317,9 @@ class StaticEncoder(nn.Module):
         centres = gather(points, centres_idx)
         near = min(3, cfg.object_patches)
         to_centres = torch.cdist(points, centres)
-        idx = smallest_k(to_centres, near)
+        # Unordered, the same bits: a partition puts the third nearest third, and the
+        # sum of the weights below adds the first two (in either order) before it.
+        idx = smallest_k(to_centres, near, ordered=False)
         dist = to_centres.gather(-1, idx)
         w = 1.0 / (dist + 1e-4)
         w = w / w.sum(dim=-1, keepdim=True)

@@ -321,11 +321,31 @@ def test_smallest_k_is_topks_indices_nearest_first(dtype):
         g.smallest_k(d, -1)
 
 
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_smallest_k_unordered_is_the_same_set_with_the_kth_in_place(dtype):
+    """``ordered=False``: the ordered indices as a set, on distinct values and on ties,
+    with the k-th smallest in the last place (the interpolation's weight sum relies on
+    it); on a tensor NumPy cannot serve, topk's own unsorted indices."""
+    rng = _rng(30)
+    distinct = torch.from_numpy(rng.random((3, 40, 64))).to(dtype)
+    ties = torch.from_numpy(rng.integers(0, 5, size=(4, 30, 50))).to(dtype)
+    for d in (distinct, distinct.mT, ties):
+        for k in (1, 3, 16):
+            mine, ordered = g.smallest_k(d, k, ordered=False), g.smallest_k(d, k)
+            assert mine.is_contiguous()
+            assert torch.equal(mine.sort(dim=-1).values, ordered.sort(dim=-1).values)
+            assert torch.equal(d.gather(-1, mine[..., -1:]), d.gather(-1, ordered[..., -1:]))
+    half = distinct.to(torch.bfloat16)
+    mine = g.smallest_k(half, 3, ordered=False)
+    assert torch.equal(mine, half.topk(3, largest=False, sorted=False).indices)
+
+
 def test_the_numpy_kernels_are_whole_registered_ops():
     """torch's own check of a custom op: its schema, its fake (shape-only) kernel, which
     torch.compile and torch.export need, and its dispatch under autograd tracing."""
     d = torch.from_numpy(_rng(31).random((4, 30, 50)))
-    for op, args in ((g._smallest_k_np, (d, 3)), (g._argmin_last_np, (d,))):
+    for op, args in ((g._smallest_k_np, (d, 3, True)), (g._smallest_k_np, (d, 3, False)),
+                     (g._argmin_last_np, (d,))):  # fmt: skip
         result = torch.library.opcheck(op, args)
         assert set(result.values()) == {"SUCCESS"}, result
 

@@ -286,3 +286,34 @@ def test_label_routing_without_the_gate_gives_the_same_bits(precision: str) -> N
         labels = torch.zeros(4, dtype=torch.long)
         lean = rollout(soft, obj, tool, 3, "label", labels, logits=False)
         assert torch.equal(lean.preds, rollout(soft, obj, tool, 3, "soft").preds)
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_unordered_groups_and_nearest_centres_give_the_same_bits(precision: str) -> None:
+    """The encoders take the kNN groups and the 3 nearest centres unordered: the same
+    rollout, bit for bit, as with them nearest first."""
+    torch.manual_seed(5)
+    model = build_model(model_config("tiny", "more"))
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    model.eval().precision = precision
+    g = torch.Generator().manual_seed(6)
+    obj = torch.randn(4, 8, 512, 3, generator=g) * 0.04
+    tool = torch.randn(4, 11, 100, 3, generator=g) * 0.01 + 0.08
+    original = E.smallest_k
+    asked: list[bool] = []
+
+    def nearest_first(d: Tensor, k: int, ordered: bool = True) -> Tensor:
+        asked.append(ordered)
+        return original(d, k)
+
+    with torch.inference_mode():
+        mine = rollout(model, obj, tool, 3)
+        with pytest.MonkeyPatch.context() as m:
+            m.setattr(E, "smallest_k", nearest_first)
+            theirs = rollout(model, obj, tool, 3)
+    assert asked and not any(asked)  # every call asked for no order
+    assert torch.equal(mine.preds, theirs.preds)
+    for a, b in zip(mine.logits, theirs.logits, strict=True):
+        assert a is not None and b is not None and torch.equal(a, b)
