@@ -23,10 +23,9 @@ MKL, as torch runs them, instead of oneDNN (``more.model.encoders.linear``).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
@@ -80,23 +79,18 @@ def dense_matmul_rates(device: torch.device, dtype: torch.dtype, n: int = 1024) 
     return rates
 
 
-@contextlib.contextmanager
-def linear_on_mkl() -> Iterator[None]:
-    """The model's float32 linear layers on MKL, as torch runs them, instead of oneDNN
-    (``more.model.encoders.linear``; a trace recorded inside is a key of its own).
-    ``FlopCounterMode`` counts ``aten`` products only, so FLOPs are counted inside."""
-    was = encoders.ONEDNN_LINEAR
-    encoders.ONEDNN_LINEAR = False
-    try:
-        yield
-    finally:
-        encoders.ONEDNN_LINEAR = was
+def describe_rates(dense: dict[str, dict[str, float]]) -> str:
+    """``dense_matmul_rates`` per precision as one line, in GFLOP/s."""
+    return "; ".join(
+        f"{p} " + ", ".join(f"{k} {v / 1e9:.1f}" for k, v in r.items()) for p, r in dense.items()
+    )
 
 
 def _flops(step: Callable[[torch.Tensor, torch.Tensor], object], device: torch.device) -> int:
-    """Matmul FLOPs of one prediction of ``step``."""
+    """Matmul FLOPs of one prediction of ``step``, with the linear layers on MKL:
+    ``FlopCounterMode`` counts ``aten`` products only, not oneDNN's."""
     obj, tool = _inputs(1, device)
-    with linear_on_mkl(), FlopCounterMode(display=False) as counter:
+    with encoders.onednn_linear(False), FlopCounterMode(display=False) as counter:
         step(obj, tool)
     return int(counter.get_total_flops())
 
@@ -115,7 +109,7 @@ def bench(size: str, device: torch.device, peak: float, precision: str) -> list[
         return m(o, t, "label", labels, False)
 
     def mkl(step: Callable[..., Prediction], o: torch.Tensor, t: torch.Tensor) -> Prediction:
-        with linear_on_mkl():
+        with encoders.onednn_linear(False):  # a trace key of its own
             return step(o, t, fixed)
 
     paths: list[tuple[str, Callable[..., object], int, tuple[int, ...]]] = [
@@ -163,10 +157,7 @@ def main() -> None:
     peaks = {p: max(r.values()) for p, r in dense.items()}
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     print(f"device: {device}, torch threads {torch.get_num_threads()}, load average {load}")
-    rates = "; ".join(
-        f"{p} " + ", ".join(f"{k} {v / 1e9:.1f}" for k, v in r.items()) for p, r in dense.items()
-    )
-    print(f'dense matmul (1024^3), GFLOP/s: {rates} ("of matmul": of the faster)\n')
+    print(f'dense matmul (1024^3), GFLOP/s: {describe_rates(dense)} ("of matmul": of the faster)\n')
     print("| config | precision | path | params | batch | predictions/s | MFLOP/prediction | "
           "GFLOP/s | of matmul |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|---|")

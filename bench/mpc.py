@@ -66,15 +66,17 @@ def replan_flops(pred: M.ModelPredictor, hist: np.ndarray, cands: M.Candidates) 
     thread: ``FlopCounterMode`` sees only the thread it was entered in, and on a CPU
     with several threads ``ModelPredictor`` runs its chunks on others (it read 0); and
     with the linear layers on MKL: it counts ``aten`` products only."""
-    from bench.model import linear_on_mkl
-
-    with M.intra_op_threads(1), linear_on_mkl(), FlopCounterMode(display=False) as counter:
+    with (
+        M.intra_op_threads(1),
+        encoders.onednn_linear(False),
+        FlopCounterMode(display=False) as counter,
+    ):
         pred.predict(hist, cands)
     return int(counter.get_total_flops())
 
 
 def main() -> None:
-    from bench.model import dense_matmul_rates, linear_on_mkl
+    from bench.model import dense_matmul_rates, describe_rates
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", nargs="+", default=["tiny", "small"])
@@ -95,11 +97,10 @@ def main() -> None:
     goal = obs.object_points + np.array([0.03, 0.0, 0.0], np.float32)
     hist = np.repeat(obs.object_points[None], H, axis=0)
     b, steps = cands.poses.shape[:2]
-    peaks = {
-        p: max(dense_matmul_rates(device, PRECISION_DTYPES[p]).values()) for p in args.precisions
-    }
+    dense = {p: dense_matmul_rates(device, PRECISION_DTYPES[p]) for p in args.precisions}
+    peaks = {p: max(r.values()) for p, r in dense.items()}
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
-    rates = ", ".join(f"{p} {r / 1e9:.0f}" for p, r in peaks.items())
+    rates = describe_rates(dense) + " (the floor: the faster)"
     print(f"{b} candidates x {steps} steps = {b * steps} predictions per replan; {device}, "
           f"{args.threads} thread(s), load average {load}; "
           f"dense matmul GFLOP/s: {rates}\n")  # fmt: skip
@@ -125,7 +126,7 @@ def main() -> None:
             eager = _time(lambda p=plain: replan(False, p), args.repeats)
             mkl_s = "—"
             if precision == "fp32" and device.type == "cpu" and encoders.ONEDNN_LINEAR:
-                with linear_on_mkl():  # traces of their own (a key holds the switch)
+                with encoders.onednn_linear(False):  # traces of their own (a key holds the switch)
                     replan(False)
                     mkl_s = f"{_time(lambda: replan(False), args.repeats):.2f}"
             if args.no_sequential:

@@ -234,18 +234,20 @@ def _smallest_k_shape(d: Tensor, k: int, ordered: bool) -> Tensor:
 
 def smallest_k(d: Tensor, k: int, ordered: bool = True) -> Tensor:
     """Indices of the ``k`` smallest values along the last axis: nearest first, the
-    indices of ``d.topk(k, largest=False)``; or, where not ``ordered``, the same set
-    in no particular order (``topk``'s ``sorted=False``), for callers whose result
-    does not depend on it (a maximum over a group).
+    indices of ``d.topk(k, largest=False)``. Where not ``ordered``, the same set with the
+    k-th smallest last and the others before it in no particular order (NumPy's
+    partition promises that much), for callers whose result does not depend on more:
+    a maximum over a group, or a sum that adds the k-th last.
 
     On a CPU float tensor, NumPy's partition (which releases the GIL) picks the ``k``
     and a stable sort of those orders them, ties by index. torch's ``topk`` on a
     short last axis costs 2-3x more here: the kNN groups of 32 centres in 512 points at
     batch 24, 3.7 against 1.6 ms on one core, and the 3 nearest of 32 centres for each
-    of the 512 points, 4.2 against 2.1 ms. Ordering the k is most of the second: 3.3
-    against 1.7 ms unordered (1.6 against 2.2 ms for the groups). The same indices
+    of the 512 points, 4.2 against 2.1 ms. Without the sort, on another day: 2.2 ->
+    1.6 ms for those groups and 3.3 -> 1.7 ms for the 3 nearest. The same indices
     except where equal values straddle the k-th place (``topk`` does not say which it
-    keeps).
+    keeps). Elsewhere (a GPU, other dtypes, k = 0 or the whole axis) it is ``topk``,
+    sorted either way.
     """
     if k < 0:
         raise ValueError(f"k must be >= 0, got {k}")
@@ -255,7 +257,7 @@ def smallest_k(d: Tensor, k: int, ordered: bool = True) -> Tensor:
         or d.ndim == 0
         or not 0 < k < d.shape[-1]
     ):
-        return d.topk(k, dim=-1, largest=False, sorted=ordered).indices
+        return d.topk(k, dim=-1, largest=False).indices
     return _smallest_k_np(d.detach(), k, ordered)
 
 

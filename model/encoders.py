@@ -12,10 +12,14 @@ interpolation over the three nearest centres, as PointNet++ does).
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import torch
+import torch.autograd.forward_ad as _forward_ad
 import torch.nn.functional as F
 from torch import Tensor, nn
 
@@ -32,52 +36,87 @@ def fourier_features(x: Tensor, frequencies: int) -> Tensor:
     return torch.cat([x, ang.sin(), ang.cos()], dim=-1)
 
 
-def _has_onednn_linear() -> bool:
+def _onednn_linear_op(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+    return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "none", [], "")
+
+
+def _scripted_onednn_linear() -> Callable[[Tensor, Tensor, Tensor | None], Tensor] | None:
+    """:func:`_onednn_linear_op` scripted and tried once, or None where this torch cannot
+    (built without oneDNN, no ``torch.jit.script``, or no source to script from).
+
+    Scripted: ``torch.jit.trace`` cannot record the op's list of optional scalars (a
+    traced fixed-route step would fail), but records a call of a scripted function; and
+    a call from Python costs less than the op's own binding (38 against 67 us, a
+    4 x 50 x 48 input)."""
+    if os.environ.get("MORE_ONEDNN_LINEAR", "1") == "0":
+        return None
     try:
-        return torch.backends.mkldnn.is_available() and bool(torch.ops.mkldnn._linear_pointwise)
-    except (AttributeError, RuntimeError):  # a torch built without oneDNN
-        return False
+        if not torch.backends.mkldnn.is_available():
+            return None
+        fn = torch.jit.script(_onednn_linear_op)
+        with torch.no_grad():
+            out = fn(torch.ones(2, 3), torch.ones(4, 3), torch.ones(4))
+        return fn if bool((out == 4.0).all()) else None
+    except Exception:  # any fault of an optional fast path: F.linear serves
+        return None
 
 
-ONEDNN_LINEAR = _has_onednn_linear()
-"""Whether :func:`linear` sends float32 CPU inference to oneDNN (the benches switch it
-off to compare; a trace keeps what was set when it was recorded)."""
+_onednn_linear = _scripted_onednn_linear()
+
+ONEDNN_LINEAR = _onednn_linear is not None
+"""Whether :func:`linear` sends float32 CPU inference to oneDNN: where this torch has
+it, unless ``MORE_ONEDNN_LINEAR=0`` (the benches switch it off to compare; a trace
+keeps what was set when it was recorded)."""
 
 
 def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
     """``F.linear``; in float32 CPU inference, oneDNN's inner product.
 
     torch sends a float32 ``F.linear`` on a CPU to MKL's sgemm and a bfloat16 one to
-    oneDNN. On this project's AMD EPYC machines MKL's sgemm ran at half of what oneDNN
-    gets from the same cores: 1024^3 at 88 against 188 GFLOP/s on one core, 179 against
-    361 on two, and the fusion's 48 x 256 x 64 -> 256 at 97 against 204 (``bench/model.py``
+    oneDNN. On this project's AMD EPYC machines (the only CPUs it was measured on;
+    ``MORE_ONEDNN_LINEAR=0`` turns it off) MKL's sgemm ran at half of what oneDNN gets
+    from the same cores: 1024^3 at 88 against 188 GFLOP/s on one core, 179 against 361
+    on two, and the fusion's 48 x 256 x 64 -> 256 at 97 against 204 (``bench/model.py``
     prints both rates). ``torch.ops.mkldnn._linear_pointwise`` is torch's own op for it
     (what inductor's CPU backend calls), here as a scripted function. Its sums run in
     another order, so outputs differ from MKL's in the last bits (at most 1.4e-7 m in a
-    ``more-small-v1`` prediction). Gradients, autocast and other devices keep
-    ``F.linear``.
+    ``more-small-v1`` prediction). ``F.linear`` keeps everything else: gradients,
+    forward-mode AD and ``torch.func`` transforms, autocast, ``mkldnn.flags(enabled=False)``,
+    other devices and dtypes, and shapes oneDNN refuses (no input features, a bias
+    that broadcasts).
     """
     if (
-        ONEDNN_LINEAR
+        _onednn_linear is not None
+        and ONEDNN_LINEAR
         and x.device.type == "cpu"
         and x.dtype == torch.float32
         and weight.dtype == torch.float32
+        and x.ndim >= 1
+        and weight.ndim == 2
+        and 0 < weight.shape[1] == x.shape[-1]
+        and (bias is None or (bias.dtype == torch.float32 and bias.shape == weight.shape[:1]))
         and not torch.is_grad_enabled()
         and not torch.is_autocast_enabled("cpu")
+        and torch._C._get_mkldnn_enabled()
+        and _forward_ad._current_level == -1
+        and torch._C._functorch.peek_interpreter_stack() is None
     ):
         return _onednn_linear(x, weight, bias)
     return F.linear(x, weight, bias)
 
 
-def _onednn_linear_op(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
-    return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "none", [], "")
-
-
-# Scripted: torch.jit.trace cannot record the op's list of optional scalars (a traced
-# fixed-route step would fail), but records a call of a scripted function; and a call
-# from Python costs less than the op's own binding (38 against 67 us, a 4 x 50 x 48
-# input).
-_onednn_linear = torch.jit.script(_onednn_linear_op) if ONEDNN_LINEAR else _onednn_linear_op
+@contextlib.contextmanager
+def onednn_linear(enabled: bool) -> Iterator[None]:
+    """:data:`ONEDNN_LINEAR` set to ``enabled`` inside (where oneDNN is there at all):
+    for comparisons. The flag is the process's: not for use while other threads run the
+    model."""
+    global ONEDNN_LINEAR
+    was = ONEDNN_LINEAR
+    ONEDNN_LINEAR = enabled and _onednn_linear is not None
+    try:
+        yield
+    finally:
+        ONEDNN_LINEAR = was
 
 
 class Linear(nn.Linear):

@@ -325,7 +325,7 @@ def test_smallest_k_is_topks_indices_nearest_first(dtype):
 def test_smallest_k_unordered_is_the_same_set_with_the_kth_in_place(dtype):
     """``ordered=False``: the ordered indices as a set, on distinct values and on ties,
     with the k-th smallest in the last place (the interpolation's weight sum relies on
-    it); on a tensor NumPy cannot serve, topk's own unsorted indices."""
+    it); on a tensor NumPy cannot serve, topk's indices in order."""
     rng = _rng(30)
     distinct = torch.from_numpy(rng.random((3, 40, 64))).to(dtype)
     ties = torch.from_numpy(rng.integers(0, 5, size=(4, 30, 50))).to(dtype)
@@ -335,9 +335,8 @@ def test_smallest_k_unordered_is_the_same_set_with_the_kth_in_place(dtype):
             assert mine.is_contiguous()
             assert torch.equal(mine.sort(dim=-1).values, ordered.sort(dim=-1).values)
             assert torch.equal(d.gather(-1, mine[..., -1:]), d.gather(-1, ordered[..., -1:]))
-    half = distinct.to(torch.bfloat16)
-    mine = g.smallest_k(half, 3, ordered=False)
-    assert torch.equal(mine, half.topk(3, largest=False, sorted=False).indices)
+    for other in (distinct.to(torch.bfloat16), distinct[..., :3]):  # topk: sorted anyway
+        assert torch.equal(g.smallest_k(other, 3, ordered=False), g.smallest_k(other, 3))
 
 
 def test_the_numpy_kernels_are_whole_registered_ops():

@@ -4,8 +4,13 @@ rounding, checked against float64."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import pytest
 import torch
+import torch.autograd.forward_ad as fwAD
 import torch.nn.functional as F
 from torch import Tensor, nn
 
@@ -28,12 +33,22 @@ def _inputs() -> dict[str, Tensor]:
     }
 
 
-@pytest.mark.parametrize("name", list(_inputs()))
-@pytest.mark.parametrize("bias", [True, False])
-def test_onednn_products_match_float64(name: str, bias: bool) -> None:
-    x = _inputs()[name]
+def _weights(name: str) -> Tensor:
     g = torch.Generator().manual_seed(1)
-    w, b = torch.randn(32, 48, generator=g), torch.randn(32, generator=g) if bias else None
+    if name == "rows":  # a slice of rows, as the attention's q and k, v projections take
+        return torch.randn(96, 48, generator=g)[32:64]
+    if name == "columns":  # not contiguous
+        return torch.randn(32, 96, generator=g)[:, ::2]
+    return torch.randn(32, 48, generator=g)
+
+
+@pytest.mark.parametrize("name", [*_inputs(), "1-d"])
+@pytest.mark.parametrize("weights", ["plain", "rows", "columns"])
+@pytest.mark.parametrize("bias", [True, False])
+def test_onednn_products_match_float64(name: str, weights: str, bias: bool) -> None:
+    x = torch.randn(48) if name == "1-d" else _inputs()[name]
+    w = _weights(weights)
+    b = torch.randn(32, generator=torch.Generator().manual_seed(2)) if bias else None
     with torch.inference_mode():
         mine = E.linear(x, w, b)
         mkl = F.linear(x, w, b)
@@ -75,9 +90,38 @@ def _tiny() -> WorldModel:
     return model
 
 
+@pytest.mark.filterwarnings("ignore:TF32 acceleration:UserWarning")  # torch's, from flags()
+def test_fallbacks_are_f_linear(monkeypatch: pytest.MonkeyPatch) -> None:
+    """What oneDNN's op refuses or gets wrong goes to ``F.linear``: no input features, a
+    bias that broadcasts, forward-mode AD (its tangent), oneDNN switched off."""
+    x, w = torch.randn(5, 48), torch.randn(32, 48)
+    with torch.inference_mode():
+        for args in ((torch.randn(5, 0), torch.randn(32, 0), torch.randn(32)),
+                     (x, w, torch.randn(1))):  # fmt: skip
+            assert torch.equal(E.linear(*args), F.linear(*args))
+        with torch.backends.mkldnn.flags(enabled=False):
+            assert "aten::linear" in _ops(E.Linear(48, 32), x)
+    dx = torch.randn(5, 48)
+    with torch.no_grad():
+        _, tangent = torch.func.jvp(lambda v: E.linear(v, w), (x,), (dx,))
+    torch.testing.assert_close(tangent, F.linear(dx, w))
+    with torch.no_grad(), fwAD.dual_level():  # forward AD without torch.func
+        out = fwAD.unpack_dual(E.linear(fwAD.make_dual(x, dx), w))
+    assert out.tangent is not None
+    torch.testing.assert_close(out.tangent, F.linear(dx, w))
+
+
+def test_scripting_can_be_switched_off_before_import() -> None:
+    code = "from more.model import encoders as E; print(E.ONEDNN_LINEAR, E._onednn_linear)"
+    env = {**os.environ, "MORE_ONEDNN_LINEAR": "0"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                         text=True, check=True)  # fmt: skip
+    assert out.stdout.split() == ["False", "None"]
+
+
 def test_every_linear_layer_of_the_model_is_routed(monkeypatch: pytest.MonkeyPatch) -> None:
-    """No layer is left on MKL, and the model's float32 predictions move by float32
-    rounding only when its layers change library."""
+    """No layer is left on MKL (modules and functional calls alike), and the model's
+    float32 predictions move by float32 rounding only when its layers change library."""
     model = _tiny()
     plain = [m for m in model.modules() if isinstance(m, nn.Linear) and type(m) is not E.Linear]
     assert plain == []
@@ -86,10 +130,12 @@ def test_every_linear_layer_of_the_model_is_routed(monkeypatch: pytest.MonkeyPat
     tool = torch.randn(6, 9, 100, 3, generator=g) * 0.01 + 0.08
     with torch.inference_mode():
         mine = model(obj, tool)
-        assert "mkldnn::_linear_pointwise" in _ops(_Next(model), obj, tool)
+        ops = _ops(_Next(model), obj, tool)
+        assert "mkldnn::_linear_pointwise" in ops and "aten::linear" not in ops
         monkeypatch.setattr(E, "ONEDNN_LINEAR", False)
         theirs = model(obj, tool)
-        assert "mkldnn::_linear_pointwise" not in _ops(_Next(model), obj, tool)
+        ops = _ops(_Next(model), obj, tool)
+        assert "mkldnn::_linear_pointwise" not in ops and "aten::linear" in ops
     assert mine.logits is not None and theirs.logits is not None
     torch.testing.assert_close(mine.next, theirs.next, rtol=0, atol=1e-6)
     torch.testing.assert_close(mine.logits, theirs.logits, rtol=0, atol=1e-4)

@@ -144,19 +144,18 @@ def test_the_mpc_bench_counts_a_replans_flops_whatever_the_threads() -> None:
     And it counts ``aten`` products only: not the linear layers on oneDNN."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    from bench.model import linear_on_mkl
     from bench.mpc import replan_flops
 
     pred, hist, c = _three_chunks("fp32")
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(1)  # the chunks in turn, on this thread
-        with linear_on_mkl(), FlopCounterMode(display=False) as in_turn:
+        with encoders.onednn_linear(False), FlopCounterMode(display=False) as in_turn:
             pred.predict(hist, c)
         with FlopCounterMode(display=False) as onednn:
             pred.predict(hist, c)
         torch.set_num_threads(2)  # where predict runs the three chunks side by side
-        with linear_on_mkl(), FlopCounterMode(display=False) as naive:
+        with encoders.onednn_linear(False), FlopCounterMode(display=False) as naive:
             pred.predict(hist, c)
         assert naive.get_total_flops() < in_turn.get_total_flops()  # what the bench read
         if encoders.ONEDNN_LINEAR:
