@@ -103,8 +103,8 @@ def test_fallbacks_are_f_linear(monkeypatch: pytest.MonkeyPatch) -> None:
             assert "aten::linear" in _ops(E.Linear(48, 32), x)
     dx = torch.randn(5, 48)
     with torch.no_grad():
-        _, tangent = torch.func.jvp(lambda v: E.linear(v, w), (x,), (dx,))
-    torch.testing.assert_close(tangent, F.linear(dx, w))
+        jvp = torch.func.jvp(lambda v: E.linear(v, w), (x,), (dx,))
+    torch.testing.assert_close(jvp[1], F.linear(dx, w))
     with torch.no_grad(), fwAD.dual_level():  # forward AD without torch.func
         out = fwAD.unpack_dual(E.linear(fwAD.make_dual(x, dx), w))
     assert out.tangent is not None
