@@ -42,7 +42,8 @@ def _onednn_linear_op(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
 
 def _scripted_onednn_linear() -> Callable[[Tensor, Tensor, Tensor | None], Tensor] | None:
     """:func:`_onednn_linear_op` scripted and tried once, or None where this torch cannot
-    (built without oneDNN, no ``torch.jit.script``, or no source to script from).
+    (built without oneDNN, no ``torch.jit.script``, no source to script from, or without
+    the private hooks :func:`linear` reads).
 
     Scripted: ``torch.jit.trace`` cannot record the op's list of optional scalars (a
     traced fixed-route step would fail), but records a call of a scripted function; and
@@ -51,7 +52,12 @@ def _scripted_onednn_linear() -> Callable[[Tensor, Tensor, Tensor | None], Tenso
     if os.environ.get("MORE_ONEDNN_LINEAR", "1") == "0":
         return None
     try:
-        if not torch.backends.mkldnn.is_available():
+        hooks = (  # what linear() reads to leave autograd's other modes to F.linear
+            hasattr(_forward_ad, "_current_level")
+            and hasattr(torch._C._functorch, "peek_interpreter_stack")
+            and hasattr(torch._C, "_get_mkldnn_enabled")
+        )
+        if not hooks or not torch.backends.mkldnn.is_available():
             return None
         fn = torch.jit.script(_onednn_linear_op)
         with torch.no_grad():
