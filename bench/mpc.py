@@ -11,9 +11,10 @@ over the push's 10 waypoints (480 next-cloud predictions), the Chamfer cost of
 every step, and the choice. "batched" rolls the candidates out together (in
 ``ModelPredictor``'s chunks of 24) as the planner does, with its traced steps
 (``more.model.traced``), after the replans that record them; "eager" is the same
-without the traces, measured in the same run; "MKL linear" is "batched" with the
+without the traces; "MKL linear" is "batched" with the
 float32 linear layers on MKL, as torch runs them, instead of oneDNN
-(``more.model.encoders.linear``); "sequential" rolls them out one
+(``more.model.encoders.linear``); the three alternate in each of ``--repeats`` rounds
+and each shows its median; "sequential" rolls them out one
 candidate at a time, as a planner without batching would. Weights are freshly
 initialised: speed does not depend on them.
 "FLOP floor" is the replan's matmul FLOPs (``torch.utils.flop_counter``) at the
@@ -29,6 +30,7 @@ import argparse
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -49,16 +51,25 @@ if not __package__:  # run as a script (python bench/mpc.py): bench.model from t
 H = 8
 
 
-def _time(fn: object, repeats: int) -> float:
+def _time(fn: Callable[[], object], repeats: int) -> float:
     """Median seconds of ``fn()`` over ``repeats`` calls, after one warm-up."""
-    assert callable(fn)
-    fn()
-    times = []
+    return _time_alternating({"": fn}, repeats)[""]
+
+
+def _time_alternating(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+    """Median seconds of each ``fns[k]()`` over ``repeats`` rounds, after one warm-up
+    each; a round calls every one in turn, so a drift of this machine's speed over the
+    run reaches each of them alike (this VM's replan moved 0.46-0.94 s from one minute
+    to the next)."""
+    for f in fns.values():
+        f()
+    times: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+        for k, f in fns.items():
+            t0 = time.perf_counter()
+            f()
+            times[k].append(time.perf_counter() - t0)
+    return {k: float(np.median(v)) for k, v in times.items()}
 
 
 def replan_flops(pred: M.ModelPredictor, hist: np.ndarray, cands: M.Candidates) -> int:
@@ -121,14 +132,24 @@ def main() -> None:
                 preds = pred.predict(hist, cands, sequential=sequential)
                 M.choose(M.cost(preds, goal, cands, cfg))
 
-            replan(False)  # records the traces (a key is traced on its second call)
-            fast = _time(lambda: replan(False), args.repeats)
-            eager = _time(lambda p=plain: replan(False, p), args.repeats)
-            mkl_s = "—"
-            if precision == "fp32" and device.type == "cpu" and encoders.ONEDNN_LINEAR:
+            def on_mkl() -> None:
                 with encoders.onednn_linear(False):  # traces of their own (a key holds the switch)
                     replan(False)
-                    mkl_s = f"{_time(lambda: replan(False), args.repeats):.2f}"
+
+            def eager_replan(p: M.ModelPredictor = plain) -> None:
+                replan(False, p)
+
+            paths: dict[str, Callable[[], object]] = {
+                "traced": lambda: replan(False),
+                "eager": eager_replan,
+            }
+            if precision == "fp32" and device.type == "cpu" and encoders.ONEDNN_LINEAR:
+                paths["mkl"] = on_mkl
+            for f in paths.values():
+                f()  # records the traces (a key is traced on its second call)
+            medians = _time_alternating(paths, args.repeats)
+            fast, eager = medians["traced"], medians["eager"]
+            mkl_s = f"{medians['mkl']:.2f}" if "mkl" in medians else "—"
             if args.no_sequential:
                 slow_s = ratio = "—"
             else:
