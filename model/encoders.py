@@ -91,9 +91,10 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
     other devices and dtypes, and shapes oneDNN refuses (no input features, a bias
     that broadcasts).
     """
+    fast = _onednn_linear
     if (
-        _onednn_linear is not None
-        and ONEDNN_LINEAR
+        fast is not None
+        and onednn_linear_on()
         and x.device.type == "cpu"
         and x.dtype == torch.float32
         and weight.dtype == torch.float32
@@ -103,12 +104,17 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
         and (bias is None or (bias.dtype == torch.float32 and bias.shape == weight.shape[:1]))
         and not torch.is_grad_enabled()
         and not torch.is_autocast_enabled("cpu")
-        and torch._C._get_mkldnn_enabled()
         and _forward_ad._current_level == -1
         and torch._C._functorch.peek_interpreter_stack() is None
     ):
-        return _onednn_linear(x, weight, bias)
+        return fast(x, weight, bias)
     return F.linear(x, weight, bias)
+
+
+def onednn_linear_on() -> bool:
+    """Whether float32 CPU inference of :func:`linear` goes to oneDNN now (the switch,
+    and oneDNN not turned off by ``torch.backends.mkldnn.flags``): what a trace keeps."""
+    return ONEDNN_LINEAR and _onednn_linear is not None and torch._C._get_mkldnn_enabled()
 
 
 @contextlib.contextmanager

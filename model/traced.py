@@ -17,7 +17,7 @@ everything that decides it: the input shapes (the attention's slices and the
 batch-shared static encoding depend on them), whether the history is one
 observation expanded over the batch (``WorldModel.forward``'s ``shared``), the route
 (the routed expert), the precision, the dtype and where float32 linear layers run
-(:data:`~more.model.encoders.ONEDNN_LINEAR`); the model's parameters, buffers and
+(:func:`~more.model.encoders.onednn_linear_on`); the model's parameters, buffers and
 config are checked on every call, and a change drops its traces. The NumPy kernels
 (:func:`~more.core.geometry.argmin_last`, :func:`~more.core.geometry.smallest_k`) are
 registered ops, which a trace records and replays on its inputs (a plain NumPy call
@@ -148,7 +148,7 @@ class FixedRoute:
             return self.model(obj_hist, tool_hist, routing, labels, logits)
         key = (
             tuple(obj_hist.shape), tuple(tool_hist.shape), shares_history(obj_hist), route,
-            self.model.precision, obj_hist.dtype, tool_hist.dtype, encoders.ONEDNN_LINEAR,
+            self.model.precision, obj_hist.dtype, tool_hist.dtype, encoders.onednn_linear_on(),
         )  # fmt: skip
         traced = self._trace(key, obj_hist, tool_hist, labels)
         if traced is None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from typing import Any
 
 import pytest
 import torch
@@ -150,6 +151,7 @@ class _Next(nn.Module):
         return self.model(obj, tool).next
 
 
+@pytest.mark.filterwarnings("ignore:TF32 acceleration:UserWarning")  # torch's, from flags()
 def test_a_trace_is_kept_per_linear_library(monkeypatch: pytest.MonkeyPatch) -> None:
     model = _tiny()
     fixed = T.FixedRoute(model)
@@ -165,3 +167,21 @@ def test_a_trace_is_kept_per_linear_library(monkeypatch: pytest.MonkeyPatch) -> 
                 outs[onednn] = fixed(obj, tool, "label", labels, False).next
                 assert torch.equal(outs[onednn], want)
     assert len(T._traces(model).done) == 2
+    # oneDNN turned off by torch's own flags: the MKL trace serves, none is added.
+    done, served = T._traces(model).done, []
+
+    def counted(trace: Any, on: bool) -> Any:
+        def call(*args: Tensor) -> Tensor:
+            served.append(on)
+            return trace(*args)
+
+        return call
+
+    for key, trace in list(done.items()):
+        done[key] = counted(trace, key[-1])
+    monkeypatch.setattr(E, "ONEDNN_LINEAR", True)
+    with torch.inference_mode(), torch.backends.mkldnn.flags(enabled=False):
+        assert not E.onednn_linear_on()
+        out = fixed(obj, tool, "label", labels, False).next
+    assert served == [False] and torch.equal(out, outs[False])
+    assert len(done) == 2
