@@ -17,7 +17,8 @@ timed twice, as torch's ``a @ b`` (MKL) and as oneDNN's, and the faster is the r
 the planner's step, a route fixed by its probes, run as a TorchScript trace
 (``more.model.traced``; on a CPU, and its FLOPs are those of the same step without
 the gate); ``route, traced, MKL`` is that step with its float32 linear layers on
-MKL, as torch runs them, instead of oneDNN (``more.model.encoders.linear``).
+MKL, as torch runs them, instead of oneDNN (``more.model.encoders.linear``). The rows of
+one size and precision are timed in alternating rounds, each row its median.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import os
 import time
 from collections.abc import Callable
 
+import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
@@ -120,21 +122,33 @@ def bench(size: str, device: torch.device, peak: float, precision: str) -> list[
         paths.append(("route, traced", lambda o, t: routed(o, t, fixed), flops, (48,)))
         if precision == "fp32" and encoders.ONEDNN_LINEAR:  # the same, linear layers on MKL
             paths.append(("route, traced, MKL", lambda o, t: mkl(routed, o, t), flops, (48,)))
-    rows = []
+    cases = [(path, step, flops, b) for path, step, flops, batches in paths for b in batches]
+    rates: list[list[float]] = [[] for _ in cases]
     with torch.inference_mode():
-        for path, step, flops, batches in paths:
-            for b in batches:
-                obj, tool = _inputs(b, device)
-                step(obj, tool)  # a key is traced on its second call; _rate warms up once more
-                calls = _rate(lambda o=obj, t=tool, f=step: f(o, t), device)
-                pred_s = calls * b
-                achieved = pred_s * flops
-                rows.append(
-                    f"| {size} | {precision} | {path} | {count_parameters(model) / 1e6:.2f} M | "
-                    f"{b} | {pred_s:.1f} | "
-                    f"{flops / 1e6:.1f} | {achieved / 1e9:.2f} | {achieved / peak:.1%} |"
-                )
+        calls = []
+        for _, step, _, b in cases:
+            obj, tool = _inputs(b, device)
+            calls.append(lambda o=obj, t=tool, f=step: f(o, t))
+            step(obj, tool)  # a key is traced on its second call; _rate warms up once more
+        # Rounds of every case in turn, each its median: a drift of this machine's
+        # speed over the run reaches every row alike.
+        for _ in range(ROUNDS):
+            for rate, call in zip(rates, calls, strict=True):
+                rate.append(_rate(call, device, min_seconds=1.5 / ROUNDS))
+    rows = []
+    for (path, _, flops, b), rate in zip(cases, rates, strict=True):
+        pred_s = float(np.median(rate)) * b
+        achieved = pred_s * flops
+        rows.append(
+            f"| {size} | {precision} | {path} | {count_parameters(model) / 1e6:.2f} M | "
+            f"{b} | {pred_s:.1f} | "
+            f"{flops / 1e6:.1f} | {achieved / 1e9:.2f} | {achieved / peak:.1%} |"
+        )
     return rows
+
+
+ROUNDS = 3
+"""Rounds of every row of one size and precision, alternated."""
 
 
 def main() -> None:
