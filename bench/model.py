@@ -18,7 +18,8 @@ the planner's step, a route fixed by its probes, run as a TorchScript trace
 (``more.model.traced``; on a CPU, and its FLOPs are those of the same step without
 the gate); ``route, traced, MKL`` is that step with its float32 linear layers on
 MKL, as torch runs them, instead of oneDNN (``more.model.encoders.linear``). The rows of
-one size and precision are timed in alternating rounds, each row its median.
+one size and precision are timed in alternating rounds (``--rounds``, 3), each row its
+median.
 """
 
 from __future__ import annotations
@@ -97,7 +98,9 @@ def _flops(step: Callable[[torch.Tensor, torch.Tensor], object], device: torch.d
     return int(counter.get_total_flops())
 
 
-def bench(size: str, device: torch.device, peak: float, precision: str) -> list[str]:
+def bench(
+    size: str, device: torch.device, peak: float, precision: str, rounds: int = 3
+) -> list[str]:
     # Seeded: on fresh weights the gate's argmax picks an expert at random, and the
     # experts' heads differ in FLOPs (a tiny gate forward read 74.8 or 70.3 MFLOP).
     torch.manual_seed(0)
@@ -132,9 +135,9 @@ def bench(size: str, device: torch.device, peak: float, precision: str) -> list[
             step(obj, tool)  # a key is traced on its second call; _rate warms up once more
         # Rounds of every case in turn, each its median: a drift of this machine's
         # speed over the run reaches every row alike.
-        for _ in range(ROUNDS):
+        for _ in range(rounds):
             for rate, call in zip(rates, calls, strict=True):
-                rate.append(_rate(call, device, min_seconds=1.5 / ROUNDS))
+                rate.append(_rate(call, device, min_seconds=ROUND_SECONDS))
     rows = []
     for (path, _, flops, b), rate in zip(cases, rates, strict=True):
         pred_s = float(np.median(rate)) * b
@@ -147,8 +150,9 @@ def bench(size: str, device: torch.device, peak: float, precision: str) -> list[
     return rows
 
 
-ROUNDS = 3
-"""Rounds of every row of one size and precision, alternated."""
+ROUND_SECONDS = 0.5
+"""Time each row takes in one round (at least two calls), for rounds of every row of one
+size and precision in turn (``--rounds``)."""
 
 
 def main() -> None:
@@ -157,7 +161,10 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--device", default="auto", help=DEVICE_HELP)
     ap.add_argument("--precisions", nargs="+", default=list(PRECISIONS), choices=PRECISIONS)
+    ap.add_argument("--rounds", type=int, default=3, help="alternated rounds; each row's median")
     args = ap.parse_args()
+    if args.rounds < 1:
+        ap.error("--rounds must be at least 1")
     if args.threads:
         torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
@@ -177,7 +184,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|---|")
     for size in sizes:
         for precision, peak in peaks.items():
-            for row in bench(size, device, peak, precision):
+            for row in bench(size, device, peak, precision, args.rounds):
                 print(row, flush=True)
 
 
