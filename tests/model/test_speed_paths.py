@@ -25,6 +25,7 @@ from more.model import experts as X
 from more.model import world_model as W
 from more.model.config import model_config
 from more.model.world_model import build_model, rollout
+from tests.model.test_world_model import _perturbed
 
 
 def reference_gather(x: Tensor, idx: Tensor) -> Tensor:
@@ -294,10 +295,8 @@ def test_unordered_groups_and_nearest_centres_give_the_same_bits(precision: str)
     rollout, bit for bit, as with them nearest first."""
     torch.manual_seed(5)
     model = build_model(model_config("tiny", "more"))
-    with torch.no_grad():
-        for p in model.parameters():
-            p.add_(0.05 * torch.randn_like(p))
-    model.eval().precision = precision
+    _perturbed(model, scale=0.05, seed=5)  # in eval mode
+    model.precision = precision
     g = torch.Generator().manual_seed(6)
     obj = torch.randn(4, 8, 512, 3, generator=g) * 0.04
     tool = torch.randn(4, 11, 100, 3, generator=g) * 0.01 + 0.08
