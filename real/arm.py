@@ -427,7 +427,10 @@ class XArm:
         self.T_flange_tool = cfg.T_flange_tool
         self.T_tool_flange = np.linalg.inv(cfg.T_flange_tool)
         self.safety = cfg.safety
-        self.layer = SafetyLayer(cfg.safety, self.dt, cfg.tool_points)
+        # The flange's speed is limited as well as the tool's: the controller's own limit
+        # (set_reduced_max_tcp_speed) is on the flange, our TCP.
+        flange = self.T_tool_flange[:3, 3]
+        self.layer = SafetyLayer(cfg.safety, self.dt, cfg.tool_points, flange)
         self.kin = Kinematics()
         self.log = log or (lambda line: None)
         self.events: list[str] = []

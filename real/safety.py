@@ -69,6 +69,9 @@ START_TOL_M = 0.002
 """A measured start pose this close outside the box (tracking error) counts as inside."""
 CLIP_REPORT_M = 1e-4
 """Clips smaller than this (rounding) are not reported."""
+ROTATION_SPEED_SHARE = 0.5
+"""The share of the speed limit that turning may give the farthest limited point (see
+:class:`SafetyLayer`): a tool centre always keeps at least the rest for moving."""
 
 
 @dataclass(frozen=True)
@@ -194,10 +197,23 @@ class SafetyLayer:
     opening the arm may use); with them the box's floor follows the tool's lowest point.
     Without them the box bounds the tool-centre point alone, and a tool that reaches
     below its centre can touch the table.
+
+    ``flange (3,)``: the flange's origin in the tool frame. The speed limit holds for it
+    and for every tool point as well as for the tool centre: a point ``r`` from the
+    centre moves at most ``|v| + w r`` when the centre moves at ``v`` and the tool turns
+    at ``w``. So the turn rate is capped at ``ROTATION_SPEED_SHARE * max_speed / r``
+    (``r`` the farthest of those points), and a stream that turns at ``w`` at its
+    fastest moves its centre at most ``max_speed - w r``, one cap for the whole stream
+    (a cap that changed from one period to the next could ask for more than the
+    acceleration limit).
     """
 
     def __init__(
-        self, limits: SafetyLimits, dt: float, tool_points: np.ndarray | None = None
+        self,
+        limits: SafetyLimits,
+        dt: float,
+        tool_points: np.ndarray | None = None,
+        flange: np.ndarray | None = None,
     ) -> None:
         if not dt > 0:
             raise MoreError(f"safety: the control period must be positive, got {dt}")
@@ -205,12 +221,21 @@ class SafetyLayer:
             tool_points = np.asarray(tool_points, dtype=np.float64).reshape(-1, 3)
             if not len(tool_points) or not np.isfinite(tool_points).all():
                 raise MoreError("safety: the tool's points must be finite, and at least one")
+        arm = np.zeros((0, 3)) if flange is None else np.asarray(flange, float).reshape(-1, 3)
+        if not np.isfinite(arm).all():
+            raise MoreError("safety: the flange's offset must be finite")
         self.tool_points = tool_points
         self.limits = limits
         self.dt = dt
         self.step_max = min(limits.max_speed * dt, limits.max_step)
         self.dv_max = limits.max_acc * dt
-        self.rot_max = limits.max_rot_speed * dt
+        limited = arm if tool_points is None else np.concatenate([arm, tool_points])
+        self.reach = float(np.linalg.norm(limited, axis=1).max()) if len(limited) else 0.0
+        """The farthest point from the tool centre whose speed is limited, metres."""
+        rot_speed = limits.max_rot_speed
+        if self.reach > 0:
+            rot_speed = min(rot_speed, ROTATION_SPEED_SHARE * limits.max_speed / self.reach)
+        self.rot_max = rot_speed * dt
         self.a_wall = limits.max_acc / (2.0 * np.sqrt(3.0))
 
     def floor(self, R: np.ndarray) -> float:
@@ -236,10 +261,16 @@ class SafetyLayer:
         return lo, np.asarray(self.limits.workspace_max, dtype=np.float64)
 
     def _velocity(
-        self, prev: np.ndarray, vel: np.ndarray, target: np.ndarray, lo: np.ndarray
+        self,
+        prev: np.ndarray,
+        vel: np.ndarray,
+        target: np.ndarray,
+        lo: np.ndarray,
+        step_max: float,
     ) -> np.ndarray:
         """The next commanded velocity (m/s) from ``prev`` moving at ``vel`` towards
-        ``target`` (inside the box, whose lower corner for this stream is ``lo``).
+        ``target`` (inside the box, whose lower corner for this stream is ``lo``), its
+        step at most ``step_max`` (this stream's).
 
         Half the acceleration budget tracks the target (braking in time to stop on
         it); the other half keeps every axis able to stop before its wall: each
@@ -251,7 +282,7 @@ class SafetyLayer:
         a = 0.5 * self.limits.max_acc
         d = target - prev
         dist = float(np.linalg.norm(d))
-        speed = min(self.step_max / self.dt, _braking_speed(dist, a, self.dt), dist / self.dt)
+        speed = min(step_max / self.dt, _braking_speed(dist, a, self.dt), dist / self.dt)
         want = d / dist * speed if dist > 0 else np.zeros(3)
         dv = want - vel
         n = float(np.linalg.norm(dv))
@@ -259,8 +290,8 @@ class SafetyLayer:
             dv *= 0.5 * self.dv_max / n
         v = vel + dv
         s = float(np.linalg.norm(v)) * self.dt
-        if s > self.step_max:
-            v *= self.step_max / s
+        if s > step_max:
+            v *= step_max / s
         hi = np.asarray(self.limits.workspace_max)
         wall = np.where(v > 0, hi - prev, prev - lo).clip(0.0, None)
         cap = _braking_speed(wall, self.a_wall, self.dt)
@@ -289,8 +320,13 @@ class SafetyLayer:
         # stream takes needs (the rotations come first; they do not depend on positions).
         # A box that moved from one period to the next would break the velocity law's
         # guarantees, which hold for a fixed box.
-        turns = [*self._rotations(rot, P), P[-1, :3, :3]] if self.tool_points is not None else []
-        lo, hi = self._box(rot, *turns)
+        turns = self._rotations(rot, P) if self.tool_points is not None or self.reach else []
+        floors = [*turns, P[-1, :3, :3]] if self.tool_points is not None else []
+        lo, hi = self._box(rot, *floors)
+        # The centre's speed cap for the stream: what the fastest turn leaves of the limit
+        # to the farthest limited point (the flange, the tool's points).
+        peak = max((rotation_angle(a, b) for a, b in zip([rot, *turns], turns)), default=0.0)
+        step_max = min(self.step_max, max(0.0, lim.max_speed * self.dt - peak * self.reach))
         if W is None:
             W = np.full(len(P), current_width)
         counts: dict[str, list[float]] = {}
@@ -332,7 +368,7 @@ class SafetyLayer:
             goal = T[:3, 3].clip(lo, hi)
             if k < len(targets):
                 note("outside the workspace box", float(np.linalg.norm(goal - T[:3, 3])))
-            v = self._velocity(prev, vel, goal, lo)
+            v = self._velocity(prev, vel, goal, lo, step_max)
             p = (prev + v * self.dt).clip(lo, hi)  # a guard: _velocity keeps it inside
             if k < len(targets):
                 note("speed, step and acceleration", float(np.linalg.norm(p - goal)))
@@ -354,7 +390,7 @@ class SafetyLayer:
         # Whatever is left of the velocity is braked away at the acceleration limit, so
         # every stream ends at rest (the next one starts from rest).
         while float(np.linalg.norm(vel)) > 1e-9:
-            vel = self._velocity(prev, vel, prev, lo)
+            vel = self._velocity(prev, vel, prev, lo, step_max)
             prev = (prev + vel * self.dt).clip(lo, hi)
             Tc = out_p[-1].copy()
             Tc[:3, 3] = prev

@@ -169,7 +169,8 @@ def test_no_point_of_the_tool_comes_near_the_table() -> None:
     r, h = 0.01, 0.025
     lim, dt = SafetyLimits(), 0.05
     layer = SafetyLayer(lim, dt, _cylinder(r, h))
-    bare = SafetyLayer(lim, dt)
+    # Without the shape, but as far-reaching (the same speed caps when the tool turns).
+    bare = SafetyLayer(lim, dt, flange=np.array([0.0, 0.0, np.hypot(r, h)]))
     rng = np.random.default_rng(5)
     start = _pose((0.45, 0.0, 0.1), (0, 0, 0))
     lowest = dips = np.inf
@@ -199,6 +200,66 @@ def test_no_point_of_the_tool_comes_near_the_table() -> None:
     start = _pose((0.45, 0.0, 0.2), (0, 0, 0))
     assert np.array_equal(layer.filter(start, high, None, 0.0).poses,
                           bare.filter(start, high, None, 0.0).poses)  # fmt: skip
+
+
+def _speeds(start: np.ndarray, poses: np.ndarray, points: np.ndarray, dt: float) -> np.ndarray:
+    """Each period's speed of every point ``(M, 3)`` (tool frame) along the commands."""
+    T = np.concatenate([start[None], poses])
+    world = np.einsum("tij,mj->tmi", T[:, :3, :3], points) + T[:, None, :3, 3]
+    return np.linalg.norm(np.diff(world, axis=0), axis=2) / dt
+
+
+@pytest.mark.parametrize("mount_m", [0.05, 0.2, 0.3])
+def test_no_point_of_the_tool_or_the_flange_outruns_the_speed_limit(mount_m: float) -> None:
+    """Plans that move and turn at once: the flange (``mount_m`` out from the tool centre)
+    and every point of the tool move at most ``max_speed``, not only the centre: a point
+    r from the centre gains w r when the tool turns at w (a layer told of neither lets
+    the flange reach 0.45 m/s on a 0.2 m mount)."""
+    lim, dt = SafetyLimits(), 0.05
+    flange = np.linalg.inv(A.mount(mount_m))[:3, 3]
+    tool = _cylinder(0.03, 0.06)
+    points = np.concatenate([tool, flange[None], [[0.0, 0.0, 0.0]]])
+    layer = SafetyLayer(lim, dt, tool, flange)
+    blind = SafetyLayer(lim, dt)
+    rng = np.random.default_rng(3)
+    start = _pose((0.42, -0.2, 0.25), (0, 0, 0))
+    fastest = blind_fastest = 0.0
+    for _ in range(40):
+        n = int(rng.integers(1, 5))
+        pos = np.column_stack([rng.uniform(0.3, 0.55, n), rng.uniform(-0.25, 0.25, n),
+                               rng.uniform(0.2, 0.3, n)])  # fmt: skip
+        P = np.stack([_pose(tuple(p), tuple(rng.uniform(-170, 170, 3) * [1, 0.3, 1]))
+                      for p in pos])  # fmt: skip
+        f = layer.filter(start, P, None, 0.0)
+        speed = _speeds(start, f.poses, points, dt)
+        assert speed.max() <= lim.max_speed * (1 + 1e-9), speed.max()
+        fastest = max(fastest, float(speed.max()))
+        blind_fastest = max(
+            blind_fastest,
+            float(_speeds(start, blind.filter(start, P, None, 0.0).poses, points, dt).max()),
+        )
+        start = f.poses[-1]
+    assert fastest > 0.9 * lim.max_speed  # the plans did ask for the limit
+    assert blind_fastest > 1.15 * lim.max_speed  # and would have broken it unchecked
+
+
+def test_a_long_mount_moving_and_turning_stays_under_the_controllers_speed() -> None:
+    """The twin enforces the controller's reduced TCP speed on the flange (error 24 stops
+    the arm, as the real controller does): a 0.2 m mount's stream that moves 0.2 m and
+    turns 50 degrees at once reaches its goal without it, in each of the four senses (one
+    of which tripped it before the layer knew of the flange)."""
+    T_ft = A.mount(0.2)
+    cfg = A.XArmConfig(realtime=False, T_flange_tool=T_ft)
+    for move, turn in [(1, 1), (1, -1), (-1, 1), (-1, -1)]:
+        with TwinArm(T_flange_tool=T_ft) as twin, A.XArm(twin, cfg) as arm:
+            arm.home()
+            s = arm.tool_pose()
+            g = s.copy()
+            g[:3, 3] += [0.0, 0.2 * move, 0.0]
+            g[:3, :3] = s[:3, :3] @ Rotation.from_euler("x", 50 * turn, degrees=True).as_matrix()
+            arm.stream(np.stack([s, g]), None)
+            assert np.allclose(arm.tool_pose(), g, atol=1e-3)
+            assert arm.stopped is None
 
 
 def test_a_tool_resting_below_the_clearance_is_refused_before_any_motion() -> None:
