@@ -319,7 +319,7 @@ class _MatchedSource:
             raise self._fault
         for s, stream in self._streams.items():
             if s not in self._heads and not stream.ended:
-                got = stream.poll()
+                got = self._poll(s, stream)
                 if got is not None:
                     self._heads[s] = got
         if not self._heads:
@@ -344,13 +344,25 @@ class _MatchedSource:
             self.stats.missing[s] += 1
             self._run[s] += 1
             if self._run[s] >= lost_after and self._fault is None:
-                last = self._last[s]
-                when = f"after frame set {last}" if last >= 0 else "before the first frame set"
-                self._fault = CameraLost(
-                    f"camera {s} stopped delivering frames {when} ({self._run[s]} sets in a "
-                    "row without it): unplugged, or its recording ended early"
+                self._fault = self._lost(
+                    s, f"{self._run[s]} sets in a row without it", "its recording ended early"
                 )
         return FrameSet(index, frames, missing)  # this set is delivered; the fault comes next
+
+    def _lost(self, s: str, detail: str, cause: str) -> CameraLost:
+        last = self._last[s]
+        when = f"after frame set {last}" if last >= 0 else "before the first frame set"
+        return CameraLost(f"camera {s} stopped delivering frames {when} ({detail}): "
+                          f"unplugged, or {cause}")  # fmt: skip
+
+    def _poll(self, s: str, stream: _CameraStream) -> CameraFrame | None:
+        """``stream.poll()``; a live camera that times out is lost, named with its last
+        frame set as a recording that ends early is."""
+        try:
+            return stream.poll()
+        except CameraLost as exc:
+            self._fault = self._lost(s, str(exc), "its stream died")
+            raise self._fault from None
 
     def _tighten(self) -> None:
         """Pass over the earliest head while all heads would join one set (they span no
@@ -371,7 +383,7 @@ class _MatchedSource:
             if span > self.tolerance_s or tighter > span - 0.25 * period:
                 return
             stream = self._streams.get(s0)
-            nxt = None if stream is None or stream.ended else stream.poll()
+            nxt = None if stream is None or stream.ended else self._poll(s0, stream)
             if nxt is None:
                 return
             self._heads[s0] = nxt
@@ -420,6 +432,29 @@ def _stop(pipe: Any) -> None:
         pass  # already stopped (the end of a recording)
 
 
+def wait_complete(frames: Any, align: _Aligner, timeout_s: float) -> CameraFrame:
+    """The next complete (colour and depth) frame from ``frames`` (an ``rs.pipeline`` or
+    ``rs.syncer``); ``CameraLost`` when none comes within ``timeout_s``, whether the camera
+    sends nothing or only half-sets (a stream that died: colour without depth, or the
+    reverse)."""
+    deadline = time.monotonic() + timeout_s
+    halves = 0
+    while (left := deadline - time.monotonic()) > 0:
+        ok, got = frames.try_wait_for_frames(max(1, int(left * 1000)))
+        if not ok:
+            break
+        frame = align(got)
+        if frame is not None:
+            return frame
+        halves += 1
+    wait = f"{timeout_s:.0f} s" if timeout_s >= 1 else f"{timeout_s * 1000:.0f} ms"
+    raise CameraLost(
+        f"no frames for {wait}"
+        if not halves
+        else f"{halves} frame sets in {wait}, none with both colour and depth"
+    )
+
+
 class _PipelineStream:
     """One live camera through rs.pipeline (colour and depth paired by its syncer)."""
 
@@ -435,13 +470,7 @@ class _PipelineStream:
         self.ended = False
 
     def poll(self) -> CameraFrame | None:
-        while True:
-            ok, frames = self.pipe.try_wait_for_frames(self.timeout_ms)
-            if not ok:
-                raise CameraLost(f"{self.where}: no frames for {self.timeout_ms / 1000:.0f} s")
-            got = self.align(frames)
-            if got is not None:
-                return got
+        return wait_complete(self.pipe, self.align, self.timeout_ms / 1000.0)
 
     def close(self) -> None:
         if self.pipe is not None:
@@ -757,22 +786,29 @@ class VirtualDevice:
         return sensor.add_video_stream(vs).as_video_stream_profile()
 
     def feed(
-        self, n: int, colour: np.ndarray, depth: np.ndarray, device_ms: float, host_ts: float
+        self,
+        n: int,
+        colour: np.ndarray,
+        depth: np.ndarray | None,
+        device_ms: float,
+        host_ts: float,
     ) -> None:
-        """Frame number ``n`` with timestamp ``device_ms`` (ms) and arrival ``host_ts`` (s)."""
+        """Frame number ``n`` with timestamp ``device_ms`` (ms) and arrival ``host_ts`` (s);
+        ``depth`` None sends the colour frame alone (a camera whose depth stream died)."""
         cam = self.cam
-        colour, depth = np.ascontiguousarray(colour), np.ascontiguousarray(depth)
+        colour = np.ascontiguousarray(colour)
         if colour.shape != (cam.height, cam.width, 3) or colour.dtype != np.uint8:
             raise MoreError(f"camera {self.serial}: colour must be uint8 ({cam.height}, "
                             f"{cam.width}, 3), got {colour.dtype} {colour.shape}")  # fmt: skip
-        if depth.shape != (cam.height, cam.width) or depth.dtype != np.uint16:
-            raise MoreError(f"camera {self.serial}: depth must be uint16 ({cam.height}, "
-                            f"{cam.width}), got {depth.dtype} {depth.shape}")  # fmt: skip
+        sends = [(self.colour_sensor, self.colour_profile, colour, 3)]
+        if depth is not None:
+            depth = np.ascontiguousarray(depth)
+            if depth.shape != (cam.height, cam.width) or depth.dtype != np.uint16:
+                raise MoreError(f"camera {self.serial}: depth must be uint16 ({cam.height}, "
+                                f"{cam.width}), got {depth.dtype} {depth.shape}")  # fmt: skip
+            sends.append((self.depth_sensor, self.depth_profile, depth, 2))
         toa = rs.frame_metadata_value.time_of_arrival
-        for sensor, profile, img, bpp in (
-            (self.colour_sensor, self.colour_profile, colour, 3),
-            (self.depth_sensor, self.depth_profile, depth, 2),
-        ):
+        for sensor, profile, img, bpp in sends:
             sensor.set_metadata(toa, round(host_ts * 1000))
             f = rs.software_video_frame()
             f.pixels, f.bpp, f.stride = img, bpp, cam.width * bpp

@@ -30,6 +30,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from itertools import pairwise
 from typing import NamedTuple
 
 import numpy as np
@@ -325,7 +326,7 @@ class SafetyLayer:
         lo, hi = self._box(rot, *floors)
         # The centre's speed cap for the stream: what the fastest turn leaves of the limit
         # to the farthest limited point (the flange, the tool's points).
-        peak = max((rotation_angle(a, b) for a, b in zip([rot, *turns], turns)), default=0.0)
+        peak = max((rotation_angle(a, b) for a, b in pairwise([rot, *turns])), default=0.0)
         step_max = min(self.step_max, max(0.0, lim.max_speed * self.dt - peak * self.reach))
         if W is None:
             W = np.full(len(P), current_width)

@@ -8,6 +8,8 @@ run in a few seconds; the rendered-rig checks are in test_rendered.py (slow).
 from __future__ import annotations
 
 import json
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -17,14 +19,20 @@ import pytest
 from more.core.capture import CameraInfo, CaptureWriter, open_capture, read_frames
 from more.core.errors import MoreError
 from more.real.realsense import (
+    CameraFrame,
+    CameraLost,
     FrameSet,
     PlaybackSource,
     Render,
     StreamSettings,
+    VirtualDevice,
     VirtualSource,
+    _Aligner,
+    _MatchedSource,
     check_usb,
     list_devices,
     virtual_offsets,
+    wait_complete,
 )
 from more.real.record import RecordConfig, record_from
 from more.tools.cli import main
@@ -477,3 +485,66 @@ def test_bad_invocations(
     assert main(argv) == 2
     _one_line(capsys)
     assert not any(tmp_path.iterdir())
+
+
+class _SyncedStream:
+    """A camera stream as the live one reads it (``wait_complete`` on the SDK's syncer),
+    over a software device the test feeds."""
+
+    def __init__(self, serial: str, timeout_s: float) -> None:
+        self.syncer = rs.syncer()
+        self.device = VirtualDevice(serial, CAM, 30, self.syncer)
+        self.align = _Aligner(0.5 / 30)
+        self.timeout_s = timeout_s
+        self.ended = False
+
+    def poll(self) -> CameraFrame | None:
+        return wait_complete(self.syncer, self.align, self.timeout_s)
+
+    def close(self) -> None:
+        self.device.close()
+
+
+def test_a_live_camera_sending_half_frame_sets_is_lost_within_its_timeout() -> None:
+    """A camera whose depth stream died keeps sending colour alone: the live stream's wait
+    gives up after its timeout (it used to take half-sets forever and hang the
+    recording), and the source names the camera and its last frame set, as for an
+    unplugged one; one that sends nothing at all is lost as well."""
+    stream = _SyncedStream("h1", 0.6)
+    src = _MatchedSource({"h1": CAM}, 30, 0.5 / 30)
+    src._streams = {"h1": stream}
+    stop = threading.Event()
+
+    def camera() -> None:
+        for n in range(1, 400):
+            colour, depth = _images(n, 0)
+            stream.device.feed(n, colour, depth if n <= 3 else None, n * 1000 / 30, time.time())
+            if stop.wait(1 / 30 if n > 3 else 0.2):
+                return
+
+    feeder = threading.Thread(target=camera, daemon=True)
+    feeder.start()
+    try:
+        sets = [src.next() for _ in range(2)]
+        assert [fs.missing for fs in sets] == [(), ()]
+        t0 = time.monotonic()
+        with pytest.raises(CameraLost) as err:
+            for _ in range(5):
+                src.next()
+        took = time.monotonic() - t0
+    finally:
+        stop.set()
+        feeder.join(2.0)
+        src.close()
+    assert took < 0.6 + 0.5 + 0.5, took  # the timeout, the last good set's wait, slack
+    text = str(err.value)
+    assert text.startswith("camera h1 stopped delivering frames after frame set ")
+    assert "none with both colour and depth" in text and "\n" not in text
+    silent = _SyncedStream("h2", 0.3)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(CameraLost, match="no frames for 300 ms"):
+            silent.poll()
+        assert time.monotonic() - t0 < 0.3 + 0.3
+    finally:
+        silent.close()
