@@ -617,13 +617,16 @@ class LiveSource(_MatchedSource):
     """Connected cameras by serial; depth and colour at ``settings``, aligned to colour.
 
     With ``record_to``, each camera's stream is also written by the SDK to
-    ``record_to/<serial>.db3`` (``rs.config.enable_record_to_file``), finalised on close.
+    ``record_to/<serial>.db3`` (``rs.config.enable_record_to_file``), finalised on close:
+    until then it is ``.<serial>.partial.db3``, so a crash leaves no half-written file
+    under a recording's name.
     """
 
     def __init__(
         self, serials: list[str], settings: StreamSettings, record_to: Path | None = None
     ) -> None:
         check_serials(serials, settings)
+        self._recordings: dict[Path, Path] = {}
         # Sync mode, global time and exposure are set before streaming starts.
         devices = {str(d.get_info(rs.camera_info.serial_number)): d
                    for d in rs.context().query_devices()}  # fmt: skip
@@ -638,7 +641,9 @@ class LiveSource(_MatchedSource):
                 cfg.enable_stream(rs.stream.depth, w, h, rs.format.z16, f)
                 cfg.enable_stream(rs.stream.color, w, h, rs.format.rgb8, f)
                 if record_to is not None:
-                    cfg.enable_record_to_file(str(Path(record_to) / f"{s}.db3"))
+                    partial = Path(record_to) / f".{s}.partial.db3"
+                    self._recordings[partial] = Path(record_to) / f"{s}.db3"
+                    cfg.enable_record_to_file(str(partial))
                 streams[s] = _PipelineStream(cfg, f"camera {s}")
         except BaseException:
             for st in streams.values():
@@ -647,6 +652,14 @@ class LiveSource(_MatchedSource):
         cams = {s: st.info for s, st in streams.items()}
         super().__init__(cams, settings.fps, settings.tolerance_s)
         self._streams = dict(streams)
+
+    def close(self) -> None:
+        """Stop the cameras (the SDK finalises each recording) and give each its name."""
+        super().close()
+        for partial, final in self._recordings.items():
+            if partial.exists():
+                partial.replace(final)
+        self._recordings.clear()
 
 
 def _configure_sensors(dev: Any, settings: StreamSettings, master: bool) -> None:

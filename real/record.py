@@ -164,6 +164,9 @@ def record(cfg: RecordConfig) -> RecordResult:
             taken = [p for p in (keep / f"{s}.db3" for s in cfg.serials) if p.exists()]
             if taken:
                 raise MoreError(f"{taken[0]} exists; choose another --out")
+            # Claimed first: the recordings folder inside would make it a folder that
+            # holds no capture, which record_from then refuses.
+            claim_folder(cfg.out, "capture")
             keep.mkdir(parents=True, exist_ok=True)
         source = LiveSource(list(cfg.serials), cfg.settings, record_to=keep)
     with source:

@@ -548,3 +548,22 @@ def test_a_live_camera_sending_half_frame_sets_is_lost_within_its_timeout() -> N
         assert time.monotonic() - t0 < 0.3 + 0.3
     finally:
         silent.close()
+
+
+def test_keep_recording_on_a_fresh_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``more real record --keep-recording`` into a new folder records (its own recordings
+    folder, made before the capture's first frame, used to get the folder refused as
+    one that holds no capture). The connected cameras are software devices here: no
+    camera is plugged into a CI machine."""
+    import more.real.record as R
+
+    class Rig(VirtualSource):
+        def __init__(self, serials: list[str], settings: object, record_to: Path) -> None:
+            assert record_to == tmp_path / "cap" / "recordings" and record_to.is_dir()
+            super().__init__({s: CAM for s in serials}, _render_fn(serials, {}), frames=3)
+
+    monkeypatch.setattr(R, "check_serials", lambda *a: None)
+    monkeypatch.setattr(R, "LiveSource", Rig)
+    cfg = RecordConfig(out=tmp_path / "cap", serials=("a1",), keep_recording=True, progress=False)
+    res = R.record(cfg)
+    assert res.sets == 3 and len(open_capture(tmp_path / "cap").frames) == 3
