@@ -511,7 +511,14 @@ class XArm:
         if err or warn:
             self._note(f"connect: clearing the controller's {controller_message(err, warn)}")
         self._enable()
-        self.sdk.register_error_warn_changed_callback(self._on_error_warn)
+        if self.sdk.register_error_warn_changed_callback(self._on_error_warn) is False:
+            self.stop("the SDK refused the error callback")
+            raise MoreError("xArm: the SDK refused the error callback; the arm is stopped")
+        # Registered after enabling (clearing an error then a warning would report the
+        # warning alone in between): so a fault raised while enabling is read here.
+        err, warn = (int(c or 0) for c in self._call("get_err_warn_code"))
+        if err or warn:
+            self._on_error_warn({"error_code": err, "warn_code": warn})
 
     def _enable(self) -> None:
         s = self.cfg.safety
@@ -625,7 +632,12 @@ class XArm:
             raise MoreError("this arm has no gripper configured")
         self._may_move()
         w = float(np.clip(width, 0.0, self.safety.max_width))
-        self._call("set_gripper_position", width_to_sdk(w), wait=True)
+        try:
+            self._call("set_gripper_position", width_to_sdk(w), wait=True)
+        except BaseException as exc:  # Ctrl-C while the SDK waits on the fingers: stop first
+            if self.stopped is None:
+                self.stop(f"gripper move interrupted ({type(exc).__name__})")
+            raise
         self._width_sent = w
 
     def stop(self, reason: str) -> None:
@@ -639,7 +651,24 @@ class XArm:
             except Exception as exc:  # the SDK's own stop failed: ask for state 4 instead
                 self._note(f"STOP: emergency_stop raised {type(exc).__name__}: {exc}")
                 self.hold()
-            self._note(f"STOP: {reason}")
+            # emergency_stop reports nothing (it gives up silently after its retries):
+            # read the state back, and say so where the controller is not stopping.
+            state = self._state()
+            if state != STATE_STOP:
+                self.hold()
+                state = self._state()
+            self._note(f"STOP: {reason}" + ("" if state == STATE_STOP else (
+                f" (the controller then reported state {state}, not {STATE_STOP}: the arm "
+                "may still move; use its emergency button)" if state is not None else
+                " (the controller's state could not be read: check the arm)")))  # fmt: skip
+
+    def _state(self) -> int | None:
+        """The controller's state now (4: stopping), or None where it does not answer."""
+        try:
+            code, state = self.sdk.get_state()
+        except Exception:
+            return None
+        return int(state) if code == 0 else None
 
     def hold(self) -> None:
         """State 4 now (the arm holds where it is), from any thread: what a driver does

@@ -252,6 +252,12 @@ class TwinArm:
         self._record("get_err_warn_code", (), {}, 0)
         return 0, [self.error_code, self.warn_code]
 
+    def get_state(self) -> tuple[int, int]:
+        if (c := self._gate("get_state", (), {})) is not None:
+            return c, 0
+        self._record("get_state", (), {}, 0)
+        return 0, self.state
+
     def clean_error(self) -> int:
         if (c := self._gate("clean_error", (), {})) is not None:
             return c

@@ -415,7 +415,55 @@ def test_error_callback_stops_the_arm() -> None:
     with TwinArm() as twin, _arm(twin) as arm:
         twin._raise_error(A_ERROR := 24)
         assert arm.stopped is not None and str(A_ERROR) in arm.stopped
-        assert twin.calls[-1].name == "emergency_stop"
+        assert [c.name for c in twin.calls[-2:]] == ["emergency_stop", "get_state"]
+        assert arm.events[-1] == f"STOP: {arm.stopped}"  # state 4 reached: nothing added
+
+
+def test_a_fault_raised_while_enabling_stops_the_arm() -> None:
+    """The error callback is registered once the arm is enabled; a fault the controller
+    raised in between is read back then, and stops the arm."""
+    with TwinArm() as twin:
+        real_set_state = twin.set_state
+
+        def faulty_set_state(state: int = 0) -> int:
+            code = real_set_state(state)  # enabling's last call succeeds, then a fault
+            twin._raise_error(22)  # a self-collision, say
+            return code
+
+        twin.set_state = faulty_set_state  # type: ignore[method-assign]
+        with _arm(twin) as arm:
+            assert arm.stopped is not None and "22" in arm.stopped
+
+
+def test_ctrl_c_during_a_gripper_move_stops_the_arm() -> None:
+    """Ctrl-C while the SDK waits on the fingers (up to its timeout) is a stop, logged as
+    one, like Ctrl-C during a stream."""
+    with TwinArm() as twin, _arm(twin, gripper=True) as arm:
+
+        def interrupted(*args: object, **kwargs: object) -> int:
+            raise KeyboardInterrupt
+
+        twin.set_gripper_position = interrupted  # type: ignore[method-assign]
+        with pytest.raises(KeyboardInterrupt):
+            arm.gripper(0.02)
+        assert arm.stopped == "gripper move interrupted (KeyboardInterrupt)"
+        assert "emergency_stop" in [c.name for c in twin.calls[-3:]] and twin.state == 4
+        assert arm.events[-1] == "STOP: gripper move interrupted (KeyboardInterrupt)"
+
+
+def test_a_stop_the_controller_does_not_take_is_said_so() -> None:
+    """The SDK's emergency_stop returns nothing, even when its retries gave up: the state
+    is read back, state 4 asked for once more, and a controller still not stopping is
+    named in the STOP line."""
+    with TwinArm() as twin, _arm(twin) as arm:
+        twin.emergency_stop = lambda: None  # type: ignore[method-assign]
+        twin.set_state = lambda state=0: 1  # type: ignore[method-assign]
+        arm.stop("test")
+        assert arm.events[-1].startswith("STOP: test (the controller then reported state 0")
+    with TwinArm() as twin, _arm(twin) as arm:
+        twin.emergency_stop = lambda: None  # type: ignore[method-assign]
+        arm.stop("test")  # state 4 taken at the second ask: a plain STOP line
+        assert twin.state == 4 and arm.events[-1] == "STOP: test"
 
 
 def test_arm_that_stops_reporting_is_stopped_by_the_watchdog() -> None:
@@ -495,7 +543,8 @@ def test_ctrl_c_mid_stream_stops_the_arm_first() -> None:
         with pytest.raises(KeyboardInterrupt):
             arm.stream(P, None, on_period=interrupt)
         names = [c.name for c in twin.calls]
-        assert names[-1] == "emergency_stop" and names.count("set_servo_cartesian") == 3
+        assert names[-2:] == ["emergency_stop", "get_state"]  # the stop, then its check
+        assert names.count("set_servo_cartesian") == 3
         assert arm.stopped is not None and "KeyboardInterrupt" in arm.stopped
         arm.__exit__(KeyboardInterrupt, KeyboardInterrupt(), None)
         assert twin.state == A.STATE_STOP and not twin.connected

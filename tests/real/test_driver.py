@@ -267,7 +267,7 @@ def test_twin_perception_and_a_camera_dropped_mid_trajectory() -> None:
             driver.execute(_push(driver, 8))
         ok = [c for c in twin.calls if c.name == "set_servo_cartesian" and c.code == 0]
         assert len(ok) == n0 + 3  # not one command after the period the camera went silent
-        assert twin.calls[-1].name == "emergency_stop"
+        assert [c.name for c in twin.calls[-2:]] == ["emergency_stop", "get_state"]
 
 
 @pytest.mark.slow

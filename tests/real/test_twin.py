@@ -17,7 +17,7 @@ SDK_METHODS = [
     "get_err_warn_code", "clean_error", "clean_warn", "motion_enable", "set_mode", "set_state",
     "set_reduced_tcp_boundary", "set_reduced_max_tcp_speed", "set_reduced_mode", "set_fence_mode",
     "register_error_warn_changed_callback", "release_error_warn_changed_callback",
-    "emergency_stop", "get_servo_angle", "get_position", "set_servo_cartesian",
+    "emergency_stop", "get_state", "get_servo_angle", "get_position", "set_servo_cartesian",
     "set_gripper_mode", "set_gripper_enable", "set_gripper_position", "get_gripper_position",
     "disconnect",
 ]  # fmt: skip
