@@ -248,7 +248,7 @@ class RealDriver:
         finally:
             if self.camera_dog is not None:
                 self.camera_dog.disarm()
-        self.pose = sent.poses[-1].copy()
+        self.pose, self.width = sent.poses[-1].copy(), float(sent.widths[-1])
         self._since = time.monotonic()
         return Executed(sent.poses, sent.widths, ex.clipped + sent.clipped)
 
@@ -265,6 +265,7 @@ class RealDriver:
             self.log.append(f"dry run: {what} planned, not sent")
             return
         self.arm.gripper(width)
+        self._since = time.monotonic()  # the next observation sees the fingers where they went
         self.width = self.arm.read().width
 
     def close(self) -> None:

@@ -507,3 +507,44 @@ def test_a_heuristic_trial_end_to_end_on_the_twin(tmp_path: Path) -> None:
     for seed, ep in enumerate(episodes):
         assert ep.simulator == "twin" and ep.seed == seed
         assert_episode_is_log(ep, folder / f"trial_{seed:04d}.h5")
+
+
+def test_an_observation_after_a_grasp_sees_frames_taken_after_it() -> None:
+    """A grasp, like a stream, is a command: the next observation waits for a frame set
+    that arrived after the fingers stopped, not the last one before (which showed the
+    gripper open)."""
+    cfg = A.XArmConfig(realtime=False, gripper=True)
+    with TwinArm(T_flange_tool=cfg.T_flange_tool) as twin, A.XArm(twin, cfg) as arm:
+        arrived: list[float] = []
+
+        class Stream(Ticks):
+            fps = 50
+
+            def next(self) -> FrameSet:
+                time.sleep(1 / self.fps)
+                arrived.append(time.monotonic())
+                return super().next()
+
+        seen: list[int] = []
+
+        def perceive(fs: FrameSet) -> np.ndarray:
+            seen.append(fs.index)
+            return np.zeros((512, 3))
+
+        real_grip = twin.set_gripper_position
+
+        def slow_grip(pos: float, wait: bool = False, **kw: object) -> int:
+            time.sleep(0.3)  # the fingers take their time
+            return real_grip(pos, wait=wait, **kw)
+
+        twin.set_gripper_position = slow_grip  # type: ignore[method-assign]
+        driver = RealDriver(arm, Stream(), perceive, _tool, RealDriverConfig(prehensile=True))
+        try:
+            while len(arrived) < 3:
+                time.sleep(0.01)
+            driver.grasp()
+            done = time.monotonic()
+            driver.observe()
+        finally:
+            driver.close()
+    assert arrived[seen[-1] - 1] > done  # frame set i (from 1) arrived after the grasp
