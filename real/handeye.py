@@ -15,6 +15,7 @@ camera sees the board from several directions.
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -86,16 +87,62 @@ def _facing(d: np.ndarray, rng: np.random.Generator, max_tilt: float) -> np.ndar
     return np.asarray(R0 @ (tilt * spin).as_matrix())
 
 
+def board_tool_points(T_flange_tool: np.ndarray) -> np.ndarray:
+    """The corners of the toolkit's board on the flange (``more calib board``'s default,
+    its plane ``BOARD_STANDOFF_M`` out along the flange's z, centred on it), ``(4, 3)`` in
+    the tool frame: the safety layer's tool for a hand-eye session, so that its speed
+    limit holds at the board's corners and they stay off the table."""
+    from more.calib.board import BoardSpec
+    from more.sim.render_rig import flange_to_board
+
+    spec = BoardSpec()
+    w, h = spec.size_m
+    corners = np.array([[0, 0, 0, 1], [w, 0, 0, 1], [0, h, 0, 1], [w, h, 0, 1]], float)
+    T = np.linalg.inv(T_flange_tool) @ flange_to_board(spec)
+    return np.asarray((corners @ T.T)[:, :3])
+
+
+STILL_M = 2e-4
+STILL_RAD = 1e-3
+"""Two reads of the flange one control period apart this close: the arm is at rest."""
+STILL_TIMEOUT_S = 3.0
+
+
+def _apart(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """Metres and radians between two poses."""
+    c = (float(np.trace(a[:3, :3].T @ b[:3, :3])) - 1.0) / 2.0
+    return float(np.linalg.norm(a[:3, 3] - b[:3, 3])), float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
 class _Posed:
-    """A frame source that takes the arm to the next pose before each frame set, and
-    returns the last of ``settle`` sets read there (a live camera's queue still holds
-    frames of the move)."""
+    """A frame source that takes the arm to the next pose before each frame set, waits
+    until the flange is measured at rest, skips the frame sets that arrived before that
+    (a live camera's queue still holds frames of the move), and returns the last of
+    ``settle`` sets read after it. ``pose`` is the flange's measured pose at rest; a
+    frame set during which the arm moved again is refused."""
 
     def __init__(
         self, source: FrameSource, arm: Arm, poses: list[np.ndarray], first: int, settle: int
     ) -> None:
         self.source, self.arm, self.poses, self.settle = source, arm, poses, settle
         self.first = self.k = first
+        self.pose: np.ndarray | None = None
+
+    def _at_rest(self) -> tuple[np.ndarray, float]:
+        """The flange's pose once two reads a period apart agree, and the wall time then."""
+        deadline = time.monotonic() + STILL_TIMEOUT_S
+        last = self.arm.read().T_base_flange
+        while True:
+            time.sleep(self.arm.dt)
+            now = self.arm.read().T_base_flange
+            m, rad = _apart(last, now)
+            if m <= STILL_M and rad <= STILL_RAD:
+                return now, time.time()
+            if time.monotonic() > deadline:
+                raise MoreError(f"pose {self.k}: the arm did not come to rest within "
+                                f"{STILL_TIMEOUT_S:.0f} s (it still moved {m * 1e3:.2f} mm in "
+                                "a period); check the arm")  # fmt: skip
+            last = now
 
     @property
     def cameras(self) -> dict[str, CameraInfo]:
@@ -110,9 +157,17 @@ class _Posed:
             raise StopIteration
         T_base_tool = self.poses[self.k] @ self.arm.T_flange_tool
         self.arm.stream(T_base_tool[None], None)
+        pose, rest = self._at_rest()
         fs = self.source.next()
+        while fs.frames and min(f.host_ts for f in fs.frames.values()) < rest:
+            fs = self.source.next()  # arrived before the arm was at rest: of the move
         for _ in range(self.settle - 1):
             fs = self.source.next()
+        m, rad = _apart(pose, self.arm.read().T_base_flange)
+        if m > STILL_M or rad > STILL_RAD:
+            raise MoreError(f"pose {self.k}: the arm moved {m * 1e3:.2f} mm while its frames "
+                            "were read; check the arm, then rerun with --resume")  # fmt: skip
+        self.pose = pose
         self.k += 1
         return dataclasses.replace(fs, index=self.k - 1 - self.first)
 
@@ -140,4 +195,4 @@ def record_hand_eye(
     first pose not yet written."""
     done = len(read_frames(cfg.out)) if cfg.resume and (cfg.out / FRAMES_NAME).is_file() else 0
     posed = _Posed(source, arm, poses.poses(), done, settle)
-    return record_from(posed, cfg, flange=lambda _fs: arm.read().T_base_flange)
+    return record_from(posed, cfg, flange=lambda _fs: posed.pose)

@@ -16,7 +16,7 @@ nothing it is given). A trajectory is:
   its velocity changes by at most ``max_acc * dt`` per period and it brakes in
   time (discretely: :func:`_braking_speed`) to stop on a waypoint, so the stream ends at
   rest and the next one can start from rest. Settling periods are appended after
-  the last waypoint until the tool is there (at most ``SETTLE_PERIODS_MAX``), then
+  the last waypoint until the tool is there (at most ``SafetyLayer.settle_max``), then
   braking periods bring whatever speed is left to rest.
 
 Every clip is summarised in one line per reason, which the episode log keeps.
@@ -58,8 +58,9 @@ TABLE_CLEARANCE_M = 0.002
 WATCHDOG_PERIODS = 3
 """The watchdog stops the arm after this many control periods without news."""
 SETTLE_PERIODS_MAX = 80
-"""At most this many periods (4 s at 20 Hz) are appended for the tool to reach the last
-waypoint: half a turn at the rotation limit, or 0.8 m at the speed limit."""
+"""At least this many periods (4 s at 20 Hz) may be appended for the tool to reach the
+last waypoint; more where the layer's caps need them (``SafetyLayer.settle_max``: half a
+turn at its turn rate, or the box's diagonal at its slowest centre speed)."""
 SETTLE_TOL_M = 1e-4
 SETTLE_TOL_RAD = 1e-4
 ROTATION_TOL = 1e-5
@@ -238,6 +239,11 @@ class SafetyLayer:
             rot_speed = min(rot_speed, ROTATION_SPEED_SHARE * limits.max_speed / self.reach)
         self.rot_max = rot_speed * dt
         self.a_wall = limits.max_acc / (2.0 * np.sqrt(3.0))
+        diagonal = float(np.linalg.norm(np.subtract(limits.workspace_max, limits.workspace_min)))
+        slowest = limits.max_speed - rot_speed * self.reach  # the centre, turning at the cap
+        need = max(np.pi / rot_speed, diagonal / slowest) / dt
+        self.settle_max = max(SETTLE_PERIODS_MAX, int(np.ceil(need)) + 2)
+        """Periods that may be appended for the tool to reach a stream's last waypoint."""
 
     def floor(self, R: np.ndarray) -> float:
         """The lowest tool-centre height allowed with the tool at rotation ``R``: the box's
@@ -302,7 +308,7 @@ class SafetyLayer:
         """The rotation of every period the stream may take (rate-limited towards each
         waypoint's, then settling on the last one's): they do not depend on positions."""
         out = []
-        for k in range(len(P) + SETTLE_PERIODS_MAX):
+        for k in range(len(P) + self.settle_max):
             want = P[min(k, len(P) - 1), :3, :3]
             if k >= len(P) and rotation_angle(rot, want) < SETTLE_TOL_RAD:
                 break
@@ -358,7 +364,7 @@ class SafetyLayer:
         out_p, out_w = [], []
         targets = [(P[k], float(W[k])) for k in range(len(P))]
         k = 0
-        while k < len(targets) + SETTLE_PERIODS_MAX:
+        while k < len(targets) + self.settle_max:
             T, w = targets[min(k, len(targets) - 1)]
             if (
                 k >= len(targets)

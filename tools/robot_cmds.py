@@ -238,12 +238,14 @@ def record_hand_eye(cfg: Any) -> Any:
     """``more real record --robot xarm://IP | --twin --board-on-flange``: the arm (or its
     twin, with its rendered cameras) takes the board through the session's poses. The
     twin's capture also holds ``board.yaml`` and its true rig (``ground_truth.json``)."""
-    from more.real.arm import XArm, XArmConfig, open_xarm
-    from more.real.handeye import BoardPoses
+    from more.real.arm import XArm, XArmConfig, mount, open_xarm
+    from more.real.handeye import BoardPoses, board_tool_points
     from more.real.handeye import record_hand_eye as record
 
     poses = BoardPoses(n=cfg.poses, seed=cfg.seed)
-    arm_cfg = XArmConfig(realtime=not cfg.twin, clear_error=cfg.clear_error)
+    # The board is the arm's tool here: its corners are speed-limited and kept off the table.
+    board = board_tool_points(mount())
+    arm_cfg = XArmConfig(realtime=not cfg.twin, clear_error=cfg.clear_error, tool_points=board)
     if not cfg.twin:
         from more.real.realsense import LiveSource, check_serials
 
