@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -184,6 +185,7 @@ class CaptureWriter:
                     f"{self.root} already holds a capture from other cameras; choose another folder"
                 )
             self.frames = read_frames(self.root)
+            _cut_torn_line(self.root / FRAMES_NAME)
         else:
             self.root.mkdir(parents=True, exist_ok=True)
             for serial in self.cameras:
@@ -239,10 +241,16 @@ class CaptureWriter:
             }
             for s in color
         }
-        self.frames.append(FrameRecord(index, cams, T_base_flange))
-        text = "".join(json.dumps(f.to_json()) + "\n" for f in self.frames)
-        with atomic_path(self.root / FRAMES_NAME) as tmp:
-            tmp.write_text(text)
+        rec = FrameRecord(index, cams, T_base_flange)
+        # Appended, one line per frame after its images: the line is the frame's commit.
+        # Rewriting the whole file per frame cost a long live recording time in
+        # proportion to its length; a crash mid-line leaves a torn last line, which
+        # read_frames ignores and a resumed writer cuts off.
+        with open(self.root / FRAMES_NAME, "a", encoding="utf-8") as f:
+            f.write(json.dumps(rec.to_json()) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        self.frames.append(rec)
 
     def write_ground_truth(self, truth: Mapping[str, Any]) -> None:
         write_json_atomic(self.root / GROUND_TRUTH_NAME, dict(truth))
@@ -263,12 +271,30 @@ def read_cameras(root: Path | str) -> dict[str, CameraInfo]:
     return {str(s): CameraInfo.from_json(d, f"{path}: camera {s}") for s, d in raw.items()}
 
 
+def _cut_torn_line(path: Path) -> None:
+    """Cut a last line that a crash left without its newline (a frame never committed)."""
+    if not path.is_file():
+        return
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):
+        with open(path, "r+b") as f:
+            f.truncate(data.rfind(b"\n") + 1)
+            f.flush()
+            os.fsync(f.fileno())
+
+
 def read_frames(root: Path | str) -> list[FrameRecord]:
+    """The frame records of a capture; a torn last line (no newline: the writer crashed
+    while appending it) is not a frame."""
     path = Path(root) / FRAMES_NAME
     if not path.is_file():
         return []
     frames: list[FrameRecord] = []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    text = path.read_text()
+    lines = text.splitlines()
+    if lines and not text.endswith("\n"):
+        lines.pop()
+    for n, line in enumerate(lines, 1):
         if not line.strip():
             continue
         try:

@@ -83,6 +83,26 @@ def test_writer_resumes_and_refuses_another_rig(tmp_path: Path) -> None:
         w.write_frame(3, color, depth)
 
 
+def test_a_crash_mid_line_loses_that_frame_only(tmp_path: Path) -> None:
+    """frames.jsonl is appended a line per frame, after the frame's images (the line
+    commits it): a crash while appending leaves a torn last line, which is not a frame;
+    resuming cuts it and writes that frame again, and every earlier line is untouched."""
+    root = tmp_path / "cap"
+    _write(root, frames=3)
+    path = root / "frames.jsonl"
+    before = path.read_bytes()
+    w = CaptureWriter(root, _cams())
+    w.write_frame(3, *_images(3))
+    assert path.read_bytes().startswith(before)  # appended, not rewritten
+    full = path.read_bytes()
+    path.write_bytes(full[: len(before) + 7])  # the crash: 7 bytes of frame 3's line
+    assert [f.index for f in open_capture(root).frames] == [0, 1, 2]
+    w = CaptureWriter(root, _cams())
+    assert w.next_index == 3 and path.read_bytes() == before
+    w.write_frame(3, *_images(3))
+    assert path.read_bytes() == full and len(open_capture(root).frames) == 4
+
+
 def _fault(root: Path) -> str:
     with pytest.raises(MoreError) as err:
         open_capture(root)
