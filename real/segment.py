@@ -290,18 +290,32 @@ def views_for(rig: Mapping[str, Any], serials: list[str], where: str) -> tuple[d
     return cams, poses
 
 
+MASKS_NAME = "masks.json"
+"""What a capture's masks were made with (segmenter, its settings, the rig's digest)."""
+
+
 def segment_capture(
-    capture: Path, rig_path: Path, out: Path, segmenter: Segmenter, progress: bool = True
+    capture: Path,
+    rig_path: Path,
+    out: Path,
+    segmenter: Segmenter,
+    progress: bool = True,
+    settings: Mapping[str, Any] | None = None,
 ) -> SegmentResult:
     """Write ``OUT/<serial>/mask/NNNNNN.png`` (uint16, 1 = object) for every frame.
 
     ``out`` is the capture folder itself (masks go beside the images). A frame whose
-    masks are all written is skipped on a rerun (resume).
+    masks are all written is skipped on a rerun (resume). ``settings`` (JSON values: the
+    segmenter's options) and the rig file's digest are kept in ``masks.json``; a rerun
+    with others is refused, so one capture's masks never mix two segmentations.
     """
+    import hashlib
+
     from tqdm import tqdm
 
     from more.calib.rig import check_rig_matches, read_rig
     from more.core.capture import image_path, open_capture, write_png
+    from more.core.io import read_json, write_json_atomic
 
     cap = open_capture(capture)
     if Path(out).resolve() != Path(capture).resolve():
@@ -309,6 +323,20 @@ def segment_capture(
     rig = read_rig(rig_path)
     check_rig_matches(cap, rig, str(rig_path))
     cams, poses = views_for(rig, cap.serials, str(rig_path))
+    made = {"segmenter": segmenter.name, **dict(settings or {}),
+            "rig_sha256": hashlib.sha256(Path(rig_path).read_bytes()).hexdigest()}  # fmt: skip
+    record = cap.root / MASKS_NAME
+    if record.is_file():
+        before = read_json(record, "a capture's mask settings")
+        if before != made:
+            differ = sorted(k for k in {*before, *made} if before.get(k) != made.get(k))
+            raise MoreError(
+                f"{capture}: its masks were made with other settings ({', '.join(differ)} "
+                f"differ: {MASKS_NAME}); rerun with those, or delete its */mask folders "
+                f"and {MASKS_NAME} to segment it again"
+            )
+    else:
+        write_json_atomic(record, made)
     written, pixels = 0, {s: 0 for s in cap.serials}
     for rec in tqdm(cap.frames, desc="segment", unit="frame", disable=not progress):
         paths = {s: image_path(cap.root, s, "mask", rec.index) for s in rec.cameras}

@@ -109,7 +109,12 @@ def segment_cmd(argv: list[str]) -> int:
     else:
         opts = {"prompt": cfg.prompt, "weights": cfg.weights, "tokenizer": cfg.tokenizer}
         seg = make_segmenter(cfg.segmenter, **opts)
-    res = segment_capture(cfg.capture, cfg.rig, cfg.out, seg, cfg.progress)
+    settings: dict[str, object] = {"seed": None if cfg.seed is None else list(cfg.seed)}
+    if cfg.segmenter != "geometric":  # the file names only: the same weights elsewhere agree
+        settings.update(
+            prompt=cfg.prompt, weights=None if cfg.weights is None else cfg.weights.name
+        )
+    res = segment_capture(cfg.capture, cfg.rig, cfg.out, seg, cfg.progress, settings)
     per = ", ".join(f"{s} {n}" for s, n in res.pixels.items())
     print(f"{cfg.out}: {res.masks_written} mask(s) written over {res.frames} frame(s) "
           f"(object pixels per camera: {per})")  # fmt: skip

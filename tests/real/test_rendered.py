@@ -102,8 +102,14 @@ def test_object_recordings_segment_and_fuse_to_the_true_surface(
         c["T_world_cam"] = (T_sim_world @ np.asarray(c["T_world_cam"])).tolist()
     sim_rig = work / "rig_sim.json"
     sim_rig.write_text(json.dumps(rig))
-    assert main(["real", "segment", str(cap_path), "--rig", str(sim_rig), "--out", str(cap_path),
-                 "--no-progress"]) == 0  # fmt: skip
+    seg = ["real", "segment", str(cap_path), "--rig", str(sim_rig), "--out", str(cap_path),
+           "--no-progress"]  # fmt: skip
+    assert main(seg) == 0
+    # A rerun with another seed would mix two segmentations' masks: refused, nothing written.
+    masks = sorted(cap_path.glob("*/mask/*.png"))
+    stamps = [p.stat().st_mtime_ns for p in masks]
+    assert main([*seg, "--seed", "0.4", "0.0", "0.05"]) == 2
+    assert [p.stat().st_mtime_ns for p in masks] == stamps and masks
     clouds = work / "clouds.h5"
     assert main(["real", "fuse", str(cap_path), "--rig", str(sim_rig), "--out", str(clouds),
                  "--no-progress"]) == 0  # fmt: skip
