@@ -227,8 +227,11 @@ def load_method(cfg: RunConfig, fac: Factories) -> Loaded:
     """The predictor the trials plan with, checked against the driver's point counts."""
     from more.model.checkpoint import load_model
     from more.model.config import ModelConfig
+    from more.model.device import resolve_device
     from more.model.world_model import build_model
 
+    # Asked of every run, a baseline's too: a --device that is not there gets its one line.
+    device = resolve_device(cfg.device)
     if cfg.baseline == "oracle":
         if fac.oracle is None:
             raise MoreError(f"driver {cfg.driver} has no oracle")
@@ -243,9 +246,7 @@ def load_method(cfg: RunConfig, fac: Factories) -> Loaded:
         model, step = build_model(mc), 0
     else:
         assert cfg.ckpt is not None
-        from more.model.device import resolve_device
-
-        model, mc, step = load_model(cfg.ckpt, str(resolve_device(cfg.device)))
+        model, mc, step = load_model(cfg.ckpt, str(device))
         if cfg.baseline == "single-expert" and mc.method != "single-expert":
             raise MoreError(f"--baseline single-expert: {cfg.ckpt} is a {mc.method!r} run")
     if (mc.object_points, mc.tool_points) != (cfg.object_points, cfg.tool_points):

@@ -287,6 +287,7 @@ CASES: list[tuple[str, str]] = [
     ("paper --data {data} --out {out} --trials 0", "--trials"),
     # more run
     (f"{RUN} --trials 0", "--trials"),
+    (f"{RUN} --device cuda:99", "--device cuda:99"),  # a baseline's run asks for it too
     (f"{RUN} --trials -2", "--trials"),
     (f"{RUN} --max-steps 0", "max_steps"),
     (f"{RUN} --probes -1", "probes"),
