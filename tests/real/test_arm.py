@@ -430,7 +430,7 @@ def test_a_fault_raised_while_enabling_stops_the_arm() -> None:
             twin._raise_error(22)  # a self-collision, say
             return code
 
-        twin.set_state = faulty_set_state  # type: ignore[method-assign]
+        twin.set_state = faulty_set_state
         with _arm(twin) as arm:
             assert arm.stopped is not None and "22" in arm.stopped
 
@@ -443,7 +443,7 @@ def test_ctrl_c_during_a_gripper_move_stops_the_arm() -> None:
         def interrupted(*args: object, **kwargs: object) -> int:
             raise KeyboardInterrupt
 
-        twin.set_gripper_position = interrupted  # type: ignore[method-assign]
+        twin.set_gripper_position = interrupted
         with pytest.raises(KeyboardInterrupt):
             arm.gripper(0.02)
         assert arm.stopped == "gripper move interrupted (KeyboardInterrupt)"
@@ -456,12 +456,12 @@ def test_a_stop_the_controller_does_not_take_is_said_so() -> None:
     is read back, state 4 asked for once more, and a controller still not stopping is
     named in the STOP line."""
     with TwinArm() as twin, _arm(twin) as arm:
-        twin.emergency_stop = lambda: None  # type: ignore[method-assign]
-        twin.set_state = lambda state=0: 1  # type: ignore[method-assign]
+        twin.emergency_stop = lambda: None
+        twin.set_state = lambda state=0: 1
         arm.stop("test")
         assert arm.events[-1].startswith("STOP: test (the controller then reported state 0")
     with TwinArm() as twin, _arm(twin) as arm:
-        twin.emergency_stop = lambda: None  # type: ignore[method-assign]
+        twin.emergency_stop = lambda: None
         arm.stop("test")  # state 4 taken at the second ask: a plain STOP line
         assert twin.state == 4 and arm.events[-1] == "STOP: test"
 

@@ -537,7 +537,7 @@ def test_an_observation_after_a_grasp_sees_frames_taken_after_it() -> None:
             time.sleep(0.3)  # the fingers take their time
             return real_grip(pos, wait=wait, **kw)
 
-        twin.set_gripper_position = slow_grip  # type: ignore[method-assign]
+        twin.set_gripper_position = slow_grip
         driver = RealDriver(arm, Stream(), perceive, _tool, RealDriverConfig(prehensile=True))
         try:
             while len(arrived) < 3:

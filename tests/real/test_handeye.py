@@ -24,12 +24,12 @@ class _Lagging:
     def __init__(self, arm: A.XArm, lags: list[float]) -> None:
         self.arm, self.lags, self.left = arm, lags, 0
         self.stream_calls, self.read_calls = arm.stream, arm.read
-        arm.stream = self.stream  # type: ignore[method-assign]
-        arm.read = self.read  # type: ignore[method-assign]
+        arm.stream = self.stream
+        arm.read = self.read
 
     def stream(self, *args: object, **kwargs: object) -> A.Streamed:
         self.left = len(self.lags)
-        return self.stream_calls(*args, **kwargs)  # type: ignore[arg-type]
+        return self.stream_calls(*args, **kwargs)
 
     def read(self) -> A.ArmState:
         state = self.read_calls()
