@@ -316,7 +316,8 @@ def solve_board_world_colmap(
         ], spec.corner_points(), refine_intrinsics=refine_intrinsics)  # fmt: skip
         state["sensor"], state["frames"], _ = solve_rig(problem, loss, scale)
         if refine_intrinsics:
-            cams.update({s: camera_info(colmap_cams[i]) for i, s in enumerate(serials)})
+            cams.update({s: camera_info(colmap_cams[i], cams[s].depth_scale)
+                         for i, s in enumerate(serials)})  # fmt: skip
         return {(f, s): state["sensor"][serials.index(s)] @ state["frames"][frames.index(f)]
                 for (f, s), _ in views}  # fmt: skip
 
@@ -367,7 +368,8 @@ def solve_robot_world_colmap(
         ], state["points"], robot=True, refine_intrinsics=refine_intrinsics)  # fmt: skip
         state["sensor"], _, state["points"] = solve_rig(problem, loss, scale)
         if refine_intrinsics:
-            cams.update({s: camera_info(colmap_cams[i + 1]) for i, s in enumerate(serials)})
+            cams.update({s: camera_info(colmap_cams[i + 1], cams[s].depth_scale)
+                         for i, s in enumerate(serials)})  # fmt: skip
         seen = sorted({int(j) for _, d in kept for j in d.ids})
         state["board"] = rigid_fit(corners[seen], state["points"][seen])
         return {(f, s): state["sensor"][serials.index(s) + 1] @ flange[f] @ state["board"]

@@ -69,10 +69,13 @@ FULL_OPENCV_HELD = [9, 10, 11]
 zero in the Brown-Conrady model, held there while the others are refined."""
 
 
-def camera_info(c: pycolmap.Camera) -> CameraInfo:
-    """The ``brown_conrady`` camera of a ``FULL_OPENCV`` COLMAP camera whose k4-k6 are zero."""
+def camera_info(c: pycolmap.Camera, depth_scale: float) -> CameraInfo:
+    """The ``brown_conrady`` camera of a ``FULL_OPENCV`` COLMAP camera whose k4-k6 are zero,
+    its depth in ``depth_scale`` metres per unit (COLMAP knows nothing of depth)."""
     fx, fy, cx, cy, k1, k2, p1, p2, k3, *rest = np.asarray(c.params, float)
     if c.model.name != "FULL_OPENCV" or any(rest):
         raise MoreError(f"camera {c.camera_id}: not a FULL_OPENCV camera with k4-k6 zero")
     K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    return CameraInfo(int(c.width), int(c.height), K, "brown_conrady", [k1, k2, p1, p2, k3])
+    return CameraInfo(
+        int(c.width), int(c.height), K, "brown_conrady", [k1, k2, p1, p2, k3], depth_scale
+    )

@@ -169,7 +169,7 @@ def calibrate_rig(cfg: RigConfig) -> RigResult:
     frames = sorted({f.index for f in cap.frames if not is_held_out(f.index, cfg.holdout_every)})
     cams = dict(cap.cameras)
     if cfg.intrinsics in ("calibrate", "refine"):
-        cams = {s: calibrate_intrinsics(cap, spec, obs, s) for s in cams}
+        cams = {s: calibrate_intrinsics(cap, spec, obs, s, frames) for s in cams}
     obs = drop_grazing_views(cams, spec, obs, cfg.max_view_angle)
     require_views(cap.serials, obs, frames, cfg.max_view_angle)
     if cfg.world == "robot":

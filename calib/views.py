@@ -95,10 +95,20 @@ def require_views(
 
 
 def calibrate_intrinsics(
-    cap: Capture, spec: BoardSpec, obs: Observations, serial: str
+    cap: Capture, spec: BoardSpec, obs: Observations, serial: str, fit: list[int]
 ) -> CameraInfo:
+    """``serial``'s K and Brown-Conrady distortion (OpenCV, from its factory K) from its
+    views of the board in the frames ``fit`` (the held-out frames stay out, so that
+    ``more calib check`` holds the intrinsics to frames they never saw). Oblique views
+    stay in: a tilted board is what pins the focal length down. Depth keeps its scale."""
     cam = cap.cameras[serial]
-    frames = obs.frames_of(serial)
+    use = set(fit)
+    frames = [f for f in obs.frames_of(serial) if f in use]
+    if len(frames) < MIN_VIEWS:
+        raise MoreError(
+            f"camera {serial} sees the board in {len(frames)} fitted frame(s); "
+            f"--intrinsics calibrate and refine need at least {MIN_VIEWS}"
+        )
     objs = [
         spec.corner_points()[obs.detections[(f, serial)].ids].astype(np.float32) for f in frames
     ]
@@ -107,7 +117,9 @@ def calibrate_intrinsics(
         objs, imgs, (cam.width, cam.height), cam.K.copy(), np.zeros(5),
         flags=cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_K3,
     )  # fmt: skip
-    return CameraInfo(cam.width, cam.height, K, "brown_conrady", dist.reshape(-1)[:5])
+    return CameraInfo(
+        cam.width, cam.height, K, "brown_conrady", dist.reshape(-1)[:5], cam.depth_scale
+    )
 
 
 def corners_by_camera(

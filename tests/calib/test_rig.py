@@ -113,6 +113,10 @@ def test_bad_inputs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
         cv2.imwrite(str(png), np.zeros((480, 848, 3), np.uint8))
     assert main(["calib", "rig", str(tmp_path / "blind"), *argv[3:]]) == 2
     assert "camera c1 sees the board in 0 fitted frame(s)" in _one_line(capsys)
+    # ... and so with calibrated intrinsics, before OpenCV is asked to fit it (a traceback).
+    for mode in ("calibrate", "refine"):
+        assert main(["calib", "rig", str(tmp_path / "blind"), *argv[3:], "--intrinsics", mode]) == 2
+        assert "camera c1 sees the board in 0 fitted frame(s)" in _one_line(capsys)
     # A board never detected (the capture shows another board).
     other = tmp_path / "other.yaml"
     save_spec(BoardSpec(squares_x=5, squares_y=4, dictionary="DICT_4X4_50"), other)
@@ -171,7 +175,11 @@ def test_calibrated_intrinsics_also_recover_the_poses(tmp_path: Path) -> None:
     """``--intrinsics calibrate`` (cv2 per camera, then held) and ``refine`` (the same,
     then refined with the poses in pycolmap's bundle adjustment) on one rendered rig."""
     truth = _render(tmp_path / "cap", frames=12, seed=1)
+    # One camera's depth in 0.1 mm units (a D405's): calibrating its colour intrinsics
+    # keeps it (they used to come back with the default 1 mm, and fused 10x too deep).
     gt = json.loads((tmp_path / "cap/cameras.json").read_text())
+    gt["c1"]["depth_scale"] = 1e-4
+    (tmp_path / "cap/cameras.json").write_text(json.dumps(gt))
     worst = {}
     for mode in ("calibrate", "refine"):
         out = tmp_path / f"{mode}.json"
@@ -192,6 +200,7 @@ def test_calibrated_intrinsics_also_recover_the_poses(tmp_path: Path) -> None:
         for s, c in rig["cameras"].items():
             f_true, f_est = gt[s]["K"][0][0], c["K"][0][0]
             assert abs(f_est - f_true) / f_true < 0.03
+            assert c["depth_scale"] == gt[s]["depth_scale"]
     # Measured: worst camera 11.8 mm calibrated, 5.1 mm refined.
     assert worst["refine"] < 0.7 * worst["calibrate"], worst
     with pytest.raises(MoreError, match="--intrinsics refine is a pycolmap bundle adjustment"):
