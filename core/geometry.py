@@ -125,9 +125,11 @@ def _gather_points(points: Tensor, idx: Tensor) -> Tensor:
 
 
 def _safe_sqrt(x: Tensor) -> Tensor:
-    """sqrt with a finite (zero) gradient at 0 instead of inf/NaN."""
+    """sqrt with a finite (zero) gradient at 0 instead of inf/NaN; NaN stays NaN (a cloud
+    with a NaN point is no distance from anything, not a perfect match)."""
     positive = x > 0
-    return torch.where(positive, torch.sqrt(torch.where(positive, x, torch.ones_like(x))), 0.0)
+    rest = torch.where(torch.isnan(x), x, torch.zeros_like(x))
+    return torch.where(positive, torch.sqrt(torch.where(positive, x, torch.ones_like(x))), rest)
 
 
 def _chunks(bsz: int, n: int, m: int, device: torch.device) -> Iterator[tuple[slice, slice]]:

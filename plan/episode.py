@@ -37,7 +37,14 @@ from more.core.geometry import chamfer_np
 from more.core.io import atomic_path
 from more.core.show import recording
 from more.plan import mpc as M
-from more.plan.driver import Driver, DriverFault, Executed, Observation, Trajectory
+from more.plan.driver import (
+    Driver,
+    DriverFault,
+    Executed,
+    Observation,
+    PerceptionLost,
+    Trajectory,
+)
 
 PHASES = ("probe", "transit", "plan")
 
@@ -276,6 +283,8 @@ class Runner:
 
     def observe(self, phase: str) -> Observation:
         obs = self.driver.observe()
+        if not np.isfinite(obs.object_points).all():  # a distance to it would be no distance
+            raise PerceptionLost("the driver's object cloud holds non-finite points")
         self.hist.push(obs)
         self.log.frame(obs, phase)
         return obs

@@ -36,6 +36,7 @@ from more.core.errors import MoreError
 from more.core.geometry import chamfer_distance, fps_np, rotation_z
 from more.model.traced import FixedRoute
 from more.model.world_model import Model, WorldModel, rollout
+from more.plan.driver import DriverFault
 
 REFINERS = ("none", "mppi", "cem")
 
@@ -360,7 +361,8 @@ def cost(preds: np.ndarray, goal: np.ndarray, cands: Candidates, cfg: MPCConfig)
     c = chamfer_distance(p, g, variant="l2", reduction="none").numpy().astype(np.float64)
     if cfg.obstacle_weight > 0 and cfg.obstacles:
         c = c + cfg.obstacle_weight * _obstacle_share(preds, cands, cfg.obstacles)
-    return c
+    # A rollout that diverged (non-finite points) is never the best.
+    return np.where(np.isfinite(c), c, np.inf)
 
 
 def _obstacle_share(
@@ -393,7 +395,11 @@ class Choice(NamedTuple):
 
 
 def choose(costs: np.ndarray) -> tuple[int, int]:
-    """The best (candidate, stop step) over every candidate and every step."""
+    """The best (candidate, stop step) over every candidate and every step; a fault when
+    no candidate has a finite cost (every rollout diverged)."""
+    if not np.isfinite(costs).any():
+        raise DriverFault(f"every one of the {costs.shape[0]} candidates' predicted clouds "
+                          "is non-finite: the model diverged")  # fmt: skip
     flat = int(np.argmin(costs))
     return flat // costs.shape[1], flat % costs.shape[1]
 

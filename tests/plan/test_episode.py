@@ -244,3 +244,31 @@ def test_a_retried_task_whose_first_try_finished_reruns_nothing(tmp_path: Path) 
     assert fault is None and summary == json.loads((folder / "trial_0000.json").read_text())
     assert drivers == [] and (folder / "trial_0000.h5").read_bytes() == before
     assert not list(folder.glob("*.replaced-*"))
+
+
+def test_a_cloud_with_a_nan_point_is_no_success(tmp_path: Path) -> None:
+    """A driver's cloud with a NaN point ends the trial as a fault (perception lost); its
+    Chamfer distance to the goal used to read 0 (a perfect match), a success."""
+
+    class Nan(FakeDriver):
+        def observe(self):  # type: ignore[no-untyped-def]
+            obs = super().observe()
+            if self.observed > 6:
+                pts = obs.object_points.copy()
+                pts[5] = np.nan
+                obs = obs._replace(object_points=pts)
+            return obs
+
+    drivers: list[FakeDriver] = []
+
+    def make(seed: int) -> FakeDriver:
+        drivers.append(Nan())
+        return drivers[-1]
+
+    with pytest.raises(DriverFault, match="non-finite points"):
+        run_trials(_cfg(tmp_path, trials=1), Factories(make, lambda seed: GOAL, None))
+    s = json.loads((tmp_path / "push-fake" / "heuristic" / "trial_0000.json").read_text())
+    assert s["status"] == "fault" and "non-finite" in s["message"]
+    nan = box_cloud(256)
+    nan[0] = np.nan
+    assert np.isnan(chamfer_np(nan, GOAL, "l2")) and np.isnan(chamfer_np(nan, GOAL))

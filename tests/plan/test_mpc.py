@@ -72,6 +72,25 @@ def test_choose_takes_the_best_candidate_and_stop_step() -> None:
     assert M.choose(costs) == (1, 1)
 
 
+def test_a_diverged_rollout_is_never_chosen() -> None:
+    """A candidate whose predicted cloud holds a NaN point costs +inf (its Chamfer read 0,
+    the best there is, and the planner chose it); every candidate diverged is a fault."""
+    from more.plan.driver import DriverFault
+
+    goal = box_cloud(64)
+    preds = np.repeat(goal[None, None] + np.float32(0.02), 3, axis=0).repeat(2, axis=1)
+    preds[1, :] = goal  # the exact goal, at both steps
+    preds[2, 1, 7] = np.nan
+    cands = M.Candidates(*(np.zeros((3, 2)),) * 4, "push")  # type: ignore[arg-type]
+    c = M.cost(preds, goal, cands, M.MPCConfig())
+    assert np.isinf(c[2, 1]) and np.isfinite(np.delete(c.ravel(), 5)).all()
+    assert M.choose(c)[0] == 1
+    preds[1, 1, 0] = np.nan  # the exact goal diverges at its second step: its first stays
+    assert M.choose(M.cost(preds, goal, cands, M.MPCConfig())) == (1, 0)
+    with pytest.raises(DriverFault, match="diverged"):
+        M.choose(np.full((3, 2), np.inf))
+
+
 def _moving_model(precision: str = "fp32") -> Model:
     """A small model whose predictions differ from candidate to candidate: a freshly built
     one predicts no motion at all (its output layers start at zero)."""
