@@ -42,6 +42,8 @@ def temporary_sibling(final: Path) -> Path:
 def atomic_path(final: Path) -> Iterator[Path]:
     """Yield a temporary path to write; rename it onto ``final`` if the block succeeds."""
     final = Path(final)
+    if final.is_dir():  # os.replace would fail only after all the work
+        raise MoreError(f"{final} is a folder; give the path of a file to write")
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = temporary_sibling(final)
     try:

@@ -307,6 +307,28 @@ def _check_same_settings(folder: Path, resolved: dict[str, Any]) -> None:
         )
 
 
+def goal_folder(cfg: RunConfig, task_dir: Path) -> Path:
+    """Where a run keeps the goal of each seed, shared by every method run into the same
+    ``--out`` with the same goal-making settings (object, tool, point counts, perception,
+    rig): ``goals/<perception>/`` for the defaults, as folders written before this key
+    have it, else a subfolder named by a digest of them. A method run with another
+    object used to plan to the first run's goals."""
+    import hashlib
+
+    rig = None
+    if cfg.rig is not None and Path(cfg.rig).is_file():  # by content: a moved rig agrees
+        rig = hashlib.sha256(Path(cfg.rig).read_bytes()).hexdigest()
+    made = {"object": cfg.object, "tool": cfg.tool, "object_points": cfg.object_points,
+            "tool_points": cfg.tool_points, "rig": rig,
+            "rig_capture": None if cfg.rig_capture is None else str(cfg.rig_capture)}  # fmt: skip
+    base = task_dir / "goals" / cfg.perception
+    fields = {f.name: f.default for f in dataclasses.fields(RunConfig)}
+    plain = {k: fields[k] for k in made}
+    if made == plain:
+        return base
+    return base / hashlib.sha256(json.dumps(made, sort_keys=True).encode()).hexdigest()[:12]
+
+
 def _goal(cfg: RunConfig, fac: Factories, seed: int, folder: Path) -> np.ndarray:
     if cfg.goal is not None:
         return read_goal(cfg.goal)
@@ -487,7 +509,7 @@ def run_trial(job: TrialJob, tick: Tick) -> tuple[dict[str, Any], str | None]:
     meta = {"task": cfg.task, "method": loaded.method, "seed": seed,
             "threshold": cfg.threshold, "perception": cfg.perception}  # fmt: skip
     try:
-        goal = _goal(cfg, fac, seed, task_dir / "goals" / cfg.perception)
+        goal = _goal(cfg, fac, seed, goal_folder(cfg, task_dir))
     except SceneFault as exc:
         # The hidden actions blew this scene up: it has no goal, and no trial. (Any other
         # fault stops the run: it could strike one method's run and not another's.)

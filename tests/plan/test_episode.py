@@ -272,3 +272,29 @@ def test_a_cloud_with_a_nan_point_is_no_success(tmp_path: Path) -> None:
     nan = box_cloud(256)
     nan[0] = np.nan
     assert np.isnan(chamfer_np(nan, GOAL, "l2")) and np.isnan(chamfer_np(nan, GOAL))
+
+
+def test_goals_are_kept_per_goal_making_settings(tmp_path: Path) -> None:
+    """Methods run into one --out share the goal of each seed only where the settings
+    that make it agree: another object, tool, point count or rig gets its own folder
+    (the first run's goals were planned to); the defaults keep the folder of old runs."""
+    from more.plan.trials import goal_folder
+
+    base = _cfg(tmp_path, object_points=512, tool_points=100)
+    plain = goal_folder(base, tmp_path / "push-fake")
+    assert plain == tmp_path / "push-fake" / "goals" / "ground-truth"
+    rig = tmp_path / "rig.json"
+    rig.write_text("{}")
+    others = [dataclasses.replace(base, object="rigid/other"), dataclasses.replace(base, tool="t"),
+              dataclasses.replace(base, object_points=300),
+              dataclasses.replace(base, perception="rendered", rig=rig)]  # fmt: skip
+    folders = {goal_folder(c, tmp_path / "push-fake") for c in others}
+    assert len(folders) == len(others) and plain not in folders
+    # The same settings, another method (or the same rig moved): the same goals.
+    moved = tmp_path / "elsewhere.json"
+    moved.write_text("{}")
+    again = dataclasses.replace(base, perception="rendered", rig=moved, baseline="oracle")
+    assert goal_folder(again, tmp_path / "push-fake") in folders
+    assert (
+        goal_folder(dataclasses.replace(base, baseline="oracle"), tmp_path / "push-fake") == plain
+    )
