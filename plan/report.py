@@ -30,7 +30,7 @@ from more.core.errors import MoreError
 from more.core.figures import pyplot, save_figure
 from more.core.folders import require_kind
 from more.core.io import atomic_path, read_json, write_json_atomic
-from more.plan.trials import SETTINGS, summarise
+from more.plan.trials import SETTINGS, success_finals, summarise
 
 
 @dataclass
@@ -145,6 +145,10 @@ def report(cfg: ReportConfig) -> dict[str, Any]:
     out = cfg.out or cfg.dirs[0]
     thresholds = {t["threshold"] for m in found.values() for ts in m.values() for t in ts}
     threshold = cfg.threshold if cfg.threshold is not None else max(thresholds)
+    if len(thresholds) > 1 or threshold not in thresholds:
+        ran = ", ".join(f"{t * 1e3:g}" for t in sorted(thresholds))
+        notes.append(f"the trials ran at success thresholds of {ran} mm (each stopped at its "
+                     f"own); every row here is judged at {threshold * 1e3:g} mm")  # fmt: skip
     res: dict[str, Any] = {"tasks": {}, "threshold": threshold, "sources": sources,
                            "notes": notes}  # fmt: skip
     for task, methods in sorted(found.items()):
@@ -205,8 +209,7 @@ def _success_plot(
     task: str, methods: dict[str, list[dict[str, Any]]], threshold: float, path: Path
 ) -> None:
     fig, ax = pyplot().subplots(figsize=(5, 3.5))
-    finals = {m: np.array([t["final_cd"] for t in ts if t.get("final_cd") is not None])
-              for m, ts in methods.items()}  # fmt: skip
+    finals = {m: success_finals(ts) for m, ts in methods.items()}
     top = max(3 * threshold, max((float(f.max()) for f in finals.values() if len(f)), default=0))
     grid = np.linspace(0.0, top, 100)
     for m, f in sorted(finals.items()):

@@ -539,6 +539,13 @@ def run_trial(job: TrialJob, tick: Tick) -> tuple[dict[str, Any], str | None]:
     return summary, fault
 
 
+def success_finals(trials: list[dict[str, Any]]) -> np.ndarray:
+    """The final distances that may count as successes: of the trials that ended
+    without a fault (a success at a threshold is a final distance under it)."""
+    return np.array([t["final_cd"] for t in trials
+                     if t.get("final_cd") is not None and t.get("status") != "fault"])  # fmt: skip
+
+
 def summarise(trials: list[dict[str, Any]], threshold: float) -> dict[str, Any]:
     """Success rate and final-distance statistics over the trials that reached an end.
 
@@ -549,7 +556,9 @@ def summarise(trials: list[dict[str, Any]], threshold: float) -> dict[str, Any]:
     """
     trials = [t for t in trials if t.get("status") != NO_GOAL]
     final = np.array([t["final_cd"] for t in trials if t.get("final_cd") is not None])
-    wins = int((final < threshold).sum())
+    # A fault is a failure at any threshold (under a looser one than the trial ran at,
+    # the distance it had reached when it faulted would read as a success).
+    wins = int((success_finals(trials) < threshold).sum())
     return {
         "success_rate": wins / len(trials) if trials else 0.0,
         "final_cd_mean": float(final.mean()) if len(final) else float("nan"),

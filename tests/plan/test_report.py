@@ -101,3 +101,22 @@ def test_the_success_plot_labels_its_threshold_and_counts(
     line = next(ln for ln in ax.get_lines() if ln.get_label().startswith("success threshold"))
     assert list(line.get_xdata()) == [12.0, 12.0]
     assert [t for t, _ in figures["push-fake_cd_steps.png"]] == [f"heuristic ({n} trials)"]
+
+
+def test_a_fault_is_a_failure_at_any_threshold(tmp_path: Path) -> None:
+    """A trial that faulted 12 mm from its goal fails at a 15 mm report threshold (it read
+    as a success there: only its distance was compared), in the table and in the success
+    curve; a row judged at a threshold its trials did not run at carries a note."""
+    from more.plan.trials import success_finals, summarise
+
+    trials = [{"status": "fault", "final_cd": 0.012, "threshold": 0.01},
+              {"status": "failure", "final_cd": 0.013, "threshold": 0.01},
+              {"status": "success", "final_cd": 0.008, "threshold": 0.01}]  # fmt: skip
+    assert summarise(trials, 0.015)["success_rate"] == pytest.approx(2 / 3)
+    assert summarise(trials, 0.01)["success_rate"] == pytest.approx(1 / 3)
+    assert sorted(success_finals(trials)) == [0.008, 0.013]
+    a = tmp_path / "a"
+    _run(a)
+    res = report(ReportConfig([a], threshold=0.015))
+    assert any("judged at 15 mm" in n for n in res["notes"]), res["notes"]
+    assert not report(ReportConfig([a]))["notes"]
