@@ -37,7 +37,7 @@ from more.core.executor import Failed, Tick, check_parallel, fetch, make_executo
 from more.core.folders import check_folder, claim_folder
 from more.core.io import atomic_path, move_aside, read_json, write_json_atomic
 from more.plan import mpc as M
-from more.plan.driver import Driver, DriverFault, SceneFault
+from more.plan.driver import Driver, DriverFault, PerceptionLost, SceneFault
 from more.plan.episode import EpisodeConfig, EpisodeLog, check_goal, route_index, run_episode
 
 BASELINES = ("heuristic", "single-expert", "oracle")
@@ -510,9 +510,10 @@ def run_trial(job: TrialJob, tick: Tick) -> tuple[dict[str, Any], str | None]:
             "threshold": cfg.threshold, "perception": cfg.perception}  # fmt: skip
     try:
         goal = _goal(cfg, fac, seed, goal_folder(cfg, task_dir))
-    except SceneFault as exc:
-        # The hidden actions blew this scene up: it has no goal, and no trial. (Any other
-        # fault stops the run: it could strike one method's run and not another's.)
+    except (SceneFault, PerceptionLost) as exc:
+        # The hidden actions blew this scene up, or left the object where the rig does not
+        # see it: it has no goal, and no trial (the same for every method, since making a
+        # goal does not depend on it). Any other fault stops the run.
         summary = {**meta, "status": NO_GOAL, "message": str(exc)}
         write_json_atomic(done, summary)
         return summary, None
