@@ -75,8 +75,14 @@ class EpisodeConfig:
     (trial k runs seed + k, and its probes draw from that seed)."""
 
     def __post_init__(self) -> None:
-        if self.threshold <= 0 or self.max_steps < 1 or self.probes < 0:
-            raise MoreError("episode: threshold > 0, max_steps >= 1 and probes >= 0 are required")
+        if not (np.isfinite(self.threshold) and self.threshold > 0):
+            raise MoreError(f"episode: threshold must be a positive number, got {self.threshold}")
+        if self.max_steps < 1 or self.probes < 0:
+            raise MoreError("episode: max_steps >= 1 and probes >= 0 are required")
+        for name in ("probe_m", "grasp_probe_m", "clearance_m"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise MoreError(f"episode: {name} must be a positive number, got {v}")
         if self.route is not None and self.route not in REGIMES:
             raise MoreError(f"unknown --route {self.route!r}; choose one of {', '.join(REGIMES)}")
 

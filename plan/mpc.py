@@ -80,9 +80,20 @@ class MPCConfig:
     def __post_init__(self) -> None:
         if self.refine not in REFINERS:
             raise MoreError(f"unknown refiner {self.refine!r}; choose one of {', '.join(REFINERS)}")
-        for name in ("contacts", "directions", "push_frames", "grasp_samples", "grasp_frames"):
+        for name in ("contacts", "directions", "push_frames", "grasp_samples", "grasp_frames",
+                     "refine_elites", "refine_samples"):  # fmt: skip
             if getattr(self, name) < 1:
                 raise MoreError(f"mpc {name} must be at least 1")
+        if self.refine_iters < 0:
+            raise MoreError("mpc refine_iters must be >= 0")
+        for name in ("push_m", "cube_m", "refine_sigma_m", "temperature"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise MoreError(f"mpc {name} must be a positive number, got {v}")
+        for name in ("spread_deg", "standoff_m", "clearance_m", "obstacle_weight"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise MoreError(f"mpc {name} must be a number >= 0, got {v}")
 
 
 class Candidates(NamedTuple):

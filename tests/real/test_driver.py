@@ -280,7 +280,7 @@ def test_object_vanishing_stops_the_arm() -> None:
         n = len(twin.calls)
         with pytest.raises(PerceptionLost):
             driver.observe()
-        assert [c.name for c in twin.calls[n:]] == ["emergency_stop"]
+        assert [c.name for c in twin.calls[n:]] == ["emergency_stop", "get_state"]
         with pytest.raises(DriverFault, match="stopped"):
             driver.execute(_push(driver, 2))
 

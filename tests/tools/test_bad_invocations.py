@@ -293,6 +293,12 @@ CASES: list[tuple[str, str]] = [
     (f"{RUN} --probes -1", "probes"),
     (f"{RUN} --threshold 0", "threshold"),
     (f"{RUN} --threshold -0.01", "threshold"),
+    (f"{RUN} --threshold nan", "threshold"),
+    (f"{RUN} --probe-m -0.01", "probe_m"),
+    (f"{RUN} --mpc.refine-elites 0", "refine_elites"),
+    (f"{RUN} --mpc.temperature 0", "temperature"),
+    (f"{RUN} --mpc.push-m -0.03", "push_m"),
+    (f"{RUN} --mpc.cube-m 0", "cube_m"),
     (f"{RUN} --mpc.contacts 0", "contacts"),
     (f"{RUN} --contacts 0", "contacts"),  # the flag's name before --mpc.contacts
     (f"{RUN} --mpc.directions 0", "directions"),
