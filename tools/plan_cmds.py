@@ -22,6 +22,8 @@ def sim_factories(cfg: RunConfig) -> Factories:
     from more.sim.tasks import get_task, make_goal
 
     task = get_task(cfg.task, cfg.object, cfg.tool)
+    if cfg.baseline == "oracle" and task.regime != "rigid_np":  # before anything is written
+        raise MoreError(f"the oracle replays rigid scenes only; task {task.name} is deformable")
 
     def setup(seed: int) -> SimDriverConfig:
         return SimDriverConfig(task, seed, cfg.perception, cfg.rig, cfg.rig_capture,

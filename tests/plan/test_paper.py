@@ -145,9 +145,9 @@ def test_paper_runs_end_to_end_and_resumes(tmp_path: Path) -> None:
         m: sorted(p.name for p in (out / "mpc" / "fake" / m).glob("trial_*.json")) for m in fig
     }
     assert len({tuple(s) for s in seeds.values()}) == 1 and len(seeds["more"]) == 2
-    for r in fig.values():
-        lo, hi = r["wilson95"]
-        assert lo <= r["success_rate"] <= hi
+    for r in fig.values():  # the interval of the trials' own counts (scipy checks wilson)
+        assert r["trials"] == 2 and r["successes"] == round(r["success_rate"] * 2)
+        assert r["wilson95"] == list(P.wilson(r["successes"], 2))
     # A rerun skips what is done: the same runs, trials and tables.
     stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*.safetensors")}
     evaluated = (out / "eval.json").stat().st_mtime_ns

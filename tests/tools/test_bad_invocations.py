@@ -294,6 +294,7 @@ CASES: list[tuple[str, str]] = [
     (f"{RUN} --threshold 0", "threshold"),
     (f"{RUN} --threshold -0.01", "threshold"),
     (f"{RUN} --threshold nan", "threshold"),
+    ("run --task push-toy --baseline oracle --out {out}", "rigid scenes only"),
     (f"{RUN} --probe-m -0.01", "probe_m"),
     (f"{RUN} --mpc.refine-elites 0", "refine_elites"),
     (f"{RUN} --mpc.temperature 0", "temperature"),
