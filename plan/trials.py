@@ -205,18 +205,21 @@ def ship(loaded: Loaded) -> Shipped:
     return Shipped(loaded.method, loaded.history, loaded.info, model.cfg, state)
 
 
-def unship(s: Shipped, fac: Factories) -> Loaded:
-    """Rebuild the method inside a task, from the weights rather than from disk."""
+def unship(s: Shipped, fac: Factories, device: str = "cpu") -> Loaded:
+    """Rebuild the method inside a task, from the weights rather than from disk, on
+    ``device`` (the run's ``--device``, resolved where the task runs)."""
     if s.model_config is None:
         if fac.oracle is None:
             raise MoreError(f"{s.method}: this driver has no oracle")
         oracle = fac.oracle
         return Loaded(s.method, lambda d: oracle(d), s.history, s.info)
+    from more.model.device import resolve_device
     from more.model.world_model import build_model
 
     model = build_model(s.model_config)
     if s.weights:
         model.load_state_dict(s.weights)
+    model.to(resolve_device(device))
     model.precision = s.info.get("precision", "fp32")
     model.eval()
     return Loaded(s.method, lambda d: M.ModelPredictor(model, s.history), s.history, s.info,
@@ -501,7 +504,7 @@ def run_trial(job: TrialJob, tick: Tick) -> tuple[dict[str, Any], str | None]:
     cfg, seed = job.cfg, job.seed
     fac = job.factories if isinstance(job.factories, Factories) else job.factories(cfg)
     method = fetch(job.method)
-    loaded = method if isinstance(method, Loaded) else unship(method, fac)
+    loaded = method if isinstance(method, Loaded) else unship(method, fac, cfg.device)
     task_dir, stem = cfg.out / cfg.task, _stem(job.folder, seed)
     done = stem.with_suffix(".json")
     if done.is_file():  # a retried task whose first try finished but did not report

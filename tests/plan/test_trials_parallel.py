@@ -35,6 +35,10 @@ def test_shipped_weights_rebuild_the_same_model() -> None:
         want = rollout(model, obj[:, :h], tool, T - h).preds
         got = rollout(again.model, obj[:, :h], tool, T - h).preds
     assert got.abs().max() > 0 and torch.equal(want, got)
+    # It is rebuilt on the run's --device (it stayed on the CPU): one that is not there
+    # is refused in one line, where the task runs.
+    with pytest.raises(MoreError, match="--device cuda:99"):
+        unship(shipped, Factories(lambda s: None, lambda s: None, None), "cuda:99")
     # The oracle has no weights: it needs a driver that offers one.
     oracle = ship(Loaded("oracle", lambda d: None, 8))
     with pytest.raises(MoreError, match="no oracle"):
