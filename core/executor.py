@@ -236,6 +236,7 @@ class LocalProcesses(Executor):
                         pool[k] = self._start()
                         yield Failed(i, f"timed out after {timeout_s:g} s", tries[i] + 1)
                         continue
+                    error: BaseException | None = None
                     try:
                         while w.conn.poll():
                             msg = w.conn.recv()
@@ -246,15 +247,20 @@ class LocalProcesses(Executor):
                                 continue
                             w.task = None
                             if msg[0] == "error":
-                                if not isinstance(msg[1], MoreError):  # a bug: its trace
-                                    msg[1].add_note(f"in a worker process:\n{msg[2]}")
-                                raise msg[1]
+                                error = msg[1]
+                                break
                             yield Done(i, msg[1])
                             break
-                        if w.task is None or w.proc.is_alive():
+                        if error is None and (w.task is None or w.proc.is_alive()):
                             continue
                     except (EOFError, ConnectionError):
-                        pass
+                        pass  # the pipe broke: the worker died
+                    # Raised here, not in the try: a task's own ConnectionError (a refused
+                    # socket, say) is its error, not a dead worker to retry.
+                    if error is not None:
+                        if not isinstance(error, MoreError):  # a bug: its trace
+                            error.add_note(f"in a worker process:\n{msg[2]}")
+                        raise error
                     tries[i] += 1  # the process died while running task i
                     code = w.proc.exitcode
                     why = f"signal {-code}" if code is not None and code < 0 else f"exit {code}"

@@ -45,6 +45,8 @@ def square(item: tuple[int, str], tick: Tick) -> int:
         os.kill(os.getpid(), signal.SIGKILL)
     if mode == "bad":
         raise MoreError(f"item {k}: bad input")
+    if mode == "refused":  # the task's own error, of the kind a broken pipe also raises
+        raise ConnectionRefusedError(f"item {k}: nothing listens there")
     tick(1)
     return k * k
 
@@ -91,6 +93,10 @@ def test_a_task_error_reaches_the_driver_as_it_was(tmp_path: Path) -> None:
     for ex in (InProcess(), LocalProcesses(2)):
         with pytest.raises(MoreError, match=r"^item 1: bad input$"):
             _run(ex, [(0, ""), (1, "bad")])
+        # A task's ConnectionError is its error too (it read as a dead worker: retried,
+        # then "worker process died", the live worker orphaned).
+        with pytest.raises(ConnectionRefusedError, match="nothing listens"):
+            _run(ex, [(0, ""), (1, "refused")])
 
 
 def test_ray_gives_the_same_results_and_survives_dead_workers(
