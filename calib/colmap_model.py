@@ -30,7 +30,14 @@ def matrix(r: pycolmap.Rigid3d | None) -> np.ndarray:
 
 
 def colmap_camera(cam: CameraInfo, camera_id: int) -> pycolmap.Camera:
-    """The COLMAP camera that solves ``cam``'s detections (see :func:`solver_pixels`)."""
+    """The COLMAP camera that solves ``cam``'s detections (see :func:`solver_pixels`).
+    COLMAP's camera models have no skew: a K with one is refused (solved as if it had
+    none, its poses would be biased against the residuals reported with it)."""
+    if abs(cam.K[0, 1]) > 1e-9 * abs(cam.K[0, 0]):
+        raise MoreError(
+            f"camera {camera_id}: its K has a skew term ({cam.K[0, 1]:g} px), which COLMAP's "
+            "camera models have none of; use --solver scipy, or intrinsics without skew"
+        )
     fx, fy, cx, cy = cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]
     if cam.dist_model == "brown_conrady":
         k1, k2, p1, p2, k3 = np.asarray(cam.dist, float)[:5]

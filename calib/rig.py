@@ -170,6 +170,12 @@ def calibrate_rig(cfg: RigConfig) -> RigResult:
     cams = dict(cap.cameras)
     if cfg.intrinsics in ("calibrate", "refine"):
         cams = {s: calibrate_intrinsics(cap, spec, obs, s, frames) for s in cams}
+    skewed = [s for s, c in cams.items() if abs(c.K[0, 1]) > 1e-9 * abs(c.K[0, 0])]
+    if skewed and cfg.solver == "pycolmap":
+        raise MoreError(
+            f"camera {skewed[0]}: its K has a skew term ({cams[skewed[0]].K[0, 1]:g} px), which "
+            "COLMAP's camera models have none of; use --solver scipy"
+        )
     obs = drop_grazing_views(cams, spec, obs, cfg.max_view_angle)
     require_views(cap.serials, obs, frames, cfg.max_view_angle)
     if cfg.world == "robot":

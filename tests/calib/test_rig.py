@@ -113,6 +113,13 @@ def test_bad_inputs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
         cv2.imwrite(str(png), np.zeros((480, 848, 3), np.uint8))
     assert main(["calib", "rig", str(tmp_path / "blind"), *argv[3:]]) == 2
     assert "camera c1 sees the board in 0 fitted frame(s)" in _one_line(capsys)
+    # A K with skew (which COLMAP's camera models lack): refused for the pycolmap solver.
+    shutil.copytree(tmp_path / "few", tmp_path / "skew")
+    cams = json.loads((tmp_path / "skew/cameras.json").read_text())
+    cams["c0"]["K"][0][1] = 0.5
+    (tmp_path / "skew/cameras.json").write_text(json.dumps(cams))
+    assert main(["calib", "rig", str(tmp_path / "skew"), *argv[3:]]) == 2
+    assert "camera c0: its K has a skew term" in _one_line(capsys)
     # ... and so with calibrated intrinsics, before OpenCV is asked to fit it (a traceback).
     for mode in ("calibrate", "refine"):
         assert main(["calib", "rig", str(tmp_path / "blind"), *argv[3:], "--intrinsics", mode]) == 2
