@@ -259,14 +259,14 @@ def _rounds(
     keep = {k: np.ones(len(d.ids), bool) for k, d in views}
     rows: list[Row] = []
     res = np.zeros((0, 2))
-    for _ in range(rounds):
+    for r in range(rounds):
         kept = [(k, Detection(d.ids[keep[k]], d.corners[keep[k]])) for k, d in views]
         rows, res = pixel_residuals(cams, spec, views, solve([v for v in kept if len(v[1].ids)]))
         err = np.linalg.norm(res, axis=1)
         was = np.concatenate([keep[k] for k, _ in views])
         now = err < outlier_limit(float(np.sqrt((err[was] ** 2).mean())))
-        if np.array_equal(now, was):
-            break
+        if np.array_equal(now, was) or r == rounds - 1:
+            break  # the residuals are marked with the mask their poses were solved with
         split = np.cumsum([len(d.ids) for _, d in views])[:-1]
         keep = {k: m for (k, _), m in zip(views, np.split(now, split), strict=True)}
     final = np.concatenate([keep[k] for k, _ in views])

@@ -49,7 +49,7 @@ def robust_solve(
     and the boolean kept mask of n corners."""
     keep = np.ones(n, bool)
     x = x0
-    for _ in range(rounds):
+    for r in range(rounds):
         sol = least_squares(
             residuals, x, jac_sparsity=sparsity(keep), loss=loss, f_scale=scale,
             x_scale="jac", args=(keep,), method="trf", xtol=1e-10, ftol=1e-10, gtol=1e-10,
@@ -57,8 +57,8 @@ def robust_solve(
         x = sol.x
         err = np.linalg.norm(residuals(x, np.ones(n, bool)).reshape(-1, 2), axis=1)
         new_keep = err < outlier_limit(float(np.sqrt((err[keep] ** 2).mean())))
-        if np.array_equal(new_keep, keep):
-            break
+        if np.array_equal(new_keep, keep) or r == rounds - 1:
+            break  # the last solve's mask is the one returned: the one x was solved with
         keep = new_keep
     return x, keep
 
