@@ -55,6 +55,10 @@ class BoardSpec:
             raise MoreError(f"board spec: square_length {self.square_length} m; lengths are metres")
         if self.dictionary not in DICTIONARIES:
             raise MoreError(f"board spec: unknown ArUco dictionary {self.dictionary!r}")
+        if not isinstance(self.legacy_pattern, bool):  # YAML's null or "yes please"
+            raise MoreError(
+                f"board spec: legacy_pattern must be true or false, got {self.legacy_pattern!r}"
+            )
         dict_size = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
         markers = (self.squares_x * self.squares_y) // 2
         if dict_size.bytesList.shape[0] < markers:

@@ -201,6 +201,8 @@ class FuseConfig:
     def __post_init__(self) -> None:
         if self.frame < 0:
             raise MoreError(f"--frame {self.frame}: frame indices start at 0")
+        if self.object.isdigit() and int(self.object) == 0:  # the masks' label of the rest
+            raise MoreError("--object 0 is the background's label; objects are 1, 2, ...")
         if Path(self.out).suffix.lower() != ".ply":
             raise MoreError(f"--out {self.out}: the fused cloud is written as .ply")
 

@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 
 from more.core.errors import MoreError
-from more.core.io import atomic_path, read_json, write_json_atomic
+from more.core.io import atomic_path, fsync_dir, read_json, write_json_atomic
 
 CAMERAS_NAME = "cameras.json"
 FRAMES_NAME = "frames.jsonl"
@@ -246,10 +246,14 @@ class CaptureWriter:
         # Rewriting the whole file per frame cost a long live recording time in
         # proportion to its length; a crash mid-line leaves a torn last line, which
         # read_frames ignores and a resumed writer cuts off.
-        with open(self.root / FRAMES_NAME, "a", encoding="utf-8") as f:
+        path = self.root / FRAMES_NAME
+        new = not path.exists()
+        with open(path, "a", encoding="utf-8") as f:
             f.write(json.dumps(rec.to_json()) + "\n")
             f.flush()
             os.fsync(f.fileno())
+        if new:  # the file's own name, durable too
+            fsync_dir(self.root)
         self.frames.append(rec)
 
     def write_ground_truth(self, truth: Mapping[str, Any]) -> None:
@@ -269,6 +273,16 @@ def read_cameras(root: Path | str) -> dict[str, CameraInfo]:
     for s in raw:
         check_serial(s, str(path))
     return {str(s): CameraInfo.from_json(d, f"{path}: camera {s}") for s, d in raw.items()}
+
+
+def _pose(raw: Any, where: str) -> np.ndarray:
+    """A finite rigid 4x4 pose, or one MoreError line (a solve would take it as given)."""
+    T = np.asarray(raw, dtype=np.float64).reshape(4, 4)
+    R = T[:3, :3]
+    rigid = np.allclose(R.T @ R, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0
+    if not np.isfinite(T).all() or not rigid or not np.allclose(T[3], [0, 0, 0, 1]):
+        raise MoreError(f"{where} is not a finite rigid pose")
+    return T
 
 
 def _cut_torn_line(path: Path) -> None:
@@ -306,7 +320,7 @@ def read_frames(root: Path | str) -> list[FrameRecord]:
                     check_serial(str(k), f"{path}: line {n}"): dict(v)
                     for k, v in d["cameras"].items()
                 },
-                None if T is None else np.asarray(T, dtype=np.float64).reshape(4, 4),
+                None if T is None else _pose(T, f"{path}: line {n}: T_base_flange"),
             )
         except (ValueError, KeyError, TypeError, AttributeError) as exc:
             raise MoreError(f"{path}: line {n} is not a frame record ({exc!r})") from None

@@ -106,6 +106,13 @@ def test_spec_yaml_round_trip_and_errors(tmp_path: Path) -> None:
         BoardSpec(marker_length=0.05)
     with pytest.raises(MoreError, match="needs"):
         BoardSpec(squares_x=12, squares_y=12, dictionary="DICT_4X4_50")
+    # legacy_pattern is a yes or a no: null or a word is refused (null read as "no", a word
+    # failed later, in the detector, with a TypeError).
+    lengths = "square_length: 0.04\nmarker_length: 0.03\n"
+    for value in ("yes please", "null"):
+        (tmp_path / "odd.yaml").write_text(full.replace("false", value) + lengths)
+        with pytest.raises(MoreError, match="legacy_pattern must be true or false"):
+            load_spec(tmp_path / "odd.yaml")
 
 
 def test_pdf_page_is_the_smallest_iso_sheet_that_holds_the_board(tmp_path: Path) -> None:

@@ -175,3 +175,15 @@ def test_bad_json_is_one_line(tmp_path: Path) -> None:
     (tmp_path / "gt" / "ground_truth.json").write_text("[1,")
     with pytest.raises(MoreError, match=r"ground_truth\.json"):
         open_capture(tmp_path / "gt").ground_truth()
+
+
+def test_a_flange_pose_that_is_not_rigid_is_refused(tmp_path: Path) -> None:
+    """A hand-eye solve takes each frame's T_base_flange as given: a NaN or a scaled
+    rotation in frames.jsonl is named, with its line, when the capture is read."""
+    for bad in (np.full((4, 4), np.nan), np.diag([2.0, 1.0, 1.0, 1.0])):
+        root = tmp_path / f"cap{len(list(tmp_path.iterdir()))}"
+        w = CaptureWriter(root, _cams())
+        w.write_frame(0, *_images(0), T_base_flange=np.eye(4))
+        w.write_frame(1, *_images(1), T_base_flange=bad)
+        with pytest.raises(MoreError, match=r"line 2: T_base_flange is not a finite rigid pose"):
+            open_capture(root)

@@ -201,6 +201,7 @@ CASES: list[tuple[str, str]] = [
     ("fuse {empty} --rig {missing} --frame 0 --object toy --out {out}.ply", "no such rig file"),
     ("fuse {empty} --rig {json} --frame -1 --object toy --out {out}.ply", "--frame"),
     ("fuse {empty} --rig {json} --frame 0 --object toy --out {out}.ply --points 0", "--points"),
+    ("fuse {empty} --rig {json} --frame 0 --object 0 --out {out}.ply", "background"),
     ("fuse {empty} --rig {json} --frame 0 --object toy --out {out}.ply --points -5", "--points"),
     ("fuse {empty} --rig {json} --frame 0 --object toy --out {out}.txt", ".ply"),
     ("fuse {empty} --rig {json} --frame 0 --object toy", "--out"),
