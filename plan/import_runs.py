@@ -3,14 +3,20 @@
 more data import-runs runs/real --regime rigid_np --out data/real
 more train data --mix sim=1,real=1 --out runs/mixed        # data/sim beside data/real
 
-Each ``DIR/<task>/<method>/trial_<seed>.h5`` that ``more run`` wrote becomes one
-episode of the dataset schema (:mod:`more.core.episode`): its observed object and
+Each ``DIR/<task>/<method>/trial_<seed>.h5`` that ``more run`` wrote becomes
+episodes of the dataset schema (:mod:`more.core.episode`): its observed object and
 tool points and tool poses, frame for frame, at the observations' period (the median
 step of their stamps; the pauses while the planner thinks are still frames, with
-nothing moving). What a trial log cannot say is given or derived: the regime
-(``--regime``), the action (a grasp for ``deform_p``, else a push), the split
-(``--split``), and the object and tool (the run's ``--object``/``--tool``, else
-``task:<task>``). ``simulator`` names where it ran: ``real``, ``twin`` or ``sim``.
+nothing moving). A frame that comes more than 1.5 periods after the one before with
+the tool or the object moved in between, or whose tool moved further than 1.5 periods
+at the planner's speed limit (a transit to a push's start, a grasp's closing: many
+control periods logged as one observation), ends an episode: the next one starts
+there, so no episode holds a step the robot did not take in one period. Pieces
+shorter than ``MIN_FRAMES`` are left out (counted). What a trial log cannot say is
+given or derived: the regime (``--regime``), the action (a grasp for ``deform_p``,
+else a push), the split (``--split``), and the object and tool (the run's
+``--object``/``--tool``, else ``task:<task>``). ``simulator`` names where it ran:
+``real``, ``twin`` or ``sim``.
 
 Shards are written atomically, in sorted trial order, ``--shard-size`` trials each;
 a rerun keeps the shards already complete (the same trials) and writes the rest.
@@ -82,6 +88,8 @@ class ImportResult:
     frames: int
     skipped: dict[str, str]
     """Trials left out (no log, or a single frame), and why."""
+    frames_left_out: int = 0
+    """Frames of pieces shorter than ``MIN_FRAMES`` (see the module docstring)."""
 
 
 def trial_logs(runs: tuple[Path, ...]) -> tuple[list[Path], dict[str, str]]:
@@ -104,8 +112,33 @@ def trial_logs(runs: tuple[Path, ...]) -> tuple[list[Path], dict[str, str]]:
     return logs, skipped
 
 
-def read_trial(log: Path, cfg: ImportConfig) -> Episode:
-    """One trial log as an episode (see the module docstring for what is derived)."""
+MIN_FRAMES = 11
+"""The shortest piece of a trial kept as an episode: one training window of the
+default configs (8 history frames, 3 predicted; a push's piece is its start and its
+10 waypoints)."""
+MOVED_M = 0.001
+"""A gap between two observations with a point moved this far is not a pause."""
+
+
+def pieces(obj: np.ndarray, tool: np.ndarray, stamps: np.ndarray, dt: float) -> list[slice]:
+    """The runs of frames one period apart (or paused, nothing moving), in order."""
+    from more.plan.driver import Limits
+
+    reach = 1.5 * Limits().max_speed * dt  # the farthest a tool goes in a period, and some
+    starts = [0]
+    for k in range(1, len(stamps)):
+        gap = stamps[k] - stamps[k - 1] > 1.5 * dt
+        tool_step = float(np.linalg.norm(tool[k] - tool[k - 1], axis=-1).max())
+        moved = max(float(np.abs(obj[k] - obj[k - 1]).max()), tool_step)
+        if (gap and moved > MOVED_M) or tool_step > reach:
+            starts.append(k)
+    ends = [*starts[1:], len(stamps)]
+    return [slice(a, b) for a, b in zip(starts, ends, strict=True)]
+
+
+def read_trial(log: Path, cfg: ImportConfig) -> tuple[list[Episode], int]:
+    """One trial log's episodes, and how many frames were left out (pieces under
+    ``MIN_FRAMES``); see the module docstring for what is derived."""
     import h5py
 
     run = read_json(log.parent / "config.json", "the run's config")
@@ -130,11 +163,19 @@ def read_trial(log: Path, cfg: ImportConfig) -> Episode:
         f"{log.name}", "task": task, "method": summary.get("method"),
         "status": summary.get("status"), "driver": run.get("driver"),
     }  # fmt: skip
-    return Episode(
-        obj, tool, cfg.regime, "grasp" if cfg.regime == "deform_p" else "push",
-        run.get("object") or f"task:{task}", run.get("tool") or f"task:{task}", {},
-        int(summary["seed"]), where, "", float(np.median(steps)), poses, info,
-    )  # fmt: skip
+    dt = float(np.median(steps))
+    out, left = [], 0
+    for k, s in enumerate(pieces(obj, tool, stamps, dt)):
+        if s.stop - s.start < MIN_FRAMES:
+            left += s.stop - s.start
+            continue
+        out.append(Episode(
+            obj[s], tool[s], cfg.regime, "grasp" if cfg.regime == "deform_p" else "push",
+            run.get("object") or f"task:{task}", run.get("tool") or f"task:{task}", {},
+            int(summary["seed"]), where, "", dt, poses[s],
+            {**info, "piece": k, "first_frame": s.start},
+        ))  # fmt: skip
+    return out, left
 
 
 def import_runs(cfg: ImportConfig) -> ImportResult:
@@ -143,7 +184,7 @@ def import_runs(cfg: ImportConfig) -> ImportResult:
     check_folder(cfg.out, "dataset")
     chunks = [logs[i : i + cfg.shard_size] for i in range(0, len(logs), cfg.shard_size)]
     claim_folder(cfg.out, "dataset")
-    written = kept = frames = 0
+    written = kept = frames = left = 0
     bar = tqdm(total=len(logs), desc="import-runs", unit="trial", disable=not cfg.progress)
     for k, chunk in enumerate(chunks):
         path = cfg.out / shard_name(k)
@@ -151,24 +192,32 @@ def import_runs(cfg: ImportConfig) -> ImportResult:
         # way) recognises its shards; shards of before kept the paths as typed.
         sources = [str(p.resolve()) for p in chunk]
         if path.is_file():
-            _, info = read_shard_info(path)
+            n, info = read_shard_info(path)
             if info.get("sources") not in (sources, [str(p) for p in chunk]):
                 raise MoreError(
                     f"{path} holds other trials than this import's shard {k} (the runs "
                     "changed since); import into a new --out"
                 )
             kept += 1
+            frames += int(info.get("frames", 0))
+            left += int(info.get("frames_left_out", 0))
         else:
-            episodes = [read_trial(p, cfg) for p in chunk]
-            write_shard(path, episodes, {"sources": sources, "discarded": []})
+            episodes, short = [], 0
+            for p in chunk:
+                got, dropped = read_trial(p, cfg)
+                episodes += got
+                short += dropped
+            n = sum(len(e.object_points) for e in episodes)
+            write_shard(path, episodes, {"sources": sources, "discarded": [], "frames": n,
+                                         "frames_left_out": short})  # fmt: skip
             written += 1
-        frames += sum(_frames(p) for p in chunk)
+            frames, left = frames + n, left + short
         bar.update(len(chunk))
     bar.close()
     config = {"import_runs": [str(r.resolve()) for r in cfg.runs], "regime": cfg.regime,
               "split": cfg.split, "shard_size": cfg.shard_size}  # fmt: skip
     manifest = rebuild_manifest(cfg.out, config)
-    return ImportResult(manifest["episodes"], written, kept, frames, skipped)
+    return ImportResult(manifest["episodes"], written, kept, frames, skipped, left)
 
 
 def _frames(log: Path) -> int:

@@ -163,6 +163,9 @@ def import_runs_cmd(argv: list[str]) -> int:
     res = import_runs(cfg)
     print(f"{cfg.out}: {res.episodes} episode(s) of {cfg.regime} ({cfg.split}), {res.frames} "
           f"frame(s); {res.shards_written} shard(s) written, {res.shards_kept} kept")  # fmt: skip
+    if res.frames_left_out:
+        print(f"{res.frames_left_out} frame(s) left out: pieces between transits shorter than "
+              "a training window")  # fmt: skip
     for summary, why in res.skipped.items():
         print(f"skipped {summary}: {why}")
     return 0

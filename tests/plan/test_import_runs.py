@@ -17,15 +17,20 @@ from tests.plan.test_report import _run
 
 
 def assert_episode_is_log(ep: Episode, log: Path) -> None:
-    """The episode's arrays are the trial log's observations, frame for frame."""
+    """The episode's arrays are a piece of the trial log's observations, frame for frame,
+    with no step in it that the tool could not take in one period."""
+    a = int(ep.info["first_frame"])
+    s = slice(a, a + ep.num_frames)
     with h5py.File(log, "r") as f:
         g = f["frames"]
-        assert np.array_equal(ep.object_points, g["object_points"][()])
-        assert np.array_equal(ep.tool_points, g["tool_points"][()])
+        assert np.array_equal(ep.object_points, g["object_points"][s])
+        assert np.array_equal(ep.tool_points, g["tool_points"][s])
         assert ep.tool_poses is not None
         # The schema's poses are float32; the log keeps the driver's float64.
-        assert np.array_equal(ep.tool_poses, g["tool_pose"][()].astype(np.float32))
+        assert np.array_equal(ep.tool_poses, g["tool_pose"][s].astype(np.float32))
         assert ep.dt == pytest.approx(np.median(np.diff(g["stamp"][()])))
+    steps = np.linalg.norm(np.diff(ep.tool_points, axis=0), axis=-1).max(axis=-1)
+    assert steps.max() <= 1.5 * 0.25 * ep.dt
 
 
 def test_imported_episodes_are_the_trial_logs_observations(
@@ -39,16 +44,30 @@ def test_imported_episodes_are_the_trial_logs_observations(
     assert main(argv) == 0
     require_kind(out, "dataset", "--out")
     report = check_dataset(out)
-    assert report.ok and report.episodes == 2 and read_manifest(out)["episodes"] == 2
+    # The trials: probes, then pushes, each after a transit (the fake driver teleports its
+    # tool there: 22-120 mm in one period); the pieces between transits are episodes,
+    # those shorter than a training window (the probe's, a last push cut short) are not.
+    # Seed 0 logged 41 frames (transits before frames 1, 12, 23, 34), seed 1 26 (1, 12, 23).
+    assert report.ok and report.episodes == 5 and read_manifest(out)["episodes"] == 5
     logs = sorted((runs / "push-fake" / "heuristic").glob("trial_*.h5"))
     episodes = [ep for shard in sorted(out.glob("shard-*.h5")) for ep in read_shard(shard)]
-    for log, ep in zip(logs, episodes, strict=True):
+    for ep in episodes:
+        log = next(p for p in logs if str(ep.info["source"]).endswith(p.name))
         assert_episode_is_log(ep, log)
         assert ep.regime == "rigid_np" and ep.action_kind == "push" and ep.simulator == "sim"
         assert ep.info["object_split"] == "train"
+    assert [ep.info["first_frame"] for ep in episodes] == [1, 12, 23, 1, 12]
+    for log in logs:  # every transit lies between two episodes, never inside one
+        with h5py.File(log, "r") as f:
+            tool = f["frames/tool_points"][()]
+        jumps = np.flatnonzero(np.linalg.norm(np.diff(tool, axis=0), axis=-1).max(-1) > 0.02) + 1
+        mine = [ep for ep in episodes if str(ep.info["source"]).endswith(log.name)]
+        for ep in mine:
+            a = int(ep.info["first_frame"])
+            assert not any(a < j < a + ep.num_frames for j in jumps)
     # The training reader takes them as they are.
     mcfg = model_config("tiny", "more", object_points=256, tool_points=20)
-    assert len(scan(out, "train", mcfg)) == 2
+    assert len(scan(out, "train", mcfg)) == 5
     # A rerun keeps what is written, from another directory and with relative paths too.
     capsys.readouterr()
     assert main(argv) == 0
