@@ -157,6 +157,12 @@ class RunConfig:
         episode = run.pop("episode")
         mpc = {_mpc_key(k): v for k, v in episode.pop("mpc").items()}
         flat: dict[str, Any] = json.loads(json.dumps({**run, **episode, **mpc}, default=str))
+        # The goal file by its content too: the same path rewritten is another goal.
+        goal = None if self.goal is None else Path(self.goal)
+        if goal is not None and goal.is_file():
+            import hashlib
+
+            flat["goal_sha256"] = hashlib.sha256(goal.read_bytes()).hexdigest()
         return flat
 
 
@@ -266,7 +272,8 @@ def load_method(cfg: RunConfig, fac: Factories) -> Loaded:
 
 
 SETTINGS = (
-    "perception", "rig", "goal", "object", "tool", "object_points", "tool_points",
+    "perception", "rig", "rig_capture", "goal", "goal_sha256", "object", "tool",
+    "object_points", "tool_points",
     *(f.name for f in dataclasses.fields(EpisodeConfig) if f.name not in ("mpc", "seed")),
     *(_mpc_key(f.name) for f in dataclasses.fields(M.MPCConfig)),
     "ckpt", "step", "precision",

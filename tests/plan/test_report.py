@@ -44,9 +44,14 @@ def test_trials_with_another_goal_get_their_own_row(tmp_path: Path) -> None:
         assert r["final_cd_mean"] == pytest.approx(np.mean(_finals(d / "push-fake" / "heuristic")))
         assert res["sources"]["push-fake"][f"heuristic@{d}"] == [str(d)]
     assert rows[f"heuristic@{b}"]["final_cd_mean"] > rows[f"heuristic@{a}"]["final_cd_mean"]
-    assert res["notes"] == ["push-fake/heuristic: one row per folder; they differ in goal"]
+    note = "push-fake/heuristic: one row per folder; they differ in goal, goal_sha256"
+    assert res["notes"] == [note]
     md = markdown(res)
     assert f"| {a} |" in md and f"| {b} |" in md and "differ in goal" in md
+    # The same goal path with other contents is another goal: more trials there are refused.
+    np.save(far, GOAL + np.float32(0.02))
+    with pytest.raises(MoreError, match="goal_sha256"):
+        _run(b, seed=1, goal=far)
 
 
 def test_the_same_settings_in_two_folders_share_a_row(tmp_path: Path) -> None:
