@@ -96,6 +96,16 @@ class SimDriver:
         self.tool_points = cfg.tool_points
         self.prehensile = task.prehensile
         self.perception = RigPerception(cfg) if cfg.perception == "rendered" else None
+        try:
+            self._build(cfg)
+        except BaseException:
+            if self.perception is not None:  # its rendered rig's pybullet client too
+                self.perception.close()
+            raise
+
+    def _build(self, cfg: SimDriverConfig) -> None:
+        """The scene: physics draws, table, object, tool, settled (closed on a failure)."""
+        task = self.task
         rng = np.random.default_rng([cfg.seed, task.code])
         self.params = I.sample_physics(task.regime, rng)
         self.params["tool_friction"] = B.TOOL_FRICTION
