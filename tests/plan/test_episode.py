@@ -8,7 +8,7 @@ import pytest
 
 from more.core.errors import MoreError
 from more.core.geometry import chamfer_np
-from more.plan.driver import DriverFault
+from more.plan.driver import DriverFault, Observation
 from more.plan.episode import LIFT_MIN_DEG, EpisodeConfig, EpisodeLog, Runner
 from more.plan.report import ReportConfig, report
 from more.plan.trials import Factories, RunConfig, run_trials
@@ -251,7 +251,7 @@ def test_a_cloud_with_a_nan_point_is_no_success(tmp_path: Path) -> None:
     Chamfer distance to the goal used to read 0 (a perfect match), a success."""
 
     class Nan(FakeDriver):
-        def observe(self):  # type: ignore[no-untyped-def]
+        def observe(self) -> Observation:
             obs = super().observe()
             if self.observed > 6:
                 pts = obs.object_points.copy()

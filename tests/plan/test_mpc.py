@@ -81,7 +81,7 @@ def test_a_diverged_rollout_is_never_chosen() -> None:
     preds = np.repeat(goal[None, None] + np.float32(0.02), 3, axis=0).repeat(2, axis=1)
     preds[1, :] = goal  # the exact goal, at both steps
     preds[2, 1, 7] = np.nan
-    cands = M.Candidates(*(np.zeros((3, 2)),) * 4, "push")  # type: ignore[arg-type]
+    cands = M.Candidates(*(np.zeros((3, 2)),) * 4, "push")
     c = M.cost(preds, goal, cands, M.MPCConfig())
     assert np.isinf(c[2, 1]) and np.isfinite(np.delete(c.ravel(), 5)).all()
     assert M.choose(c)[0] == 1
