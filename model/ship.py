@@ -88,13 +88,16 @@ def _datasets(data: Path) -> list[dict[str, Any]]:
     return out
 
 
-def _command(train: dict[str, Any]) -> str:
-    """The ``more train`` line that made the run (options that differ from the defaults)."""
+def _command(train: dict[str, Any], world: int = 1) -> str:
+    """The ``more train`` line that made the run (options that differ from the defaults;
+    ``--workers`` among them, and torchrun's rank count: the batches depend on both)."""
     from more.model.train import TrainConfig
 
     base = TrainConfig(data=Path("DATA"), out=Path("RUN")).to_json()
-    skip = {"data", "out", "progress", "resume", "workers", "threads"}
+    skip = {"data", "out", "progress", "resume", "threads"}
     parts = ["more train --data DATA --out RUN"]
+    if world > 1:
+        parts = [f"torchrun --nproc-per-node {world} -m more.tools.cli train --data DATA --out RUN"]
     for k, v in train.items():
         if k not in skip and base.get(k) != v and v is not None:
             parts.append(f"--{k.replace('_', '-')} {v}")
@@ -159,7 +162,7 @@ def ship(cfg: ShipConfig) -> dict[str, Any]:
         "method": mcfg.method,
         "config": mcfg.name,
         "recipe": run_cfg["train"].get("recipe"),
-        "command": _command(run_cfg["train"]),
+        "command": _command(run_cfg["train"], int(state.get("world", 1))),
         "steps": step,
         "train_seconds": state.get("train_seconds"),
         "machine": state.get("machine", "not recorded (a run made before machines were)"),

@@ -39,7 +39,7 @@ from tqdm import tqdm
 
 from more.core.errors import MoreError
 from more.core.folders import check_folder, claim_folder, require_kind
-from more.core.io import atomic_path, remove_stale_temporaries, write_json_atomic
+from more.core.io import atomic_path, read_json, remove_stale_temporaries, write_json_atomic
 from more.model import checkpoint as C
 from more.model.config import METHODS, ModelConfig, model_config
 from more.model.data import Batch, MixedStream, ShardStream, batches, mix_sizes, parse_mix, scan
@@ -185,9 +185,46 @@ class TrainConfig:
 
 
 # Fields that may differ between the original run and its --resume (they do not
-# change what is computed).
+# change what is computed). --data may move (another machine's path): the data itself
+# is held to the run's by data_digest; --init only seeds step 0.
 _RESUMABLE = {"resume", "progress", "steps", "log_every", "val_every", "checkpoint_every", "data",
               "init"}  # fmt: skip
+
+
+def data_digest(data: Path) -> str:
+    """A digest of the datasets under ``data``: their manifests' contents and where they lie
+    inside it (not the folder's own path, which another machine spells otherwise)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for manifest in sorted(Path(data).rglob("manifest.json")):
+        h.update(manifest.parent.relative_to(data).as_posix().encode() + b"\0")
+        h.update(manifest.read_bytes())
+    return h.hexdigest()
+
+
+def _check_resume(cfg: TrainConfig, world: int) -> None:
+    """Refuse, on every rank before anything is written, a --resume that would not train
+    what the run would have: other data under --data, or another number of ranks (each
+    rank's batch and shards depend on it, and the batches to skip are counted per rank)."""
+    if not cfg.resume or C.latest(cfg.out) is None:
+        return
+    stored = C.read_run_config(cfg.out)
+    digest = stored.get("data_digest")
+    if digest is not None and digest != data_digest(cfg.data):
+        raise MoreError(
+            f"{cfg.out} was trained on other data than {cfg.data} holds (its manifests "
+            "differ); resume with the run's dataset, or train a new run"
+        )
+    found = C.latest(cfg.out)
+    assert found is not None
+    state = read_json(found[1] / "state.json", "a checkpoint state")
+    ranks = int(state.get("world", 1)) if isinstance(state, dict) else 1
+    if ranks != world:
+        raise MoreError(
+            f"{cfg.out} was trained on {ranks} rank(s), this resume runs {world}: each rank's "
+            f"batches would differ; resume under torchrun --nproc-per-node {ranks} (in all)"
+        )
 
 
 TRACK_NOISE_K = 16
@@ -339,7 +376,7 @@ def _prepare_run(cfg: TrainConfig, mcfg: ModelConfig) -> None:
     if cfg.resume and not path.is_file():
         raise MoreError(f"{cfg.out}: nothing to resume (no {C.CONFIG_NAME})")
     claim_folder(cfg.out, "run", allow_unmarked=_unmarked_run(cfg.out))
-    mine = {"model": mcfg.to_json(), "train": cfg.to_json()}
+    mine = {"model": mcfg.to_json(), "train": cfg.to_json(), "data_digest": data_digest(cfg.data)}
     if path.is_file() and C.latest(cfg.out) is not None:
         if not cfg.resume:
             raise MoreError(
@@ -508,6 +545,7 @@ def _train(
     # rank 0 logs every --log-every steps, validates every --val-every, and every rank
     # takes part in each checkpoint.
     train_refs, val_refs = _check_inputs(cfg, mcfg, rank)
+    _check_resume(cfg, world)
     if rank == 0:
         _prepare_run(cfg, mcfg)
         remove_stale_temporaries(cfg.out)

@@ -177,3 +177,18 @@ def test_every_shipped_checkpoint_reproduces_its_numbers(
     assert versions == {GENERATOR_VERSION}, f"{name} was checked on generator {versions}"
     data = _check_data(info, tmp_path_factory)
     assert verify(name, data) == []  # within the recorded relative tolerance (2 %)
+
+
+def test_the_provenance_command_holds_what_the_batches_depend_on() -> None:
+    """The data order depends on --workers and on the number of ranks: a command without
+    them "reproduced" a run with other batches."""
+    from more.model.ship import _command
+    from more.model.train import TrainConfig
+
+    train = TrainConfig(data=Path("d"), out=Path("o"), workers=2, steps=7).to_json()
+    line = _command(train, world=4)
+    assert line.startswith("torchrun --nproc-per-node 4 -m more.tools.cli train --data DATA")
+    assert "--workers 2" in line and "--steps 7" in line
+    assert _command(TrainConfig(data=Path("d"), out=Path("o")).to_json()).startswith(
+        "more train --data DATA --out RUN"
+    )

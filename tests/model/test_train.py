@@ -112,6 +112,28 @@ def test_crash_mid_checkpoint_keeps_the_previous_one(synth_data: Path, tmp_path:
     assert s == 3 and cfg.object_points == N
 
 
+def test_a_resume_on_other_data_or_ranks_is_refused(synth_data: Path, tmp_path: Path) -> None:
+    """--data may move (a path on another machine: the same manifests), but a resume on
+    other data (it trained on, and skipped the batches of, another dataset, and the
+    provenance named the first) or under another number of ranks is refused in one line,
+    before anything is written."""
+    from tests.model.conftest import write_dataset
+
+    train(_cfg(synth_data, tmp_path / "r", steps=2))
+    moved = tmp_path / "moved"
+    shutil.copytree(synth_data, moved)
+    assert train(_cfg(moved, tmp_path / "r", steps=3, resume=True)).steps == 3
+    other = write_dataset(tmp_path / "other", per_regime=8)
+    with pytest.raises(MoreError, match="trained on other data than"):
+        train(_cfg(other, tmp_path / "r", steps=4, resume=True))
+    state = tmp_path / "r" / "checkpoints" / "step-00000003" / "state.json"
+    saved = json.loads(state.read_text())
+    state.write_text(json.dumps({**saved, "world": 2}))  # as torchrun with 2 ranks wrote it
+    with pytest.raises(MoreError, match="trained on 2 rank"):
+        train(_cfg(synth_data, tmp_path / "r", steps=4, resume=True))
+    assert C.latest(tmp_path / "r") == (3, state.parent)  # nothing trained, nothing written
+
+
 def test_refuses_overwrite_and_foreign_configs(synth_data: Path, tmp_path: Path) -> None:
     train(_cfg(synth_data, tmp_path / "r", steps=3))
     with pytest.raises(MoreError, match="already holds a run"):
