@@ -178,6 +178,10 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     names: list[str] = []
     for method, _, _, spec in methods:
         key = method if method not in names else f"{method}@{Path(spec).name}"
+        k = 2
+        while key in names:  # two runs of one folder name (x/run, y/run): rows of their own
+            key = f"{method}@{Path(spec).name}#{k}"
+            k += 1
         names.append(key)
     shapes = {(m[2].object_points, m[2].tool_points, m[2].history, m[2].horizon) for m in methods}
     if len(shapes) > 1:

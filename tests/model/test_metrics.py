@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -83,6 +84,15 @@ def test_eval_schema_and_heuristic_exact_on_analytic_motion(tmp_path: Path) -> N
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     curve = res["per_step"]["heuristic"]["deform_np"]["rmse"]
     assert len(curve) == 16 - 8  # frames - history
+    # Three runs of one method, two in folders of one name: a row each, each its own
+    # numbers (the two "run"s shared a row, their sums added).
+    for k in (2, 3):
+        shutil.copytree(run, tmp_path / f"copy{k}" / "run")
+    three = [str(run), str(tmp_path / "copy2" / "run"), str(tmp_path / "copy3" / "run")]
+    many, _ = run_eval(EvalConfig(ckpt=three, data=data, progress=False))
+    assert list(many["methods"]) == ["more", "more@run", "more@run#2"]
+    rows = list(many["methods"].values())
+    assert rows[0] == rows[1] == rows[2] == on_disk["methods"]["more"]
 
 
 def test_eval_reports_the_implicit_routers_mixture_weights(tmp_path: Path) -> None:
