@@ -350,6 +350,12 @@ def simulate_episode(
     substeps = max(1, round(1.0 / spec.control_hz / dt_phys))
     timer = timer if timer is not None else StepTimer()
 
+    try:  # the object's mesh first (loaded once, cached): one that does not load is left out
+        A.canonical_samples(d.object_id, spec.object_points)
+    except MoreError:
+        # pybullet_data's random_urdfs/168 is all NaN vertices: drawing it stopped the run
+        # at the same shard on every rerun. A discard keeps every other episode's draws.
+        return Discard(index, attempt, "unusable_asset", d.object_id)
     scene = make_scene(spec.backend, dt_phys)
 
     def step() -> None:

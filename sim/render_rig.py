@@ -180,7 +180,12 @@ def _render_objects(
                 np.array([0.5, 0.0]) + rng.uniform(-0.15, 0.15, 2) for _ in range(n - 1)
             ]
             for k in range(n):
-                asset = A.load_rigid(str(rng.choice(ids)))
+                while True:  # a mesh that does not load (random_urdfs/168): draw again
+                    try:
+                        asset = A.load_rigid(str(rng.choice(ids)))
+                        break
+                    except MoreError:
+                        continue
                 yaw = rng.uniform(-np.pi, np.pi)
                 T = np.eye(4)
                 T[:3, :3] = rotation_z(yaw)

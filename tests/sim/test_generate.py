@@ -261,3 +261,23 @@ def test_episodes_do_not_depend_on_numpys_cpu_kernels() -> None:
     on, off = outputs_with_and_without_avx512(_EPISODE_DIGESTS, cases)
     assert on.count(" Episode ") == len(cases), on
     assert on == off
+
+
+def test_an_object_whose_mesh_does_not_load_is_a_discard() -> None:
+    """pybullet_data's random_urdfs/168 is all NaN vertices: an episode that draws it is
+    left out (``unusable_asset``) and the next attempt runs; it raised, and stopped the
+    run at the same shard on every rerun (seed 2 draws it at episode 576)."""
+    from more.sim.generate import EpisodeSpec, _draw, episode_rng, simulate_with_retries
+
+    spec = EpisodeSpec("rigid_np", "pybullet", 2, 24, 64, 20, 20.0, "all")
+
+    def drawn(i: int) -> str:
+        return _draw(spec, episode_rng(2, "rigid_np", i, 0)[0]).object_id
+
+    index = next(i for i in range(2000) if drawn(i) == "rigid/rand_168")
+    assert index == 576
+    episode, discards = simulate_with_retries(spec, index)
+    assert [(d.attempt, d.reason, d.object_id) for d in discards][:1] == [
+        (0, "unusable_asset", "rigid/rand_168")
+    ]
+    assert episode is not None and episode.object_id != "rigid/rand_168"
