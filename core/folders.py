@@ -91,7 +91,10 @@ def claim_folder(folder: Path, kind: str, *, allow_unmarked: bool = False) -> Pa
     """
     check_folder(folder, kind, allow_unmarked=allow_unmarked)
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # a file on the way, no permission, a read-only mount
+        raise MoreError(f"{folder}: cannot create it ({exc.strerror or exc})") from None
     marker = folder / MARKER_NAME
     if not marker.is_file():
         write_json_atomic(marker, {"kind": kind})

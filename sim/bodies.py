@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from more.core.errors import MoreError
 from more.core.geometry_np import transform_points_np
 from more.sim import assets as A
 from more.sim.scene import Scene, SoftParams
@@ -38,6 +39,19 @@ MIN_RADIUS_RATIO = 0.6
 """Smallest RMS radius allowed, as a share of frame 0's."""
 PINCH_DISTANCE_M = 0.004
 """FEM nodes this close to a closed finger are anchored to it."""
+
+
+def check_control_hz(hz: float) -> None:
+    """Refuse a control rate whose period is not a whole number of physics steps (the
+    frames would lie ``round(240 / hz)`` steps apart while ``dt`` said ``1 / hz``: 25 Hz
+    frames 41.7 ms apart recorded as 40 ms), in one line naming the rates that are."""
+    for dt in (RIGID_PHYSICS_DT, SOFT_PHYSICS_DT):
+        steps = 1.0 / (hz * dt) if np.isfinite(hz) and hz > 0 else 0.0
+        if not 1 <= steps <= round(1.0 / dt) or abs(steps - round(steps)) > 1e-9:
+            rate = round(1.0 / dt)
+            ok = ", ".join(str(rate // k) for k in range(1, 13) if rate % k == 0)
+            raise MoreError(f"--control-hz {hz:g}: the physics steps at {rate} Hz, so the "
+                            f"control rate must divide it ({ok}, ... 1)")  # fmt: skip
 
 
 @dataclass

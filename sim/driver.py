@@ -82,6 +82,7 @@ class SimDriverConfig:
             )
         if self.perception == "rendered" and (self.rig is None or self.rig_capture is None):
             raise MoreError("rendered perception needs --rig RIG.json and --rig-capture CAPTURE")
+        B.check_control_hz(self.control_hz)
 
 
 class SimDriver:

@@ -134,8 +134,9 @@ class GenerateConfig:
             raise MoreError(
                 f"--frames must be >= 20 (8 history + 3 predicted + rollout), got {self.frames}"
             )
-        if not self.control_hz > 0:
-            raise MoreError(f"--control-hz must be positive, got {self.control_hz}")
+        B.check_control_hz(self.control_hz)
+        if self.seed < 0:
+            raise MoreError(f"--seed must be >= 0, got {self.seed}")
         for name in ("split", "tool_split"):
             if getattr(self, name) not in ("all", "train", "val", "test"):
                 raise MoreError(f"unknown {name.replace('_', ' ')} {getattr(self, name)!r}; "
