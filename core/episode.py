@@ -748,16 +748,27 @@ EPISODE_SPLITS = (*SPLIT_NAMES, "test-tools")
 """Splits of episodes: an object's split, or ``test-tools`` for a held-out tool."""
 
 
+def _split_label(ep: Episode, key: str) -> str:
+    """``info[key]``: train if unset (data from before the splits), else one of
+    :data:`SPLIT_NAMES`; any other value is refused, not read as train (a "Test" or a
+    "heldout" episode would have been trained on)."""
+    split = ep.info.get(key)
+    if split is None:
+        return "train"
+    if split not in SPLIT_NAMES:
+        raise MoreError(f"episode {ep.object_id!r} (seed {ep.seed}): {key} {split!r} is not "
+                        f"one of {', '.join(SPLIT_NAMES)}")  # fmt: skip
+    return str(split)
+
+
 def object_split(ep: Episode) -> str:
     """The held-out split of an episode's object (``info["object_split"]``; train if unset)."""
-    split = ep.info.get("object_split")
-    return split if split in SPLIT_NAMES else "train"
+    return _split_label(ep, "object_split")
 
 
 def tool_split(ep: Episode) -> str:
     """The held-out split of an episode's tool (``info["tool_split"]``; train if unset)."""
-    split = ep.info.get("tool_split")
-    return split if split in SPLIT_NAMES else "train"
+    return _split_label(ep, "tool_split")
 
 
 def episode_split(ep: Episode) -> str:

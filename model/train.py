@@ -136,6 +136,8 @@ class TrainConfig:
             C.check_ckpt(self.init, "--init")
         if self.method not in METHODS:
             raise MoreError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
+        if not 0 <= self.seed < SEED_LIMIT:  # the data order's numpy seed and noisy()'s bits
+            raise MoreError(f"--seed must be in 0..{SEED_LIMIT - 1}, got {self.seed}")
         for name in ("steps", "batch_size", "log_every", "val_every", "checkpoint_every",
                      "val_batches"):  # fmt: skip
             if getattr(self, name) < 1:
@@ -183,6 +185,9 @@ class TrainConfig:
                 d[k] = str(v)
         return d
 
+
+SEED_LIMIT = 1 << 22
+"""Seeds below this: :func:`noisy` packs ``seed << 40`` into a generator's 63 bits."""
 
 # Fields that may differ between the original run and its --resume (they do not
 # change what is computed). --data may move (another machine's path): the data itself
@@ -583,18 +588,18 @@ def _train(
         label_routing = step < warm_steps
         with _autocast(cfg, device):
             stats = train_step(objective, optim, params, b, lr, label_routing, cfg.clip)
-        if not torch.isfinite(stats[0]):
-            raise MoreError(f"loss became {float(stats[0])} at step {step}; lower --lr")
-        if world > 1:
+        if world > 1:  # first: a NaN on one rank reaches all, and every rank stops alike
             dist.all_reduce(stats)
             stats /= world
+        if not torch.isfinite(stats[0]):
+            raise MoreError(f"loss became {float(stats[0])} at step {step}; lower --lr")
         loss_value = float(stats[0])
         done = step + 1
         bar.update(1)
-        if log is not None and (done % cfg.log_every == 0 or done == cfg.steps):
+        validate = bool(val) and (done % cfg.val_every == 0 or done == cfg.steps)
+        if log is not None and (done % cfg.log_every == 0 or done == cfg.steps or validate):
             stage = "warm" if label_routing else "joint"
             bar.set_postfix(loss=f"{loss_value:.4f}", stage=stage)
-            validate = val and (done % cfg.val_every == 0 or done == cfg.steps)
             val_mse = _validate(model, val, device) if validate else None
             log.row(done, stage, lr, stats, val_mse, time.perf_counter() - t0)
         if done % cfg.checkpoint_every == 0 or done == cfg.steps:

@@ -28,6 +28,10 @@ def test_episode_split_puts_every_held_out_tool_outside_train() -> None:
     assert [seen[(o, "train")] for o in SPLITS] == list(SPLITS)
     # episodes written before tools had splits (no key) keep their object's split
     assert episode_split(dataclasses.replace(ep, info={"object_split": "test"})) == "test"
+    # A label that is no split is refused: it read as train, and was trained on.
+    for odd in ({"object_split": "Test"}, {"object_split": "train", "tool_split": "heldout"}):
+        with pytest.raises(MoreError, match="is not one of train, val, test"):
+            episode_split(dataclasses.replace(ep, info=odd))
 
 
 @pytest.fixture

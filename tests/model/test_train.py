@@ -89,6 +89,15 @@ def test_resume_is_bit_for_bit(synth_data: Path, tmp_path: Path, noise: float) -
     assert json.loads((tmp_path / "cut/config.json").read_text())["model"]["object_points"] == N
 
 
+def test_validation_runs_every_val_every_steps(synth_data: Path, tmp_path: Path) -> None:
+    """--val-every is kept off the log steps too (it ran only where a log step fell on it:
+    log 4, val 3 validated at 12, 24, ...)."""
+    train(_cfg(synth_data, tmp_path / "r", steps=7, log_every=4, val_every=3, checkpoint_every=7))
+    rows = list(csv.DictReader(open(tmp_path / "r/metrics.csv")))
+    assert [int(r["step"]) for r in rows] == [3, 4, 6, 7]
+    assert [bool(r["val_mse_cm2"]) for r in rows] == [True, False, True, True]
+
+
 def test_two_stage_schedule_and_lr(synth_data: Path, tmp_path: Path) -> None:
     train(_cfg(synth_data, tmp_path / "r", steps=10, warmup_fraction=0.3, checkpoint_every=10))
     stages = [r["stage"] for r in csv.DictReader(open(tmp_path / "r/metrics.csv"))]

@@ -217,6 +217,8 @@ CASES: list[tuple[str, str]] = [
     ("data import-runs {empty} --regime rigid_np --out {out}", "no trial log"),
     ("data import-runs {data} --regime rigid_np --out {out}", "no trial log"),
     (f"{TRAIN} --lr -1", "--lr"),
+    (f"{TRAIN} --seed -1", "--seed"),
+    (f"{TRAIN} --seed 99999999", "--seed"),
     (f"{TRAIN} --lr 0", "--lr"),
     (f"{TRAIN} --lr nan", "--lr"),
     (f"{TRAIN} --steps 0", "--steps"),
