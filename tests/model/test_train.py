@@ -109,16 +109,32 @@ def test_two_stage_schedule_and_lr(synth_data: Path, tmp_path: Path) -> None:
     assert lr_at(10, cfg) > lr_at(50, cfg) > lr_at(99, cfg)
 
 
-def test_crash_mid_checkpoint_keeps_the_previous_one(synth_data: Path, tmp_path: Path) -> None:
+def test_crash_mid_checkpoint_keeps_the_previous_one(
+    synth_data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A crash while step 6's checkpoint is written (its files written, the rename not
+    done): step 3's stays the newest, loads, and a resume redoes steps 4-6."""
     train(_cfg(synth_data, tmp_path / "r", steps=3))
-    # A checkpoint folder left half-written under its temporary name is ignored.
-    junk = tmp_path / "r/checkpoints/step-00000006.tmp-host-1"
-    junk.mkdir()
-    (junk / "model.safetensors").write_bytes(b"half")
+    real_replace = C.os.replace
+
+    def crash(src: object, dst: object) -> None:
+        if "step-00000006" in str(dst):
+            raise KeyboardInterrupt  # the power goes, say
+        real_replace(src, dst)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(C.os, "replace", crash)
+    with pytest.raises(KeyboardInterrupt):
+        train(_cfg(synth_data, tmp_path / "r", steps=6, resume=True))
+    monkeypatch.undo()
+    left = list((tmp_path / "r/checkpoints").glob("step-00000006*"))
+    assert left and all(".tmp-" in p.name for p in left)  # half-done, under its temporary name
     step, folder = C.latest(tmp_path / "r") or (None, None)
     assert step == 3 and folder is not None and folder.name == "step-00000003"
     _, cfg, s = C.load_model(tmp_path / "r")
     assert s == 3 and cfg.object_points == N
+    assert train(_cfg(synth_data, tmp_path / "r", steps=6, resume=True)).steps == 6
+    assert (C.latest(tmp_path / "r") or (0, None))[0] == 6
+    assert not list((tmp_path / "r/checkpoints").glob("*.tmp-*"))  # the leftover cleared
 
 
 def test_a_resume_on_other_data_or_ranks_is_refused(synth_data: Path, tmp_path: Path) -> None:
