@@ -120,7 +120,7 @@ def test_crash_mid_checkpoint_keeps_the_previous_one(
     def crash(src: object, dst: object) -> None:
         if "step-00000006" in str(dst):
             raise KeyboardInterrupt  # the power goes, say
-        real_replace(src, dst)  # type: ignore[arg-type]
+        real_replace(src, dst)
 
     monkeypatch.setattr(C.os, "replace", crash)
     with pytest.raises(KeyboardInterrupt):
