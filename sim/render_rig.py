@@ -32,6 +32,7 @@ from more.core.capture import CameraInfo, CaptureWriter, read_cameras
 from more.core.errors import MoreError
 from more.core.folders import check_folder, claim_folder
 from more.core.geometry_np import rotation_z
+from more.core.io import read_json, write_json_atomic
 from more.sim import render as R
 
 SCENES = ("board", "board-on-robot", "object")
@@ -98,6 +99,10 @@ def _rig(cfg: RenderRigConfig) -> tuple[dict[str, CameraInfo], dict[str, np.ndar
     return cams, poses
 
 
+SETTINGS_NAME = "render_rig.json"
+"""A rendered capture's settings, beside its frames (see :func:`render_rig`)."""
+
+
 def render_rig(cfg: RenderRigConfig) -> Path:
     cams, T_world_cam = _rig(cfg)
     board = cfg.scene in ("board", "board-on-robot")
@@ -105,7 +110,28 @@ def render_rig(cfg: RenderRigConfig) -> Path:
     check_folder(cfg.out, "capture")
     if (cfg.out / "cameras.json").is_file() and read_cameras(cfg.out).keys() != cams.keys():
         raise MoreError(f"{cfg.out} holds a capture of other cameras; choose another --out")
+    # What the frames were rendered with (all but --poses, which a resume may raise): a
+    # resume with another scene, board or render option would mix two captures in one.
+    made = {"scene": cfg.scene, "seed": cfg.seed, "cameras": cfg.cameras,
+            "resolution": cfg.resolution, "distortion": cfg.distortion,
+            "board": spec.to_json() if board else None, "supersample": cfg.supersample,
+            "depth_noise": cfg.depth_noise, "holes": cfg.holes}  # fmt: skip
+    record = cfg.out / SETTINGS_NAME
+    if record.is_file():
+        before = read_json(record, "a rendered capture's settings")
+        differ = sorted(k for k in made if before.get(k) != made[k])
+        if differ:
+            raise MoreError(
+                f"{cfg.out} was rendered with other settings ({', '.join(differ)} differ); "
+                "rerun with those to add frames, or choose another --out"
+            )
+    elif (cfg.out / "cameras.json").is_file():  # rendered before settings were kept
+        old = read_json(cfg.out / "ground_truth.json", "ground truth") if (
+            cfg.out / "ground_truth.json").is_file() else {}  # fmt: skip
+        if isinstance(old, dict) and old.get("scene", cfg.scene) != cfg.scene:
+            raise MoreError(f"{cfg.out} holds a {old['scene']} capture; choose another --out")
     writer = CaptureWriter(claim_folder(cfg.out, "capture"), cams)
+    write_json_atomic(record, made)
     opts = R.RenderOptions(cfg.supersample, cfg.depth_noise, cfg.holes)
     truth: dict[str, Any] = {
         "world": "sim",

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from more.core.capture import open_capture
 from more.core.episode import list_shards, read_manifest, read_shard
 from more.core.errors import MoreError
 from more.sim.generate import GenerateConfig, generate
@@ -233,6 +234,18 @@ def test_generate_and_render_rig_refuse_each_others_folders(
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "camera capture" in err[0] and "episode dataset" in err[0], err
     assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+    # A resume adds frames only with the settings the capture was rendered with: another
+    # scene or render option would mix two captures in one folder (it did; the truth file
+    # of one scene then described the other's frames).
+    more = [a if a != "1" or k != 7 else "2" for k, a in enumerate(render)]
+    assert more[6:8] == ["--poses", "2"]
+    for other in (["--scene", "object"], ["--supersample", "3"], ["--no-holes"]):
+        changed = [*more, *other] if other[0] != "--scene" else [*more[:3], "object", *more[4:]]
+        capsys.readouterr()
+        assert main([*changed, "--out", str(cap)]) == 2
+        assert "rendered with other settings" in capsys.readouterr().err
+    assert main([*more, "--out", str(cap)]) == 0  # the same settings: one frame more
+    assert len(open_capture(cap).frames) == 2
 
 
 _EPISODE_DIGESTS = """
