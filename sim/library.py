@@ -152,9 +152,13 @@ def _run_checks(asset_id: str) -> str:
 
 
 def _cache_path(asset_id: str) -> Path:
+    """A candidate's cached check, keyed by the check's version and the meshes' (a mesh
+    rebuilt by a PROCESSING_VERSION bump is checked again, not read from the old one)."""
     from more.sim.assets import cache_dir
+    from more.sim.meshes import PROCESSING_VERSION
 
-    return cache_dir() / "library" / f"{asset_id.replace('/', '__')}-v{LIBRARY_VERSION}.json"
+    name = f"{asset_id.replace('/', '__')}-v{LIBRARY_VERSION}-p{PROCESSING_VERSION}.json"
+    return cache_dir() / "library" / name
 
 
 def _cached_check(asset_id: str) -> dict[str, object]:

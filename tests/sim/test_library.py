@@ -191,3 +191,14 @@ def test_the_shapes_do_not_depend_on_numpys_cpu_kernels() -> None:
     ids = [f"deform/{f}_{k:03d}" for f in S.FAMILY_COUNTS if f != "pbmesh" for k in (0, 7)]
     on, off = outputs_with_and_without_avx512(_SURFACE_DIGESTS, ids)
     assert on == off and on.count("\n") == len(ids)
+
+
+def test_a_cached_check_belongs_to_its_meshes(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A PROCESSING_VERSION bump (meshes rebuilt) gives every candidate a new cache key:
+    a resumed library build read the old meshes' outcomes (the check's own version alone
+    keyed them)."""
+    from more.sim import meshes
+
+    before = L._cache_path("deform/bunny")
+    monkeypatch.setattr(meshes, "PROCESSING_VERSION", meshes.PROCESSING_VERSION + 1)
+    assert L._cache_path("deform/bunny") != before
