@@ -663,13 +663,24 @@ def _mix_refs(cfg: TrainConfig, mcfg: ModelConfig) -> list[Any]:
 
 
 def _val_batches(refs: list[Any], mcfg: ModelConfig, cfg: TrainConfig) -> list[Batch]:
+    """The fixed validation batches. A bad val episode is refused as a training one is (it
+    was dropped without a word); a val split too small for one batch, or for
+    --val-batches of them, is said once (no validation, or windows seen twice)."""
     stream = ShardStream(refs, mcfg, cfg.batch_size, seed=12345)
     out: list[Batch] = []
-    it = iter(stream)
-    for item in it:
-        if not isinstance(item, Batch) or len(out) >= cfg.val_batches:
+    for item in stream:
+        if len(out) >= cfg.val_batches:
             break
+        if not isinstance(item, Batch):
+            raise MoreError(f"val split: {item.message}")
         out.append(item)
+    windows = sum(max(0, r.frames - mcfg.history - mcfg.horizon + 1) for r in refs)
+    if not out:
+        print(f"note: the val split holds {windows} window(s), under one batch of "
+              f"{cfg.batch_size}; training runs without validation")  # fmt: skip
+    elif windows < len(out) * cfg.batch_size:
+        print(f"note: the val split holds {windows} window(s); its {len(out)} batch(es) of "
+              f"{cfg.batch_size} see some twice")  # fmt: skip
     return out
 
 

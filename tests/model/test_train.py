@@ -89,6 +89,28 @@ def test_resume_is_bit_for_bit(synth_data: Path, tmp_path: Path, noise: float) -
     assert json.loads((tmp_path / "cut/config.json").read_text())["model"]["object_points"] == N
 
 
+def test_validation_data_problems_are_said(
+    synth_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """More val batches than the val split has windows: said once (its windows are seen
+    several times); a val episode with NaN points is refused like a training one (it was
+    dropped without a word)."""
+    from more.core.episode import read_shard
+
+    # The synthetic val split: 6 episodes of 16 frames, 36 windows; 10 batches of 4 want 40.
+    train(_cfg(synth_data, tmp_path / "r", steps=1, val_batches=10, checkpoint_every=1))
+    assert "note: the val split holds 36 window(s)" in capsys.readouterr().out
+    bad = tmp_path / "bad"
+    shutil.copytree(synth_data, bad)
+    shard = next(s for s in sorted(bad.glob("*/shard-*.h5"))
+                 if any(e.info.get("object_split") == "val" for e in read_shard(s)))  # fmt: skip
+    k = next(i for i, e in enumerate(read_shard(shard)) if e.info.get("object_split") == "val")
+    with h5py.File(shard, "r+") as f:  # a shard damaged after it was written (checked then)
+        f[f"episodes/{k:06d}/object_points"][2, 5] = np.nan
+    with pytest.raises(MoreError, match="val split: .*NaN"):
+        train(_cfg(bad, tmp_path / "r2", steps=1, checkpoint_every=1))
+
+
 def test_validation_runs_every_val_every_steps(synth_data: Path, tmp_path: Path) -> None:
     """--val-every is kept off the log steps too (it ran only where a log step fell on it:
     log 4, val 3 validated at 12, 24, ...)."""

@@ -70,6 +70,9 @@ def _forward_share(episodes: list[Episode]) -> float:
 
 
 def test_rigid_episodes_keep_pairwise_distances(rigid: list[Episode]) -> None:
+    """Point i is one material point in every frame: the stored frames of a rigid body keep
+    its pairwise distances (a per-frame order, a frame of another episode, or a float32
+    cast of large world coordinates would break them; the points are R p + t of one set)."""
     assert len(rigid) == 24
     for e in rigid:
         pts = torch.from_numpy(e.object_points.astype(np.float64))
