@@ -107,7 +107,7 @@ def test_validation_data_problems_are_said(
     k = next(i for i, e in enumerate(read_shard(shard)) if e.info.get("object_split") == "val")
     with h5py.File(shard, "r+") as f:  # a shard damaged after it was written (checked then)
         f[f"episodes/{k:06d}/object_points"][2, 5] = np.nan
-    with pytest.raises(MoreError, match="val split: .*NaN"):
+    with pytest.raises(MoreError, match=r"val split: .*NaN"):
         train(_cfg(bad, tmp_path / "r2", steps=1, checkpoint_every=1))
 
 
