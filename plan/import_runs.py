@@ -192,11 +192,16 @@ def import_runs(cfg: ImportConfig) -> ImportResult:
         # way) recognises its shards; shards of before kept the paths as typed.
         sources = [str(p.resolve()) for p in chunk]
         if path.is_file():
-            n, info = read_shard_info(path)
+            _, info = read_shard_info(path)
             if info.get("sources") not in (sources, [str(p) for p in chunk]):
                 raise MoreError(
                     f"{path} holds other trials than this import's shard {k} (the runs "
                     "changed since); import into a new --out"
+                )
+            if "frames" not in info:  # written before logs were cut at their transits
+                raise MoreError(
+                    f"{path} holds whole trial logs, transits included (an import of before "
+                    "they were cut); import into a new --out"
                 )
             kept += 1
             frames += int(info.get("frames", 0))

@@ -451,8 +451,14 @@ def plan(
             # The exp(-cost / temperature)-weighted mean of the perturbed end points,
             # scored as one more candidate (temperature relative to the cost spread).
             best = c2.min(axis=1)
-            spread = max(float(best.std()), 1e-9)
-            w = np.exp(-(best - best.min()) / (cfg.temperature * spread))
+            # Over the finite costs only: one diverged sample (+inf) made the spread NaN
+            # and every weight with it; a diverged sample gets weight 0.
+            ok = np.isfinite(best)
+            if not ok.any():
+                break
+            spread = max(float(best[ok].std()), 1e-9)
+            w = np.where(ok, np.exp(-(np.where(ok, best, 0.0) - best[ok].min())
+                                    / (cfg.temperature * spread)), 0.0)  # fmt: skip
             end = (w[:, None] * extra.poses[:, -1, :3, 3]).sum(axis=0) / w.sum()
             k = int(np.argmin(best))
             mean = _retarget(_subset(extra, np.array([k])), end[None], tool_at, history, clamp)

@@ -75,6 +75,17 @@ def _settings(folder: Path) -> dict[str, Any]:
     return {k: cfg.get(k) for k in SETTINGS if k in cfg}
 
 
+def _differ(a: dict[str, Any], b: dict[str, Any]) -> set[str]:
+    """The settings in which two folders differ, as ``more run``'s own check reads them: a
+    key one config lacks is an option added since, at its default then; a key with no
+    default (``goal_sha256``) counts only where both have it."""
+    from more.plan.trials import _setting_defaults
+
+    defaults = _setting_defaults()
+    fa, fb = {**defaults, **a}, {**defaults, **b}
+    return {k for k in {*a, *b} if (k in fa and k in fb) and fa[k] != fb[k]}
+
+
 def collect(dirs: list[Path]) -> Collected:
     """Every trial summary under ``dirs``, grouped so that no row mixes settings.
 
@@ -104,7 +115,7 @@ def collect(dirs: list[Path]) -> Collected:
     notes = []
     for (task, method), parts in sorted(groups.items()):
         first = parts[0][1]
-        differ = sorted({k for _, s, _ in parts for k in {*s, *first} if s.get(k) != first.get(k)})
+        differ = sorted({k for _, s, _ in parts for k in _differ(s, first)})
         same = not differ
         if differ:
             notes.append(f"{task}/{method}: one row per folder; they differ in {', '.join(differ)}")

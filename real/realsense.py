@@ -462,7 +462,6 @@ class _PipelineStream:
         self.pipe: Any = rs.pipeline()
         self.profile = _start(self.pipe, cfg, False, where)
         self.timeout_ms = int(WAIT_TIMEOUT_S * 1000)
-        self.where = where
         colour = self.profile.get_stream(rs.stream.color)
         depth_scale = self.profile.get_device().first_depth_sensor().get_depth_scale()
         self.info = camera_info(colour, depth_scale)
@@ -683,7 +682,12 @@ def find_recordings(folder: Path) -> dict[str, Path]:
     folder = Path(folder)
     if not folder.is_dir():
         raise MoreError(f"{folder}: no such recordings folder")
-    found = sorted(p for p in folder.iterdir() if p.suffix in RECORDING_SUFFIXES and p.is_file())
+    found = sorted(
+        p
+        for p in folder.iterdir()
+        # (not a crash's hidden .<serial>.partial.db3)
+        if p.suffix in RECORDING_SUFFIXES and p.is_file() and not p.name.startswith(".")
+    )
     if not found:
         raise MoreError(f"{folder}: no <serial>.db3 or <serial>.bag recordings in it")
     out: dict[str, Path] = {}

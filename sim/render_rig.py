@@ -99,6 +99,9 @@ def _rig(cfg: RenderRigConfig) -> tuple[dict[str, CameraInfo], dict[str, np.ndar
     return cams, poses
 
 
+MAX_DRAWS = 20
+"""Objects drawn for one place before a mesh that does not load is an error (a
+pybullet_data without the meshes would draw for ever)."""
 SETTINGS_NAME = "render_rig.json"
 """A rendered capture's settings, beside its frames (see :func:`render_rig`)."""
 
@@ -206,12 +209,13 @@ def _render_objects(
                 np.array([0.5, 0.0]) + rng.uniform(-0.15, 0.15, 2) for _ in range(n - 1)
             ]
             for k in range(n):
-                while True:  # a mesh that does not load (random_urdfs/168): draw again
+                for tries in range(MAX_DRAWS):  # a mesh that does not load: draw again
                     try:
                         asset = A.load_rigid(str(rng.choice(ids)))
                         break
-                    except MoreError:
-                        continue
+                    except MoreError:  # (random_urdfs/168 is all NaN vertices)
+                        if tries == MAX_DRAWS - 1:
+                            raise
                 yaw = rng.uniform(-np.pi, np.pi)
                 T = np.eye(4)
                 T[:3, :3] = rotation_z(yaw)

@@ -8,7 +8,14 @@ import h5py
 import numpy as np
 import pytest
 
-from more.core.episode import Episode, check_dataset, read_manifest, read_shard, write_shard
+from more.core.episode import (
+    Episode,
+    check_dataset,
+    read_manifest,
+    read_shard,
+    read_shard_info,
+    write_shard,
+)
 from more.core.folders import require_kind
 from more.model.config import model_config
 from more.model.data import scan
@@ -81,11 +88,18 @@ def test_imported_episodes_are_the_trial_logs_observations(
         # A shard written before sources were absolute holds the paths as typed.
         first = sorted(out.glob("shard-*.h5"))[0]
         typed = [str(p) for p in sorted(Path("runs").glob("*/*/trial_*.h5"))[:1]]
-        write_shard(first, read_shard(first), {"sources": typed, "discarded": []})
+        _, kept_info = read_shard_info(first)
+        write_shard(first, read_shard(first), {**kept_info, "sources": typed})
         assert main(rel) == 0
         assert "0 shard(s) written, 2 kept" in capsys.readouterr().out
-        write_shard(first, read_shard(first), {"sources": ["elsewhere.h5"], "discarded": []})
+        write_shard(first, read_shard(first), {**kept_info, "sources": ["elsewhere.h5"]})
         assert main(rel) == 2  # other trials than this import's: refused
+        # A shard of whole logs (an import from before logs were cut at their transits):
+        # refused, not kept with its transits.
+        write_shard(first, read_shard(first), {"sources": typed, "discarded": []})
+        capsys.readouterr()
+        assert main(rel) == 2
+        assert "holds whole trial logs" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(

@@ -224,6 +224,48 @@ def test_refinement_finds_pushes_between_the_sampled_directions(refine: str) -> 
     assert refined.cost < 0.7 * plain.cost
 
 
+def test_mppi_keeps_refining_when_a_sample_diverges() -> None:
+    """One perturbed sample whose rollout diverged (NaN) costs +inf: MPPI's weights come
+    from the finite samples (its spread read NaN, every weight NaN and the mean a NaN
+    end point), and the refined plan is the one without the diverged sample."""
+    d = FakeDriver()
+    cloud = box_cloud(256)
+    goal = cloud + np.array([0.025 * np.cos(0.6), 0.025 * np.sin(0.6), 0.0], np.float32)
+    cfg = M.MPCConfig(contacts=4, directions=1, push_m=0.03, refine="mppi", refine_iters=3)
+    exact = _heuristic()
+
+    class Diverging:
+        """The exact model, but the first perturbed sample of each refinement is NaN."""
+
+        def __init__(self) -> None:
+            self.calls = 0
+
+        def predict(self, obj_hist: np.ndarray, cands: M.Candidates) -> np.ndarray:
+            self.calls += 1
+            p = exact.predict(obj_hist, cands)
+            if self.calls % 2 == 0:  # the perturbed batch (the mean candidate comes next)
+                p[0] = np.nan
+            return p
+
+        def gate(self, obj_hist: np.ndarray, tool_hist: np.ndarray) -> np.ndarray | None:
+            return None
+
+    def run(predictor: M.Predictor) -> M.Choice:
+        return M.plan(predictor, np.repeat(cloud[None], H, 0), goal,
+                      M.push_candidates(cloud, d.pose, d.tool_points_at, cfg, H,
+                                        np.random.default_rng(0)),
+                      cfg, np.random.default_rng(0), d.tool_points_at, H)  # fmt: skip
+
+    diverging = run(Diverging())
+    assert np.isfinite(diverging.cost) and np.isfinite(diverging.candidates.poses).all()
+    plain_cfg = M.MPCConfig(contacts=4, directions=1, push_m=0.03)
+    plain = M.plan(exact, np.repeat(cloud[None], H, 0), goal,
+                   M.push_candidates(cloud, d.pose, d.tool_points_at, plain_cfg, H,
+                                     np.random.default_rng(0)),
+                   plain_cfg, np.random.default_rng(0), d.tool_points_at, H)  # fmt: skip
+    assert diverging.cost < 0.7 * plain.cost  # the refinement still did its work
+
+
 def test_the_obstacle_term_steers_the_tool_around_a_box() -> None:
     d = FakeDriver()
     cloud = box_cloud(256)

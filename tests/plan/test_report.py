@@ -64,6 +64,14 @@ def test_the_same_settings_in_two_folders_share_a_row(tmp_path: Path) -> None:
     assert r["trials"] == 2 and r["final_cd_mean"] == pytest.approx(np.mean(finals))
     assert res["sources"]["push-fake"]["heuristic"] == [str(a), str(b)]
     assert res["notes"] == []
+    # A folder from before a setting was kept (no key) reads it as its default, as more
+    # run's own check does; a key without a default (goal_sha256) counts where both have
+    # it. They shared no row when one config lacked a key.
+    from more.plan.report import _differ
+
+    assert _differ({"goal": "g.npy"}, {"goal": "g.npy", "goal_sha256": "ab"}) == set()
+    assert _differ({"probes": 2}, {}) == set() and _differ({"probes": 3}, {}) == {"probes"}
+    assert _differ({"goal_sha256": "ab"}, {"goal_sha256": "cd"}) == {"goal_sha256"}
 
 
 def test_one_trial_counted_twice_is_refused(tmp_path: Path) -> None:

@@ -177,6 +177,8 @@ def _foreign_recording(
 def test_playback_reads_a_recording_this_project_did_not_write(tmp_path: Path) -> None:
     (tmp_path / "rec").mkdir()
     colours = _foreign_recording(tmp_path / "rec" / "F1.db3", 8)
+    # A live recording a crash left under its temporary name is no camera of the rig.
+    (tmp_path / "rec" / ".F9.partial.db3").write_bytes(b"half a rosbag")
     with PlaybackSource(tmp_path / "rec") as src:
         assert list(src.cameras) == ["F1"] and src.cameras["F1"].dist_model == "brown_conrady"
         sets = list(src)
