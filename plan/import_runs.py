@@ -7,12 +7,13 @@ Each ``DIR/<task>/<method>/trial_<seed>.h5`` that ``more run`` wrote becomes
 episodes of the dataset schema (:mod:`more.core.episode`): its observed object and
 tool points and tool poses, frame for frame, at the observations' period (the median
 step of their stamps; the pauses while the planner thinks are still frames, with
-nothing moving). A frame that comes more than 1.5 periods after the one before with
-the tool or the object moved in between, or whose tool moved further than 1.5 periods
-at the planner's speed limit (a transit to a push's start, a grasp's closing: many
-control periods logged as one observation), ends an episode: the next one starts
-there, so no episode holds a step the robot did not take in one period. Pieces
-shorter than ``MIN_FRAMES`` are left out (counted). What a trial log cannot say is
+nothing moving). A transit (to a push's start, or a grasp's closing: many control
+periods logged as one observation, its frame's phase ``transit`` in the log) ends an
+episode: the next one starts at that frame, so no episode holds a step the robot did
+not take in one period. (A log without phases is cut where a frame comes more than 1.5
+periods after the one before with something moved, or where the tool moved further
+than 1.5 periods at the planner's speed limit.) Pieces shorter than ``MIN_FRAMES`` are
+left out (counted). What a trial log cannot say is
 given or derived: the regime (``--regime``), the action (a grasp for ``deform_p``,
 else a push), the split (``--split``), and the object and tool (the run's
 ``--object``/``--tool``, else ``task:<task>``). ``simulator`` names where it ran:
@@ -120,13 +121,22 @@ MOVED_M = 0.001
 """A gap between two observations with a point moved this far is not a pause."""
 
 
-def pieces(obj: np.ndarray, tool: np.ndarray, stamps: np.ndarray, dt: float) -> list[slice]:
-    """The runs of frames one period apart (or paused, nothing moving), in order."""
+def pieces(
+    obj: np.ndarray, tool: np.ndarray, stamps: np.ndarray, dt: float, transit: np.ndarray | None
+) -> list[slice]:
+    """The runs of frames one control period apart (or paused, nothing moving), in order:
+    cut before every frame ``transit`` marks, or, for a log without phases, where the
+    stamps and the motion say a transit happened. (A twin's stamps are wall time, each
+    frame its renders' seconds: only the phases read it right.)"""
     from more.plan.driver import Limits
 
     reach = 1.5 * Limits().max_speed * dt  # the farthest a tool goes in a period, and some
     starts = [0]
     for k in range(1, len(stamps)):
+        if transit is not None:
+            if transit[k]:
+                starts.append(k)
+            continue
         gap = stamps[k] - stamps[k - 1] > 1.5 * dt
         tool_step = float(np.linalg.norm(tool[k] - tool[k - 1], axis=-1).max())
         moved = max(float(np.abs(obj[k] - obj[k - 1]).max()), tool_step)
@@ -150,6 +160,11 @@ def read_trial(log: Path, cfg: ImportConfig) -> tuple[list[Episode], int]:
             tool = np.asarray(g["tool_points"], np.float32)
             poses = np.asarray(g["tool_pose"], np.float32)
             stamps = np.asarray(g["stamp"], np.float64)
+            transit = None
+            if "phase" in g and "phases" in g.attrs:
+                names = json.loads(g.attrs["phases"])
+                if "transit" in names:
+                    transit = np.asarray(g["phase"]) == names.index("transit")
     except (OSError, KeyError, ValueError) as exc:
         raise MoreError(f"{log}: not a trial log of more run ({exc})") from None
     steps = np.diff(stamps)
@@ -165,7 +180,7 @@ def read_trial(log: Path, cfg: ImportConfig) -> tuple[list[Episode], int]:
     }  # fmt: skip
     dt = float(np.median(steps))
     out, left = [], 0
-    for k, s in enumerate(pieces(obj, tool, stamps, dt)):
+    for k, s in enumerate(pieces(obj, tool, stamps, dt, transit)):
         if s.stop - s.start < MIN_FRAMES:
             left += s.stop - s.start
             continue
