@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import h5py
@@ -72,6 +73,21 @@ def test_imported_episodes_are_the_trial_logs_observations(
         for ep in mine:
             a = int(ep.info["first_frame"])
             assert not any(a < j < a + ep.num_frames for j in jumps)
+    # Stamps of wall time (a twin renders each frame for seconds, unevenly): the phases
+    # still cut at the transits only (a rule on the stamps cut the pushes apart).
+    jittered = tmp_path / "jittered"
+    shutil.copytree(runs, jittered)
+    rng = np.random.default_rng(0)
+    for log in sorted(jittered.glob("*/*/trial_*.h5")):
+        with h5py.File(log, "r+") as f:
+            steps = rng.uniform(1.0, 3.5, len(f["frames/stamp"]))
+            f["frames/stamp"][...] = np.cumsum(steps)
+    again = tmp_path / "data2"
+    assert main([*argv[:2], str(jittered), *argv[3:6], str(again), *argv[7:]]) == 0
+    firsts = [
+        ep.info["first_frame"] for s in sorted(again.glob("shard-*.h5")) for ep in read_shard(s)
+    ]
+    assert firsts == [1, 12, 23, 1, 12]
     # The training reader takes them as they are.
     mcfg = model_config("tiny", "more", object_points=256, tool_points=20)
     assert len(scan(out, "train", mcfg)) == 5
