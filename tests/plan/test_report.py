@@ -44,7 +44,7 @@ def test_trials_with_another_goal_get_their_own_row(tmp_path: Path) -> None:
         assert r["final_cd_mean"] == pytest.approx(np.mean(_finals(d / "push-fake" / "heuristic")))
         assert res["sources"]["push-fake"][f"heuristic@{d}"] == [str(d)]
     assert rows[f"heuristic@{b}"]["final_cd_mean"] > rows[f"heuristic@{a}"]["final_cd_mean"]
-    note = "push-fake/heuristic: one row per folder; they differ in goal, goal_sha256"
+    note = "push-fake/heuristic: one row per folder; they differ in goal"  # (a has no sha)
     assert res["notes"] == [note]
     md = markdown(res)
     assert f"| {a} |" in md and f"| {b} |" in md and "differ in goal" in md
