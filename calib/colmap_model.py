@@ -29,11 +29,16 @@ def matrix(r: pycolmap.Rigid3d | None) -> np.ndarray:
     return T
 
 
+def has_skew(cam: CameraInfo) -> bool:
+    """Whether ``cam``'s K has a skew term, which COLMAP's camera models lack."""
+    return bool(abs(cam.K[0, 1]) > 1e-9 * abs(cam.K[0, 0]))
+
+
 def colmap_camera(cam: CameraInfo, camera_id: int) -> pycolmap.Camera:
     """The COLMAP camera that solves ``cam``'s detections (see :func:`solver_pixels`).
     COLMAP's camera models have no skew: a K with one is refused (solved as if it had
     none, its poses would be biased against the residuals reported with it)."""
-    if abs(cam.K[0, 1]) > 1e-9 * abs(cam.K[0, 0]):
+    if has_skew(cam):
         raise MoreError(
             f"camera {camera_id}: its K has a skew term ({cam.K[0, 1]:g} px), which COLMAP's "
             "camera models have none of; use --solver scipy, or intrinsics without skew"

@@ -43,6 +43,7 @@ from more.calib.check import (
     rig_cameras,
 )
 from more.calib.colmap_ba import solve_board_world_colmap, solve_robot_world_colmap
+from more.calib.colmap_model import has_skew
 from more.calib.init import board_world_guess, robot_world_guess
 from more.calib.poses import invert, pose_errors
 from more.calib.solve import (
@@ -170,7 +171,7 @@ def calibrate_rig(cfg: RigConfig) -> RigResult:
     cams = dict(cap.cameras)
     if cfg.intrinsics in ("calibrate", "refine"):
         cams = {s: calibrate_intrinsics(cap, spec, obs, s, frames) for s in cams}
-    skewed = [s for s, c in cams.items() if abs(c.K[0, 1]) > 1e-9 * abs(c.K[0, 0])]
+    skewed = [s for s, c in cams.items() if has_skew(c)]
     if skewed and cfg.solver == "pycolmap":
         raise MoreError(
             f"camera {skewed[0]}: its K has a skew term ({cams[skewed[0]].K[0, 1]:g} px), which "

@@ -18,7 +18,6 @@ one line saying how to rebuild it. ``more ship RUN --name NAME`` makes one
 
 from __future__ import annotations
 
-import hashlib
 import importlib.resources
 import os
 import re
@@ -28,7 +27,7 @@ from typing import Any
 import torch
 
 from more.core.errors import MoreError
-from more.core.io import read_json
+from more.core.io import file_sha256, read_json
 from more.model.config import ModelConfig
 
 WEIGHTS = "model.safetensors"
@@ -101,12 +100,8 @@ def folder(name: str) -> Path:
     return path
 
 
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+sha256 = file_sha256
+"""A shipped file's digest (``more.core.io.file_sha256``)."""
 
 
 def provenance(name: str) -> dict[str, Any]:

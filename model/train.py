@@ -212,7 +212,8 @@ def _check_resume(cfg: TrainConfig, world: int) -> None:
     """Refuse, on every rank before anything is written, a --resume that would not train
     what the run would have: other data under --data, or another number of ranks (each
     rank's batch and shards depend on it, and the batches to skip are counted per rank)."""
-    if not cfg.resume or C.latest(cfg.out) is None:
+    found = C.latest(cfg.out) if cfg.resume else None
+    if found is None:
         return
     stored = C.read_run_config(cfg.out)
     digest = stored.get("data_digest")
@@ -221,8 +222,6 @@ def _check_resume(cfg: TrainConfig, world: int) -> None:
             f"{cfg.out} was trained on other data than {cfg.data} holds (its manifests "
             "differ); resume with the run's dataset, or train a new run"
         )
-    found = C.latest(cfg.out)
-    assert found is not None
     state = read_json(found[1] / "state.json", "a checkpoint state")
     ranks = int(state.get("world", 1)) if isinstance(state, dict) else 1
     if ranks != world:

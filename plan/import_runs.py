@@ -134,13 +134,13 @@ def pieces(
     starts = [0]
     for k in range(1, len(stamps)):
         if transit is not None:
-            if transit[k]:
-                starts.append(k)
-            continue
-        gap = stamps[k] - stamps[k - 1] > 1.5 * dt
-        tool_step = float(np.linalg.norm(tool[k] - tool[k - 1], axis=-1).max())
-        moved = max(float(np.abs(obj[k] - obj[k - 1]).max()), tool_step)
-        if (gap and moved > MOVED_M) or tool_step > reach:
+            cut = bool(transit[k])
+        else:
+            gap = stamps[k] - stamps[k - 1] > 1.5 * dt
+            tool_step = float(np.linalg.norm(tool[k] - tool[k - 1], axis=-1).max())
+            moved = max(float(np.abs(obj[k] - obj[k - 1]).max()), tool_step)
+            cut = (gap and moved > MOVED_M) or tool_step > reach
+        if cut:
             starts.append(k)
     ends = [*starts[1:], len(stamps)]
     return [slice(a, b) for a, b in zip(starts, ends, strict=True)]

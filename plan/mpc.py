@@ -457,8 +457,8 @@ def plan(
             if not ok.any():
                 break
             spread = max(float(best[ok].std()), 1e-9)
-            w = np.where(ok, np.exp(-(np.where(ok, best, 0.0) - best[ok].min())
-                                    / (cfg.temperature * spread)), 0.0)  # fmt: skip
+            w = np.zeros_like(best)
+            w[ok] = np.exp(-(best[ok] - best[ok].min()) / (cfg.temperature * spread))
             end = (w[:, None] * extra.poses[:, -1, :3, 3]).sum(axis=0) / w.sum()
             k = int(np.argmin(best))
             mean = _retarget(_subset(extra, np.array([k])), end[None], tool_at, history, clamp)

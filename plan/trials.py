@@ -35,7 +35,7 @@ from tqdm import tqdm
 from more.core.errors import MoreError
 from more.core.executor import Failed, Tick, check_parallel, fetch, make_executor
 from more.core.folders import check_folder, claim_folder
-from more.core.io import atomic_path, move_aside, read_json, write_json_atomic
+from more.core.io import atomic_path, file_sha256, move_aside, read_json, write_json_atomic
 from more.plan import mpc as M
 from more.plan.driver import Driver, DriverFault, PerceptionLost, SceneFault
 from more.plan.episode import EpisodeConfig, EpisodeLog, check_goal, route_index, run_episode
@@ -160,9 +160,7 @@ class RunConfig:
         # The goal file by its content too: the same path rewritten is another goal.
         goal = None if self.goal is None else Path(self.goal)
         if goal is not None and goal.is_file():
-            import hashlib
-
-            flat["goal_sha256"] = hashlib.sha256(goal.read_bytes()).hexdigest()
+            flat["goal_sha256"] = file_sha256(goal)
         return flat
 
 
@@ -327,7 +325,7 @@ def goal_folder(cfg: RunConfig, task_dir: Path) -> Path:
 
     rig = None
     if cfg.rig is not None and Path(cfg.rig).is_file():  # by content: a moved rig agrees
-        rig = hashlib.sha256(Path(cfg.rig).read_bytes()).hexdigest()
+        rig = file_sha256(Path(cfg.rig))
     made = {"object": cfg.object, "tool": cfg.tool, "object_points": cfg.object_points,
             "tool_points": cfg.tool_points, "rig": rig,
             "rig_capture": None if cfg.rig_capture is None else str(cfg.rig_capture)}  # fmt: skip

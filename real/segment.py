@@ -309,13 +309,11 @@ def segment_capture(
     segmenter's options) and the rig file's digest are kept in ``masks.json``; a rerun
     with others is refused, so one capture's masks never mix two segmentations.
     """
-    import hashlib
-
     from tqdm import tqdm
 
     from more.calib.rig import check_rig_matches, read_rig
     from more.core.capture import image_path, open_capture, write_png
-    from more.core.io import read_json, write_json_atomic
+    from more.core.io import file_sha256, read_json, write_json_atomic
 
     cap = open_capture(capture)
     if Path(out).resolve() != Path(capture).resolve():
@@ -324,7 +322,7 @@ def segment_capture(
     check_rig_matches(cap, rig, str(rig_path))
     cams, poses = views_for(rig, cap.serials, str(rig_path))
     made = {"segmenter": segmenter.name, **dict(settings or {}),
-            "rig_sha256": hashlib.sha256(Path(rig_path).read_bytes()).hexdigest()}  # fmt: skip
+            "rig_sha256": file_sha256(Path(rig_path))}  # fmt: skip
     record = cap.root / MASKS_NAME
     if record.is_file():
         before = read_json(record, "a capture's mask settings")
