@@ -30,7 +30,7 @@ from more.core.errors import MoreError
 from more.core.figures import pyplot, save_figure
 from more.core.folders import require_kind
 from more.core.io import atomic_path, read_json, write_json_atomic
-from more.plan.trials import SETTINGS, success_finals, summarise
+from more.plan.trials import SETTINGS, settings_differ, success_finals, summarise
 
 
 @dataclass
@@ -75,17 +75,6 @@ def _settings(folder: Path) -> dict[str, Any]:
     return {k: cfg.get(k) for k in SETTINGS if k in cfg}
 
 
-def _differ(a: dict[str, Any], b: dict[str, Any]) -> set[str]:
-    """The settings in which two folders differ, as ``more run``'s own check reads them: a
-    key one config lacks is an option added since, at its default then; a key with no
-    default (``goal_sha256``) counts only where both have it."""
-    from more.plan.trials import _setting_defaults
-
-    defaults = _setting_defaults()
-    fa, fb = {**defaults, **a}, {**defaults, **b}
-    return {k for k in {*a, *b} if (k in fa and k in fb) and fa[k] != fb[k]}
-
-
 def collect(dirs: list[Path]) -> Collected:
     """Every trial summary under ``dirs``, grouped so that no row mixes settings.
 
@@ -115,7 +104,7 @@ def collect(dirs: list[Path]) -> Collected:
     notes = []
     for (task, method), parts in sorted(groups.items()):
         first = parts[0][1]
-        differ = sorted({k for _, s, _ in parts for k in _differ(s, first)})
+        differ = sorted({k for _, s, _ in parts for k in settings_differ(s, first)})
         same = not differ
         if differ:
             notes.append(f"{task}/{method}: one row per folder; they differ in {', '.join(differ)}")

@@ -304,15 +304,22 @@ def _check_same_settings(folder: Path, resolved: dict[str, Any]) -> None:
     old = read_json(path, "a trials config")
     if not isinstance(old, dict):
         raise MoreError(f"{path}: a trials config is a JSON object")
-    # A key the old config lacks is an option added since: it had its default then.
-    was = {**_setting_defaults(), **{k: v for k, v in old.items() if k in SETTINGS}}
-    diff = [k for k in SETTINGS if k in was and was[k] != resolved.get(k)]
+    diff = settings_differ(old, resolved)
     if diff:
-        k = diff[0]
+        k, was = diff[0], {**_setting_defaults(), **old}
         raise MoreError(
-            f"{folder} holds trials run with {k}={was[k]!r} (now {resolved.get(k)!r}); "
+            f"{folder} holds trials run with {k}={was.get(k)!r} (now {resolved.get(k)!r}); "
             "choose another --out, or rerun with the same settings to resume"
         )
+
+
+def settings_differ(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    """The settings (in :data:`SETTINGS` order) in which two trials configs differ. A key
+    that one config lacks is an option added since, at its default then; a key with no
+    default (``goal_sha256``) counts only where both have it."""
+    defaults = _setting_defaults()
+    fa, fb = {**defaults, **a}, {**defaults, **b}
+    return [k for k in SETTINGS if (k in a or k in b) and k in fa and k in fb and fa[k] != fb[k]]
 
 
 def goal_folder(cfg: RunConfig, task_dir: Path) -> Path:

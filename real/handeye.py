@@ -28,6 +28,7 @@ from more.core.errors import MoreError
 from more.real.arm import Arm
 from more.real.realsense import CameraInfo, FrameSet, FrameSource, SourceStats
 from more.real.record import RecordConfig, RecordResult, record_from
+from more.real.safety import rotation_angle
 
 
 @dataclass(frozen=True)
@@ -110,8 +111,7 @@ STILL_TIMEOUT_S = 3.0
 
 def _apart(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     """Metres and radians between two poses."""
-    c = (float(np.trace(a[:3, :3].T @ b[:3, :3])) - 1.0) / 2.0
-    return float(np.linalg.norm(a[:3, 3] - b[:3, 3])), float(np.arccos(np.clip(c, -1.0, 1.0)))
+    return float(np.linalg.norm(a[:3, 3] - b[:3, 3])), rotation_angle(a[:3, :3], b[:3, :3])
 
 
 class _Posed:

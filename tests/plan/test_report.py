@@ -67,11 +67,11 @@ def test_the_same_settings_in_two_folders_share_a_row(tmp_path: Path) -> None:
     # A folder from before a setting was kept (no key) reads it as its default, as more
     # run's own check does; a key without a default (goal_sha256) counts where both have
     # it. They shared no row when one config lacked a key.
-    from more.plan.report import _differ
+    from more.plan.trials import settings_differ as _differ
 
-    assert _differ({"goal": "g.npy"}, {"goal": "g.npy", "goal_sha256": "ab"}) == set()
-    assert _differ({"probes": 2}, {}) == set() and _differ({"probes": 3}, {}) == {"probes"}
-    assert _differ({"goal_sha256": "ab"}, {"goal_sha256": "cd"}) == {"goal_sha256"}
+    assert _differ({"goal": "g.npy"}, {"goal": "g.npy", "goal_sha256": "ab"}) == []
+    assert _differ({"probes": 2}, {}) == [] and _differ({"probes": 3}, {}) == ["probes"]
+    assert _differ({"goal_sha256": "ab"}, {"goal_sha256": "cd"}) == ["goal_sha256"]
 
 
 def test_one_trial_counted_twice_is_refused(tmp_path: Path) -> None:
