@@ -11,13 +11,16 @@ nothing it is given). A trajectory is:
   layer knows the tool's shape, so that no point of the tool comes within
   ``TABLE_CLEARANCE_M`` of the table top at any rotation the stream takes: one floor
   for the whole stream), the largest single step,
-  the tool speed, the tool acceleration, the rotation speed and the gripper range.
+  the tool speed, the tool acceleration, the rotation speed, the rotation's
+  acceleration and the gripper range.
   The commanded position follows the requested one like a rate-limited servo:
   its velocity changes by at most ``max_acc * dt`` per period and it brakes in
   time (discretely: :func:`_braking_speed`) to stop on a waypoint, so the stream ends at
-  rest and the next one can start from rest. Settling periods are appended after
-  the last waypoint until the tool is there (at most ``SafetyLayer.settle_max``), then
-  braking periods bring whatever speed is left to rest.
+  rest and the next one can start from rest. The rotation follows its waypoints the same
+  way: its angular velocity changes by at most the angular acceleration limit times
+  ``dt`` per period, and it brakes to stop on the rotation asked for. Settling periods
+  are appended after the last waypoint until the tool is there (at most
+  ``SafetyLayer.settle_max``), then braking periods bring whatever speed is left to rest.
 
 Every clip is summarised in one line per reason, which the episode log keeps.
 Units: metres, seconds, radians; poses are ``T_base_tool`` (4x4).
@@ -44,6 +47,8 @@ MAX_TOOL_ACC_MPS2 = 2.0
 MAX_STEP_M = 0.02
 """Largest single position step, whatever the control rate."""
 MAX_ROT_SPEED_RADPS = 1.0
+MAX_ROT_ACC_RADPS2 = 4.0
+"""The turn rate's largest change, per second (1 rad/s reached in a quarter second)."""
 MAX_GRIPPER_WIDTH_M = 0.085
 """The xArm Gripper's full opening."""
 WORKSPACE_MIN_M = (0.25, -0.30, 0.0)
@@ -73,7 +78,8 @@ CLIP_REPORT_M = 1e-4
 """Clips smaller than this (rounding) are not reported."""
 ROTATION_SPEED_SHARE = 0.5
 """The share of the speed limit that turning may give the farthest limited point (see
-:class:`SafetyLayer`): a tool centre always keeps at least the rest for moving."""
+:class:`SafetyLayer`): a tool centre always keeps at least the rest for moving. The
+turn's acceleration gives that point at most the same share of the acceleration limit."""
 
 
 @dataclass(frozen=True)
@@ -92,6 +98,8 @@ class SafetyLimits:
     """Largest single step between two commands, metres."""
     max_rot_speed: float = MAX_ROT_SPEED_RADPS
     """Tool rotation speed limit, rad/s."""
+    max_rot_acc: float = MAX_ROT_ACC_RADPS2
+    """Tool rotation acceleration limit, rad/s^2."""
     max_width: float = MAX_GRIPPER_WIDTH_M
     """Widest gripper opening, metres."""
     table_z: float = TABLE_Z_M
@@ -101,7 +109,8 @@ class SafetyLimits:
         lo, hi = np.asarray(self.workspace_min, float), np.asarray(self.workspace_max, float)
         if lo.shape != (3,) or hi.shape != (3,) or not np.all(lo < hi):
             raise MoreError(f"safety: workspace min {lo} must be below max {hi} on every axis")
-        for name in ("max_speed", "max_acc", "max_step", "max_rot_speed", "max_width"):
+        for name in ("max_speed", "max_acc", "max_step", "max_rot_speed", "max_rot_acc",
+                     "max_width"):  # fmt: skip
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise MoreError(f"safety: {name} must be a positive number, got {v}")
@@ -152,14 +161,32 @@ def rotation_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
     return float(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
-def turn_towards(Ra: np.ndarray, Rb: np.ndarray, angle: float) -> np.ndarray:
-    """``Ra`` turned by ``angle`` about the axis that takes it to ``Rb`` (Rodrigues)."""
-    from scipy.spatial.transform import Rotation
+def _hat(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
-    rel = Rotation.from_matrix(Ra.T @ Rb).as_rotvec()
-    n = float(np.linalg.norm(rel))
-    step: np.ndarray = Ra @ Rotation.from_rotvec(rel / n * angle).as_matrix()
-    return step
+
+def rotation_exp(v: np.ndarray) -> np.ndarray:
+    """The rotation of rotation vector ``v`` (Rodrigues; numpy, as :func:`rotation_angle`)."""
+    th = float(np.linalg.norm(v))
+    if th < 1e-12:
+        return np.eye(3) + _hat(v)
+    K = _hat(np.asarray(v) / th)
+    out: np.ndarray = np.eye(3) + np.sin(th) * K + (1.0 - np.cos(th)) * (K @ K)
+    return out
+
+
+def rotation_log(R: np.ndarray) -> np.ndarray:
+    """The rotation vector of ``R``, the inverse of :func:`rotation_exp`."""
+    th = rotation_angle(np.eye(3), R)
+    vee = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2.0
+    if th < 1e-7:
+        return vee
+    if th > np.pi - 1e-4:  # sin(th) vanishes: scipy's form holds there
+        from scipy.spatial.transform import Rotation
+
+        out: np.ndarray = Rotation.from_matrix(R).as_rotvec()
+        return out
+    return vee * (th / np.sin(th))
 
 
 def check_trajectory(poses: object, widths: object) -> tuple[np.ndarray, np.ndarray | None]:
@@ -234,14 +261,17 @@ class SafetyLayer:
         limited = arm if tool_points is None else np.concatenate([arm, tool_points])
         self.reach = float(np.linalg.norm(limited, axis=1).max()) if len(limited) else 0.0
         """The farthest point from the tool centre whose speed is limited, metres."""
-        rot_speed = limits.max_rot_speed
+        rot_speed, rot_acc = limits.max_rot_speed, limits.max_rot_acc
         if self.reach > 0:
             rot_speed = min(rot_speed, ROTATION_SPEED_SHARE * limits.max_speed / self.reach)
+            rot_acc = min(rot_acc, ROTATION_SPEED_SHARE * limits.max_acc / self.reach)
+        self.rot_speed, self.rot_acc = rot_speed, rot_acc
+        """The turn rate's cap (rad/s) and its acceleration's (rad/s^2) for this tool."""
         self.rot_max = rot_speed * dt
         self.a_wall = limits.max_acc / (2.0 * np.sqrt(3.0))
         diagonal = float(np.linalg.norm(np.subtract(limits.workspace_max, limits.workspace_min)))
         slowest = limits.max_speed - rot_speed * self.reach  # the centre, turning at the cap
-        need = max(np.pi / rot_speed, diagonal / slowest) / dt
+        need = max(np.pi / rot_speed + 2.0 * rot_speed / rot_acc, diagonal / slowest) / dt
         self.settle_max = max(SETTLE_PERIODS_MAX, int(np.ceil(need)) + 2)
         """Periods that may be appended for the tool to reach a stream's last waypoint."""
 
@@ -255,11 +285,30 @@ class SafetyLayer:
         below = -float((self.tool_points @ np.asarray(R)[2]).min())  # under the centre
         return max(floor, self.limits.table_z + TABLE_CLEARANCE_M + below)
 
-    def _turn(self, rot: np.ndarray, want: np.ndarray) -> tuple[np.ndarray, float]:
-        """One period's rotation from ``rot`` towards ``want`` (at most ``rot_max``), and
-        the angle that was asked for."""
-        turn = rotation_angle(rot, want)
-        return (turn_towards(rot, want, self.rot_max) if turn > self.rot_max else want), turn
+    def _turn(
+        self, rot: np.ndarray, w: np.ndarray, want: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """One period's rotation from ``rot``, turning at ``w`` (rad/s, base frame), towards
+        ``want``, and the new turn rate: a rate-limited servo like the centre's velocity
+        (its change at most ``rot_acc * dt`` a period, braking in time to stop on
+        ``want``, at most ``rot_speed``). Within ``SETTLE_TOL_RAD`` of ``want``, turning
+        less than that a period, it is ``want`` exactly, at rest."""
+        rel = rotation_log(want @ rot.T)
+        turn = float(np.linalg.norm(rel))
+        if turn < SETTLE_TOL_RAD and float(np.linalg.norm(w)) * self.dt < SETTLE_TOL_RAD:
+            return want.copy(), np.zeros(3)
+        brake = float(_braking_speed(turn, self.rot_acc, self.dt))
+        goal = rel * (min(self.rot_speed, brake, turn / self.dt) / turn) if turn > 0 else rel
+        dw = goal - w  # |w| and |goal| are within rot_speed, and so is every step between
+        n, most = float(np.linalg.norm(dw)), self.rot_acc * self.dt
+        w = w + (dw * (most / n) if n > most else dw)
+        return rotation_exp(w * self.dt) @ rot, w
+
+    def _brake_turn(self, rot: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One period of braking the turn rate ``w`` at the acceleration limit."""
+        n = float(np.linalg.norm(w))
+        w = w * (max(0.0, n - self.rot_acc * self.dt) / n) if n > 0 else w
+        return rotation_exp(w * self.dt) @ rot, w
 
     def _box(self, *rotations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The box for the tool-centre point, its floor the highest at ``rotations``."""
@@ -306,13 +355,18 @@ class SafetyLayer:
 
     def _rotations(self, rot: np.ndarray, P: np.ndarray) -> list[np.ndarray]:
         """The rotation of every period the stream may take (rate-limited towards each
-        waypoint's, then settling on the last one's): they do not depend on positions."""
-        out = []
+        waypoint's, then settling on the last one's, then braking whatever turn rate is
+        left): they do not depend on positions, and :meth:`filter` takes the same ones."""
+        out: list[np.ndarray] = []
+        w = np.zeros(3)
         for k in range(len(P) + self.settle_max):
             want = P[min(k, len(P) - 1), :3, :3]
-            if k >= len(P) and rotation_angle(rot, want) < SETTLE_TOL_RAD:
+            if k >= len(P) and not w.any() and rotation_angle(rot, want) < SETTLE_TOL_RAD:
                 break
-            rot, _ = self._turn(rot, want)
+            rot, w = self._turn(rot, w, want)
+            out.append(rot)
+        while w.any():
+            rot, w = self._brake_turn(rot, w)
             out.append(rot)
         return out
 
@@ -360,7 +414,7 @@ class SafetyLayer:
                 f"the tool {TABLE_CLEARANCE_M * 1e3:.0f} mm over the table): {why}"
             )
         prev = prev.clip(lo, hi)  # a measured start may sit a hair outside a wall it was sent to
-        vel = np.zeros(3)
+        vel, spin = np.zeros(3), np.zeros(3)
         out_p, out_w = [], []
         targets = [(P[k], float(W[k])) for k in range(len(P))]
         k = 0
@@ -369,6 +423,7 @@ class SafetyLayer:
             if (
                 k >= len(targets)
                 and np.linalg.norm(T[:3, 3].clip(lo, hi) - prev) < SETTLE_TOL_M
+                and not spin.any()
                 and rotation_angle(rot, T[:3, :3]) < SETTLE_TOL_RAD
             ):
                 break
@@ -381,9 +436,9 @@ class SafetyLayer:
                 note("speed, step and acceleration", float(np.linalg.norm(p - goal)))
             vel = (p - prev) / self.dt
             prev = p
-            rot, turn = self._turn(rot, T[:3, :3])
-            if turn > self.rot_max:
-                note("rotation speed", 0.0 if k >= len(targets) else float(turn - self.rot_max))
+            rot, spin = self._turn(rot, spin, T[:3, :3])
+            if k < len(targets):
+                note("rotation speed", rotation_angle(rot, T[:3, :3]))
             wc = float(np.clip(w, 0.0, lim.max_width))
             if k < len(targets):
                 note("gripper width", abs(wc - w))
@@ -394,12 +449,15 @@ class SafetyLayer:
             out_w.append(wc)
             k += 1
         settled = k - len(targets)
-        # Whatever is left of the velocity is braked away at the acceleration limit, so
-        # every stream ends at rest (the next one starts from rest).
-        while float(np.linalg.norm(vel)) > 1e-9:
+        # Whatever is left of the velocity and the turn rate is braked away at the
+        # acceleration limits, so every stream ends at rest (the next starts from rest).
+        while float(np.linalg.norm(vel)) > 1e-9 or spin.any():
             vel = self._velocity(prev, vel, prev, lo, step_max)
             prev = (prev + vel * self.dt).clip(lo, hi)
-            Tc = out_p[-1].copy()
+            if spin.any():
+                rot, spin = self._brake_turn(rot, spin)
+            Tc = np.eye(4)
+            Tc[:3, :3] = rot
             Tc[:3, 3] = prev
             out_p.append(Tc)
             out_w.append(out_w[-1])

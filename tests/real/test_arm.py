@@ -13,7 +13,13 @@ from scipy.spatial.transform import Rotation
 from more.core.errors import MoreError
 from more.plan.driver import DriverFault
 from more.real import arm as A
-from more.real.safety import SafetyLayer, SafetyLimits, Watchdog
+from more.real.safety import (
+    ROTATION_SPEED_SHARE,
+    SETTLE_TOL_RAD,
+    SafetyLayer,
+    SafetyLimits,
+    Watchdog,
+)
 from more.sim.twin import TwinArm
 from tests.real.timing import stamp_servo_commands
 
@@ -148,6 +154,11 @@ def test_safety_layer_invariants_on_random_plans(shape: str | None) -> None:
         assert np.linalg.norm(np.diff(v, axis=0), axis=1).max() <= lim.max_acc * dt * (1 + 1e-9)
         R = Rotation.from_matrix(np.concatenate([start[None, :3, :3], f.poses[:, :3, :3]]))
         assert (R[:-1].inv() * R[1:]).magnitude().max() <= lim.max_rot_speed * dt + 1e-9
+        # The turn rate (base frame) ramps: from rest, to rest at the end, by at most the
+        # angular acceleration limit a period (the last 1e-4 rad may be snapped to).
+        w = np.concatenate([[[0.0] * 3], (R[1:] * R[:-1].inv()).as_rotvec() / dt, [[0.0] * 3]])
+        dw = np.linalg.norm(np.diff(w, axis=0), axis=1).max()
+        assert dw <= lim.max_rot_acc * dt + 2 * SETTLE_TOL_RAD / dt, dw
         assert np.all((f.widths >= 0) & (f.widths <= lim.max_width))
         start = f.poses[-1]
 
@@ -209,6 +220,16 @@ def _speeds(start: np.ndarray, poses: np.ndarray, points: np.ndarray, dt: float)
     return np.linalg.norm(np.diff(world, axis=0), axis=2) / dt
 
 
+def _accelerations(
+    start: np.ndarray, poses: np.ndarray, points: np.ndarray, dt: float
+) -> np.ndarray:
+    """Each period's acceleration of every point along commands that start and end at
+    rest (the start and the last pose held for a period)."""
+    T = np.concatenate([start[None], start[None], poses, poses[-1:]])
+    world = np.einsum("tij,mj->tmi", T[:, :3, :3], points) + T[:, None, :3, 3]
+    return np.linalg.norm(np.diff(world, 2, axis=0), axis=2) / dt**2
+
+
 @pytest.mark.parametrize("mount_m", [0.05, 0.2, 0.3])
 def test_no_point_of_the_tool_or_the_flange_outruns_the_speed_limit(mount_m: float) -> None:
     """Plans that move and turn at once: the flange (``mount_m`` out from the tool centre)
@@ -221,9 +242,11 @@ def test_no_point_of_the_tool_or_the_flange_outruns_the_speed_limit(mount_m: flo
     points = np.concatenate([tool, flange[None], [[0.0, 0.0, 0.0]]])
     layer = SafetyLayer(lim, dt, tool, flange)
     blind = SafetyLayer(lim, dt)
+    reach = float(np.linalg.norm(points, axis=1).max())
+    w_cap = min(lim.max_rot_speed, ROTATION_SPEED_SHARE * lim.max_speed / reach)
     rng = np.random.default_rng(3)
     start = _pose((0.42, -0.2, 0.25), (0, 0, 0))
-    fastest = blind_fastest = 0.0
+    fastest = blind_fastest = steepest = 0.0
     for _ in range(40):
         n = int(rng.integers(1, 5))
         pos = np.column_stack([rng.uniform(0.3, 0.55, n), rng.uniform(-0.25, 0.25, n),
@@ -233,6 +256,12 @@ def test_no_point_of_the_tool_or_the_flange_outruns_the_speed_limit(mount_m: flo
         f = layer.filter(start, P, None, 0.0)
         speed = _speeds(start, f.poses, points, dt)
         assert speed.max() <= lim.max_speed * (1 + 1e-9), speed.max()
+        # Turning ramps too: a point r out gains at most the turn's share of the
+        # acceleration limit, and w^2 r towards the centre (the turn rate stepped to its
+        # cap in one period before: 2.5 m/s^2 more at a 0.2 m mount's flange).
+        acc = _accelerations(start, f.poses, points, dt).max()
+        assert acc <= (1 + ROTATION_SPEED_SHARE) * lim.max_acc + w_cap**2 * reach + 0.05, acc
+        steepest = max(steepest, float(acc))
         fastest = max(fastest, float(speed.max()))
         blind_fastest = max(
             blind_fastest,
@@ -240,6 +269,7 @@ def test_no_point_of_the_tool_or_the_flange_outruns_the_speed_limit(mount_m: flo
         )
         start = f.poses[-1]
     assert fastest > 0.9 * lim.max_speed  # the plans did ask for the limit
+    assert steepest > 0.6 * lim.max_acc  # and the plans did accelerate (the centre: half)
     assert blind_fastest > 1.15 * lim.max_speed  # and would have broken it unchecked
 
 
