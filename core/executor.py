@@ -216,10 +216,16 @@ class LocalProcesses(Executor):
         pool = [self._start() for _ in range(min(self.workers, len(items)))]
         try:
             while todo or any(w.task is not None for w in pool):
-                for w in pool:
+                for k, w in enumerate(pool):
                     if w.task is None and todo:
-                        w.task, w.started = todo.pop(), time.monotonic()
-                        w.conn.send((fn, items[w.task]))
+                        i = todo.pop()
+                        try:
+                            w.conn.send((fn, items[i]))
+                        except OSError:  # it died idle (killed for memory, say): no try lost
+                            w.proc.join(timeout=1)
+                            pool[k] = w = self._start()
+                            w.conn.send((fn, items[i]))
+                        w.task, w.started = i, time.monotonic()
                 busy = [w for w in pool if w.task is not None]
                 wait = None
                 if timeout_s is not None:
@@ -286,7 +292,7 @@ class LocalProcesses(Executor):
 # --------------------------------------------------------------------------- Ray
 
 
-def _check_address(address: str) -> None:
+def _check_address(address: str, label: str | None = None) -> None:
     """Fail fast (one line) when no Ray cluster answers at ``HOST:PORT``.
 
     ``ray.init`` itself retries for about 20 s and logs each try. First a TCP
@@ -302,13 +308,28 @@ def _check_address(address: str) -> None:
         reason = exc.strerror or type(exc).__name__
     if reason:
         raise MoreError(
-            f"--ray {address}: no Ray cluster answers there ({reason}); start one with "
+            f"--ray {label or address}: no Ray cluster answers there ({reason}); start one with "
             "`ray start --head` (see docs/scale.md) or use --ray local"
         )
 
 
+def _auto_address() -> str | None:
+    """The HOST:PORT that ``ray.init(address="auto")`` would connect to (``RAY_ADDRESS``,
+    else the address file of the last cluster started here), or None where there is none
+    or this Ray cannot say (Ray's own lookup is not public API)."""
+    try:
+        from ray._private.services import find_bootstrap_address
+    except ImportError:
+        return None
+    found = os.environ.get("RAY_ADDRESS") or find_bootstrap_address(None)
+    if not found or found == "auto":
+        return None
+    host, _, port = str(found).rpartition(":")
+    return str(found) if host and port.isdigit() and "://" not in host else None
+
+
 def _host_port(address: str) -> tuple[str, int]:
-    host, _, port = address.removeprefix("ray://").rpartition(":")
+    host, _, port = address.rpartition(":")
     if not host or not port.isdigit():
         raise MoreError(f"--ray {address}: expected local, auto or HOST:PORT (e.g. 10.0.0.1:6379)")
     return host, int(port)
@@ -365,6 +386,11 @@ class RayExecutor(Executor):
             raise MoreError(
                 "--ray needs Ray: pip install -e '.[ray]' (or pip install 'ray>=2.60')"
             ) from None
+        if address.startswith("ray://"):
+            raise MoreError(
+                f"--ray {address}: Ray Client addresses are not supported; run the command "
+                "on a node of the cluster with --ray auto or --ray HOST:PORT (docs/scale.md)"
+            )
         if address not in ("local", "auto"):
             _host_port(address)
         self._ray = ray
@@ -372,6 +398,9 @@ class RayExecutor(Executor):
         if self._owner:
             if address not in ("local", "auto"):
                 _check_address(address)
+            elif address == "auto" and (found := _auto_address()) is not None:
+                # A stale RAY_ADDRESS or address file: ray.init retried it for minutes.
+                _check_address(found, f"auto (RAY_ADDRESS or Ray's address file: {found})")
             kw: dict[str, Any] = dict(include_dashboard=False, configure_logging=False,
                                       log_to_driver=False)  # fmt: skip
             if address == "local":

@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -43,6 +44,8 @@ def square(item: tuple[int, str], tick: Tick) -> int:
         if mode.startswith("d"):
             Path(mode[1:]).touch()
         os.kill(os.getpid(), signal.SIGKILL)
+    if mode == "exit-after":  # the worker dies idle, once its result is on its way
+        threading.Timer(0.2, os._exit, (1,)).start()
     if mode == "bad":
         raise MoreError(f"item {k}: bad input")
     if mode == "refused":  # the task's own error, of the kind a broken pipe also raises
@@ -76,6 +79,18 @@ def test_a_dead_local_worker_is_retried_then_reported(tmp_path: Path) -> None:
     # A rerun task's earlier units are taken back: 2 per finished task, and the unit of
     # the failed task's last try; without that the bar would count 9 of 8.
     assert ticks == 7
+
+
+def test_a_worker_that_dies_between_tasks_is_replaced() -> None:
+    """A worker that exits after sending its result, while the driver is busy with it (as
+    generate is, rebuilding the manifest): the next task goes to a fresh process. The
+    send to the dead one raised BrokenPipeError and ended the run (silently: exit 141)."""
+    items = [(0, "exit-after"), *((k, "") for k in range(1, 6))]
+    got = {}
+    for o in LocalProcesses(2).map(square, items, retries=0):
+        got[o.index] = o
+        time.sleep(0.5)
+    assert {i: o.value for i, o in got.items()} == {k: k * k for k in range(6)}
 
 
 def test_a_hung_task_is_killed_at_its_time_limit_and_the_rest_finish() -> None:
@@ -143,6 +158,21 @@ def test_no_cluster_at_the_address_is_one_line_within_seconds(tmp_path: Path) ->
     assert r.returncode == 2 and "\n" not in err, err
     assert err.startswith("more: error: --ray 127.0.0.1:9: no Ray cluster answers there"), err
     assert not (tmp_path / "d").exists()  # nothing written
+    # --ray auto with a stale RAY_ADDRESS (a head that died): ray.init retried it for
+    # minutes; a Ray Client address was refused as "not a Ray head node".
+    env = {**os.environ, "RAY_ADDRESS": "127.0.0.1:9"}
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-m", "more.tools.cli", "sim", "generate", "--regime",
+                        "rigid_np", "--episodes", "2", "--out", str(tmp_path / "d"), "--ray",
+                        "auto"], capture_output=True, text=True, timeout=120, env=env)  # fmt: skip
+    err = r.stderr.strip()
+    assert r.returncode == 2 and "\n" not in err and time.monotonic() - t0 < 30, err
+    assert err.startswith("more: error: --ray auto (RAY_ADDRESS or Ray's address file: "
+                          "127.0.0.1:9): no Ray cluster answers there"), err  # fmt: skip
+    r = _cli("sim", "generate", "--regime", "rigid_np", "--episodes", "2",
+             "--out", str(tmp_path / "d"), "--ray", "ray://127.0.0.1:10001")  # fmt: skip
+    assert r.returncode == 2 and "Ray Client addresses are not supported" in r.stderr, r.stderr
+    assert not (tmp_path / "d").exists()
     with pytest.raises(MoreError, match="expected local, auto or HOST:PORT"):
         make_executor(ray="nowhere")
 
