@@ -89,6 +89,16 @@ def test_a_folder_begun_on_another_asset_library_is_not_resumed(
     write_json_atomic(out / "manifest.json", manifest)
     generate(_cfg(out, episodes=2))
     assert victim.exists() and "asset_library" not in read_manifest(out)["config"]
+    # A node with another library (the driver's matched the folder): its task refuses
+    # before drawing anything, naming the node.
+    from more.sim.generate import EpisodeSpec, ShardJob, make_shard
+
+    cfg = _cfg(tmp_path / "e", episodes=2)
+    job = ShardJob(EpisodeSpec.from_config(cfg), 0, range(2), tmp_path,
+                   {**cfg.dataset_config, "asset_library": "0" * 12})  # fmt: skip
+    with pytest.raises(MoreError, match=r"has asset library \w+, the dataset 0{12}"):
+        make_shard(job, lambda n: None)
+    assert not list(tmp_path.glob("shard-*"))
 
 
 def test_slices_together_make_the_whole_dataset(tmp_path: Path) -> None:
