@@ -1,15 +1,23 @@
 """Camera models: pinhole intrinsics with Brown-Conrady or inverse Brown-Conrady distortion.
 
-Both models share one polynomial on normalised image coordinates (x, y) with
-coefficients ``dist = [k1, k2, p1, p2, k3]``::
+Both models distort normalised image coordinates (x, y) with one polynomial in
+``dist = [k1, k2, p1, p2, k3]``::
 
-    r2 = x^2 + y^2,  f = 1 + k1 r2 + k2 r2^2 + k3 r2^3
-    P(x, y) = (x f + 2 p1 x y + p2 (r2 + 2 x^2),  y f + 2 p2 x y + p1 (r2 + 2 y^2))
+    r2 = x^2 + y^2,  f = 1 + k1 r2 + k2 r2^2 + k3 r2^3,  (a, b) = (x, y) or (x f, y f)
+    P(x, y) = (x f + 2 p1 a b + p2 (r2 + 2 a^2),  y f + 2 p2 a b + p1 (r2 + 2 b^2))
 
-- ``brown_conrady`` (OpenCV's model): distorted = P(undistorted);
-- ``inverse_brown_conrady`` (RealSense colour streams): undistorted = P(distorted).
+- ``brown_conrady`` (OpenCV's model): distorted = P(undistorted), its tangential terms
+  on the undistorted point, ``(a, b) = (x, y)``;
+- ``inverse_brown_conrady`` (RealSense colour streams): distorted = P(undistorted) too,
+  its tangential terms on the radially distorted point, ``(a, b) = (x f, y f)``, as the
+  RealSense SDK projects (``rs2_project_point_to_pixel``, which its ``align`` uses to put
+  depth into the colour image) and deprojects (``rs2_deproject_pixel_to_point``, that
+  projection's inverse). The SDK's enum says this model "undistorts the image instead
+  of distorting it"; its functions have not done so for years (the pinned SDK's are
+  checked in ``tests/core/test_camera.py``), and depth aligned by the SDK lies where
+  they put it, so this module follows the functions.
 
-The other direction of each is P's inverse, solved by Gauss-Newton to ~1e-12.
+Undistortion is P's inverse, solved by Gauss-Newton to ~1e-12.
 Pixel coordinates put pixel centres at integers (OpenCV's convention).
 """
 
@@ -21,41 +29,53 @@ from more.core.capture import CameraInfo
 from more.core.errors import MoreError
 
 
-def _poly(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
+def _poly(xy: np.ndarray, dist: np.ndarray, modified: bool = False) -> np.ndarray:
+    """P above; ``modified``: the tangential terms on the radially distorted point."""
     k1, k2, p1, p2, k3 = dist
     x, y = xy[..., 0], xy[..., 1]
     r2 = x * x + y * y
     f = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    a, b = (x * f, y * f) if modified else (x, y)
     return np.stack(
         [
-            x * f + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
-            y * f + 2 * p2 * x * y + p1 * (r2 + 2 * y * y),
+            x * f + 2 * p1 * a * b + p2 * (r2 + 2 * a * a),
+            y * f + 2 * p2 * a * b + p1 * (r2 + 2 * b * b),
         ],
         axis=-1,
     )
 
 
-def _poly_jacobian(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
+def _poly_jacobian(xy: np.ndarray, dist: np.ndarray, modified: bool = False) -> np.ndarray:
     k1, k2, p1, p2, k3 = dist
     x, y = xy[..., 0], xy[..., 1]
     r2 = x * x + y * y
     f = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
     df = k1 + 2 * k2 * r2 + 3 * k3 * r2 * r2  # d f / d r2
+    # The radial part R = (x f, y f) and its Jacobian.
+    rxx, rxy = f + 2 * x * x * df, 2 * x * y * df
+    ryx, ryy = 2 * x * y * df, f + 2 * y * y * df
+    if modified:  # (a, b) = R: its derivatives are R's
+        a, b, axx, axy, byx, byy = x * f, y * f, rxx, rxy, ryx, ryy
+    else:
+        a, b, axx, axy, byx, byy = x, y, 1.0, 0.0, 0.0, 1.0
     j = np.empty((*xy.shape[:-1], 2, 2))
-    j[..., 0, 0] = f + x * df * 2 * x + 2 * p1 * y + p2 * 6 * x
-    j[..., 0, 1] = x * df * 2 * y + 2 * p1 * x + p2 * 2 * y
-    j[..., 1, 0] = y * df * 2 * x + 2 * p2 * y + p1 * 2 * x
-    j[..., 1, 1] = f + y * df * 2 * y + 2 * p2 * x + p1 * 6 * y
+    # d/dx and d/dy of 2 p1 a b + p2 (r2 + 2 a^2) and of 2 p2 a b + p1 (r2 + 2 b^2)
+    j[..., 0, 0] = rxx + 2 * p1 * (axx * b + a * byx) + p2 * (2 * x + 4 * a * axx)
+    j[..., 0, 1] = rxy + 2 * p1 * (axy * b + a * byy) + p2 * (2 * y + 4 * a * axy)
+    j[..., 1, 0] = ryx + 2 * p2 * (axx * b + a * byx) + p1 * (2 * x + 4 * b * byx)
+    j[..., 1, 1] = ryy + 2 * p2 * (axy * b + a * byy) + p1 * (2 * y + 4 * b * byy)
     return j
 
 
-def _poly_inverse(target: np.ndarray, dist: np.ndarray, iters: int = 20) -> np.ndarray:
+def _poly_inverse(
+    target: np.ndarray, dist: np.ndarray, modified: bool = False, iters: int = 20
+) -> np.ndarray:
     xy = target.copy()
     for _ in range(iters):
-        r = _poly(xy, dist) - target
+        r = _poly(xy, dist, modified) - target
         if np.abs(r).max(initial=0.0) < 1e-14:
             break
-        step = np.linalg.solve(_poly_jacobian(xy, dist), r[..., None])[..., 0]
+        step = np.linalg.solve(_poly_jacobian(xy, dist, modified), r[..., None])[..., 0]
         xy = xy - step
     return xy
 
@@ -68,7 +88,7 @@ def distort_normalised(cam: CameraInfo, xy: np.ndarray) -> np.ndarray:
     if cam.dist_model == "brown_conrady":
         return _poly(xy, cam.dist)
     if cam.dist_model == "inverse_brown_conrady":
-        return _poly_inverse(xy, cam.dist)
+        return _poly(xy, cam.dist, modified=True)
     raise MoreError(f"unknown distortion model {cam.dist_model!r}")
 
 
@@ -80,7 +100,7 @@ def undistort_normalised(cam: CameraInfo, xy: np.ndarray) -> np.ndarray:
     if cam.dist_model == "brown_conrady":
         return _poly_inverse(xy, cam.dist)
     if cam.dist_model == "inverse_brown_conrady":
-        return _poly(xy, cam.dist)
+        return _poly_inverse(xy, cam.dist, modified=True)
     raise MoreError(f"unknown distortion model {cam.dist_model!r}")
 
 

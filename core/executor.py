@@ -467,6 +467,12 @@ class RayExecutor(Executor):
             cause = exc.cause
             if isinstance(cause, MoreError):
                 raise type(cause)(str(cause)) from None
+            if isinstance(cause, x.RaySystemError):  # the task or its input did not load
+                first = str(cause).strip().splitlines()[0].removeprefix("System error: ")
+                raise VersionMismatch(
+                    f"a Ray node could not load task {i} ({first}): install the same "
+                    "version of this package on every node"
+                ) from None
             raise cause from None
         except lost as exc:
             reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__

@@ -54,6 +54,14 @@ def square(item: tuple[int, str], tick: Tick) -> int:
     return k * k
 
 
+class _Unloadable:
+    """Pickles as a reference to a name this module lacks, as a node running an older
+    version of the package meets a function the driver's version has."""
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return getattr, (sys.modules[__name__], "no_such_name")
+
+
 def _run(
     ex: Executor, items: list[tuple[int, str]], retries: int = 2, timeout_s: float | None = None
 ) -> tuple[dict, int]:
@@ -132,6 +140,10 @@ def test_ray_gives_the_same_results_and_survives_dead_workers(
         got, _ = _run(ex, [(0, ""), (1, "hang"), (2, "")], timeout_s=2)
         assert [got[0].value, got[2].value] == [0, 4]
         assert isinstance(got[1], Failed) and got[1].reason == "timed out after 2 s"
+        # A node whose code lacks what the task names (an older version of the package)
+        # cannot load it: one line, not Ray's deserialisation traceback.
+        with pytest.raises(MoreError, match=r"could not load task 0 \(.*no_such_name"):
+            list(ex.map(square, [_Unloadable()]))
         # A worker with other code (here: the driver's digest changed) is refused.
         ex.digest = "0.0.0+000000000000"
         with pytest.raises(MoreError, match="install the same version of this package"):
