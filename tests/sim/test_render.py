@@ -38,6 +38,12 @@ def test_board_corners_land_where_the_camera_model_projects_them(distortion: str
 
 
 def test_pybullet_silhouette_matches_ray_casting() -> None:
+    """A tilted box in the image's top-left corner, where the D455's distortion moves
+    pixels most: TinyRenderer's silhouette and depth against the box ray-cast through
+    each pixel's ray. A render without the distortion misses by 485 pixels there (the
+    limit: 261), and its depth by 0.8 mm at the median."""
+    from scipy import ndimage
+
     cl = bc.BulletClient(connection_mode=p.DIRECT)
     half = np.array([0.1, 0.07, 0.05])
     q = p.getQuaternionFromEuler([0.2, 0.3, 0.7])
@@ -46,18 +52,22 @@ def test_pybullet_silhouette_matches_ray_casting() -> None:
     body = cl.createMultiBody(0, -1, vs, basePosition=pos.tolist(), baseOrientation=q)
     rot = np.array(p.getMatrixFromQuaternion(q)).reshape(3, 3)
     cam = R.d455_camera("848x480", "inverse_brown_conrady")
-    T = R.look_at(np.array([0.9, 0.35, 0.8]), np.array([0.5, 0.0, 0.1]))
+    T = R.look_at(np.array([0.9, 0.35, 0.8]), np.array([0.8, 0.35, 0.05]))
+    assert np.all(project(cam, ((pos - T[:3, 3]) @ T[:3, :3])[None])[0] < [250, 100])
     rays = pixel_rays(cam, R._pixel_grid(cam, 1)) @ T[:3, :3].T
     ob, db = (T[:3, 3] - pos) @ rot, rays @ rot
     with np.errstate(divide="ignore", invalid="ignore"):
         t1, t2 = (-half - ob) / db, (half - ob) / db
-    ideal = np.minimum(t1, t2).max(-1) <= np.maximum(t1, t2).min(-1)
+    near = np.minimum(t1, t2).max(-1)  # the camera-frame depth of the hit (rays have z = 1)
+    ideal = near <= np.maximum(t1, t2).min(-1)
     opts = R.RenderOptions(supersample=1, depth_noise=False, holes=False, colour_noise=0)
     _, depth, label = R.render_pybullet_view(cl, cam, T, {body: 3}, opts, np.random.default_rng(0))
     got = label == 3
     # TinyRenderer's edges are not exact; the silhouettes agree to a one-pixel rim.
-    assert (got != ideal).sum() < 0.03 * ideal.sum()
-    assert (depth[got] > 0).all()
+    assert (got != ideal).sum() < 0.02 * ideal.sum()
+    inner = ndimage.binary_erosion(ideal, iterations=2) & got
+    err = np.abs(depth[inner] - 1000.0 * near[inner])  # mm
+    assert np.median(err) < 0.5 and np.percentile(err, 95) < 6.0, (np.median(err), err.max())
     cl.disconnect()
 
 
