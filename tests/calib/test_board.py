@@ -72,9 +72,11 @@ def test_too_few_corners_or_no_board_is_rejected() -> None:
     view = _view(spec, H)
     assert Detector(spec).detect(np.full_like(view, 255)) is None
     corner = view.copy()
-    corner[:, 250:] = 255  # only the first column of squares stays visible
-    corner[260:, :] = 255
-    assert Detector(spec, min_corners=6).detect(corner) is None
+    corner[:, 400:] = 255  # the top-left squares stay visible: 4 corners, not collinear
+    corner[350:, :] = 255
+    found = Detector(spec, min_corners=4).detect(corner)
+    assert found is not None and len(found[0]) == 4
+    assert Detector(spec, min_corners=5).detect(corner) is None
     # A board of another dictionary is not this board.
     other = BoardSpec(dictionary="DICT_4X4_50")
     assert Detector(other).detect(view) is None

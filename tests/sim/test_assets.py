@@ -66,9 +66,23 @@ def test_deformables_have_small_closed_tet_meshes(asset_id: str) -> None:
     assert surface.is_watertight and surface.volume > 0  # outward winding
     extent = d.nodes.max(axis=0) - d.nodes.min(axis=0)
     assert 0.05 <= extent.max() <= 0.15
-    # The file pybullet loads holds the same mesh.
-    nodes, tets = A.read_vtk_tets(d.vtk_path)
-    assert np.allclose(nodes, d.nodes) and np.array_equal(tets, d.tets)
+    # The file pybullet loads holds the same mesh, as pybullet itself reads it.
+    import pybullet as p
+    import pybullet_utils.bullet_client as bc
+
+    from more.sim.scene import quiet_stdout
+
+    with quiet_stdout():
+        c = bc.BulletClient(connection_mode=p.DIRECT)
+        c.resetSimulation(p.RESET_USE_DEFORMABLE_WORLD)
+        body = c.loadSoftBody(str(d.vtk_path), basePosition=[0.0, 0.0, 0.0], mass=0.1,
+                              useNeoHookean=1, NeoHookeanMu=100.0,
+                              NeoHookeanLambda=100.0)  # fmt: skip
+    try:
+        count, nodes = c.getMeshData(body, -1, flags=p.MESH_DATA_SIMULATION_MESH)
+        assert count == len(d.nodes) and np.allclose(nodes, d.nodes, atol=1e-9)
+    finally:
+        c.disconnect()
 
 
 def test_barycentric_samples_lie_on_the_surface_and_follow_deformation() -> None:

@@ -21,6 +21,7 @@ from more.plan.episode import (
     run_episode,
     transit_path,
 )
+from more.sim import assets as A
 from more.sim import render as R
 from more.sim.driver import SimDriver, SimDriverConfig, SimOracle
 from more.sim.tasks import get_task, make_goal
@@ -32,7 +33,12 @@ def test_a_scene_is_a_function_of_its_seed() -> None:
     with SimDriver(SimDriverConfig(BOX, 3)) as a, SimDriver(SimDriverConfig(BOX, 3)) as b:
         oa, ob = a.observe(), b.observe()
         np.testing.assert_array_equal(oa.object_points, ob.object_points)
-        np.testing.assert_allclose(oa.tool_points, a.tool_points_at(a.pose), atol=1e-7)  # float32
+        # The tool cloud where the simulated tool's bodies are (at rest: no lag behind
+        # the command), from pybullet's poses and the tool's own samples.
+        local, owner = A.tool_samples(a.tool.id, len(oa.tool_points))
+        T = np.stack([a.scene.rigid_pose(h) for h in a.parts])[owner]
+        bodies = np.einsum("nij,nj->ni", T[:, :3, :3], local) + T[:, :3, 3]
+        np.testing.assert_allclose(oa.tool_points, bodies, atol=1e-6)
     with SimDriver(SimDriverConfig(BOX, 4)) as c:
         assert not np.allclose(c.observe().object_points, oa.object_points)
 

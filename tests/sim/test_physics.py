@@ -135,3 +135,34 @@ def test_grasped_objects_follow_the_lift(deform_p: list[Episode]) -> None:
         half = np.asarray(e.info["gripper_width"]) / 2
         dy = np.abs(rel[..., 1] - rel[:1, :, 1])
         assert np.allclose(dy, np.abs(half - half[0])[:, None], atol=1e-5)
+
+
+@pytest.mark.parametrize("tool_id", ["tool/two_finger_gripper", "tool/hook_w60_l100"])
+def test_the_driven_parts_follow_the_recorded_tool(tool_id: str) -> None:
+    """The physics drives each part through ``_substep_positions`` (positions only, a
+    second form of ``ToolAsset.part_poses``); the recorded tool clouds come from
+    ``part_poses``. Each frame's last substep lands on ``part_poses`` of that frame's
+    pose and width, and the substeps between move linearly, for a gripper whose fingers
+    close while it moves and for a two-part hook on a tilted path."""
+    from scipy.spatial.transform import Rotation
+
+    from more.sim.generate import _substep_positions
+    from more.sim.interactions import Plan
+
+    tool = A.load_tool(tool_id)
+    rng = np.random.default_rng(4)
+    frames, substeps = 6, 5
+    poses = np.repeat(np.eye(4)[None], frames, axis=0)
+    poses[:, :3, :3] = Rotation.from_euler("xyz", [0.3, -0.2, 0.9]).as_matrix()
+    poses[:, :3, 3] = np.cumsum(rng.normal(0, 0.01, (frames, 3)), axis=0)
+    widths = (
+        np.linspace(0.08, 0.03, frames) if any(p.finger for p in tool.parts) else np.zeros(frames)
+    )
+    sub = _substep_positions(tool, Plan(poses, widths), substeps)
+    assert sub.shape == (frames - 1, substeps, len(tool.parts), 3)
+    for k in range(1, frames):
+        want = np.stack([T[:3, 3] for T in tool.part_poses(poses[k], float(widths[k]))])
+        np.testing.assert_allclose(sub[k - 1, -1], want, atol=1e-12)
+        before = np.stack([T[:3, 3] for T in tool.part_poses(poses[k - 1], float(widths[k - 1]))])
+        a = (np.arange(1, substeps + 1) / substeps)[:, None, None]
+        np.testing.assert_allclose(sub[k - 1], before + a * (want - before), atol=1e-12)
