@@ -62,7 +62,31 @@ def test_strip_and_recording_are_written_whole(tmp_path: Path) -> None:
     png = plot_episode_strip(ep, tmp_path / "ep.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     rrd = record_episode_rrd(ep, tmp_path / "ep.rrd")
-    assert rrd.stat().st_size > 1000
+    # Read back with rerun's own reader: every frame's clouds and tool pose, where the
+    # frame timeline puts them.
+    from rerun.chunk import RrdReader
+
+    logged: dict[str, dict[int, np.ndarray]] = {}
+    for chunk in RrdReader(rrd).stream().to_chunks():
+        rows = chunk.to_record_batch()
+        if "frame" not in rows.schema.names:
+            continue
+        col = {"/world/tool_pose": "Transform3D:translation"}.get(
+            str(chunk.entity_path), "Points3D:positions"
+        )
+        got = logged.setdefault(str(chunk.entity_path), {})
+        values = rows.column(col).to_pylist()
+        for t, v in zip(rows.column("frame").to_pylist(), values, strict=True):
+            got[t] = np.asarray(v, dtype=np.float64)
+    frames = list(range(ep.num_frames))
+    assert sorted(logged) == ["/world/object", "/world/tool", "/world/tool_pose"]
+    assert all(sorted(v) == frames for v in logged.values())
+    for t in frames:
+        np.testing.assert_allclose(logged["/world/object"][t], ep.object_points[t], atol=1e-7)
+        np.testing.assert_allclose(logged["/world/tool"][t], ep.tool_points[t], atol=1e-7)
+        assert ep.tool_poses is not None
+        np.testing.assert_allclose(logged["/world/tool_pose"][t].ravel(), ep.tool_poses[t, :3, 3],
+                                   atol=1e-7)  # fmt: skip
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ep.png", "ep.rrd"]  # no temporaries
 
 
