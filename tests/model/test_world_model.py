@@ -114,10 +114,17 @@ def test_experts_start_at_the_constant_velocity_guess_or_carried() -> None:
 
 
 def test_hard_gate_routes_to_one_expert() -> None:
-    model = _perturbed(build_model(small_config()), scale=0.5)
+    """Each sample's prediction is its routed expert's alone, on a batch that the gate
+    splits between experts (the samples' points jitter by 0-10 mm a frame): a batch
+    routed to one expert would leave the per-expert scatter of ``_routed`` untried."""
+    model = _perturbed(build_model(small_config()), scale=0.5, seed=6)
     obj_hist, tool_hist = _inputs(b=6)
+    g = torch.Generator().manual_seed(7)
+    jitter = torch.arange(6).view(6, 1, 1, 1) * 0.002
+    obj_hist = obj_hist + torch.randn(obj_hist.shape, generator=g) * jitter
     out = model(obj_hist, tool_hist, routing="gate")
     assert out.logits is not None and out.route is not None
+    assert len(out.route.unique()) > 1, out.route
     assert torch.equal(out.route, out.logits.argmax(dim=-1))
     for k in range(3):
         by_label = model(obj_hist, tool_hist, "label", torch.full((6,), k)).next
