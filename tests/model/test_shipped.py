@@ -52,7 +52,7 @@ def at_root(shipped_tiny: tuple[Path, Path, Path], monkeypatch: pytest.MonkeyPat
 def test_a_shipped_run_loads_by_name_in_float16_and_reproduces(
     shipped_tiny: tuple[Path, Path, Path], at_root: Path, tmp_path: Path
 ) -> None:
-    _, run, root = shipped_tiny
+    data, run, root = shipped_tiny
     info = json.loads((root / NAME / S.PROVENANCE).read_text())
     # What docs/model.md says the provenance holds, and no path of this machine.
     for key in ("command", "steps", "train_seconds", "machine", "dataset", "test_table"):
@@ -69,7 +69,19 @@ def test_a_shipped_run_loads_by_name_in_float16_and_reproduces(
     for (k, a), b in zip(model.state_dict().items(), original.state_dict().values(), strict=True):
         assert a.dtype == torch.float32, k
         torch.testing.assert_close(a, b.half().float(), rtol=0, atol=0)
-    # The test-split table: the float16 copy's RMSE within 1 % of the float32 run's.
+    # The test-split table: the float16 copy's RMSE within 1 % of the float32 run's, and
+    # both rows as more eval gives them for the shipped name and the run, by regime.
+    from more.model.metrics import EvalConfig, evaluate
+
+    table = evaluate(EvalConfig(ckpt=[NAME, str(run)], data=data, split="test", progress=False))
+    rows = list(table["methods"].values())
+    recorded = info["test_table"]["methods"]
+    for got, key in zip(rows, ("shipped", "float32"), strict=True):
+        for regime, m in got.items():
+            assert m["rmse"] == pytest.approx(recorded[key][regime]["rmse"], rel=1e-6), key
+    change = max(abs(a["rmse"] - b["rmse"]) / b["rmse"]
+                 for a, b in zip(rows[0].values(), rows[1].values(), strict=True))  # fmt: skip
+    assert info["float16_rmse_change"] == pytest.approx(change, rel=1e-6, abs=1e-12)
     assert info["float16_rmse_change"] < 0.01
     # The check table reproduces on the dataset regenerated from the same seeds.
     again = write_dataset(tmp_path / "again", per_regime=5)
