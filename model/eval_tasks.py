@@ -22,6 +22,7 @@ from more.core.episode import read_episode
 from more.core.errors import MoreError
 from more.core.executor import Done, Failed, Outcome, Tick, fetch
 from more.model.data import EpisodeRef, check_finite, episode_windows
+from more.model.device import resolve_device
 from more.model.metrics import MIX_OWN, MIX_TOP, _Acc, step_metrics
 from more.model.world_model import Model, build_model, rollout
 
@@ -61,7 +62,7 @@ def value(outcome: Outcome) -> Sums:
 def eval_chunks(job: EvalJob, tick: Tick) -> Sums:
     """The task body: every method on the job's chunks; returns the running sums."""
     methods = fetch(job.methods)
-    device = torch.device(job.device)
+    device = resolve_device(job.device)  # "auto" on a node: that node's own
     models = []
     for _, model, mcfg, _, *weights in methods:
         if model is None:  # shipped: rebuilt from the weights, not from the run folder

@@ -206,8 +206,10 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     from more.model.eval_tasks import EvalJob, eval_chunks, merge, split, value, weights
 
     chunks = _chunks(refs, cfg.batch_episodes)
-    device = str(resolve_device(cfg.device))
+    device = str(resolve_device(cfg.device))  # refused here, before any task, if absent
     with make_executor(cfg.workers, cfg.ray) as ex:
+        if ex.distributed:  # each node resolves --device itself (a GPU driver, CPU nodes)
+            device = cfg.device
         if isinstance(ex, InProcess):
             jobs = [EvalJob(methods, names, chunks, device, cfg.precision)]
         else:  # the weights go once to the tasks; a few chunk groups per worker

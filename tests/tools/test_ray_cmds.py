@@ -81,7 +81,10 @@ def test_eval_on_ray_gives_the_local_numbers(ray_local: Any, tmp_path: Path) -> 
     base = ["eval", "--ckpt", str(run), "heuristic", "--data", str(data), "--split", "all",
             "--batch-episodes", "2", "--no-progress"]  # fmt: skip
     assert main([*base, "--json", str(tmp_path / "local.json")]) == 0
-    assert main([*base, "--json", str(tmp_path / "ray.json"), "--ray", "local"]) == 0
+    # --device auto goes to the tasks as it is: each node resolves it (a GPU driver sent
+    # "cuda" to CPU-only nodes); here every node is this CPU.
+    assert main([*base, "--json", str(tmp_path / "ray.json"), "--ray", "local",
+                 "--device", "auto"]) == 0  # fmt: skip
     a, b = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("local", "ray"))
     assert a["episodes"] == 30 and set(a["methods"]) == {"more", "heuristic"}
     a.pop("runs"), b.pop("runs")
