@@ -22,6 +22,7 @@ from more.plan.episode import (
     transit_path,
 )
 from more.sim import assets as A
+from more.sim import bodies as B
 from more.sim import render as R
 from more.sim.driver import SimDriver, SimDriverConfig, SimOracle
 from more.sim.tasks import get_task, make_goal
@@ -207,26 +208,35 @@ def test_rendered_perception_sees_the_true_cloud_and_follows_its_motion(tmp_path
         first = d.observe().object_points
         true0 = truth.observe().object_points
         assert first.shape == (512, 3)
-        assert _on_surface(first, true0) < 0.003
+        assert _on_surface(first, truth) < 0.0008
         c = M.push_candidates(true0, d.pose, d.tool_points_at, M.MPCConfig(contacts=1,
                               directions=1), 8, np.random.default_rng(0))  # fmt: skip
         for drv in (d, truth):
             drv.execute(transit_path(drv, drv.pose, c.start[0], float(true0[:, 2].max()) + 0.06))
             drv.execute(Trajectory(c.poses[0]))
         seen, true1 = d.observe().object_points, truth.observe().object_points
+        on_surface = _on_surface(seen, truth)
     moved = true1.mean(0) - true0.mean(0)
     assert np.linalg.norm(moved) > 0.01
     # Tracking is frame to frame; here it jumps the whole push at once.
     np.testing.assert_allclose(seen.mean(0) - first.mean(0), moved, atol=0.004)
-    assert _on_surface(seen, true1) < 0.003
+    assert on_surface < 0.0008, on_surface
 
 
-def _on_surface(seen: np.ndarray, true: np.ndarray) -> float:
-    """Mean distance from each seen point to the nearest true surface point (one way: the
-    cameras never see the face the object rests on)."""
-    from scipy.spatial import cKDTree
+def _on_surface(seen: np.ndarray, truth: SimDriver) -> float:
+    """Mean distance from each seen point to the true object's surface mesh, as Open3D's
+    ray-casting scene measures it (one way: the cameras never see the face the object
+    rests on). The rendered rig's points lie 0.6 mm off it, a rig moved 2 mm 0.9 mm; the
+    nearest of the 512 true points, used before, was 2.6 mm off for perfect surface
+    points and let a rig 2 mm off pass."""
+    import open3d as o3d
 
-    return float(cKDTree(true).query(seen)[0].mean())
+    verts, faces = B.surface_mesh(truth.scene, truth.body)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)),
+                        o3d.core.Tensor(np.asarray(faces, dtype=np.uint32)))  # fmt: skip
+    d = scene.compute_distance(o3d.core.Tensor(np.asarray(seen, dtype=np.float32)))
+    return float(d.numpy().mean())
 
 
 def test_a_rig_file_of_another_capture_or_world_is_refused(tmp_path: Path) -> None:
