@@ -53,14 +53,15 @@ def _place(k: int) -> tuple[tuple[float, float], float]:
 def test_geometric_masks_match_rendered_masks(rig: tuple[dict, dict]) -> None:
     cams, poses = rig
     seg = GeometricSegmenter()
-    results = {}
+    results, views = {}, {}
     for k, asset in enumerate(ASSETS):
         xy, yaw = _place(k)
         scene = scenes.render([(asset, xy, yaw)], cams, poses, seed=k)
         masks = seg.masks(scene.views)
         seen = [s for s in scene.views if scene.masks[s].sum() > 50]
+        views[asset] = len(seen)
         results[asset] = float(np.mean([scenes.iou(masks[s], scene.masks[s]) for s in seen]))
-    assert len(results) >= 10
+    assert min(views.values()) >= 2, views  # every object was judged in several views
     assert all(v >= IOU_MIN for v in results.values()), results
 
 
