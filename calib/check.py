@@ -173,7 +173,7 @@ def check_rig(cfg: CheckConfig) -> dict[str, Any]:
         # The fit's outlier rule, applied once to the held-out corners; the count is reported.
         err = {s: np.linalg.norm(np.concatenate(v), axis=1) for s, v in per_cam.items() if v}
         every = np.concatenate(list(err.values()))
-        limit = outlier_limit(float(np.sqrt((every**2).mean())))
+        limit = outlier_limit(every)
         out["held_out_rms_px"] = float(np.sqrt((every[every < limit] ** 2).mean()))
         out["held_out_outliers"] = int((every >= limit).sum())
         out["held_out_corners"] = int(every.size)

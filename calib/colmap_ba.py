@@ -254,8 +254,9 @@ def _rounds(
     rounds: int,
 ) -> tuple[np.ndarray, list[Row]]:
     """A robust solve (``solve``: the kept corners -> every view's ``T_cam_board``), then the
-    outliers (over ``max(3 RMS, 1.5 px)``) left out and solved again, up to ``rounds``;
-    returns the residuals in distorted pixels (NaN: an outlier left out) and their rows."""
+    outliers (over ``max(3 RMS, 1.5 px)``, the RMS from the median residual) left out and
+    solved again, up to ``rounds``; returns the residuals in distorted pixels (NaN: an
+    outlier left out) and their rows."""
     keep = {k: np.ones(len(d.ids), bool) for k, d in views}
     rows: list[Row] = []
     res = np.zeros((0, 2))
@@ -264,7 +265,7 @@ def _rounds(
         rows, res = pixel_residuals(cams, spec, views, solve([v for v in kept if len(v[1].ids)]))
         err = np.linalg.norm(res, axis=1)
         was = np.concatenate([keep[k] for k, _ in views])
-        now = err < outlier_limit(float(np.sqrt((err[was] ** 2).mean())))
+        now = err < outlier_limit(err[was])
         if np.array_equal(now, was) or r == rounds - 1:
             break  # the residuals are marked with the mask their poses were solved with
         split = np.cumsum([len(d.ids) for _, d in views])[:-1]

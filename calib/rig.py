@@ -13,7 +13,8 @@ Pipeline:
    the others is named in an error;
 5. one joint bundle adjustment of all camera poses and board poses, the board
    corners fixed in the board frame (they are known), with a robust loss, then
-   outlier rejection (residuals over ``max(3 RMS, 1.5 px)``) and a second solve:
+   outlier rejection (residuals over ``max(3 RMS, 1.5 px)``, the RMS that the median
+   residual implies) and a second solve:
    on pycolmap (``calib/colmap_ba.py``, Ceres) or scipy (``calib/solve.py``), for the
    board world and the robot world alike.
 

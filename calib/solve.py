@@ -5,7 +5,8 @@ world: one ``T_world_board`` per free board pose; the robot world: the one
 ``T_flange_board``), to the board corners, which are known in the board's frame. What
 differs is only how a corner reaches the world (``place``). Residuals are reprojection
 errors; the loss is robust (soft-L1 by default, its scale in pixels), followed by
-outlier rejection (residuals over ``max(3 RMS, 1.5 px)``) and another solve.
+outlier rejection (residuals over ``max(3 RMS, 1.5 px)``, the RMS that the median residual
+implies: :func:`outlier_limit`) and another solve.
 """
 
 from __future__ import annotations
@@ -29,8 +30,19 @@ Row = tuple[int, str, int]
 """One observed corner: (frame, camera serial, corner id)."""
 
 
-def outlier_limit(rms: float) -> float:
-    """Corners whose residual (px) reaches this are outliers: max(3 RMS, 1.5 px)."""
+MEAN_PER_MEDIAN_CHI2_2 = 1.0 / np.log(2.0)
+"""Mean over median of a 2-D Gaussian's squared residual (chi-squared, 2 dof: 2 / 2 ln 2)."""
+
+
+def outlier_limit(err: np.ndarray) -> float:
+    """Corners whose residual (px) reaches this are outliers: max(3 RMS, 1.5 px), the RMS
+    the median residual implies for Gaussian corner noise. The plain RMS took the
+    outliers in with it: 2 % of the corners 5-20 px off raised it from 0.4 to about
+    1.7 px, and corners 5 px off stayed in the fit."""
+    err = np.asarray(err, dtype=np.float64)
+    if not err.size:
+        return 1.5
+    rms = float(np.sqrt(MEAN_PER_MEDIAN_CHI2_2 * np.median(err**2)))
     return max(3.0 * rms, 1.5)
 
 
@@ -56,7 +68,7 @@ def robust_solve(
         )  # fmt: skip
         x = sol.x
         err = np.linalg.norm(residuals(x, np.ones(n, bool)).reshape(-1, 2), axis=1)
-        new_keep = err < outlier_limit(float(np.sqrt((err[keep] ** 2).mean())))
+        new_keep = err < outlier_limit(err[keep])
         if np.array_equal(new_keep, keep) or r == rounds - 1:
             break  # the last solve's mask is the one returned: the one x was solved with
         keep = new_keep

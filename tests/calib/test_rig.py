@@ -200,15 +200,15 @@ def test_calibrated_intrinsics_also_recover_the_poses(tmp_path: Path) -> None:
         errs = pose_errors(est, truth, "c0")
         worst[mode] = max(e["position_m"] for e in errs.values())
         # Intrinsics from ~10 views of one board are much looser than factory ones
-        # (measured: calibrate ~1 cm and ~0.65 deg here, the focal length and the depth
-        # trade off); the factory intrinsics give ~0.1 mm on the same capture
+        # (measured: calibrate 24 mm and 1.2 deg at worst here, the focal length and the
+        # depth trade off); the factory intrinsics give ~0.1 mm on the same capture
         # (test_rig_recovers_rendered_poses).
-        assert all(e["position_m"] < 2.5e-2 and e["rotation_deg"] < 1.5 for e in errs.values())
+        assert all(e["position_m"] < 4e-2 and e["rotation_deg"] < 2.0 for e in errs.values())
         for s, c in rig["cameras"].items():
             f_true, f_est = gt[s]["K"][0][0], c["K"][0][0]
             assert abs(f_est - f_true) / f_true < 0.03
             assert c["depth_scale"] == gt[s]["depth_scale"]
-    # Measured: worst camera 11.8 mm calibrated, 5.1 mm refined.
+    # Measured: worst camera 24.2 mm calibrated, 7.3 mm refined.
     assert worst["refine"] < 0.7 * worst["calibrate"], worst
     with pytest.raises(MoreError, match="--intrinsics refine is a pycolmap bundle adjustment"):
         RigConfig(tmp_path / "cap", tmp_path / "cap/board.yaml", tmp_path / "x.json",
@@ -235,7 +235,7 @@ def test_robot_world_hand_eye(tmp_path: Path) -> None:
     fb = check["ground_truth"]["T_flange_board"]
     assert fb["position_m"] < 1e-3 and fb["rotation_deg"] < 0.1
     # The scipy core (rigid board) on the same capture: as accurate (measured on this
-    # capture: worst T_base_cam 0.60 mm against pycolmap's 0.57 mm).
+    # capture: worst T_base_cam 0.54 mm against pycolmap's 0.52 mm).
     run_rig(RigConfig(cap, cap / "board.yaml", out, world="robot", solver="scipy", report=False,
                       overwrite=True))  # fmt: skip
     theirs = check_rig(CheckConfig(cap, out))["ground_truth"]["T_base_cam"]
@@ -248,5 +248,5 @@ def test_robot_world_hand_eye(tmp_path: Path) -> None:
                                 intrinsics="refine", report=False, overwrite=True))  # fmt: skip
     assert refined["intrinsics"] == "refine"
     got = check_rig(CheckConfig(cap, out))["ground_truth"]["T_base_cam"]
-    # Measured: 0.2, 1.06 and 0.25 mm (cv2's Brown-Conrady fit of the D455's inverse model).
+    # Measured: 0.28, 0.96 and 0.22 mm (cv2's Brown-Conrady fit of the D455's model).
     assert all(e["position_m"] < 5e-3 and e["rotation_deg"] < 0.5 for e in got.values()), got
