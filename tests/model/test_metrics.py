@@ -13,7 +13,7 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from more.core.episode import read_shard, rebuild_manifest, shard_name, write_shard
+from more.core.episode import Episode, read_shard, rebuild_manifest, shard_name, write_shard
 from more.core.errors import MoreError
 from more.model.checkpoint import load_model
 from more.model.data import episode_windows
@@ -45,13 +45,17 @@ def test_step_metrics_match_independent_computations() -> None:
     assert float(step_metrics(bent, turned, cur, "rigid_np")["rigidity"].min()) > 1e-3
 
 
-def _analytic_dataset(root: Path) -> Path:
+def _episodes() -> list[Episode]:
     # Test-split episodes where the object moves exactly with the tool from frame 0.
     eps = [synth_episode("rigid_np", k, "test", turn=0.0, contact=0) for k in range(3)]
     eps += [synth_episode("deform_np", 10 + k, "test") for k in range(2)]
     eps += [synth_episode("rigid_np", 20 + k, "train") for k in range(4)]
     eps += [synth_episode("deform_p", 30 + k, "train") for k in range(4)]
-    write_shard(root / shard_name(0), eps)
+    return eps
+
+
+def _analytic_dataset(root: Path) -> Path:
+    write_shard(root / shard_name(0), _episodes())
     rebuild_manifest(root, {"synthetic": True})
     return root
 
@@ -79,6 +83,24 @@ def test_eval_schema_and_heuristic_exact_on_analytic_motion(tmp_path: Path) -> N
     assert h["rmse"] < 1e-6 and h["rigidity"] < 1e-6
     assert on_disk["long"]["heuristic"]["rigid_np"]["rmse"] < 1e-5
     assert "heuristic" not in on_disk["gate_accuracy_by_method"]
+    # The learned model's long-horizon RMSE, rolled out here in a plain loop (the first
+    # `history` frames given, then its own predictions fed back; the tool's true frames),
+    # against the table: feeding the true frames back instead passed every check above.
+    model, mcfg, _ = load_model(run)
+    h = mcfg.history
+    test_eps = [e for e in _episodes() if e.info["object_split"] == "test"]
+    for regime in ("rigid_np", "deform_np"):
+        errs = []
+        for e in (e for e in test_eps if e.regime == regime):
+            obj, tool = torch.from_numpy(e.object_points), torch.from_numpy(e.tool_points)
+            hist = obj[:h]
+            for k in range(h, len(obj)):
+                with torch.no_grad():
+                    nxt = model(hist[None], tool[k - h : k + 1][None]).next[0]
+                errs.append(float(((nxt.double() - obj[k].double()) ** 2).sum(-1).mean().sqrt()))
+                hist = torch.cat([hist[1:], nxt[None]])
+        got = on_disk["long"]["more"][regime]["rmse"]
+        assert got == pytest.approx(float(np.mean(errs)), rel=1e-5), regime
     assert "## rigid_np" in md and out.with_suffix(".md").is_file()
     png = out.with_name("out_steps.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
