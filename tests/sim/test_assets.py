@@ -90,18 +90,9 @@ def test_barycentric_samples_lie_on_the_surface_and_follow_deformation() -> None
     s = A.canonical_samples("deform/sphere", 256)
     again = np.einsum("nk,nkd->nd", s.bary, d.nodes[d.surface_faces[s.face_index]])
     assert np.allclose(again, s.points)
-    import open3d as o3d  # an independent point-to-mesh distance
+    from tests.mesh_distance import point_to_mesh  # Open3D's, independent of ours
 
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.t.geometry.TriangleMesh.from_legacy(
-            o3d.geometry.TriangleMesh(
-                o3d.utility.Vector3dVector(d.nodes), o3d.utility.Vector3iVector(d.surface_faces)
-            )
-        )
-    )
-    query = o3d.core.Tensor(s.points.astype(np.float32))  # type: ignore[call-overload]
-    dist = scene.compute_distance(query).numpy()
+    dist = point_to_mesh(d.nodes, d.surface_faces, s.points)
     assert dist.max() < 1e-6
     # Under an affine deformation of the nodes, barycentric points move exactly with it.
     M = np.array([[1.2, 0.1, 0.0], [0.0, 0.8, 0.0], [0.0, 0.2, 1.1]])

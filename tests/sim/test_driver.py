@@ -229,14 +229,10 @@ def _on_surface(seen: np.ndarray, truth: SimDriver) -> float:
     rests on). The rendered rig's points lie 0.6 mm off it, a rig moved 2 mm 0.9 mm; the
     nearest of the 512 true points, used before, was 2.6 mm off for perfect surface
     points and let a rig 2 mm off pass."""
-    import open3d as o3d
+    from tests.mesh_distance import point_to_mesh
 
     verts, faces = B.surface_mesh(truth.scene, truth.body)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)),
-                        o3d.core.Tensor(np.asarray(faces, dtype=np.uint32)))  # fmt: skip
-    d = scene.compute_distance(o3d.core.Tensor(np.asarray(seen, dtype=np.float32)))
-    return float(d.numpy().mean())
+    return float(point_to_mesh(verts, faces, seen).mean())
 
 
 def test_a_rig_file_of_another_capture_or_world_is_refused(tmp_path: Path) -> None:
