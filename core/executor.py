@@ -222,7 +222,11 @@ class LocalProcesses(Executor):
                         try:
                             w.conn.send((fn, items[i]))
                         except OSError:  # it died idle (killed for memory, say): no try lost
+                            w.conn.close()
                             w.proc.join(timeout=1)
+                            if w.proc.is_alive():
+                                w.proc.kill()
+                                w.proc.join()
                             pool[k] = w = self._start()
                             w.conn.send((fn, items[i]))
                         w.task, w.started = i, time.monotonic()
@@ -386,9 +390,13 @@ class RayExecutor(Executor):
             raise MoreError(
                 "--ray needs Ray: pip install -e '.[ray]' (or pip install 'ray>=2.60')"
             ) from None
-        if address.startswith("ray://"):
+        env = os.environ.get("RAY_ADDRESS", "")
+        client = address if address.startswith("ray://") else None
+        if address == "auto" and "://" in env:  # ray.init would take it for "auto"
+            client = f"auto (RAY_ADDRESS={env})"
+        if client is not None:
             raise MoreError(
-                f"--ray {address}: Ray Client addresses are not supported; run the command "
+                f"--ray {client}: Ray Client addresses are not supported; run the command "
                 "on a node of the cluster with --ray auto or --ray HOST:PORT (docs/scale.md)"
             )
         if address not in ("local", "auto"):

@@ -65,7 +65,8 @@ WATCHDOG_PERIODS = 3
 SETTLE_PERIODS_MAX = 80
 """At least this many periods (4 s at 20 Hz) may be appended for the tool to reach the
 last waypoint; more where the layer's caps need them (``SafetyLayer.settle_max``: half a
-turn at its turn rate, or the box's diagonal at its slowest centre speed)."""
+turn at its turn rate plus the time to reach and leave that rate, or the box's diagonal at
+its slowest centre speed, and a few periods more)."""
 SETTLE_TOL_M = 1e-4
 SETTLE_TOL_RAD = 1e-4
 ROTATION_TOL = 1e-5
@@ -272,7 +273,7 @@ class SafetyLayer:
         diagonal = float(np.linalg.norm(np.subtract(limits.workspace_max, limits.workspace_min)))
         slowest = limits.max_speed - rot_speed * self.reach  # the centre, turning at the cap
         need = max(np.pi / rot_speed + 2.0 * rot_speed / rot_acc, diagonal / slowest) / dt
-        self.settle_max = max(SETTLE_PERIODS_MAX, int(np.ceil(need)) + 2)
+        self.settle_max = max(SETTLE_PERIODS_MAX, int(np.ceil(need)) + 5)
         """Periods that may be appended for the tool to reach a stream's last waypoint."""
 
     def floor(self, R: np.ndarray) -> float:
@@ -438,7 +439,7 @@ class SafetyLayer:
             prev = p
             rot, spin = self._turn(rot, spin, T[:3, :3])
             if k < len(targets):
-                note("rotation speed", rotation_angle(rot, T[:3, :3]))
+                note("rotation speed and acceleration", rotation_angle(rot, T[:3, :3]))
             wc = float(np.clip(w, 0.0, lim.max_width))
             if k < len(targets):
                 note("gripper width", abs(wc - w))
@@ -464,7 +465,7 @@ class SafetyLayer:
             note("braking to rest", 1.0)
         clipped = [
             f"safety: {len(v)} of {len(P)} waypoints clipped for {r} (largest {max(v) * 1e3:.1f} "
-            f"{'mrad' if r == 'rotation speed' else 'mm'})"
+            f"{'mrad' if r.startswith('rotation') else 'mm'})"
             for r, v in counts.items()
             if r != "braking to rest"
         ]

@@ -184,6 +184,11 @@ def test_no_cluster_at_the_address_is_one_line_within_seconds(tmp_path: Path) ->
     r = _cli("sim", "generate", "--regime", "rigid_np", "--episodes", "2",
              "--out", str(tmp_path / "d"), "--ray", "ray://127.0.0.1:10001")  # fmt: skip
     assert r.returncode == 2 and "Ray Client addresses are not supported" in r.stderr, r.stderr
+    env["RAY_ADDRESS"] = "ray://127.0.0.1:10001"  # what --ray auto would have taken
+    r = subprocess.run([sys.executable, "-m", "more.tools.cli", "sim", "generate", "--regime",
+                        "rigid_np", "--episodes", "2", "--out", str(tmp_path / "d"), "--ray",
+                        "auto"], capture_output=True, text=True, timeout=120, env=env)  # fmt: skip
+    assert r.returncode == 2 and "--ray auto (RAY_ADDRESS=ray://" in r.stderr, r.stderr
     assert not (tmp_path / "d").exists()
     with pytest.raises(MoreError, match="expected local, auto or HOST:PORT"):
         make_executor(ray="nowhere")

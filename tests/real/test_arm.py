@@ -244,6 +244,7 @@ def test_no_point_of_the_tool_or_the_flange_outruns_the_speed_limit(mount_m: flo
     blind = SafetyLayer(lim, dt)
     reach = float(np.linalg.norm(points, axis=1).max())
     w_cap = min(lim.max_rot_speed, ROTATION_SPEED_SHARE * lim.max_speed / reach)
+    a_cap = min(lim.max_rot_acc, ROTATION_SPEED_SHARE * lim.max_acc / reach)
     rng = np.random.default_rng(3)
     start = _pose((0.42, -0.2, 0.25), (0, 0, 0))
     fastest = blind_fastest = steepest = 0.0
@@ -260,6 +261,11 @@ def test_no_point_of_the_tool_or_the_flange_outruns_the_speed_limit(mount_m: flo
         # acceleration limit, and w^2 r towards the centre (the turn rate stepped to its
         # cap in one period before: 2.5 m/s^2 more at a 0.2 m mount's flange).
         acc = _accelerations(start, f.poses, points, dt).max()
+        # ... its angular acceleration within the share's cap for this reach (base frame).
+        R = Rotation.from_matrix(np.concatenate([start[None, :3, :3], f.poses[:, :3, :3]]))
+        w = np.concatenate([[[0.0] * 3], (R[1:] * R[:-1].inv()).as_rotvec() / dt, [[0.0] * 3]])
+        dw = np.linalg.norm(np.diff(w, axis=0), axis=1).max() / dt
+        assert dw <= a_cap + 2 * SETTLE_TOL_RAD / dt**2, (dw, a_cap)
         assert acc <= (1 + ROTATION_SPEED_SHARE) * lim.max_acc + w_cap**2 * reach + 0.05, acc
         steepest = max(steepest, float(acc))
         fastest = max(fastest, float(speed.max()))

@@ -9,6 +9,7 @@ from typing import Any
 import h5py
 import numpy as np
 import pytest
+import torch
 
 from more.model.train import TrainConfig, train
 from more.tools.cli import main
@@ -81,10 +82,15 @@ def test_eval_on_ray_gives_the_local_numbers(ray_local: Any, tmp_path: Path) -> 
     base = ["eval", "--ckpt", str(run), "heuristic", "--data", str(data), "--split", "all",
             "--batch-episodes", "2", "--no-progress"]  # fmt: skip
     assert main([*base, "--json", str(tmp_path / "local.json")]) == 0
-    # --device auto goes to the tasks as it is: each node resolves it (a GPU driver sent
-    # "cuda" to CPU-only nodes); here every node is this CPU.
-    assert main([*base, "--json", str(tmp_path / "ray.json"), "--ray", "local",
-                 "--device", "auto"]) == 0  # fmt: skip
+    # --device auto goes to the tasks as it is: each node resolves it. The driver here
+    # resolves it to a GPU (as one with a GPU would), the Ray workers, other processes,
+    # to this CPU; the driver's resolved device went to every task (cuda on CPU nodes).
+    import more.model.metrics as metrics
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(metrics, "resolve_device", lambda spec: torch.device("cuda"))
+        assert main([*base, "--json", str(tmp_path / "ray.json"), "--ray", "local",
+                     "--device", "auto"]) == 0  # fmt: skip
     a, b = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("local", "ray"))
     assert a["episodes"] == 30 and set(a["methods"]) == {"more", "heuristic"}
     a.pop("runs"), b.pop("runs")
