@@ -117,6 +117,7 @@ def test_hard_gate_routes_to_one_expert() -> None:
     """Each sample's prediction is its routed expert's alone, on a batch that the gate
     splits between experts (the samples' points jitter by 0-10 mm a frame): a batch
     routed to one expert would leave the per-expert scatter of ``_routed`` untried."""
+    torch.manual_seed(0)  # the initial weights too: the routes depend on them
     model = _perturbed(build_model(small_config()), scale=0.5, seed=6)
     obj_hist, tool_hist = _inputs(b=6)
     g = torch.Generator().manual_seed(7)
@@ -129,7 +130,9 @@ def test_hard_gate_routes_to_one_expert() -> None:
     for k in range(3):
         by_label = model(obj_hist, tool_hist, "label", torch.full((6,), k)).next
         rows = out.route == k
-        assert torch.equal(out.next[rows], by_label[rows])
+        # Each expert runs on its own rows only, a smaller batch: the same to float
+        # rounding, not always to the bit (other kernels for other batch sizes).
+        torch.testing.assert_close(out.next[rows], by_label[rows], rtol=0, atol=1e-5)
 
 
 @pytest.mark.parametrize("method", [m for m in METHODS if m != "heuristic"])
