@@ -1,4 +1,5 @@
-"""Shared test setup: a private asset cache, and the `slow` marker policy.
+"""Shared test setup: a private asset cache, the `slow` marker policy, and seeded global
+random generators.
 
 Slow tests (marked ``@pytest.mark.slow``) run when ``CI=true`` or ``MORE_SLOW=1``;
 a plain local ``pytest`` skips them so the edit-test loop stays short.
@@ -7,6 +8,8 @@ a plain local ``pytest`` skips them so the edit-test loop stays short.
 from __future__ import annotations
 
 import os
+import random
+import sys
 
 import pytest
 
@@ -29,3 +32,15 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if "slow" in item.keywords:
             item.add_marker(skip)
+
+
+@pytest.fixture(autouse=True)
+def _seeded_generators() -> None:
+    """Every test starts from the same global random state, whatever ran before it in the
+    process: a model built with unseeded initial weights (torch's global generator) drew
+    other weights from run to run, and a test whose result hung on them was flaky."""
+    random.seed(0)
+    if "numpy" in sys.modules:
+        sys.modules["numpy"].random.seed(0)
+    if "torch" in sys.modules:
+        sys.modules["torch"].manual_seed(0)
