@@ -326,10 +326,13 @@ def _auto_address() -> str | None:
     except ImportError:
         return None
     found = os.environ.get("RAY_ADDRESS") or find_bootstrap_address(None)
-    if not found or found == "auto":
+    if not found or found == "auto" or "://" in found:
         return None
-    host, _, port = str(found).rpartition(":")
-    return str(found) if host and port.isdigit() and "://" not in host else None
+    try:
+        _host_port(found)
+    except MoreError:
+        return None
+    return str(found)
 
 
 def _host_port(address: str) -> tuple[str, int]:

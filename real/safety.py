@@ -268,7 +268,6 @@ class SafetyLayer:
             rot_acc = min(rot_acc, ROTATION_SPEED_SHARE * limits.max_acc / self.reach)
         self.rot_speed, self.rot_acc = rot_speed, rot_acc
         """The turn rate's cap (rad/s) and its acceleration's (rad/s^2) for this tool."""
-        self.rot_max = rot_speed * dt
         self.a_wall = limits.max_acc / (2.0 * np.sqrt(3.0))
         diagonal = float(np.linalg.norm(np.subtract(limits.workspace_max, limits.workspace_min)))
         slowest = limits.max_speed - rot_speed * self.reach  # the centre, turning at the cap

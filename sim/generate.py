@@ -533,10 +533,10 @@ def check_writable(folder: Path) -> None:
 def make_shard(job: ShardJob, tick: Callable[[int], None]) -> ShardDone:
     """The task body: every episode of the shard (with retries), then one atomic write."""
     check_writable(job.out)
-    want = job.config.get("asset_library")
-    if want is not None and A.library_digest() != want:  # checked on the node that draws
+    want, have = job.config.get("asset_library"), A.library_digest()
+    if want is not None and have != want:  # checked on the node that draws
         raise MoreError(
-            f"{socket.gethostname()} has asset library {A.library_digest()}, the dataset "
+            f"{socket.gethostname()} has asset library {have}, the dataset "
             f"{want}: its seeds would draw other shapes; install the same "
             "sim/deform_library.json and pybullet_data on every node"
         )

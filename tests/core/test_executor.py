@@ -151,9 +151,10 @@ def test_ray_gives_the_same_results_and_survives_dead_workers(
     assert ray_local.is_initialized()  # the executor did not own the test's instance
 
 
-def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+def _cli(*args: str, ray_address: str | None = None) -> subprocess.CompletedProcess[str]:
+    env = None if ray_address is None else {**os.environ, "RAY_ADDRESS": ray_address}
     return subprocess.run([sys.executable, "-m", "more.tools.cli", *args],
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+                          capture_output=True, text=True, timeout=120, env=env)  # fmt: skip
 
 
 def test_no_cluster_at_the_address_is_one_line_within_seconds(tmp_path: Path) -> None:
@@ -172,11 +173,10 @@ def test_no_cluster_at_the_address_is_one_line_within_seconds(tmp_path: Path) ->
     assert not (tmp_path / "d").exists()  # nothing written
     # --ray auto with a stale RAY_ADDRESS (a head that died): ray.init retried it for
     # minutes; a Ray Client address was refused as "not a Ray head node".
-    env = {**os.environ, "RAY_ADDRESS": "127.0.0.1:9"}
+    auto = ("sim", "generate", "--regime", "rigid_np", "--episodes", "2",
+            "--out", str(tmp_path / "d"), "--ray", "auto")  # fmt: skip
     t0 = time.monotonic()
-    r = subprocess.run([sys.executable, "-m", "more.tools.cli", "sim", "generate", "--regime",
-                        "rigid_np", "--episodes", "2", "--out", str(tmp_path / "d"), "--ray",
-                        "auto"], capture_output=True, text=True, timeout=120, env=env)  # fmt: skip
+    r = _cli(*auto, ray_address="127.0.0.1:9")
     err = r.stderr.strip()
     assert r.returncode == 2 and "\n" not in err and time.monotonic() - t0 < 30, err
     assert err.startswith("more: error: --ray auto (RAY_ADDRESS or Ray's address file: "
@@ -184,10 +184,7 @@ def test_no_cluster_at_the_address_is_one_line_within_seconds(tmp_path: Path) ->
     r = _cli("sim", "generate", "--regime", "rigid_np", "--episodes", "2",
              "--out", str(tmp_path / "d"), "--ray", "ray://127.0.0.1:10001")  # fmt: skip
     assert r.returncode == 2 and "Ray Client addresses are not supported" in r.stderr, r.stderr
-    env["RAY_ADDRESS"] = "ray://127.0.0.1:10001"  # what --ray auto would have taken
-    r = subprocess.run([sys.executable, "-m", "more.tools.cli", "sim", "generate", "--regime",
-                        "rigid_np", "--episodes", "2", "--out", str(tmp_path / "d"), "--ray",
-                        "auto"], capture_output=True, text=True, timeout=120, env=env)  # fmt: skip
+    r = _cli(*auto, ray_address="ray://127.0.0.1:10001")  # what --ray auto would have taken
     assert r.returncode == 2 and "--ray auto (RAY_ADDRESS=ray://" in r.stderr, r.stderr
     assert not (tmp_path / "d").exists()
     with pytest.raises(MoreError, match="expected local, auto or HOST:PORT"):

@@ -156,8 +156,7 @@ def test_safety_layer_invariants_on_random_plans(shape: str | None) -> None:
         assert (R[:-1].inv() * R[1:]).magnitude().max() <= lim.max_rot_speed * dt + 1e-9
         # The turn rate (base frame) ramps: from rest, to rest at the end, by at most the
         # angular acceleration limit a period (the last 1e-4 rad may be snapped to).
-        w = np.concatenate([[[0.0] * 3], (R[1:] * R[:-1].inv()).as_rotvec() / dt, [[0.0] * 3]])
-        dw = np.linalg.norm(np.diff(w, axis=0), axis=1).max()
+        dw = _largest_turn_rate_change(start, f.poses, dt)
         assert dw <= lim.max_rot_acc * dt + 2 * SETTLE_TOL_RAD / dt, dw
         assert np.all((f.widths >= 0) & (f.widths <= lim.max_width))
         start = f.poses[-1]
@@ -220,6 +219,14 @@ def _speeds(start: np.ndarray, poses: np.ndarray, points: np.ndarray, dt: float)
     return np.linalg.norm(np.diff(world, axis=0), axis=2) / dt
 
 
+def _largest_turn_rate_change(start: np.ndarray, poses: np.ndarray, dt: float) -> float:
+    """The largest change of the turn rate (rad/s, base frame, from scipy's rotations)
+    between two periods of commands that start and end at rest."""
+    R = Rotation.from_matrix(np.concatenate([start[None, :3, :3], poses[:, :3, :3]]))
+    w = np.concatenate([[[0.0] * 3], (R[1:] * R[:-1].inv()).as_rotvec() / dt, [[0.0] * 3]])
+    return float(np.linalg.norm(np.diff(w, axis=0), axis=1).max())
+
+
 def _accelerations(
     start: np.ndarray, poses: np.ndarray, points: np.ndarray, dt: float
 ) -> np.ndarray:
@@ -262,9 +269,7 @@ def test_no_point_of_the_tool_or_the_flange_outruns_the_speed_limit(mount_m: flo
         # cap in one period before: 2.5 m/s^2 more at a 0.2 m mount's flange).
         acc = _accelerations(start, f.poses, points, dt).max()
         # ... its angular acceleration within the share's cap for this reach (base frame).
-        R = Rotation.from_matrix(np.concatenate([start[None, :3, :3], f.poses[:, :3, :3]]))
-        w = np.concatenate([[[0.0] * 3], (R[1:] * R[:-1].inv()).as_rotvec() / dt, [[0.0] * 3]])
-        dw = np.linalg.norm(np.diff(w, axis=0), axis=1).max() / dt
+        dw = _largest_turn_rate_change(start, f.poses, dt) / dt
         assert dw <= a_cap + 2 * SETTLE_TOL_RAD / dt**2, (dw, a_cap)
         assert acc <= (1 + ROTATION_SPEED_SHARE) * lim.max_acc + w_cap**2 * reach + 0.05, acc
         steepest = max(steepest, float(acc))

@@ -101,4 +101,4 @@ def test_the_board_is_the_safety_layers_tool_in_a_session() -> None:
     layer = SafetyLayer(lim, 0.05, pts, np.linalg.inv(T_ft)[:3, 3])
     reach = np.hypot(np.hypot(w, h) / 2, BOARD_STANDOFF_M - T_ft[2, 3])
     assert layer.reach == pytest.approx(reach)
-    assert layer.rot_max == pytest.approx(0.05 * ROTATION_SPEED_SHARE * lim.max_speed / reach)
+    assert layer.rot_speed == pytest.approx(ROTATION_SPEED_SHARE * lim.max_speed / reach)
