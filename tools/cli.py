@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import select
 import sys
 from collections.abc import Callable, Sequence
 
@@ -120,10 +121,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("more: interrupted; completed outputs are kept, rerun to resume", file=sys.stderr)
         return 130
     except BrokenPipeError:
+        if not stdout_closed():
+            raise  # another pipe (a worker's, a socket): a fault, not a reader leaving
         # `more data info | head`: the reader left early; silence the rest of the output
         # (Python's own flush at exit would print a traceback otherwise).
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
+
+
+def stdout_closed() -> bool:
+    """Whether standard output is a pipe whose reader has gone: poll reports POLLERR on
+    such a pipe's write end (a file, a terminal or an open pipe reports none)."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, ValueError, OSError):  # replaced or closed (a test's capture)
+        return False
+    poller = select.poll()
+    poller.register(fd, select.POLLOUT)
+    return any(ev & select.POLLERR for _, ev in poller.poll(0))
 
 
 if __name__ == "__main__":

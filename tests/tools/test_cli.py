@@ -1,7 +1,11 @@
-"""The dispatcher's own answers: group help, the version, and the help texts users asked for."""
+"""The dispatcher's own answers: group help, the version, the help texts users asked for,
+and a closed standard output told from other broken pipes."""
 
 from __future__ import annotations
 
+import os
+import sys
+from collections.abc import Callable
 from importlib.metadata import version
 
 import pytest
@@ -42,3 +46,50 @@ def test_help_texts(
     text = " ".join(capsys.readouterr().out.replace("│", " ").split())
     at = text.index(f"{flag} ")
     assert words in text[at : at + 200], text[at : at + 200]
+
+
+def _pipe_command(monkeypatch: pytest.MonkeyPatch, body: Callable[[list[str]], int]) -> None:
+    """``more data info`` runs ``body`` instead (the dispatcher imports it by name)."""
+    monkeypatch.setattr(sys.modules[__name__], "_body", body, raising=False)
+    monkeypatch.setitem(COMMANDS, ("data", "info"), (f"{__name__}:_body", "test"))
+
+
+def test_a_reader_that_leaves_early_ends_the_command_quietly(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """`more data info DIR | head`: the reader closes its end; the command stops, exit
+    141 as a shell's SIGPIPE would give, and nothing more is written."""
+    read, write = os.pipe()
+    os.close(read)
+    out = os.fdopen(write, "w", buffering=1)
+
+    def chatty(argv: list[str]) -> int:
+        for i in range(100_000):
+            print(f"line {i}", file=sys.stdout)
+        return 0
+
+    _pipe_command(monkeypatch, chatty)
+    monkeypatch.setattr(sys, "stdout", out)
+    try:
+        assert main(["data", "info"]) == 141
+    finally:
+        out.close()
+
+
+def test_another_broken_pipe_is_not_taken_for_stdout(
+    monkeypatch: pytest.MonkeyPatch, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """A pipe to a worker or a socket to an arm that breaks is a fault: it propagates,
+    where a silent exit 141 would read as a reader that left (stdout is open here)."""
+
+    def worker_died(argv: list[str]) -> int:
+        read, write = os.pipe()
+        os.close(read)
+        with os.fdopen(write, "wb") as pipe:
+            pipe.write(b"a task")
+            pipe.flush()
+        return 0
+
+    _pipe_command(monkeypatch, worker_died)
+    with pytest.raises(BrokenPipeError):
+        main(["data", "info"])
