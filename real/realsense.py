@@ -28,6 +28,14 @@ Sources:
   writes the same software devices to SDK recordings (``rs.recorder``), which
   :class:`PlaybackSource` then reads like a real camera's.
 
+What only a connected camera exercises: :class:`LiveSource`'s sensor options and its
+recording (``rs.config.enable_record_to_file``). pyrealsense2 2.59.2 offers no device
+for a pipeline to record without hardware: ``software_device.add_to(ctx)`` leaves
+``ctx.query_devices()`` empty (the context keeps only a weak reference to the device
+information that call makes, which nothing else holds), and a pipeline that records a
+recording loaded into its context (``ctx.load_device``) aborts the process
+(``playback_sensor::unregister_before_start_callback`` is not implemented).
+
 Known SDK behaviour that the code handles:
 
 - the syncer pairs colour and depth only when frame numbers and timestamps agree
