@@ -15,6 +15,7 @@ import contextlib
 import json
 import os
 import re
+import shutil
 import socket
 from collections.abc import Iterator
 from pathlib import Path
@@ -110,7 +111,8 @@ def read_json(path: Path, what: str) -> Any:
 
 
 def remove_stale_temporaries(folder: Path) -> list[Path]:
-    """Delete this host's ``*.tmp-<host>-<pid>`` leftovers whose writer process is gone.
+    """Delete this host's ``*.tmp-<host>-<pid>`` leftovers (files, or folders such as a
+    checkpoint's) whose writer process is gone.
 
     A suffix without a host (``*.tmp-<pid>``) counts as this host's.
     """
@@ -122,7 +124,10 @@ def remove_stale_temporaries(folder: Path) -> list[Path]:
             continue  # another machine's writer: it may still be at work
         if pid_text.isdigit() and _pid_alive(int(pid_text)) and int(pid_text) != os.getpid():
             continue  # another writer on this machine is still at work on it
-        p.unlink(missing_ok=True)
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
         removed.append(p)
     return removed
 

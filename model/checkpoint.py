@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 
 from more.core.errors import MoreError
@@ -177,10 +177,25 @@ def load_weights(
 
 
 def load_optimizer(optimizer: torch.optim.Optimizer, folder: Path) -> dict[str, Any]:
+    """The optimiser's state from checkpoint ``folder`` into ``optimizer``; returns the
+    checkpoint's state.json. A checkpoint saved with an optimiser must still hold it: a
+    resume without the moments would restart AdamW fresh, not continue the run."""
     state = read_json(folder / "state.json", "a checkpoint state")
+    meta = state.get("optim") if isinstance(state, dict) else None
+    if not isinstance(meta, dict):
+        raise MoreError(f"{folder / 'state.json'}: no optimiser entry (a damaged checkpoint)")
     path = folder / "optim.safetensors"
-    if path.is_file():
-        optimizer.load_state_dict(_unflatten_optim(load_file(str(path)), state["optim"]))
+    if not meta:
+        return dict(state)  # saved without an optimiser (a shipped model's copy)
+    if not path.is_file():
+        raise MoreError(
+            f"{path}: missing, but the checkpoint was saved with its optimiser state; "
+            "a resume without it would not continue the run"
+        )
+    try:
+        optimizer.load_state_dict(_unflatten_optim(read_safetensors(path), meta))
+    except (KeyError, ValueError, TypeError) as exc:
+        raise MoreError(f"{path}: does not fit this run's optimiser ({exc})") from None
     return dict(state)
 
 

@@ -67,6 +67,10 @@ class EpisodeRef:
         return f"{self.shard}: episode {self.index} ({self.object_id})"
 
 
+class EmptySplit(MoreError):
+    """A dataset holds no episode of the split asked for (its other checks passed)."""
+
+
 def split_of_episode(ep: Episode) -> str:
     return episode_split(ep)
 
@@ -102,7 +106,7 @@ def scan(root: Path | str, split: str, cfg: ModelConfig) -> list[EpisodeRef]:
                 refs.append(EpisodeRef(shard, i, ep.regime, s, ep.object_id, ep.num_frames))
     if not refs:
         what = "with a held-out tool" if split == "test-tools" else f"of a {split} object"
-        raise MoreError(f"{root}: the {split} split is empty (no episode {what})")
+        raise EmptySplit(f"{root}: the {split} split is empty (no episode {what})")
     return refs
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
 import tempfile
 import time
@@ -28,7 +29,7 @@ from safetensors.torch import save_file
 
 from more.core.errors import MoreError
 from more.core.folders import require_kind
-from more.core.io import read_json, temporary_sibling, write_json_atomic
+from more.core.io import fsync_dir, move_aside, read_json, temporary_sibling, write_json_atomic
 from more.model import checkpoint as C
 from more.model import shipped as S
 from more.model.metrics import EvalConfig, evaluate
@@ -100,7 +101,9 @@ def _command(train: dict[str, Any], world: int = 1) -> str:
         parts = [f"torchrun --nproc-per-node {world} -m more.tools.cli train --data DATA --out RUN"]
     for k, v in train.items():
         if k not in skip and base.get(k) != v and v is not None:
-            parts.append(f"--{k.replace('_', '-')} {v}")
+            # a path of the training machine ships as a placeholder (--init INIT)
+            shown = k.upper() if k in PATH_FIELDS else v
+            parts.append(f"--{k.replace('_', '-')} {shown}")
     return " ".join(parts)
 
 
@@ -124,6 +127,15 @@ def ship(cfg: ShipConfig) -> dict[str, Any]:
         raise MoreError(f"{cfg.run}: the heuristic has no weights to ship")
     run_cfg = C.read_run_config(cfg.run)
     state = _state(cfg.run)
+    planned = int(run_cfg["train"].get("steps", step))
+    if step != planned:
+        raise MoreError(
+            f"{cfg.run}: its newest checkpoint is step {step}, the run was started for "
+            f"{planned} steps; "
+            + ("finish it (more train ... --resume) before shipping it" if step < planned
+               else "a resume with more --steps trained it, and its command would not "
+               "reproduce the weights; ship a run trained in one schedule")
+        )  # fmt: skip
     half = S.half_state(model.state_dict())
     base.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="more-ship-") as tmp:
@@ -199,9 +211,16 @@ def ship(cfg: ShipConfig) -> dict[str, Any]:
     info["sha256"] = S.sha256(tmp_dir / S.WEIGHTS)
     write_json_atomic(tmp_dir / S.CONFIG, portable_config(run_cfg))
     write_json_atomic(tmp_dir / S.PROVENANCE, info)
-    if final.exists():
-        shutil.rmtree(final)
+    for f in tmp_dir.iterdir():
+        with open(f, "rb") as fh:
+            os.fsync(fh.fileno())
+    # --force: the old copy moves aside first and goes only once the new one has its
+    # name, so a crash leaves a complete checkpoint under the name (or its old copy aside).
+    old = move_aside(final)
     tmp_dir.rename(final)
+    fsync_dir(base)
+    if old is not None:
+        shutil.rmtree(old)
     return info
 
 

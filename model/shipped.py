@@ -69,7 +69,8 @@ def installed() -> list[str]:
     base = root()
     if not base.is_dir():
         return []
-    return sorted(p.name for p in base.iterdir() if (p / WEIGHTS).is_file())
+    # (a name only: not a crash's temporary or a replaced copy left beside it)
+    return sorted(p.name for p in base.iterdir() if valid_name(p.name) and (p / WEIGHTS).is_file())
 
 
 def rebuild_hint(name: str) -> str:

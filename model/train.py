@@ -42,7 +42,16 @@ from more.core.folders import check_folder, claim_folder, require_kind
 from more.core.io import atomic_path, read_json, remove_stale_temporaries, write_json_atomic
 from more.model import checkpoint as C
 from more.model.config import METHODS, ModelConfig, model_config
-from more.model.data import Batch, MixedStream, ShardStream, batches, mix_sizes, parse_mix, scan
+from more.model.data import (
+    Batch,
+    EmptySplit,
+    MixedStream,
+    ShardStream,
+    batches,
+    mix_sizes,
+    parse_mix,
+    scan,
+)
 from more.model.device import check_device, resolve_device
 from more.model.recipes import apply_recipe, init_weights, machine, trained_seconds
 from more.model.world_model import WorldModel, build_model, count_parameters, rollout
@@ -190,10 +199,12 @@ SEED_LIMIT = 1 << 22
 """Seeds below this: :func:`noisy` packs ``seed << 40`` into a generator's 63 bits."""
 
 # Fields that may differ between the original run and its --resume (they do not
-# change what is computed). --data may move (another machine's path): the data itself
-# is held to the run's by data_digest; --init only seeds step 0.
+# change what is computed). --data and --out may move (another machine's path, another
+# spelling): the data itself is held to the run's by data_digest, the run is the
+# folder's own; --init and --pretrained-static only seed step 0 (a resume loads the
+# checkpoint's weights over them).
 _RESUMABLE = {"resume", "progress", "steps", "log_every", "val_every", "checkpoint_every", "data",
-              "init"}  # fmt: skip
+              "out", "init", "pretrained_static"}  # fmt: skip
 
 
 def data_digest(data: Path) -> str:
@@ -370,6 +381,16 @@ def _autocast(cfg: TrainConfig, device: torch.device) -> contextlib.AbstractCont
     return torch.autocast("cuda", dtype=torch.bfloat16)
 
 
+def first_steps(cfg: TrainConfig) -> int:
+    """The ``--steps`` the run was started with (its config.json keeps them; a resume
+    with other ``--steps`` does not rewrite them): the label-routed warm-up is that
+    run's, so a longer resume does not route by label again after joint fine-tuning."""
+    path = cfg.out / C.CONFIG_NAME
+    if not path.is_file():
+        return cfg.steps
+    return int(C.read_run_config(cfg.out)["train"].get("steps", cfg.steps))
+
+
 def _prepare_run(cfg: TrainConfig, mcfg: ModelConfig) -> None:
     """Claim ``--out`` as a run folder and write config.json, or check --resume against it.
 
@@ -430,7 +451,7 @@ def _check_inputs(
     train_refs = scan(cfg.data, "train", mcfg) if cfg.mix is None else _mix_refs(cfg, mcfg)
     try:
         val_refs = scan(cfg.data, "val", mcfg)
-    except MoreError:
+    except EmptySplit:
         val_refs = []  # a small dataset may have no validation object; training still runs
     return train_refs, val_refs
 
@@ -446,7 +467,9 @@ def _trim_csv(path: Path, step: int) -> None:
         rows = list(csv.reader(fh))
     if not rows:
         return
-    kept = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= step]
+    # A row cut mid-write by the crash has fewer fields (or a cut number): not kept.
+    whole = [r for r in rows[1:] if len(r) == len(CSV_FIELDS) and r[0].isdigit()]
+    kept = [rows[0]] + [r for r in whole if int(r[0]) <= step]
     # atomic_path's temporary is the kind remove_stale_temporaries knows to clear.
     with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
         csv.writer(fh).writerows(kept)
@@ -460,7 +483,8 @@ class MetricsLog:
 
         self.csv = run / "metrics.csv"
         _trim_csv(self.csv, start)
-        self.tb = SummaryWriter(str(run / "tb"), purge_step=start if start else None)
+        # The row logged at the checkpoint's own step is kept (the resume starts after it).
+        self.tb = SummaryWriter(str(run / "tb"), purge_step=start + 1 if start else None)
         if not self.csv.is_file():
             with open(self.csv, "w", newline="") as fh:
                 csv.writer(fh).writerow(CSV_FIELDS)
@@ -519,7 +543,8 @@ def _build(
     torch.manual_seed(cfg.seed)
     model = build_model(mcfg)
     assert isinstance(model, WorldModel)
-    if cfg.pretrained_static is not None:
+    found = C.latest(cfg.out) if cfg.resume else None
+    if cfg.pretrained_static is not None and found is None:
         model.static.load_pretrained(cfg.pretrained_static)
     if cfg.freeze_static:
         model.static.freeze()
@@ -527,7 +552,6 @@ def _build(
     params = [p for p in model.parameters() if p.requires_grad]
     optim = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     start = 0
-    found = C.latest(cfg.out) if cfg.resume else None
     if found is not None:
         start, folder = found
         C.load_weights(model, folder / "model.safetensors", mcfg.name)
@@ -552,7 +576,8 @@ def _train(
     _check_resume(cfg, world)
     if rank == 0:
         _prepare_run(cfg, mcfg)
-        remove_stale_temporaries(cfg.out)
+        for folder in (cfg.out, C.ckpt_root(cfg.out), cfg.out / "ranks"):
+            remove_stale_temporaries(folder)  # a crash's half-written files and checkpoints
         if not val_refs:
             print(f"note: {cfg.data} has no val split; training runs without validation")
     if world > 1:
@@ -576,7 +601,7 @@ def _train(
         unit="step",
         dynamic_ncols=True,
     )
-    warm_steps = round(cfg.warmup_fraction * cfg.steps) if mcfg.gated else 0
+    warm_steps = round(cfg.warmup_fraction * first_steps(cfg)) if mcfg.gated else 0
     before = trained_seconds(cfg.out) if start else 0.0  # wall time of the runs resumed
     loss_value = float("nan")
     model.train()

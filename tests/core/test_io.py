@@ -34,6 +34,11 @@ def test_stale_temporaries_of_this_host_go_other_hosts_stay(tmp_path: Path) -> N
         p.write_bytes(b"half")
     assert sorted(io.remove_stale_temporaries(tmp_path)) == sorted([mine, legacy])
     assert theirs.exists() and alive.exists()
+    # A folder written under a temporary name (a checkpoint) goes the same way.
+    folder = tmp_path / f"step-00000006{io.TMP_MARK}{io._HOST}-{dead}"
+    (folder / "inner").mkdir(parents=True)
+    (folder / "inner" / "model.safetensors").write_bytes(b"half")
+    assert io.remove_stale_temporaries(tmp_path) == [folder] and not folder.exists()
 
 
 def test_save_figure_is_atomic_and_closes(tmp_path):

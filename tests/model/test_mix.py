@@ -48,3 +48,19 @@ def test_training_with_a_mix_runs_and_refuses_bad_mixes(synth_data: Path, tmp_pa
             parse_mix(bad)
     with pytest.raises(MoreError, match="raise --batch-size"):
         mix_sizes(2, [1, 1, 1])
+
+
+def test_a_damaged_dataset_outside_the_mix_is_not_taken_for_no_validation(
+    synth_data: Path, tmp_path: Path
+) -> None:
+    """Validation reads all of --data: a damaged shard outside the mix is an error, not
+    "no val split" (every scan error was read as an empty split, and the run trained
+    without validation)."""
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(synth_data, data)
+    shard = sorted((data / "deform_np").glob("shard-*.h5"))[0]
+    shard.write_bytes(shard.read_bytes()[:200])
+    with pytest.raises(MoreError, match=shard.name):
+        train(_cfg(data, tmp_path / "run", mix="rigid_np=1,deform_p=1", steps=1))

@@ -204,3 +204,71 @@ def test_the_provenance_command_holds_what_the_batches_depend_on() -> None:
     assert _command(TrainConfig(data=Path("d"), out=Path("o")).to_json()).startswith(
         "more train --data DATA --out RUN"
     )
+
+
+def test_the_provenance_command_holds_no_path_of_the_training_machine(tmp_path: Path) -> None:
+    from more.model.ship import _command
+    from more.model.train import TrainConfig
+
+    static = tmp_path / "static.safetensors"
+    static.write_bytes(b"")
+    train = TrainConfig(data=Path("d"), out=Path("o"), init=str(tmp_path / "runs" / "base"),
+                        pretrained_static=static).to_json()  # fmt: skip
+    line = _command(train)
+    assert str(tmp_path) not in line
+    assert "--init INIT" in line and "--pretrained-static PRETRAINED_STATIC" in line
+
+
+def test_an_unfinished_or_extended_run_is_not_shipped(
+    shipped_tiny: tuple[Path, Path, Path], tmp_path: Path
+) -> None:
+    """The provenance's command must reproduce the weights: a run stopped before its
+    --steps, or resumed past them, is refused before anything is written."""
+    import shutil
+
+    data, run, _ = shipped_tiny
+    cut = tmp_path / "cut"
+    shutil.copytree(run, cut)
+    cfg = json.loads((cut / "config.json").read_text())
+    cfg["train"]["steps"] = 8  # as if started for 8 steps and stopped at 4
+    (cut / "config.json").write_text(json.dumps(cfg))
+    root = tmp_path / "shipped"
+    with pytest.raises(MoreError, match=r"newest checkpoint is step 4.*for 8 steps.*finish it"):
+        ship(ShipConfig(run=cut, name=NAME, data=data, root=root, progress=False))
+    cfg["train"]["steps"] = 2  # as if started for 2 and resumed to 4
+    (cut / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(MoreError, match=r"would not\s+reproduce"):
+        ship(ShipConfig(run=cut, name=NAME, data=data, root=root, progress=False))
+    assert not root.exists() or not list(root.iterdir())
+
+
+def test_force_replaces_a_shipped_checkpoint_without_a_gap(
+    shipped_tiny: tuple[Path, Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """--force: a crash while the new copy takes the name leaves the old one complete
+    beside it (it was deleted first, leaving nothing under the name)."""
+    import shutil
+
+    data, run, root = shipped_tiny
+    mine = tmp_path / "shipped"
+    shutil.copytree(root, mine)
+    old_sha = S.sha256(mine / NAME / S.WEIGHTS)
+    real_rename = Path.rename
+
+    def crash(self: Path, target: object) -> Path:
+        if Path(str(target)).name == NAME:
+            raise KeyboardInterrupt  # the power goes as the new copy takes its name
+        return real_rename(self, target)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(Path, "rename", crash)
+    with pytest.raises(KeyboardInterrupt):
+        ship(ShipConfig(run=run, name=NAME, data=data, root=mine, check_episodes=1,
+                        progress=False, force=True))  # fmt: skip
+    monkeypatch.undo()
+    aside = [p for p in mine.iterdir() if p.name.startswith(NAME + ".replaced-")]
+    assert len(aside) == 1 and S.sha256(aside[0] / S.WEIGHTS) == old_sha
+    monkeypatch.setenv(S.ENV_ROOT, str(mine))
+    assert S.installed() == []  # neither the copy aside nor the temporary reads as shipped
+    ship(ShipConfig(run=run, name=NAME, data=data, root=mine, check_episodes=1, progress=False,
+                    force=True))  # fmt: skip
+    assert S.installed() == [NAME] and S.sha256(mine / NAME / S.WEIGHTS) == old_sha

@@ -325,3 +325,82 @@ def test_history_noise_is_in_the_histories_only_and_drawn_per_step(synth_data: P
     assert torch.equal(a.target, batch.target) and torch.equal(a.tool_seq, batch.tool_seq)
     off = _cfg(synth_data, Path("unused"))
     assert noisy(batch, off, 5, 0) is batch
+
+
+def test_a_longer_resume_keeps_the_first_runs_warm_up(synth_data: Path, tmp_path: Path) -> None:
+    """Started for 4 steps (label routing for 2), resumed to 10: the warm-up stays 2 steps
+    (recomputed from the new --steps it was 5, and steps 5 went back to label routing
+    after joint fine-tuning)."""
+    train(_cfg(synth_data, tmp_path / "r", steps=4, warmup_fraction=0.5, checkpoint_every=4))
+    train(_cfg(synth_data, tmp_path / "r", steps=10, warmup_fraction=0.5, checkpoint_every=5,
+               resume=True))  # fmt: skip
+    stages = [r["stage"] for r in csv.DictReader(open(tmp_path / "r/metrics.csv"))]
+    assert stages == ["warm"] * 2 + ["joint"] * 8
+
+
+def test_a_resume_may_spell_the_run_folder_otherwise(synth_data: Path, tmp_path: Path) -> None:
+    train(_cfg(synth_data, tmp_path / "r", steps=2))
+    (tmp_path / "elsewhere").mkdir()
+    other = tmp_path / "elsewhere" / ".." / "r"  # another spelling (or a moved folder)
+    assert train(_cfg(synth_data, other, steps=3, resume=True)).steps == 3
+
+
+def _dead_pid() -> int:
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_a_crashed_writers_leftover_checkpoint_is_cleared(synth_data: Path, tmp_path: Path) -> None:
+    """A checkpoint folder half-written by a process that died (another pid than this
+    one's) is removed when the run resumes; it was kept for good, a whole copy of the
+    weights and the optimiser each time."""
+    from more.core.io import _HOST, TMP_MARK
+
+    train(_cfg(synth_data, tmp_path / "r", steps=3))
+    dead = _dead_pid()
+    half = tmp_path / "r" / "checkpoints" / f"step-00000006{TMP_MARK}{_HOST}-{dead}"
+    half.mkdir()
+    (half / "model.safetensors").write_bytes(b"half")
+    rank_file = tmp_path / "r" / "ranks" / f"rank-1.json{TMP_MARK}{_HOST}-{dead}"
+    rank_file.parent.mkdir(exist_ok=True)
+    rank_file.write_text("{")
+    train(_cfg(synth_data, tmp_path / "r", steps=6, resume=True))
+    assert not half.exists() and not rank_file.exists()
+
+
+def test_a_damaged_optimiser_state_gets_one_line(synth_data: Path, tmp_path: Path) -> None:
+    """A resume continues AdamW's moments: a checkpoint saved with them that lost them
+    is refused (it restarted the optimiser fresh without a word), and a truncated file
+    gets one line (it was safetensors' traceback)."""
+    train(_cfg(synth_data, tmp_path / "r", steps=3))
+    optim = tmp_path / "r" / "checkpoints" / "step-00000003" / "optim.safetensors"
+    good = optim.read_bytes()
+    optim.write_bytes(good[: len(good) // 2])
+    with pytest.raises(MoreError, match="not a safetensors file"):
+        train(_cfg(synth_data, tmp_path / "r", steps=6, resume=True))
+    optim.unlink()
+    with pytest.raises(MoreError, match="missing, but the checkpoint was saved with its optim"):
+        train(_cfg(synth_data, tmp_path / "r", steps=6, resume=True))
+    optim.write_bytes(good)
+    assert train(_cfg(synth_data, tmp_path / "r", steps=6, resume=True)).steps == 6
+
+
+def test_a_row_cut_by_a_crash_is_dropped_and_the_checkpoint_row_kept(
+    synth_data: Path, tmp_path: Path
+) -> None:
+    """metrics.csv: a row cut by a crash after its first digit (``1`` of ``12,joint,...``)
+    is dropped on resume (it was kept as step 1); TensorBoard keeps the row of the checkpoint's own
+    step (its purge dropped it, and the resumed run never logs it again)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    train(_cfg(synth_data, tmp_path / "r", steps=3, checkpoint_every=3))
+    with open(tmp_path / "r/metrics.csv", "a") as fh:
+        fh.write("1")  # cut mid-row
+    train(_cfg(synth_data, tmp_path / "r", steps=5, checkpoint_every=5, resume=True))
+    rows = list(csv.DictReader(open(tmp_path / "r/metrics.csv")))
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4, 5]
+    acc = EventAccumulator(str(tmp_path / "r/tb"))
+    acc.Reload()
+    tag = next(t for t in acc.Tags()["scalars"] if "loss" in t)
+    assert sorted({e.step for e in acc.Scalars(tag)}) == [1, 2, 3, 4, 5]
