@@ -26,6 +26,9 @@ from more.core.io import atomic_path
 DICTIONARIES = {n for n in dir(cv2.aruco) if n.startswith("DICT_")}
 BOARD_NAME = "board.yaml"
 """The board spec a rendered board capture keeps beside its images."""
+BOARD_STANDOFF_M = 0.13
+"""A hand-eye session's board mount: the board's plane sits this far out along the
+flange's z axis (past the hand), centred on it."""
 
 
 @dataclass(frozen=True)
@@ -98,6 +101,17 @@ class BoardSpec:
             f"{', legacy pattern' if self.legacy_pattern else ''}; board {w * 1e3:.0f} x "
             f"{h * 1e3:.0f} mm"
         )
+
+
+def flange_to_board(spec: BoardSpec) -> np.ndarray:
+    """``T_flange_board`` of the hand-eye mount: the printed face looks out along the
+    flange's +z, its plane :data:`BOARD_STANDOFF_M` out, centred on the flange's axis
+    (the real session's mount, and the simulated arm's)."""
+    w, h = spec.size_m
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = np.array([0.0, 0.0, BOARD_STANDOFF_M]) - T[:3, :3] @ np.array([w / 2, h / 2, 0.0])
+    return T
 
 
 def load_spec(path: Path | str) -> BoardSpec:

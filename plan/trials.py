@@ -101,7 +101,7 @@ class RunConfig:
     device)."""
     precision: str = "fp32"
     """fp32, or bf16: the model's matrix products in bfloat16, geometry in float32;
-    several times faster planning on a CPU with AVX512-BF16 (docs/model.md)."""
+    about 1.7-2x faster planning on a CPU with AVX512-BF16 (docs/model.md)."""
     threads: int = 0
     """torch CPU threads (0: torch's default)."""
     workers: int = 0

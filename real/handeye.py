@@ -93,8 +93,7 @@ def board_tool_points(T_flange_tool: np.ndarray) -> np.ndarray:
     its plane ``BOARD_STANDOFF_M`` out along the flange's z, centred on it), ``(4, 3)`` in
     the tool frame: the safety layer's tool for a hand-eye session, so that its speed
     limit holds at the board's corners and they stay off the table."""
-    from more.calib.board import BoardSpec
-    from more.sim.render_rig import flange_to_board
+    from more.calib.board import BoardSpec, flange_to_board
 
     spec = BoardSpec()
     w, h = spec.size_m

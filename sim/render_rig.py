@@ -27,7 +27,14 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from more.calib.board import BOARD_NAME, BoardSpec, board_image, load_spec, save_spec
+from more.calib.board import (
+    BOARD_NAME,
+    BoardSpec,
+    board_image,
+    flange_to_board,
+    load_spec,
+    save_spec,
+)
 from more.core.capture import CameraInfo, CaptureWriter, read_cameras
 from more.core.errors import MoreError
 from more.core.folders import check_folder, claim_folder
@@ -39,8 +46,6 @@ SCENES = ("board", "board-on-robot", "object")
 ROBOT_URDF = "franka_panda/panda.urdf"
 FLANGE_LINK = 7
 """panda_link8, the Franka's flange."""
-BOARD_STANDOFF_M = 0.13
-"""The board's plane sits this far out along the flange's z axis (past the hand)."""
 
 
 @dataclass
@@ -245,15 +250,6 @@ def _render_objects(
     finally:
         client.disconnect()
     return {"frames": frames}
-
-
-def flange_to_board(spec: BoardSpec) -> np.ndarray:
-    """The true ``T_flange_board``: the printed face looks out along the flange's +z."""
-    w, h = spec.size_m
-    T = np.eye(4)
-    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
-    T[:3, 3] = np.array([0.0, 0.0, BOARD_STANDOFF_M]) - T[:3, :3] @ np.array([w / 2, h / 2, 0.0])
-    return T
 
 
 def board_on_arm_view(

@@ -41,7 +41,7 @@ class Task:
     """How far each hidden push drives past contact (a hidden move reaches up to this far
     along each axis)."""
     youngs_modulus: tuple[float, float] | None = None
-    """Narrower Young's modulus range than the dataset's, where the task needs it."""
+    """The task's own Young's modulus range (Pa), where it needs one; else the dataset's."""
 
 
 TASKS: dict[str, Task] = {
@@ -51,7 +51,8 @@ TASKS: dict[str, Task] = {
         Task("push-toy", 2, "deform_np", "deform/teddy", "tool/cylinder_pusher", False),
         # pybullet's FEM squeezed between two stiff kinematic fingers often sinks through
         # the table or blows up (3 of 6 seeds failed for the cylinder at the dataset's
-        # range, 0 of 6 for this ellipsoid at 1.5e4-4e4 Pa): a soft toy, then.
+        # range of the time, 15-120 kPa; 0 of 6 for this ellipsoid at 15-40 kPa). The
+        # dataset now draws 3-30 kPa: this range is its stiff end and a little past it.
         Task(
             "manipulate-toy",
             3,

@@ -21,8 +21,9 @@ FILE_PREFIX = {"rigid": "rigid/file:", "deform": "deform/file:", "tool": "tool/f
 MESH_SUFFIXES = (".obj", ".stl", ".ply", ".off", ".glb", ".gltf")
 """Mesh formats read (through trimesh)."""
 FILE_EXTENT_M = {"rigid": (0.05, 0.20), "deform": (0.05, 0.15), "tool": (0.01, 0.20)}
-"""Largest bounding-box side a file's mesh may have, metres: the library's own ranges
-(deformables smaller, for FEM), so a mesh in millimetres is caught."""
+"""Largest bounding-box side a file's mesh may have, metres: the library's sizes with a
+margin (it draws 6-15 cm rigid objects and 6-14 cm deformables, smaller for FEM), so a
+mesh in millimetres is caught."""
 
 
 def read_mesh(path: Path, what: str) -> trimesh.Trimesh:

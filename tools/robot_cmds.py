@@ -254,10 +254,9 @@ def record_hand_eye(cfg: Any) -> Any:
             check_serials(list(cfg.serials), cfg.settings)
             with LiveSource(list(cfg.serials), cfg.settings) as src:
                 return record(src, arm, cfg, poses, LIVE_SETTLE_SETS)
-    from more.calib.board import BoardSpec, save_spec
+    from more.calib.board import BoardSpec, flange_to_board, save_spec
     from more.core.io import write_json_atomic
     from more.real.realsense import VirtualSource
-    from more.sim.render_rig import flange_to_board
     from more.sim.twin import TwinArm
 
     spec = BoardSpec()

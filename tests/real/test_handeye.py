@@ -86,10 +86,9 @@ def test_the_board_is_the_safety_layers_tool_in_a_session() -> None:
     """Its four corners sit where the board's size and standoff put them: the flange's
     axis BOARD_STANDOFF_M out, half the diagonal off it (analytic); a session's layer then
     turns slower, so that the corners keep the speed limit."""
-    from more.calib.board import BoardSpec
+    from more.calib.board import BOARD_STANDOFF_M, BoardSpec
     from more.real.handeye import board_tool_points
     from more.real.safety import ROTATION_SPEED_SHARE, SafetyLayer, SafetyLimits
-    from more.sim.render_rig import BOARD_STANDOFF_M
 
     T_ft = A.mount()
     pts = board_tool_points(T_ft)

@@ -163,13 +163,12 @@ def test_hand_eye_session_on_the_twin_recovers_the_cameras(tmp_path: Path) -> No
     (real.record.record_from over a VirtualSource) with the arm's measured flange pose;
     ``more calib rig --world robot``'s solver recovers every T_base_cam within 1 mm and
     0.1 degrees of the twin's truth."""
-    from more.calib.board import BoardSpec, save_spec
+    from more.calib.board import BoardSpec, flange_to_board, save_spec
     from more.calib.rig import RigConfig, run_rig
     from more.core.io import write_json_atomic
     from more.real.realsense import VirtualSource
     from more.real.record import RecordConfig, record_from
     from more.sim import render as R
-    from more.sim.render_rig import flange_to_board
 
     rng = np.random.default_rng([5, 0])
     serials = [f"cam{k}" for k in range(3)]
