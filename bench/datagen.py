@@ -6,8 +6,10 @@
 For each regime and backend it simulates episodes in one process (one core) with
 the asset cache warm, and prints:
 
-- episodes/min/core: whole pipeline (scene build, settle, planning, stepping,
-  point tracking, checks), one process;
+- ep/min/core: attempts per minute, whole pipeline (scene build, settle, planning,
+  stepping, point tracking, checks), one process;
+- kept/min/core: the episodes that pass the checks per minute, the rate a dataset
+  grows at (a discarded attempt costs its time; ``more sim generate`` draws another);
 - physics s/ep: wall time inside ``Scene.step`` alone, measured in the same run;
 - pipeline/physics: the ratio of the two (the project's goal: <= 1.25, docs/scale.md);
 - write ms/ep: the HDF5 shard write of those episodes, also the same run.
@@ -69,6 +71,7 @@ def bench_case(regime: str, backend: str, episodes: int, repeats: int = 3) -> di
         "episodes": episodes,
         "kept": len(kept),
         "ep_per_min_core": 60.0 * episodes / pipeline,
+        "kept_per_min_core": 60.0 * len(kept) / pipeline,
         "physics_s_per_ep": timer.physics_s / episodes,
         "pipeline_s_per_ep": pipeline / episodes,
         "ratio": pipeline / timer.physics_s,
@@ -114,6 +117,7 @@ def main() -> None:
     ]
     head = (
         f"{'regime':<10} {'backend':<9} {'eps':>4} {'kept':>4} {'ep/min/core':>11} "
+        f"{'kept/min/core':>13} "
         f"{'physics s/ep':>12} {'pipeline s/ep':>13} {'pipe/phys':>9} {'write ms/ep':>11} "
         f"{'steps/ep':>8}"
     )
@@ -122,6 +126,7 @@ def main() -> None:
     for r, b, m in rows:
         print(
             f"{r:<10} {b:<9} {m['episodes']:>4} {m['kept']:>4} {m['ep_per_min_core']:>11.1f} "
+            f"{m['kept_per_min_core']:>13.1f} "
             f"{m['physics_s_per_ep']:>12.4f} {m['pipeline_s_per_ep']:>13.4f} "
             f"{m['ratio']:>9.2f} {m['write_ms_per_ep']:>11.2f} {m['steps_per_ep']:>8.0f}"
         )

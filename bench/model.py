@@ -91,9 +91,16 @@ def describe_rates(dense: dict[str, dict[str, float]]) -> str:
 
 def _flops(step: Callable[[torch.Tensor, torch.Tensor], object], device: torch.device) -> int:
     """Matmul FLOPs of one prediction of ``step``, with the linear layers on MKL:
-    ``FlopCounterMode`` counts ``aten`` products only, not oneDNN's."""
+    ``FlopCounterMode`` counts ``aten`` products only, not oneDNN's. Under
+    ``inference_mode``, as the timed calls run: with gradients on, the attention
+    dispatches to a fused CPU kernel that the counter has no formula for (it read about
+    8 % fewer FLOPs, every attention product left out)."""
     obj, tool = _inputs(1, device)
-    with encoders.onednn_linear(False), FlopCounterMode(display=False) as counter:
+    with (
+        torch.inference_mode(),
+        encoders.onednn_linear(False),
+        FlopCounterMode(display=False) as counter,
+    ):
         step(obj, tool)
     return int(counter.get_total_flops())
 

@@ -9,14 +9,18 @@ whole call. The cases run in rounds, every case once per round, so that a slow s
 of a shared machine falls on all of them; each case's time is its median over the
 rounds, printed with its range:
 
-- in-process (1 worker), local processes (1 and 2: ``--workers N``, spawn included),
-  Ray local (1 and 2 CPUs; the instance is started once, before the rounds, and
-  its start-up is printed apart since a cluster pays it once per session);
+- in-process (``--workers 1``; its caches warm from the warm-up: a reference, in no
+  ratio), local processes (1 and 2 spawned processes, spawn included: ``--workers 2``
+  spawns two, and the 1-process row is the same executor with one, since ``--workers
+  1`` runs in-process), Ray local (1 and 2 CPUs; a fresh instance for every round, so
+  its workers start cold as the spawned processes do; its start-up, the median over the
+  rounds, is printed apart since a cluster pays it once per session);
 - ep/min: episodes / wall time; speed-up: the 2-worker rate over the 1-worker rate
   of the same executor; Ray overhead: Ray's wall time over local processes' at the
   same worker count, minus one (goals: <= 10 % on deformable regimes, and 2 workers
   >= 1.8x one);
-- every case's arrays are compared with the in-process case's (bit for bit);
+- every case's episodes are compared with the in-process case's: every array bit for
+  bit, and the ids, parameters and seeds;
 - last, the rigid regime's pipeline-to-physics ratio (``bench/datagen.py``'s case).
 
 The asset cache is warmed first (a throw-away in-process run of the same episodes),
@@ -26,11 +30,13 @@ and the load average is printed before and after: the cores may be shared.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shutil
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -49,15 +55,27 @@ def _config(out: Path, args: argparse.Namespace, **kw: object) -> GenerateConfig
                           shard_size=args.shard_size, progress=False, **kw)  # fmt: skip
 
 
-def _arrays(folder: Path) -> list[np.ndarray]:
-    return [e.object_points for p in list_shards(folder) for e in read_shard(p)]
+def _arrays(folder: Path) -> list[tuple[Any, ...]]:
+    """Each episode's arrays and what it was drawn from, in shard order."""
+    return [
+        (e.object_points, e.tool_points, e.tool_poses, e.object_id, e.tool_id, e.params, e.seed)
+        for p in list_shards(folder)
+        for e in read_shard(p)
+    ]
+
+
+def _same(a: tuple[Any, ...], b: tuple[Any, ...]) -> bool:
+    return all(
+        np.array_equal(x, y) if isinstance(x, np.ndarray) or isinstance(y, np.ndarray) else x == y
+        for x, y in zip(a, b, strict=True)
+    )
 
 
 @dataclass
 class Case:
     wall: float
     episodes: int
-    arrays: list[np.ndarray]
+    arrays: list[tuple[Any, ...]]
 
 
 def _median(cs: list[Case]) -> Case:
@@ -65,10 +83,26 @@ def _median(cs: list[Case]) -> Case:
     return Case(float(np.median([c.wall for c in cs])), cs[0].episodes, cs[0].arrays)
 
 
+@contextlib.contextmanager
+def _one_process() -> Iterator[None]:
+    """``generate`` on one spawned process (``--workers 1`` would run in this one)."""
+    from more.core.executor import LocalProcesses
+    from more.sim import generate as G
+
+    made = G.make_executor
+    G.make_executor = lambda workers=0, ray=None: LocalProcesses(1)
+    try:
+        yield
+    finally:
+        G.make_executor = made
+
+
 def _case(root: Path, name: str, args: argparse.Namespace, **kw: object) -> Case:
     out = root / name
+    spawn_one = bool(kw.pop("spawn_one", False))
     t0 = time.perf_counter()
-    res = generate(_config(out, args, **kw))
+    with _one_process() if spawn_one else contextlib.nullcontext():
+        res = generate(_config(out, args, **kw))
     wall = time.perf_counter() - t0
     arrays = _arrays(out)
     shutil.rmtree(out)
@@ -89,7 +123,7 @@ def main() -> None:
     load0 = os.getloadavg()
     cases: list[tuple[str, int, dict[str, Any]]] = [
         ("in-process", 1, {"workers": 1}),
-        ("processes", 1, {"workers": 1}),
+        ("processes", 1, {"workers": 1, "spawn_one": True}),
         ("processes", 2, {"workers": 2}),
         ("ray", 1, {"workers": 1, "ray": "local"}),
         ("ray", 2, {"workers": 2, "ray": "local"}),
@@ -102,17 +136,23 @@ def main() -> None:
         warm = time.perf_counter() - t0
         import ray
 
-        t0 = time.perf_counter()
-        ray.init(address="local", num_cpus=2, include_dashboard=False, configure_logging=False,
-                 log_to_driver=False, object_store_memory=256 * 1024**2,
-                 _node_ip_address="127.0.0.1")  # fmt: skip
-        ray_start = time.perf_counter() - t0
-        try:
-            for k in range(args.repeats):
-                for ex, n, kw in cases:
-                    runs[(ex, n)].append(_case(root, f"{ex}{n}-{k}", args, **kw))
-        finally:
-            ray.shutdown()
+        starts = []
+        for k in range(args.repeats):
+            for ex, n, kw in cases:
+                if ex == "ray" and not ray.is_initialized():
+                    t0 = time.perf_counter()
+                    ray.init(address="local", num_cpus=2, include_dashboard=False,
+                             configure_logging=False, log_to_driver=False,
+                             object_store_memory=256 * 1024**2,
+                             _node_ip_address="127.0.0.1")  # fmt: skip
+                    starts.append(time.perf_counter() - t0)
+                try:
+                    runs[(ex, n)].append(_case(root, f"{ex}{n}-{k}", args, **dict(kw)))
+                except BaseException:
+                    ray.shutdown()
+                    raise
+            ray.shutdown()  # the next round's Ray cases start a fresh instance, cold
+        ray_start = float(np.median(starts))
     rows = [(ex, n, _median(runs[(ex, n)])) for ex, n, _ in cases]
     ref = rows[0][2].arrays
     wall = {(ex, n): r.wall for ex, n, r in rows}
@@ -120,7 +160,7 @@ def main() -> None:
            f"{'ep/min':>7} {'speed-up':>8} {'vs processes':>12} {'arrays':>7}"  # fmt: skip
     print(f"{args.regime}, {args.episodes} episodes per case, shards of {args.shard_size}, "
           f"median of {args.repeats} round(s); warm-up (cold asset cache) {warm:.1f} s; "
-          f"Ray start {ray_start:.1f} s")  # fmt: skip
+          f"Ray start {ray_start:.1f} s (median of its starts)")  # fmt: skip
     print(head)
     print("-" * len(head))
     for ex, n, r in rows:
@@ -128,7 +168,7 @@ def main() -> None:
         over = f"{100 * (r.wall / wall[('processes', n)] - 1):+.1f} %" if ex == "ray" else ""
         same = all(
             len(c.arrays) == len(ref)
-            and all(np.array_equal(a, b) for a, b in zip(c.arrays, ref, strict=True))
+            and all(_same(a, b) for a, b in zip(c.arrays, ref, strict=True))
             for c in runs[(ex, n)]
         )
         lo, hi = min(c.wall for c in runs[(ex, n)]), max(c.wall for c in runs[(ex, n)])

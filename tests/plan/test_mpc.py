@@ -284,3 +284,31 @@ def test_the_obstacle_term_steers_the_tool_around_a_box() -> None:
                   M.MPCConfig(), rng, d.tool_points_at, H)  # fmt: skip
     fpath = free.candidates.poses[free.candidate, : free.stop + 1, :3, 3]
     assert ((fpath[:, 0] > 0.39) & (fpath[:, 0] < 0.41)).any()  # the wall mattered
+
+
+def test_the_model_bench_counts_the_attention_products(monkeypatch: pytest.MonkeyPatch) -> None:
+    """bench/model.py's FLOPs of one prediction hold the attention's two products per
+    call, 2 B h L S e each (counted with gradients on, the fused kernel the attention
+    then calls was left out: about 8 % of a tiny step)."""
+    import torch.nn.functional as F
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from bench.model import _flops, _inputs
+    from more.model.config import model_config
+
+    torch.manual_seed(0)
+    model = build_model(model_config("tiny")).eval()
+    shapes: list[tuple[int, ...]] = []
+    fused = F.scaled_dot_product_attention
+
+    def recording(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        shapes.append((*q.shape, k.shape[2]))  # (B, h, L, e, S)
+        return fused(q, k, v)
+
+    monkeypatch.setattr(encoders.F, "scaled_dot_product_attention", recording)
+    obj, tool = _inputs(1, torch.device("cpu"))
+    with encoders.onednn_linear(False), FlopCounterMode(display=False) as without:
+        model(obj, tool)  # gradients on: the attention goes through the fused kernel
+    assert shapes
+    attention = sum(2 * 2 * b * h * n * e * s for b, h, n, e, s in shapes)
+    assert _flops(model, torch.device("cpu")) == without.get_total_flops() + attention
