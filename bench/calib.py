@@ -81,12 +81,16 @@ def _load(path: Path, name: str) -> Rig:
     if gt is None or "board_poses" not in gt:
         raise SystemExit(f"{path}: a rendered board capture with ground_truth.json is needed")
     truth = {s: np.asarray(gt["cameras"][s]["T_world_cam"]) for s in cap.serials}
+    # The detection A/B: the same call in both arms, after an untimed one (first use of
+    # the images and of cv2's detector), the parallel arm first and then the serial one.
+    found = detect_all(cap, spec)
+    t0 = time.perf_counter()
+    detect_all(cap, spec)
+    t_detect = time.perf_counter() - t0
     t0 = time.perf_counter()
     detect_all(cap, spec, workers=1)
     t_serial = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    obs = drop_grazing_views(cap.cameras, spec, detect_all(cap, spec), 70.0)
-    t_detect = time.perf_counter() - t0
+    obs = drop_grazing_views(cap.cameras, spec, found, 70.0)
     fit = sorted({f for f, _ in obs.detections if not is_held_out(f, 5)})
     boards = [np.asarray(T) for T in gt["board_poses"]]
     return Rig(name, path, cap, spec, truth, boards, obs, fit, t_detect, t_serial)
@@ -197,6 +201,8 @@ def _bench(args: argparse.Namespace, tmp: Path) -> None:
               f"{time.perf_counter() - t0:.0f} s")  # fmt: skip
         paths.append((path, f"seed {seed}"))
     rigs = [_load(p, name) for p, name in paths]
+    for solver in ("pycolmap", "scipy"):  # untimed: first calls (pycolmap's, Ceres') pay more
+        _solve(rigs[0], sorted(rigs[0].obs.detections.items()), solver)
     solves, outliers, partial, speed, pnp = [], [], [], [], []
     for rig in rigs:
         views = sorted(rig.obs.detections.items())

@@ -3,8 +3,8 @@
 Generates deformable episodes through the generator (``simulate_with_retries``, the
 same seeds for both) twice in one run:
 
-- ``old``: the first 11 deformables, Young's modulus 15-120 kPa and the 7 first tools
-  (generator version 2);
+- ``old``: the first 11 deformables (the 10 of their train split), Young's modulus
+  15-120 kPa and the 7 first tools (generator version 2);
 - ``new``: the whole deformable library (train split), 3-30 kPa and the train tools.
 
 Deformation of an episode: over 64 of its material points, each point's largest change
@@ -41,15 +41,23 @@ def deformation(points: np.ndarray) -> float:
 
 @contextmanager
 def old_library() -> Iterator[None]:
-    """The generator's draws as in version 2: first 11 objects, stiffer range, 7 tools."""
-    saved = (A.DEFORM_IDS, I.SOFT_YOUNGS_PA, I.TOOLS_BY_ACTION)
+    """The generator's draws as in version 2: first 11 objects (their train split), the
+    stiffer range, the 7 first tools. The generator draws its tools through
+    ``I.tools_for``, so that is what is swapped (swapping ``TOOLS_BY_ACTION`` alone left
+    the new tools in)."""
+    saved = (A.DEFORM_IDS, I.SOFT_YOUNGS_PA, I.TOOLS_BY_ACTION, I.tools_for)
     A.DEFORM_IDS, I.SOFT_YOUNGS_PA = A.BASE_DEFORM_IDS, (1.5e4, 1.2e5)
     I.TOOLS_BY_ACTION = dict(I.BASE_TOOLS_BY_ACTION)
+
+    def first_tools(regime: str, action: str, split: str = "train") -> tuple[str, ...]:
+        return I.BASE_TOOLS_BY_ACTION[(regime, action)]
+
+    I.tools_for = first_tools
     A._splits.cache_clear()
     try:
         yield
     finally:
-        A.DEFORM_IDS, I.SOFT_YOUNGS_PA, I.TOOLS_BY_ACTION = saved
+        A.DEFORM_IDS, I.SOFT_YOUNGS_PA, I.TOOLS_BY_ACTION, I.tools_for = saved
         A._splits.cache_clear()
 
 

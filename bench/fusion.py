@@ -1,19 +1,23 @@
 """Cloud fusion: speed on 4 x 848x480 frames, and accuracy through a calibrated rig.
 
-    python bench/fusion.py              # renders a board rig and object scenes (a few minutes)
+    python bench/fusion.py                     # renders a board rig and object scenes (minutes)
+    OMP_NUM_THREADS=1 python bench/fusion.py   # the speed on one thread
 
-Speed: ``fuse`` on 4 masked 848x480 depth frames to 512 points, one thread,
-against bare Open3D ``PointCloud.create_from_depth_image`` over the same four
-(full, unmasked) frames. Accuracy: the rig is calibrated from a rendered board
-capture (``more calib rig``, world = board), the object frames of the same
-cameras are fused through it, mapped to the simulator's frame by the board's
-true pose, and compared with points sampled on the true object surface (RMS of
-the fused points' nearest-neighbour distances to the surface).
+Speed: ``fuse`` on 4 masked 848x480 depth frames to 512 points, against bare Open3D
+``PointCloud.create_from_depth_image`` over the same four (full, unmasked) frames.
+Open3D's outlier removal and FPS, and the baseline, run on OpenMP's threads (every
+core unless ``OMP_NUM_THREADS`` says otherwise; the line says which). Accuracy: the rig
+is calibrated from a rendered board capture (``more calib rig``, world = board), the
+object frames of the same cameras are fused through it, mapped to the simulator's frame
+by the board's true pose, and compared with the true object surface: the RMS of the
+fused points' distances to the mesh (Open3D's ray-casting scene; the nearest of 30 000
+surface samples, used before, read 0.3-0.7 mm for points on the surface).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -21,8 +25,6 @@ from typing import Any
 
 import numpy as np
 import open3d as o3d
-import torch
-from scipy.spatial import cKDTree
 
 from more.calib.fusion import FuseOptions, fuse
 from more.calib.rig import RigConfig, read_rig, rig_cameras, run_rig
@@ -41,6 +43,18 @@ def _timeit(fn: object, repeat: int = 20) -> float:
     return (time.perf_counter() - t0) / repeat
 
 
+def _mesh_distance(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Each point's distance to the triangle mesh, by Open3D's ray-casting scene."""
+    scene = o3d.t.geometry.RaycastingScene()
+    legacy = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(vertices.astype(np.float64)),
+        o3d.utility.Vector3iVector(faces.astype(np.int32)),
+    )
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(legacy))
+    query = o3d.core.Tensor(points.astype(np.float32))  # type: ignore[call-overload]
+    return np.asarray(scene.compute_distance(query).numpy())
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--frames", type=int, default=6, help="object scenes (1-3 objects each)")
@@ -56,7 +70,6 @@ def main() -> None:
 
 
 def _bench(args: argparse.Namespace, work: Path) -> None:
-    torch.set_num_threads(1)
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     common: dict[str, Any] = dict(cameras=4, resolution="848x480", seed=args.seed, progress=False)
     board_cap, obj_cap = work / "board", work / "objects"
@@ -93,8 +106,9 @@ def _bench(args: argparse.Namespace, work: Path) -> None:
             timing_views = timing_views or views
             pts = transform_points_np(T_sim_world, fused.points.astype(np.float64))
             T = np.asarray(obj["T_world_obj"])
-            surf = np.asarray(A.load_rigid(obj["id"]).surface.sample(30000, seed=0))
-            d, _ = cKDTree(transform_points_np(T, surf)).query(pts)
+            mesh = A.load_rigid(obj["id"]).surface
+            d = _mesh_distance(transform_points_np(T, np.asarray(mesh.vertices)),
+                               np.asarray(mesh.faces), pts)  # fmt: skip
             rows.append((f, name, obj["id"], float(np.sqrt((d**2).mean())), ""))
 
     print(f"rig: {len(cams)} cameras, reprojection RMS {rig['residuals']['rms_px']:.3f} px\n")
@@ -120,7 +134,8 @@ def _bench(args: argparse.Namespace, work: Path) -> None:
             o3d.geometry.PointCloud.create_from_depth_image(img, intr, depth_scale=1000.0)
 
     t_o3d = _timeit(bare)
-    print(f"\nspeed (one thread): fuse 4 x {cam0.width}x{cam0.height} -> 512 points "
+    threads = os.environ.get("OMP_NUM_THREADS", f"unset: {os.cpu_count()} cores")
+    print(f"\nspeed (OpenMP threads: {threads}): fuse 4 x {cam0.width}x{cam0.height} -> 512 points "
           f"{t_fuse * 1e3:.1f} ms (goal <= 50 ms); bare Open3D create_from_depth_image on the "
           f"same 4 frames {t_o3d * 1e3:.1f} ms; ratio {t_fuse / t_o3d:.2f}")  # fmt: skip
 

@@ -9,7 +9,9 @@ per frame set of 4 cameras:
 - align: ``rs.align`` to colour and the numpy copies (the capture pipeline's step);
 - segment: the geometric segmenter (crop, RANSAC, DBSCAN, masks in every view);
 - fuse: masks -> ``calib.fusion.fuse`` (back-projection, outliers, FPS to 512);
-- track: ``calib.fusion.Track.follow`` onto the next cloud.
+- track: ``calib.fusion.Track.follow`` onto a next cloud: the object fused again from
+  three of the cameras (other points of the same surface, as the next frame's fusion
+  samples) and moved 3 mm, so ICP has no exact correspondences to start from.
 
 The baseline, measured in the same run on the same frame sets: bare ``rs.align`` plus
 Open3D ``PointCloud.create_from_depth_image`` of each aligned depth image.
@@ -112,7 +114,10 @@ def main() -> None:
     from more.real.perception import fuse_masked
 
     cloud = fuse_masked(views, masks, per._fuse)
-    moved = cloud + np.array([0.003, 0.0, 0.0], np.float32)
+    # The next frame's cloud: other samples of the same surface (three of the four
+    # views), moved; the same cloud moved would hand ICP exact correspondences.
+    others = dict(list(views.items())[1:])
+    moved = fuse_masked(others, masks, per._fuse) + np.array([0.003, 0.0, 0.0], np.float32)
     t_bare = _median_ms(bare, args.repeat)
     t_align = _median_ms(aligned, args.repeat)
     t_seg = _median_ms(lambda: seg.masks(views), args.repeat)
