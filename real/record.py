@@ -141,7 +141,9 @@ class RecordResult:
     """Why the recording stopped: "end", "limit" or "interrupted"."""
 
 
-def _check_out(cfg: RecordConfig) -> None:
+def check_out(cfg: RecordConfig) -> None:
+    """Refuse ``--out`` when it is a folder of another kind, or holds a capture and
+    ``--resume`` is not given: before any camera or arm is started."""
     check_folder(cfg.out, "capture")
     if (cfg.out / CAMERAS_NAME).is_file() and not cfg.resume:
         n = len(read_frames(cfg.out))
@@ -153,7 +155,7 @@ def _check_out(cfg: RecordConfig) -> None:
 
 def record(cfg: RecordConfig) -> RecordResult:
     """Record frame sets into ``cfg.out`` until the source ends, a limit, or Ctrl-C."""
-    _check_out(cfg)
+    check_out(cfg)
     if cfg.playback is not None:
         require_kind(cfg.playback, "recordings", "--playback")
         source: LiveSource | PlaybackSource = PlaybackSource(cfg.playback, cfg.tolerance)
@@ -185,7 +187,7 @@ def record_from(
     ``flange``, where an arm holds the board, gives each frame's ``T_base_flange`` for
     ``frames.jsonl`` (``more calib rig --world robot``).
     """
-    _check_out(cfg)
+    check_out(cfg)
     if cfg.resume and (cfg.out / CAMERAS_NAME).is_file():
         stored = read_cameras(cfg.out)
         if set(stored) != set(source.cameras):

@@ -241,7 +241,11 @@ def record_hand_eye(cfg: Any) -> Any:
     from more.real.arm import XArm, XArmConfig, mount, open_xarm
     from more.real.handeye import BoardPoses, board_tool_points
     from more.real.handeye import record_hand_eye as record
+    from more.real.record import check_out
 
+    # Every input first: enabling the arm (and --clear-error) is the last step before
+    # it moves, never a step before a refusal.
+    check_out(cfg)
     poses = BoardPoses(n=cfg.poses, seed=cfg.seed)
     # The board is the arm's tool here: its corners are speed-limited and kept off the table.
     board = board_tool_points(mount())
@@ -249,9 +253,9 @@ def record_hand_eye(cfg: Any) -> Any:
     if not cfg.twin:
         from more.real.realsense import LiveSource, check_serials
 
+        check_serials(list(cfg.serials), cfg.settings)
         sdk = open_xarm(cfg.robot)  # within 5 s, one line, when nothing answers
         with XArm(sdk, arm_cfg) as arm:
-            check_serials(list(cfg.serials), cfg.settings)
             with LiveSource(list(cfg.serials), cfg.settings) as src:
                 return record(src, arm, cfg, poses, LIVE_SETTLE_SETS)
     from more.calib.board import BoardSpec, flange_to_board, save_spec

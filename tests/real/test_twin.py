@@ -279,7 +279,10 @@ def test_a_stopped_hand_eye_session_resumes_at_its_next_pose(tmp_path: Path) -> 
     [
         (["--serials", "1", "--robot", "xarm://1.2.3", "--board-on-flange"], "not an IPv4"),
         (["--serials", "1", "--robot", "192.168.1.200", "--board-on-flange"], "xarm://IP"),
-        (["--serials", "1", "--robot", "xarm://127.0.0.1", "--board-on-flange"], "127.0.0.1"),
+        # the cameras are checked before the arm is opened (tests/real/test_arm.py has the
+        # address where nothing answers)
+        (["--serials", "1", "--robot", "xarm://127.0.0.1", "--board-on-flange"],
+         "camera 1 is not connected"),
         (["--serials", "1", "--robot", "xarm://127.0.0.1"], "--board-on-flange"),
         (["--twin"], "--board-on-flange"),
         (["--robot", "xarm://127.0.0.1", "--board-on-flange"], "one source"),
@@ -298,3 +301,34 @@ def test_bad_hand_eye_lines_exit_2_with_one_line(
     assert time.monotonic() - t0 < A.CONNECT_TIMEOUT_S
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("more: error:") and says in err[0], err
+
+
+def test_a_hand_eye_session_checks_its_inputs_before_it_opens_the_arm(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A full --out or a camera that is not connected is refused before the arm (or its
+    twin) is opened: connecting enables the motors and, with --clear-error, clears the
+    controller's error, which a refused session must not do."""
+    from more.core.capture import read_frames
+    from more.real import arm as arm_module
+    from more.sim import twin as twin_module
+    from more.tools.cli import main
+
+    cap = tmp_path / "cap"
+    argv = ["real", "record", "--twin", "--board-on-flange", "--poses", "3", "--out", str(cap),
+            "--no-progress"]  # fmt: skip
+    assert main(argv) == 0 and len(read_frames(cap)) == 3
+
+    def opened(*args: object, **kw: object) -> None:
+        raise AssertionError("the arm was opened before the inputs were checked")
+
+    monkeypatch.setattr(twin_module.TwinArm, "__init__", opened)
+    monkeypatch.setattr(arm_module, "open_xarm", opened)
+    capsys.readouterr()
+    assert main(argv) == 2
+    assert "already holds a capture" in capsys.readouterr().err
+    live = ["real", "record", "--robot", "xarm://10.0.0.9", "--serials", "S1",
+            "--board-on-flange", "--clear-error", "--out", str(tmp_path / "live")]  # fmt: skip
+    assert main(live) == 2
+    assert "camera S1 is not connected" in capsys.readouterr().err
+    assert not (tmp_path / "live").exists()
