@@ -34,6 +34,7 @@ from more.calib.poses import invert
 from more.core.camera import pixel_rays, project
 from more.core.capture import CameraInfo, open_capture
 from more.core.errors import MoreError
+from more.core.folders import describe_kind, folder_kind
 from more.core.io import atomic_path
 
 FORMATS = ("colmap",)
@@ -150,6 +151,9 @@ def export_rig(cfg: ExportConfig) -> dict[str, Any]:
         raise MoreError(f"{cfg.rig}: the rig file holds no cameras")
     if cfg.out.exists() and not cfg.out.is_dir():
         raise MoreError(f"--out {cfg.out} is a file; name a folder")
+    kind = folder_kind(cfg.out)
+    if kind is not None:  # a COLMAP model goes into a folder of its own
+        raise MoreError(f"--out {cfg.out} holds {describe_kind(kind)}; choose another --out")
     held = sorted(f.name for f in cfg.out.glob("*") if f.name in MODEL_FILES)
     if held and not cfg.overwrite:
         raise MoreError(f"--out {cfg.out} already holds a COLMAP model ({held[0]}, ...): choose "

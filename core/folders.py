@@ -55,7 +55,8 @@ def folder_kind(folder: Path) -> str | None:
     return None
 
 
-def _describe(kind: str) -> str:
+def describe_kind(kind: str) -> str:
+    """A folder kind in words ("a dataset", "a training run", ...)."""
     return KINDS.get(kind, kind)
 
 
@@ -71,16 +72,17 @@ def check_folder(folder: Path, kind: str, *, allow_unmarked: bool = False) -> No
         raise ValueError(f"unknown folder kind {kind!r}")
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
-        raise MoreError(f"{folder} is a file, not a folder for {_describe(kind)}")
+        raise MoreError(f"{folder} is a file, not a folder for {describe_kind(kind)}")
     found = folder_kind(folder)
     if found is not None and found != kind:
         raise MoreError(
-            f"{folder} holds {_describe(found)}, not {_describe(kind)}; choose another --out"
+            f"{folder} holds {describe_kind(found)}, not {describe_kind(kind)}; "
+            "choose another --out"
         )
     if found is None and not allow_unmarked and folder.is_dir() and any(folder.iterdir()):
         raise MoreError(
             f"{folder} is not empty and holds no more output; choose an empty or new folder "
-            f"for {_describe(kind)}"
+            f"for {describe_kind(kind)}"
         )
 
 
@@ -105,4 +107,4 @@ def require_kind(folder: Path, kind: str, flag: str) -> None:
     """For an input folder: refuse one that holds another kind (``flag`` names the option)."""
     found = folder_kind(folder)
     if found is not None and found != kind:
-        raise MoreError(f"{flag} {folder} holds {_describe(found)}, not {_describe(kind)}")
+        raise MoreError(f"{flag} {folder} holds {describe_kind(found)}, not {describe_kind(kind)}")

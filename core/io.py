@@ -43,9 +43,11 @@ def temporary_sibling(final: Path) -> Path:
 def atomic_path(final: Path) -> Iterator[Path]:
     """Yield a temporary path to write; rename it onto ``final`` if the block succeeds."""
     final = Path(final)
-    if final.is_dir():  # os.replace would fail only after all the work
-        raise MoreError(f"{final} is a folder; give the path of a file to write")
-    final.parent.mkdir(parents=True, exist_ok=True)
+    check_file_target(final)
+    try:
+        final.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise MoreError(f"{final}: cannot create its folder ({exc.strerror})") from None
     tmp = temporary_sibling(final)
     try:
         yield tmp
@@ -56,6 +58,23 @@ def atomic_path(final: Path) -> Iterator[Path]:
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def check_file_target(final: Path, flag: str = "") -> None:
+    """Refuse, in one line, a file path that cannot be written: a folder, or one under a
+    file or where its folder cannot be made. For an option's path before the work that
+    ends in writing it (``flag`` names the option)."""
+    final = Path(final)
+    where = f"{flag} {final}" if flag else str(final)
+    if final.is_dir():  # os.replace would fail only after all the work
+        raise MoreError(f"{where} is a folder; give the path of a file to write")
+    parent = final.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise MoreError(f"{where}: {parent} is a file, so no folder can hold it")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise MoreError(f"{where}: {parent} is not writable")
 
 
 def file_sha256(path: Path) -> str:

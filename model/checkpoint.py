@@ -208,6 +208,9 @@ def check_ckpt(spec: Path | str, flag: str = "--ckpt") -> None:
         shipped.folder(str(spec))
         return
     require_kind(Path(spec), "run", flag)
+    if not (Path(spec) / CONFIG_NAME).is_file():  # before anything is written, not after
+        what = "no such folder" if not Path(spec).exists() else f"no {CONFIG_NAME}"
+        raise MoreError(f"{flag} {spec}: not a run folder ({what}; a more train --out folder)")
 
 
 def load_model(run: Path | str, device: str = "cpu") -> tuple[Model, ModelConfig, int]:

@@ -46,7 +46,7 @@ from more.core.executor import (
 from more.core.figures import pyplot, save_figure
 from more.core.folders import require_kind
 from more.core.geometry import chamfer_distance, laplacian_error, rigidity_error
-from more.core.io import atomic_path, read_json, write_json_atomic
+from more.core.io import atomic_path, check_file_target, read_json, write_json_atomic
 from more.model.checkpoint import check_ckpt, load_model
 from more.model.config import ModelConfig, model_config
 from more.model.data import (
@@ -113,6 +113,8 @@ class EvalConfig:
         check_precision(self.precision)
         if self.json is not None and Path(self.json).suffix.lower() != ".json":
             raise MoreError(f"--json {self.json}: the results file ends in .json")
+        if self.json is not None:  # before the evaluation, not after it
+            check_file_target(Path(self.json), "--json")
 
 
 @dataclass

@@ -28,7 +28,7 @@ import tyro
 
 from more.core.errors import MoreError
 from more.core.figures import pyplot, save_figure
-from more.core.folders import require_kind
+from more.core.folders import describe_kind, folder_kind, require_kind
 from more.core.io import atomic_path, read_json, write_json_atomic
 from more.plan.trials import SETTINGS, settings_differ, success_finals, summarise
 
@@ -50,6 +50,10 @@ class ReportConfig:
     def __post_init__(self) -> None:
         if self.threshold is not None and not self.threshold > 0:
             raise MoreError(f"--threshold must be > 0 metres, got {self.threshold}")
+        kind = folder_kind(self.out) if self.out is not None else None
+        if kind not in (None, "trials"):  # a report beside trials or in a folder of its own
+            raise MoreError(f"--out {self.out} holds {describe_kind(kind)}; "
+                            "choose another --out")  # fmt: skip
 
 
 Trials = dict[str, dict[str, list[dict[str, Any]]]]

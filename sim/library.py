@@ -308,6 +308,14 @@ class LibraryConfig:
     def __post_init__(self) -> None:
         if self.workers < 1 or self.limit < 0:
             raise MoreError("--workers must be positive and --limit not negative")
+        if self.summary and (self.check or self.cached_only):
+            raise MoreError("--summary prints the library; give it alone (not with --check "
+                            "or --cached-only)")  # fmt: skip
+        if self.cached_only and self.out is None:
+            raise MoreError(
+                "--cached-only writes a partial library; give --out FILE (the shipped "
+                f"{LIBRARY_JSON.name} is replaced only by a full build)"
+            )
         self.out = LIBRARY_JSON if self.out is None else Path(self.out)
         if self.out.is_dir():
             raise MoreError(f"--out {self.out} is a folder; give the library JSON file to write")

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from more.calib.board import BoardSpec, load_spec, save_spec, write_pdf
 from more.core.errors import MoreError
+from more.core.io import check_file_target
 from more.tools.args import parse
 
 
@@ -29,6 +30,7 @@ def board_cmd(argv: list[str]) -> int:
     cfg = parse(BoardConfig, argv, "more calib board")
     if cfg.out.suffix.lower() != ".pdf":
         raise MoreError(f"--out {cfg.out}: the board is written as a .pdf")
+    check_file_target(cfg.out, "--out")  # before the spec beside it is written
     if cfg.spec is not None:
         spec = load_spec(cfg.spec)
     else:

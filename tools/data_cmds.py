@@ -156,10 +156,26 @@ def show(argv: list[str]) -> int:
     return 0
 
 
+def check_task_regimes(cfg: Any) -> None:
+    """Refuse trials of a task of another regime than ``--regime`` (push-box trials
+    imported as grasps): each task's regime is the simulator's, on any driver."""
+    from more.plan.import_runs import trial_logs
+    from more.sim.tasks import TASKS
+
+    logs, _ = trial_logs(cfg.runs)
+    for task in sorted({log.parent.parent.name for log in logs}):
+        if task in TASKS and TASKS[task].regime != cfg.regime:
+            raise MoreError(
+                f"--regime {cfg.regime}, but task {task}'s trials are {TASKS[task].regime}: "
+                "import each task's trials with its own regime"
+            )
+
+
 def import_runs_cmd(argv: list[str]) -> int:
     from more.plan.import_runs import ImportConfig, import_runs
 
     cfg = parse(ImportConfig, argv, "more data import-runs")
+    check_task_regimes(cfg)
     res = import_runs(cfg)
     print(f"{cfg.out}: {res.episodes} episode(s) of {cfg.regime} ({cfg.split}), {res.frames} "
           f"frame(s); {res.shards_written} shard(s) written, {res.shards_kept} kept")  # fmt: skip

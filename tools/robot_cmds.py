@@ -96,6 +96,8 @@ def _rig(cfg: RealRunConfig) -> tuple[dict[str, Any], dict[str, tuple[Any, np.nd
     """The rig perception uses, and the cameras (true poses) a twin renders."""
     from more.calib.rig import read_rig, rig_cameras
 
+    if cfg.rig_capture is not None and cfg.rig is None:
+        raise MoreError("--rig-capture needs --rig, the rig file calibrated from that capture")
     if cfg.rig is None:  # a twin without a calibrated rig: an ideal one
         from more.sim import render as R
 
@@ -115,12 +117,20 @@ def _rig(cfg: RealRunConfig) -> tuple[dict[str, Any], dict[str, tuple[Any, np.nd
             "its base frame (more calib rig --world robot)"
         )
     cams, poses = rig_cameras(rig, str(cfg.rig))
-    if (
-        cfg.twin and cfg.rig_capture is not None
-    ):  # render at the true poses, perceive at the calibrated
+    if cfg.rig_capture is not None and not cfg.twin:
+        raise MoreError("--rig-capture gives the twin its cameras' true poses; a real robot's "
+                        "cameras are where they are (drop it)")  # fmt: skip
+    if cfg.twin and cfg.rig_capture is not None:
+        # render at the true poses, perceive at the calibrated
+        from more.calib.rig import check_rig_matches
         from more.core.capture import open_capture
 
-        truth = open_capture(cfg.rig_capture, check_images=False).ground_truth() or {}
+        cap = open_capture(cfg.rig_capture, check_images=False)
+        check_rig_matches(cap, rig, str(cfg.rig))
+        truth = cap.ground_truth()
+        if truth is None or "cameras" not in truth:
+            raise MoreError(f"{cfg.rig_capture}: no ground_truth.json (the true camera poses); "
+                            "render it with more sim render-rig")  # fmt: skip
         poses = {s: np.asarray(truth["cameras"][s]["T_world_cam"], float) for s in cams}
     return rig, {s: (cams[s], poses[s]) for s in cams}
 

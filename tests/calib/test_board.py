@@ -169,3 +169,14 @@ def test_calib_board_command(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("more: error:") and "squares_x" in err and "\n" not in err
+
+
+def test_a_pdf_path_that_is_a_folder_writes_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The PDF's path is checked before the spec beside it is written (a folder named
+    b.pdf left b.yaml behind, then the error)."""
+    (tmp_path / "b.pdf").mkdir()
+    assert main(["calib", "board", "--out", str(tmp_path / "b.pdf")]) == 2
+    assert "is a folder" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["b.pdf"]

@@ -195,3 +195,17 @@ def test_the_opencv_fit_of_an_inverse_model_is_honest_and_no_worse_than_opencvs(
                                              flags=flags)  # fmt: skip
     ours_rms, theirs_rms = (float(np.sqrt((e**2).mean())) for e in (ours, errors(theirs.ravel())))
     assert ours_rms <= theirs_rms, (ours_rms, theirs_rms)
+
+
+def test_a_folder_of_another_kind_is_refused(tmp_path: Path) -> None:
+    """A COLMAP model goes into a folder of its own: not into a dataset (it was written
+    beside the shards, exit 0)."""
+    from more.core.errors import MoreError
+    from more.core.folders import claim_folder
+
+    _rig(tmp_path / "rig.json", np.random.default_rng(0))
+    data = claim_folder(tmp_path / "data", "dataset")
+    before = sorted(p.name for p in data.iterdir())
+    with pytest.raises(MoreError, match="holds an episode dataset"):
+        export_rig(ExportConfig(tmp_path / "rig.json", data))
+    assert sorted(p.name for p in data.iterdir()) == before

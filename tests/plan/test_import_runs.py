@@ -147,3 +147,19 @@ def test_a_folder_that_is_not_trials_is_refused(
     assert main(["data", "import-runs", str(tmp_path / "runs"), "--regime", "rigid_np",
                  "--out", str(tmp_path / "runs")]) == 2  # fmt: skip
     assert len(capsys.readouterr().err.strip().splitlines()) == 2
+
+
+def test_trials_of_another_regimes_task_are_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """push-box trials imported as deform_p (grasps) were written, labelled wrong, exit 0:
+    a task of the simulator's has its regime, and another --regime is refused."""
+    runs = tmp_path / "runs"
+    _run(runs)
+    (runs / "push-fake").rename(runs / "push-box")  # the trials of a known rigid task
+    argv = ["data", "import-runs", str(runs), "--out", str(tmp_path / "d"), "--no-progress"]
+    assert main([*argv, "--regime", "deform_p"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "task push-box's trials are rigid_np" in err[0], err
+    assert not (tmp_path / "d").exists()
+    assert main([*argv, "--regime", "rigid_np"]) == 0

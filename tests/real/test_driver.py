@@ -548,3 +548,45 @@ def test_an_observation_after_a_grasp_sees_frames_taken_after_it() -> None:
         finally:
             driver.close()
     assert arrived[seen[-1] - 1] > done  # frame set i (from 1) arrived after the grasp
+
+
+def test_a_rig_capture_without_true_poses_or_rig_is_refused(tmp_path: Path) -> None:
+    """--rig-capture gives the twin the true camera poses: a capture without them, one
+    without --rig, and one given to a real robot are refused in one line (they were a
+    KeyError traceback, a line naming 'None', and silently ignored)."""
+    from more.core.capture import CaptureWriter
+    from more.tools.plan_cmds import run_cmd
+
+    from .scenes import rig, rig_json
+
+    cams, poses = rig(0)
+    (tmp_path / "rig.json").write_text(json.dumps({**rig_json(cams, poses), "world": "robot"}))
+    cap = tmp_path / "cap"
+    colour = {s: np.zeros((c.height, c.width, 3), np.uint8) for s, c in cams.items()}
+    depth = {s: np.zeros((c.height, c.width), np.uint16) for s, c in cams.items()}
+    CaptureWriter(cap, cams).write_frame(0, colour, depth)
+    base = ["--driver", "real", "--task", "push-box", "--baseline", "heuristic",
+            "--out", str(tmp_path / "out")]  # fmt: skip
+    rigged = ["--rig", str(tmp_path / "rig.json"), "--rig-capture", str(cap)]
+    for argv, says in (
+        ([*base, "--twin", *rigged], "no ground_truth.json"),
+        ([*base, "--twin", "--rig-capture", str(cap)], "--rig-capture needs --rig"),
+        (
+            [*base, "--robot", "xarm://10.0.0.9", "--goal", str(_goal(tmp_path)), *rigged],
+            "a real robot's cameras are where they are",
+        ),
+    ):
+        with pytest.raises(MoreError, match=re.escape(says)) as err:
+            run_cmd(argv)
+        assert "\n" not in str(err.value)
+    assert not (tmp_path / "out").exists()
+
+
+def _goal(tmp_path: Path) -> Path:
+    """The twin's push-box goal of seed 0, as a file."""
+    from more.sim.driver import SimDriverConfig
+    from more.sim.tasks import get_task, make_goal
+
+    path = tmp_path / "goal.npy"
+    np.save(path, make_goal(SimDriverConfig(get_task("push-box"), 0)).astype(np.float32))
+    return path

@@ -281,8 +281,10 @@ def test_a_stopped_hand_eye_session_resumes_at_its_next_pose(tmp_path: Path) -> 
         (["--serials", "1", "--robot", "192.168.1.200", "--board-on-flange"], "xarm://IP"),
         # the cameras are checked before the arm is opened (tests/real/test_arm.py has the
         # address where nothing answers)
-        (["--serials", "1", "--robot", "xarm://127.0.0.1", "--board-on-flange"],
-         "camera 1 is not connected"),
+        (
+            ["--serials", "1", "--robot", "xarm://127.0.0.1", "--board-on-flange"],
+            "camera 1 is not connected",
+        ),
         (["--serials", "1", "--robot", "xarm://127.0.0.1"], "--board-on-flange"),
         (["--twin"], "--board-on-flange"),
         (["--robot", "xarm://127.0.0.1", "--board-on-flange"], "one source"),

@@ -94,6 +94,9 @@ CASES: list[tuple[str, str]] = [
     ("sim library --out {out}.json --workers 0", "--workers must be positive"),
     ("sim library --out {out}.json --limit -2", "--limit not negative"),
     ("sim library --out {empty}", "is a folder"),
+    # a partial build never replaces the shipped library; --summary runs nothing else
+    ("sim library --cached-only", "give --out FILE"),
+    ("sim library --summary --check --limit 3", "give it alone"),
     # more sim standard
     ("sim standard --out {out} --recipe nope", "unknown recipe 'nope'"),
     ("sim standard --out {out} --workers -1", "workers"),
@@ -241,6 +244,7 @@ CASES: list[tuple[str, str]] = [
     (f"{TRAIN} --device tpu", "--device"),
     (f"{TRAIN} --amp maybe", "--amp"),
     (f"{TRAIN} --pretrained-static {{missing}}", "no such file"),
+    (f"{TRAIN} --init {{missing}}", "not a run folder (no such folder"),  # wrote the run's config
     ("train --data {data} --out {out} --object-points 0", "--object-points"),
     ("train --data {data} --out {out}", "object / "),  # the data has 64/16, tiny wants 512/100
     (
@@ -292,6 +296,9 @@ CASES: list[tuple[str, str]] = [
     ("paper --data {data} --out {out} --methods magic", "--methods"),
     ("paper --data {data} --out {out} --steps 0", "--steps"),
     ("paper --data {data} --out {out} --trials 0", "--trials"),
+    # the MPC stage's tasks, checked before the training (they were refused after it)
+    ("paper --data {data} --out {out} --budget tiny --tasks foo", "unknown task 'foo'"),
+    ("paper --data {data} --out {out} --budget tiny --oracle-tasks push-toy", "rigid scenes"),
     # more run
     (f"{RUN} --trials 0", "--trials"),
     (f"{RUN} --device cuda:99", "--device cuda:99"),  # a baseline's run asks for it too
@@ -344,6 +351,7 @@ CASES: list[tuple[str, str]] = [
     # more report
     ("report", "at least one"),
     ("report {empty}", "no trials"),
+    ("report {empty} --out {dataset}", "holds an episode dataset"),
     ("report {missing}", "no such folder"),
     ("report {dataset}", "dataset"),
     ("report {data}", "no trials"),
