@@ -17,6 +17,7 @@ import os
 import re
 import shutil
 import socket
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -26,6 +27,22 @@ from more.core.errors import MoreError
 TMP_MARK = ".tmp-"
 _HOST = re.sub(r"[^A-Za-z0-9_.]", "_", socket.gethostname()) or "localhost"
 """This machine's name as it appears in temporary file names ('-' separates the pid)."""
+
+
+@contextlib.contextmanager
+def quiet_stdout() -> Iterator[None]:
+    """Silence what C code prints to fd 1 (pybullet's mesh statistics and argv echo on
+    connecting), which Python's own redirection does not reach."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
 
 
 def is_temporary(path: Path) -> bool:

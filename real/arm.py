@@ -252,7 +252,10 @@ class Kinematics:
         urdf = Path(pybullet_data.getDataPath()) / XARM6_URDF
         if not urdf.exists():
             raise MoreError(f"the xArm6 URDF is missing from pybullet_data ({XARM6_URDF})")
-        self.client: Any = bc.BulletClient(connection_mode=p.DIRECT)
+        from more.core.io import quiet_stdout
+
+        with quiet_stdout():  # pybullet echoes its argv on connecting
+            self.client: Any = bc.BulletClient(connection_mode=p.DIRECT)
         self.body = self.client.loadURDF(str(urdf), useFixedBase=True)
         self._lock = threading.Lock()
 

@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from more.core.errors import MoreError
+from more.core.io import quiet_stdout
 from more.plan.driver import (
     Executed,
     Limits,
@@ -43,7 +44,7 @@ from more.plan.mpc import Candidates
 from more.sim import assets as A
 from more.sim import bodies as B
 from more.sim import interactions as I
-from more.sim.scene import PybulletScene, pose_to_pos_quat, quiet_stdout
+from more.sim.scene import PybulletScene, pose_to_pos_quat
 from more.sim.tasks import Task
 
 if TYPE_CHECKING:

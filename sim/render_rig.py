@@ -39,7 +39,7 @@ from more.core.capture import CameraInfo, CaptureWriter, read_cameras
 from more.core.errors import MoreError
 from more.core.folders import check_folder, claim_folder
 from more.core.geometry_np import rotation_z
-from more.core.io import read_json, write_json_atomic
+from more.core.io import quiet_stdout, read_json, write_json_atomic
 from more.sim import render as R
 
 SCENES = ("board", "board-on-robot", "object")
@@ -199,7 +199,8 @@ def _render_objects(
 
     frames: dict[str, Any] = {}
     ids = A.object_ids("rigid", "all")
-    client = bc.BulletClient(connection_mode=p.DIRECT)
+    with quiet_stdout():  # pybullet echoes its argv on connecting
+        client = bc.BulletClient(connection_mode=p.DIRECT)
     try:
         for i in range(cfg.poses):  # every frame's truth, rendered or not (resume)
             rng = np.random.default_rng([cfg.seed, 3, i])
@@ -284,7 +285,8 @@ def _render_robot(
     T_fb = flange_to_board(spec)
     tex = board_image(spec, R.TEXTURE_PX_PER_M)
     rays = {s: R.camera_rays(c, cfg.supersample) for s, c in cams.items()}
-    client = bc.BulletClient(connection_mode=p.DIRECT)
+    with quiet_stdout():  # pybullet echoes its argv on connecting
+        client = bc.BulletClient(connection_mode=p.DIRECT)
     boards, flanges = [], []
     try:
         robot = client.loadURDF(

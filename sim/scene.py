@@ -17,14 +17,11 @@ from __future__ import annotations
 
 import abc
 import atexit
-import contextlib
 import functools
 import math
-import os
 import shutil
-import sys
 import tempfile
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -35,6 +32,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from more.core.errors import MoreError
+from more.core.io import quiet_stdout
 from more.sim.assets import DeformAsset, RigidAsset, ToolPart
 
 TABLE_HALF_EXTENT_M = 1.0
@@ -208,21 +206,6 @@ def make_scene(backend: str, dt: float) -> Scene:
 
 
 # --------------------------------------------------------------------------- pybullet
-
-
-@contextlib.contextmanager
-def quiet_stdout() -> Iterator[None]:
-    """Silence what pybullet's C code prints to fd 1 (mesh statistics, argv echo)."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 1)
-        yield
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-        os.close(devnull)
 
 
 @functools.cache

@@ -136,7 +136,10 @@ class TwinArm:
         else:
             import pybullet_utils.bullet_client as bc
 
-            self.client = bc.BulletClient(connection_mode=p.DIRECT)
+            from more.core.io import quiet_stdout
+
+            with quiet_stdout():  # pybullet echoes its argv on connecting
+                self.client = bc.BulletClient(connection_mode=p.DIRECT)
         urdf = Path(pybullet_data.getDataPath()) / TWIN_URDF
         self.body = self.client.loadURDF(str(urdf), useFixedBase=True)
         # The arm is kinematic and touches nothing; the welded tool does the contact.
@@ -462,10 +465,10 @@ class TwinArm:
         the world (:func:`more.sim.driver.visual_world`) with the arm at its joints."""
         import pybullet as p
 
+        from more.core.io import quiet_stdout
         from more.sim import bodies as B
         from more.sim import render as R
         from more.sim.driver import visual_world
-        from more.sim.scene import quiet_stdout
 
         if self.board is not None:
             return self._render_board(index)

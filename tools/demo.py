@@ -189,7 +189,8 @@ def headline(out: Path) -> str:
     )
     for method, per in ev["methods"].items():
         rmse = ", ".join(f"{r} {v['rmse'] * 1e3:.2f}" for r, v in per.items())
-        lines.append(f"  eval {method:<10} 3-step RMSE (mm): {rmse}")
+        lines.append(f"  eval {method:<10} 3-step RMSE (mm): {rmse} "
+                     f"(over {ev['episodes']} test episodes)")  # fmt: skip
     for task, methods in mpc["tasks"].items():
         for method, r in methods.items():
             lines.append(f"  mpc {task} {method:<10} success {r['success_rate'] * 100:.0f} %, "

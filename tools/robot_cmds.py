@@ -42,7 +42,7 @@ class RealRunConfig(RunConfig):
     """Run against the arm's twin (a pybullet world behind the SDK's interface) and its
     rendered cameras instead of hardware."""
     dry_run: bool = False
-    """Plan and log every step; never command motion."""
+    """Plan and log every step; never command motion (one trial: --trials is set to 1)."""
     tool_mount_m: float = 0.05
     """The task tool's origin, this far out along the flange's axis, metres (T_flange_tool)."""
     segmenter: str = "geometric"
@@ -61,7 +61,7 @@ class RealRunConfig(RunConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.driver != "real":
-            raise MoreError("RealRunConfig is for --driver real")
+            raise MoreError(f"--driver real and --driver {self.driver}: give --driver once")
         if self.twin == (self.robot is not None):
             raise MoreError("give the arm: --robot xarm://IP, or --twin (no hardware)")
         if self.robot is not None:

@@ -334,3 +334,12 @@ def test_a_hand_eye_session_checks_its_inputs_before_it_opens_the_arm(
     assert main(live) == 2
     assert "camera S1 is not connected" in capsys.readouterr().err
     assert not (tmp_path / "live").exists()
+
+
+def test_the_twin_and_the_arms_kinematics_print_nothing(capfd: pytest.CaptureFixture[str]) -> None:
+    """pybullet echoes ``argv[0]=`` on fd 1 when a client connects: the twin's and the
+    arm's forward-kinematics clients connect quietly (the line ran into the commands'
+    own output)."""
+    with TwinArm() as twin, A.XArm(twin, A.XArmConfig(realtime=False)):
+        pass
+    assert "argv" not in capfd.readouterr().out

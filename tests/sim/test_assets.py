@@ -70,7 +70,7 @@ def test_deformables_have_small_closed_tet_meshes(asset_id: str) -> None:
     import pybullet as p
     import pybullet_utils.bullet_client as bc
 
-    from more.sim.scene import quiet_stdout
+    from more.core.io import quiet_stdout
 
     with quiet_stdout():
         c = bc.BulletClient(connection_mode=p.DIRECT)
