@@ -11,12 +11,52 @@ more ship runs/more-small-v1 --name more-small-v1 --data data/
 
 from __future__ import annotations
 
+from more.core.errors import MoreError
 from more.model.metrics import EvalConfig, gap_notes, run_eval
 from more.model.train import TrainConfig, describe, train
 from more.tools.args import parse
 
 
+def _option(argv: list[str], field: str) -> tuple[int, int] | None:
+    """Where option ``field`` is in ``argv``: ``(first index, count)`` of ``--opt V`` or
+    ``--opt=V`` (either spelling of its dashes), or None."""
+    names = {"--" + field.replace("_", "-"), "--" + field}
+    for i, a in enumerate(argv):
+        if a in names:
+            return i, 2
+        if a.split("=", 1)[0] in names and "=" in a:
+            return i, 1
+    return None
+
+
+def check_recipe_flags(argv: list[str]) -> None:
+    """A flag that ``--recipe`` sets, given with another value than the recipe's, is
+    refused. :func:`~more.model.recipes.apply_recipe` sees only the parsed values, so a
+    flag at its default looked unset and was replaced without a word (``--recipe
+    small-v1 --steps 2000`` trained 3000)."""
+    from more.model.recipes import RECIPES
+
+    at = _option(argv, "recipe")
+    if at is None or at[0] + at[1] > len(argv):
+        return  # no recipe (or no value: the parse says so)
+    i, n = at
+    name = argv[i + 1] if n == 2 else argv[i].split("=", 1)[1]
+    if name not in RECIPES:
+        return  # the parse refuses it, naming the recipes
+    rest = argv[:i] + argv[i + n :]
+    given = [f for f in RECIPES[name] if _option(rest, f) is not None]
+    if not given:
+        return
+    typed = parse(TrainConfig, rest, "more train")  # the values as given, no recipe
+    for f in given:
+        if getattr(typed, f) != RECIPES[name][f]:
+            flag = "--" + f.replace("_", "-")
+            raise MoreError(f"--recipe {name} sets {flag} {RECIPES[name][f]}; leave {flag} out "
+                            f"(got {getattr(typed, f)})")  # fmt: skip
+
+
 def train_cmd(argv: list[str]) -> int:
+    check_recipe_flags(argv)
     cfg = parse(TrainConfig, argv, "more train")
     result = train(cfg)
     print(describe(result))

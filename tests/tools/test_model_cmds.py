@@ -76,3 +76,17 @@ def test_eval_foreign_run(data: Path, tmp_path: Path, capsys: pytest.CaptureFixt
     cfg_path.write_text(json.dumps(cfg))
     assert main(["eval", "--ckpt", str(run), "--data", str(data), "--no-progress"]) == 2
     assert "another config" in _one_error_line(capsys)
+
+
+def test_the_provenance_command_passes_the_recipe_check(tmp_path: Path) -> None:
+    """The shipped checkpoints' command gives the recipe's own values beside --recipe
+    (--config small, --steps 3000): the same values pass; another is refused."""
+    from more.core.errors import MoreError
+    from more.model import shipped as S
+    from more.tools.model_cmds import check_recipe_flags
+
+    line = json.loads((S.root() / "more-small-v1" / S.PROVENANCE).read_text())["command"]
+    argv = line.replace("DATA", str(tmp_path)).replace("RUN", str(tmp_path / "r")).split()[2:]
+    check_recipe_flags(argv)
+    with pytest.raises(MoreError, match="sets --steps 3000"):
+        check_recipe_flags([a if a != "3000" else "2000" for a in argv])
