@@ -138,8 +138,15 @@ def read_weights(name: str) -> tuple[ModelConfig, dict[str, torch.Tensor]]:
 
 
 def half_state(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """The floating tensors of a state dict in float16 (others unchanged), contiguous, CPU."""
-    return {
+    """The floating tensors of a state dict in float16 (others unchanged), contiguous, CPU.
+    A finite value past float16's range (65504) would ship as inf: refused, naming it."""
+    out = {
         k: (v.detach().half() if v.is_floating_point() else v.detach()).cpu().contiguous()
         for k, v in state.items()
     }
+    for k, v in out.items():
+        if v.is_floating_point() and bool((torch.isinf(v) & torch.isfinite(state[k].cpu())).any()):
+            big = float(state[k].detach().abs().max())
+            raise MoreError(f"weight {k} holds {big:.4g}, past float16's range: it would ship "
+                            "as inf")  # fmt: skip
+    return out

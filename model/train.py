@@ -274,6 +274,18 @@ def tracking_noise(
     return (field * scale.view(b, 1, 1, 1)).to(obj_hist.dtype)
 
 
+NOISE_RANKS = 256
+"""Ranks that :func:`noisy`'s seeds keep apart (the rank takes the seed's low 8 bits)."""
+
+
+def check_noise_ranks(cfg: TrainConfig, world: int) -> None:
+    """Refuse ``--history-noise-m`` over more ranks than its seeds keep apart: rank 256 at
+    step s would draw rank 0's noise of step s xor 1."""
+    if cfg.history_noise_m > 0 and world > NOISE_RANKS:
+        raise MoreError(f"--history-noise-m draws its noise per rank for at most {NOISE_RANKS} "
+                        f"ranks; this run has {world}")  # fmt: skip
+
+
 def noisy(batch: Batch, cfg: TrainConfig, step: int, rank: int) -> Batch:
     """``batch`` with ``--history-noise-m`` tracking noise in its histories (targets as they
     were). Step ``step`` of rank ``rank`` draws from its own generator, so a resumed run
@@ -369,6 +381,7 @@ def _device(cfg: TrainConfig, local_rank: int) -> torch.device:
     device = resolve_device(cfg.device, local_rank)
     if device.type == "cuda":
         torch.cuda.set_device(device)
+    _autocast(cfg, device)  # --amp on without bfloat16: refused now, before --out is claimed
     return device
 
 
@@ -526,6 +539,7 @@ def train(cfg: TrainConfig) -> TrainResult:
         return TrainResult(cfg.out, 0, time.perf_counter() - t0, float("nan"), 0)
     if cfg.batch_size % world:
         raise MoreError(f"--batch-size {cfg.batch_size} does not split over {world} ranks")
+    check_noise_ranks(cfg, world)
     device = _device(cfg, local)
     if world > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")

@@ -272,3 +272,11 @@ def test_force_replaces_a_shipped_checkpoint_without_a_gap(
     ship(ShipConfig(run=run, name=NAME, data=data, root=mine, check_episodes=1, progress=False,
                     force=True))  # fmt: skip
     assert S.installed() == [NAME] and S.sha256(mine / NAME / S.WEIGHTS) == old_sha
+
+
+def test_a_weight_past_float16s_range_is_not_shipped_as_inf() -> None:
+    state = {"a.weight": torch.tensor([1.0, -70000.0]), "b.count": torch.tensor([3])}
+    with pytest.raises(MoreError, match=r"a.weight holds 7e\+04, past float16"):
+        S.half_state(state)
+    half = S.half_state({"a.weight": torch.tensor([1.0, 65504.0]), "b.count": torch.tensor([3])})
+    assert half["a.weight"].dtype == torch.float16 and torch.isfinite(half["a.weight"]).all()

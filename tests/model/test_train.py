@@ -404,3 +404,22 @@ def test_a_row_cut_by_a_crash_is_dropped_and_the_checkpoint_row_kept(
     acc.Reload()
     tag = next(t for t in acc.Tags()["scalars"] if "loss" in t)
     assert sorted({e.step for e in acc.Scalars(tag)}) == [1, 2, 3, 4, 5]
+
+
+def test_history_noise_is_refused_over_more_ranks_than_its_seeds_keep_apart(
+    synth_data: Path,
+) -> None:
+    """noisy()'s seed gives the rank 8 bits: rank 256 at step s drew rank 0's noise of
+    step s xor 1 (checked here on the noise itself), so such a run is refused."""
+    from more.model.train import NOISE_RANKS, check_noise_ranks
+
+    cfg = _cfg(synth_data, Path("unused"), history_noise_m=1e-3)
+    mcfg = cfg.model_config()
+    batch = next(iter(ShardStream(scan(synth_data, "train", mcfg), mcfg, 4, seed=0)))
+    assert isinstance(batch, Batch)
+    same = noisy(batch, cfg, 5, NOISE_RANKS).obj_hist
+    assert torch.equal(same, noisy(batch, cfg, 4, 0).obj_hist)  # the collision (5 xor 1)
+    check_noise_ranks(cfg, NOISE_RANKS)
+    with pytest.raises(MoreError, match="at most 256 ranks"):
+        check_noise_ranks(cfg, NOISE_RANKS + 1)
+    check_noise_ranks(_cfg(synth_data, Path("unused")), 10_000)  # no noise, no limit

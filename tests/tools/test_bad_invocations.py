@@ -245,6 +245,8 @@ CASES: list[tuple[str, str]] = [
     (f"{TRAIN} --amp maybe", "--amp"),
     (f"{TRAIN} --pretrained-static {{missing}}", "no such file"),
     (f"{TRAIN} --init {{missing}}", "not a run folder (no such folder"),  # wrote the run's config
+    # refused inside the training loop, after --out was claimed and config.json written
+    (f"{TRAIN} --amp on", "--amp on needs a GPU with bfloat16"),
     # a recipe's flag at its default value looked unset, and the recipe replaced it
     (f"{TRAIN} --recipe small-v1 --steps 2000", "--recipe small-v1 sets --steps 3000"),
     (f"{TRAIN} --recipe=small-v1 --config tiny", "sets --config small"),
