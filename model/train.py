@@ -594,6 +594,8 @@ def _train(
             remove_stale_temporaries(folder)  # a crash's half-written files and checkpoints
         if not val_refs:
             print(f"note: {cfg.data} has no val split; training runs without validation")
+        for line in loader_notes(cfg, train_refs, world):
+            print(line)
     if world > 1:
         dist.barrier()
 
@@ -685,6 +687,25 @@ def _stream(
         mine = [r for r in refs if (cfg.data / name) in r.shard.parents]
         streams.append(ShardStream(mine, mcfg, size, cfg.seed, rank, world))
     return MixedStream(streams)
+
+
+def loader_notes(cfg: TrainConfig, refs: list[Any], world: int) -> list[str]:
+    """A line for each stream whose shards are fewer than its loader processes: each
+    process streams whole shards, so the extra ones end at once and the rest do the work
+    (nothing is lost; the run is slower than the --workers asked)."""
+    procs = world * max(cfg.workers, 1)
+    groups = {"--data": refs} if cfg.mix is None else {
+        f"--mix {name}": [r for r in refs if (cfg.data / name) in r.shard.parents]
+        for name in parse_mix(cfg.mix)
+    }  # fmt: skip
+    notes = []
+    for what, mine in groups.items():
+        shards = len({r.shard for r in mine})
+        if shards < procs:
+            notes.append(f"note: {what} has {shards} shard(s) for {procs} loader process(es) "
+                         f"({world} rank(s) x {max(cfg.workers, 1)}): {procs - shards} will "
+                         "have none to read")  # fmt: skip
+    return notes
 
 
 def _mix_refs(cfg: TrainConfig, mcfg: ModelConfig) -> list[Any]:

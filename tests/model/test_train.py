@@ -423,3 +423,21 @@ def test_history_noise_is_refused_over_more_ranks_than_its_seeds_keep_apart(
     with pytest.raises(MoreError, match="at most 256 ranks"):
         check_noise_ranks(cfg, NOISE_RANKS + 1)
     check_noise_ranks(_cfg(synth_data, Path("unused")), 10_000)  # no noise, no limit
+
+
+def test_fewer_shards_than_loader_processes_are_said(synth_data: Path) -> None:
+    """Each loader process streams whole shards: with fewer shards than processes the
+    extra ones ended without a word (the run slower than --workers asked)."""
+    from more.model.train import loader_notes
+
+    cfg = _cfg(synth_data, Path("unused"))
+    refs = scan(synth_data, "train", cfg.model_config())
+    shards = len({r.shard for r in refs})
+    assert loader_notes(_cfg(synth_data, Path("unused"), workers=shards), refs, 1) == []
+    notes = loader_notes(_cfg(synth_data, Path("unused"), workers=shards), refs, 2)
+    assert len(notes) == 1 and f"{shards} shard(s) for {2 * shards} loader" in notes[0]
+    mixed = _cfg(synth_data, Path("unused"), mix="rigid_np=1,deform_p=1", workers=2)
+    per = [len({r.shard for r in refs if (synth_data / n) in r.shard.parents})
+           for n in ("rigid_np", "deform_p")]  # fmt: skip
+    got = loader_notes(mixed, refs, max(per) // 2 + 1)
+    assert len(got) == 2 and all(line.startswith("note: --mix ") for line in got)
