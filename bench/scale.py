@@ -12,9 +12,9 @@ rounds, printed with its range:
 - in-process (``--workers 1``; its caches warm from the warm-up: a reference, in no
   ratio), local processes (1 and 2 spawned processes, spawn included: ``--workers 2``
   spawns two, and the 1-process row is the same executor with one, since ``--workers
-  1`` runs in-process), Ray local (1 and 2 CPUs; a fresh instance for every round, so
+  1`` runs in-process), Ray local (1 and 2 CPUs; a fresh instance for every case, so
   its workers start cold as the spawned processes do; its start-up, the median over the
-  rounds, is printed apart since a cluster pays it once per session);
+  cases, is printed apart since a cluster pays it once per session);
 - ep/min: episodes / wall time; speed-up: the 2-worker rate over the 1-worker rate
   of the same executor; Ray overhead: Ray's wall time over local processes' at the
   same worker count, minus one (goals: <= 10 % on deformable regimes, and 2 workers
@@ -139,7 +139,7 @@ def main() -> None:
         starts = []
         for k in range(args.repeats):
             for ex, n, kw in cases:
-                if ex == "ray" and not ray.is_initialized():
+                if ex == "ray":  # a fresh instance per case: its workers start cold
                     t0 = time.perf_counter()
                     ray.init(address="local", num_cpus=2, include_dashboard=False,
                              configure_logging=False, log_to_driver=False,
@@ -148,10 +148,8 @@ def main() -> None:
                     starts.append(time.perf_counter() - t0)
                 try:
                     runs[(ex, n)].append(_case(root, f"{ex}{n}-{k}", args, **dict(kw)))
-                except BaseException:
+                finally:
                     ray.shutdown()
-                    raise
-            ray.shutdown()  # the next round's Ray cases start a fresh instance, cold
         ray_start = float(np.median(starts))
     rows = [(ex, n, _median(runs[(ex, n)])) for ex, n, _ in cases]
     ref = rows[0][2].arrays

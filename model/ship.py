@@ -101,8 +101,10 @@ def _command(train: dict[str, Any], world: int = 1) -> str:
         parts = [f"torchrun --nproc-per-node {world} -m more.tools.cli train --data DATA --out RUN"]
     for k, v in train.items():
         if k not in skip and base.get(k) != v and v is not None:
-            # a path of the training machine ships as a placeholder (--init INIT)
-            shown = k.upper() if k in PATH_FIELDS else v
+            # a path of the training machine ships as a placeholder (--init INIT); a
+            # shipped checkpoint's name (--init more-small-v1) is kept
+            path = k in PATH_FIELDS and not (k == "init" and S.valid_name(str(v)))
+            shown = k.upper() if path else v
             parts.append(f"--{k.replace('_', '-')} {shown}")
     return " ".join(parts)
 

@@ -141,8 +141,8 @@ class TrainConfig:
         self.data, self.out = Path(self.data), Path(self.out)
         if self.recipe is not None:
             apply_recipe(self, self.recipe)
-        if self.init is not None:
-            C.check_ckpt(self.init, "--init")
+        if self.init is not None and not (self.resume and C.latest(self.out) is not None):
+            C.check_ckpt(self.init, "--init")  # (a resume loads its checkpoint instead)
         if self.method not in METHODS:
             raise MoreError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
         if not 0 <= self.seed < SEED_LIMIT:  # the data order's numpy seed and noisy()'s bits

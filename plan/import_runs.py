@@ -66,6 +66,8 @@ class ImportConfig:
     """The split the episodes join: train, val or test."""
     shard_size: int = 64
     """Trials per shard."""
+    tasks: tuple[str, ...] = ()
+    """Only these tasks' trials (``DIR/<task>/...``; default: every task's)."""
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -93,13 +95,18 @@ class ImportResult:
     """Frames of pieces shorter than ``MIN_FRAMES`` (see the module docstring)."""
 
 
-def trial_logs(runs: tuple[Path, ...]) -> tuple[list[Path], dict[str, str]]:
-    """Every trial log under the folders, sorted; trials without a log, with their status."""
+def trial_logs(
+    runs: tuple[Path, ...], tasks: tuple[str, ...] = ()
+) -> tuple[list[Path], dict[str, str]]:
+    """Every trial log under the folders (of ``tasks``, when given), sorted; trials without
+    a log, with their status."""
     logs: list[Path] = []
     skipped: dict[str, str] = {}
     for root in runs:
         require_kind(root, "trials", "RUNS")
         for summary in sorted(root.glob("*/*/trial_*.json")):
+            if tasks and summary.parent.parent.name not in tasks:
+                continue
             log = summary.with_suffix(".h5")
             if not log.is_file():
                 status = read_json(summary, "a trial summary").get("status", "?")
@@ -109,7 +116,8 @@ def trial_logs(runs: tuple[Path, ...]) -> tuple[list[Path], dict[str, str]]:
             else:
                 logs.append(log)
     if not logs:
-        raise MoreError(f"no trial log (trial_NNNN.h5) under {', '.join(map(str, runs))}")
+        which = f" of task {', '.join(tasks)}" if tasks else ""
+        raise MoreError(f"no trial log (trial_NNNN.h5){which} under {', '.join(map(str, runs))}")
     return logs, skipped
 
 
@@ -195,7 +203,7 @@ def read_trial(log: Path, cfg: ImportConfig) -> tuple[list[Episode], int]:
 
 def import_runs(cfg: ImportConfig) -> ImportResult:
     """Write the trials of ``cfg.runs`` as the dataset ``cfg.out`` (resumable)."""
-    logs, skipped = trial_logs(cfg.runs)
+    logs, skipped = trial_logs(cfg.runs, cfg.tasks)
     check_folder(cfg.out, "dataset")
     chunks = [logs[i : i + cfg.shard_size] for i in range(0, len(logs), cfg.shard_size)]
     claim_folder(cfg.out, "dataset")

@@ -130,15 +130,17 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def stdout_closed() -> bool:
-    """Whether standard output is a pipe whose reader has gone: poll reports POLLERR on
-    such a pipe's write end (a file, a terminal or an open pipe reports none)."""
+    """Whether standard output is a pipe or socket whose reader has gone: poll reports
+    POLLERR on such a pipe's write end, POLLHUP on such a socket (a file, a terminal or an
+    open pipe reports neither)."""
     try:
         fd = sys.stdout.fileno()
     except (AttributeError, ValueError, OSError):  # replaced or closed (a test's capture)
         return False
     poller = select.poll()
     poller.register(fd, select.POLLOUT)
-    return any(ev & select.POLLERR for _, ev in poller.poll(0))
+    # POLLERR: a pipe without a reader; POLLHUP: a socket whose peer left (a journal)
+    return any(ev & (select.POLLERR | select.POLLHUP) for _, ev in poller.poll(0))
 
 
 if __name__ == "__main__":

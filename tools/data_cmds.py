@@ -157,18 +157,26 @@ def show(argv: list[str]) -> int:
 
 
 def check_task_regimes(cfg: Any) -> None:
-    """Refuse trials of a task of another regime than ``--regime`` (push-box trials
-    imported as grasps): each task's regime is the simulator's, on any driver."""
+    """Refuse simulated trials of a task of another regime than ``--regime`` (push-box
+    trials imported as grasps): in the simulator a task's regime is known. A real robot's
+    (or the twin's) trials take the regime given: the object on the table may be another
+    kind than the task's."""
+    from more.core.io import read_json
     from more.plan.import_runs import trial_logs
     from more.sim.tasks import TASKS
 
-    logs, _ = trial_logs(cfg.runs)
-    for task in sorted({log.parent.parent.name for log in logs}):
-        if task in TASKS and TASKS[task].regime != cfg.regime:
-            raise MoreError(
-                f"--regime {cfg.regime}, but task {task}'s trials are {TASKS[task].regime}: "
-                "import each task's trials with its own regime"
-            )
+    logs, _ = trial_logs(cfg.runs, cfg.tasks)
+    for folder in sorted({log.parent for log in logs}):
+        task = folder.parent.name
+        if task not in TASKS or TASKS[task].regime == cfg.regime:
+            continue
+        if read_json(folder / "config.json", "the run's config").get("driver") == "real":
+            continue
+        raise MoreError(
+            f"--regime {cfg.regime}, but {folder} holds simulated {task} trials, which are "
+            f"{TASKS[task].regime}: import them with --regime {TASKS[task].regime}, or choose "
+            "the tasks with --tasks"
+        )
 
 
 def import_runs_cmd(argv: list[str]) -> int:

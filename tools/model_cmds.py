@@ -21,12 +21,13 @@ def _option(argv: list[str], field: str) -> tuple[int, int] | None:
     """Where option ``field`` is in ``argv``: ``(first index, count)`` of ``--opt V`` or
     ``--opt=V`` (either spelling of its dashes), or None."""
     names = {"--" + field.replace("_", "-"), "--" + field}
-    for i, a in enumerate(argv):
+    found = None
+    for i, a in enumerate(argv):  # the last one, as the parse keeps it
         if a in names:
-            return i, 2
-        if a.split("=", 1)[0] in names and "=" in a:
-            return i, 1
-    return None
+            found = (i, 2)
+        elif a.split("=", 1)[0] in names and "=" in a:
+            found = (i, 1)
+    return found
 
 
 def check_recipe_flags(argv: list[str]) -> None:
@@ -43,7 +44,9 @@ def check_recipe_flags(argv: list[str]) -> None:
     name = argv[i + 1] if n == 2 else argv[i].split("=", 1)[1]
     if name not in RECIPES:
         return  # the parse refuses it, naming the recipes
-    rest = argv[:i] + argv[i + n :]
+    rest = list(argv)
+    while (where := _option(rest, "recipe")) is not None:  # every --recipe out
+        rest = rest[: where[0]] + rest[where[0] + where[1] :]
     given = [f for f in RECIPES[name] if _option(rest, f) is not None]
     if not given:
         return

@@ -212,10 +212,14 @@ def test_the_provenance_command_holds_no_path_of_the_training_machine(tmp_path: 
 
     static = tmp_path / "static.safetensors"
     static.write_bytes(b"")
+    (tmp_path / "runs" / "base").mkdir(parents=True)
+    (tmp_path / "runs" / "base" / "config.json").write_text("{}")  # a run folder to name
     train = TrainConfig(data=Path("d"), out=Path("o"), init=str(tmp_path / "runs" / "base"),
                         pretrained_static=static).to_json()  # fmt: skip
     line = _command(train)
     assert str(tmp_path) not in line
+    named = TrainConfig(data=Path("d"), out=Path("o"), init="more-small-v1").to_json()
+    assert "--init more-small-v1" in _command(named)  # a shipped name is no machine's path
     assert "--init INIT" in line and "--pretrained-static PRETRAINED_STATIC" in line
 
 

@@ -441,3 +441,15 @@ def test_fewer_shards_than_loader_processes_are_said(synth_data: Path) -> None:
            for n in ("rigid_np", "deform_p")]  # fmt: skip
     got = loader_notes(mixed, refs, max(per) // 2 + 1)
     assert len(got) == 2 and all(line.startswith("note: --mix ") for line in got)
+
+
+def test_a_fine_tune_resumes_after_its_base_is_gone(synth_data: Path, tmp_path: Path) -> None:
+    """--init only seeds step 0: a resume (the base run deleted, or on another machine)
+    continues from its checkpoint; a fresh start still needs the base."""
+    train(_cfg(synth_data, tmp_path / "base", steps=2))
+    train(_cfg(synth_data, tmp_path / "tuned", steps=3, init=str(tmp_path / "base")))
+    shutil.rmtree(tmp_path / "base")
+    again = _cfg(synth_data, tmp_path / "tuned", steps=6, resume=True, init=str(tmp_path / "base"))
+    assert train(again).steps == 6
+    with pytest.raises(MoreError, match="not a run folder"):
+        _cfg(synth_data, tmp_path / "fresh", init=str(tmp_path / "base"))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -12,6 +13,7 @@ import pytest
 from more.core.episode import (
     Episode,
     check_dataset,
+    list_shards,
     read_manifest,
     read_shard,
     read_shard_info,
@@ -160,6 +162,20 @@ def test_trials_of_another_regimes_task_are_refused(
     argv = ["data", "import-runs", str(runs), "--out", str(tmp_path / "d"), "--no-progress"]
     assert main([*argv, "--regime", "deform_p"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "task push-box's trials are rigid_np" in err[0], err
+    assert len(err) == 1 and "simulated push-box trials, which are rigid_np" in err[0], err
     assert not (tmp_path / "d").exists()
     assert main([*argv, "--regime", "rigid_np"]) == 0
+    # A folder of two tasks: --tasks picks the ones of the regime given.
+    shutil.copytree(runs / "push-box", runs / "manipulate-toy")
+    out = ["--out", str(tmp_path / "grasps"), "--no-progress"]
+    assert main(["data", "import-runs", str(runs), "--regime", "deform_p", *out]) == 2
+    capsys.readouterr()
+    assert main(["data", "import-runs", str(runs), "--regime", "deform_p", "--tasks",
+                 "manipulate-toy", *out]) == 0  # fmt: skip
+    sources = [e.info["source"] for sh in list_shards(tmp_path / "grasps") for e in read_shard(sh)]
+    assert sources and all(src.startswith("manipulate-toy/") for src in sources)
+    # A real robot's trials take the regime given (a soft object pushed as push-box).
+    config = runs / "push-box" / "heuristic" / "config.json"
+    config.write_text(json.dumps({**json.loads(config.read_text()), "driver": "real"}))
+    real = ["--out", str(tmp_path / "real"), "--no-progress", "--tasks", "push-box"]
+    assert main(["data", "import-runs", str(runs), "--regime", "deform_np", *real]) == 0

@@ -246,10 +246,11 @@ CASES: list[tuple[str, str]] = [
     (f"{TRAIN} --pretrained-static {{missing}}", "no such file"),
     (f"{TRAIN} --init {{missing}}", "not a run folder (no such folder"),  # wrote the run's config
     # refused inside the training loop, after --out was claimed and config.json written
-    (f"{TRAIN} --amp on", "--amp on needs a GPU with bfloat16"),
+    (f"{TRAIN} --amp on --device cpu", "--amp on needs a GPU with bfloat16"),
     # a recipe's flag at its default value looked unset, and the recipe replaced it
     (f"{TRAIN} --recipe small-v1 --steps 2000", "--recipe small-v1 sets --steps 3000"),
     (f"{TRAIN} --recipe=small-v1 --config tiny", "sets --config small"),
+    (f"{TRAIN} --recipe nope --recipe small-v1 --steps 2000", "sets --steps 3000"),  # the last
     ("train --data {data} --out {out} --object-points 0", "--object-points"),
     ("train --data {data} --out {out}", "object / "),  # the data has 64/16, tiny wants 512/100
     (

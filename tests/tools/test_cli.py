@@ -93,3 +93,24 @@ def test_another_broken_pipe_is_not_taken_for_stdout(
     _pipe_command(monkeypatch, worker_died)
     with pytest.raises(BrokenPipeError):
         main(["data", "info"])
+
+
+def test_a_socket_whose_reader_left_reads_as_a_closed_stdout(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A socket as stdout (a journal's stream) reports POLLHUP, not POLLERR, once its
+    reader is gone; an open one reports neither."""
+    import socket
+
+    from more.tools.cli import stdout_closed
+
+    ours, theirs = socket.socketpair()
+    out = ours.makefile("w")
+    monkeypatch.setattr(sys, "stdout", out)
+    try:
+        assert not stdout_closed()
+        theirs.close()
+        assert stdout_closed()
+    finally:
+        out.close()
+        ours.close()
