@@ -178,6 +178,15 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+def fsync_files(folder: Path) -> None:
+    """fsync every file directly in ``folder`` (a folder written under a temporary name,
+    before it is renamed)."""
+    for f in Path(folder).iterdir():
+        if f.is_file():
+            with open(f, "rb") as fh:
+                os.fsync(fh.fileno())
+
+
 def fsync_dir(folder: Path) -> None:
     fd = os.open(folder, os.O_RDONLY)
     try:

@@ -33,7 +33,7 @@ from torch import nn
 
 from more.core.errors import MoreError
 from more.core.folders import require_kind
-from more.core.io import TMP_MARK, read_json, temporary_sibling, write_json_atomic
+from more.core.io import TMP_MARK, fsync_files, read_json, temporary_sibling, write_json_atomic
 from more.model.config import ModelConfig
 from more.model.weights import read_safetensors, state_mismatch
 from more.model.world_model import Model, build_model
@@ -115,9 +115,7 @@ def save_checkpoint(
         tensors, meta = _flatten_optim(optimizer.state_dict())
         save_file(tensors, str(tmp / "optim.safetensors"))
     (tmp / "state.json").write_text(json.dumps({"step": step, **extra, "optim": meta}, indent=1))
-    for f in tmp.iterdir():
-        with open(f, "rb") as fh:
-            os.fsync(fh.fileno())
+    fsync_files(tmp)
     # The same step saved again (a resumed run) must not replace the copy latest.json
     # names: it goes under the step's other name, and the old copy is deleted only
     # after latest.json names the new one. A crash at any point leaves latest.json

@@ -39,10 +39,15 @@ def apply_recipe(cfg: TrainConfig, name: str) -> None:
     for field, value in RECIPES[name].items():
         now = getattr(cfg, field)
         if now != value and now != defaults[field]:
-            flag = "--" + field.replace("_", "-")
-            raise MoreError(f"--recipe {name} sets {flag} {value}; leave {flag} out "
-                            f"(got {now})")  # fmt: skip
+            raise recipe_conflict(name, field, now)
         setattr(cfg, field, value)
+
+
+def recipe_conflict(name: str, field: str, got: Any) -> MoreError:
+    """The refusal of a ``field`` given as ``got`` where recipe ``name`` sets another."""
+    flag = "--" + field.replace("_", "-")
+    return MoreError(f"--recipe {name} sets {flag} {RECIPES[name][field]}; leave {flag} out "
+                     f"(got {got})")  # fmt: skip
 
 
 def init_weights(model: WorldModel, mcfg: ModelConfig, spec: str) -> None:

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shutil
 import tempfile
 import time
@@ -29,7 +28,14 @@ from safetensors.torch import save_file
 
 from more.core.errors import MoreError
 from more.core.folders import require_kind
-from more.core.io import fsync_dir, move_aside, read_json, temporary_sibling, write_json_atomic
+from more.core.io import (
+    fsync_dir,
+    fsync_files,
+    move_aside,
+    read_json,
+    temporary_sibling,
+    write_json_atomic,
+)
 from more.model import checkpoint as C
 from more.model import shipped as S
 from more.model.metrics import EvalConfig, evaluate
@@ -213,9 +219,7 @@ def ship(cfg: ShipConfig) -> dict[str, Any]:
     info["sha256"] = S.sha256(tmp_dir / S.WEIGHTS)
     write_json_atomic(tmp_dir / S.CONFIG, portable_config(run_cfg))
     write_json_atomic(tmp_dir / S.PROVENANCE, info)
-    for f in tmp_dir.iterdir():
-        with open(f, "rb") as fh:
-            os.fsync(fh.fileno())
+    fsync_files(tmp_dir)
     # --force: the old copy moves aside first and goes only once the new one has its
     # name, so a crash leaves a complete checkpoint under the name (or its old copy aside).
     old = move_aside(final)

@@ -682,11 +682,17 @@ def _stream(
         return ShardStream(refs, mcfg, cfg.batch_size // world, cfg.seed, rank, world)
     mix = parse_mix(cfg.mix)
     sizes = mix_sizes(cfg.batch_size // world, list(mix.values()))
-    streams = []
-    for name, size in zip(mix, sizes, strict=True):
-        mine = [r for r in refs if (cfg.data / name) in r.shard.parents]
-        streams.append(ShardStream(mine, mcfg, size, cfg.seed, rank, world))
+    groups = mix_groups(cfg, refs)
+    streams = [ShardStream(groups[name], mcfg, size, cfg.seed, rank, world)
+               for name, size in zip(mix, sizes, strict=True)]  # fmt: skip
     return MixedStream(streams)
+
+
+def mix_groups(cfg: TrainConfig, refs: list[Any]) -> dict[str, list[Any]]:
+    """The --mix's datasets by name, each with its episodes of ``refs``."""
+    assert cfg.mix is not None
+    return {name: [r for r in refs if (cfg.data / name) in r.shard.parents]
+            for name in parse_mix(cfg.mix)}  # fmt: skip
 
 
 def loader_notes(cfg: TrainConfig, refs: list[Any], world: int) -> list[str]:
@@ -695,8 +701,7 @@ def loader_notes(cfg: TrainConfig, refs: list[Any], world: int) -> list[str]:
     (nothing is lost; the run is slower than the --workers asked)."""
     procs = world * max(cfg.workers, 1)
     groups = {"--data": refs} if cfg.mix is None else {
-        f"--mix {name}": [r for r in refs if (cfg.data / name) in r.shard.parents]
-        for name in parse_mix(cfg.mix)
+        f"--mix {name}": mine for name, mine in mix_groups(cfg, refs).items()
     }  # fmt: skip
     notes = []
     for what, mine in groups.items():

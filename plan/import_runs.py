@@ -95,6 +95,12 @@ class ImportResult:
     """Frames of pieces shorter than ``MIN_FRAMES`` (see the module docstring)."""
 
 
+def trial_summaries(root: Path, tasks: tuple[str, ...] = ()) -> list[Path]:
+    """``root/<task>/<method>/trial_NNNN.json`` (of ``tasks``, when given), sorted."""
+    found = sorted(root.glob("*/*/trial_*.json"))
+    return [s for s in found if not tasks or s.parent.parent.name in tasks]
+
+
 def trial_logs(
     runs: tuple[Path, ...], tasks: tuple[str, ...] = ()
 ) -> tuple[list[Path], dict[str, str]]:
@@ -104,9 +110,7 @@ def trial_logs(
     skipped: dict[str, str] = {}
     for root in runs:
         require_kind(root, "trials", "RUNS")
-        for summary in sorted(root.glob("*/*/trial_*.json")):
-            if tasks and summary.parent.parent.name not in tasks:
-                continue
+        for summary in trial_summaries(root, tasks):
             log = summary.with_suffix(".h5")
             if not log.is_file():
                 status = read_json(summary, "a trial summary").get("status", "?")

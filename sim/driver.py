@@ -49,6 +49,7 @@ from more.sim.tasks import Task
 
 if TYPE_CHECKING:
     from more.calib.fusion import Track
+    from more.core.capture import CameraInfo
 
 PERCEPTION = ("ground-truth", "rendered")
 HOME_XY_OFFSET = (-0.13, 0.0)
@@ -239,6 +240,31 @@ class SimDriver:
             raise SceneFault(f"simulation unstable ({reason}) at step {self.steps}")
 
 
+def true_cameras(
+    capture: Path, rig: dict[str, Any], where: str
+) -> tuple[dict[str, CameraInfo], dict[str, np.ndarray]]:
+    """The cameras of rendered rig capture ``capture`` and their true poses
+    (``ground_truth.json``), for a rig file ``rig`` (named ``where``) calibrated from it:
+    what a simulated scene is rendered through, while perception uses the calibration."""
+    from more.calib.rig import check_rig_matches
+    from more.core.capture import open_capture
+
+    cap = open_capture(capture, check_images=False)
+    check_rig_matches(cap, rig, where)
+    truth = cap.ground_truth()
+    if truth is None or "cameras" not in truth:
+        raise MoreError(f"{capture}: no ground_truth.json (the true camera poses); render it "
+                        "with more sim render-rig")  # fmt: skip
+    poses = {s: np.asarray(truth["cameras"][s]["T_world_cam"], float) for s in cap.cameras}
+    return dict(cap.cameras), poses
+
+
+def check_oracle_task(task: Task) -> None:
+    """Refuse a deformable task for the oracle (:class:`SimOracle` replays rigid scenes)."""
+    if task.regime != "rigid_np":
+        raise MoreError(f"the oracle replays rigid scenes only; task {task.name} is deformable")
+
+
 class SimOracle:
     """The simulator as the world model: each candidate is played from a saved state.
 
@@ -246,10 +272,7 @@ class SimOracle:
     """
 
     def __init__(self, driver: SimDriver) -> None:
-        if driver.task.regime != "rigid_np":
-            raise MoreError(
-                f"the oracle replays rigid scenes only; task {driver.task.name} is deformable"
-            )
+        check_oracle_task(driver.task)
         self.d = driver
         self.route: int | None = None
 
@@ -316,26 +339,16 @@ class RigPerception:
         import pybullet as p
         import pybullet_utils.bullet_client as bc
 
-        from more.calib.rig import check_rig_matches, read_rig, rig_cameras
-        from more.core.capture import open_capture
+        from more.calib.rig import read_rig, rig_cameras
 
         assert cfg.rig is not None and cfg.rig_capture is not None
-        cap = open_capture(cfg.rig_capture, check_images=False)
         rig = read_rig(cfg.rig)
-        check_rig_matches(cap, rig, str(cfg.rig))
         if rig.get("world") != "robot":
             raise MoreError(
                 f"{cfg.rig}: world is {rig.get('world')!r}; rendered perception needs a rig "
                 "calibrated in the robot's frame (more calib rig --world robot)"
             )
-        truth = cap.ground_truth()
-        if truth is None or "cameras" not in truth:
-            raise MoreError(
-                f"{cfg.rig_capture}: no ground_truth.json; render it with more sim render-rig"
-            )
-        self.true_cams = cap.cameras
-        self.true_poses = {s: np.asarray(truth["cameras"][s]["T_world_cam"], float)
-                           for s in cap.cameras}  # fmt: skip
+        self.true_cams, self.true_poses = true_cameras(cfg.rig_capture, rig, str(cfg.rig))
         self.cams, self.poses = rig_cameras(rig, str(cfg.rig))
         self.points = cfg.object_points
         self.seed = cfg.seed

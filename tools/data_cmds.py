@@ -162,11 +162,12 @@ def check_task_regimes(cfg: Any) -> None:
     (or the twin's) trials take the regime given: the object on the table may be another
     kind than the task's."""
     from more.core.io import read_json
-    from more.plan.import_runs import trial_logs
+    from more.plan.import_runs import trial_summaries
     from more.sim.tasks import TASKS
 
-    logs, _ = trial_logs(cfg.runs, cfg.tasks)
-    for folder in sorted({log.parent for log in logs}):
+    # the method folders only: the logs are read once, by the import
+    folders = {s.parent for root in cfg.runs for s in trial_summaries(root, cfg.tasks)}
+    for folder in sorted(folders):
         task = folder.parent.name
         if task not in TASKS or TASKS[task].regime == cfg.regime:
             continue

@@ -11,18 +11,17 @@ more ship runs/more-small-v1 --name more-small-v1 --data data/
 
 from __future__ import annotations
 
-from more.core.errors import MoreError
 from more.model.metrics import EvalConfig, gap_notes, run_eval
 from more.model.train import TrainConfig, describe, train
 from more.tools.args import parse
 
 
 def _option(argv: list[str], field: str) -> tuple[int, int] | None:
-    """Where option ``field`` is in ``argv``: ``(first index, count)`` of ``--opt V`` or
-    ``--opt=V`` (either spelling of its dashes), or None."""
+    """Where option ``field`` is last in ``argv`` (the parse keeps the last): ``(index,
+    count)`` of ``--opt V`` or ``--opt=V`` (either spelling of its dashes), or None."""
     names = {"--" + field.replace("_", "-"), "--" + field}
     found = None
-    for i, a in enumerate(argv):  # the last one, as the parse keeps it
+    for i, a in enumerate(argv):
         if a in names:
             found = (i, 2)
         elif a.split("=", 1)[0] in names and "=" in a:
@@ -35,7 +34,7 @@ def check_recipe_flags(argv: list[str]) -> None:
     refused. :func:`~more.model.recipes.apply_recipe` sees only the parsed values, so a
     flag at its default looked unset and was replaced without a word (``--recipe
     small-v1 --steps 2000`` trained 3000)."""
-    from more.model.recipes import RECIPES
+    from more.model.recipes import RECIPES, recipe_conflict
 
     at = _option(argv, "recipe")
     if at is None or at[0] + at[1] > len(argv):
@@ -53,9 +52,7 @@ def check_recipe_flags(argv: list[str]) -> None:
     typed = parse(TrainConfig, rest, "more train")  # the values as given, no recipe
     for f in given:
         if getattr(typed, f) != RECIPES[name][f]:
-            flag = "--" + f.replace("_", "-")
-            raise MoreError(f"--recipe {name} sets {flag} {RECIPES[name][f]}; leave {flag} out "
-                            f"(got {getattr(typed, f)})")  # fmt: skip
+            raise recipe_conflict(name, f, getattr(typed, f))
 
 
 def train_cmd(argv: list[str]) -> int:

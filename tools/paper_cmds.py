@@ -6,7 +6,6 @@ more paper --data data/ --out runs/paper-tiny --budget tiny  # minutes, the whol
 
 from __future__ import annotations
 
-from more.core.errors import MoreError
 from more.plan.paper import PaperConfig, run_paper
 from more.tools.args import parse
 from more.tools.plan_cmds import sim_factories
@@ -15,13 +14,13 @@ from more.tools.plan_cmds import sim_factories
 def check_tasks(cfg: PaperConfig) -> None:
     """The MPC stage's tasks, before the hours of training: each a task of the simulator,
     and the oracle's rigid (it replays rigid scenes only)."""
+    from more.sim.driver import check_oracle_task
     from more.sim.tasks import get_task
 
     for name in cfg.tasks:
         get_task(name)
     for name in cfg.oracle_tasks:
-        if get_task(name).regime != "rigid_np":
-            raise MoreError(f"--oracle-tasks {name}: the oracle replays rigid scenes only")
+        check_oracle_task(get_task(name))
 
 
 def paper_cmd(argv: list[str]) -> int:

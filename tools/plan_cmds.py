@@ -18,12 +18,12 @@ from more.tools.args import parse
 
 
 def sim_factories(cfg: RunConfig) -> Factories:
-    from more.sim.driver import SimDriver, SimDriverConfig, SimOracle
+    from more.sim.driver import SimDriver, SimDriverConfig, SimOracle, check_oracle_task
     from more.sim.tasks import get_task, make_goal
 
     task = get_task(cfg.task, cfg.object, cfg.tool)
-    if cfg.baseline == "oracle" and task.regime != "rigid_np":  # before anything is written
-        raise MoreError(f"the oracle replays rigid scenes only; task {task.name} is deformable")
+    if cfg.baseline == "oracle":  # before anything is written
+        check_oracle_task(task)
 
     def setup(seed: int) -> SimDriverConfig:
         return SimDriverConfig(task, seed, cfg.perception, cfg.rig, cfg.rig_capture,

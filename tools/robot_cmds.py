@@ -122,16 +122,9 @@ def _rig(cfg: RealRunConfig) -> tuple[dict[str, Any], dict[str, tuple[Any, np.nd
                         "cameras are where they are (drop it)")  # fmt: skip
     if cfg.twin and cfg.rig_capture is not None:
         # render at the true poses, perceive at the calibrated
-        from more.calib.rig import check_rig_matches
-        from more.core.capture import open_capture
+        from more.sim.driver import true_cameras
 
-        cap = open_capture(cfg.rig_capture, check_images=False)
-        check_rig_matches(cap, rig, str(cfg.rig))
-        truth = cap.ground_truth()
-        if truth is None or "cameras" not in truth:
-            raise MoreError(f"{cfg.rig_capture}: no ground_truth.json (the true camera poses); "
-                            "render it with more sim render-rig")  # fmt: skip
-        poses = {s: np.asarray(truth["cameras"][s]["T_world_cam"], float) for s in cams}
+        _, poses = true_cameras(cfg.rig_capture, rig, str(cfg.rig))
     return rig, {s: (cams[s], poses[s]) for s in cams}
 
 
