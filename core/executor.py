@@ -41,8 +41,10 @@ import importlib.util
 import multiprocessing as mp
 import multiprocessing.connection as mpc
 import os
+import queue
 import socket
 import sys
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
@@ -361,9 +363,25 @@ def _gcs_fault(address: str) -> str | None:
     return None  # answered (or refused us for want of a token): a Ray GCS
 
 
-def _ray_call(fn: TaskFn, item: Any, counter: Any, digest: str, index: int) -> Any:
-    """The body of every Ray task: check the code, say it began, then run ``fn`` with a
-    progress tick."""
+@dataclass
+class _Result:
+    """The last item a Ray task yields: its value (every item before it is a count of
+    progress units)."""
+
+    value: Any
+
+
+def _ray_call(fn: TaskFn, item: Any, digest: str) -> Iterator[int | _Result]:
+    """The body of every Ray task, a generator that Ray streams to the driver: check the
+    code, yield 0 (the task began: a time limit counts from here, not from the queue),
+    then each progress tick as ``fn`` reports it, and last ``fn``'s value.
+
+    The progress travels with the task's own stream, not through an actor: an actor is one
+    more worker process to start per run (about a second of a core, and on a small
+    machine the task waiting for its worker). ``fn`` runs in a thread of the task so that
+    its ticks can be yielded while it runs. When Ray runs a task again (its worker died),
+    the items the first run already yielded are not delivered twice, so a bar counts
+    every unit once."""
     mine = code_digest()
     if mine != digest:
         raise VersionMismatch(
@@ -371,13 +389,26 @@ def _ray_call(fn: TaskFn, item: Any, counter: Any, digest: str, index: int) -> A
             "install the same version of this package on every node"
         )
     _quiet_threads()
-    import ray
+    yield 0
+    ticks: queue.SimpleQueue[int | None] = queue.SimpleQueue()
+    out: list[Any] = []
 
-    counter.begin.remote(index)  # a time limit counts from here, not from the queue
-    sent: list[Any] = []
-    value = fn(item, lambda n: sent.append(counter.add.remote(n, index)))
-    ray.get(sent)  # every tick reaches the counter before the result is ready
-    return value
+    def body() -> None:
+        try:
+            out.append(_Result(fn(item, ticks.put)))
+        except BaseException as exc:  # raised again below, in the task's own thread
+            out.append(exc)
+        finally:
+            ticks.put(None)
+
+    runner = threading.Thread(target=body, name=getattr(fn, "__name__", "task"), daemon=True)
+    runner.start()
+    while (n := ticks.get()) is not None:
+        yield n
+    runner.join()
+    if isinstance(out[0], BaseException):
+        raise out[0]
+    yield out[0]
 
 
 class RayExecutor(Executor):
@@ -435,38 +466,52 @@ class RayExecutor(Executor):
         progress: Tick | None = None, timeout_s: float | None = None,
     ) -> Iterator[Outcome]:  # fmt: skip
         ray = self._ray
-        counter = _counter_actor(ray).remote()
         task = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=False)(_ray_call)
         task = task.options(name=getattr(fn, "__name__", "task"))  # the worker's title: ray::NAME
         fn_ref, digest = ray.put(fn), self.digest
         waiting = list(range(len(items)))[::-1]
-        running: dict[Any, int] = {}
-        began: dict[int, float] = {}  # task -> when the driver heard it began (0.5 s poll)
+        running: dict[Any, int] = {}  # the task's stream -> its index
+        began: dict[int, float] = {}  # task -> when the driver heard it began
         try:
             while waiting or running:
                 while waiting and len(running) < self.workers:
                     i = waiting.pop()
-                    running[task.remote(fn_ref, items[i], counter, digest, i)] = i
+                    running[task.remote(fn_ref, items[i], digest)] = i
                 ready, _ = ray.wait(list(running), num_returns=1, timeout=0.5)
-                n, starts = ray.get(counter.take.remote())
-                if n and progress is not None:
-                    progress(n)
-                began |= {i: time.monotonic() for i in starts}
-                for ref in ready:
-                    i = running.pop(ref)
-                    yield self._outcome(ref, i, retries)
+                for stream in ready:
+                    i = running[stream]
+                    got = self._next(stream, i, retries)
+                    if isinstance(got, int):
+                        if i not in began:
+                            began[i] = time.monotonic()
+                        if got and progress is not None:
+                            progress(got)
+                        continue
+                    del running[stream]
+                    yield got
                 if timeout_s is None:
                     continue
                 now = time.monotonic()
-                for ref, i in list(running.items()):
+                for stream, i in list(running.items()):
                     if i in began and now - began[i] > timeout_s:
-                        ray.cancel(ref, force=True)
-                        del running[ref]
+                        ray.cancel(stream, force=True)
+                        del running[stream]
                         yield Failed(i, f"timed out after {timeout_s:g} s", 1)
         finally:
-            for ref in running:
-                ray.cancel(ref, force=True)
-            ray.kill(counter)
+            for stream in running:
+                ray.cancel(stream, force=True)
+
+    def _next(self, stream: Any, i: int, retries: int) -> int | Outcome:
+        """The next item of a task's stream (ready): a count of progress units, or the
+        task's outcome."""
+        try:
+            ref = next(stream)
+        except StopIteration:  # ended without its value: cannot happen unless Ray lost it
+            return Failed(i, "the task's stream ended without its result", 1)
+        got = self._outcome(ref, i, retries)
+        if isinstance(got, Done) and not isinstance(got.value, _Result):
+            return int(got.value)
+        return Done(i, got.value.value) if isinstance(got, Done) else got
 
     def _outcome(self, ref: Any, i: int, retries: int) -> Outcome:
         ray = self._ray
@@ -492,36 +537,6 @@ class RayExecutor(Executor):
     def close(self) -> None:
         if self._owner and self._ray.is_initialized():
             self._ray.shutdown()
-
-
-@functools.cache
-def _counter_actor(ray: Any) -> Any:
-    @ray.remote(num_cpus=0)
-    class Counter:
-        """Progress units the tasks report, and which tasks began; the driver takes
-        them every half second. A task that Ray runs again (its worker died) begins
-        again: the units its earlier run reported are taken back, since it reports
-        them anew."""
-
-        def __init__(self) -> None:
-            self.n = 0
-            self.began: list[int] = []
-            self.by_task: dict[int, int] = {}
-
-        def add(self, n: int, index: int) -> None:
-            self.n += n
-            self.by_task[index] = self.by_task.get(index, 0) + n
-
-        def begin(self, index: int) -> None:
-            self.began.append(index)
-            self.n -= self.by_task.pop(index, 0)
-
-        def take(self) -> tuple[int, list[int]]:
-            """The units since the last take, and the tasks that began since."""
-            n, began, self.n, self.began = self.n, self.began, 0, []
-            return n, began
-
-    return Counter
 
 
 def make_executor(workers: int = 0, ray: str | None = None) -> Executor:

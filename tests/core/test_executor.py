@@ -1,7 +1,7 @@
 """core/executor.py: the same results on every executor, dead workers retried then
 reported (their progress counted once), hung tasks killed at their time limit, task
-errors raised in the driver, Ray imported only on request, and a missing cluster
-refused in one line within seconds."""
+errors raised in the driver, progress delivered while a task runs, Ray imported only
+on request, and a missing cluster refused in one line within seconds."""
 
 from __future__ import annotations
 
@@ -54,6 +54,30 @@ def square(item: tuple[int, str], tick: Tick) -> int:
     return k * k
 
 
+def gated(gate: str, tick: Tick) -> str:
+    """The task: one progress unit, then wait for the driver to open ``gate`` (a file
+    it creates when the unit reaches it), then another."""
+    tick(1)
+    deadline = time.monotonic() + 60
+    while not Path(gate).exists():
+        if time.monotonic() > deadline:
+            raise MoreError("the first unit never reached the driver while the task ran")
+        time.sleep(0.05)
+    tick(1)
+    return "opened"
+
+
+def _gated_run(ex: Executor, gate: Path) -> list[int]:
+    ticks: list[int] = []
+
+    def progress(n: int) -> None:
+        ticks.append(n)
+        gate.touch()
+
+    assert [o.value for o in ex.map(gated, [str(gate)], progress=progress)] == ["opened"]
+    return ticks
+
+
 class _Unloadable:
     """Pickles as a reference to a name this module lacks, as a node running an older
     version of the package meets a function the driver's version has."""
@@ -77,6 +101,12 @@ def test_in_process_and_local_processes_agree() -> None:
         got, ticks = _run(ex, items)
         assert {i: o.value for i, o in got.items()} == {k: k * k for k in range(7)}
         assert all(isinstance(o, Done) for o in got.values()) and ticks == 14
+
+
+def test_progress_reaches_the_driver_while_the_task_runs(tmp_path: Path) -> None:
+    """A bar fed only when a task ends would stall through a long shard: here the task
+    waits for the driver to see its first unit (Ray's side is in the Ray test)."""
+    assert _gated_run(LocalProcesses(2), tmp_path / "gate") == [1, 1]
 
 
 def test_a_dead_local_worker_is_retried_then_reported(tmp_path: Path) -> None:
@@ -135,6 +165,8 @@ def test_ray_gives_the_same_results_and_survives_dead_workers(
         # Every finished task's two units; a rerun takes its earlier try's back, so only the
         # failed task's last try may add one (without that, up to 10 of 10).
         assert 8 <= ticks <= 9
+        # The units stream while the task runs (the task thread's ticks are yielded).
+        assert _gated_run(ex, tmp_path / "gate") == [1, 1]
         with pytest.raises(MoreError, match=r"^item 1: bad input$"):
             _run(ex, [(0, ""), (1, "bad")])
         got, _ = _run(ex, [(0, ""), (1, "hang"), (2, "")], timeout_s=2)
