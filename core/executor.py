@@ -102,12 +102,35 @@ def code_digest() -> str:
     return f"{more.__version__}+{h.hexdigest()[:12]}"
 
 
+ONE_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+"""What a worker process's thread pools read when their library loads: OpenMP (torch,
+Open3D), NumPy's OpenBLAS, MKL."""
+
+
 def _quiet_threads() -> None:
     """One torch/OpenMP thread per worker process: the parallelism is the workers."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")  # read by torch when it is imported
     torch = sys.modules.get("torch")
     if torch is not None:
         torch.set_num_threads(1)
+
+
+@contextlib.contextmanager
+def _one_thread_env() -> Iterator[None]:
+    """The environment a spawned worker starts with: one thread for each pool that reads
+    :data:`ONE_THREAD_ENV` (unless the user set it). Set in the worker itself it came too
+    late for NumPy, which the spawn bootstrap imports before the worker's first line: each
+    worker's OpenBLAS ran a thread per core, two workers four threads on 2 cores, and a
+    small matrix product waited on the other pool (an 8x slower loop of 200x200 products
+    against a Ray worker, which starts with OMP_NUM_THREADS=1)."""
+    added = [k for k in ONE_THREAD_ENV if k not in os.environ]
+    for k in added:
+        os.environ[k] = "1"
+    try:
+        yield
+    finally:
+        for k in added:
+            os.environ.pop(k, None)
 
 
 class Executor:
@@ -204,7 +227,8 @@ class LocalProcesses(Executor):
     def _start(self) -> _Worker:
         ours, theirs = self._ctx.Pipe()
         proc = self._ctx.Process(target=_worker_main, args=(theirs,), daemon=True)
-        proc.start()
+        with _one_thread_env():
+            proc.start()
         theirs.close()
         return _Worker(proc, ours)
 

@@ -67,6 +67,17 @@ def gated(gate: str, tick: Tick) -> str:
     return "opened"
 
 
+def process_threads(item: int, tick: Tick) -> int:
+    """The task: a matrix product big enough for OpenBLAS to use its pool, then the
+    number of threads this process runs."""
+    import numpy as np
+
+    a = np.random.default_rng(item).random((300, 300))
+    for _ in range(5):
+        a = a @ a / 300
+    return len(os.listdir("/proc/self/task"))
+
+
 def _gated_run(ex: Executor, gate: Path) -> list[int]:
     ticks: list[int] = []
 
@@ -107,6 +118,42 @@ def test_progress_reaches_the_driver_while_the_task_runs(tmp_path: Path) -> None
     """A bar fed only when a task ends would stall through a long shard: here the task
     waits for the driver to see its first unit (Ray's side is in the Ray test)."""
     assert _gated_run(LocalProcesses(2), tmp_path / "gate") == [1, 1]
+
+
+DRIVER_WITH_NUMPY = """
+import sys
+import numpy  # imported by the driver's main module, as a user's script does
+
+sys.path.insert(0, sys.argv[1])
+from more.core.executor import LocalProcesses
+from tests.core.test_executor import process_threads
+
+if __name__ == "__main__":
+    print([o.value for o in LocalProcesses(1).map(process_threads, [0, 1])])
+"""
+
+
+@pytest.mark.skipif(
+    not Path("/proc/self/task").is_dir() or (os.cpu_count() or 1) < 2,
+    reason="counts a Linux process's threads on a machine of 2 cores or more",
+)
+def test_a_local_worker_runs_one_blas_thread(tmp_path: Path) -> None:
+    """Workers are the parallelism. A spawned worker imports the driver's main module
+    before its own first line; when that module imports numpy (a script that calls
+    ``generate``, bench/scale.py), the limit the worker set came too late and its
+    OpenBLAS ran a thread per core: two pools on each core, and a loop of small products
+    8x slower than in a Ray worker. The driver's environment is left as it was."""
+    script = tmp_path / "driver.py"
+    script.write_text(DRIVER_WITH_NUMPY)
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}  # fmt: skip
+    r = subprocess.run([sys.executable, str(script), str(Path(__file__).parents[2])],
+                       capture_output=True, text=True, env=env, timeout=120)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().splitlines()[-1] == "[1, 1]", r.stdout
+    before = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    assert [o.value for o in LocalProcesses(1).map(process_threads, [0])] == [1]
+    assert {k: os.environ.get(k) for k in before} == before
 
 
 def test_a_dead_local_worker_is_retried_then_reported(tmp_path: Path) -> None:
