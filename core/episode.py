@@ -33,7 +33,7 @@ import math
 import os
 import re
 from collections import Counter
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -803,8 +803,9 @@ class CheckReport:
         return not self.faults
 
 
-def check_dataset(root: Path | str) -> CheckReport:
-    """Fully validate every shard under ``root`` (every array read and checked).
+def check_dataset(root: Path | str, progress: Callable[[int], None] | None = None) -> CheckReport:
+    """Fully validate every shard under ``root`` (every array read and checked);
+    ``progress(1)`` after each shard (:func:`dataset_shards` counts them).
 
     Faults: unreadable or invalid shards/episodes, a malformed or missing
     manifest, manifest counts that disagree with the files. Warnings: temporary
@@ -812,6 +813,7 @@ def check_dataset(root: Path | str) -> CheckReport:
     """
     root = Path(root)
     report = CheckReport()
+    tick = progress or (lambda n: None)
     for folder in _dataset_folders(root):
         listed: dict[str, int] | None = None
         try:
@@ -833,6 +835,8 @@ def check_dataset(root: Path | str) -> CheckReport:
             except MoreError as exc:
                 report.faults.append(str(exc))
                 continue
+            finally:
+                tick(1)
             report.episodes += n
             if listed is not None:
                 if shard.name not in listed:

@@ -102,6 +102,8 @@ class RecordConfig:
             raise MoreError(
                 "a hand-eye session is --robot xarm://IP (or --twin) with --board-on-flange"
             )
+        if self.twin and self.serials:
+            raise MoreError("--twin renders its own cameras: leave out --serials")
         if self.robot is not None:
             from more.real.arm import parse_address
 
@@ -153,6 +155,29 @@ def check_out(cfg: RecordConfig) -> None:
         )
 
 
+def check_kept_recordings(cfg: RecordConfig) -> None:
+    """With ``--keep-recording``, refuse an ``OUT/recordings/<serial>.db3`` that exists
+    (the SDK would write over it): before any camera or arm is started."""
+    if not cfg.keep_recording:
+        return
+    taken = [p for p in (cfg.out / "recordings" / f"{s}.db3" for s in cfg.serials) if p.exists()]
+    if taken:
+        raise MoreError(f"{taken[0]} exists; choose another --out")
+
+
+def kept_recordings(cfg: RecordConfig) -> Path | None:
+    """The folder the live cameras' SDK recordings go to (``--keep-recording``), made
+    inside the claimed capture folder; None without the option."""
+    if not cfg.keep_recording:
+        return None
+    # Claimed first: the recordings folder inside would make it a folder that holds no
+    # capture, which record_from then refuses.
+    claim_folder(cfg.out, "capture")
+    keep = cfg.out / "recordings"
+    keep.mkdir(parents=True, exist_ok=True)
+    return keep
+
+
 def record(cfg: RecordConfig) -> RecordResult:
     """Record frame sets into ``cfg.out`` until the source ends, a limit, or Ctrl-C."""
     check_out(cfg)
@@ -160,17 +185,9 @@ def record(cfg: RecordConfig) -> RecordResult:
         require_kind(cfg.playback, "recordings", "--playback")
         source: LiveSource | PlaybackSource = PlaybackSource(cfg.playback, cfg.tolerance)
     else:
+        check_kept_recordings(cfg)
         check_serials(list(cfg.serials), cfg.settings)
-        keep = cfg.out / "recordings" if cfg.keep_recording else None
-        if keep is not None:
-            taken = [p for p in (keep / f"{s}.db3" for s in cfg.serials) if p.exists()]
-            if taken:
-                raise MoreError(f"{taken[0]} exists; choose another --out")
-            # Claimed first: the recordings folder inside would make it a folder that
-            # holds no capture, which record_from then refuses.
-            claim_folder(cfg.out, "capture")
-            keep.mkdir(parents=True, exist_ok=True)
-        source = LiveSource(list(cfg.serials), cfg.settings, record_to=keep)
+        source = LiveSource(list(cfg.serials), cfg.settings, record_to=kept_recordings(cfg))
     with source:
         return record_from(source, cfg)
 

@@ -35,6 +35,8 @@ class CheckConfig:
     """Validate every shard (every array read and checked) and the manifest counts."""
 
     dir: DatasetDir
+    progress: bool = True
+    """A bar over the shards, on stderr."""
 
 
 @dataclass
@@ -129,8 +131,14 @@ def info(argv: list[str]) -> int:
 
 
 def check(argv: list[str]) -> int:
+    from tqdm import tqdm
+
+    from more.core.episode import dataset_shards
+
     cfg = parse(CheckConfig, argv, "more data check")
-    report = check_dataset(cfg.dir)
+    total = len(dataset_shards(cfg.dir))  # a folder with no dataset: check_dataset's line
+    with tqdm(total=total, desc="check", unit="shard", disable=not cfg.progress) as bar:
+        report = check_dataset(cfg.dir, progress=bar.update)
     for line in report.warnings:
         print(f"warning: {line}")
     for line in report.faults:

@@ -244,7 +244,7 @@ def record_hand_eye(cfg: Any) -> Any:
     from more.real.arm import XArm, XArmConfig, mount, open_xarm
     from more.real.handeye import BoardPoses, board_tool_points
     from more.real.handeye import record_hand_eye as record
-    from more.real.record import check_out
+    from more.real.record import check_kept_recordings, check_out, kept_recordings
 
     # Every input first: enabling the arm (and --clear-error) is the last step before
     # it moves, never a step before a refusal.
@@ -256,10 +256,12 @@ def record_hand_eye(cfg: Any) -> Any:
     if not cfg.twin:
         from more.real.realsense import LiveSource, check_serials
 
+        check_kept_recordings(cfg)
         check_serials(list(cfg.serials), cfg.settings)
         sdk = open_xarm(cfg.robot)  # within 5 s, one line, when nothing answers
         with XArm(sdk, arm_cfg) as arm:
-            with LiveSource(list(cfg.serials), cfg.settings) as src:
+            keep = kept_recordings(cfg)
+            with LiveSource(list(cfg.serials), cfg.settings, record_to=keep) as src:
                 return record(src, arm, cfg, poses, LIVE_SETTLE_SETS)
     from more.calib.board import BoardSpec, flange_to_board, save_spec
     from more.core.io import write_json_atomic

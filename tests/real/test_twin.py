@@ -287,6 +287,8 @@ def test_a_stopped_hand_eye_session_resumes_at_its_next_pose(tmp_path: Path) -> 
         ),
         (["--serials", "1", "--robot", "xarm://127.0.0.1"], "--board-on-flange"),
         (["--twin"], "--board-on-flange"),
+        # the twin renders its own cameras: serials were ignored
+        (["--twin", "--serials", "1", "--board-on-flange"], "leave out --serials"),
         (["--robot", "xarm://127.0.0.1", "--board-on-flange"], "one source"),
     ],
 )
@@ -334,6 +336,18 @@ def test_a_hand_eye_session_checks_its_inputs_before_it_opens_the_arm(
     assert main(live) == 2
     assert "camera S1 is not connected" in capsys.readouterr().err
     assert not (tmp_path / "live").exists()
+    # --keep-recording is the session's too (it was ignored): a recording already there
+    # is refused before the cameras and the arm, as a plain recording's is.
+    from more.core.folders import claim_folder
+
+    kept = tmp_path / "kept"  # a capture folder whose session stopped before its first set
+    claim_folder(kept, "capture")
+    (kept / "recordings").mkdir()
+    (kept / "recordings" / "S1.db3").write_bytes(b"an earlier session's recording")
+    live[-1] = str(kept)
+    assert main([*live, "--keep-recording"]) == 2
+    assert "S1.db3 exists; choose another --out" in capsys.readouterr().err
+    assert (kept / "recordings" / "S1.db3").read_bytes() == b"an earlier session's recording"
 
 
 def test_the_twin_and_the_arms_kinematics_print_nothing(capfd: pytest.CaptureFixture[str]) -> None:

@@ -69,6 +69,26 @@ def test_check_good_then_corrupt(dataset: Path, capsys: pytest.CaptureFixture[st
     assert lines[-1].startswith("2 shards, 4 episodes ok")
 
 
+def test_check_shows_a_bar_over_the_shards(
+    dataset: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A large dataset takes minutes to read through: a bar counts the shards (on
+    stderr; the report stays on stdout), one unit per shard, a bad one included."""
+    from more.core.episode import check_dataset
+
+    ticks: list[int] = []
+    with h5py.File(dataset / shard_name(0), "r+") as f:
+        f["episodes/000001/object_points"][0, 0, 0] = np.nan
+    assert not check_dataset(dataset, progress=ticks.append).ok
+    assert ticks == [1, 1]
+    assert main(["data", "check", str(dataset)]) == 1
+    captured = capsys.readouterr()
+    assert "check: 100%" in captured.err and "2/2" in captured.err, captured.err
+    assert "check:" not in captured.out
+    assert main(["data", "check", str(dataset), "--no-progress"]) == 1
+    assert "check:" not in capsys.readouterr().err
+
+
 def test_check_manifest_disagrees(dataset: Path, capsys: pytest.CaptureFixture[str]) -> None:
     write_shard(dataset / shard_name(2), [_episode(20)])  # written but not in the manifest
     assert main(["data", "check", str(dataset)]) == 1
