@@ -200,6 +200,12 @@ def _worker_main(conn: Any) -> None:
                 conn.send(("error", exc, where))
             except Exception:  # an exception that does not pickle: its text still travels
                 conn.send(("error", RuntimeError(repr(exc)), where))
+    # Every result is sent: skip the interpreter's teardown (the finalisers of the
+    # simulators' and numpy's modules), which the driver's map waited on at its end,
+    # 0.4-0.5 s a run.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 @dataclass
