@@ -34,6 +34,7 @@ Implementations:
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import functools
 import hashlib
@@ -200,9 +201,11 @@ def _worker_main(conn: Any) -> None:
                 conn.send(("error", exc, where))
             except Exception:  # an exception that does not pickle: its text still travels
                 conn.send(("error", RuntimeError(repr(exc)), where))
-    # Every result is sent: skip the interpreter's teardown (the finalisers of the
-    # simulators' and numpy's modules), which the driver's map waited on at its end,
+    # Every result is sent: run the exit handlers (the simulator's scratch folder is
+    # removed by one), then skip the rest of the interpreter's teardown (the finalisers of
+    # the simulators' and numpy's modules), which the driver's map waited on at its end,
     # 0.4-0.5 s a run.
+    atexit._run_exitfuncs()
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(0)
@@ -401,7 +404,7 @@ class _Result:
     value: Any
 
 
-def _ray_call(fn: TaskFn, item: Any, digest: str) -> Iterator[int | _Result]:
+def _ray_stream(fn: TaskFn, item: Any, digest: str) -> Iterator[int | _Result]:
     """The body of every Ray task, a generator that Ray streams to the driver: check the
     code, yield 0 (the task began: a time limit counts from here, not from the queue),
     then each progress tick as ``fn`` reports it, and last ``fn``'s value.
@@ -411,7 +414,9 @@ def _ray_call(fn: TaskFn, item: Any, digest: str) -> Iterator[int | _Result]:
     machine the task waiting for its worker). ``fn`` runs in a thread of the task so that
     its ticks can be yielded while it runs. When Ray runs a task again (its worker died),
     the items the first run already yielded are not delivered twice, so a bar counts
-    every unit once."""
+    every unit once; its "began" is not either, so on Ray a time limit counts from the
+    task's first start. (Named anew when it became a generator: a node with the older
+    package lacks the name, and the task is refused in one line.)"""
     mine = code_digest()
     if mine != digest:
         raise VersionMismatch(
@@ -496,7 +501,7 @@ class RayExecutor(Executor):
         progress: Tick | None = None, timeout_s: float | None = None,
     ) -> Iterator[Outcome]:  # fmt: skip
         ray = self._ray
-        task = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=False)(_ray_call)
+        task = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=False)(_ray_stream)
         task = task.options(name=getattr(fn, "__name__", "task"))  # the worker's title: ray::NAME
         fn_ref, digest = ray.put(fn), self.digest
         waiting = list(range(len(items)))[::-1]
@@ -508,6 +513,8 @@ class RayExecutor(Executor):
                     i = waiting.pop()
                     running[task.remote(fn_ref, items[i], digest)] = i
                 ready, _ = ray.wait(list(running), num_returns=1, timeout=0.5)
+                if ready:  # every stream with an item waiting, not only the first
+                    ready, _ = ray.wait(list(running), num_returns=len(running), timeout=0)
                 for stream in ready:
                     i = running[stream]
                     got = self._next(stream, i, retries)
@@ -524,6 +531,8 @@ class RayExecutor(Executor):
                 now = time.monotonic()
                 for stream, i in list(running.items()):
                     if i in began and now - began[i] > timeout_s:
+                        if ray.wait([stream], timeout=0)[0]:
+                            continue  # its next item (its result, maybe) is read first
                         ray.cancel(stream, force=True)
                         del running[stream]
                         yield Failed(i, f"timed out after {timeout_s:g} s", 1)

@@ -161,6 +161,11 @@ def check_kept_recordings(cfg: RecordConfig) -> None:
     if not cfg.keep_recording:
         return
     taken = [p for p in (cfg.out / "recordings" / f"{s}.db3" for s in cfg.serials) if p.exists()]
+    if taken and cfg.resume:
+        raise MoreError(
+            f"{taken[0]} exists and an SDK recording cannot be appended to: resume without "
+            "--keep-recording (the recordings so far are kept)"
+        )
     if taken:
         raise MoreError(f"{taken[0]} exists; choose another --out")
 

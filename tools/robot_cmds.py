@@ -258,9 +258,9 @@ def record_hand_eye(cfg: Any) -> Any:
 
         check_kept_recordings(cfg)
         check_serials(list(cfg.serials), cfg.settings)
+        keep = kept_recordings(cfg)  # made before the arm: nothing fails after it is enabled
         sdk = open_xarm(cfg.robot)  # within 5 s, one line, when nothing answers
         with XArm(sdk, arm_cfg) as arm:
-            keep = kept_recordings(cfg)
             with LiveSource(list(cfg.serials), cfg.settings, record_to=keep) as src:
                 return record(src, arm, cfg, poses, LIVE_SETTLE_SETS)
     from more.calib.board import BoardSpec, flange_to_board, save_spec

@@ -350,6 +350,49 @@ def test_a_hand_eye_session_checks_its_inputs_before_it_opens_the_arm(
     assert (kept / "recordings" / "S1.db3").read_bytes() == b"an earlier session's recording"
 
 
+def test_a_live_hand_eye_session_keeps_its_recordings(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``--robot xarm://IP --keep-recording``: the cameras are handed OUT/recordings (the
+    option was ignored in a hand-eye session). The arm is its twin behind the SDK's
+    interface, the connected cameras software devices fed by its renders: no camera or
+    arm is plugged into a CI machine."""
+    from more.calib.board import BoardSpec, flange_to_board
+    from more.core.capture import read_frames
+    from more.real import arm as arm_module
+    from more.real import realsense as rs_module
+    from more.real.realsense import VirtualSource
+    from more.tools.cli import main
+    from more.tools.robot_cmds import hand_eye_twin_rig
+
+    Config = arm_module.XArmConfig
+    cams, true_poses = hand_eye_twin_rig(0)
+    handed: list[Path | None] = []
+    with TwinArm(T_flange_tool=Config().T_flange_tool) as twin:
+        for s, cam in cams.items():
+            twin.add_camera(s, cam, true_poses[s])
+        twin.add_board(BoardSpec(), flange_to_board(BoardSpec()))
+
+        class Cameras(VirtualSource):
+            def __init__(self, serials: list[str], settings: object,
+                         record_to: Path | None = None) -> None:  # fmt: skip
+                handed.append(record_to)
+                super().__init__(cams, twin.render, fps=30)
+
+        monkeypatch.setattr(arm_module, "open_xarm", lambda address: twin)
+        monkeypatch.setattr(arm_module, "XArmConfig",
+                            lambda **kw: Config(**{**kw, "realtime": False}))  # fmt: skip
+        monkeypatch.setattr(rs_module, "check_serials", lambda *a: None)
+        monkeypatch.setattr(rs_module, "LiveSource", Cameras)
+        out = tmp_path / "live"
+        argv = ["real", "record", "--robot", "xarm://10.0.0.9", "--serials", *cams,
+                "--board-on-flange", "--poses", "3", "--keep-recording", "--out", str(out),
+                "--no-progress"]  # fmt: skip
+        assert main(argv) == 0
+    assert handed == [out / "recordings"] and (out / "recordings").is_dir()
+    assert len(read_frames(out)) == 3
+
+
 def test_the_twin_and_the_arms_kinematics_print_nothing(capfd: pytest.CaptureFixture[str]) -> None:
     """pybullet echoes ``argv[0]=`` on fd 1 when a client connects: the twin's and the
     arm's forward-kinematics clients connect quietly (the line ran into the commands'
