@@ -5,9 +5,10 @@
 
 Each case generates the same small dataset (same seed, shards of ``--shard-size``
 episodes) into a fresh folder through :func:`more.sim.generate.generate` and times the
-whole call. The cases run in rounds, every case once per round, so that a slow spell
-of a shared machine falls on all of them; each case's time is its median over the
-rounds, printed with its range:
+whole call. The cases run in rounds, every case once per round and each round starting
+one case later, so that a slow spell of a shared machine (or one that slows under
+sustained load) falls on all of them; each case's time is its median over the rounds,
+printed with its range:
 
 - in-process (``--workers 1``; its caches warm from the warm-up: a reference, in no
   ratio), local processes (1 and 2 spawned processes, spawn included: ``--workers 2``
@@ -138,7 +139,9 @@ def main() -> None:
 
         starts = []
         for k in range(args.repeats):
-            for ex, n, kw in cases:
+            # Each round starts one case later: a machine that slows under sustained load
+            # (or speeds up) would otherwise always fall on the same cases.
+            for ex, n, kw in cases[k % len(cases) :] + cases[: k % len(cases)]:
                 if ex == "ray":  # a fresh instance per case: its workers start cold
                     t0 = time.perf_counter()
                     ray.init(address="local", num_cpus=2, include_dashboard=False,
