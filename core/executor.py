@@ -201,8 +201,8 @@ def _worker_main(conn: Any) -> None:
                 conn.send(("error", exc, where))
             except Exception:  # an exception that does not pickle: its text still travels
                 conn.send(("error", RuntimeError(repr(exc)), where))
-    # Every result is sent: run the exit handlers (the simulator's scratch folder is
-    # removed by one), then skip the rest of the interpreter's teardown (the finalisers of
+    # Every result is sent: run the exit handlers (a task's own clean-up may rely on
+    # them), then skip the rest of the interpreter's teardown (the finalisers of
     # the simulators' and numpy's modules), which the driver's map waited on at its end,
     # 0.4-0.5 s a run.
     atexit._run_exitfuncs()

@@ -16,10 +16,8 @@ it with a stiff fixed constraint. Objects are dynamic. Backends register themsel
 from __future__ import annotations
 
 import abc
-import atexit
 import functools
 import math
-import shutil
 import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -209,14 +207,6 @@ def make_scene(backend: str, dt: float) -> Scene:
 
 
 @functools.cache
-def _scratch_dir() -> Path:
-    """A private folder for per-episode files, removed when the process exits."""
-    folder = Path(tempfile.mkdtemp(prefix="more-sim-"))
-    atexit.register(shutil.rmtree, folder, True)
-    return folder
-
-
-@functools.cache
 def _hull_vertices(hull_file: str) -> list[list[float]]:
     """A tool hull's vertices, parsed once per process (a client's shapes cannot be reused)."""
     hull = trimesh.load(hull_file, force="mesh")
@@ -289,10 +279,12 @@ class PybulletScene(Scene):
         # into a scratch .vtk instead and load it unrotated.
         from more.sim.assets import write_vtk_tets
 
+        # The file lives only as long as the load: a process-wide folder removed at exit
+        # was left behind by every Ray worker, which Ray ends without its exit handlers.
         nodes = asset.nodes @ T_world_obj[:3, :3].T
-        scratch = _scratch_dir() / f"{asset.id.replace('/', '__')}.vtk"
-        write_vtk_tets(scratch, nodes, asset.tets)
-        with quiet_stdout():
+        with tempfile.TemporaryDirectory(prefix="more-sim-") as folder, quiet_stdout():
+            scratch = Path(folder) / f"{asset.id.replace('/', '__')}.vtk"
+            write_vtk_tets(scratch, nodes, asset.tets)
             body = self._c.loadSoftBody(
                 str(scratch),
                 basePosition=T_world_obj[:3, 3].tolist(),

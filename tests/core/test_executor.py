@@ -168,8 +168,7 @@ def test_a_local_worker_runs_one_blas_thread(tmp_path: Path) -> None:
 
 def test_a_local_worker_runs_its_exit_handlers(tmp_path: Path) -> None:
     """A worker skips the interpreter's slow teardown once its results are sent, but not
-    its exit handlers: each deformable scene's scratch folder under /tmp is removed by
-    one, and was left behind."""
+    its exit handlers (a task's clean-up registered with atexit ran no more)."""
     marks = [tmp_path / f"mark{k}" for k in range(2)]
     pids = [o.value for o in LocalProcesses(2).map(leave_a_mark, [str(m) for m in marks])]
     assert len(set(pids)) >= 1 and all(m.read_text().startswith("the worker") for m in marks)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -77,3 +79,39 @@ def test_sapien_refuses_deformables() -> None:
 def test_unknown_backend_is_refused() -> None:
     with pytest.raises(MoreError, match="unknown backend"):
         make_scene("mujoco", 0.01)
+
+
+_LOAD_SOFT_THEN_DIE = """
+import os, numpy as np
+from more.sim import assets as A
+from more.sim.scene import SoftParams, make_scene
+scene = make_scene("pybullet", 1 / 240)
+yaw = np.eye(4)
+yaw[:2, :2] = [[0.0, -1.0], [1.0, 0.0]]
+yaw[2, 3] = 0.05
+asset = A.load_deform("deform/sphere")
+body = scene.add_soft(asset, yaw, SoftParams(5e4, 0.3, 0.01, 0.1, 0.5))
+want = asset.nodes @ yaw[:3, :3].T + yaw[:3, 3]
+print(body, np.abs(scene.soft_nodes(body) - want).max(), flush=True)
+os._exit(0)  # the way Ray ends a worker: no exit handlers
+"""
+
+
+def test_a_soft_body_leaves_no_scratch_file_even_when_the_process_is_killed(
+    tmp_path: Path,
+) -> None:
+    """The rotated nodes go through a .vtk file; one left per process piled up in /tmp
+    under Ray, whose workers never ran the exit handler that removed it."""
+    import os
+    import subprocess
+    import sys
+
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    env = {**os.environ, "TMPDIR": str(tmp)}
+    r = subprocess.run([sys.executable, "-c", _LOAD_SOFT_THEN_DIE], env=env,
+                       capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    body, off = r.stdout.split()[-2:]
+    assert int(body) >= 0 and float(off) < 1e-5  # loaded, with the yawed rest shape
+    assert list(tmp.iterdir()) == []
