@@ -5,9 +5,11 @@
 
 Each case generates the same small dataset (same seed, shards of ``--shard-size``
 episodes) into a fresh folder through :func:`more.sim.generate.generate` and times the
-whole call. The cases run in rounds, every case once per round and each round starting
-one case later, so that a slow spell of a shared machine (or one that slows under
-sustained load) falls on all of them; each case's time is its median over the rounds,
+whole call. The cases run in rounds, every case once per round: each Ray case beside the
+processes case of the same worker count (Ray first in every other round), and the
+blocks rotated a place each round, so that a slow spell of a shared machine (or one
+that slows under sustained load) falls on all of them and the two executors are
+compared minutes apart at most. Each case's time is its median over the rounds,
 printed with its range:
 
 - in-process (``--workers 1``; its caches warm from the warm-up: a reference, in no
@@ -17,9 +19,10 @@ printed with its range:
   its workers start cold as the spawned processes do; its start-up, the median over the
   cases, is printed apart since a cluster pays it once per session);
 - ep/min: episodes / wall time; speed-up: the 2-worker rate over the 1-worker rate
-  of the same executor; Ray overhead: Ray's wall time over local processes' at the
-  same worker count, minus one (goals: <= 10 % on deformable regimes, and 2 workers
-  >= 1.8x one);
+  of the same executor (medians); Ray overhead: in each round, Ray's wall time over
+  that of the local processes case at the same worker count, which runs right
+  before or after it, minus one; the median of the rounds, each round's printed
+  below the table (goals: <= 10 % on deformable regimes, and 2 workers >= 1.8x one);
 - every case's episodes are compared with the in-process case's: every array bit for
   bit, and the ids, parameters and seeds;
 - last, the rigid regime's pipeline-to-physics ratio (``bench/datagen.py``'s case).
@@ -110,6 +113,24 @@ def _case(root: Path, name: str, args: argparse.Namespace, **kw: object) -> Case
     return Case(wall, res.episodes_written, arrays)
 
 
+def _round_order(cases: list[Any], k: int) -> list[Any]:
+    """Round ``k``'s order: each Ray case right beside the processes case of its worker
+    count, Ray first in every other round, and the in-process case and the two pairs
+    rotated by one place a round. This machine's speed drifts by 10-20 % over minutes,
+    more than the overhead measured, so the overhead is read within each pair."""
+    inproc, p1, p2, r1, r2 = cases
+    pairs = [[p1, r1], [p2, r2]] if k % 2 == 0 else [[r1, p1], [r2, p2]]
+    blocks = [[inproc], *pairs]
+    blocks = blocks[k % 3 :] + blocks[: k % 3]
+    return [c for b in blocks for c in b]
+
+
+def _per_round(runs: dict[tuple[str, int], list[Case]], a: tuple[str, int],
+               b: tuple[str, int]) -> list[float]:  # fmt: skip
+    """Each round's wall time of case ``a`` over case ``b``'s."""
+    return [x.wall / y.wall for x, y in zip(runs[a], runs[b], strict=True)]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--regime", default="deform_np")
@@ -139,9 +160,7 @@ def main() -> None:
 
         starts = []
         for k in range(args.repeats):
-            # Each round starts one case later: a machine that slows under sustained load
-            # (or speeds up) would otherwise always fall on the same cases.
-            for ex, n, kw in cases[k % len(cases) :] + cases[: k % len(cases)]:
+            for ex, n, kw in _round_order(cases, k):
                 if ex == "ray":  # a fresh instance per case: its workers start cold
                     t0 = time.perf_counter()
                     ray.init(address="local", num_cpus=2, include_dashboard=False,
@@ -166,7 +185,10 @@ def main() -> None:
     print("-" * len(head))
     for ex, n, r in rows:
         speed = f"{wall[(ex, 1)] / r.wall:.2f}x" if n == 2 else ""
-        over = f"{100 * (r.wall / wall[('processes', n)] - 1):+.1f} %" if ex == "ray" else ""
+        over = ""
+        if ex == "ray":
+            per = _per_round(runs, (ex, n), ("processes", n))
+            over = f"{100 * (float(np.median(per)) - 1):+.1f} %"
         same = all(
             len(c.arrays) == len(ref)
             and all(_same(a, b) for a, b in zip(c.arrays, ref, strict=True))
@@ -176,6 +198,11 @@ def main() -> None:
         print(f"{ex:<11} {n:>7} {r.episodes:>8} {r.wall:>8.1f} {f'{lo:.1f}-{hi:.1f}':>11} "
               f"{60 * r.episodes / r.wall:>7.1f} {speed:>8} {over:>12} "
               f"{'same' if same else 'DIFFER':>7}")  # fmt: skip
+    print("\nRay's overhead round by round (Ray's wall time over that of the processes "
+          "case run beside it, minus one; the column above is their median):")  # fmt: skip
+    for n in (1, 2):
+        per = _per_round(runs, ("ray", n), ("processes", n))
+        print(f"  {n} worker(s): " + ", ".join(f"{100 * (x - 1):+.1f} %" for x in per))
     if args.ratio_episodes:
         from bench.datagen import bench_case
 
