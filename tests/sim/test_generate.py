@@ -50,6 +50,18 @@ def test_same_seed_same_arrays(tmp_path: Path, backend: str) -> None:
     assert not np.array_equal(a[0], c[0])
 
 
+def test_fewer_shards_than_workers_says_so_once(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Two workers and one shard of 2 episodes: one worker has nothing to do, which a
+    user asking for two would not guess; a dataset with a shard per worker says nothing."""
+    generate(_cfg(tmp_path / "one", episodes=2, workers=2, progress=True))
+    err = capsys.readouterr().err
+    assert "1 shard(s) of 2 episodes for 2 workers, so 1 will have nothing to do" in err
+    generate(_cfg(tmp_path / "two", episodes=4, workers=2, progress=True))
+    assert "nothing to do" not in capsys.readouterr().err
+
+
 def test_resume_completes_missing_shards_only(tmp_path: Path) -> None:
     out = tmp_path / "d"
     generate(_cfg(out))
