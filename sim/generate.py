@@ -572,10 +572,11 @@ def generate(cfg: GenerateConfig) -> GenerateResult:
         jobs = [ShardJob(spec, k, cfg.shard_episodes(k), cfg.out.resolve(), config) for k in todo]
         result = GenerateResult(cfg.out, [], len(mine) - len(todo), 0, {}, 0.0)
         if cfg.progress and 0 < len(mine) < ex.workers:
-            print(f"{cfg.out}: {len(mine)} shard(s) of {cfg.shard_size} episodes for "
-                  f"{ex.workers} workers, so {ex.workers - len(mine)} will have nothing to "
-                  "do; a smaller --shard-size makes more shards (for a new dataset)",
-                  file=sys.stderr)  # fmt: skip
+            episodes = sum(len(cfg.shard_episodes(k)) for k in mine)
+            print(f"{cfg.out}: {episodes} episodes make {len(mine)} shard(s) at --shard-size "
+                  f"{cfg.shard_size}, for {ex.workers} workers: {ex.workers - len(mine)} "
+                  "will have nothing to do (a smaller --shard-size makes more shards, for a "
+                  "new dataset)", file=sys.stderr)  # fmt: skip
         total = sum(len(j.episodes) for j in jobs)
         bar = tqdm(total=total, desc=f"generate {cfg.regime}", unit="ep",
                    disable=not cfg.progress)  # fmt: skip

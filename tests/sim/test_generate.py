@@ -57,7 +57,7 @@ def test_fewer_shards_than_workers_says_so_once(
     user asking for two would not guess; a dataset with a shard per worker says nothing."""
     generate(_cfg(tmp_path / "one", episodes=2, workers=2, progress=True))
     err = capsys.readouterr().err
-    assert "1 shard(s) of 2 episodes for 2 workers, so 1 will have nothing to do" in err
+    assert "2 episodes make 1 shard(s) at --shard-size 2, for 2 workers: 1 will" in err
     generate(_cfg(tmp_path / "two", episodes=4, workers=2, progress=True))
     assert "nothing to do" not in capsys.readouterr().err
 
