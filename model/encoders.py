@@ -40,7 +40,13 @@ def _onednn_linear_op(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
     return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "none", [], "")
 
 
-def _scripted_onednn_linear() -> Callable[[Tensor, Tensor, Tensor | None], Tensor] | None:
+def _onednn_linear_gelu_op(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+    return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "gelu", [], "none")
+
+
+def _scripted_onednn_linear(
+    op: Callable[[Tensor, Tensor, Tensor | None], Tensor] = _onednn_linear_op,
+) -> Callable[[Tensor, Tensor, Tensor | None], Tensor] | None:
     """:func:`_onednn_linear_op` scripted and tried once, or None where this torch cannot
     (built without oneDNN, no ``torch.jit.script``, no source to script from, or without
     the private hooks :func:`linear` reads).
@@ -59,15 +65,21 @@ def _scripted_onednn_linear() -> Callable[[Tensor, Tensor, Tensor | None], Tenso
         )
         if not hooks or not torch.backends.mkldnn.is_available():
             return None
-        fn = torch.jit.script(_onednn_linear_op)
+        fn = torch.jit.script(op)
         with torch.no_grad():
-            out = fn(torch.ones(2, 3), torch.ones(4, 3), torch.ones(4))
-        return fn if bool((out == 4.0).all()) else None
+            x = torch.linspace(-3.0, 3.0, 24).reshape(4, 6)
+            w, b = torch.linspace(-1.0, 1.0, 30).reshape(5, 6), torch.linspace(-0.5, 0.5, 5)
+            want = F.linear(x, w, b)
+            if op is _onednn_linear_gelu_op:
+                want = F.gelu(want)
+            out = fn(x, w, b)
+        return fn if bool(torch.allclose(out, want, rtol=1e-6, atol=1e-6)) else None
     except Exception:  # any fault of an optional fast path: F.linear serves
         return None
 
 
 _onednn_linear = _scripted_onednn_linear()
+_onednn_linear_gelu = _scripted_onednn_linear(_onednn_linear_gelu_op)
 
 ONEDNN_LINEAR = _onednn_linear is not None
 """Whether :func:`linear` sends float32 CPU inference to oneDNN: where this torch has
@@ -75,7 +87,7 @@ it, unless ``MORE_ONEDNN_LINEAR=0`` (the benches switch it off to compare; a tra
 keeps what was set when it was recorded)."""
 
 
-def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
+def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None, gelu: bool = False) -> Tensor:
     """``F.linear``; in float32 CPU inference, oneDNN's inner product.
 
     torch sends a float32 ``F.linear`` on a CPU to MKL's sgemm and a bfloat16 one to
@@ -90,8 +102,11 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
     forward-mode AD and ``torch.func`` transforms, autocast, ``mkldnn.flags(enabled=False)``,
     other devices and dtypes, and shapes oneDNN refuses (no input features, a bias
     that broadcasts).
+
+    ``gelu``: ``F.gelu`` of the product; on oneDNN as the inner product's own post-op,
+    which saves a pass over the layer's output (an MLP's first layer).
     """
-    fast = _onednn_linear
+    fast = _onednn_linear_gelu if gelu else _onednn_linear
     if (
         fast is not None
         and onednn_linear_on()
@@ -108,6 +123,8 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
         and torch._C._functorch.peek_interpreter_stack() is None
     ):
         return fast(x, weight, bias)
+    if gelu:
+        return F.gelu(linear(x, weight, bias))
     return F.linear(x, weight, bias)
 
 
@@ -138,8 +155,20 @@ class Linear(nn.Linear):
         return linear(x, self.weight, self.bias)
 
 
+class MLP(nn.Sequential):
+    """Linear, GELU, Linear (an ``nn.Sequential``'s parameter names); in float32 CPU
+    inference the GELU runs inside the first layer's oneDNN call (:func:`linear`)."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        if len(self) != 3:  # a slice of it (``mlp(...)[1:]``): the layers in turn
+            return super().forward(x)
+        first, _, last = self
+        assert isinstance(first, nn.Linear)
+        return last(linear(x, first.weight, first.bias, gelu=True))
+
+
 def mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
-    return nn.Sequential(Linear(d_in, d_hidden), nn.GELU(), Linear(d_hidden, d_out))
+    return MLP(Linear(d_in, d_hidden), nn.GELU(), Linear(d_hidden, d_out))
 
 
 def gather(x: Tensor, idx: Tensor) -> Tensor:

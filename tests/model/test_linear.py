@@ -185,3 +185,27 @@ def test_a_trace_is_kept_per_linear_library(monkeypatch: pytest.MonkeyPatch) -> 
         out = fixed(obj, tool, "label", labels, False).next
     assert served == [False] and torch.equal(out, outs[False])
     assert len(done) == 2
+
+
+def test_an_mlps_gelu_runs_inside_the_first_layers_onednn_call(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """In float32 CPU inference the GELU is oneDNN's post-op of the first product (no
+    separate pass); it equals torch's GELU of torch's product to float32 rounding, and
+    with gradients on, or oneDNN off, the layers run as torch's ops."""
+    mlp = E.mlp(64, 128, 32)
+    x = torch.randn(6, 300, 64) * 2.0
+    first, _, last = mlp
+    want = F.linear(F.gelu(F.linear(x, first.weight, first.bias)), last.weight, last.bias)
+    with torch.inference_mode():
+        ops = _ops(mlp, x)
+        assert "aten::gelu" not in ops and "mkldnn::_linear_pointwise" in ops
+        torch.testing.assert_close(mlp(x), want, rtol=0, atol=2e-6)
+        monkeypatch.setattr(E, "ONEDNN_LINEAR", False)
+        assert {"aten::gelu", "aten::linear"} <= _ops(mlp, x)
+        torch.testing.assert_close(mlp(x), want, rtol=0, atol=0)
+    monkeypatch.setattr(E, "ONEDNN_LINEAR", True)
+    got = mlp(x)  # gradients on: torch's ops, whose backward exists
+    got.sum().backward()
+    assert first.weight.grad is not None
+    torch.testing.assert_close(got.detach(), want.detach(), rtol=0, atol=0)
