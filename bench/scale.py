@@ -183,12 +183,10 @@ def main() -> None:
           f"Ray start {ray_start:.1f} s (median of its starts)")  # fmt: skip
     print(head)
     print("-" * len(head))
+    per_round = {n: _per_round(runs, ("ray", n), ("processes", n)) for n in (1, 2)}
     for ex, n, r in rows:
         speed = f"{wall[(ex, 1)] / r.wall:.2f}x" if n == 2 else ""
-        over = ""
-        if ex == "ray":
-            per = _per_round(runs, (ex, n), ("processes", n))
-            over = f"{100 * (float(np.median(per)) - 1):+.1f} %"
+        over = f"{100 * (float(np.median(per_round[n])) - 1):+.1f} %" if ex == "ray" else ""
         same = all(
             len(c.arrays) == len(ref)
             and all(_same(a, b) for a, b in zip(c.arrays, ref, strict=True))
@@ -200,8 +198,7 @@ def main() -> None:
               f"{'same' if same else 'DIFFER':>7}")  # fmt: skip
     print("\nRay's overhead round by round (Ray's wall time over that of the processes "
           "case run beside it, minus one; the column above is their median):")  # fmt: skip
-    for n in (1, 2):
-        per = _per_round(runs, ("ray", n), ("processes", n))
+    for n, per in per_round.items():
         print(f"  {n} worker(s): " + ", ".join(f"{100 * (x - 1):+.1f} %" for x in per))
     if args.ratio_episodes:
         from bench.datagen import bench_case

@@ -46,8 +46,10 @@ def _onednn_linear_gelu_op(x: Tensor, weight: Tensor, bias: Tensor | None) -> Te
 
 def _scripted_onednn_linear(
     op: Callable[[Tensor, Tensor, Tensor | None], Tensor] = _onednn_linear_op,
+    reference: Callable[[Tensor, Tensor, Tensor | None], Tensor] = F.linear,
 ) -> Callable[[Tensor, Tensor, Tensor | None], Tensor] | None:
-    """:func:`_onednn_linear_op` scripted and tried once, or None where this torch cannot
+    """``op`` (:func:`_onednn_linear_op` by default) scripted and tried once against
+    ``reference``, or None where this torch cannot
     (built without oneDNN, no ``torch.jit.script``, no source to script from, or without
     the private hooks :func:`linear` reads).
 
@@ -69,17 +71,16 @@ def _scripted_onednn_linear(
         with torch.no_grad():
             x = torch.linspace(-3.0, 3.0, 24).reshape(4, 6)
             w, b = torch.linspace(-1.0, 1.0, 30).reshape(5, 6), torch.linspace(-0.5, 0.5, 5)
-            want = F.linear(x, w, b)
-            if op is _onednn_linear_gelu_op:
-                want = F.gelu(want)
-            out = fn(x, w, b)
-        return fn if bool(torch.allclose(out, want, rtol=1e-6, atol=1e-6)) else None
+            ok = torch.allclose(fn(x, w, b), reference(x, w, b), rtol=1e-6, atol=1e-6)
+        return fn if bool(ok) else None
     except Exception:  # any fault of an optional fast path: F.linear serves
         return None
 
 
 _onednn_linear = _scripted_onednn_linear()
-_onednn_linear_gelu = _scripted_onednn_linear(_onednn_linear_gelu_op)
+_onednn_linear_gelu = _scripted_onednn_linear(
+    _onednn_linear_gelu_op, lambda x, w, b: F.gelu(F.linear(x, w, b))
+)
 
 ONEDNN_LINEAR = _onednn_linear is not None
 """Whether :func:`linear` sends float32 CPU inference to oneDNN: where this torch has
@@ -106,7 +107,7 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None, gelu: bool = F
     ``gelu``: ``F.gelu`` of the product; on oneDNN as the inner product's own post-op,
     which saves a pass over the layer's output (an MLP's first layer).
     """
-    fast = _onednn_linear_gelu if gelu else _onednn_linear
+    fast = _onednn_linear
     if (
         fast is not None
         and onednn_linear_on()
@@ -122,10 +123,12 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None, gelu: bool = F
         and _forward_ad._current_level == -1
         and torch._C._functorch.peek_interpreter_stack() is None
     ):
-        return fast(x, weight, bias)
-    if gelu:
-        return F.gelu(linear(x, weight, bias))
-    return F.linear(x, weight, bias)
+        if gelu and _onednn_linear_gelu is not None:
+            return _onednn_linear_gelu(x, weight, bias)
+        y = fast(x, weight, bias)
+    else:
+        y = F.linear(x, weight, bias)
+    return F.gelu(y) if gelu else y
 
 
 def onednn_linear_on() -> bool:
