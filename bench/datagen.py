@@ -12,6 +12,9 @@ the asset cache warm, and prints:
   grows at (a discarded attempt costs its time; ``more sim generate`` draws another);
 - physics s/ep: wall time inside ``Scene.step`` alone, measured in the same run;
 - pipeline/physics: the ratio of the two (the project's goal: <= 1.25, docs/scale.md);
+- setup ms/ep: building each episode's fresh world and its bodies (pybullet's reset
+  and collision shapes), the same run; (physics + setup) / physics is the floor
+  that pipeline/physics could reach with no Python at all around the simulator;
 - write ms/ep: the HDF5 shard write of those episodes, also the same run.
 
 Each case runs its episodes ``--repeats`` times and shows the pass whose ratio
@@ -75,6 +78,8 @@ def bench_case(regime: str, backend: str, episodes: int, repeats: int = 3) -> di
         "physics_s_per_ep": timer.physics_s / episodes,
         "pipeline_s_per_ep": pipeline / episodes,
         "ratio": pipeline / timer.physics_s,
+        "setup_ms_per_ep": 1000.0 * timer.setup_s / episodes,
+        "floor": (timer.physics_s + timer.setup_s) / timer.physics_s,
         "write_ms_per_ep": 1000.0 * write_s / max(len(kept), 1),
         "steps_per_ep": timer.steps / episodes,
     }
@@ -118,7 +123,8 @@ def main() -> None:
     head = (
         f"{'regime':<10} {'backend':<9} {'eps':>4} {'kept':>4} {'ep/min/core':>11} "
         f"{'kept/min/core':>13} "
-        f"{'physics s/ep':>12} {'pipeline s/ep':>13} {'pipe/phys':>9} {'write ms/ep':>11} "
+        f"{'physics s/ep':>12} {'pipeline s/ep':>13} {'pipe/phys':>9} {'setup ms/ep':>11} "
+        f"{'floor':>5} {'write ms/ep':>11} "
         f"{'steps/ep':>8}"
     )
     print(head)
@@ -128,7 +134,8 @@ def main() -> None:
             f"{r:<10} {b:<9} {m['episodes']:>4} {m['kept']:>4} {m['ep_per_min_core']:>11.1f} "
             f"{m['kept_per_min_core']:>13.1f} "
             f"{m['physics_s_per_ep']:>12.4f} {m['pipeline_s_per_ep']:>13.4f} "
-            f"{m['ratio']:>9.2f} {m['write_ms_per_ep']:>11.2f} {m['steps_per_ep']:>8.0f}"
+            f"{m['ratio']:>9.2f} {m['setup_ms_per_ep']:>11.2f} {m['floor']:>5.2f} "
+            f"{m['write_ms_per_ep']:>11.2f} {m['steps_per_ep']:>8.0f}"
         )
     cold = cold_asset_cost()
     print(

@@ -207,7 +207,8 @@ def main() -> None:
         print(f"\nrigid_np pybullet, {args.ratio_episodes} episodes: pipeline/physics "
               f"{m['ratio']:.2f} ({m['pipeline_s_per_ep']:.3f} s vs "
               f"{m['physics_s_per_ep']:.3f} s per episode; "
-              f"{m['ep_per_min_core']:.0f} ep/min/core)")  # fmt: skip
+              f"{m['ep_per_min_core']:.0f} ep/min/core); its floor, the physics and "
+              f"each episode's fresh world alone: {m['floor']:.2f}")  # fmt: skip
     load1 = os.getloadavg()
     before, after = (" ".join(f"{x:.2f}" for x in la) for la in (load0, load1))
     print(f"load average (1, 5, 15 min): before {before}, after {after}; "

@@ -200,9 +200,15 @@ class Discard:
 
 @dataclass
 class StepTimer:
-    """Wall time spent inside ``Scene.step`` (the bare physics) and in total."""
+    """Wall time spent inside ``Scene.step`` (the bare physics), and building the world.
+
+    ``setup_s``: the fresh world and its bodies (pybullet's reset and shape creation),
+    paid once per episode so that an episode's bits never depend on the episodes run
+    before it in the same process.
+    """
 
     physics_s: float = 0.0
+    setup_s: float = 0.0
     steps: int = 0
     episodes: int = 0
 
@@ -358,6 +364,7 @@ def simulate_episode(
         # pybullet_data's random_urdfs/168 is all NaN vertices: drawing it stopped the run
         # at the same shard on every rerun. A discard keeps every other episode's draws.
         return Discard(index, attempt, "unusable_asset", d.object_id)
+    t_setup = time.perf_counter()
     scene = make_scene(spec.backend, dt_phys)
 
     def step() -> None:
@@ -375,6 +382,7 @@ def simulate_episode(
             scene.add_kinematic(p, T, B.TOOL_FRICTION)
             for p, T in zip(d.tool.parts, d.tool.part_poses(parked, 0.05), strict=True)
         ]
+        timer.setup_s += time.perf_counter() - t_setup
         settle_steps = _settle(scene, body, dt_phys, step)
         points0 = B.material_points(scene, body)
         if not np.isfinite(points0).all():

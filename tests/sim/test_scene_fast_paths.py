@@ -151,3 +151,19 @@ def test_a_reused_pybullet_client_replays_a_scene_bit_for_bit() -> None:
     third = run()  # the parked client again, left as other.close() left it
     assert first[2, 3] < 0.1  # it fell onto the table
     assert np.array_equal(first, second) and np.array_equal(first, third)
+
+
+def test_the_step_timers_parts_are_disjoint_parts_of_the_episode() -> None:
+    """bench/datagen.py's floor adds the setup to the physics: both lie within the wall."""
+    import time
+
+    from more.sim.generate import EpisodeSpec, StepTimer, simulate_episode
+
+    spec = EpisodeSpec("rigid_np", "pybullet", 0, 24, 512, 100, 20.0, "all")
+    simulate_episode(spec, 0)  # the asset cache warm
+    timer = StepTimer()
+    t0 = time.perf_counter()
+    simulate_episode(spec, 0, 0, timer)
+    wall = time.perf_counter() - t0
+    assert timer.setup_s > 0.0 and timer.physics_s > 0.0 and timer.steps > 0
+    assert timer.setup_s + timer.physics_s < wall
