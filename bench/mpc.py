@@ -72,6 +72,18 @@ def _time_alternating(fns: dict[str, Callable[[], object]], repeats: int) -> dic
     return {k: float(np.median(v)) for k, v in times.items()}
 
 
+def replan_inputs() -> tuple[np.ndarray, M.Candidates, np.ndarray, M.MPCConfig]:
+    """One replan's inputs: a push-box history at rest (``H`` frames), its 48 push
+    candidates, a goal 3 cm along x, and the planner's config."""
+    with SimDriver(SimDriverConfig(get_task("push-box"), 0)) as d:
+        obs = d.observe()
+        cfg = M.MPCConfig()
+        rng = np.random.default_rng(0)
+        cands = M.push_candidates(obs.object_points, obs.tool_pose, d.tool_points_at, cfg, H, rng)
+    goal = obs.object_points + np.array([0.03, 0.0, 0.0], np.float32)
+    return np.repeat(obs.object_points[None], H, axis=0), cands, goal, cfg
+
+
 def replan_flops(pred: M.ModelPredictor, hist: np.ndarray, cands: M.Candidates) -> int:
     """Matmul FLOPs of one rollout of ``cands``, counted with the chunks in turn on this
     thread: ``FlopCounterMode`` sees only the thread it was entered in, and on a CPU
@@ -100,13 +112,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
 
-    with SimDriver(SimDriverConfig(get_task("push-box"), 0)) as d:
-        obs = d.observe()
-        cfg = M.MPCConfig()
-        rng = np.random.default_rng(0)
-        cands = M.push_candidates(obs.object_points, obs.tool_pose, d.tool_points_at, cfg, H, rng)
-    goal = obs.object_points + np.array([0.03, 0.0, 0.0], np.float32)
-    hist = np.repeat(obs.object_points[None], H, axis=0)
+    hist, cands, goal, cfg = replan_inputs()
     b, steps = cands.poses.shape[:2]
     dense = {p: dense_matmul_rates(device, PRECISION_DTYPES[p]) for p in args.precisions}
     peaks = {p: max(r.values()) for p, r in dense.items()}
