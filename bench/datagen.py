@@ -12,7 +12,7 @@ the asset cache warm, and prints:
   grows at (a discarded attempt costs its time; ``more sim generate`` draws another);
 - physics s/ep: wall time inside ``Scene.step`` alone, measured in the same run;
 - pipeline/physics: the ratio of the two (the project's goal: <= 1.25, docs/scale.md);
-- setup ms/ep: building each episode's fresh world and its bodies (pybullet's reset
+- setup ms/ep: building each episode's fresh world and its bodies (the simulator's reset
   and collision shapes), the same run; (physics + setup) / physics is the floor
   that pipeline/physics could reach with no Python at all around the simulator;
 - write ms/ep: the HDF5 shard write of those episodes, also the same run.

@@ -202,7 +202,7 @@ class Discard:
 class StepTimer:
     """Wall time spent inside ``Scene.step`` (the bare physics), and building the world.
 
-    ``setup_s``: the fresh world and its bodies (pybullet's reset and shape creation),
+    ``setup_s``: the fresh world and its bodies (the simulator's reset, the shapes),
     paid once per episode so that an episode's bits never depend on the episodes run
     before it in the same process.
     """
