@@ -10,8 +10,10 @@ and at batch 48, the FLOPs of one prediction (``torch.utils.flop_counter``,
 which counts matmuls and convolutions, so FPS and pointwise ops are left out),
 the achieved FLOP rate, and that rate as a fraction of a dense matmul's rate in the
 row's precision (float32, or bfloat16 for ``bf16``: the layers under autocast,
-geometry in float32), measured in the same run. In float32 on a CPU the dense matmul is
-timed twice, as torch's ``a @ b`` (MKL) and as oneDNN's, and the faster is the rate.
+geometry in float32), measured in the same run: timed in every round beside the rows,
+each row's fraction the median over the rounds of its rate against that round's matmul.
+In float32 on a CPU the dense matmul is timed twice, as torch's ``a @ b`` (MKL) and as
+oneDNN's, and the faster is the rate.
 
 "path": ``gate`` is the model's own forward (the gate routes); ``route, traced`` is
 the planner's step, a route fixed by its probes, run as a TorchScript trace
@@ -67,19 +69,36 @@ def _rate(fn: object, device: torch.device, min_seconds: float = 1.5) -> float:
             return n / dt
 
 
-def dense_matmul_rates(device: torch.device, dtype: torch.dtype, n: int = 1024) -> dict[str, float]:
-    """FLOP/s of a dense ``n x n`` matmul in ``dtype``: torch's ``a @ b`` and, in float32
-    on a CPU, oneDNN's. torch sends a float32 matmul to MKL, whose sgemm on an AMD CPU ran
-    at half of oneDNN's rate (``more.model.encoders.linear``, which the model uses for
-    that reason); the faster of the two is the rate a model's FLOPs are held against."""
+def dense_matmuls(
+    device: torch.device, dtype: torch.dtype, n: int = 1024
+) -> dict[str, Callable[[], object]]:
+    """A dense ``n x n`` matmul in ``dtype`` (``2 n^3`` FLOPs a call): torch's ``a @ b``
+    and, in float32 on a CPU, oneDNN's (call it under ``inference_mode``). torch sends a
+    float32 matmul to MKL, whose sgemm on an AMD CPU ran at half of oneDNN's rate
+    (``more.model.encoders.linear``, which the model uses for that reason); the faster of
+    the two is the rate a model's FLOPs are held against."""
     a = torch.randn(n, n, device=device, dtype=dtype)
     b = torch.randn(n, n, device=device, dtype=dtype)
-    rates = {"torch": _rate(lambda: a @ b, device) * 2 * n**3}
+    calls: dict[str, Callable[[], object]] = {"torch": lambda: a @ b}
     if device.type == "cpu" and dtype == torch.float32 and encoders.ONEDNN_LINEAR:
         bt = b.t().contiguous()
-        with torch.inference_mode():
-            rates["oneDNN"] = _rate(lambda: encoders.linear(a, bt), device) * 2 * n**3
-    return rates
+        calls["oneDNN"] = lambda: encoders.linear(a, bt)
+    return calls
+
+
+DENSE_N = 1024
+"""The dense matmul's size."""
+
+
+def dense_matmul_rates(
+    device: torch.device, dtype: torch.dtype, n: int = DENSE_N, min_seconds: float = 1.5
+) -> dict[str, float]:
+    """FLOP/s of each of :func:`dense_matmuls`."""
+    with torch.inference_mode():
+        return {
+            k: _rate(f, device, min_seconds) * 2 * n**3
+            for k, f in dense_matmuls(device, dtype, n).items()
+        }
 
 
 def describe_rates(dense: dict[str, dict[str, float]]) -> str:
@@ -105,9 +124,7 @@ def _flops(step: Callable[[torch.Tensor, torch.Tensor], object], device: torch.d
     return int(counter.get_total_flops())
 
 
-def bench(
-    size: str, device: torch.device, peak: float, precision: str, rounds: int = 3
-) -> list[str]:
+def bench(size: str, device: torch.device, precision: str, rounds: int = 3) -> list[str]:
     # Seeded: on fresh weights the gate's argmax picks an expert at random, and the
     # experts' heads differ in FLOPs (a tiny gate forward read 74.8 or 70.3 MFLOP).
     torch.manual_seed(0)
@@ -134,25 +151,33 @@ def bench(
             paths.append(("route, traced, MKL", lambda o, t: mkl(routed, o, t), flops, (48,)))
     cases = [(path, step, flops, b) for path, step, flops, batches in paths for b in batches]
     rates: list[list[float]] = [[] for _ in cases]
+    dense = dense_matmuls(device, PRECISION_DTYPES[precision])
+    peaks: list[float] = []
     with torch.inference_mode():
         calls = []
         for _, step, _, b in cases:
             obj, tool = _inputs(b, device)
             calls.append(lambda o=obj, t=tool, f=step: f(o, t))
             step(obj, tool)  # a key is traced on its second call; _rate warms up once more
-        # Rounds of every case in turn, each its median: a drift of this machine's
-        # speed over the run reaches every row alike.
+        # Rounds of every case in turn, each its median, and the dense matmul timed in
+        # every round too: this machine's speed drifts over minutes (its matmul read
+        # 170-405 GFLOP/s in one afternoon), and a row's rate is held against the
+        # matmul rate of its own round.
         for _ in range(rounds):
+            peaks.append(max(_rate(f, device, ROUND_SECONDS) for f in dense.values()))
             for rate, call in zip(rates, calls, strict=True):
                 rate.append(_rate(call, device, min_seconds=ROUND_SECONDS))
+    peaks = [p * 2 * DENSE_N**3 for p in peaks]
     rows = []
     for (path, _, flops, b), rate in zip(cases, rates, strict=True):
         pred_s = float(np.median(rate)) * b
         achieved = pred_s * flops
+        share = float(np.median([r * b * flops / p for r, p in zip(rate, peaks, strict=True)]))
         rows.append(
             f"| {size} | {precision} | {path} | {count_parameters(model) / 1e6:.2f} M | "
             f"{b} | {pred_s:.1f} | "
-            f"{flops / 1e6:.1f} | {achieved / 1e9:.2f} | {achieved / peak:.1%} |"
+            f"{flops / 1e6:.1f} | {achieved / 1e9:.2f} | {share:.1%} | "
+            f"{min(peaks) / 1e9:.0f}-{max(peaks) / 1e9:.0f} |"
         )
     return rows
 
@@ -182,16 +207,17 @@ def main() -> None:
         sizes.remove("paper-1b")
         print("paper-1b: skipped (its forward pass needs a GPU)")
     dense = {p: dense_matmul_rates(device, PRECISION_DTYPES[p]) for p in args.precisions}
-    peaks = {p: max(r.values()) for p, r in dense.items()}
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     print(f"device: {device}, torch threads {torch.get_num_threads()}, load average {load}")
-    print(f'dense matmul (1024^3), GFLOP/s: {describe_rates(dense)} ("of matmul": of the faster)\n')
+    print(f"dense matmul ({DENSE_N}^3) at the start, GFLOP/s: {describe_rates(dense)}; "
+          "\"of matmul\": each round's rate over the faster matmul's timed in that round, "
+          "the median of the rounds; \"matmul\": that rate's range over the rounds\n")  # fmt: skip
     print("| config | precision | path | params | batch | predictions/s | MFLOP/prediction | "
-          "GFLOP/s | of matmul |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|")
+          "GFLOP/s | of matmul | matmul GFLOP/s |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for size in sizes:
-        for precision, peak in peaks.items():
-            for row in bench(size, device, peak, precision, args.rounds):
+        for precision in args.precisions:
+            for row in bench(size, device, precision, args.rounds):
                 print(row, flush=True)
 
 
