@@ -517,7 +517,11 @@ class RayExecutor(Executor):
                     ready, _ = ray.wait(list(running), num_returns=len(running), timeout=0)
                 for stream in ready:
                     i = running[stream]
-                    got = self._next(stream, i, retries)
+                    try:
+                        got = self._next(stream, i, retries)
+                    except BaseException:
+                        del running[stream]  # its error was read: the task ends by itself
+                        raise
                     if isinstance(got, int):
                         if i not in began:
                             began[i] = time.monotonic()
@@ -537,8 +541,14 @@ class RayExecutor(Executor):
                         del running[stream]
                         yield Failed(i, f"timed out after {timeout_s:g} s", 1)
         finally:
+            # Only tasks with nothing to read are cancelled: a force-cancel that races a
+            # task's last reply aborts the driver in Ray's core worker ("Check failed: ...
+            # Tried to complete task that was not pending", Ray 2.61), which ended a CI
+            # run here when the stream whose error had just been read was cancelled. A
+            # task left to finish is ended with its job at the latest.
             for stream in running:
-                ray.cancel(stream, force=True)
+                if not ray.wait([stream], timeout=0)[0]:
+                    ray.cancel(stream, force=True)
 
     def _next(self, stream: Any, i: int, retries: int) -> int | Outcome:
         """The next item of a task's stream (ready): a count of progress units, or the

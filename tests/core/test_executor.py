@@ -239,8 +239,23 @@ def test_ray_gives_the_same_results_and_survives_dead_workers(
         assert isinstance(got[1], Failed) and got[1].reason == "timed out after 2 s"
         # A node whose code lacks what the task names (an older version of the package)
         # cannot load it: one line, not Ray's deserialisation traceback.
-        with pytest.raises(MoreError, match=r"could not load task 0 \(.*no_such_name"):
-            list(ex.map(square, [_Unloadable()]))
+        cancelled: list[object] = []
+        cancel = ray_local.cancel
+
+        def spy(ref: object, **kw: Any) -> None:  # Ray's own cancel, each call recorded
+            cancelled.append(ref)
+            cancel(ref, **kw)
+
+        ray_local.cancel = spy
+        try:
+            with pytest.raises(MoreError, match=r"could not load task 0 \(.*no_such_name"):
+                list(ex.map(square, [_Unloadable()]))
+        finally:
+            ray_local.cancel = cancel
+        # The failed task's stream, whose error was read, is not cancelled: a cancel that
+        # races its last reply aborted the driver (Ray's "Tried to complete task that was
+        # not pending"; it stopped a CI run). It was cancelled before.
+        assert cancelled == []
         # A worker with other code (here: the driver's digest changed) is refused.
         ex.digest = "0.0.0+000000000000"
         with pytest.raises(MoreError, match="install the same version of this package"):
