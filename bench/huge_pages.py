@@ -82,8 +82,11 @@ def _command(args: argparse.Namespace, core: int | None) -> list[str]:
     return ["taskset", "-c", str(core), *cmd] if core is not None else cmd
 
 
-def _env(on: bool) -> dict[str, str]:
-    return {**os.environ, "THP_MEM_ALLOC_ENABLE": "1" if on else "0"}
+def _start(args: argparse.Namespace, on: bool, core: int | None) -> subprocess.Popen[str]:
+    """A child with torch's switch on or off, on ``core`` (or any)."""
+    env = {**os.environ, "THP_MEM_ALLOC_ENABLE": "1" if on else "0"}
+    return subprocess.Popen(_command(args, core), env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
 
 
 def _read(proc: subprocess.Popen[str]) -> dict[str, dict[str, float]]:
@@ -98,16 +101,9 @@ def round_pair(args: argparse.Namespace, r: int) -> dict[bool, dict[str, dict[st
     """One round: both arms, in turn (alternating order) or at once on two cores."""
     order = (True, False) if r % 2 == 0 else (False, True)
     if args.pinned:
-        procs = {on: subprocess.Popen(_command(args, k), env=_env(on), text=True,
-                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-                 for k, on in enumerate(order)}  # fmt: skip
+        procs = {on: _start(args, on, k) for k, on in enumerate(order)}
         return {on: _read(p) for on, p in procs.items()}
-    out = {}
-    for on in order:
-        proc = subprocess.Popen(_command(args, None), env=_env(on), text=True,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
-        out[on] = _read(proc)
-    return out
+    return {on: _read(_start(args, on, None)) for on in order}
 
 
 def main() -> None:

@@ -69,8 +69,12 @@ def _rate(fn: object, device: torch.device, min_seconds: float = 1.5) -> float:
             return n / dt
 
 
+DENSE_N = 1024
+"""The dense matmul's size."""
+
+
 def dense_matmuls(
-    device: torch.device, dtype: torch.dtype, n: int = 1024
+    device: torch.device, dtype: torch.dtype, n: int = DENSE_N
 ) -> dict[str, Callable[[], object]]:
     """A dense ``n x n`` matmul in ``dtype`` (``2 n^3`` FLOPs a call): torch's ``a @ b``
     and, in float32 on a CPU, oneDNN's (call it under ``inference_mode``). torch sends a
@@ -84,10 +88,6 @@ def dense_matmuls(
         bt = b.t().contiguous()
         calls["oneDNN"] = lambda: encoders.linear(a, bt)
     return calls
-
-
-DENSE_N = 1024
-"""The dense matmul's size."""
 
 
 def dense_matmul_rates(
@@ -164,10 +164,10 @@ def bench(size: str, device: torch.device, precision: str, rounds: int = 3) -> l
         # 170-405 GFLOP/s in one afternoon), and a row's rate is held against the
         # matmul rate of its own round.
         for _ in range(rounds):
-            peaks.append(max(_rate(f, device, ROUND_SECONDS) for f in dense.values()))
+            calls_s = max(_rate(f, device, ROUND_SECONDS) for f in dense.values())
+            peaks.append(calls_s * 2 * DENSE_N**3)
             for rate, call in zip(rates, calls, strict=True):
                 rate.append(_rate(call, device, min_seconds=ROUND_SECONDS))
-    peaks = [p * 2 * DENSE_N**3 for p in peaks]
     rows = []
     for (path, _, flops, b), rate in zip(cases, rates, strict=True):
         pred_s = float(np.median(rate)) * b

@@ -535,20 +535,27 @@ class RayExecutor(Executor):
                 now = time.monotonic()
                 for stream, i in list(running.items()):
                     if i in began and now - began[i] > timeout_s:
-                        if ray.wait([stream], timeout=0)[0]:
+                        if not self._cancel_idle(stream):
                             continue  # its next item (its result, maybe) is read first
-                        ray.cancel(stream, force=True)
                         del running[stream]
                         yield Failed(i, f"timed out after {timeout_s:g} s", 1)
         finally:
-            # Only tasks with nothing to read are cancelled: a force-cancel that races a
-            # task's last reply aborts the driver in Ray's core worker ("Check failed: ...
-            # Tried to complete task that was not pending", Ray 2.61), which ended a CI
-            # run here when the stream whose error had just been read was cancelled. A
-            # task left to finish is ended with its job at the latest.
-            for stream in running:
-                if not ray.wait([stream], timeout=0)[0]:
-                    ray.cancel(stream, force=True)
+            for stream in running:  # a task left to finish ends with its job at the latest
+                self._cancel_idle(stream)
+
+    def _cancel_idle(self, stream: Any) -> bool:
+        """Force-cancel a task whose stream has nothing to read; whether it did.
+
+        A force-cancel that races a task's last reply aborts the driver in Ray's core
+        worker ("Check failed: ... Tried to complete task that was not pending", Ray
+        2.61): it ended a CI run here when the stream whose error had just been read was
+        cancelled. So a task with an item waiting is left alone.
+        """
+        ray = self._ray
+        if ray.wait([stream], timeout=0)[0]:
+            return False
+        ray.cancel(stream, force=True)
+        return True
 
     def _next(self, stream: Any, i: int, retries: int) -> int | Outcome:
         """The next item of a task's stream (ready): a count of progress units, or the
