@@ -23,10 +23,10 @@ itself (the sim driver's oracle). The planner never knows which.
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import NamedTuple, Protocol
+from typing import NamedTuple, Protocol, TypeVar
 
 import numpy as np
 import open3d as o3d
@@ -37,6 +37,9 @@ from more.core.geometry import chamfer_distance, fps_np, rotation_z
 from more.model.traced import FixedRoute
 from more.model.world_model import Model, WorldModel, rollout
 from more.plan.driver import DriverFault
+
+T = TypeVar("T")
+R = TypeVar("R")
 
 REFINERS = ("none", "mppi", "cem")
 
@@ -199,8 +202,14 @@ class ModelPredictor:
         # than chunks keeps splitting each op over all of them (not measured here).
         if self.device.type != "cpu" or sequential or threads < 2 or len(starts) < threads:
             return np.concatenate([chunk(i) for i in starts])
-        with intra_op_threads(1), ThreadPoolExecutor(threads) as pool:
-            return np.concatenate(list(pool.map(chunk, starts)))
+        return np.concatenate(side_by_side(chunk, starts, threads))
+
+
+def side_by_side(fn: Callable[[T], R], items: Iterable[T], threads: int) -> list[R]:
+    """``[fn(x) for x in items]``, ``threads`` Python threads at once, torch's ops one core
+    each inside (:meth:`ModelPredictor.predict`'s chunks, and ``bench/model.py``'s)."""
+    with intra_op_threads(1), ThreadPoolExecutor(threads) as pool:
+        return list(pool.map(fn, items))
 
 
 @contextlib.contextmanager

@@ -312,3 +312,38 @@ def test_the_model_bench_counts_the_attention_products(monkeypatch: pytest.Monke
     assert shapes
     attention = sum(2 * 2 * b * h * n * e * s for b, h, n, e, s in shapes)
     assert _flops(model, torch.device("cpu")) == without.get_total_flops() + attention
+
+
+def test_the_model_bench_ceiling_rebuilds_every_product_of_a_step() -> None:
+    """bench/model.py's matmul ceiling times the products a traced step runs, each
+    rebuilt alone from the profiler's shapes: their FLOPs add up to what torch's FLOP
+    counter counts in the same step (within the cdist products that the counter does
+    not see: under 1 %), and a rebuilt linear layer's FLOPs are 2 K per output
+    element."""
+    from bench.model import _flops, _inputs, _matmul_calls, _product
+    from more.model.config import model_config
+    from more.model.traced import FixedRoute
+
+    torch.manual_seed(0)
+    model = build_model(model_config("tiny")).eval()
+    fixed = FixedRoute(model)
+    obj, tool = _inputs(4, torch.device("cpu"))
+    labels = torch.zeros(4, dtype=torch.long)
+    with torch.inference_mode():
+        for _ in range(2):  # traced on the second call
+            fixed(obj, tool, "label", labels, False)
+        calls = _matmul_calls(lambda: fixed(obj, tool, "label", labels, False))
+        products = {key: _product(*key, torch.device("cpu")) for key in calls}
+    names = {name for name, _ in calls}
+    assert "aten::bmm" in names  # the attention's products
+    assert names & {"mkldnn::_linear_pointwise", "aten::addmm"}  # the linear layers
+    total = sum(n * products[key][1] for key, n in calls.items())
+    counted = 4 * _flops(lambda o, t: model(o, t, "label", torch.zeros(1, dtype=torch.long),
+                                            False), torch.device("cpu"))  # fmt: skip
+    assert counted <= total <= 1.01 * counted
+    (name, shapes), _ = next((k, n) for k, n in calls.items() if k[0] != "aten::bmm")
+    call, flops = products[(name, shapes)]
+    with torch.inference_mode():
+        out = call()
+    assert isinstance(out, torch.Tensor)
+    assert flops == 2 * out.numel() * next(s for s in shapes if len(s) == 2)[1]
