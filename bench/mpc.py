@@ -19,9 +19,10 @@ candidate at a time, as a planner without batching would. Weights are freshly
 initialised: speed does not depend on them.
 "FLOP floor" is the replan's matmul FLOPs (``torch.utils.flop_counter``) at the
 dense matmul rate of the row's precision, measured in the same run (in float32 on a
-CPU the faster of torch's and oneDNN's, see bench/model.py): no replan can be
-faster than that. ``bf16`` rows run the network under bfloat16 autocast (geometry
-and the Chamfer cost stay float32; see ``more.model.device``).
+CPU the fastest of torch's, oneDNN's and oneDNN's one per thread side by side, see
+bench/model.py): no replan can be faster than that. ``bf16`` rows run the network
+under bfloat16 autocast (geometry and the Chamfer cost stay float32; see
+``more.model.device``).
 """
 
 from __future__ import annotations
@@ -117,7 +118,7 @@ def main() -> None:
     dense = {p: dense_matmul_rates(device, PRECISION_DTYPES[p]) for p in args.precisions}
     peaks = {p: max(r.values()) for p, r in dense.items()}
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
-    rates = describe_rates(dense) + " (the floor: the faster)"
+    rates = describe_rates(dense) + " (the floor: the fastest)"
     print(f"{b} candidates x {steps} steps = {b * steps} predictions per replan; {device}, "
           f"{args.threads} thread(s), load average {load}; "
           f"dense matmul GFLOP/s: {rates}\n")  # fmt: skip
