@@ -17,7 +17,7 @@ Both models distort normalised image coordinates (x, y) with one polynomial in
   checked in ``tests/core/test_camera.py``), and depth aligned by the SDK lies where
   they put it, so this module follows the functions.
 
-Undistortion is P's inverse, solved by Gauss-Newton to ~1e-12.
+Undistortion is P's inverse, solved by Newton's method to a residual under 1e-14.
 Pixel coordinates put pixel centres at integers (OpenCV's convention).
 """
 
@@ -45,7 +45,11 @@ def _poly(xy: np.ndarray, dist: np.ndarray, modified: bool = False) -> np.ndarra
     )
 
 
-def _poly_jacobian(xy: np.ndarray, dist: np.ndarray, modified: bool = False) -> np.ndarray:
+def _poly_jacobian(
+    xy: np.ndarray, dist: np.ndarray, modified: bool = False
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """P's Jacobian at ``xy``: its four entries ``(dPx/dx, dPx/dy, dPy/dx, dPy/dy)``,
+    each of ``xy``'s shape less the last axis."""
     k1, k2, p1, p2, k3 = dist
     x, y = xy[..., 0], xy[..., 1]
     r2 = x * x + y * y
@@ -58,25 +62,30 @@ def _poly_jacobian(xy: np.ndarray, dist: np.ndarray, modified: bool = False) -> 
         a, b, axx, axy, byx, byy = x * f, y * f, rxx, rxy, ryx, ryy
     else:
         a, b, axx, axy, byx, byy = x, y, 1.0, 0.0, 0.0, 1.0
-    j = np.empty((*xy.shape[:-1], 2, 2))
     # d/dx and d/dy of 2 p1 a b + p2 (r2 + 2 a^2) and of 2 p2 a b + p1 (r2 + 2 b^2)
-    j[..., 0, 0] = rxx + 2 * p1 * (axx * b + a * byx) + p2 * (2 * x + 4 * a * axx)
-    j[..., 0, 1] = rxy + 2 * p1 * (axy * b + a * byy) + p2 * (2 * y + 4 * a * axy)
-    j[..., 1, 0] = ryx + 2 * p2 * (axx * b + a * byx) + p1 * (2 * x + 4 * b * byx)
-    j[..., 1, 1] = ryy + 2 * p2 * (axy * b + a * byy) + p1 * (2 * y + 4 * b * byy)
-    return j
+    return (
+        rxx + 2 * p1 * (axx * b + a * byx) + p2 * (2 * x + 4 * a * axx),
+        rxy + 2 * p1 * (axy * b + a * byy) + p2 * (2 * y + 4 * a * axy),
+        ryx + 2 * p2 * (axx * b + a * byx) + p1 * (2 * x + 4 * b * byx),
+        ryy + 2 * p2 * (axy * b + a * byy) + p1 * (2 * y + 4 * b * byy),
+    )
 
 
 def _poly_inverse(
     target: np.ndarray, dist: np.ndarray, modified: bool = False, iters: int = 20
 ) -> np.ndarray:
+    """Newton's method on P(xy) = target, each 2 x 2 step solved in closed form: a
+    batched ``np.linalg.solve`` of 2 x 2 systems took 5x as long over a supersampled
+    848 x 480 image's pixels."""
     xy = target.copy()
     for _ in range(iters):
         r = _poly(xy, dist, modified) - target
         if np.abs(r).max(initial=0.0) < 1e-14:
             break
-        step = np.linalg.solve(_poly_jacobian(xy, dist, modified), r[..., None])[..., 0]
-        xy = xy - step
+        jxx, jxy, jyx, jyy = _poly_jacobian(xy, dist, modified)
+        det = jxx * jyy - jxy * jyx
+        rx, ry = r[..., 0], r[..., 1]
+        xy = xy - np.stack([(jyy * rx - jxy * ry) / det, (jxx * ry - jyx * rx) / det], axis=-1)
     return xy
 
 

@@ -181,19 +181,23 @@ class CameraRays:
 
 
 @functools.lru_cache(maxsize=16)
-def _rays_for(key: CameraKey, supersample: int) -> CameraRays:
+def _geometry(key: CameraKey, supersample: int) -> tuple[CameraRays, _Canvas]:
+    """A camera model's pixel rays for the ray caster and its TinyRenderer canvas
+    (:func:`pybullet_raw`), from one undistortion of each pixel grid: undistorting a
+    supersampled image is most of a camera's first view, and the two were built from
+    the same rays."""
     cam = CameraInfo.from_model_key(key)
-    centre = pixel_rays(cam, _pixel_grid(cam, 1)).astype(np.float32)
+    centre = pixel_rays(cam, _pixel_grid(cam, 1))
     fine = centre if supersample == 1 else pixel_rays(cam, _pixel_grid(cam, supersample))
-    out = CameraRays(supersample, fine.astype(np.float32), centre)
-    out.fine.flags.writeable = out.centre.flags.writeable = False  # shared by every caller
-    return out
+    rays = CameraRays(supersample, fine.astype(np.float32), centre.astype(np.float32))
+    rays.fine.flags.writeable = rays.centre.flags.writeable = False  # shared by every caller
+    return rays, _canvas(cam, supersample, centre, fine)
 
 
 def camera_rays(cam: CameraInfo, supersample: int) -> CameraRays:
     """The camera's pixel rays, kept per camera model (undistorting a supersampled image
     costs about a third of a board view's rendering)."""
-    return _rays_for(cam.model_key(), supersample)
+    return _geometry(cam.model_key(), supersample)[0]
 
 
 def _table_texture(u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -356,10 +360,9 @@ class _Canvas(NamedTuple):
     fine: tuple[np.ndarray, np.ndarray]  # canvas x, y of each subpixel (colour)
 
 
-@functools.lru_cache(maxsize=16)
-def _canvas_for(key: CameraKey, ss: int) -> _Canvas:
-    cam = CameraInfo.from_model_key(key)
-    rays = pixel_rays(cam, _pixel_grid(cam, 1))  # ideal normalised coordinates of each pixel
+def _canvas(cam: CameraInfo, ss: int, rays: np.ndarray, fine_rays: np.ndarray) -> _Canvas:
+    """The canvas of ``cam`` from its pixel-centre and subpixel rays (float64: the
+    ideal normalised coordinates of each)."""
     x, y = rays[..., 0], rays[..., 1]
     pad = 2.0 / cam.K[0, 0]
     x0, x1 = float(x.min()) - pad, float(x.max()) + pad
@@ -375,7 +378,7 @@ def _canvas_for(key: CameraKey, ss: int) -> _Canvas:
         )
 
     centre = on_canvas(rays)
-    fine = centre if ss == 1 else on_canvas(pixel_rays(cam, _pixel_grid(cam, ss)))
+    fine = centre if ss == 1 else on_canvas(fine_rays)
     return _Canvas(cw, ch, Kc, centre, fine)
 
 
@@ -399,7 +402,7 @@ def pybullet_raw(
     import pybullet as p
 
     ss = max(1, supersample)
-    cv = _canvas_for(cam.model_key(), ss)
+    cv = _geometry(cam.model_key(), ss)[1]
     cw, ch = cv.width, cv.height
     view, proj = _gl_matrices(cv.K, cw, ch, T_world_cam, near, far)
     flags = 0 if ids else p.ER_NO_SEGMENTATION_MASK

@@ -77,4 +77,6 @@ def test_distortion_jacobians_match_finite_differences() -> None:
         num = np.stack(
             [(_poly(xy + h * e, DIST, modified) - _poly(xy - h * e, DIST, modified)) / (2 * h)
              for e in np.eye(2)], axis=-1)  # fmt: skip
-        assert np.abs(_poly_jacobian(xy, DIST, modified) - num).max() < 1e-8
+        jxx, jxy, jyx, jyy = _poly_jacobian(xy, DIST, modified)
+        ours = np.stack([np.stack([jxx, jxy], -1), np.stack([jyx, jyy], -1)], -2)
+        assert np.abs(ours - num).max() < 1e-8
