@@ -195,8 +195,8 @@ def _geometry(key: CameraKey, supersample: int) -> tuple[CameraRays, _Canvas]:
 
 
 def camera_rays(cam: CameraInfo, supersample: int) -> CameraRays:
-    """The camera's pixel rays, kept per camera model (undistorting a supersampled image
-    costs about a third of a board view's rendering)."""
+    """The camera's pixel rays, kept per camera model (:func:`_geometry`: undistorting a
+    supersampled 848 x 480 grid takes as long as one or two board views)."""
     return _geometry(cam.model_key(), supersample)[0]
 
 
