@@ -143,8 +143,7 @@ def dense_matmuls(
             xs = [torch.randn(n, n, dtype=dtype) for _ in range(threads)]
 
             def one(x: torch.Tensor) -> torch.Tensor:
-                with torch.inference_mode():  # grad mode is per thread
-                    return encoders.linear(x, bt)
+                return encoders.linear(x, bt)
 
             calls["oneDNN side by side"] = (lambda: side_by_side(one, xs, threads), threads * flops)
     return calls
@@ -271,8 +270,7 @@ def bench(size: str, device: torch.device, precision: str, rounds: int = 3) -> l
         size = -(-o.shape[0] // threads)
 
         def part(i: int) -> Prediction:
-            with torch.inference_mode():  # grad mode is per thread
-                return routed(o[i : i + size], t[i : i + size], fixed)
+            return routed(o[i : i + size], t[i : i + size], fixed)
 
         return side_by_side(part, range(0, o.shape[0], size), threads)
 

@@ -184,17 +184,15 @@ class ModelPredictor:
         hist = self._tensor(obj_hist)
 
         def chunk(i: int) -> np.ndarray:
-            # Grad mode and autocast are per thread: each worker enters its own.
-            with torch.inference_mode():
-                tool = self._tensor(cands.tool_seq[i : i + size])
-                n = tool.shape[0]
-                oh = hist.expand(n, *obj_hist.shape)
-                if self.route is None:
-                    r = rollout(self.model, oh, tool, steps, "gate")
-                else:
-                    labels = torch.full((n,), self.route, dtype=torch.long, device=self.device)
-                    r = rollout(self._steps, oh, tool, steps, "label", labels, logits=False)
-                return r.preds.cpu().numpy()
+            tool = self._tensor(cands.tool_seq[i : i + size])
+            n = tool.shape[0]
+            oh = hist.expand(n, *obj_hist.shape)
+            if self.route is None:
+                r = rollout(self.model, oh, tool, steps, "gate")
+            else:
+                labels = torch.full((n,), self.route, dtype=torch.long, device=self.device)
+                r = rollout(self._steps, oh, tool, steps, "label", labels, logits=False)
+            return r.preds.cpu().numpy()
 
         starts = range(0, b, size)
         threads = torch.get_num_threads()
@@ -207,9 +205,16 @@ class ModelPredictor:
 
 def side_by_side(fn: Callable[[T], R], items: Iterable[T], threads: int) -> list[R]:
     """``[fn(x) for x in items]``, ``threads`` Python threads at once, torch's ops one core
-    each inside (:meth:`ModelPredictor.predict`'s chunks, and ``bench/model.py``'s)."""
+    each inside (:meth:`ModelPredictor.predict`'s chunks, and ``bench/model.py``'s). Grad
+    and inference mode are per thread: each call runs under the caller's."""
+    inference, grad = torch.is_inference_mode_enabled(), torch.is_grad_enabled()
+
+    def call(x: T) -> R:
+        with torch.inference_mode(inference), torch.set_grad_enabled(grad):
+            return fn(x)
+
     with intra_op_threads(1), ThreadPoolExecutor(threads) as pool:
-        return list(pool.map(fn, items))
+        return list(pool.map(call, items))
 
 
 @contextlib.contextmanager
